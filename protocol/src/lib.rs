@@ -1,0 +1,39 @@
+//! # kgrl-protocol
+//!
+//! Every message that crosses a process boundary in the EU-KGRL system, the key expressions they
+//! travel on, and the rules a received message must satisfy.
+//!
+//! * **Wire format**: [`postcard`] of an [`Envelope`] (a [`Header`] plus one [`Body`]). The
+//!   protocol version is the first field on the wire and is checked before anything else is
+//!   decoded, so a peer speaking another version gets [`DecodeError::VersionMismatch`] naming
+//!   both versions instead of a confusing field error.
+//! * **One entry point each way**: [`encode`] and [`decode`]. `decode` rejects trailing bytes and
+//!   unknown versions, and runs [`Validate::validate`] on the body (finite numbers, consistent
+//!   shapes, symmetric PSD covariances, unit quaternions, weight checksums).
+//! * **Key expressions**: built in one place, [`keys::KeySpace`], under a configurable prefix.
+//!
+//! Units: positions in metres, angles in radians, covariances in m² / rad², times in
+//! nanoseconds since the UNIX epoch (`stamp_ns`) unless a field says otherwise.
+//!
+//! ```
+//! use kgrl_protocol::{decode, encode, Body, Command, CommandKind, CommandTarget, Envelope, Header};
+//! let msg = Envelope::new(
+//!     Header::new("operator", 7),
+//!     Body::Command(Command { target: CommandTarget::All, kind: CommandKind::EStop }),
+//! );
+//! let bytes = encode(&msg).unwrap();
+//! assert_eq!(decode(&bytes).unwrap(), msg);
+//! ```
+
+pub mod keys;
+pub mod messages;
+pub mod validate;
+mod wire;
+
+pub use keys::{KeyError, KeySpace};
+pub use messages::*;
+pub use validate::{check_covariance, Validate, ValidationError, COVARIANCE_TOLERANCE, QUATERNION_TOLERANCE};
+pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, EncodeError};
+
+/// The protocol version this build speaks. Bump on any change of a message's wire layout.
+pub const PROTOCOL_VERSION: u16 = 1;

@@ -1,0 +1,536 @@
+//! The message types. Every message travels inside an [`Envelope`] whose [`Header`] carries the
+//! protocol version, the sender id, a per-sender sequence number and a timestamp.
+
+use serde::{Deserialize, Serialize};
+
+use crate::PROTOCOL_VERSION;
+
+/// Header carried by every message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    /// Protocol version of the sender; checked on decode against [`PROTOCOL_VERSION`].
+    pub version: u16,
+    /// Id of the sending process (agent id, `learner`, camera id, `operator`, …).
+    pub sender: String,
+    /// Per-sender, per-stream sequence number (monotone; gaps mean loss).
+    pub seq: u64,
+    /// Send time, nanoseconds since the UNIX epoch.
+    pub stamp_ns: u64,
+}
+
+impl Header {
+    /// A header with the current protocol version and the wall-clock time now.
+    pub fn new(sender: impl Into<String>, seq: u64) -> Self {
+        Self { version: PROTOCOL_VERSION, sender: sender.into(), seq, stamp_ns: now_ns() }
+    }
+}
+
+/// Nanoseconds since the UNIX epoch (0 if the clock is before 1970).
+pub fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// A header plus one message body: the unit that [`crate::encode`] and [`crate::decode`] handle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Envelope {
+    pub header: Header,
+    pub body: Body,
+}
+
+impl Envelope {
+    pub fn new(header: Header, body: Body) -> Self {
+        Self { header, body }
+    }
+}
+
+/// Every message of the system.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Body {
+    TransitionBatch(TransitionBatch),
+    TransitionAck(TransitionAck),
+    EpisodeSummary(EpisodeSummary),
+    PolicyWeights(PolicyWeights),
+    PoseWithCovariance(PoseWithCovariance),
+    AgentState(AgentState),
+    AgentStatus(AgentStatus),
+    Command(Command),
+    LearnerMetrics(LearnerMetrics),
+    PrimitiveSummary(PrimitiveSummary),
+}
+
+impl Body {
+    /// The message's type name, e.g. for logs and MCAP schema names.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Body::TransitionBatch(_) => "TransitionBatch",
+            Body::TransitionAck(_) => "TransitionAck",
+            Body::EpisodeSummary(_) => "EpisodeSummary",
+            Body::PolicyWeights(_) => "PolicyWeights",
+            Body::PoseWithCovariance(_) => "PoseWithCovariance",
+            Body::AgentState(_) => "AgentState",
+            Body::AgentStatus(_) => "AgentStatus",
+            Body::Command(_) => "Command",
+            Body::LearnerMetrics(_) => "LearnerMetrics",
+            Body::PrimitiveSummary(_) => "PrimitiveSummary",
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Transitions
+// ------------------------------------------------------------------------------------------------
+
+/// The terms the reward is the sum of (method.md §14.1: `r = r_a + r_o + r_T`; §14.2 adds `r_f`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct RewardTerms {
+    /// Action cost term `r_a` (≤ 0).
+    pub action: f32,
+    /// Obstacle cost term `r_o` (≤ 0).
+    pub obstacle: f32,
+    /// Force cost term `r_f` (≤ 0; 0 in the 2-D simulation).
+    pub force: f32,
+    /// Terminal reward `r_T` (success bonus, collision penalty, or 0).
+    pub terminal: f32,
+}
+
+impl RewardTerms {
+    pub fn total(&self) -> f32 {
+        self.action + self.obstacle + self.force + self.terminal
+    }
+}
+
+/// One environment step as the learner stores it. `obs`/`next_obs` have the batch's `obs_dim`
+/// entries, `action` its `act_dim` entries (the policy's squashed output ζ in `[-1, 1]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    /// Per-agent transition sequence number (0, 1, 2, … over the agent's lifetime).
+    pub seq: u64,
+    /// Episode this step belongs to.
+    pub episode_id: u64,
+    /// 1-based step index inside the episode.
+    pub step: u32,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    /// The reward, equal to `terms.total()` up to rounding.
+    pub reward: f32,
+    pub terms: RewardTerms,
+    pub next_obs: Vec<f32>,
+    /// The episode ended for a reason of the task (success, failure): no bootstrapping.
+    pub terminated: bool,
+    /// The episode was cut by the time limit: the learner bootstraps from `next_obs`.
+    pub truncated: bool,
+}
+
+/// A batch of consecutive transitions of one agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    pub agent_id: String,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    pub transitions: Vec<Transition>,
+}
+
+/// The learner's acknowledgement of the transitions it has stored for one agent: every
+/// sequence number `< next_expected` has been received (duplicates are ignored), so the agent can
+/// drop them from its resend buffer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransitionAck {
+    pub agent_id: String,
+    pub next_expected: u64,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Episodes
+// ------------------------------------------------------------------------------------------------
+
+/// The method an agent runs (method.md §9–§11).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Method {
+    Kgrl,
+    EuKgrl,
+    EuKgrlCorrected,
+    Residual,
+    ResidualConstrained,
+}
+
+impl Method {
+    pub const ALL: [Method; 5] = [
+        Method::Kgrl,
+        Method::EuKgrl,
+        Method::EuKgrlCorrected,
+        Method::Residual,
+        Method::ResidualConstrained,
+    ];
+
+    /// The CLI / file name of the method (`kgrl`, `eu-kgrl`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Kgrl => "kgrl",
+            Method::EuKgrl => "eu-kgrl",
+            Method::EuKgrlCorrected => "eu-kgrl-corrected",
+            Method::Residual => "residual",
+            Method::ResidualConstrained => "residual-constrained",
+        }
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let names: Vec<_> = Method::ALL.iter().map(|m| m.name()).collect();
+            format!("unknown method `{s}`; expected one of {}", names.join(", "))
+        })
+    }
+}
+
+/// How an episode's success was decided.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SuccessSource {
+    /// The task's own success test (e.g. segment distance to the goal).
+    Automatic,
+    /// An operator's label ([`CommandKind::Label`]).
+    Operator,
+}
+
+/// Summary of one finished episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub agent_id: String,
+    pub episode_id: u64,
+    pub method: Method,
+    /// Sum of rewards over the episode.
+    pub episode_return: f64,
+    pub success: bool,
+    pub success_source: SuccessSource,
+    /// Sums of the reward terms over the episode (each ≤ 0 for the costs).
+    pub action_cost: f64,
+    pub obstacle_cost: f64,
+    pub force_cost: f64,
+    pub terminal_reward: f64,
+    /// Number of steps taken.
+    pub length: u32,
+    /// Ended by the time limit rather than success/failure.
+    pub truncated: bool,
+    /// The target estimate the episode used (position, m; 2 or 3 entries).
+    pub target_estimate: Vec<f64>,
+    /// The true target, known in simulation only.
+    pub true_target: Option<Vec<f64>>,
+    /// Version of the policy weights that acted in this episode (0 = none yet: random actions).
+    pub policy_version: u64,
+    /// Executed steps that were inside a restricted zone (simulation; 0 elsewhere).
+    pub restricted_zone_entries: u32,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Policy weights
+// ------------------------------------------------------------------------------------------------
+
+/// Activation between hidden layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Activation {
+    Relu,
+    Tanh,
+}
+
+/// The architecture of a squashed-Gaussian MLP actor: `obs → hidden… → (mean, log_std)`, action
+/// `tanh(mean)` in evaluation, rescaled from `[-1, 1]` to `[action_low, action_high]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyArchitecture {
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    /// Hidden layer widths, e.g. `[256, 256]`.
+    pub hidden: Vec<u32>,
+    pub activation: Activation,
+    /// Per-dimension action bounds (`act_dim` entries each).
+    pub action_low: Vec<f32>,
+    pub action_high: Vec<f32>,
+}
+
+impl PolicyArchitecture {
+    /// The tensors (name, shape) an actor of this architecture must carry, in order:
+    /// `trunk.{i}.weight` `[out, in]`, `trunk.{i}.bias` `[out]` per hidden layer, then
+    /// `mean.weight`, `mean.bias`, `log_std.weight`, `log_std.bias`.
+    pub fn expected_tensors(&self) -> Vec<(String, Vec<u32>)> {
+        let mut out = Vec::new();
+        let mut fan_in = self.obs_dim;
+        for (i, &h) in self.hidden.iter().enumerate() {
+            out.push((format!("trunk.{i}.weight"), vec![h, fan_in]));
+            out.push((format!("trunk.{i}.bias"), vec![h]));
+            fan_in = h;
+        }
+        for head in ["mean", "log_std"] {
+            out.push((format!("{head}.weight"), vec![self.act_dim, fan_in]));
+            out.push((format!("{head}.bias"), vec![self.act_dim]));
+        }
+        out
+    }
+}
+
+/// A named, row-major f32 tensor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<u32>,
+    pub data: Vec<f32>,
+}
+
+/// Policy weights as plain f32 tensors the agent evaluates without libtorch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyWeights {
+    /// Monotone policy version (1 = first published weights).
+    pub version: u64,
+    /// Gradient updates the learner had done when it exported these weights.
+    pub updates: u64,
+    pub architecture: PolicyArchitecture,
+    pub tensors: Vec<NamedTensor>,
+    /// CRC-32 over every tensor's name, shape and data bytes ([`PolicyWeights::compute_checksum`]).
+    pub checksum: u32,
+}
+
+impl PolicyWeights {
+    /// Builds the message and fills in its checksum.
+    pub fn new(
+        version: u64,
+        updates: u64,
+        architecture: PolicyArchitecture,
+        tensors: Vec<NamedTensor>,
+    ) -> Self {
+        let mut w = Self { version, updates, architecture, tensors, checksum: 0 };
+        w.checksum = w.compute_checksum();
+        w
+    }
+
+    /// CRC-32 (IEEE) over the tensors' names, shapes and little-endian data.
+    pub fn compute_checksum(&self) -> u32 {
+        let mut h = crc32fast::Hasher::new();
+        for t in &self.tensors {
+            h.update(t.name.as_bytes());
+            for d in &t.shape {
+                h.update(&d.to_le_bytes());
+            }
+            for x in &t.data {
+                h.update(&x.to_le_bytes());
+            }
+        }
+        h.finalize()
+    }
+
+    /// The tensor called `name`.
+    pub fn tensor(&self, name: &str) -> Option<&NamedTensor> {
+        self.tensors.iter().find(|t| t.name == name)
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Vision
+// ------------------------------------------------------------------------------------------------
+
+/// A target pose with covariance, as the vision host publishes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseWithCovariance {
+    /// Frame the pose is expressed in (e.g. `robot_base`).
+    pub frame_id: String,
+    /// Capture time of the (last) frame used, nanoseconds since the UNIX epoch.
+    pub stamp_ns: u64,
+    /// Position, metres.
+    pub position: [f64; 3],
+    /// Unit quaternion `[x, y, z, w]`.
+    pub orientation: [f64; 4],
+    /// 6×6 covariance, row-major, ROS order `x, y, z, rot-x, rot-y, rot-z`; m², m·rad, rad².
+    /// Must be symmetric positive semi-definite (see [`crate::COVARIANCE_TOLERANCE`]).
+    pub covariance: Vec<f64>,
+    /// Number of camera frames the estimate was computed from.
+    pub frames_used: u32,
+    pub camera_id: String,
+    pub object_id: String,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Agent state and status
+// ------------------------------------------------------------------------------------------------
+
+/// What the agent is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Phase {
+    Idle,
+    WaitingForTarget,
+    Running,
+    Paused,
+    EStopped,
+    Fault,
+}
+
+/// A (down-sampled) control-step snapshot for viewing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentState {
+    pub agent_id: String,
+    pub episode_id: u64,
+    /// 1-based step inside the episode.
+    pub step: u32,
+    /// Measured pose (O entries: 2-D position, or `[x y z a_z a_y a_x]`).
+    pub pose: Vec<f64>,
+    /// Commanded pose (primitive output), same layout as `pose`.
+    pub commanded_pose: Vec<f64>,
+    /// Wrench `[fx fy fz tx ty tz]` (N, N·m) where the adapter measures one.
+    pub wrench: Option<[f64; 6]>,
+    /// The null-space action applied this step.
+    pub zeta: Vec<f64>,
+    pub phase: Phase,
+}
+
+/// Link state as seen through Zenoh liveliness.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum LinkState {
+    /// The learner's liveliness token is visible.
+    Connected,
+    /// No learner liveliness token (never seen, or lost).
+    Disconnected,
+}
+
+/// Periodic health report of an agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentStatus {
+    pub agent_id: String,
+    pub phase: Phase,
+    pub method: Method,
+    /// Measured control-loop rate, Hz.
+    pub loop_rate_hz: f64,
+    pub deadline_misses: u64,
+    /// Version of the weights in use (0 = none).
+    pub weight_version: u64,
+    /// Seconds since the weights in use were received (`None`: never).
+    pub weight_age_s: Option<f64>,
+    /// The policy is stale and the agent acts with ζ = 0 (the primitive alone).
+    pub null_space_fallback: bool,
+    pub learner_link: LinkState,
+    pub episodes_done: u64,
+    /// Transitions not yet acknowledged by the learner.
+    pub unacked_transitions: u64,
+    /// Transitions dropped because the resend buffer was full.
+    pub dropped_transitions: u64,
+    /// Weight messages rejected (bad shape, version, non-finite).
+    pub rejected_weights: u64,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Commands
+// ------------------------------------------------------------------------------------------------
+
+/// Who a command is for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum CommandTarget {
+    All,
+    Agent(String),
+}
+
+/// Human-in-the-loop commands (thesis §4.3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum CommandKind {
+    /// Start (or resume) running episodes.
+    Start,
+    /// Stop after the current episode.
+    Stop,
+    /// Pause (`true`) or resume (`false`) training; agents keep acting on the last weights.
+    PauseTraining(bool),
+    /// Label an episode as success or failure (overrides the automatic test).
+    Label { episode_id: u64, success: bool },
+    /// Add a manual reward to an episode's final transition.
+    ManualReward { episode_id: u64, reward: f64 },
+    /// Emergency stop: stop commanding at once.
+    EStop,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Command {
+    pub target: CommandTarget,
+    pub kind: CommandKind,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Learner metrics
+// ------------------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnerMetrics {
+    /// Gradient steps done.
+    pub updates: u64,
+    /// Transitions received (accepted) over all agents.
+    pub transitions: u64,
+    /// Messages rejected (bad dims, non-finite, wrong version).
+    pub rejected: u64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub ent_coef: f64,
+    pub ent_coef_loss: f64,
+    pub buffer_len: u64,
+    pub buffer_capacity: u64,
+    /// Gradient steps per accepted transition so far.
+    pub update_to_data: f64,
+    pub policy_version: u64,
+    /// Gradient steps per second over the last reporting interval.
+    pub updates_per_s: f64,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Primitive summaries
+// ------------------------------------------------------------------------------------------------
+
+/// A dense row-major f64 matrix.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Matrix {
+    pub rows: u32,
+    pub cols: u32,
+    pub data: Vec<f64>,
+}
+
+impl Matrix {
+    pub fn new(rows: u32, cols: u32, data: Vec<f64>) -> Self {
+        Self { rows, cols, data }
+    }
+
+    pub fn get(&self, r: usize, c: usize) -> f64 {
+        self.data[r * self.cols as usize + c]
+    }
+}
+
+/// One GMM component over `[s; η]` (dimension `1 + O`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GmmComponent {
+    pub weight: f64,
+    /// Mean, `1 + O` entries.
+    pub mean: Vec<f64>,
+    /// Covariance, `(1+O)×(1+O)`.
+    pub covariance: Matrix,
+}
+
+/// What an agent's movement primitive looks like, for viewing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PrimitiveSummary {
+    pub agent_id: String,
+    pub method: Method,
+    /// Output dimension `O`.
+    pub output_dim: u32,
+    /// Demonstrations, each `N × (1 + O)` (time column first).
+    pub demos: Vec<Matrix>,
+    pub gmm: Vec<GmmComponent>,
+    /// GMR mean `N × O`.
+    pub reference_mean: Matrix,
+    /// GMR covariances, `N` entries of `O × O` stacked: `(N·O) × O`.
+    pub reference_cov: Matrix,
+    /// Null trajectory (ζ ≡ 0), `H × O` for the episode horizon `H`.
+    pub null_trajectory: Matrix,
+    /// Largest offset the projector allows per step (`H × O`: the singular values of `S_r`).
+    pub exploration_bound: Matrix,
+    /// EU-KGRL switch index (1-based; `N` for KGRL).
+    pub t_s: u32,
+}

@@ -1,0 +1,426 @@
+//! Validation of received messages: finite numbers, consistent shapes, symmetric PSD covariances,
+//! unit quaternions, weight checksums. [`crate::decode`] runs it on every body.
+
+use thiserror::Error;
+
+use crate::messages::*;
+
+/// Symmetry and PSD tolerance for covariances, relative to `max(1, max |Σ_ij|)`:
+/// `|Σ_ij − Σ_ji| ≤ tol·scale` and smallest eigenvalue `≥ −tol·scale`.
+pub const COVARIANCE_TOLERANCE: f64 = 1e-9;
+/// A quaternion is a unit quaternion when `| ‖q‖ − 1 | ≤` this.
+pub const QUATERNION_TOLERANCE: f64 = 1e-6;
+
+/// Why a message was refused. Each variant names the offending field.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ValidationError {
+    #[error("{field}: non-finite value at index {index}")]
+    NonFinite { field: String, index: usize },
+    #[error("{field}: expected {expected} values, found {found}")]
+    ShapeMismatch { field: String, expected: usize, found: usize },
+    #[error("{field}: must not be empty")]
+    Empty { field: String },
+    #[error("{field}: covariance not symmetric (|C_ij - C_ji| = {asymmetry:e} > tolerance {tolerance:e})")]
+    NotSymmetric { field: String, asymmetry: f64, tolerance: f64 },
+    #[error("{field}: covariance not positive semi-definite (smallest eigenvalue {min_eigenvalue:e} < -{tolerance:e})")]
+    NotPsd { field: String, min_eigenvalue: f64, tolerance: f64 },
+    #[error("{field}: quaternion norm {norm} is not 1 (tolerance {tolerance:e})")]
+    NotUnitQuaternion { field: String, norm: f64, tolerance: f64 },
+    #[error("policy weights: checksum {found:#010x} does not match the tensors ({computed:#010x})")]
+    ChecksumMismatch { found: u32, computed: u32 },
+    #[error("policy weights: tensor {name}: {problem}")]
+    BadTensor { name: String, problem: String },
+    #[error("{field}: {problem}")]
+    Invalid { field: String, problem: String },
+}
+
+/// Checks a message's contents beyond what the wire format guarantees.
+pub trait Validate {
+    fn validate(&self) -> Result<(), ValidationError>;
+}
+
+fn finite32(field: &str, v: &[f32]) -> Result<(), ValidationError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(ValidationError::NonFinite { field: field.into(), index }),
+        None => Ok(()),
+    }
+}
+
+fn finite64(field: &str, v: &[f64]) -> Result<(), ValidationError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(ValidationError::NonFinite { field: field.into(), index }),
+        None => Ok(()),
+    }
+}
+
+fn len(field: &str, found: usize, expected: usize) -> Result<(), ValidationError> {
+    if found != expected {
+        return Err(ValidationError::ShapeMismatch { field: field.into(), expected, found });
+    }
+    Ok(())
+}
+
+fn non_empty_id(field: &str, s: &str) -> Result<(), ValidationError> {
+    crate::keys::check_id(s)
+        .map_err(|e| ValidationError::Invalid { field: field.into(), problem: e.to_string() })
+}
+
+/// Checks that the row-major `n×n` matrix `c` is symmetric PSD within [`COVARIANCE_TOLERANCE`].
+/// Also usable on its own for covariances from configs (`Σ_E`, `Σ_g`).
+pub fn check_covariance(field: &str, c: &[f64], n: usize) -> Result<(), ValidationError> {
+    len(field, c.len(), n * n)?;
+    finite64(field, c)?;
+    let scale = c.iter().fold(1.0f64, |m, x| m.max(x.abs()));
+    let tol = COVARIANCE_TOLERANCE * scale;
+    let mut asym = 0.0f64;
+    for i in 0..n {
+        for j in 0..i {
+            asym = asym.max((c[i * n + j] - c[j * n + i]).abs());
+        }
+    }
+    if asym > tol {
+        return Err(ValidationError::NotSymmetric {
+            field: field.into(),
+            asymmetry: asym,
+            tolerance: tol,
+        });
+    }
+    let min_eig = symmetric_eigenvalues(c, n).into_iter().fold(f64::INFINITY, f64::min);
+    if min_eig < -tol {
+        return Err(ValidationError::NotPsd {
+            field: field.into(),
+            min_eigenvalue: min_eig,
+            tolerance: tol,
+        });
+    }
+    Ok(())
+}
+
+/// Eigenvalues of the symmetric part of a row-major `n×n` matrix by cyclic Jacobi rotations
+/// (exact to round-off for the small matrices of this protocol).
+pub fn symmetric_eigenvalues(c: &[f64], n: usize) -> Vec<f64> {
+    let mut a: Vec<f64> = (0..n * n)
+        .map(|k| {
+            let (i, j) = (k / n, k % n);
+            0.5 * (c[i * n + j] + c[j * n + i])
+        })
+        .collect();
+    for _sweep in 0..100 {
+        let off: f64 = (0..n)
+            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i * n + j] * a[i * n + j])
+            .sum();
+        let diag: f64 = (0..n).map(|i| a[i * n + i] * a[i * n + i]).sum();
+        if off <= 1e-30 * diag.max(f64::MIN_POSITIVE) || off == 0.0 {
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = a[p * n + q];
+                if apq == 0.0 {
+                    continue;
+                }
+                let theta = (a[q * n + q] - a[p * n + p]) / (2.0 * apq);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let t = if theta == 0.0 { 1.0 } else { t };
+                let cs = 1.0 / (t * t + 1.0).sqrt();
+                let sn = t * cs;
+                for k in 0..n {
+                    let akp = a[k * n + p];
+                    let akq = a[k * n + q];
+                    a[k * n + p] = cs * akp - sn * akq;
+                    a[k * n + q] = sn * akp + cs * akq;
+                }
+                for k in 0..n {
+                    let apk = a[p * n + k];
+                    let aqk = a[q * n + k];
+                    a[p * n + k] = cs * apk - sn * aqk;
+                    a[q * n + k] = sn * apk + cs * aqk;
+                }
+            }
+        }
+    }
+    (0..n).map(|i| a[i * n + i]).collect()
+}
+
+impl Validate for Header {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("header.sender", &self.sender)
+    }
+}
+
+impl Validate for Transition {
+    fn validate(&self) -> Result<(), ValidationError> {
+        finite32("transition.obs", &self.obs)?;
+        finite32("transition.action", &self.action)?;
+        finite32("transition.next_obs", &self.next_obs)?;
+        let t = &self.terms;
+        finite32("transition.reward", &[self.reward, t.action, t.obstacle, t.force, t.terminal])?;
+        if self.step == 0 {
+            return Err(ValidationError::Invalid {
+                field: "transition.step".into(),
+                problem: "steps are 1-based".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Validate for TransitionBatch {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("transition_batch.agent_id", &self.agent_id)?;
+        if self.obs_dim == 0 || self.act_dim == 0 {
+            return Err(ValidationError::Invalid {
+                field: "transition_batch.obs_dim/act_dim".into(),
+                problem: "dimensions must be positive".into(),
+            });
+        }
+        if self.transitions.is_empty() {
+            return Err(ValidationError::Empty { field: "transition_batch.transitions".into() });
+        }
+        for (i, tr) in self.transitions.iter().enumerate() {
+            len(&format!("transition_batch.transitions[{i}].obs"), tr.obs.len(), self.obs_dim as usize)?;
+            len(
+                &format!("transition_batch.transitions[{i}].next_obs"),
+                tr.next_obs.len(),
+                self.obs_dim as usize,
+            )?;
+            len(
+                &format!("transition_batch.transitions[{i}].action"),
+                tr.action.len(),
+                self.act_dim as usize,
+            )?;
+            tr.validate()?;
+            if i > 0 && tr.seq <= self.transitions[i - 1].seq {
+                return Err(ValidationError::Invalid {
+                    field: format!("transition_batch.transitions[{i}].seq"),
+                    problem: "sequence numbers must increase within a batch".into(),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Validate for TransitionAck {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("transition_ack.agent_id", &self.agent_id)
+    }
+}
+
+impl Validate for EpisodeSummary {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("episode_summary.agent_id", &self.agent_id)?;
+        finite64(
+            "episode_summary.costs",
+            &[
+                self.episode_return,
+                self.action_cost,
+                self.obstacle_cost,
+                self.force_cost,
+                self.terminal_reward,
+            ],
+        )?;
+        finite64("episode_summary.target_estimate", &self.target_estimate)?;
+        if let Some(t) = &self.true_target {
+            finite64("episode_summary.true_target", t)?;
+            len("episode_summary.true_target", t.len(), self.target_estimate.len())?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for PolicyWeights {
+    fn validate(&self) -> Result<(), ValidationError> {
+        let a = &self.architecture;
+        if a.obs_dim == 0 || a.act_dim == 0 || a.hidden.contains(&0) {
+            return Err(ValidationError::Invalid {
+                field: "policy_weights.architecture".into(),
+                problem: "dimensions must be positive".into(),
+            });
+        }
+        len("policy_weights.architecture.action_low", a.action_low.len(), a.act_dim as usize)?;
+        len("policy_weights.architecture.action_high", a.action_high.len(), a.act_dim as usize)?;
+        finite32("policy_weights.architecture.action_low", &a.action_low)?;
+        finite32("policy_weights.architecture.action_high", &a.action_high)?;
+        if a.action_low.iter().zip(&a.action_high).any(|(l, h)| l >= h) {
+            return Err(ValidationError::Invalid {
+                field: "policy_weights.architecture.action_low/high".into(),
+                problem: "every low bound must be below its high bound".into(),
+            });
+        }
+        let expected = a.expected_tensors();
+        len("policy_weights.tensors", self.tensors.len(), expected.len())?;
+        for (t, (name, shape)) in self.tensors.iter().zip(&expected) {
+            if &t.name != name || &t.shape != shape {
+                return Err(ValidationError::BadTensor {
+                    name: t.name.clone(),
+                    problem: format!("expected `{name}` with shape {shape:?}, found shape {:?}", t.shape),
+                });
+            }
+            let n: usize = t.shape.iter().map(|&d| d as usize).product();
+            if t.data.len() != n {
+                return Err(ValidationError::BadTensor {
+                    name: t.name.clone(),
+                    problem: format!("shape {:?} needs {n} values, found {}", t.shape, t.data.len()),
+                });
+            }
+            finite32(&format!("policy_weights.tensors.{}", t.name), &t.data)?;
+        }
+        let computed = self.compute_checksum();
+        if computed != self.checksum {
+            return Err(ValidationError::ChecksumMismatch { found: self.checksum, computed });
+        }
+        Ok(())
+    }
+}
+
+impl Validate for PoseWithCovariance {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("pose.camera_id", &self.camera_id)?;
+        non_empty_id("pose.object_id", &self.object_id)?;
+        if self.frame_id.is_empty() {
+            return Err(ValidationError::Empty { field: "pose.frame_id".into() });
+        }
+        finite64("pose.position", &self.position)?;
+        finite64("pose.orientation", &self.orientation)?;
+        let norm = self.orientation.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if (norm - 1.0).abs() > QUATERNION_TOLERANCE {
+            return Err(ValidationError::NotUnitQuaternion {
+                field: "pose.orientation".into(),
+                norm,
+                tolerance: QUATERNION_TOLERANCE,
+            });
+        }
+        check_covariance("pose.covariance", &self.covariance, 6)?;
+        if self.frames_used == 0 {
+            return Err(ValidationError::Invalid {
+                field: "pose.frames_used".into(),
+                problem: "an estimate needs at least one frame".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Validate for AgentState {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("agent_state.agent_id", &self.agent_id)?;
+        if self.pose.is_empty() {
+            return Err(ValidationError::Empty { field: "agent_state.pose".into() });
+        }
+        len("agent_state.commanded_pose", self.commanded_pose.len(), self.pose.len())?;
+        finite64("agent_state.pose", &self.pose)?;
+        finite64("agent_state.commanded_pose", &self.commanded_pose)?;
+        finite64("agent_state.zeta", &self.zeta)?;
+        if let Some(w) = &self.wrench {
+            finite64("agent_state.wrench", w)?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for AgentStatus {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("agent_status.agent_id", &self.agent_id)?;
+        finite64("agent_status.loop_rate_hz", &[self.loop_rate_hz])?;
+        if let Some(a) = self.weight_age_s {
+            finite64("agent_status.weight_age_s", &[a])?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for Command {
+    fn validate(&self) -> Result<(), ValidationError> {
+        if let CommandTarget::Agent(id) = &self.target {
+            non_empty_id("command.target", id)?;
+        }
+        if let CommandKind::ManualReward { reward, .. } = self.kind {
+            finite64("command.manual_reward", &[reward])?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for LearnerMetrics {
+    fn validate(&self) -> Result<(), ValidationError> {
+        // Losses may legitimately be NaN before the first update; they are sent as 0 then.
+        finite64(
+            "learner_metrics",
+            &[
+                self.critic_loss,
+                self.actor_loss,
+                self.ent_coef,
+                self.ent_coef_loss,
+                self.update_to_data,
+                self.updates_per_s,
+            ],
+        )
+    }
+}
+
+impl Validate for Matrix {
+    fn validate(&self) -> Result<(), ValidationError> {
+        len("matrix", self.data.len(), self.rows as usize * self.cols as usize)?;
+        finite64("matrix", &self.data)
+    }
+}
+
+impl Validate for PrimitiveSummary {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("primitive_summary.agent_id", &self.agent_id)?;
+        let o = self.output_dim as usize;
+        if o == 0 {
+            return Err(ValidationError::Empty { field: "primitive_summary.output_dim".into() });
+        }
+        for (i, d) in self.demos.iter().enumerate() {
+            d.validate()?;
+            len(&format!("primitive_summary.demos[{i}].cols"), d.cols as usize, 1 + o)?;
+        }
+        for (i, c) in self.gmm.iter().enumerate() {
+            len(&format!("primitive_summary.gmm[{i}].mean"), c.mean.len(), 1 + o)?;
+            finite64(&format!("primitive_summary.gmm[{i}].mean"), &c.mean)?;
+            check_covariance(&format!("primitive_summary.gmm[{i}].covariance"), &c.covariance.data, 1 + o)?;
+        }
+        for (name, m) in [
+            ("reference_mean", &self.reference_mean),
+            ("null_trajectory", &self.null_trajectory),
+            ("exploration_bound", &self.exploration_bound),
+        ] {
+            m.validate()?;
+            len(&format!("primitive_summary.{name}.cols"), m.cols as usize, o)?;
+        }
+        self.reference_cov.validate()?;
+        len(
+            "primitive_summary.reference_cov.rows",
+            self.reference_cov.rows as usize,
+            self.reference_mean.rows as usize * o,
+        )?;
+        Ok(())
+    }
+}
+
+impl Validate for Body {
+    fn validate(&self) -> Result<(), ValidationError> {
+        match self {
+            Body::TransitionBatch(m) => m.validate(),
+            Body::TransitionAck(m) => m.validate(),
+            Body::EpisodeSummary(m) => m.validate(),
+            Body::PolicyWeights(m) => m.validate(),
+            Body::PoseWithCovariance(m) => m.validate(),
+            Body::AgentState(m) => m.validate(),
+            Body::AgentStatus(m) => m.validate(),
+            Body::Command(m) => m.validate(),
+            Body::LearnerMetrics(m) => m.validate(),
+            Body::PrimitiveSummary(m) => m.validate(),
+        }
+    }
+}
+
+impl Validate for Envelope {
+    fn validate(&self) -> Result<(), ValidationError> {
+        self.header.validate()?;
+        self.body.validate()
+    }
+}

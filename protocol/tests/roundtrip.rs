@@ -1,0 +1,501 @@
+//! Round-trip property tests for every message, and rejection tests for each kind of bad input.
+
+use kgrl_protocol::*;
+use proptest::collection::vec;
+use proptest::prelude::*;
+
+fn id() -> impl Strategy<Value = String> {
+    "[a-z][a-z0-9_-]{0,11}"
+}
+
+fn f32s(n: usize) -> impl Strategy<Value = Vec<f32>> {
+    vec(-1e4f32..1e4, n)
+}
+
+fn header() -> impl Strategy<Value = Header> {
+    (id(), any::<u64>(), any::<u64>()).prop_map(|(sender, seq, stamp_ns)| Header {
+        version: PROTOCOL_VERSION,
+        sender,
+        seq,
+        stamp_ns,
+    })
+}
+
+fn reward_terms() -> impl Strategy<Value = RewardTerms> {
+    (-10f32..0.0, -10f32..0.0, -10f32..0.0, -50f32..200.0)
+        .prop_map(|(action, obstacle, force, terminal)| RewardTerms { action, obstacle, force, terminal })
+}
+
+fn transition_batch() -> impl Strategy<Value = TransitionBatch> {
+    (id(), 1usize..20, 1usize..7, 1usize..5, any::<u32>()).prop_flat_map(|(agent_id, od, ad, n, seq0)| {
+        vec((f32s(od), f32s(ad), reward_terms(), f32s(od), any::<bool>(), any::<bool>(), 1u32..500), n)
+            .prop_map(move |rows| TransitionBatch {
+                agent_id: agent_id.clone(),
+                obs_dim: od as u32,
+                act_dim: ad as u32,
+                transitions: rows
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, (obs, action, terms, next_obs, terminated, truncated, step))| Transition {
+                        seq: seq0 as u64 + i as u64,
+                        episode_id: 3,
+                        step,
+                        obs,
+                        action,
+                        reward: terms.total(),
+                        terms,
+                        next_obs,
+                        terminated,
+                        truncated,
+                    })
+                    .collect(),
+            })
+    })
+}
+
+fn method() -> impl Strategy<Value = Method> {
+    prop::sample::select(Method::ALL.to_vec())
+}
+
+fn episode_summary() -> impl Strategy<Value = EpisodeSummary> {
+    (id(), any::<u64>(), method(), vec(-1e3f64..1e3, 5), any::<bool>(), 1u32..451, vec(-1f64..1.0, 2), any::<bool>())
+        .prop_map(|(agent_id, episode_id, method, c, success, length, target, sim)| EpisodeSummary {
+            agent_id,
+            episode_id,
+            method,
+            episode_return: c[0],
+            success,
+            success_source: if sim { SuccessSource::Automatic } else { SuccessSource::Operator },
+            action_cost: c[1],
+            obstacle_cost: c[2],
+            force_cost: c[3],
+            terminal_reward: c[4],
+            length,
+            truncated: !success,
+            target_estimate: target.clone(),
+            true_target: sim.then(|| target.iter().map(|x| x + 0.01).collect()),
+            policy_version: episode_id / 2,
+            restricted_zone_entries: 0,
+        })
+}
+
+fn policy_weights() -> impl Strategy<Value = PolicyWeights> {
+    (1u32..5, 1u32..4, vec(1u32..6, 0..3), any::<u64>(), any::<bool>()).prop_flat_map(|(od, ad, hidden, version, relu)| {
+        let arch = PolicyArchitecture {
+            obs_dim: od,
+            act_dim: ad,
+            hidden,
+            activation: if relu { Activation::Relu } else { Activation::Tanh },
+            action_low: vec![-1.0; ad as usize],
+            action_high: vec![1.0; ad as usize],
+        };
+        let shapes = arch.expected_tensors();
+        let data: Vec<_> = shapes
+            .iter()
+            .map(|(_, s)| f32s(s.iter().map(|&d| d as usize).product()))
+            .collect();
+        data.prop_map(move |data| {
+            let tensors = shapes
+                .iter()
+                .zip(data)
+                .map(|((name, shape), data)| NamedTensor { name: name.clone(), shape: shape.clone(), data })
+                .collect();
+            PolicyWeights::new(version, version * 8, arch.clone(), tensors)
+        })
+    })
+}
+
+/// Random symmetric PSD 6×6: `L Lᵀ` with random `L`.
+fn covariance6() -> impl Strategy<Value = Vec<f64>> {
+    vec(-0.1f64..0.1, 36).prop_map(|l| {
+        let mut c = vec![0.0; 36];
+        for i in 0..6 {
+            for j in 0..6 {
+                c[i * 6 + j] = (0..6).map(|k| l[i * 6 + k] * l[j * 6 + k]).sum();
+            }
+        }
+        // Make the product exactly symmetric, as a sender must.
+        for i in 0..6 {
+            for j in 0..i {
+                c[j * 6 + i] = c[i * 6 + j];
+            }
+        }
+        c
+    })
+}
+
+fn unit_quaternion() -> impl Strategy<Value = [f64; 4]> {
+    vec(-1f64..1.0, 4)
+        .prop_filter("non-degenerate", |q| q.iter().map(|x| x * x).sum::<f64>() > 1e-3)
+        .prop_map(|q| {
+            let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+            [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+        })
+}
+
+fn pose() -> impl Strategy<Value = PoseWithCovariance> {
+    (id(), any::<u64>(), vec(-2f64..2.0, 3), unit_quaternion(), covariance6(), 1u32..100, id(), id()).prop_map(
+        |(frame_id, stamp_ns, p, orientation, covariance, frames_used, camera_id, object_id)| PoseWithCovariance {
+            frame_id,
+            stamp_ns,
+            position: [p[0], p[1], p[2]],
+            orientation,
+            covariance,
+            frames_used,
+            camera_id,
+            object_id,
+        },
+    )
+}
+
+fn phase() -> impl Strategy<Value = Phase> {
+    prop::sample::select(vec![
+        Phase::Idle,
+        Phase::WaitingForTarget,
+        Phase::Running,
+        Phase::Paused,
+        Phase::EStopped,
+        Phase::Fault,
+    ])
+}
+
+fn agent_state() -> impl Strategy<Value = AgentState> {
+    (id(), any::<u64>(), any::<u32>(), prop_oneof![Just(2usize), Just(6usize)], phase(), any::<bool>())
+        .prop_flat_map(|(agent_id, episode_id, step, o, phase, has_wrench)| {
+            (vec(-1f64..1.0, o), vec(-1f64..1.0, o), vec(-1f64..1.0, o), vec(-50f64..50.0, 6)).prop_map(
+                move |(pose, commanded_pose, zeta, w)| AgentState {
+                    agent_id: agent_id.clone(),
+                    episode_id,
+                    step,
+                    pose,
+                    commanded_pose,
+                    wrench: has_wrench.then(|| [w[0], w[1], w[2], w[3], w[4], w[5]]),
+                    zeta,
+                    phase,
+                },
+            )
+        })
+}
+
+fn agent_status() -> impl Strategy<Value = AgentStatus> {
+    (id(), phase(), method(), 0f64..2000.0, any::<u64>(), proptest::option::of(0f64..1e4), any::<bool>(), any::<bool>())
+        .prop_map(|(agent_id, phase, method, rate, n, age, fallback, link)| AgentStatus {
+            agent_id,
+            phase,
+            method,
+            loop_rate_hz: rate,
+            deadline_misses: n % 7,
+            weight_version: n,
+            weight_age_s: age,
+            null_space_fallback: fallback,
+            learner_link: if link { LinkState::Connected } else { LinkState::Disconnected },
+            episodes_done: n / 3,
+            unacked_transitions: n % 11,
+            dropped_transitions: 0,
+            rejected_weights: 1,
+        })
+}
+
+fn command() -> impl Strategy<Value = Command> {
+    let target = prop_oneof![Just(CommandTarget::All), id().prop_map(CommandTarget::Agent)];
+    let kind = prop_oneof![
+        Just(CommandKind::Start),
+        Just(CommandKind::Stop),
+        any::<bool>().prop_map(CommandKind::PauseTraining),
+        (any::<u64>(), any::<bool>()).prop_map(|(episode_id, success)| CommandKind::Label { episode_id, success }),
+        (any::<u64>(), -100f64..100.0).prop_map(|(episode_id, reward)| CommandKind::ManualReward { episode_id, reward }),
+        Just(CommandKind::EStop),
+    ];
+    (target, kind).prop_map(|(target, kind)| Command { target, kind })
+}
+
+fn learner_metrics() -> impl Strategy<Value = LearnerMetrics> {
+    (any::<u64>(), vec(-1e3f64..1e3, 6)).prop_map(|(n, v)| LearnerMetrics {
+        updates: n,
+        transitions: n / 2,
+        rejected: 0,
+        critic_loss: v[0],
+        actor_loss: v[1],
+        ent_coef: v[2].abs(),
+        ent_coef_loss: v[3],
+        buffer_len: n % 1000,
+        buffer_capacity: 1_000_000,
+        update_to_data: v[4].abs(),
+        policy_version: n / 8,
+        updates_per_s: v[5].abs(),
+    })
+}
+
+fn matrix(rows: usize, cols: usize) -> impl Strategy<Value = Matrix> {
+    vec(-1f64..1.0, rows * cols).prop_map(move |d| Matrix::new(rows as u32, cols as u32, d))
+}
+
+fn primitive_summary() -> impl Strategy<Value = PrimitiveSummary> {
+    (id(), method(), 1usize..4, 2usize..6).prop_flat_map(|(agent_id, method, o, n)| {
+        let d = 1 + o;
+        (
+            vec(matrix(n, d), 2..4),
+            vec((0f64..1.0, vec(-1f64..1.0, d)), 1..3),
+            matrix(n, o),
+            matrix(n * o, o),
+            matrix(n + 1, o),
+            matrix(n + 1, o),
+        )
+            .prop_map(move |(demos, comps, mean, cov, null, bound)| PrimitiveSummary {
+                agent_id: agent_id.clone(),
+                method,
+                output_dim: o as u32,
+                demos,
+                gmm: comps
+                    .into_iter()
+                    .map(|(w, m)| {
+                        let mut c = vec![0.0; d * d];
+                        for i in 0..d {
+                            c[i * d + i] = 0.5 + w;
+                        }
+                        GmmComponent { weight: w, mean: m, covariance: Matrix::new(d as u32, d as u32, c) }
+                    })
+                    .collect(),
+                reference_mean: mean,
+                reference_cov: cov,
+                null_trajectory: null,
+                exploration_bound: bound,
+                t_s: n as u32,
+            })
+    })
+}
+
+fn body() -> impl Strategy<Value = Body> {
+    prop_oneof![
+        transition_batch().prop_map(Body::TransitionBatch),
+        (id(), any::<u64>()).prop_map(|(agent_id, next_expected)| Body::TransitionAck(TransitionAck { agent_id, next_expected })),
+        episode_summary().prop_map(Body::EpisodeSummary),
+        policy_weights().prop_map(Body::PolicyWeights),
+        pose().prop_map(Body::PoseWithCovariance),
+        agent_state().prop_map(Body::AgentState),
+        agent_status().prop_map(Body::AgentStatus),
+        command().prop_map(Body::Command),
+        learner_metrics().prop_map(Body::LearnerMetrics),
+        primitive_summary().prop_map(Body::PrimitiveSummary),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(400))]
+
+    #[test]
+    fn every_message_round_trips(h in header(), b in body()) {
+        let msg = Envelope::new(h, b);
+        let bytes = encode(&msg).expect("valid message encodes");
+        let back = decode(&bytes).expect("decodes");
+        prop_assert_eq!(&back, &msg);
+        prop_assert_eq!(decode_body(&bytes, msg.body.kind()).unwrap(), msg);
+    }
+
+    #[test]
+    fn truncated_or_extended_bytes_are_rejected(h in header(), b in body(), cut in 1usize..64, extra in 1usize..8) {
+        let bytes = encode(&Envelope::new(h, b)).unwrap();
+        let cut = cut.min(bytes.len());
+        prop_assert!(decode(&bytes[..bytes.len() - cut]).is_err());
+        let mut longer = bytes.clone();
+        longer.extend(std::iter::repeat_n(0u8, extra));
+        prop_assert_eq!(decode(&longer), Err(DecodeError::TrailingBytes(extra)));
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Rejections, one per kind of bad input
+// ---------------------------------------------------------------------------------------------
+
+fn sample<T: std::fmt::Debug>(s: impl Strategy<Value = T>) -> T {
+    use proptest::strategy::ValueTree;
+    let mut runner = proptest::test_runner::TestRunner::deterministic();
+    s.new_tree(&mut runner).unwrap().current()
+}
+
+fn envelope(body: Body) -> Envelope {
+    Envelope::new(Header::new("tester", 1), body)
+}
+
+/// Encodes without validation (as a faulty or malicious sender would) and decodes.
+fn decode_bad(body: Body) -> DecodeError {
+    let bytes = encode_unvalidated(&envelope(body)).unwrap();
+    decode(&bytes).expect_err("a bad message must be refused")
+}
+
+#[test]
+fn version_mismatch_names_both_versions() {
+    let mut msg = envelope(Body::Command(Command { target: CommandTarget::All, kind: CommandKind::Stop }));
+    msg.header.version = PROTOCOL_VERSION + 1;
+    let bytes = encode_unvalidated(&msg).unwrap();
+    let err = decode(&bytes).unwrap_err();
+    assert_eq!(err, DecodeError::VersionMismatch { expected: PROTOCOL_VERSION, found: PROTOCOL_VERSION + 1 });
+    let text = err.to_string();
+    assert!(text.contains(&PROTOCOL_VERSION.to_string()) && text.contains(&(PROTOCOL_VERSION + 1).to_string()), "{text}");
+    assert!(matches!(encode(&msg), Err(EncodeError::WrongVersion { .. })));
+}
+
+#[test]
+fn garbage_and_empty_input_are_malformed() {
+    assert!(matches!(decode(&[]), Err(DecodeError::Malformed(_))));
+    let bytes = encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 }))).unwrap();
+    let mut bad = bytes.clone();
+    // The agent id's length prefix now points far past the end of the input.
+    let pos = bad.len() - 3;
+    bad[pos] = 0x7f;
+    assert!(decode(&bad).is_err());
+}
+
+#[test]
+fn wrong_kind_is_named() {
+    let bytes = encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 }))).unwrap();
+    assert_eq!(
+        decode_body(&bytes, "PolicyWeights"),
+        Err(DecodeError::UnexpectedKind { expected: "PolicyWeights", found: "TransitionAck" })
+    );
+}
+
+#[test]
+fn non_finite_transition_values_are_rejected() {
+    let mut b = sample(transition_batch());
+    b.transitions[0].obs[0] = f32::NAN;
+    match decode_bad(Body::TransitionBatch(b.clone())) {
+        DecodeError::Invalid(ValidationError::NonFinite { field, index: 0 }) => assert_eq!(field, "transition.obs"),
+        e => panic!("{e:?}"),
+    }
+    b.transitions[0].obs[0] = 0.0;
+    b.transitions[0].reward = f32::INFINITY;
+    assert!(matches!(decode_bad(Body::TransitionBatch(b)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+}
+
+#[test]
+fn mismatched_transition_shapes_are_rejected() {
+    let mut b = sample(transition_batch());
+    b.transitions[0].action.push(0.5);
+    match decode_bad(Body::TransitionBatch(b)) {
+        DecodeError::Invalid(ValidationError::ShapeMismatch { field, expected, found }) => {
+            assert!(field.ends_with(".action"), "{field}");
+            assert_eq!(found, expected + 1);
+        }
+        e => panic!("{e:?}"),
+    }
+    let mut b = sample(transition_batch());
+    b.transitions.clear();
+    assert!(matches!(decode_bad(Body::TransitionBatch(b)), DecodeError::Invalid(ValidationError::Empty { .. })));
+}
+
+#[test]
+fn non_monotone_transition_sequence_is_rejected() {
+    let mut b = sample(transition_batch());
+    let t = b.transitions[0].clone();
+    b.transitions.push(t);
+    assert!(matches!(decode_bad(Body::TransitionBatch(b)), DecodeError::Invalid(ValidationError::Invalid { .. })));
+}
+
+#[test]
+fn non_symmetric_covariance_is_rejected() {
+    let mut p = sample(pose());
+    p.covariance[1] += 1e-3;
+    assert!(matches!(
+        decode_bad(Body::PoseWithCovariance(p)),
+        DecodeError::Invalid(ValidationError::NotSymmetric { .. })
+    ));
+}
+
+#[test]
+fn non_psd_covariance_is_rejected() {
+    let mut p = sample(pose());
+    p.covariance = vec![0.0; 36];
+    for i in 0..6 {
+        p.covariance[i * 6 + i] = 1e-4;
+    }
+    p.covariance[2 * 6 + 2] = -1e-4;
+    match decode_bad(Body::PoseWithCovariance(p)) {
+        DecodeError::Invalid(ValidationError::NotPsd { min_eigenvalue, .. }) => {
+            assert!((min_eigenvalue + 1e-4).abs() < 1e-12, "{min_eigenvalue}")
+        }
+        e => panic!("{e:?}"),
+    }
+    // Symmetric, positive diagonal, but indefinite (off-diagonal too large).
+    let mut p = sample(pose());
+    p.covariance = vec![0.0; 36];
+    for i in 0..6 {
+        p.covariance[i * 6 + i] = 1.0;
+    }
+    p.covariance[1] = 2.0;
+    p.covariance[6] = 2.0;
+    assert!(matches!(decode_bad(Body::PoseWithCovariance(p)), DecodeError::Invalid(ValidationError::NotPsd { .. })));
+}
+
+#[test]
+fn wrong_covariance_size_is_rejected() {
+    let mut p = sample(pose());
+    p.covariance.truncate(9);
+    assert!(matches!(
+        decode_bad(Body::PoseWithCovariance(p)),
+        DecodeError::Invalid(ValidationError::ShapeMismatch { expected: 36, found: 9, .. })
+    ));
+}
+
+#[test]
+fn non_unit_quaternion_is_rejected() {
+    let mut p = sample(pose());
+    p.orientation = [0.0, 0.0, 0.0, 1.1];
+    assert!(matches!(
+        decode_bad(Body::PoseWithCovariance(p)),
+        DecodeError::Invalid(ValidationError::NotUnitQuaternion { .. })
+    ));
+}
+
+#[test]
+fn corrupted_policy_weights_are_rejected() {
+    let w = sample(policy_weights());
+    let mut bad = w.clone();
+    bad.tensors[0].data[0] += 1.0;
+    assert!(matches!(
+        decode_bad(Body::PolicyWeights(bad)),
+        DecodeError::Invalid(ValidationError::ChecksumMismatch { .. })
+    ));
+    let mut bad = w.clone();
+    bad.tensors[0].shape[0] += 1;
+    bad.checksum = bad.compute_checksum();
+    assert!(matches!(decode_bad(Body::PolicyWeights(bad)), DecodeError::Invalid(ValidationError::BadTensor { .. })));
+    let mut bad = w.clone();
+    bad.tensors.pop();
+    bad.checksum = bad.compute_checksum();
+    assert!(matches!(
+        decode_bad(Body::PolicyWeights(bad)),
+        DecodeError::Invalid(ValidationError::ShapeMismatch { .. })
+    ));
+    let mut bad = w;
+    bad.tensors[0].data[0] = f32::NAN;
+    bad.checksum = bad.compute_checksum();
+    assert!(matches!(decode_bad(Body::PolicyWeights(bad)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+}
+
+#[test]
+fn bad_ids_are_rejected() {
+    let mut msg = envelope(Body::TransitionAck(TransitionAck { agent_id: "a/b".into(), next_expected: 0 }));
+    assert!(matches!(encode(&msg), Err(EncodeError::Invalid(ValidationError::Invalid { .. }))));
+    msg.body = Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 0 });
+    msg.header.sender = String::new();
+    let bytes = encode_unvalidated(&msg).unwrap();
+    assert!(matches!(decode(&bytes), Err(DecodeError::Invalid(ValidationError::Invalid { .. }))));
+}
+
+#[test]
+fn non_finite_command_and_episode_values_are_rejected() {
+    let c = Command { target: CommandTarget::All, kind: CommandKind::ManualReward { episode_id: 1, reward: f64::NAN } };
+    assert!(matches!(decode_bad(Body::Command(c)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+    let mut e = sample(episode_summary());
+    e.episode_return = f64::NEG_INFINITY;
+    assert!(matches!(decode_bad(Body::EpisodeSummary(e)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+}
+
+#[test]
+fn jacobi_eigenvalues_match_an_analytic_case() {
+    // [[2,1],[1,2]] has eigenvalues 1 and 3.
+    let mut e = validate::symmetric_eigenvalues(&[2.0, 1.0, 1.0, 2.0], 2);
+    e.sort_by(f64::total_cmp);
+    assert!((e[0] - 1.0).abs() < 1e-12 && (e[1] - 3.0).abs() < 1e-12, "{e:?}");
+}

@@ -1,0 +1,1 @@
+//! workspace-level end-to-end tests live in tests/tests/
