@@ -1,0 +1,197 @@
+//! Zenoh session configuration shared by every binary (`learner`, `robot-agent`, `vision`, `viz`,
+//! the launcher): the same connection flags everywhere, the embedded single-machine default, and
+//! a config file for anything else.
+//!
+//! Default (no flags): peer mode, multicast and gossip scouting off, no endpoints. The launcher
+//! gives the first process a `--listen tcp/127.0.0.1:<port>` and the others `--connect` to it:
+//! peer-to-peer on loopback, no router needed.
+
+use clap::Args;
+use thiserror::Error;
+
+use kgrl_protocol::KeySpace;
+
+/// The connection flags every binary of the system takes.
+#[derive(Debug, Clone, Default, Args, PartialEq)]
+pub struct ConnectArgs {
+    /// A Zenoh JSON5 config file (see deploy/zenoh/*.json5); the flags below override it.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<std::path::PathBuf>,
+    /// Endpoint(s) to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoint(s) to listen on, e.g. `tcp/127.0.0.1:7447` (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Zenoh mode: `peer` (default), `client` or `router`.
+    #[arg(long, value_name = "MODE")]
+    pub mode: Option<String>,
+    /// Key-expression prefix of this fleet / experiment.
+    #[arg(long, default_value = KeySpace::DEFAULT_PREFIX)]
+    pub prefix: String,
+}
+
+/// Why a session could not be configured or opened.
+#[derive(Debug, Error)]
+pub enum SessionError {
+    #[error("zenoh config file {path}: {message}")]
+    ConfigFile { path: String, message: String },
+    #[error("zenoh config key `{key}`: {message}")]
+    ConfigKey { key: String, message: String },
+    #[error("--mode must be peer, client or router, got `{0}`")]
+    BadMode(String),
+    #[error("endpoint `{0}` must look like `tcp/HOST:PORT` (or `tls/HOST:PORT`)")]
+    BadEndpoint(String),
+    #[error("key prefix: {0}")]
+    BadPrefix(#[from] kgrl_protocol::KeyError),
+    #[error("opening the zenoh session failed: {0}")]
+    Open(String),
+}
+
+impl ConnectArgs {
+    /// Flags for a peer that listens on `endpoint` (loopback default of the launcher).
+    pub fn listening(endpoint: &str) -> Self {
+        Self { listen: vec![endpoint.to_string()], ..Self::default() }
+    }
+
+    /// Flags for a peer that connects to `endpoint`.
+    pub fn connecting(endpoint: &str) -> Self {
+        Self { connect: vec![endpoint.to_string()], ..Self::default() }
+    }
+
+    /// The key space named by `--prefix`.
+    pub fn key_space(&self) -> Result<KeySpace, SessionError> {
+        Ok(KeySpace::new(&self.prefix)?)
+    }
+
+    /// These flags as command-line arguments, to hand to a child process.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Some(c) = &self.config {
+            out.extend(["--config".to_string(), c.display().to_string()]);
+        }
+        for e in &self.connect {
+            out.extend(["--connect".to_string(), e.clone()]);
+        }
+        for e in &self.listen {
+            out.extend(["--listen".to_string(), e.clone()]);
+        }
+        if let Some(m) = &self.mode {
+            out.extend(["--mode".to_string(), m.clone()]);
+        }
+        out.extend(["--prefix".to_string(), self.prefix.clone()]);
+        out
+    }
+
+    /// Builds the Zenoh config: file (if any), then the embedded defaults for anything the file
+    /// leaves unset is *not* applied — a file is taken as the user's full intent — then the flags.
+    pub fn zenoh_config(&self) -> Result<zenoh::Config, SessionError> {
+        let mut config = match &self.config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| SessionError::ConfigFile {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?,
+            None => {
+                let mut c = zenoh::Config::default();
+                insert(&mut c, "mode", "\"peer\"")?;
+                insert(&mut c, "scouting/multicast/enabled", "false")?;
+                insert(&mut c, "scouting/gossip/enabled", "false")?;
+                insert(&mut c, "listen/endpoints", "[]")?;
+                insert(&mut c, "connect/endpoints", "[]")?;
+                c
+            }
+        };
+        if let Some(mode) = &self.mode {
+            if !matches!(mode.as_str(), "peer" | "client" | "router") {
+                return Err(SessionError::BadMode(mode.clone()));
+            }
+            insert(&mut config, "mode", &format!("\"{mode}\""))?;
+        }
+        for (key, endpoints) in [("connect/endpoints", &self.connect), ("listen/endpoints", &self.listen)] {
+            if endpoints.is_empty() {
+                continue;
+            }
+            for e in endpoints {
+                check_endpoint(e)?;
+            }
+            let list = serde_json::to_string(endpoints).expect("strings serialise");
+            insert(&mut config, key, &list)?;
+        }
+        Ok(config)
+    }
+
+    /// Opens the session.
+    pub async fn open(&self) -> Result<zenoh::Session, SessionError> {
+        let config = self.zenoh_config()?;
+        zenoh::open(config).await.map_err(|e| SessionError::Open(e.to_string()))
+    }
+}
+
+fn insert(c: &mut zenoh::Config, key: &str, value: &str) -> Result<(), SessionError> {
+    c.insert_json5(key, value)
+        .map_err(|e| SessionError::ConfigKey { key: key.to_string(), message: e.to_string() })
+}
+
+fn check_endpoint(e: &str) -> Result<(), SessionError> {
+    let (proto, addr) = e.split_once('/').ok_or_else(|| SessionError::BadEndpoint(e.to_string()))?;
+    let addr = addr.split('#').next().unwrap_or_default();
+    let ok_proto = matches!(proto, "tcp" | "tls" | "udp" | "quic");
+    let ok_addr = addr.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok());
+    if ok_proto && ok_addr {
+        Ok(())
+    } else {
+        Err(SessionError::BadEndpoint(e.to_string()))
+    }
+}
+
+/// A free TCP port on 127.0.0.1 (bound and released; good enough for tests and the launcher).
+pub fn free_loopback_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        net: ConnectArgs,
+    }
+
+    #[test]
+    fn flags_round_trip_through_to_args() {
+        let a = ConnectArgs {
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            mode: Some("client".into()),
+            prefix: "lab/x".into(),
+            ..Default::default()
+        };
+        let mut argv = vec!["bin".to_string()];
+        argv.extend(a.to_args());
+        assert_eq!(Cli::parse_from(argv).net, a);
+    }
+
+    #[test]
+    fn bad_flags_are_named() {
+        let a = ConnectArgs { mode: Some("mesh".into()), ..Default::default() };
+        assert!(matches!(a.zenoh_config(), Err(SessionError::BadMode(m)) if m == "mesh"));
+        for bad in ["127.0.0.1:7447", "tcp/127.0.0.1", "tcp/:80", "http/x:1", "tcp/h:99999"] {
+            let a = ConnectArgs::connecting(bad);
+            assert!(matches!(a.zenoh_config(), Err(SessionError::BadEndpoint(e)) if e == bad), "{bad}");
+        }
+        let a = ConnectArgs { prefix: "a/*".into(), ..Default::default() };
+        assert!(matches!(a.key_space(), Err(SessionError::BadPrefix(_))));
+        let a = ConnectArgs { config: Some("/nonexistent/zenoh.json5".into()), ..Default::default() };
+        assert!(matches!(a.zenoh_config(), Err(SessionError::ConfigFile { .. })));
+    }
+
+    #[test]
+    fn default_config_is_peer_without_scouting() {
+        let c = ConnectArgs::listening("tcp/127.0.0.1:7447").zenoh_config().unwrap();
+        let json = format!("{c}");
+        assert!(json.contains("\"peer\""), "{json}");
+        assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
+    }
+}

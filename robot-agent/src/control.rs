@@ -1,0 +1,292 @@
+//! The control loop: per step `observe → policy → LC-NS-KMP step → command → reward → queue`.
+//!
+//! [`ControlLoop::run_episode`] runs one episode on the calling thread (the agent's dedicated
+//! control thread). In steady state it does not allocate and does not block: transitions go into
+//! a bounded lock-free queue ([`crossbeam_queue::ArrayQueue`]) as fixed-size [`StepRecord`]s;
+//! new policy weights are taken from a latest-only [`WeightMailbox`] only between episodes.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crossbeam_queue::ArrayQueue;
+use kgrl_protocol::{PolicyWeights, RewardTerms};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::policy::{ActMode, PolicyError, PolicyMlp};
+use crate::primitives::RecedingHorizon;
+use crate::task::{AdapterFault, EpisodeTargets, Task, MAX_ACT, MAX_OBS};
+
+/// One transition in fixed-size storage (no allocation on the control thread).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepRecord {
+    pub episode_id: u64,
+    /// 1-based step.
+    pub step: u32,
+    pub obs_dim: u8,
+    pub act_dim: u8,
+    pub obs: [f32; MAX_OBS],
+    pub action: [f32; MAX_ACT],
+    pub next_obs: [f32; MAX_OBS],
+    pub reward: f32,
+    pub terms: RewardTerms,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+/// Summary of a finished episode (fixed size; the network side turns it into a message).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpisodeRecord {
+    pub episode_id: u64,
+    pub episode_return: f64,
+    pub success: bool,
+    pub action_cost: f64,
+    pub obstacle_cost: f64,
+    pub force_cost: f64,
+    pub terminal_reward: f64,
+    pub length: u32,
+    pub truncated: bool,
+    pub targets: EpisodeTargets,
+    pub policy_version: u64,
+    pub restricted_zone_entries: u32,
+    /// The policy was stale and the episode ran with ζ = 0.
+    pub null_space_fallback: bool,
+}
+
+/// Latest-only slot for policy weights: the network side overwrites, the control loop takes.
+#[derive(Debug, Default, Clone)]
+pub struct WeightMailbox(Arc<Mutex<Option<PolicyWeights>>>);
+
+impl WeightMailbox {
+    /// Replaces whatever is waiting with `w`.
+    pub fn post(&self, w: PolicyWeights) {
+        if let Ok(mut slot) = self.0.lock() {
+            *slot = Some(w);
+        }
+    }
+
+    /// Takes the waiting weights, without blocking (`None` if empty or busy).
+    pub fn take(&self) -> Option<PolicyWeights> {
+        self.0.try_lock().ok().and_then(|mut s| s.take())
+    }
+}
+
+/// Counters the control thread shares with the rest of the agent.
+#[derive(Debug, Default)]
+pub struct LoopCounters {
+    pub steps: AtomicU64,
+    pub episodes: AtomicU64,
+    pub deadline_misses: AtomicU64,
+    /// Transitions dropped because the queue was full (real-time mode only).
+    pub dropped: AtomicU64,
+    pub rejected_weights: AtomicU64,
+    pub weight_version: AtomicU64,
+    /// Wall-clock (ns since epoch) when weights were last accepted; 0 = never.
+    pub weights_accepted_ns: AtomicU64,
+}
+
+/// Timing of the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rate {
+    /// Step as fast as possible (simulators); a full queue makes the loop wait for the network
+    /// side instead of dropping data.
+    AsFastAsPossible,
+    /// Fixed rate (Hz); a step that overruns its period counts a deadline miss; a full queue
+    /// drops the newest transition and counts it.
+    Fixed(f64),
+}
+
+/// Configuration of the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopConfig {
+    pub mode: ActMode,
+    pub rate: Rate,
+    /// After this long without fresh weights (once weights were accepted), act with ζ = 0.
+    pub weight_staleness: Option<Duration>,
+    pub seed: u64,
+}
+
+/// The agent's control loop over a task and its primitive.
+pub struct ControlLoop<T: Task> {
+    pub task: T,
+    pub primitive: RecedingHorizon,
+    pub policy: PolicyMlp,
+    pub config: LoopConfig,
+    rng: ChaCha8Rng,
+    queue: Arc<ArrayQueue<StepRecord>>,
+    mailbox: WeightMailbox,
+    pub counters: Arc<LoopCounters>,
+    obs: [f32; MAX_OBS],
+    next_obs: [f32; MAX_OBS],
+    action: [f32; MAX_ACT],
+    zeta: [f64; MAX_ACT],
+    p_cmd: [f64; 6],
+    start: [f64; 6],
+    /// Executed poses of the last episode (for plots; capacity reserved up front).
+    pub executed: Vec<[f64; 2]>,
+}
+
+impl<T: Task> ControlLoop<T> {
+    pub fn new(
+        task: T,
+        primitive: RecedingHorizon,
+        config: LoopConfig,
+        queue: Arc<ArrayQueue<StepRecord>>,
+        mailbox: WeightMailbox,
+    ) -> Self {
+        let (od, ad) = (task.obs_dim(), primitive.o());
+        assert!(od <= MAX_OBS && ad <= MAX_ACT, "observation/action larger than MAX_OBS/MAX_ACT");
+        assert_eq!(task.output_dim(), primitive.o(), "task and primitive output dimensions differ");
+        let horizon = task.horizon();
+        let null = primitive.null_trajectory();
+        let mut start = [0.0; 6];
+        for (i, s) in start.iter_mut().enumerate().take(ad) {
+            *s = null[(0, i)];
+        }
+        Self {
+            policy: PolicyMlp::untrained(od, ad),
+            rng: ChaCha8Rng::seed_from_u64(config.seed),
+            task,
+            primitive,
+            config,
+            queue,
+            mailbox,
+            counters: Arc::new(LoopCounters::default()),
+            obs: [0.0; MAX_OBS],
+            next_obs: [0.0; MAX_OBS],
+            action: [0.0; MAX_ACT],
+            zeta: [0.0; MAX_ACT],
+            p_cmd: [0.0; 6],
+            start,
+            executed: Vec::with_capacity(horizon + 1),
+        }
+    }
+
+    /// Takes new weights if any wait (called between episodes only). Rejected weights are counted
+    /// and returned; the previous policy stays.
+    pub fn swap_weights(&mut self) -> Option<Result<u64, PolicyError>> {
+        let w = self.mailbox.take()?;
+        Some(match self.policy.load(&w) {
+            Ok(()) => {
+                self.counters.weight_version.store(w.version, Ordering::Relaxed);
+                self.counters.weights_accepted_ns.store(kgrl_protocol::now_ns(), Ordering::Relaxed);
+                Ok(w.version)
+            }
+            Err(e) => {
+                self.counters.rejected_weights.fetch_add(1, Ordering::Relaxed);
+                Err(e)
+            }
+        })
+    }
+
+    fn policy_is_stale(&self) -> bool {
+        let (Some(limit), accepted) =
+            (self.config.weight_staleness, self.counters.weights_accepted_ns.load(Ordering::Relaxed))
+        else {
+            return false;
+        };
+        accepted != 0 && kgrl_protocol::now_ns().saturating_sub(accepted) > limit.as_nanos() as u64
+    }
+
+    /// Runs one episode; transitions go to the queue as they happen.
+    pub fn run_episode(&mut self, episode_id: u64) -> Result<EpisodeRecord, AdapterFault> {
+        let (od, ad) = (self.task.obs_dim(), self.primitive.o());
+        let fallback = self.policy_is_stale();
+        self.primitive.reset();
+        let targets = self.task.begin_episode(episode_id, &self.start[..ad])?;
+        self.executed.clear();
+        self.executed.push([self.start[0], self.start.get(1).copied().unwrap_or(0.0)]);
+        let mut rec = EpisodeRecord {
+            episode_id,
+            targets,
+            policy_version: self.policy.version(),
+            null_space_fallback: fallback,
+            ..Default::default()
+        };
+        self.task.observe(&mut self.obs[..od])?;
+        let horizon = self.task.horizon();
+        let period = match self.config.rate {
+            Rate::Fixed(hz) => Some(Duration::from_secs_f64(1.0 / hz)),
+            Rate::AsFastAsPossible => None,
+        };
+        let mut next_deadline = Instant::now();
+        for n in 1..=horizon {
+            // Policy: ζ ∈ [−1, 1]^A (or 0 when the policy is stale).
+            if fallback {
+                self.action[..ad].fill(0.0);
+            } else {
+                self.policy.act(&self.obs[..od], self.config.mode, &mut self.rng, &mut self.action[..ad]);
+            }
+            self.policy.rescale(&self.action[..ad], &mut self.zeta[..ad]);
+            self.primitive
+                .step(n, &self.zeta[..ad], &mut self.p_cmd[..ad])
+                .map_err(|e| AdapterFault::Other(format!("primitive step {n}: {e}")))?;
+            let s = self.task.apply(&self.p_cmd[..ad])?;
+            self.task.observe(&mut self.next_obs[..od])?;
+            if self.executed.len() < self.executed.capacity() {
+                self.executed.push([s.pose[0], s.pose[1]]);
+            }
+            let reward = s.terms.total();
+            rec.episode_return += reward as f64;
+            rec.action_cost += s.terms.action as f64;
+            rec.obstacle_cost += s.terms.obstacle as f64;
+            rec.force_cost += s.terms.force as f64;
+            rec.terminal_reward += s.terms.terminal as f64;
+            rec.restricted_zone_entries += s.in_zone as u32;
+            rec.length = n as u32;
+            let mut record = StepRecord {
+                episode_id,
+                step: n as u32,
+                obs_dim: od as u8,
+                act_dim: ad as u8,
+                obs: self.obs,
+                action: [0.0; MAX_ACT],
+                next_obs: self.next_obs,
+                reward,
+                terms: s.terms,
+                terminated: s.terminated,
+                truncated: s.truncated,
+            };
+            record.action[..ad].copy_from_slice(&self.action[..ad]);
+            self.push(record);
+            self.counters.steps.fetch_add(1, Ordering::Relaxed);
+            self.obs = self.next_obs;
+            if let Some(p) = period {
+                next_deadline += p;
+                let now = Instant::now();
+                if now > next_deadline {
+                    self.counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
+                    next_deadline = now;
+                } else {
+                    std::thread::sleep(next_deadline - now);
+                }
+            }
+            if s.terminated || s.truncated {
+                rec.success = s.success;
+                rec.truncated = s.truncated;
+                break;
+            }
+        }
+        self.counters.episodes.fetch_add(1, Ordering::Relaxed);
+        Ok(rec)
+    }
+
+    fn push(&self, mut record: StepRecord) {
+        loop {
+            match self.queue.push(record) {
+                Ok(()) => return,
+                Err(back) => match self.config.rate {
+                    Rate::Fixed(_) => {
+                        self.counters.dropped.fetch_add(1, Ordering::Relaxed);
+                        return;
+                    }
+                    Rate::AsFastAsPossible => {
+                        record = back;
+                        std::thread::yield_now();
+                    }
+                },
+            }
+        }
+    }
+}

@@ -1,0 +1,293 @@
+//! The learner's actor evaluated in pure Rust (no libtorch): a squashed-Gaussian MLP
+//! `obs → hidden… → (mean, log_std)` from protocol [`PolicyWeights`].
+//!
+//! * evaluation: `a = tanh(mean)`;
+//! * training: `a = tanh(mean + exp(clamp(log_std, −20, 2)) · ε)`, `ε ~ 𝒩(0, I)`;
+//! * before the first weights: `a ~ U[−1, 1]^A` (as SB3 acts before `learning_starts`).
+//!
+//! Actions are in `[−1, 1]^A` (what the learner stores); [`PolicyMlp::rescale`] maps them onto
+//! the architecture's `[action_low, action_high]` for the primitive. All buffers are allocated
+//! when weights are loaded; [`PolicyMlp::act`] does not allocate.
+
+use kgrl_protocol::{Activation, PolicyWeights, Validate, ValidationError};
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// Why weights were refused. The previous policy stays in use.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PolicyError {
+    #[error("policy weights invalid: {0}")]
+    Invalid(#[from] ValidationError),
+    #[error("policy weights have obs_dim {found}, this agent observes {expected}")]
+    ObsDim { expected: usize, found: usize },
+    #[error("policy weights have act_dim {found}, this agent's action has {expected}")]
+    ActDim { expected: usize, found: usize },
+    #[error("policy weights version {found} is not newer than the version in use ({current})")]
+    StaleVersion { current: u64, found: u64 },
+}
+
+/// How the action is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActMode {
+    /// Sample from the squashed Gaussian (training).
+    Stochastic,
+    /// `tanh(mean)` (evaluation).
+    Deterministic,
+    /// ζ = 0: the primitive alone (the null trajectory), whatever the weights.
+    Zero,
+}
+
+#[derive(Debug, Clone)]
+struct Layer {
+    /// Row-major `[out, in]`.
+    w: Vec<f32>,
+    b: Vec<f32>,
+    fan_in: usize,
+}
+
+impl Layer {
+    /// `y = W x + b`.
+    fn forward(&self, x: &[f32], y: &mut [f32]) {
+        for (o, yo) in y.iter_mut().enumerate() {
+            let row = &self.w[o * self.fan_in..(o + 1) * self.fan_in];
+            *yo = self.b[o] + row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
+        }
+    }
+}
+
+/// A loaded actor (or none yet: random actions).
+#[derive(Debug, Clone)]
+pub struct PolicyMlp {
+    obs_dim: usize,
+    act_dim: usize,
+    version: u64,
+    trunk: Vec<Layer>,
+    mean: Option<Layer>,
+    log_std: Option<Layer>,
+    activation: Activation,
+    low: Vec<f64>,
+    high: Vec<f64>,
+    /// Ping-pong activations, sized to the widest layer.
+    buf_a: Vec<f32>,
+    buf_b: Vec<f32>,
+    head_mean: Vec<f32>,
+    head_log_std: Vec<f32>,
+}
+
+impl PolicyMlp {
+    /// No weights yet: [`PolicyMlp::act`] returns uniform random actions.
+    pub fn untrained(obs_dim: usize, act_dim: usize) -> Self {
+        Self {
+            obs_dim,
+            act_dim,
+            version: 0,
+            trunk: Vec::new(),
+            mean: None,
+            log_std: None,
+            activation: Activation::Relu,
+            low: vec![-1.0; act_dim],
+            high: vec![1.0; act_dim],
+            buf_a: vec![0.0; obs_dim],
+            buf_b: vec![0.0; obs_dim],
+            head_mean: vec![0.0; act_dim],
+            head_log_std: vec![0.0; act_dim],
+        }
+    }
+
+    /// Version of the weights in use (0 = none).
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// Checks `w` (validation incl. checksum, dims, newer version) and loads it. On error the
+    /// current weights stay.
+    pub fn load(&mut self, w: &PolicyWeights) -> Result<(), PolicyError> {
+        w.validate()?;
+        let a = &w.architecture;
+        if a.obs_dim as usize != self.obs_dim {
+            return Err(PolicyError::ObsDim { expected: self.obs_dim, found: a.obs_dim as usize });
+        }
+        if a.act_dim as usize != self.act_dim {
+            return Err(PolicyError::ActDim { expected: self.act_dim, found: a.act_dim as usize });
+        }
+        if w.version <= self.version {
+            return Err(PolicyError::StaleVersion { current: self.version, found: w.version });
+        }
+        // `validate` checked names and shapes against `expected_tensors`, in order.
+        let layer = |i: usize| -> Layer {
+            let (wt, bt) = (&w.tensors[2 * i], &w.tensors[2 * i + 1]);
+            Layer { w: wt.data.clone(), b: bt.data.clone(), fan_in: wt.shape[1] as usize }
+        };
+        let n_hidden = a.hidden.len();
+        self.trunk = (0..n_hidden).map(layer).collect();
+        self.mean = Some(layer(n_hidden));
+        self.log_std = Some(layer(n_hidden + 1));
+        self.activation = a.activation;
+        self.low = a.action_low.iter().map(|&x| x as f64).collect();
+        self.high = a.action_high.iter().map(|&x| x as f64).collect();
+        let widest = a.hidden.iter().map(|&h| h as usize).chain([self.obs_dim]).max().unwrap_or(1);
+        self.buf_a = vec![0.0; widest];
+        self.buf_b = vec![0.0; widest];
+        self.version = w.version;
+        Ok(())
+    }
+
+    /// Forgets the weights (the agent then acts randomly again).
+    pub fn clear(&mut self) {
+        *self = Self::untrained(self.obs_dim, self.act_dim);
+    }
+
+    /// Writes the action in `[−1, 1]^A` for `obs` into `action`. No allocation.
+    ///
+    /// Shapes: `obs` has `obs_dim` entries, `action` `act_dim`.
+    pub fn act<R: Rng>(&mut self, obs: &[f32], mode: ActMode, rng: &mut R, action: &mut [f32]) {
+        debug_assert_eq!(obs.len(), self.obs_dim);
+        debug_assert_eq!(action.len(), self.act_dim);
+        if mode == ActMode::Zero {
+            action.fill(0.0);
+            return;
+        }
+        let (Some(mean), Some(log_std)) = (&self.mean, &self.log_std) else {
+            for a in action.iter_mut() {
+                *a = rng.random_range(-1.0f32..=1.0);
+            }
+            return;
+        };
+        self.buf_a[..self.obs_dim].copy_from_slice(obs);
+        let mut width = self.obs_dim;
+        for layer in &self.trunk {
+            let out = layer.b.len();
+            layer.forward(&self.buf_a[..width], &mut self.buf_b[..out]);
+            for v in &mut self.buf_b[..out] {
+                *v = match self.activation {
+                    Activation::Relu => v.max(0.0),
+                    Activation::Tanh => v.tanh(),
+                };
+            }
+            std::mem::swap(&mut self.buf_a, &mut self.buf_b);
+            width = out;
+        }
+        mean.forward(&self.buf_a[..width], &mut self.head_mean);
+        match mode {
+            ActMode::Deterministic => {
+                for (a, m) in action.iter_mut().zip(&self.head_mean) {
+                    *a = m.tanh();
+                }
+            }
+            ActMode::Zero => unreachable!("handled above"),
+            ActMode::Stochastic => {
+                log_std.forward(&self.buf_a[..width], &mut self.head_log_std);
+                for ((a, m), ls) in action.iter_mut().zip(&self.head_mean).zip(&self.head_log_std) {
+                    let eps: f32 = StandardNormal.sample(rng);
+                    *a = (m + ls.clamp(-20.0, 2.0).exp() * eps).tanh();
+                }
+            }
+        }
+    }
+
+    /// Maps `a ∈ [−1, 1]^A` onto `[low, high]` (`low + ½(a + 1)(high − low)`).
+    pub fn rescale(&self, a: &[f32], out: &mut [f64]) {
+        for i in 0..a.len() {
+            out[i] = self.low[i] + 0.5 * (a[i] as f64 + 1.0) * (self.high[i] - self.low[i]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kgrl_protocol::{NamedTensor, PolicyArchitecture};
+    use rand::SeedableRng;
+
+    /// A 2-3-2 actor with hand-set weights.
+    pub(crate) fn weights(version: u64) -> PolicyWeights {
+        let arch = PolicyArchitecture {
+            obs_dim: 2,
+            act_dim: 2,
+            hidden: vec![3],
+            activation: Activation::Relu,
+            action_low: vec![-1.0; 2],
+            action_high: vec![1.0; 2],
+        };
+        let data = [
+            vec![1.0, 0.0, 0.0, 1.0, 1.0, -1.0], // trunk.0.weight [3, 2]
+            vec![0.0, 0.0, 0.5],                 // trunk.0.bias
+            vec![1.0, 0.0, 0.0, 0.0, 1.0, 1.0],  // mean.weight [2, 3]
+            vec![0.1, -0.1],                     // mean.bias
+            vec![0.0; 6],                        // log_std.weight
+            vec![-1.0, -1.0],                    // log_std.bias
+        ];
+        let tensors = arch
+            .expected_tensors()
+            .into_iter()
+            .zip(data)
+            .map(|((name, shape), data)| NamedTensor { name, shape, data })
+            .collect();
+        PolicyWeights::new(version, 0, arch, tensors)
+    }
+
+    #[test]
+    fn deterministic_action_matches_a_hand_computation() {
+        let mut p = PolicyMlp::untrained(2, 2);
+        p.load(&weights(1)).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut a = [0.0f32; 2];
+        p.act(&[0.5, -2.0], ActMode::Deterministic, &mut rng, &mut a);
+        // h = relu([0.5, -2.0, 0.5 + 2.0 + 0.5]) = [0.5, 0, 3]; mean = [0.5 + 0.1, 0 + 3 - 0.1]
+        assert!((a[0] - 0.6f32.tanh()).abs() < 1e-6 && (a[1] - 2.9f32.tanh()).abs() < 1e-6, "{a:?}");
+    }
+
+    #[test]
+    fn stochastic_actions_spread_around_the_mean_and_stay_in_bounds() {
+        let mut p = PolicyMlp::untrained(2, 2);
+        p.load(&weights(1)).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut a = [0.0f32; 2];
+        let (mut sum, n) = (0.0f64, 20_000);
+        let mut distinct = std::collections::BTreeSet::new();
+        for _ in 0..n {
+            p.act(&[0.5, -2.0], ActMode::Stochastic, &mut rng, &mut a);
+            assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)));
+            sum += (a[0] as f64).atanh();
+            distinct.insert((a[0] * 1e4) as i32);
+        }
+        // E[atanh(a)] = mean = 0.6; std = e^-1.
+        assert!((sum / n as f64 - 0.6).abs() < 0.01, "{}", sum / n as f64);
+        assert!(distinct.len() > 100);
+    }
+
+    #[test]
+    fn untrained_policy_is_uniform() {
+        let mut p = PolicyMlp::untrained(2, 2);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut a = [0.0f32; 2];
+        let mut mean = 0.0;
+        for _ in 0..10_000 {
+            p.act(&[0.0, 0.0], ActMode::Deterministic, &mut rng, &mut a);
+            mean += a[0] as f64 / 10_000.0;
+        }
+        assert!(mean.abs() < 0.03 && p.version() == 0);
+    }
+
+    #[test]
+    fn bad_weights_are_refused_and_the_old_ones_stay() {
+        let mut p = PolicyMlp::untrained(2, 2);
+        p.load(&weights(2)).unwrap();
+        assert_eq!(p.load(&weights(2)), Err(PolicyError::StaleVersion { current: 2, found: 2 }));
+        let mut bad = weights(3);
+        bad.tensors[0].data[0] = f32::NAN;
+        bad.checksum = bad.compute_checksum();
+        assert!(matches!(p.load(&bad), Err(PolicyError::Invalid(_))));
+        let mut other = PolicyMlp::untrained(3, 2);
+        assert!(matches!(other.load(&weights(3)), Err(PolicyError::ObsDim { expected: 3, found: 2 })));
+        assert_eq!(p.version(), 2);
+    }
+}

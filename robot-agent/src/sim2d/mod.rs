@@ -1,0 +1,10 @@
+//! The thesis's 2-D simulation (method.md §14.1): geometry, step rules, goal sampling and the
+//! seeded demonstration generator.
+
+pub mod demos;
+pub mod geometry;
+pub mod sim;
+
+pub use geometry::{RestrictedZone, Sim2dGeometry, Wall};
+pub use sim::{GoalSampler, Sim2d, Sim2dRules, Sim2dStep};
+pub mod setup;

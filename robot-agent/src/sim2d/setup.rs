@@ -1,0 +1,121 @@
+//! The movement primitive of the 2-D simulation: demonstrations → GMM → GMR → LC-NS-KMP with the
+//! restricted-zone constraints, as [`RecedingHorizon`] for each method.
+//!
+//! The thesis leaves `λ, β, ℓ, h` and the number of GMM components unstated (method.md §15.1).
+//! Our values ([`Sim2dPrimitiveParams::default`]) were chosen with the one-point closed form of
+//! §7 and checked with `cargo run --release -p kgrl-robot-agent --example sim2d_explore -- 50 200
+//! 0.1 0 5` (the exploration bound along the null trajectory):
+//!
+//! | where | demo σ | KGRL bound `|Δp|/|ζ|` | EU-KGRL bound |
+//! |---|---|---|---|
+//! | obstacle, step 140 | ≈ 3 cm | ≈ 3.8 / 2.8 cm | same (before `t_s`) |
+//! | passage, step 284 | ≈ 1 cm | ≈ 1.3 / 0.2 cm | same |
+//! | goal, steps 350–450 | ≈ 0.3–1 cm | ≈ 0.2–0.4 / < 0.1 cm | ≈ 53 / 27 cm |
+//!
+//! so KGRL can steer around the obstacle but cannot reach goals σ_x ≈ 3 cm away, while EU-KGRL's
+//! exploration covers the whole goal region (requirement 5); the EU-KGRL null trajectory jumps
+//! left after `t_s` (x ≈ 0.47 → 0.16), the "abrupt offset" the thesis reports, and the corrected
+//! variant keeps KGRL's null trajectory.
+
+use std::sync::Arc;
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::primitives::demos::DemoSet;
+use crate::primitives::gmm::{fit_gmm, GmmFitConfig};
+use crate::primitives::gmr::gmr;
+use crate::primitives::{
+    ConstraintSet, EuConfig, EuMode, Method, RecedingConfig, RecedingHorizon, Rbf, Reference, Result, SigmaE,
+};
+
+use super::geometry::Sim2dGeometry;
+
+/// The committed demonstrations (`robot-agent/data/sim2d/demo_*.csv`, from `demos::write_demos`).
+pub const DEMO_CSV: [&str; 9] = [
+    include_str!("../../data/sim2d/demo_1.csv"),
+    include_str!("../../data/sim2d/demo_2.csv"),
+    include_str!("../../data/sim2d/demo_3.csv"),
+    include_str!("../../data/sim2d/demo_4.csv"),
+    include_str!("../../data/sim2d/demo_5.csv"),
+    include_str!("../../data/sim2d/demo_6.csv"),
+    include_str!("../../data/sim2d/demo_7.csv"),
+    include_str!("../../data/sim2d/demo_8.csv"),
+    include_str!("../../data/sim2d/demo_9.csv"),
+];
+
+/// Hyperparameters of the simulation's primitive (defaults: see the module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sim2dPrimitiveParams {
+    pub lambda: f64,
+    pub beta: f64,
+    pub length_scale: f64,
+    pub h: usize,
+    pub gmm_components: usize,
+    pub gmm_seed: u64,
+    /// EU-KGRL switch index (thesis: 284).
+    pub t_s: usize,
+    /// EU-KGRL covariance modifier (thesis: 40).
+    pub c_mod: f64,
+}
+
+impl Default for Sim2dPrimitiveParams {
+    fn default() -> Self {
+        Self { lambda: 50.0, beta: 200.0, length_scale: 0.1, h: 0, gmm_components: 5, gmm_seed: 0, t_s: 284, c_mod: 40.0 }
+    }
+}
+
+/// Parses the committed CSV demonstrations.
+pub fn committed_demos() -> DemoSet {
+    let arrays = DEMO_CSV
+        .iter()
+        .map(|text| {
+            let rows: Vec<Vec<f64>> = text
+                .lines()
+                .skip(1)
+                .filter(|l| !l.trim().is_empty())
+                .map(|l| l.split(',').map(|v| v.trim().parse::<f64>().expect("committed demo is numeric")).collect())
+                .collect();
+            DMatrix::from_fn(rows.len(), 3, |i, j| rows[i][j])
+        })
+        .collect();
+    DemoSet::from_arrays(arrays, "robot-agent/data/sim2d").expect("committed demos are valid")
+}
+
+/// GMR reference of the committed demonstrations.
+pub fn reference(params: &Sim2dPrimitiveParams) -> Result<Reference> {
+    let demos = committed_demos();
+    let cfg = GmmFitConfig { n_components: params.gmm_components, seed: params.gmm_seed, ..Default::default() };
+    let fit = fit_gmm(&demos.data_matrix(), &cfg)?;
+    gmr(&fit.gmm, &demos.time_grid())
+}
+
+/// The restricted zone's constraints on `n` reference indices.
+pub fn zone_constraints(geometry: &Sim2dGeometry, n: usize) -> Result<ConstraintSet> {
+    let per = (1..=n)
+        .map(|i| {
+            geometry.zone_constraint(i).map(|(g, c)| (DMatrix::from_row_slice(1, 2, &g), DVector::from_element(1, c)))
+        })
+        .collect();
+    ConstraintSet::per_step(2, per)
+}
+
+/// The receding-horizon primitive for `method`, with `Σ_E = sigma_e` (the simulation: `Σ_g`).
+pub fn build(
+    method: Method,
+    params: &Sim2dPrimitiveParams,
+    geometry: &Sim2dGeometry,
+    reference: Reference,
+) -> Result<RecedingHorizon> {
+    let n = reference.n();
+    let kernel = Arc::new(Rbf::new(params.length_scale, 1.0)?);
+    let mut cfg = RecedingConfig::new(reference, kernel, params.lambda, params.beta, params.h);
+    cfg.method = method;
+    cfg.constraints = zone_constraints(geometry, n)?;
+    cfg.eu = Some(EuConfig {
+        t_s: params.t_s,
+        c_mod: params.c_mod,
+        sigma_e: SigmaE::Constant(DMatrix::from_row_slice(2, 2, &geometry.sigma_g)),
+        mode: EuMode::Replace,
+    });
+    RecedingHorizon::new(cfg)
+}

@@ -1,0 +1,182 @@
+//! What the control loop drives: a hardware adapter plus the task's observation, reward and
+//! termination rules.
+//!
+//! [`HardwareAdapter`] is the robot side (reset, read state, command a target pose, faults);
+//! [`Task`] is what the control loop talks to. The 2-D simulation implements both in one type
+//! ([`Sim2dTask`]); a real robot pairs an adapter with a task's rules.
+
+use kgrl_protocol::RewardTerms;
+
+use crate::sim2d::{GoalSampler, Sim2d, Sim2dGeometry, Sim2dRules};
+
+/// The largest observation / action the control loop carries without allocation.
+pub const MAX_OBS: usize = 32;
+pub const MAX_ACT: usize = 8;
+
+/// What an adapter can do.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Capabilities {
+    /// Dimension `O` of the commanded pose.
+    pub output_dim: usize,
+    /// The adapter measures a wrench.
+    pub has_wrench: bool,
+}
+
+/// A measured robot state. Pose has `output_dim` entries (first `output_dim` of the array).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RobotState {
+    pub pose: [f64; 6],
+    pub wrench: [f64; 6],
+    /// Seconds since the adapter started.
+    pub time_s: f64,
+}
+
+/// Why the adapter stopped.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AdapterFault {
+    #[error("collision detected (force {force_n:.1} N)")]
+    Collision { force_n: f64 },
+    #[error("robot state is stale ({age_s:.3} s old, limit {limit_s:.3} s)")]
+    Stale { age_s: f64, limit_s: f64 },
+    #[error("adapter: {0}")]
+    Other(String),
+}
+
+/// The robot side: simulators now, real robots later.
+pub trait HardwareAdapter: Send {
+    fn capabilities(&self) -> Capabilities;
+    /// Moves to `start` (first `output_dim` entries used) and waits there.
+    fn reset(&mut self, start: &[f64]) -> Result<(), AdapterFault>;
+    fn read_state(&mut self) -> Result<RobotState, AdapterFault>;
+    /// Commands the target pose (first `output_dim` entries).
+    fn command(&mut self, target: &[f64]) -> Result<(), AdapterFault>;
+    /// A fault raised since the last call (collision, protective stop), if any.
+    fn fault(&mut self) -> Option<AdapterFault>;
+}
+
+/// One step's outcome as the task judges it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TaskStep {
+    pub terms: RewardTerms,
+    pub success: bool,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// The executed pose was inside a restricted zone.
+    pub in_zone: bool,
+    /// Executed pose (first `output_dim` entries).
+    pub pose: [f64; 6],
+}
+
+/// Per-episode facts the summary reports.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpisodeTargets {
+    /// The target estimate the episode's frame uses (position; 2 or 3 entries used).
+    pub estimate: [f64; 3],
+    /// The true target, in simulation.
+    pub truth: Option<[f64; 3]>,
+    pub dims: usize,
+}
+
+/// What the control loop talks to.
+pub trait Task: Send {
+    fn obs_dim(&self) -> usize;
+    fn output_dim(&self) -> usize;
+    /// Episode horizon (steps).
+    fn horizon(&self) -> usize;
+    /// Starts episode `episode` at `start` (the primitive's output at step 1).
+    fn begin_episode(&mut self, episode: u64, start: &[f64]) -> Result<EpisodeTargets, AdapterFault>;
+    /// The policy's observation of the current state into `obs` (`obs_dim` entries).
+    fn observe(&mut self, obs: &mut [f32]) -> Result<(), AdapterFault>;
+    /// Commands `p_cmd` for one step and judges the result.
+    fn apply(&mut self, p_cmd: &[f64]) -> Result<TaskStep, AdapterFault>;
+}
+
+/// The 2-D simulation as a task: a new true goal per episode from a seeded sampler.
+#[derive(Debug, Clone)]
+pub struct Sim2dTask {
+    sim: Sim2d,
+    goals: GoalSampler,
+}
+
+impl Sim2dTask {
+    /// `seed` fixes the sequence of goals (the same seed gives the same goals).
+    pub fn new(geometry: Sim2dGeometry, rules: Sim2dRules, seed: u64) -> Self {
+        let goals = GoalSampler::new(geometry.mu_g, geometry.sigma_g, seed);
+        Self { sim: Sim2d::new(geometry, rules), goals }
+    }
+
+    pub fn sim(&self) -> &Sim2d {
+        &self.sim
+    }
+}
+
+impl HardwareAdapter for Sim2d {
+    fn capabilities(&self) -> Capabilities {
+        Capabilities { output_dim: 2, has_wrench: false }
+    }
+
+    fn reset(&mut self, start: &[f64]) -> Result<(), AdapterFault> {
+        let goal = self.goal();
+        Sim2d::reset(self, [start[0], start[1]], goal);
+        Ok(())
+    }
+
+    fn read_state(&mut self) -> Result<RobotState, AdapterFault> {
+        let p = self.position();
+        Ok(RobotState { pose: [p[0], p[1], 0.0, 0.0, 0.0, 0.0], wrench: [0.0; 6], time_s: self.steps() as f64 })
+    }
+
+    fn command(&mut self, target: &[f64]) -> Result<(), AdapterFault> {
+        self.step([target[0], target[1]]);
+        Ok(())
+    }
+
+    fn fault(&mut self) -> Option<AdapterFault> {
+        None
+    }
+}
+
+impl Task for Sim2dTask {
+    fn obs_dim(&self) -> usize {
+        2
+    }
+
+    fn output_dim(&self) -> usize {
+        2
+    }
+
+    fn horizon(&self) -> usize {
+        self.sim.rules.horizon
+    }
+
+    fn begin_episode(&mut self, _episode: u64, start: &[f64]) -> Result<EpisodeTargets, AdapterFault> {
+        let goal = self.goals.sample();
+        self.sim.reset([start[0], start[1]], goal);
+        let mu = self.sim.geometry.mu_g;
+        Ok(EpisodeTargets { estimate: [mu[0], mu[1], 0.0], truth: Some([goal[0], goal[1], 0.0]), dims: 2 })
+    }
+
+    fn observe(&mut self, obs: &mut [f32]) -> Result<(), AdapterFault> {
+        let o = self.sim.observation();
+        obs[0] = o[0] as f32;
+        obs[1] = o[1] as f32;
+        Ok(())
+    }
+
+    fn apply(&mut self, p_cmd: &[f64]) -> Result<TaskStep, AdapterFault> {
+        let s = self.sim.step([p_cmd[0], p_cmd[1]]);
+        Ok(TaskStep {
+            terms: RewardTerms {
+                action: s.action_cost as f32,
+                obstacle: s.obstacle_cost as f32,
+                force: 0.0,
+                terminal: s.terminal_reward as f32,
+            },
+            success: s.success,
+            terminated: s.terminated,
+            truncated: s.truncated,
+            in_zone: s.in_zone,
+            pose: [s.p[0], s.p[1], 0.0, 0.0, 0.0, 0.0],
+        })
+    }
+}

@@ -1,0 +1,91 @@
+//! The control loop allocates nothing per step in steady state: whole episodes of the 2-D
+//! simulation with a loaded 2×256 policy (stochastic) and the EU-KGRL primitive, counted by a
+//! counting global allocator.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use crossbeam_queue::ArrayQueue;
+use kgrl_protocol::{Activation, NamedTensor, PolicyArchitecture, PolicyWeights};
+use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
+use kgrl_robot_agent::policy::ActMode;
+use kgrl_robot_agent::primitives::Method;
+use kgrl_robot_agent::sim2d::setup::{build, reference, Sim2dPrimitiveParams};
+use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules};
+use kgrl_robot_agent::task::Sim2dTask;
+
+struct Counting;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn actor(version: u64) -> PolicyWeights {
+    let arch = PolicyArchitecture {
+        obs_dim: 2,
+        act_dim: 2,
+        hidden: vec![256, 256],
+        activation: Activation::Relu,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+    };
+    let tensors = arch
+        .expected_tensors()
+        .into_iter()
+        .map(|(name, shape)| {
+            let n = shape.iter().product::<u32>() as usize;
+            NamedTensor { name, shape, data: (0..n).map(|i| ((i * 7919) % 101) as f32 / 1000.0 - 0.05).collect() }
+        })
+        .collect();
+    PolicyWeights::new(version, 0, arch, tensors)
+}
+
+#[test]
+fn whole_episodes_allocate_nothing_per_step() {
+    let g = Sim2dGeometry::default();
+    let p = Sim2dPrimitiveParams::default();
+    let prim = build(Method::EuKgrl, &p, &g, reference(&p).unwrap()).unwrap();
+    let task = Sim2dTask::new(g, Sim2dRules::default(), 5);
+    let queue = Arc::new(ArrayQueue::new(8192));
+    let mailbox = WeightMailbox::default();
+    let cfg = LoopConfig { mode: ActMode::Stochastic, rate: Rate::AsFastAsPossible, weight_staleness: None, seed: 2 };
+    let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), mailbox.clone());
+    mailbox.post(actor(1));
+    assert_eq!(lp.swap_weights(), Some(Ok(1)));
+    // Warm-up episode (first-touch of lazily grown buffers, if any).
+    lp.run_episode(0).unwrap();
+    while queue.pop().is_some() {}
+
+    let mut steps = 0u64;
+    COUNTING.store(true, Ordering::SeqCst);
+    for e in 1..=5 {
+        let rec = lp.run_episode(e).unwrap();
+        steps += rec.length as u64;
+        // Drain without allocating (records are Copy).
+        while queue.pop().is_some() {}
+    }
+    COUNTING.store(false, Ordering::SeqCst);
+    let allocs = ALLOCS.load(Ordering::SeqCst);
+    assert!(steps > 100, "episodes ran {steps} steps");
+    assert_eq!(allocs, 0, "{allocs} allocations over {steps} control steps");
+}
