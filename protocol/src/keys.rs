@@ -29,7 +29,9 @@ pub enum KeyError {
     Empty,
     #[error("id `{0}` contains `{1}`, which is not allowed in a key chunk")]
     BadChar(String, char),
-    #[error("prefix `{0}` must be non-empty chunks separated by `/`, without wildcards or a leading/trailing `/`")]
+    #[error(
+        "prefix `{0}` must be non-empty chunks separated by `/`, without wildcards or a leading/trailing `/`"
+    )]
     BadPrefix(String),
 }
 

@@ -79,19 +79,11 @@ pub fn check_covariance(field: &str, c: &[f64], n: usize) -> Result<(), Validati
         }
     }
     if asym > tol {
-        return Err(ValidationError::NotSymmetric {
-            field: field.into(),
-            asymmetry: asym,
-            tolerance: tol,
-        });
+        return Err(ValidationError::NotSymmetric { field: field.into(), asymmetry: asym, tolerance: tol });
     }
     let min_eig = symmetric_eigenvalues(c, n).into_iter().fold(f64::INFINITY, f64::min);
     if min_eig < -tol {
-        return Err(ValidationError::NotPsd {
-            field: field.into(),
-            min_eigenvalue: min_eig,
-            tolerance: tol,
-        });
+        return Err(ValidationError::NotPsd { field: field.into(), min_eigenvalue: min_eig, tolerance: tol });
     }
     Ok(())
 }

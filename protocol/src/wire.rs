@@ -12,7 +12,9 @@ use crate::PROTOCOL_VERSION;
 /// Why bytes could not be turned into a message.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum DecodeError {
-    #[error("protocol version mismatch: this build speaks version {expected}, the message is version {found}")]
+    #[error(
+        "protocol version mismatch: this build speaks version {expected}, the message is version {found}"
+    )]
     VersionMismatch { expected: u16, found: u16 },
     #[error("malformed message: {0}")]
     Malformed(String),
@@ -38,10 +40,7 @@ pub enum EncodeError {
 /// Validates and serialises a message.
 pub fn encode(msg: &Envelope) -> Result<Vec<u8>, EncodeError> {
     if msg.header.version != PROTOCOL_VERSION {
-        return Err(EncodeError::WrongVersion {
-            expected: PROTOCOL_VERSION,
-            found: msg.header.version,
-        });
+        return Err(EncodeError::WrongVersion { expected: PROTOCOL_VERSION, found: msg.header.version });
     }
     msg.validate()?;
     encode_unvalidated(msg)
@@ -60,8 +59,8 @@ pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
     if version != PROTOCOL_VERSION {
         return Err(DecodeError::VersionMismatch { expected: PROTOCOL_VERSION, found: version });
     }
-    let (msg, rest) = postcard::take_from_bytes::<Envelope>(bytes)
-        .map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    let (msg, rest) =
+        postcard::take_from_bytes::<Envelope>(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))?;
     if !rest.is_empty() {
         return Err(DecodeError::TrailingBytes(rest.len()));
     }

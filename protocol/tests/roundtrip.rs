@@ -58,7 +58,16 @@ fn method() -> impl Strategy<Value = Method> {
 }
 
 fn episode_summary() -> impl Strategy<Value = EpisodeSummary> {
-    (id(), any::<u64>(), method(), vec(-1e3f64..1e3, 5), any::<bool>(), 1u32..451, vec(-1f64..1.0, 2), any::<bool>())
+    (
+        id(),
+        any::<u64>(),
+        method(),
+        vec(-1e3f64..1e3, 5),
+        any::<bool>(),
+        1u32..451,
+        vec(-1f64..1.0, 2),
+        any::<bool>(),
+    )
         .prop_map(|(agent_id, episode_id, method, c, success, length, target, sim)| EpisodeSummary {
             agent_id,
             episode_id,
@@ -80,29 +89,33 @@ fn episode_summary() -> impl Strategy<Value = EpisodeSummary> {
 }
 
 fn policy_weights() -> impl Strategy<Value = PolicyWeights> {
-    (1u32..5, 1u32..4, vec(1u32..6, 0..3), any::<u64>(), any::<bool>()).prop_flat_map(|(od, ad, hidden, version, relu)| {
-        let arch = PolicyArchitecture {
-            obs_dim: od,
-            act_dim: ad,
-            hidden,
-            activation: if relu { Activation::Relu } else { Activation::Tanh },
-            action_low: vec![-1.0; ad as usize],
-            action_high: vec![1.0; ad as usize],
-        };
-        let shapes = arch.expected_tensors();
-        let data: Vec<_> = shapes
-            .iter()
-            .map(|(_, s)| f32s(s.iter().map(|&d| d as usize).product()))
-            .collect();
-        data.prop_map(move |data| {
-            let tensors = shapes
-                .iter()
-                .zip(data)
-                .map(|((name, shape), data)| NamedTensor { name: name.clone(), shape: shape.clone(), data })
-                .collect();
-            PolicyWeights::new(version, version * 8, arch.clone(), tensors)
-        })
-    })
+    (1u32..5, 1u32..4, vec(1u32..6, 0..3), any::<u64>(), any::<bool>()).prop_flat_map(
+        |(od, ad, hidden, version, relu)| {
+            let arch = PolicyArchitecture {
+                obs_dim: od,
+                act_dim: ad,
+                hidden,
+                activation: if relu { Activation::Relu } else { Activation::Tanh },
+                action_low: vec![-1.0; ad as usize],
+                action_high: vec![1.0; ad as usize],
+            };
+            let shapes = arch.expected_tensors();
+            let data: Vec<_> =
+                shapes.iter().map(|(_, s)| f32s(s.iter().map(|&d| d as usize).product())).collect();
+            data.prop_map(move |data| {
+                let tensors = shapes
+                    .iter()
+                    .zip(data)
+                    .map(|((name, shape), data)| NamedTensor {
+                        name: name.clone(),
+                        shape: shape.clone(),
+                        data,
+                    })
+                    .collect();
+                PolicyWeights::new(version, version * 8, arch.clone(), tensors)
+            })
+        },
+    )
 }
 
 /// Random symmetric PSD 6×6: `L Lᵀ` with random `L`.
@@ -134,18 +147,19 @@ fn unit_quaternion() -> impl Strategy<Value = [f64; 4]> {
 }
 
 fn pose() -> impl Strategy<Value = PoseWithCovariance> {
-    (id(), any::<u64>(), vec(-2f64..2.0, 3), unit_quaternion(), covariance6(), 1u32..100, id(), id()).prop_map(
-        |(frame_id, stamp_ns, p, orientation, covariance, frames_used, camera_id, object_id)| PoseWithCovariance {
-            frame_id,
-            stamp_ns,
-            position: [p[0], p[1], p[2]],
-            orientation,
-            covariance,
-            frames_used,
-            camera_id,
-            object_id,
-        },
-    )
+    (id(), any::<u64>(), vec(-2f64..2.0, 3), unit_quaternion(), covariance6(), 1u32..100, id(), id())
+        .prop_map(|(frame_id, stamp_ns, p, orientation, covariance, frames_used, camera_id, object_id)| {
+            PoseWithCovariance {
+                frame_id,
+                stamp_ns,
+                position: [p[0], p[1], p[2]],
+                orientation,
+                covariance,
+                frames_used,
+                camera_id,
+                object_id,
+            }
+        })
 }
 
 fn phase() -> impl Strategy<Value = Phase> {
@@ -178,7 +192,16 @@ fn agent_state() -> impl Strategy<Value = AgentState> {
 }
 
 fn agent_status() -> impl Strategy<Value = AgentStatus> {
-    (id(), phase(), method(), 0f64..2000.0, any::<u64>(), proptest::option::of(0f64..1e4), any::<bool>(), any::<bool>())
+    (
+        id(),
+        phase(),
+        method(),
+        0f64..2000.0,
+        any::<u64>(),
+        proptest::option::of(0f64..1e4),
+        any::<bool>(),
+        any::<bool>(),
+    )
         .prop_map(|(agent_id, phase, method, rate, n, age, fallback, link)| AgentStatus {
             agent_id,
             phase,
@@ -202,8 +225,10 @@ fn command() -> impl Strategy<Value = Command> {
         Just(CommandKind::Start),
         Just(CommandKind::Stop),
         any::<bool>().prop_map(CommandKind::PauseTraining),
-        (any::<u64>(), any::<bool>()).prop_map(|(episode_id, success)| CommandKind::Label { episode_id, success }),
-        (any::<u64>(), -100f64..100.0).prop_map(|(episode_id, reward)| CommandKind::ManualReward { episode_id, reward }),
+        (any::<u64>(), any::<bool>())
+            .prop_map(|(episode_id, success)| CommandKind::Label { episode_id, success }),
+        (any::<u64>(), -100f64..100.0)
+            .prop_map(|(episode_id, reward)| CommandKind::ManualReward { episode_id, reward }),
         Just(CommandKind::EStop),
     ];
     (target, kind).prop_map(|(target, kind)| Command { target, kind })
@@ -268,7 +293,10 @@ fn primitive_summary() -> impl Strategy<Value = PrimitiveSummary> {
 fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         transition_batch().prop_map(Body::TransitionBatch),
-        (id(), any::<u64>()).prop_map(|(agent_id, next_expected)| Body::TransitionAck(TransitionAck { agent_id, next_expected })),
+        (id(), any::<u64>()).prop_map(|(agent_id, next_expected)| Body::TransitionAck(TransitionAck {
+            agent_id,
+            next_expected
+        })),
         episode_summary().prop_map(Body::EpisodeSummary),
         policy_weights().prop_map(Body::PolicyWeights),
         pose().prop_map(Body::PoseWithCovariance),
@@ -331,14 +359,19 @@ fn version_mismatch_names_both_versions() {
     let err = decode(&bytes).unwrap_err();
     assert_eq!(err, DecodeError::VersionMismatch { expected: PROTOCOL_VERSION, found: PROTOCOL_VERSION + 1 });
     let text = err.to_string();
-    assert!(text.contains(&PROTOCOL_VERSION.to_string()) && text.contains(&(PROTOCOL_VERSION + 1).to_string()), "{text}");
+    assert!(
+        text.contains(&PROTOCOL_VERSION.to_string()) && text.contains(&(PROTOCOL_VERSION + 1).to_string()),
+        "{text}"
+    );
     assert!(matches!(encode(&msg), Err(EncodeError::WrongVersion { .. })));
 }
 
 #[test]
 fn garbage_and_empty_input_are_malformed() {
     assert!(matches!(decode(&[]), Err(DecodeError::Malformed(_))));
-    let bytes = encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 }))).unwrap();
+    let bytes =
+        encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 })))
+            .unwrap();
     let mut bad = bytes.clone();
     // The agent id's length prefix now points far past the end of the input.
     let pos = bad.len() - 3;
@@ -348,7 +381,9 @@ fn garbage_and_empty_input_are_malformed() {
 
 #[test]
 fn wrong_kind_is_named() {
-    let bytes = encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 }))).unwrap();
+    let bytes =
+        encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 })))
+            .unwrap();
     assert_eq!(
         decode_body(&bytes, "PolicyWeights"),
         Err(DecodeError::UnexpectedKind { expected: "PolicyWeights", found: "TransitionAck" })
@@ -360,12 +395,17 @@ fn non_finite_transition_values_are_rejected() {
     let mut b = sample(transition_batch());
     b.transitions[0].obs[0] = f32::NAN;
     match decode_bad(Body::TransitionBatch(b.clone())) {
-        DecodeError::Invalid(ValidationError::NonFinite { field, index: 0 }) => assert_eq!(field, "transition.obs"),
+        DecodeError::Invalid(ValidationError::NonFinite { field, index: 0 }) => {
+            assert_eq!(field, "transition.obs")
+        }
         e => panic!("{e:?}"),
     }
     b.transitions[0].obs[0] = 0.0;
     b.transitions[0].reward = f32::INFINITY;
-    assert!(matches!(decode_bad(Body::TransitionBatch(b)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+    assert!(matches!(
+        decode_bad(Body::TransitionBatch(b)),
+        DecodeError::Invalid(ValidationError::NonFinite { .. })
+    ));
 }
 
 #[test]
@@ -381,7 +421,10 @@ fn mismatched_transition_shapes_are_rejected() {
     }
     let mut b = sample(transition_batch());
     b.transitions.clear();
-    assert!(matches!(decode_bad(Body::TransitionBatch(b)), DecodeError::Invalid(ValidationError::Empty { .. })));
+    assert!(matches!(
+        decode_bad(Body::TransitionBatch(b)),
+        DecodeError::Invalid(ValidationError::Empty { .. })
+    ));
 }
 
 #[test]
@@ -389,7 +432,10 @@ fn non_monotone_transition_sequence_is_rejected() {
     let mut b = sample(transition_batch());
     let t = b.transitions[0].clone();
     b.transitions.push(t);
-    assert!(matches!(decode_bad(Body::TransitionBatch(b)), DecodeError::Invalid(ValidationError::Invalid { .. })));
+    assert!(matches!(
+        decode_bad(Body::TransitionBatch(b)),
+        DecodeError::Invalid(ValidationError::Invalid { .. })
+    ));
 }
 
 #[test]
@@ -424,7 +470,10 @@ fn non_psd_covariance_is_rejected() {
     }
     p.covariance[1] = 2.0;
     p.covariance[6] = 2.0;
-    assert!(matches!(decode_bad(Body::PoseWithCovariance(p)), DecodeError::Invalid(ValidationError::NotPsd { .. })));
+    assert!(matches!(
+        decode_bad(Body::PoseWithCovariance(p)),
+        DecodeError::Invalid(ValidationError::NotPsd { .. })
+    ));
 }
 
 #[test]
@@ -459,7 +508,10 @@ fn corrupted_policy_weights_are_rejected() {
     let mut bad = w.clone();
     bad.tensors[0].shape[0] += 1;
     bad.checksum = bad.compute_checksum();
-    assert!(matches!(decode_bad(Body::PolicyWeights(bad)), DecodeError::Invalid(ValidationError::BadTensor { .. })));
+    assert!(matches!(
+        decode_bad(Body::PolicyWeights(bad)),
+        DecodeError::Invalid(ValidationError::BadTensor { .. })
+    ));
     let mut bad = w.clone();
     bad.tensors.pop();
     bad.checksum = bad.compute_checksum();
@@ -470,7 +522,10 @@ fn corrupted_policy_weights_are_rejected() {
     let mut bad = w;
     bad.tensors[0].data[0] = f32::NAN;
     bad.checksum = bad.compute_checksum();
-    assert!(matches!(decode_bad(Body::PolicyWeights(bad)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+    assert!(matches!(
+        decode_bad(Body::PolicyWeights(bad)),
+        DecodeError::Invalid(ValidationError::NonFinite { .. })
+    ));
 }
 
 #[test]
@@ -485,11 +540,17 @@ fn bad_ids_are_rejected() {
 
 #[test]
 fn non_finite_command_and_episode_values_are_rejected() {
-    let c = Command { target: CommandTarget::All, kind: CommandKind::ManualReward { episode_id: 1, reward: f64::NAN } };
+    let c = Command {
+        target: CommandTarget::All,
+        kind: CommandKind::ManualReward { episode_id: 1, reward: f64::NAN },
+    };
     assert!(matches!(decode_bad(Body::Command(c)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
     let mut e = sample(episode_summary());
     e.episode_return = f64::NEG_INFINITY;
-    assert!(matches!(decode_bad(Body::EpisodeSummary(e)), DecodeError::Invalid(ValidationError::NonFinite { .. })));
+    assert!(matches!(
+        decode_bad(Body::EpisodeSummary(e)),
+        DecodeError::Invalid(ValidationError::NonFinite { .. })
+    ));
 }
 
 #[test]

@@ -19,12 +19,18 @@ fn main() -> anyhow::Result<()> {
     println!("demo mean at step 140: {mean140:?}");
     let arrays = demos.iter().map(|d| DMatrix::from_fn(400, 3, |i, j| d[i][j])).collect();
     let set = DemoSet::from_arrays(arrays, "gen")?;
-    let c = a.get(4).map(|let fit = fit_gmm(&set.data_matrix(), &GmmFitConfig { seed: 0, ..Default::default() })?;c| c as usize).unwrap_or(5);
+    let c = a.get(4).map(|&c| c as usize).unwrap_or(5);
     let fit = fit_gmm(&set.data_matrix(), &GmmFitConfig { seed: 0, n_components: c, ..Default::default() })?;
     let reference = gmr(&fit.gmm, &set.time_grid())?;
     for n in [1, 100, 140, 200, 270, 284, 300, 350, 400] {
         let s = &reference.sigma[n - 1];
-        println!("GMR n={n:3} mu=({:.4},{:.4}) sd=({:.4},{:.4})", reference.mu[(n-1,0)], reference.mu[(n-1,1)], s[(0,0)].sqrt(), s[(1,1)].sqrt());
+        println!(
+            "GMR n={n:3} mu=({:.4},{:.4}) sd=({:.4},{:.4})",
+            reference.mu[(n - 1, 0)],
+            reference.mu[(n - 1, 1)],
+            s[(0, 0)].sqrt(),
+            s[(1, 1)].sqrt()
+        );
     }
     let geom = Sim2dGeometry::default();
     let kernel: Arc<dyn Kernel> = Arc::new(Rbf::new(ell, 1.0)?);
@@ -32,15 +38,34 @@ fn main() -> anyhow::Result<()> {
     for method in [Method::Kgrl, Method::EuKgrl, Method::EuKgrlCorrected] {
         let mut cfg = RecedingConfig::new(reference.clone(), kernel.clone(), lambda, beta, h);
         cfg.method = method;
-        cfg.eu = Some(EuConfig { t_s: 284, c_mod: 40.0, sigma_e: SigmaE::Constant(sig_e.clone()), mode: EuMode::Replace });
+        cfg.eu = Some(EuConfig {
+            t_s: 284,
+            c_mod: 40.0,
+            sigma_e: SigmaE::Constant(sig_e.clone()),
+            mode: EuMode::Replace,
+        });
         let rh = RecedingHorizon::new(cfg)?;
         let null = rh.null_trajectory();
-        let cross = (1..null.nrows()).find(|&i| null[(i - 1, 1)] > 0.25 && null[(i, 1)] <= 0.25).map(|i| i + 1);
-        let dmin = (0..null.nrows()).map(|i| ((null[(i,0)]-geom.obstacle[0]).powi(2)+(null[(i,1)]-geom.obstacle[1]).powi(2)).sqrt()).fold(f64::INFINITY, f64::min);
-        println!("{method:?}: rows {} crossing y=0.25 at step {cross:?}, min obstacle dist {dmin:.4}", null.nrows());
+        let cross =
+            (1..null.nrows()).find(|&i| null[(i - 1, 1)] > 0.25 && null[(i, 1)] <= 0.25).map(|i| i + 1);
+        let dmin = (0..null.nrows())
+            .map(|i| {
+                ((null[(i, 0)] - geom.obstacle[0]).powi(2) + (null[(i, 1)] - geom.obstacle[1]).powi(2)).sqrt()
+            })
+            .fold(f64::INFINITY, f64::min);
+        println!(
+            "{method:?}: rows {} crossing y=0.25 at step {cross:?}, min obstacle dist {dmin:.4}",
+            null.nrows()
+        );
         for n in [1, 100, 140, 200, 270, 280, 284, 285, 290, 300, 320, 350, 380, 400] {
             let b = rh.exploration_bound(n);
-            println!("  n={n:3} null=({:.4},{:.4}) bound sv=({:.4},{:.4})", null[(n-1,0)], null[(n-1,1)], b.singular_values[0], b.singular_values[1]);
+            println!(
+                "  n={n:3} null=({:.4},{:.4}) bound sv=({:.4},{:.4})",
+                null[(n - 1, 0)],
+                null[(n - 1, 1)],
+                b.singular_values[0],
+                b.singular_values[1]
+            );
         }
     }
     Ok(())

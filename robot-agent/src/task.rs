@@ -123,7 +123,11 @@ impl HardwareAdapter for Sim2d {
 
     fn read_state(&mut self) -> Result<RobotState, AdapterFault> {
         let p = self.position();
-        Ok(RobotState { pose: [p[0], p[1], 0.0, 0.0, 0.0, 0.0], wrench: [0.0; 6], time_s: self.steps() as f64 })
+        Ok(RobotState {
+            pose: [p[0], p[1], 0.0, 0.0, 0.0, 0.0],
+            wrench: [0.0; 6],
+            time_s: self.steps() as f64,
+        })
     }
 
     fn command(&mut self, target: &[f64]) -> Result<(), AdapterFault> {

@@ -54,7 +54,11 @@ fn actor(version: u64) -> PolicyWeights {
         .into_iter()
         .map(|(name, shape)| {
             let n = shape.iter().product::<u32>() as usize;
-            NamedTensor { name, shape, data: (0..n).map(|i| ((i * 7919) % 101) as f32 / 1000.0 - 0.05).collect() }
+            NamedTensor {
+                name,
+                shape,
+                data: (0..n).map(|i| ((i * 7919) % 101) as f32 / 1000.0 - 0.05).collect(),
+            }
         })
         .collect();
     PolicyWeights::new(version, 0, arch, tensors)
@@ -68,7 +72,12 @@ fn whole_episodes_allocate_nothing_per_step() {
     let task = Sim2dTask::new(g, Sim2dRules::default(), 5);
     let queue = Arc::new(ArrayQueue::new(8192));
     let mailbox = WeightMailbox::default();
-    let cfg = LoopConfig { mode: ActMode::Stochastic, rate: Rate::AsFastAsPossible, weight_staleness: None, seed: 2 };
+    let cfg = LoopConfig {
+        mode: ActMode::Stochastic,
+        rate: Rate::AsFastAsPossible,
+        weight_staleness: None,
+        seed: 2,
+    };
     let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), mailbox.clone());
     mailbox.post(actor(1));
     assert_eq!(lp.swap_weights(), Some(Ok(1)));

@@ -115,7 +115,10 @@ fn geometry_meets_the_six_requirements() {
     let at = |n: usize| [null[(n - 1, 0)], null[(n - 1, 1)]];
     // 1. Through the passage, ending near μ_g at positive x.
     let end = at(400);
-    assert!(end[0] > 0.0 && ((end[0] - g.mu_g[0]).powi(2) + (end[1] - g.mu_g[1]).powi(2)).sqrt() < 0.01, "{end:?}");
+    assert!(
+        end[0] > 0.0 && ((end[0] - g.mu_g[0]).powi(2) + (end[1] - g.mu_g[1]).powi(2)).sqrt() < 0.01,
+        "{end:?}"
+    );
     // 2. The obstacle lies on the null trajectory before t_s.
     let (closest, dmin) = (1..=400)
         .map(|n| (n, ((at(n)[0] - g.obstacle[0]).powi(2) + (at(n)[1] - g.obstacle[1]).powi(2)).sqrt()))
@@ -144,7 +147,11 @@ fn geometry_meets_the_six_requirements() {
     // 3 and 6 are exercised by running episodes below (zone entries, blocking).
 }
 
-fn run_episodes(method: Method, mode: ActMode, episodes: u64) -> (Vec<kgrl_robot_agent::control::EpisodeRecord>, Vec<StepRecord>) {
+fn run_episodes(
+    method: Method,
+    mode: ActMode,
+    episodes: u64,
+) -> (Vec<kgrl_robot_agent::control::EpisodeRecord>, Vec<StepRecord>) {
     let g = Sim2dGeometry::default();
     let p = Sim2dPrimitiveParams::default();
     let prim = build(method, &p, &g, reference(&p).unwrap()).unwrap();
@@ -173,7 +180,8 @@ fn a_zero_action_episode_follows_the_null_trajectory() {
     let null = prim.null_trajectory().clone();
     let task = Sim2dTask::new(g, Sim2dRules::default(), 3);
     let queue = Arc::new(ArrayQueue::new(1024));
-    let cfg = LoopConfig { mode: ActMode::Zero, rate: Rate::AsFastAsPossible, weight_staleness: None, seed: 1 };
+    let cfg =
+        LoopConfig { mode: ActMode::Zero, rate: Rate::AsFastAsPossible, weight_staleness: None, seed: 1 };
     let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), WeightMailbox::default());
     let rec = lp.run_episode(0).unwrap();
     for (i, p) in lp.executed.iter().enumerate().skip(1) {

@@ -23,7 +23,10 @@ fn weights(version: u64) -> Envelope {
             NamedTensor { name, shape, data: (0..n).map(|i| i as f32 * 0.1).collect() }
         })
         .collect();
-    Envelope::new(Header::new("learner", version), Body::PolicyWeights(PolicyWeights::new(version, 8 * version, arch, tensors)))
+    Envelope::new(
+        Header::new("learner", version),
+        Body::PolicyWeights(PolicyWeights::new(version, 8 * version, arch, tensors)),
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

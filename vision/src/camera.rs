@@ -72,7 +72,16 @@ impl Undistorter {
         let mut roi = Rect::default();
         let new_k = calib3d::get_optimal_new_camera_matrix(&k, &d, size, alpha, size, Some(&mut roi), false)?;
         let (mut map1, mut map2) = (Mat::default(), Mat::default());
-        calib3d::init_undistort_rectify_map(&k, &d, &core::no_array(), &new_k, size, CV_32FC1, &mut map1, &mut map2)?;
+        calib3d::init_undistort_rectify_map(
+            &k,
+            &d,
+            &core::no_array(),
+            &new_k,
+            size,
+            CV_32FC1,
+            &mut map1,
+            &mut map2,
+        )?;
         Ok(Self { map1, map2, new_k, roi })
     }
 

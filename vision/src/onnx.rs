@@ -34,7 +34,10 @@ impl OnnxModel {
     pub fn run(&mut self, shape: &[usize], data: Vec<f32>) -> Result<(Vec<usize>, Vec<f32>), VisionError> {
         let n: usize = shape.iter().product();
         if n != data.len() {
-            return Err(VisionError::Invalid(format!("onnx input: shape {shape:?} needs {n} values, got {}", data.len())));
+            return Err(VisionError::Invalid(format!(
+                "onnx input: shape {shape:?} needs {n} values, got {}",
+                data.len()
+            )));
         }
         let tensor = Tensor::from_array((shape.to_vec(), data.into_boxed_slice()))?;
         let outputs = self.session.run(ort::inputs![self.input.as_str() => tensor])?;

@@ -30,11 +30,25 @@ fn from_mat3(m: &Mat) -> Result<[f64; 3], VisionError> {
 }
 
 /// Projects model points (m) with `pose` through `K` and `dist` into pixels.
-pub fn project(points: &[[f64; 3]], pose: &CameraPose, k: &Mat, dist: &Mat) -> Result<Vec<[f64; 2]>, VisionError> {
+pub fn project(
+    points: &[[f64; 3]],
+    pose: &CameraPose,
+    k: &Mat,
+    dist: &Mat,
+) -> Result<Vec<[f64; 2]>, VisionError> {
     let obj: Vector<Point3d> = points.iter().map(|p| Point3d::new(p[0], p[1], p[2])).collect();
     let mut img: Vector<Point2d> = Vector::new();
     let mut jac = Mat::default();
-    calib3d::project_points(&obj, &to_mat3(pose.rvec)?, &to_mat3(pose.tvec)?, k, dist, &mut img, &mut jac, 0.0)?;
+    calib3d::project_points(
+        &obj,
+        &to_mat3(pose.rvec)?,
+        &to_mat3(pose.tvec)?,
+        k,
+        dist,
+        &mut img,
+        &mut jac,
+        0.0,
+    )?;
     Ok(img.iter().map(|p| [p.x, p.y]).collect())
 }
 
@@ -55,7 +69,10 @@ pub fn solve_pose(
         )));
     }
     if model.len() < 4 {
-        return Err(VisionError::Invalid(format!("pnp: need at least 4 correspondences, got {}", model.len())));
+        return Err(VisionError::Invalid(format!(
+            "pnp: need at least 4 correspondences, got {}",
+            model.len()
+        )));
     }
     if model.iter().flatten().chain(pixels.iter().flatten()).any(|x| !x.is_finite()) {
         return Err(VisionError::Invalid("pnp: non-finite correspondence".into()));

@@ -36,7 +36,7 @@ fn tiny_dense_relu_model_gives_exact_numbers() {
         }
     }
     assert_eq!(y, expected);
-    assert!(y.iter().any(|&v| v == 0.0) && y.iter().any(|&v| v > 0.0), "exercise both Relu branches: {y:?}");
+    assert!(y.contains(&0.0) && y.iter().any(|&v| v > 0.0), "exercise both Relu branches: {y:?}");
 
     // Shape errors are named.
     assert!(model.run(&[2, 4], vec![0.0; 7]).unwrap_err().to_string().contains("needs 8 values"));

@@ -56,8 +56,16 @@ fn undistortion_moves_dots_to_their_pinhole_positions() {
     let distorted = project(&points, &identity, &k, &dist).unwrap();
     let mut img = Mat::new_rows_cols_with_default(480, 640, CV_8UC1, Scalar::all(0.0)).unwrap();
     for p in &distorted {
-        imgproc::circle(&mut img, Point::new(p[0].round() as i32, p[1].round() as i32), 2, Scalar::all(255.0), -1, imgproc::LINE_8, 0)
-            .unwrap();
+        imgproc::circle(
+            &mut img,
+            Point::new(p[0].round() as i32, p[1].round() as i32),
+            2,
+            Scalar::all(255.0),
+            -1,
+            imgproc::LINE_8,
+            0,
+        )
+        .unwrap();
     }
     let und = Undistorter::new(&cam, 0.0).unwrap();
     let out = und.undistort(&img).unwrap();
@@ -97,14 +105,23 @@ fn solve_pnp_recovers_a_known_pose() {
     let pixels = project(&model, &truth, &k, &dist).unwrap();
     for solver in [PnpSolver::SqPnp, PnpSolver::EPnp] {
         let est = solve_pose(&model, &pixels, &k, &dist, solver).unwrap();
-        let err = est.rvec.iter().zip(&truth.rvec).chain(est.tvec.iter().zip(&truth.tvec)).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let err = est
+            .rvec
+            .iter()
+            .zip(&truth.rvec)
+            .chain(est.tvec.iter().zip(&truth.tvec))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
         assert!(err < 1e-6, "{solver:?}: pose error {err}");
     }
     // Bad input is refused with a named problem.
     assert!(solve_pose(&model[..3], &pixels[..3], &k, &dist, PnpSolver::EPnp).is_err());
     let mut nan = pixels.clone();
     nan[0][0] = f64::NAN;
-    assert!(solve_pose(&model, &nan, &k, &dist, PnpSolver::SqPnp).unwrap_err().to_string().contains("non-finite"));
+    assert!(solve_pose(&model, &nan, &k, &dist, PnpSolver::SqPnp)
+        .unwrap_err()
+        .to_string()
+        .contains("non-finite"));
 }
 
 #[test]

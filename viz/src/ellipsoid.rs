@@ -22,6 +22,7 @@ pub fn covariance_ellipse(cov: &[f64; 4], k: f64) -> ([f32; 2], f64) {
 
 /// Jacobi eigen-decomposition of a symmetric 3×3 matrix: eigenvalues and eigenvectors (columns
 /// of the returned row-major matrix), right-handed.
+#[allow(clippy::needless_range_loop)] // row/column index symmetry reads clearer than iterators
 fn eigen_sym3(m: &[f64; 9]) -> ([f64; 3], [f64; 9]) {
     let mut a = [[m[0], m[1], m[2]], [m[3], m[4], m[5]], [m[6], m[7], m[8]]];
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -60,14 +61,12 @@ fn eigen_sym3(m: &[f64; 9]) -> ([f64; 3], [f64; 9]) {
     let c0 = [v[0][0], v[1][0], v[2][0]];
     let c1 = [v[0][1], v[1][1], v[2][1]];
     let c2 = [c0[1] * c1[2] - c0[2] * c1[1], c0[2] * c1[0] - c0[0] * c1[2], c0[0] * c1[1] - c0[1] * c1[0]];
-    (
-        [a[0][0], a[1][1], a[2][2]],
-        [c0[0], c1[0], c2[0], c0[1], c1[1], c2[1], c0[2], c1[2], c2[2]],
-    )
+    ([a[0][0], a[1][1], a[2][2]], [c0[0], c1[0], c2[0], c0[1], c1[1], c2[1], c0[2], c1[2], c2[2]])
 }
 
 fn rotation_to_quaternion(r: &[f64; 9]) -> [f32; 4] {
-    let (m00, m01, m02, m10, m11, m12, m20, m21, m22) = (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]);
+    let (m00, m01, m02, m10, m11, m12, m20, m21, m22) =
+        (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]);
     let tr = m00 + m11 + m22;
     let q = if tr > 0.0 {
         let s = (tr + 1.0).sqrt() * 2.0;

@@ -14,8 +14,8 @@ pub enum Sink {
 }
 
 /// Opens a recording with application id `app_id`.
-pub fn open_recording(app_id: &str, sink: &Sink) -> anyhow::Result<rerun::RecordingStream> {
-    let builder = rerun::RecordingStreamBuilder::new(app_id.to_string());
+pub fn open_recording(app_id: &'static str, sink: &Sink) -> anyhow::Result<rerun::RecordingStream> {
+    let builder = rerun::RecordingStreamBuilder::new(app_id);
     Ok(match sink {
         Sink::File(path) => builder.save(path)?,
         Sink::Connect(url) => builder.connect_grpc_opts(url.clone())?,

@@ -16,8 +16,12 @@ fn rrd_file_holds_every_entity_and_the_cli_reads_it() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let path = dir.path().join("smoke.rrd");
     let rec = open_recording("kgrl-smoke", &Sink::File(path.clone()))?;
-    rec.log_static("world/points", &rerun::Points3D::new([(0.0, 0.0, 0.0), (0.1, 0.2, 0.3)]).with_radii([0.01]))?;
-    let strip: Vec<[f32; 3]> = (0..50).map(|i| [i as f32 * 0.01, (i as f32 * 0.1).sin() * 0.1, 0.0]).collect();
+    rec.log_static(
+        "world/points",
+        &rerun::Points3D::new([(0.0, 0.0, 0.0), (0.1, 0.2, 0.3)]).with_radii([0.01]),
+    )?;
+    let strip: Vec<[f32; 3]> =
+        (0..50).map(|i| [i as f32 * 0.01, (i as f32 * 0.1).sin() * 0.1, 0.0]).collect();
     rec.log_static("world/trajectory", &rerun::LineStrips3D::new([strip]))?;
     let (half, q) = covariance_ellipsoid(&[1e-3, 0.0, 0.0, 0.0, 2.5e-4, 0.0, 0.0, 0.0, 1e-6], 2.0);
     rec.log_static(

@@ -25,7 +25,7 @@ use crate::primitives::demos::DemoSet;
 use crate::primitives::gmm::{fit_gmm, GmmFitConfig};
 use crate::primitives::gmr::gmr;
 use crate::primitives::{
-    ConstraintSet, EuConfig, EuMode, Method, RecedingConfig, RecedingHorizon, Rbf, Reference, Result, SigmaE,
+    ConstraintSet, EuConfig, EuMode, Method, Rbf, RecedingConfig, RecedingHorizon, Reference, Result, SigmaE,
 };
 
 use super::geometry::Sim2dGeometry;
@@ -60,7 +60,16 @@ pub struct Sim2dPrimitiveParams {
 
 impl Default for Sim2dPrimitiveParams {
     fn default() -> Self {
-        Self { lambda: 50.0, beta: 200.0, length_scale: 0.1, h: 0, gmm_components: 5, gmm_seed: 0, t_s: 284, c_mod: 40.0 }
+        Self {
+            lambda: 50.0,
+            beta: 200.0,
+            length_scale: 0.1,
+            h: 0,
+            gmm_components: 5,
+            gmm_seed: 0,
+            t_s: 284,
+            c_mod: 40.0,
+        }
     }
 }
 
@@ -73,7 +82,11 @@ pub fn committed_demos() -> DemoSet {
                 .lines()
                 .skip(1)
                 .filter(|l| !l.trim().is_empty())
-                .map(|l| l.split(',').map(|v| v.trim().parse::<f64>().expect("committed demo is numeric")).collect())
+                .map(|l| {
+                    l.split(',')
+                        .map(|v| v.trim().parse::<f64>().expect("committed demo is numeric"))
+                        .collect()
+                })
                 .collect();
             DMatrix::from_fn(rows.len(), 3, |i, j| rows[i][j])
         })
@@ -84,7 +97,8 @@ pub fn committed_demos() -> DemoSet {
 /// GMR reference of the committed demonstrations.
 pub fn reference(params: &Sim2dPrimitiveParams) -> Result<Reference> {
     let demos = committed_demos();
-    let cfg = GmmFitConfig { n_components: params.gmm_components, seed: params.gmm_seed, ..Default::default() };
+    let cfg =
+        GmmFitConfig { n_components: params.gmm_components, seed: params.gmm_seed, ..Default::default() };
     let fit = fit_gmm(&demos.data_matrix(), &cfg)?;
     gmr(&fit.gmm, &demos.time_grid())
 }
@@ -93,7 +107,9 @@ pub fn reference(params: &Sim2dPrimitiveParams) -> Result<Reference> {
 pub fn zone_constraints(geometry: &Sim2dGeometry, n: usize) -> Result<ConstraintSet> {
     let per = (1..=n)
         .map(|i| {
-            geometry.zone_constraint(i).map(|(g, c)| (DMatrix::from_row_slice(1, 2, &g), DVector::from_element(1, c)))
+            geometry
+                .zone_constraint(i)
+                .map(|(g, c)| (DMatrix::from_row_slice(1, 2, &g), DVector::from_element(1, c)))
         })
         .collect();
     ConstraintSet::per_step(2, per)

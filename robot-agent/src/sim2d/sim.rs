@@ -34,7 +34,13 @@ pub struct Sim2dRules {
 
 impl Default for Sim2dRules {
     fn default() -> Self {
-        Self { horizon: 450, block_limit: 20, action_weight: 0.1, obstacle_weight: 100.0, success_reward: 200.0 }
+        Self {
+            horizon: 450,
+            block_limit: 20,
+            action_weight: 0.1,
+            obstacle_weight: 100.0,
+            success_reward: 200.0,
+        }
     }
 }
 

@@ -1,0 +1,353 @@
+//! Checkpoints: everything in a [`Learner`] in one self-checking file, written atomically, last K
+//! kept, newest intact one restored.
+//!
+//! File layout (little-endian):
+//!
+//! ```text
+//! "KGRLCKP1" | u64 header_len | header (JSON) | f32 blob | u32 crc32(all preceding bytes)
+//! ```
+//!
+//! The JSON header holds the counters, scheduler, RNG position, Adam step counts, buffer ring
+//! position and a table `name → (shape, offset, len)` into the blob. The blob holds the actor,
+//! critics, target critics, log α, the three optimisers' moments and the filled part of the
+//! replay buffer. A write goes to `*.tmp`, is fsynced, renamed into place and the directory is
+//! fsynced; a torn or corrupted file fails the CRC (or parsing) and the previous one is used.
+
+use crate::adam::Adam;
+use crate::config::TqcConfig;
+use crate::learner::{Counters, EnvSpec, Learner};
+use crate::scheduler::UpdateScheduler;
+use anyhow::{bail, ensure, Context};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tch::{no_grad, Device, Tensor};
+
+const MAGIC: &[u8; 8] = b"KGRLCKP1";
+const FORMAT: u32 = 1;
+
+/// Exact position of a ChaCha8 stream.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    pub word_pos_hi: u64,
+    pub word_pos_lo: u64,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        let pos = rng.get_word_pos();
+        RngState {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos_hi: (pos >> 64) as u64,
+            word_pos_lo: pos as u64,
+        }
+    }
+
+    pub fn restore(&self) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos((u128::from(self.word_pos_hi) << 64) | u128::from(self.word_pos_lo));
+        rng
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TensorEntry {
+    name: String,
+    shape: Vec<usize>,
+    offset: usize,
+    len: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Header {
+    format: u32,
+    cfg: TqcConfig,
+    spec: EnvSpec,
+    counters: Counters,
+    n_updates: u64,
+    scheduler: UpdateScheduler,
+    rng: RngState,
+    adam_step_actor: u64,
+    adam_step_critic: u64,
+    adam_step_ent: Option<u64>,
+    buffer_capacity: usize,
+    buffer_pos: usize,
+    buffer_len: usize,
+    tensors: Vec<TensorEntry>,
+}
+
+fn host_f32(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(&t.detach().to_device(Device::Cpu).contiguous().flatten(0, -1)).expect("f32 tensor")
+}
+
+/// Every tensor-valued piece of state, with its checkpoint name.
+fn named_state(l: &Learner) -> Vec<(String, Tensor)> {
+    let mut out = Vec::new();
+    let adam = |prefix: &str, names: &[String], opt: &Adam, out: &mut Vec<(String, Tensor)>| {
+        for (n, (m, v)) in names.iter().zip(opt.exp_avg.iter().zip(&opt.exp_avg_sq)) {
+            out.push((format!("{prefix}.exp_avg.{n}"), m.shallow_clone()));
+            out.push((format!("{prefix}.exp_avg_sq.{n}"), v.shallow_clone()));
+        }
+    };
+    let tqc = &l.tqc;
+    let actor: Vec<String> = tqc.actor.named_params().into_iter().map(|(n, _)| n).collect();
+    let critic: Vec<String> = tqc.critic.named_params().into_iter().map(|(n, _)| n).collect();
+    for (n, t) in tqc.actor.named_params() {
+        out.push((format!("actor.{n}"), t.shallow_clone()));
+    }
+    for (n, t) in tqc.critic.named_params() {
+        out.push((format!("critic.{n}"), t.shallow_clone()));
+    }
+    for (n, t) in tqc.critic_target.named_params() {
+        out.push((format!("critic_target.{n}"), t.shallow_clone()));
+    }
+    adam("adam.actor", &actor, &tqc.actor_optimizer, &mut out);
+    adam("adam.critic", &critic, &tqc.critic_optimizer, &mut out);
+    if let Some(e) = &tqc.ent {
+        out.push(("log_ent_coef".into(), e.log_ent_coef.shallow_clone()));
+        adam("adam.ent", &["log_ent_coef".into()], &e.optimizer, &mut out);
+    }
+    out
+}
+
+/// Serialise the learner into checkpoint bytes.
+pub fn encode(l: &Learner) -> Vec<u8> {
+    let b = &l.buffer;
+    let (o, a, n) = (b.obs_dim, b.act_dim, b.len);
+    let mut blob: Vec<f32> = Vec::new();
+    let mut entries = Vec::new();
+    let mut put = |name: String, shape: Vec<usize>, data: &[f32]| {
+        entries.push(TensorEntry { name, shape, offset: blob.len(), len: data.len() });
+        blob.extend_from_slice(data);
+    };
+    for (name, t) in named_state(l) {
+        let shape = t.size().iter().map(|&d| d as usize).collect();
+        put(name, shape, &host_f32(&t));
+    }
+    put("buffer.obs".into(), vec![n, o], &b.obs[..n * o]);
+    put("buffer.next_obs".into(), vec![n, o], &b.next_obs[..n * o]);
+    put("buffer.actions".into(), vec![n, a], &b.actions[..n * a]);
+    put("buffer.rewards".into(), vec![n], &b.rewards[..n]);
+    put("buffer.terminated".into(), vec![n], &b.terminated[..n]);
+    put("buffer.truncated".into(), vec![n], &b.truncated[..n]);
+
+    let tqc = &l.tqc;
+    let header = Header {
+        format: FORMAT,
+        cfg: l.cfg.clone(),
+        spec: l.spec.clone(),
+        counters: l.counters,
+        n_updates: tqc.n_updates,
+        scheduler: l.scheduler.clone(),
+        rng: RngState::of(&l.rng),
+        adam_step_actor: tqc.actor_optimizer.step,
+        adam_step_critic: tqc.critic_optimizer.step,
+        adam_step_ent: tqc.ent.as_ref().map(|e| e.optimizer.step),
+        buffer_capacity: b.capacity,
+        buffer_pos: b.pos,
+        buffer_len: b.len,
+        tensors: entries,
+    };
+    let header = serde_json::to_vec(&header).expect("header serialises");
+    let mut bytes = Vec::with_capacity(8 + 8 + header.len() + 4 * blob.len() + 4);
+    bytes.extend_from_slice(MAGIC);
+    bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(&header);
+    for v in &blob {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    let crc = crc32fast::hash(&bytes);
+    bytes.extend_from_slice(&crc.to_le_bytes());
+    bytes
+}
+
+/// Check the envelope and split it into header and blob.
+fn parse(bytes: &[u8]) -> anyhow::Result<(Header, Vec<f32>)> {
+    ensure!(bytes.len() >= 8 + 8 + 4, "file too short ({} bytes)", bytes.len());
+    let (body, crc) = bytes.split_at(bytes.len() - 4);
+    let stored = u32::from_le_bytes(crc.try_into().unwrap());
+    let actual = crc32fast::hash(body);
+    ensure!(stored == actual, "CRC mismatch (stored {stored:08x}, computed {actual:08x})");
+    ensure!(&body[..8] == MAGIC, "bad magic");
+    let hlen = u64::from_le_bytes(body[8..16].try_into().unwrap()) as usize;
+    ensure!(16 + hlen <= body.len(), "header length out of range");
+    let header: Header = serde_json::from_slice(&body[16..16 + hlen]).context("header JSON")?;
+    ensure!(header.format == FORMAT, "unknown format {}", header.format);
+    let raw = &body[16 + hlen..];
+    ensure!(raw.len() % 4 == 0, "blob is not a whole number of f32");
+    let blob: Vec<f32> = raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+    for e in &header.tensors {
+        ensure!(e.offset + e.len <= blob.len(), "tensor {} out of range", e.name);
+        ensure!(e.shape.iter().product::<usize>() == e.len, "tensor {} shape/len", e.name);
+    }
+    Ok((header, blob))
+}
+
+/// Restore `l` from checkpoint bytes. Everything is validated before anything is changed, so an
+/// error leaves `l` untouched.
+pub fn decode_into(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<()> {
+    let (h, blob) = parse(bytes)?;
+    ensure!(h.spec == l.spec, "checkpoint env spec {:?} != learner {:?}", h.spec, l.spec);
+    ensure!(
+        h.cfg.net_arch == l.cfg.net_arch
+            && h.cfg.n_critics == l.cfg.n_critics
+            && h.cfg.n_quantiles == l.cfg.n_quantiles,
+        "checkpoint network shapes differ from the learner's config"
+    );
+    ensure!(
+        h.buffer_capacity == l.buffer.capacity,
+        "buffer capacity {} != {}",
+        h.buffer_capacity,
+        l.buffer.capacity
+    );
+    ensure!(h.adam_step_ent.is_some() == l.tqc.ent.is_some(), "ent_coef mode differs");
+    let table: HashMap<&str, &TensorEntry> = h.tensors.iter().map(|e| (e.name.as_str(), e)).collect();
+    let get = |name: &str, shape: &[usize]| -> anyhow::Result<&[f32]> {
+        let e = table.get(name).with_context(|| format!("missing tensor {name}"))?;
+        ensure!(e.shape == shape, "tensor {name}: shape {:?} != {:?}", e.shape, shape);
+        Ok(&blob[e.offset..e.offset + e.len])
+    };
+
+    // Validate all tensors first.
+    let state = named_state(l);
+    let mut values = Vec::with_capacity(state.len());
+    for (name, t) in &state {
+        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        values.push(get(name, &shape)?);
+    }
+    let (o, a, n) = (l.buffer.obs_dim, l.buffer.act_dim, h.buffer_len);
+    ensure!(n <= h.buffer_capacity && h.buffer_pos < h.buffer_capacity, "buffer ring state");
+    let b_obs = get("buffer.obs", &[n, o])?;
+    let b_next = get("buffer.next_obs", &[n, o])?;
+    let b_act = get("buffer.actions", &[n, a])?;
+    let b_rew = get("buffer.rewards", &[n])?;
+    let b_term = get("buffer.terminated", &[n])?;
+    let b_trunc = get("buffer.truncated", &[n])?;
+
+    // Then apply.
+    no_grad(|| {
+        for ((_, t), v) in state.iter().zip(values) {
+            let src = Tensor::from_slice(v).view(t.size().as_slice()).to_device(t.device());
+            t.shallow_clone().copy_(&src);
+        }
+    });
+    let b = &mut l.buffer;
+    b.pos = h.buffer_pos;
+    b.len = n;
+    b.obs[..n * o].copy_from_slice(b_obs);
+    b.next_obs[..n * o].copy_from_slice(b_next);
+    b.actions[..n * a].copy_from_slice(b_act);
+    b.rewards[..n].copy_from_slice(b_rew);
+    b.terminated[..n].copy_from_slice(b_term);
+    b.truncated[..n].copy_from_slice(b_trunc);
+    let tqc = &mut l.tqc;
+    tqc.n_updates = h.n_updates;
+    tqc.actor_optimizer.step = h.adam_step_actor;
+    tqc.critic_optimizer.step = h.adam_step_critic;
+    if let (Some(e), Some(s)) = (tqc.ent.as_mut(), h.adam_step_ent) {
+        e.optimizer.step = s;
+    }
+    l.counters = h.counters;
+    l.scheduler = h.scheduler;
+    l.rng = h.rng.restore();
+    Ok(())
+}
+
+/// Write `bytes` to `path` atomically: temp file, fsync, rename, fsync the directory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    fs::rename(&tmp, path)?;
+    fs::File::open(dir)?.sync_all()
+}
+
+/// A directory of rotating checkpoints `ckpt-<seq>.kgrl`.
+pub struct CheckpointManager {
+    pub dir: PathBuf,
+    pub keep_last: usize,
+}
+
+impl CheckpointManager {
+    pub fn new(dir: impl Into<PathBuf>, keep_last: usize) -> anyhow::Result<Self> {
+        let dir = dir.into();
+        ensure!(keep_last >= 1, "keep_last must be >= 1");
+        fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(CheckpointManager { dir, keep_last })
+    }
+
+    fn seq_of(path: &Path) -> Option<u64> {
+        let name = path.file_name()?.to_str()?;
+        name.strip_prefix("ckpt-")?.strip_suffix(".kgrl")?.parse().ok()
+    }
+
+    /// Checkpoint files, oldest first.
+    pub fn list(&self) -> anyhow::Result<Vec<PathBuf>> {
+        let mut files: Vec<(u64, PathBuf)> = fs::read_dir(&self.dir)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter_map(|p| Self::seq_of(&p).map(|s| (s, p)))
+            .collect();
+        files.sort();
+        Ok(files.into_iter().map(|(_, p)| p).collect())
+    }
+
+    /// Save a new checkpoint and delete all but the newest `keep_last`.
+    pub fn save(&self, l: &Learner) -> anyhow::Result<PathBuf> {
+        let files = self.list()?;
+        let seq = files.last().and_then(|p| Self::seq_of(p)).map_or(0, |s| s + 1);
+        let path = self.dir.join(format!("ckpt-{seq:010}.kgrl"));
+        write_atomic(&path, &encode(l)).with_context(|| format!("writing {}", path.display()))?;
+        let files = self.list()?;
+        if files.len() > self.keep_last {
+            for old in &files[..files.len() - self.keep_last] {
+                fs::remove_file(old).with_context(|| format!("removing {}", old.display()))?;
+            }
+        }
+        tracing::debug!(path = %path.display(), "checkpoint saved");
+        Ok(path)
+    }
+
+    /// Restore the newest checkpoint that is intact, falling back to older ones (with a warning
+    /// for each bad one). Returns the file used, or `None` if there is none usable. On success
+    /// the scheduler's outstanding debt is forgiven (no catch-up burst).
+    pub fn restore_latest(&self, l: &mut Learner) -> anyhow::Result<Option<PathBuf>> {
+        for path in self.list()?.into_iter().rev() {
+            let result =
+                fs::read(&path).map_err(anyhow::Error::from).and_then(|bytes| decode_into(l, &bytes));
+            match result {
+                Ok(()) => {
+                    l.scheduler.on_resume();
+                    tracing::info!(path = %path.display(), "checkpoint restored");
+                    return Ok(Some(path));
+                }
+                Err(e) => tracing::warn!(
+                    path = %path.display(),
+                    error = %e,
+                    "checkpoint unusable (torn or corrupt), trying the previous one"
+                ),
+            }
+        }
+        Ok(None)
+    }
+}
+
+/// Fail loudly if `path` is not a usable checkpoint (tooling / tests).
+pub fn verify(path: &Path) -> anyhow::Result<()> {
+    let bytes = fs::read(path)?;
+    match parse(&bytes) {
+        Ok(_) => Ok(()),
+        Err(e) => bail!("{}: {e}", path.display()),
+    }
+}

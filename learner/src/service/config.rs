@@ -1,0 +1,296 @@
+//! The learner service's settings file (`--settings FILE`, TOML).
+//!
+//! Every key is optional; an empty file (or no file) runs the thesis's 2-D simulation: obs 2,
+//! act 2 (ζ ∈ [−1, 1]²), TQC with [`TqcConfig::thesis_sim`]. See `deploy/configs/learner.toml`
+//! for a commented example.
+//!
+//! ```toml
+//! metrics_every_seconds = 1.0   # LearnerMetrics period
+//! queue_capacity = 1024         # transition batches waiting for the training thread
+//! updates_per_loop = 8          # gradient steps between two looks at the queue
+//! sender_id = "learner"         # header sender of every message the service publishes
+//!
+//! [env]                         # what the agents send
+//! obs_dim = 2
+//! act_dim = 2
+//! action_low = [-1.0, -1.0]     # default: −1 per action dimension
+//! action_high = [1.0, 1.0]      # default: +1 per action dimension
+//!
+//! [tqc]                         # TqcConfig fields; missing ones come from the preset
+//! preset = "thesis-sim"         # "thesis-sim" (default), "thesis-robot" or "sb3"
+//! learning_starts = 100
+//!
+//! [publish]                     # PolicyWeights: whichever comes first (0 = that trigger off)
+//! every_updates = 256
+//! every_seconds = 2.0
+//!
+//! [checkpoint]
+//! dir = "checkpoints/learner"
+//! every_updates = 10000         # 0 = only on shutdown
+//! keep_last = 3
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, ensure, Context};
+use serde::Deserialize;
+
+use crate::config::TqcConfig;
+use crate::learner::EnvSpec;
+
+/// `[env]`: the dimensions and action bounds of the agents' environment.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvSettings {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Box lower bounds (default −1 per dimension).
+    pub action_low: Option<Vec<f32>>,
+    /// Box upper bounds (default +1 per dimension).
+    pub action_high: Option<Vec<f32>>,
+}
+
+impl Default for EnvSettings {
+    fn default() -> Self {
+        EnvSettings { obs_dim: 2, act_dim: 2, action_low: None, action_high: None }
+    }
+}
+
+impl EnvSettings {
+    pub fn spec(&self) -> anyhow::Result<EnvSpec> {
+        ensure!(self.obs_dim > 0 && self.act_dim > 0, "[env] obs_dim and act_dim must be >= 1");
+        let low = self.action_low.clone().unwrap_or_else(|| vec![-1.0; self.act_dim]);
+        let high = self.action_high.clone().unwrap_or_else(|| vec![1.0; self.act_dim]);
+        ensure!(
+            low.len() == self.act_dim && high.len() == self.act_dim,
+            "[env] action_low/action_high need act_dim = {} entries",
+            self.act_dim
+        );
+        ensure!(
+            low.iter().zip(&high).all(|(l, h)| l.is_finite() && h.is_finite() && l < h),
+            "[env] every action_low must be finite and below its action_high"
+        );
+        Ok(EnvSpec { obs_dim: self.obs_dim, act_dim: self.act_dim, action_low: low, action_high: high })
+    }
+}
+
+/// `[publish]`: when to publish policy weights (after the first gradient steps, then whenever
+/// either trigger fires).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PublishSettings {
+    /// Publish after this many gradient steps since the last publication (0 = off).
+    pub every_updates: u64,
+    /// Publish when this many seconds passed since the last publication and there were new
+    /// gradient steps (0 = off).
+    pub every_seconds: f64,
+}
+
+impl Default for PublishSettings {
+    fn default() -> Self {
+        PublishSettings { every_updates: 256, every_seconds: 2.0 }
+    }
+}
+
+/// `[checkpoint]`: where and how often to save.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CheckpointSettings {
+    /// Directory of `ckpt-<seq>.kgrl` files (relative paths: to the working directory).
+    pub dir: PathBuf,
+    /// Save after this many gradient steps since the last save (0 = only on shutdown).
+    pub every_updates: u64,
+    /// Checkpoints kept (older ones are deleted).
+    pub keep_last: usize,
+}
+
+impl Default for CheckpointSettings {
+    fn default() -> Self {
+        CheckpointSettings { dir: PathBuf::from("checkpoints/learner"), every_updates: 10_000, keep_last: 3 }
+    }
+}
+
+/// The whole settings file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServiceConfig {
+    pub env: EnvSettings,
+    pub tqc: TqcConfig,
+    pub publish: PublishSettings,
+    pub checkpoint: CheckpointSettings,
+    /// Period of `LearnerMetrics` (and of the progress line), seconds.
+    pub metrics_every_seconds: f64,
+    /// Batches that may wait for the training thread; a batch arriving at a full queue is
+    /// dropped unacknowledged (the agent resends it).
+    pub queue_capacity: usize,
+    /// Gradient steps the training thread runs before it looks at the queue again.
+    pub updates_per_loop: u64,
+    /// `Header::sender` of the service's messages.
+    pub sender_id: String,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            env: EnvSettings::default(),
+            tqc: TqcConfig::thesis_sim(),
+            publish: PublishSettings::default(),
+            checkpoint: CheckpointSettings::default(),
+            metrics_every_seconds: 1.0,
+            queue_capacity: 1024,
+            updates_per_loop: 8,
+            sender_id: "learner".into(),
+        }
+    }
+}
+
+/// The file as written, before the `[tqc]` table is laid over its preset.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    #[serde(default)]
+    env: EnvSettings,
+    #[serde(default)]
+    tqc: Option<toml::Table>,
+    #[serde(default)]
+    publish: PublishSettings,
+    #[serde(default)]
+    checkpoint: CheckpointSettings,
+    metrics_every_seconds: Option<f64>,
+    queue_capacity: Option<usize>,
+    updates_per_loop: Option<u64>,
+    sender_id: Option<String>,
+}
+
+/// The `[tqc] preset` names.
+pub fn tqc_preset(name: &str) -> anyhow::Result<TqcConfig> {
+    Ok(match name {
+        "thesis-sim" | "thesis_sim" => TqcConfig::thesis_sim(),
+        "thesis-robot" | "thesis_robot" => TqcConfig::thesis_robot(),
+        "sb3" | "default" => TqcConfig::default(),
+        other => bail!("[tqc] preset `{other}`: expected \"thesis-sim\", \"thesis-robot\" or \"sb3\""),
+    })
+}
+
+/// `[tqc]`: the preset's fields, overridden by the keys the table sets.
+fn tqc_from_table(table: Option<toml::Table>) -> anyhow::Result<TqcConfig> {
+    let Some(mut table) = table else {
+        return Ok(TqcConfig::thesis_sim());
+    };
+    let preset = match table.remove("preset") {
+        None => TqcConfig::thesis_sim(),
+        Some(toml::Value::String(s)) => tqc_preset(&s)?,
+        Some(v) => bail!("[tqc] preset must be a string, got {v}"),
+    };
+    let mut merged = toml::Table::try_from(&preset).context("serialising the [tqc] preset")?;
+    merged.extend(table);
+    let cfg: TqcConfig = merged.try_into().context("[tqc]")?;
+    Ok(cfg)
+}
+
+impl ServiceConfig {
+    pub fn from_toml(text: &str) -> anyhow::Result<Self> {
+        let raw: RawConfig = toml::from_str(text)?;
+        let d = ServiceConfig::default();
+        let cfg = ServiceConfig {
+            env: raw.env,
+            tqc: tqc_from_table(raw.tqc)?,
+            publish: raw.publish,
+            checkpoint: raw.checkpoint,
+            metrics_every_seconds: raw.metrics_every_seconds.unwrap_or(d.metrics_every_seconds),
+            queue_capacity: raw.queue_capacity.unwrap_or(d.queue_capacity),
+            updates_per_loop: raw.updates_per_loop.unwrap_or(d.updates_per_loop),
+            sender_id: raw.sender_id.unwrap_or(d.sender_id),
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_toml(&text).with_context(|| format!("settings file {}", path.display()))
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.env.spec()?;
+        self.tqc.validate().map_err(|e| anyhow::anyhow!("[tqc] {e}"))?;
+        ensure!(
+            self.metrics_every_seconds.is_finite() && self.metrics_every_seconds > 0.0,
+            "metrics_every_seconds must be > 0"
+        );
+        ensure!(
+            self.publish.every_seconds.is_finite() && self.publish.every_seconds >= 0.0,
+            "[publish] every_seconds must be >= 0"
+        );
+        ensure!(
+            self.publish.every_updates > 0 || self.publish.every_seconds > 0.0,
+            "[publish] needs every_updates or every_seconds"
+        );
+        ensure!(self.checkpoint.keep_last >= 1, "[checkpoint] keep_last must be >= 1");
+        ensure!(self.queue_capacity >= 1, "queue_capacity must be >= 1");
+        ensure!(self.updates_per_loop >= 1, "updates_per_loop must be >= 1");
+        kgrl_protocol::keys::check_id(&self.sender_id).context("sender_id")?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::EntCoef;
+
+    #[test]
+    fn empty_file_is_the_thesis_simulation() {
+        let c = ServiceConfig::from_toml("").unwrap();
+        assert_eq!(c, ServiceConfig::default());
+        assert_eq!(c.tqc, TqcConfig::thesis_sim());
+        let spec = c.env.spec().unwrap();
+        assert_eq!((spec.obs_dim, spec.act_dim), (2, 2));
+        assert_eq!(spec.action_low, vec![-1.0, -1.0]);
+    }
+
+    #[test]
+    fn tqc_keys_override_the_preset() {
+        let c = ServiceConfig::from_toml(
+            "[tqc]\nlearning_starts = 50\nbatch_size = 32\nthreads = 1\n[publish]\nevery_updates = 16\n",
+        )
+        .unwrap();
+        let want =
+            TqcConfig { learning_starts: 50, batch_size: 32, threads: Some(1), ..TqcConfig::thesis_sim() };
+        assert_eq!(c.tqc, want);
+        assert_eq!(c.publish.every_updates, 16);
+        assert_eq!(c.publish.every_seconds, 2.0);
+
+        let r = ServiceConfig::from_toml("[tqc]\npreset = \"thesis-robot\"\ngamma = 0.9\n").unwrap();
+        assert_eq!(r.tqc.ent_coef, EntCoef::Auto { init: 0.1 });
+        assert_eq!(r.tqc.gamma, 0.9);
+        let s = ServiceConfig::from_toml("[tqc]\npreset = \"sb3\"\n").unwrap();
+        assert_eq!(s.tqc, TqcConfig::default());
+    }
+
+    #[test]
+    fn the_sample_file_is_the_defaults() {
+        let sample = include_str!("../../../deploy/configs/learner.toml");
+        let mut c = ServiceConfig::from_toml(sample).unwrap();
+        let d = ServiceConfig::default();
+        // The file spells out the bounds the defaults leave implicit.
+        assert_eq!(c.env.spec().unwrap(), d.env.spec().unwrap());
+        c.env = d.env.clone();
+        assert_eq!(c, d);
+    }
+
+    #[test]
+    fn bad_settings_are_refused() {
+        for bad in [
+            "[tqc]\nno_such_key = 1\n",
+            "[tqc]\npreset = \"nope\"\n",
+            "[env]\nact_dim = 3\naction_low = [-1.0]\n",
+            "[env]\nobs_dim = 0\n",
+            "[publish]\nevery_updates = 0\nevery_seconds = 0.0\n",
+            "unknown = 3\n",
+            "[checkpoint]\nkeep_last = 0\n",
+            "metrics_every_seconds = 0.0\n",
+        ] {
+            assert!(ServiceConfig::from_toml(bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,219 @@
+//! Incoming transitions: screening in the Zenoh callback ([`screen`]) and per-agent sequence
+//! bookkeeping in the training thread ([`AckTable`]).
+//!
+//! Ack rule (per agent, contiguous): the table keeps `next_expected`. A transition with
+//! `seq < next_expected` is a duplicate and ignored; `seq == next_expected` is stored and advances
+//! `next_expected`; `seq > next_expected` is a gap: it and the rest of its batch are dropped
+//! (counted), so that the acknowledgement `next_expected` tells the agent to resend from the gap.
+//! The first batch ever seen from an agent sets its starting point (an agent that joins, or
+//! reconnects to a learner started without `--resume`, is not asked for history it dropped).
+
+use std::collections::BTreeMap;
+
+use kgrl_protocol::{decode_body, Body, DecodeError, TransitionBatch};
+use serde::{Deserialize, Serialize};
+
+use crate::buffer::Transition;
+use crate::learner::EnvSpec;
+
+/// Why a message on a transitions key was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Rejection {
+    #[error("{0}")]
+    Decode(#[from] DecodeError),
+    #[error("key `{key}` does not name an agent")]
+    BadKey { key: String },
+    #[error("batch says agent `{in_body}` but arrived on the key of agent `{in_key}`")]
+    AgentMismatch { in_key: String, in_body: String },
+    #[error(
+        "dimensions obs {obs} / act {act}, the learner is configured for obs {want_obs} / act {want_act}"
+    )]
+    WrongDims { obs: u32, act: u32, want_obs: usize, want_act: usize },
+    #[error("transition seq {seq}: action {value} outside the policy range [-1, 1]")]
+    ActionRange { seq: u64, value: f32 },
+}
+
+/// Slack on the `[−1, 1]` action range (a float32 `tanh` can round to exactly ±1).
+const ACTION_SLACK: f32 = 1e-5;
+
+/// Decode and check one payload that arrived on `<prefix>/agent/<agent_id>/transitions`:
+/// protocol version, wire format and validation (finite values, consistent shapes, increasing
+/// sequence numbers) by [`decode_body`], then the agent id and the configured dimensions.
+pub fn screen(
+    agent_id: Option<&str>,
+    key: &str,
+    bytes: &[u8],
+    spec: &EnvSpec,
+) -> Result<TransitionBatch, Rejection> {
+    let Some(in_key) = agent_id else {
+        return Err(Rejection::BadKey { key: key.to_string() });
+    };
+    let env = decode_body(bytes, "TransitionBatch")?;
+    let Body::TransitionBatch(batch) = env.body else { unreachable!("decode_body checked the kind") };
+    if batch.agent_id != in_key {
+        return Err(Rejection::AgentMismatch { in_key: in_key.to_string(), in_body: batch.agent_id });
+    }
+    if batch.obs_dim as usize != spec.obs_dim || batch.act_dim as usize != spec.act_dim {
+        return Err(Rejection::WrongDims {
+            obs: batch.obs_dim,
+            act: batch.act_dim,
+            want_obs: spec.obs_dim,
+            want_act: spec.act_dim,
+        });
+    }
+    for t in &batch.transitions {
+        if let Some(&value) = t.action.iter().find(|a| a.abs() > 1.0 + ACTION_SLACK) {
+            return Err(Rejection::ActionRange { seq: t.seq, value });
+        }
+    }
+    Ok(batch)
+}
+
+/// The replay-buffer form of a protocol transition.
+pub fn to_buffer(t: &kgrl_protocol::Transition) -> Transition {
+    Transition {
+        obs: t.obs.clone(),
+        action: t.action.clone(),
+        reward: t.reward,
+        next_obs: t.next_obs.clone(),
+        terminated: t.terminated,
+        truncated: t.truncated,
+    }
+}
+
+/// What [`AckTable::admit`] made of one batch.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Admitted {
+    /// Indices into the batch's transitions to store, in order.
+    pub accepted: Vec<usize>,
+    /// Transitions already stored before (`seq < next_expected`).
+    pub duplicates: u64,
+    /// Transitions dropped after a gap (`seq > next_expected`); the agent resends them.
+    pub after_gap: u64,
+    /// The agent's `next_expected` after this batch (what the ack carries).
+    pub next_expected: u64,
+}
+
+/// Per-agent `next_expected`, saved next to each checkpoint.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AckTable {
+    pub next_expected: BTreeMap<String, u64>,
+}
+
+impl AckTable {
+    /// Sort one (screened) batch into stored, duplicate and after-gap transitions, and advance
+    /// the agent's `next_expected` over the stored ones.
+    pub fn admit(&mut self, batch: &TransitionBatch) -> Admitted {
+        let first = batch.transitions.first().map_or(0, |t| t.seq);
+        let next = self.next_expected.entry(batch.agent_id.clone()).or_insert(first);
+        let mut out = Admitted::default();
+        for (i, t) in batch.transitions.iter().enumerate() {
+            if t.seq < *next {
+                out.duplicates += 1;
+            } else if t.seq == *next {
+                out.accepted.push(i);
+                *next += 1;
+            } else {
+                out.after_gap = (batch.transitions.len() - i) as u64;
+                break;
+            }
+        }
+        out.next_expected = *next;
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kgrl_protocol::{encode, encode_unvalidated, Envelope, Header, RewardTerms};
+
+    fn tr(seq: u64, obs_dim: usize) -> kgrl_protocol::Transition {
+        kgrl_protocol::Transition {
+            seq,
+            episode_id: 0,
+            step: 1 + seq as u32,
+            obs: vec![0.5; obs_dim],
+            action: vec![0.1, -0.1],
+            reward: -1.0,
+            terms: RewardTerms { action: -1.0, ..Default::default() },
+            next_obs: vec![0.25; obs_dim],
+            terminated: false,
+            truncated: false,
+        }
+    }
+
+    fn batch(agent: &str, seqs: impl IntoIterator<Item = u64>) -> TransitionBatch {
+        TransitionBatch {
+            agent_id: agent.into(),
+            obs_dim: 2,
+            act_dim: 2,
+            transitions: seqs.into_iter().map(|s| tr(s, 2)).collect(),
+        }
+    }
+
+    fn wire(b: TransitionBatch) -> Vec<u8> {
+        encode(&Envelope::new(Header::new(b.agent_id.clone(), 0), Body::TransitionBatch(b))).unwrap()
+    }
+
+    #[test]
+    fn contiguous_batches_duplicates_and_gaps() {
+        let mut t = AckTable::default();
+        let a = t.admit(&batch("a0", 0..4));
+        assert_eq!((a.accepted, a.duplicates, a.after_gap, a.next_expected), (vec![0, 1, 2, 3], 0, 0, 4));
+        // Resent overlap: the old part is ignored, the new part stored.
+        let a = t.admit(&batch("a0", 2..6));
+        assert_eq!((a.accepted, a.duplicates, a.after_gap, a.next_expected), (vec![2, 3], 2, 0, 6));
+        // Exact duplicate.
+        let a = t.admit(&batch("a0", 4..6));
+        assert_eq!((a.accepted.len(), a.duplicates, a.next_expected), (0, 2, 6));
+        // Gap: 6..8 lost, 8..10 dropped until resent.
+        let a = t.admit(&batch("a0", 8..10));
+        assert_eq!((a.accepted.len(), a.after_gap, a.next_expected), (0, 2, 6));
+        let a = t.admit(&batch("a0", 6..10));
+        assert_eq!((a.accepted.len(), a.next_expected), (4, 10));
+        // Agents are independent; a new agent starts where its first batch starts.
+        let a = t.admit(&batch("a1", 100..102));
+        assert_eq!((a.accepted.len(), a.next_expected), (2, 102));
+        assert_eq!(t.next_expected.get("a0"), Some(&10));
+    }
+
+    #[test]
+    fn screening_names_the_reason() {
+        let spec = EnvSpec::unit_box(2, 2);
+        let ok = screen(Some("a0"), "k", &wire(batch("a0", 0..2)), &spec).unwrap();
+        assert_eq!(ok.transitions.len(), 2);
+
+        let r = screen(Some("a1"), "k", &wire(batch("a0", 0..2)), &spec);
+        assert!(matches!(r, Err(Rejection::AgentMismatch { .. })), "{r:?}");
+        assert!(matches!(screen(None, "k", &wire(batch("a0", 0..1)), &spec), Err(Rejection::BadKey { .. })));
+
+        let mut wrong = batch("a0", 0..2);
+        wrong.obs_dim = 3;
+        for t in &mut wrong.transitions {
+            t.obs.push(0.0);
+            t.next_obs.push(0.0);
+        }
+        let r = screen(Some("a0"), "k", &wire(wrong), &spec);
+        assert!(matches!(r, Err(Rejection::WrongDims { obs: 3, .. })), "{r:?}");
+
+        let mut nan = batch("a0", 0..2);
+        nan.transitions[1].obs[0] = f32::NAN;
+        let bytes =
+            encode_unvalidated(&Envelope::new(Header::new("a0", 0), Body::TransitionBatch(nan))).unwrap();
+        let r = screen(Some("a0"), "k", &bytes, &spec);
+        assert!(matches!(r, Err(Rejection::Decode(DecodeError::Invalid(_)))), "{r:?}");
+
+        let mut h = Header::new("a0", 0);
+        h.version = kgrl_protocol::PROTOCOL_VERSION + 1;
+        let bytes = encode_unvalidated(&Envelope::new(h, Body::TransitionBatch(batch("a0", 0..1)))).unwrap();
+        let r = screen(Some("a0"), "k", &bytes, &spec);
+        assert!(matches!(r, Err(Rejection::Decode(DecodeError::VersionMismatch { .. }))), "{r:?}");
+        assert!(screen(Some("a0"), "k", b"\x01garbage", &spec).is_err());
+
+        let mut far = batch("a0", 0..2);
+        far.transitions[0].action[1] = 1.5;
+        let r = screen(Some("a0"), "k", &wire(far), &spec);
+        assert!(matches!(r, Err(Rejection::ActionRange { seq: 0, .. })), "{r:?}");
+    }
+}

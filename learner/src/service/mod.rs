@@ -1,0 +1,74 @@
+//! The `learner` service: TQC fed by any number of agents over Zenoh.
+//!
+//! ```text
+//! learner [--settings FILE] [--resume [DIR]] [--max-updates N] [--exit-after-seconds S]
+//!         [--no-progress] [--config ZENOH.json5] [--connect EP]… [--listen EP]… [--mode M] [--prefix P]
+//! ```
+//!
+//! * `--settings FILE` (alias `--learner-config`): the learner's TOML settings ([`config`]; no
+//!   file = the thesis's 2-D simulation). `--config` is the *Zenoh* config file, as for every
+//!   binary of the system (`kgrl_deploy::ConnectArgs`).
+//! * `--resume [DIR]`: restore the newest intact checkpoint of `DIR` (default: the settings'
+//!   `[checkpoint] dir`) — networks, optimisers, α, replay buffer, RNG, counters, scheduler and
+//!   the agents' acknowledged sequence numbers — and keep checkpointing into `DIR`. The scheduler's
+//!   outstanding debt is forgiven (`UpdateScheduler::on_resume`): no catch-up burst. Fails if `DIR`
+//!   holds no usable checkpoint.
+//! * `--max-updates N` / `--exit-after-seconds S`: stop on their own (final checkpoint, exit 0);
+//!   for tests and bounded runs.
+//! * `--no-progress`: plain log lines even in a terminal (otherwise an indicatif bar when stderr is
+//!   a terminal). Log level from `RUST_LOG` (default `info`).
+//!
+//! # Keys (under `--prefix`, see `kgrl_protocol::keys`)
+//!
+//! | key | direction | message |
+//! |---|---|---|
+//! | `<prefix>/agent/*/transitions` | subscribed | `TransitionBatch` (agent id from the key) |
+//! | `<prefix>/agent/<id>/ack` | put after each stored batch | `TransitionAck` |
+//! | `<prefix>/learner/policy` | put (latest only) + queryable answering the latest | `PolicyWeights` |
+//! | `<prefix>/learner/metrics` | put every `metrics_every_seconds` | `LearnerMetrics` |
+//! | `<prefix>/learner/alive` | liveliness token | — |
+//!
+//! # Threads
+//!
+//! * **Zenoh callbacks** decode and screen each batch ([`ingest::screen`]: protocol version,
+//!   wire format, finite values, shapes, increasing `seq`, the key's agent id, the configured
+//!   `obs_dim` / `act_dim`, actions in `[−1, 1]`) and `try_send` it into a bounded queue
+//!   (`queue_capacity`). They never wait: a rejected message is counted (`LearnerMetrics.rejected`)
+//!   and logged with its key and reason; a batch that finds the queue full is dropped *without*
+//!   an ack, so the agent resends it.
+//! * **The training thread** ([`trainer`]) owns the `Learner` (tch tensors stay on one thread). Each
+//!   loop it drains the queue, stores new transitions, acks, then runs at most `updates_per_loop`
+//!   of the gradient steps the update-to-data schedule owes (thesis: 8 per 8 transitions;
+//!   `train_freq` / `gradient_steps` / `learning_starts` of `[tqc]`). If it falls behind, the debt
+//!   carries over and the ratio is kept; ingestion is never held up by training. It exports weights
+//!   after the first gradient steps and then every `[publish] every_updates` updates or
+//!   `every_seconds` seconds (whichever first), and checkpoints every `[checkpoint] every_updates`.
+//! * **Async tasks** ([`server`]) put acks and the latest weights, answer policy queries, publish
+//!   metrics and the progress display, and wait for SIGINT / SIGTERM.
+//!
+//! # Acknowledgements
+//!
+//! Per agent the learner keeps `next_expected` ([`ingest::AckTable`]): transitions with
+//! `seq < next_expected` are duplicates and ignored; `seq == next_expected` is stored; a transition
+//! after a gap (`seq > next_expected`) and the rest of its batch are dropped. After each batch the
+//! learner puts `TransitionAck { agent_id, next_expected }`: every `seq < next_expected` is stored,
+//! the agent drops those from its resend buffer and resends from `next_expected`. An agent's first
+//! batch sets its starting point. The table is saved with each checkpoint
+//! (`ckpt-<seq>.service.json`, next to `ckpt-<seq>.kgrl`), so a resumed learner still ignores
+//! what it had stored.
+//!
+//! # Shutdown
+//!
+//! SIGINT / SIGTERM: the subscriber is undeclared, the training thread stores what is queued
+//! (acking it), saves a final checkpoint and returns; the last metrics and acks are put, the
+//! session closed, exit status 0.
+
+pub mod config;
+pub mod ingest;
+pub mod progress;
+pub mod server;
+pub mod trainer;
+pub mod weights;
+
+pub use config::ServiceConfig;
+pub use server::{run, Outcome, RunOptions};

@@ -1,0 +1,573 @@
+//! The training thread: owns the [`Learner`] (tch tensors stay on one thread), drains the queue of
+//! screened batches, runs owed gradient steps in chunks, exports weights and saves checkpoints on
+//! schedule. It talks to the async side only through channels: acks on an unbounded channel,
+//! weights on a latest-only `watch`, a [`Snapshot`] for metrics on another `watch`.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use kgrl_protocol::{encode, Body, Envelope, Header, TransitionBatch};
+use serde::{Deserialize, Serialize};
+use tokio::sync::{mpsc, oneshot, watch};
+use zenoh::bytes::ZBytes;
+
+use super::config::ServiceConfig;
+use super::ingest::{to_buffer, AckTable};
+use super::weights::policy_weights;
+use crate::checkpoint::{write_atomic, CheckpointManager};
+use crate::learner::Learner;
+use crate::tqc::UpdateStats;
+
+/// Counters shared between the Zenoh callbacks and the training thread.
+#[derive(Debug, Default)]
+pub struct Shared {
+    /// Messages rejected by [`super::ingest::screen`].
+    pub rejected: AtomicU64,
+    /// Screened batches dropped unacknowledged because the queue was full.
+    pub queue_full: AtomicU64,
+    /// Set by the async side: stop training, drain the queue, save, return.
+    pub stop: AtomicBool,
+}
+
+/// The latest published weights.
+#[derive(Debug, Clone)]
+pub struct Published {
+    pub version: u64,
+    pub updates: u64,
+    /// The encoded `PolicyWeights` envelope.
+    pub payload: ZBytes,
+}
+
+/// What the training thread tells the async side.
+#[derive(Debug, Clone)]
+pub enum Outbound {
+    Ack { agent_id: String, payload: Vec<u8> },
+}
+
+/// The training thread's state for metrics and the progress display.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Snapshot {
+    pub updates: u64,
+    /// Transitions stored (accepted).
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub buffer_len: u64,
+    pub buffer_capacity: u64,
+    pub policy_version: u64,
+    /// Gradient steps owed by the update-to-data schedule but not run yet.
+    pub owed: u64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub ent_coef: f64,
+    pub ent_coef_loss: f64,
+    pub duplicates: u64,
+    pub after_gap: u64,
+    pub agents: usize,
+}
+
+/// Service state saved next to each checkpoint (`ckpt-<seq>.service.json`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ServiceState {
+    pub acks: AckTable,
+    pub rejected: u64,
+    pub queue_full: u64,
+    pub duplicates: u64,
+    pub after_gap: u64,
+}
+
+/// The sidecar of checkpoint `ckpt`.
+pub fn sidecar_of(ckpt: &Path) -> PathBuf {
+    ckpt.with_extension("service.json")
+}
+
+/// How the training thread started.
+#[derive(Debug, Clone)]
+pub struct Ready {
+    /// The checkpoint resumed from.
+    pub restored_from: Option<PathBuf>,
+    pub state: ServiceState,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub policy_version: u64,
+}
+
+/// How the training thread ended.
+#[derive(Debug, Clone)]
+pub struct Finished {
+    /// Why it stopped on its own (`--max-updates`, `--exit-after-seconds`); `None`: asked to.
+    pub own_reason: Option<String>,
+    pub final_checkpoint: PathBuf,
+    pub updates: u64,
+    pub policy_version: u64,
+}
+
+pub struct TrainerArgs {
+    pub cfg: ServiceConfig,
+    pub checkpoint_dir: PathBuf,
+    pub resume: bool,
+    pub max_updates: Option<u64>,
+    pub exit_after: Option<Duration>,
+}
+
+pub struct Channels {
+    pub inbox: Receiver<TransitionBatch>,
+    pub shared: Arc<Shared>,
+    pub outbox: mpsc::UnboundedSender<Outbound>,
+    pub weights: watch::Sender<Option<Published>>,
+    pub snapshot: watch::Sender<Snapshot>,
+    pub ready: oneshot::Sender<anyhow::Result<Ready>>,
+}
+
+/// Start the training thread. It reports on `ready` once the learner is built (and restored).
+pub fn spawn(args: TrainerArgs, ch: Channels) -> std::io::Result<JoinHandle<anyhow::Result<Finished>>> {
+    std::thread::Builder::new().name("learner-train".into()).spawn(move || {
+        let Channels { inbox, shared, outbox, weights, snapshot, ready } = ch;
+        let mut t = match Trainer::new(args, shared, outbox, weights, snapshot) {
+            Ok(t) => t,
+            Err(e) => {
+                let msg = format!("{e:#}");
+                let _ = ready.send(Err(e));
+                anyhow::bail!("learner start failed: {msg}");
+            }
+        };
+        t.update_snapshot(true);
+        let _ = ready.send(Ok(t.ready()));
+        t.run(&inbox)
+    })
+}
+
+struct Trainer {
+    cfg: ServiceConfig,
+    learner: Learner,
+    ckpt: CheckpointManager,
+    restored_from: Option<PathBuf>,
+    state: ServiceState,
+    shared: Arc<Shared>,
+    outbox: mpsc::UnboundedSender<Outbound>,
+    weights: watch::Sender<Option<Published>>,
+    snapshot: watch::Sender<Snapshot>,
+    max_updates: Option<u64>,
+    exit_after: Option<Duration>,
+    started: Instant,
+    last_stats: Option<UpdateStats>,
+    last_publish: Option<(Instant, u64)>,
+    last_ckpt_updates: u64,
+    last_snapshot: Instant,
+    ack_seq: u64,
+}
+
+impl Trainer {
+    fn new(
+        args: TrainerArgs,
+        shared: Arc<Shared>,
+        outbox: mpsc::UnboundedSender<Outbound>,
+        weights: watch::Sender<Option<Published>>,
+        snapshot: watch::Sender<Snapshot>,
+    ) -> anyhow::Result<Self> {
+        let spec = args.cfg.env.spec()?;
+        let mut learner = Learner::new(args.cfg.tqc.clone(), spec).context("building the learner")?;
+        let ckpt = CheckpointManager::new(&args.checkpoint_dir, args.cfg.checkpoint.keep_last)?;
+        let mut state = ServiceState::default();
+        let mut restored_from = None;
+        if args.resume {
+            // restore_latest forgives the scheduler's outstanding debt (on_resume): no burst.
+            let path = ckpt.restore_latest(&mut learner)?.with_context(|| {
+                format!("--resume: no usable checkpoint in {}", args.checkpoint_dir.display())
+            })?;
+            let side = sidecar_of(&path);
+            match std::fs::read(&side) {
+                Ok(bytes) => {
+                    state = serde_json::from_slice(&bytes)
+                        .with_context(|| format!("reading {}", side.display()))?
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => tracing::warn!(
+                    path = %side.display(),
+                    "no service state next to the checkpoint: agents' sequence numbers start afresh"
+                ),
+                Err(e) => return Err(e).with_context(|| format!("reading {}", side.display())),
+            }
+            shared.rejected.store(state.rejected, Ordering::Relaxed);
+            shared.queue_full.store(state.queue_full, Ordering::Relaxed);
+            restored_from = Some(path);
+        }
+        let updates = learner.counters.updates;
+        Ok(Trainer {
+            cfg: args.cfg,
+            learner,
+            ckpt,
+            restored_from,
+            state,
+            shared,
+            outbox,
+            weights,
+            snapshot,
+            max_updates: args.max_updates,
+            exit_after: args.exit_after,
+            started: Instant::now(),
+            last_stats: None,
+            last_publish: None,
+            last_ckpt_updates: updates,
+            last_snapshot: Instant::now(),
+            ack_seq: 0,
+        })
+    }
+
+    fn ready(&self) -> Ready {
+        let c = self.learner.counters;
+        Ready {
+            restored_from: self.restored_from.clone(),
+            state: self.state.clone(),
+            updates: c.updates,
+            env_steps: c.env_steps,
+            policy_version: c.policy_version,
+        }
+    }
+
+    fn run(&mut self, inbox: &Receiver<TransitionBatch>) -> anyhow::Result<Finished> {
+        // A resumed learner that had trained serves its weights at once (late-joining agents).
+        if self.learner.counters.updates > 0 {
+            self.publish();
+        }
+        let own_reason = loop {
+            if self.shared.stop.load(Ordering::Relaxed) {
+                break None;
+            }
+            if let Some(reason) = self.own_stop_reason() {
+                break Some(reason);
+            }
+            let mut got = false;
+            loop {
+                match inbox.try_recv() {
+                    Ok(batch) => {
+                        self.handle(&batch);
+                        got = true;
+                    }
+                    Err(TryRecvError::Empty) => break,
+                    Err(TryRecvError::Disconnected) => break,
+                }
+            }
+            let mut chunk = self.cfg.updates_per_loop;
+            if let Some(max) = self.max_updates {
+                chunk = chunk.min(max.saturating_sub(self.learner.counters.updates));
+            }
+            let (n, stats) = self.learner.train_owed(Some(chunk));
+            if let Some(s) = stats {
+                self.last_stats = Some(s);
+            }
+            if n > 0 {
+                if self.publish_due() {
+                    self.publish();
+                }
+                let every = self.cfg.checkpoint.every_updates;
+                if every > 0 && self.learner.counters.updates - self.last_ckpt_updates >= every {
+                    if let Err(e) = self.save() {
+                        tracing::error!(error = %format!("{e:#}"), "periodic checkpoint failed; training continues");
+                    }
+                }
+            } else if self.publish_due() {
+                self.publish();
+            }
+            self.update_snapshot(false);
+            if n == 0 && !got {
+                match inbox.recv_timeout(Duration::from_millis(20)) {
+                    Ok(batch) => self.handle(&batch),
+                    Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {}
+                }
+            }
+        };
+        // Drain what was already accepted by the callbacks (their acks go out), then save.
+        while let Ok(batch) = inbox.try_recv() {
+            self.handle(&batch);
+        }
+        let path = self.save().context("final checkpoint")?;
+        self.update_snapshot(true);
+        let c = self.learner.counters;
+        tracing::info!(path = %path.display(), updates = c.updates, env_steps = c.env_steps, "final checkpoint saved");
+        Ok(Finished {
+            own_reason,
+            final_checkpoint: path,
+            updates: c.updates,
+            policy_version: c.policy_version,
+        })
+    }
+
+    fn own_stop_reason(&self) -> Option<String> {
+        if let Some(max) = self.max_updates {
+            if self.learner.counters.updates >= max {
+                return Some(format!("--max-updates {max} reached"));
+            }
+        }
+        if let Some(limit) = self.exit_after {
+            if self.started.elapsed() >= limit {
+                return Some(format!("--exit-after-seconds {} passed", limit.as_secs_f64()));
+            }
+        }
+        None
+    }
+
+    /// Store the new transitions of one screened batch and acknowledge.
+    fn handle(&mut self, batch: &TransitionBatch) {
+        let known = self.state.acks.next_expected.contains_key(&batch.agent_id);
+        let adm = self.state.acks.admit(batch);
+        if !known {
+            tracing::info!(
+                agent = %batch.agent_id,
+                first_seq = adm.next_expected - adm.accepted.len() as u64,
+                "new agent"
+            );
+        }
+        for &i in &adm.accepted {
+            self.learner.ingest(&to_buffer(&batch.transitions[i]));
+        }
+        self.state.duplicates += adm.duplicates;
+        self.state.after_gap += adm.after_gap;
+        if adm.duplicates > 0 {
+            tracing::debug!(agent = %batch.agent_id, n = adm.duplicates, "duplicate transitions ignored");
+        }
+        if adm.after_gap > 0 {
+            tracing::warn!(
+                agent = %batch.agent_id,
+                next_expected = adm.next_expected,
+                dropped = adm.after_gap,
+                "gap in sequence numbers; transitions after it dropped until resent"
+            );
+        }
+        let ack = kgrl_protocol::TransitionAck {
+            agent_id: batch.agent_id.clone(),
+            next_expected: adm.next_expected,
+        };
+        let env =
+            Envelope::new(Header::new(self.cfg.sender_id.clone(), self.ack_seq), Body::TransitionAck(ack));
+        self.ack_seq += 1;
+        match encode(&env) {
+            Ok(payload) => {
+                let _ = self.outbox.send(Outbound::Ack { agent_id: batch.agent_id.clone(), payload });
+            }
+            Err(e) => tracing::error!(error = %e, "encoding an ack failed"),
+        }
+    }
+
+    fn publish_due(&self) -> bool {
+        let updates = self.learner.counters.updates;
+        let Some((at, at_updates)) = self.last_publish else {
+            return updates > 0;
+        };
+        if updates <= at_updates {
+            return false;
+        }
+        let p = &self.cfg.publish;
+        (p.every_updates > 0 && updates - at_updates >= p.every_updates)
+            || (p.every_seconds > 0.0 && at.elapsed().as_secs_f64() >= p.every_seconds)
+    }
+
+    fn publish(&mut self) {
+        let updates = self.learner.counters.updates;
+        let actor = self.learner.export_policy();
+        let result = policy_weights(&actor, updates).and_then(|w| {
+            let env =
+                Envelope::new(Header::new(self.cfg.sender_id.clone(), w.version), Body::PolicyWeights(w));
+            Ok(encode(&env)?)
+        });
+        self.last_publish = Some((Instant::now(), updates));
+        match result {
+            Ok(bytes) => {
+                tracing::debug!(version = actor.version, updates, "policy weights published");
+                self.weights.send_replace(Some(Published {
+                    version: actor.version,
+                    updates,
+                    payload: ZBytes::from(bytes),
+                }));
+            }
+            Err(e) => tracing::error!(error = %format!("{e:#}"), "policy weights not published"),
+        }
+    }
+
+    /// Checkpoint + service sidecar; sidecars of rotated-out checkpoints are removed.
+    fn save(&mut self) -> anyhow::Result<PathBuf> {
+        self.state.rejected = self.shared.rejected.load(Ordering::Relaxed);
+        self.state.queue_full = self.shared.queue_full.load(Ordering::Relaxed);
+        let path = self.ckpt.save(&self.learner)?;
+        let side = sidecar_of(&path);
+        write_atomic(&side, &serde_json::to_vec_pretty(&self.state)?)
+            .with_context(|| format!("writing {}", side.display()))?;
+        self.last_ckpt_updates = self.learner.counters.updates;
+        let kept = self.ckpt.list()?;
+        for entry in std::fs::read_dir(&self.ckpt.dir)?.flatten() {
+            let p = entry.path();
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            if let Some(stem) = name.strip_suffix(".service.json") {
+                if !kept.iter().any(|k| k.file_stem().and_then(|s| s.to_str()) == Some(stem)) {
+                    let _ = std::fs::remove_file(&p);
+                }
+            }
+        }
+        tracing::info!(path = %path.display(), updates = self.learner.counters.updates, "checkpoint saved");
+        Ok(path)
+    }
+
+    fn update_snapshot(&mut self, force: bool) {
+        if !force && self.last_snapshot.elapsed() < Duration::from_millis(100) {
+            return;
+        }
+        self.last_snapshot = Instant::now();
+        let l = &self.learner;
+        let mut s = Snapshot {
+            updates: l.counters.updates,
+            env_steps: l.counters.env_steps,
+            episodes: l.counters.episodes,
+            buffer_len: l.buffer.len as u64,
+            buffer_capacity: l.buffer.capacity as u64,
+            policy_version: l.counters.policy_version,
+            owed: l.scheduler.owed(),
+            duplicates: self.state.duplicates,
+            after_gap: self.state.after_gap,
+            agents: self.state.acks.next_expected.len(),
+            ..Snapshot::default()
+        };
+        if let Some(stats) = &self.last_stats {
+            let h = stats.to_host();
+            let finite = |v: f64| if v.is_finite() { v } else { 0.0 };
+            s.critic_loss = finite(h.critic_loss);
+            s.actor_loss = finite(h.actor_loss);
+            s.ent_coef = finite(h.ent_coef);
+            s.ent_coef_loss = finite(h.ent_coef_loss.unwrap_or(0.0));
+        } else {
+            s.ent_coef = l.cfg.ent_coef.initial_value();
+        }
+        self.snapshot.send_replace(s);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{DeviceChoice, TqcConfig};
+    use crate::service::config::{CheckpointSettings, PublishSettings};
+    use kgrl_protocol::{decode_body, RewardTerms, Transition as WireTransition};
+    use std::sync::mpsc::sync_channel;
+
+    fn batch(agent: &str, seqs: std::ops::Range<u64>) -> TransitionBatch {
+        TransitionBatch {
+            agent_id: agent.into(),
+            obs_dim: 2,
+            act_dim: 2,
+            transitions: seqs
+                .map(|s| WireTransition {
+                    seq: s,
+                    episode_id: 0,
+                    step: 1 + s as u32,
+                    obs: vec![(s as f32 * 0.1).sin(), 0.5],
+                    action: vec![0.25, -0.5],
+                    reward: -1.0,
+                    terms: RewardTerms { action: -1.0, ..Default::default() },
+                    next_obs: vec![(s as f32 * 0.1 + 0.1).sin(), 0.5],
+                    terminated: false,
+                    truncated: s % 20 == 19,
+                })
+                .collect(),
+        }
+    }
+
+    struct Run {
+        acks: Vec<u64>,
+        versions: Vec<u64>,
+        finished: Finished,
+        ready: Ready,
+    }
+
+    /// Feed `batches` to a training thread, wait for `updates` gradient steps, stop it.
+    fn run(cfg: &ServiceConfig, resume: bool, batches: Vec<TransitionBatch>, updates: u64) -> Run {
+        let (tx, inbox) = sync_channel(64);
+        let (outbox, mut out_rx) = mpsc::unbounded_channel();
+        let (weights, mut weights_rx) = watch::channel(None);
+        let (snapshot, snap_rx) = watch::channel(Snapshot::default());
+        let (ready_tx, ready_rx) = oneshot::channel();
+        let shared = Arc::new(Shared::default());
+        let args = TrainerArgs {
+            cfg: cfg.clone(),
+            checkpoint_dir: cfg.checkpoint.dir.clone(),
+            resume,
+            max_updates: None,
+            exit_after: None,
+        };
+        let ch = Channels { inbox, shared: shared.clone(), outbox, weights, snapshot, ready: ready_tx };
+        let handle = spawn(args, ch).unwrap();
+        let ready = ready_rx.blocking_recv().unwrap().unwrap();
+        for b in batches {
+            tx.send(b).unwrap();
+        }
+        let mut versions = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while snap_rx.borrow().updates < updates {
+            assert!(Instant::now() < deadline, "training thread stuck at {:?}", *snap_rx.borrow());
+            if weights_rx.has_changed().unwrap_or(false) {
+                versions.extend(weights_rx.borrow_and_update().as_ref().map(|p| p.version));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        shared.stop.store(true, Ordering::Relaxed);
+        let finished = handle.join().unwrap().unwrap();
+        versions.extend(weights_rx.borrow_and_update().as_ref().map(|p| p.version));
+        versions.dedup();
+        let mut acks = Vec::new();
+        while let Ok(Outbound::Ack { payload, .. }) = out_rx.try_recv() {
+            match decode_body(&payload, "TransitionAck").unwrap().body {
+                Body::TransitionAck(a) => acks.push(a.next_expected),
+                _ => unreachable!(),
+            }
+        }
+        Run { acks, versions, finished, ready }
+    }
+
+    #[test]
+    fn trains_acks_publishes_checkpoints_and_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = ServiceConfig {
+            tqc: TqcConfig {
+                learning_starts: 16,
+                batch_size: 8,
+                buffer_size: 500,
+                net_arch: vec![16, 16],
+                threads: Some(1),
+                device: DeviceChoice::Cpu,
+                ..TqcConfig::thesis_sim()
+            },
+            publish: PublishSettings { every_updates: 8, every_seconds: 0.0 },
+            checkpoint: CheckpointSettings { dir: dir.path().to_path_buf(), every_updates: 0, keep_last: 1 },
+            ..ServiceConfig::default()
+        };
+        // 48 new transitions (one duplicate batch): entitled = 8·(48/8 − 16/8) = 32 updates.
+        let batches = vec![batch("a0", 0..16), batch("a0", 8..16), batch("a0", 16..48)];
+        let r = run(&cfg, false, batches, 32);
+        assert_eq!(r.acks, vec![16, 16, 48]);
+        assert_eq!(r.finished.updates, 32);
+        // First weights after the first gradient steps, then every 8 updates: 4 versions.
+        assert_eq!(r.finished.policy_version, 4);
+        assert_eq!(r.versions.last(), Some(&4));
+        assert!(r.versions.windows(2).all(|w| w[0] < w[1]), "{:?}", r.versions);
+        assert!(r.ready.restored_from.is_none());
+        let v_before = r.finished.policy_version;
+        let side = sidecar_of(&r.finished.final_checkpoint);
+        let state: ServiceState = serde_json::from_slice(&std::fs::read(&side).unwrap()).unwrap();
+        assert_eq!(state.acks.next_expected.get("a0"), Some(&48));
+        assert_eq!(state.duplicates, 8);
+
+        // Resume: counters, acks and version continue; no burst; old data is a duplicate.
+        let r2 = run(&cfg, true, vec![batch("a0", 40..56)], 32 + 8);
+        assert_eq!(r2.ready.restored_from.as_deref(), Some(r.finished.final_checkpoint.as_path()));
+        assert_eq!((r2.ready.updates, r2.ready.env_steps), (32, 48));
+        assert_eq!(r2.acks, vec![56]);
+        assert_eq!(r2.finished.updates, 40);
+        assert!(r2.versions.iter().all(|&v| v > v_before), "{:?} after {v_before}", r2.versions);
+        // The restored policy is served at once (v5), then once more after 8 updates (v6).
+        assert_eq!(r2.finished.policy_version, v_before + 2);
+        // keep_last = 1: one checkpoint and its sidecar.
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+    }
+}

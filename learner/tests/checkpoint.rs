@@ -1,0 +1,167 @@
+//! Checkpoint / resume: (a) K + K updates across a save/restore equal 2K uninterrupted,
+//! (b) the actor's outputs survive save/load, (c) a corrupt newest checkpoint falls back to the
+//! previous one; plus rotation and the no-catch-up-burst rule.
+
+mod common;
+
+use common::{all_params, filled_learner, max_abs_diff, random_transition};
+use kgrl_learner::checkpoint::{self, CheckpointManager};
+use kgrl_learner::Learner;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tch::Tensor;
+
+const OBS: usize = 5;
+const ACT: usize = 2;
+const K: usize = 6;
+
+fn train(l: &mut Learner, n: usize) {
+    for _ in 0..n {
+        l.train_step();
+    }
+}
+
+#[test]
+fn resume_equals_uninterrupted_training() {
+    // Uninterrupted: 2K updates.
+    let mut straight = filled_learner(21, OBS, ACT, 200);
+    train(&mut straight, 2 * K);
+
+    // Interrupted: K updates, checkpoint, fresh process state (different seed!), restore, K more.
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::new(dir.path(), 3).unwrap();
+    let mut first = filled_learner(21, OBS, ACT, 200);
+    train(&mut first, K);
+    mgr.save(&first).unwrap();
+    drop(first);
+    let mut resumed = filled_learner(99, OBS, ACT, 7);
+    assert!(mgr.restore_latest(&mut resumed).unwrap().is_some());
+    train(&mut resumed, K);
+
+    let (a, b) = (all_params(&straight), all_params(&resumed));
+    let diff = max_abs_diff(&a, &b);
+    assert_eq!(diff, 0.0, "resumed training differs from uninterrupted by {diff:e}");
+    assert_eq!(straight.counters, resumed.counters);
+    assert_eq!(straight.tqc.n_updates, resumed.tqc.n_updates);
+    assert_eq!(straight.buffer.obs, resumed.buffer.obs);
+    assert_eq!(straight.buffer.pos, resumed.buffer.pos);
+    assert_eq!(checkpoint::RngState::of(&straight.rng), checkpoint::RngState::of(&resumed.rng));
+    assert_eq!(straight.tqc.actor_optimizer.step, 2 * K as u64);
+}
+
+#[test]
+fn actor_outputs_identical_after_load() {
+    let mut l = filled_learner(31, OBS, ACT, 100);
+    train(&mut l, 3);
+    let obs = Tensor::from_slice(&(0..8 * OBS).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>())
+        .view([8, OBS as i64]);
+    let eps = Tensor::from_slice(&(0..8 * ACT).map(|i| (i as f32 * 0.91).cos()).collect::<Vec<_>>())
+        .view([8, ACT as i64]);
+    let before_det = common::host(&tch::no_grad(|| l.tqc.actor.deterministic(&obs)));
+    let (a, lp) = tch::no_grad(|| l.tqc.actor.sample(&obs, &eps));
+    let before_sample = (common::host(&a), common::host(&lp));
+
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::new(dir.path(), 2).unwrap();
+    mgr.save(&l).unwrap();
+    let mut fresh = filled_learner(32, OBS, ACT, 0);
+    let det_fresh = common::host(&tch::no_grad(|| fresh.tqc.actor.deterministic(&obs)));
+    assert_ne!(det_fresh, before_det, "a differently seeded actor should differ before loading");
+    mgr.restore_latest(&mut fresh).unwrap().unwrap();
+    let after_det = common::host(&tch::no_grad(|| fresh.tqc.actor.deterministic(&obs)));
+    let (a, lp) = tch::no_grad(|| fresh.tqc.actor.sample(&obs, &eps));
+    assert_eq!(after_det, before_det);
+    assert_eq!((common::host(&a), common::host(&lp)), before_sample);
+}
+
+#[test]
+fn corrupt_newest_checkpoint_falls_back_to_previous() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::new(dir.path(), 3).unwrap();
+    let mut l = filled_learner(41, OBS, ACT, 100);
+    train(&mut l, 2);
+    mgr.save(&l).unwrap();
+    let older = all_params(&l);
+    let older_counters = l.counters;
+    train(&mut l, 2);
+    let newest = mgr.save(&l).unwrap();
+    assert_ne!(all_params(&l), older);
+
+    // Flip one byte in the middle of the newest file.
+    let mut bytes = std::fs::read(&newest).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&newest, &bytes).unwrap();
+    assert!(checkpoint::verify(&newest).is_err());
+
+    let mut fresh = filled_learner(42, OBS, ACT, 0);
+    let used = mgr.restore_latest(&mut fresh).unwrap().unwrap();
+    assert_ne!(used, newest);
+    assert_eq!(max_abs_diff(&all_params(&fresh), &older), 0.0);
+    assert_eq!(fresh.counters, older_counters);
+
+    // A torn (truncated) newest file is also skipped.
+    std::fs::write(&newest, &bytes[..bytes.len() / 3]).unwrap();
+    let mut fresh = filled_learner(43, OBS, ACT, 0);
+    assert_eq!(mgr.restore_latest(&mut fresh).unwrap().unwrap(), used);
+}
+
+#[test]
+fn keeps_last_k_and_leaves_no_temp_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::new(dir.path(), 2).unwrap();
+    let l = filled_learner(51, OBS, ACT, 30);
+    let paths: Vec<_> = (0..4).map(|_| mgr.save(&l).unwrap()).collect();
+    let listed = mgr.list().unwrap();
+    assert_eq!(listed, paths[2..].to_vec());
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+    assert!(names.iter().all(|n| n.ends_with(".kgrl")));
+    for p in &listed {
+        checkpoint::verify(p).unwrap();
+    }
+    // Nothing to restore from an empty directory.
+    let empty = tempfile::tempdir().unwrap();
+    let mut fresh = filled_learner(52, OBS, ACT, 0);
+    assert!(CheckpointManager::new(empty.path(), 1).unwrap().restore_latest(&mut fresh).unwrap().is_none());
+}
+
+#[test]
+fn no_catch_up_burst_after_resume() {
+    // train_freq 8 / gradient_steps 8 (thesis), learning_starts 20.
+    let mut l = filled_learner(61, OBS, ACT, 0);
+    l.cfg.train_freq = 8;
+    l.cfg.gradient_steps = 8;
+    l.scheduler = kgrl_learner::UpdateScheduler::new(8, 8, 20);
+    let mut rng = ChaCha8Rng::seed_from_u64(62);
+    for _ in 0..64 {
+        l.ingest(&random_transition(&mut rng, OBS, ACT));
+    }
+    // sb3 would have trained after rollouts ending at 24, 32, …, 64: 6 rollouts × 8 steps.
+    assert_eq!(l.scheduler.owed(), 48);
+    let (ran, _) = l.train_owed(Some(5));
+    assert_eq!(ran, 5);
+    assert_eq!(l.scheduler.owed(), 43, "the service is behind: 43 steps still owed");
+
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::new(dir.path(), 1).unwrap();
+    mgr.save(&l).unwrap();
+    let mut resumed = filled_learner(63, OBS, ACT, 0);
+    resumed.scheduler = kgrl_learner::UpdateScheduler::new(8, 8, 20);
+    mgr.restore_latest(&mut resumed).unwrap().unwrap();
+    assert_eq!(resumed.counters.updates, 5);
+    assert_eq!(resumed.scheduler.owed(), 0, "no catch-up burst after resume");
+    assert_eq!(resumed.train_owed(None).0, 0);
+    // New data earns new steps at the configured ratio.
+    for _ in 0..7 {
+        resumed.ingest(&random_transition(&mut rng, OBS, ACT));
+        assert_eq!(resumed.scheduler.owed(), 0);
+    }
+    resumed.ingest(&random_transition(&mut rng, OBS, ACT));
+    assert_eq!(resumed.scheduler.owed(), 8);
+    assert_eq!(resumed.train_owed(None).0, 8);
+    assert_eq!(resumed.counters.updates, 13);
+}

@@ -1,0 +1,70 @@
+//! The scheduler reproduces sb3's off-policy loop (`collect_rollouts` + `train`).
+
+use kgrl_learner::UpdateScheduler;
+
+/// sb3 `OffPolicyAlgorithm.learn` with `train_freq = (f, "step")`, literally: the total number of
+/// gradient steps after each env step.
+fn sb3_loop(f: u64, gradient_steps: i64, learning_starts: u64, total: u64) -> Vec<u64> {
+    let mut num_timesteps = 0u64;
+    let mut grads = 0u64;
+    let mut after_step = Vec::new();
+    while num_timesteps < total {
+        let mut collected = 0u64;
+        while collected < f && num_timesteps < total {
+            num_timesteps += 1;
+            collected += 1;
+            after_step.push(grads);
+        }
+        if num_timesteps > 0 && num_timesteps > learning_starts && collected == f {
+            let gs = if gradient_steps >= 0 { gradient_steps as u64 } else { collected };
+            grads += gs;
+            *after_step.last_mut().unwrap() = grads;
+        }
+    }
+    after_step
+}
+
+#[test]
+fn matches_sb3_schedule() {
+    for &(f, gs, ls) in &[(1, 1, 100), (8, 8, 100), (8, -1, 100), (5, 2, 0), (3, 1, 7), (4, 0, 2), (1, 3, 0)]
+    {
+        let expected = sb3_loop(f, gs, ls, 500);
+        let mut s = UpdateScheduler::new(f, gs, ls);
+        for (n, &want) in expected.iter().enumerate() {
+            s.on_ingest(1);
+            assert_eq!(s.entitled(), want, "f={f} gs={gs} ls={ls} after {} steps", n + 1);
+            assert_eq!(s.in_warmup(), (n as u64 + 1) < ls);
+        }
+    }
+}
+
+#[test]
+fn owed_tracks_done_and_keeps_the_ratio() {
+    let mut s = UpdateScheduler::new(8, 8, 100);
+    s.on_ingest(99);
+    assert_eq!(s.owed(), 0, "nothing before learning_starts");
+    s.on_ingest(1000 - 99);
+    // Rollouts ending at 104..=1000: 125 − 12 = 113, × 8 steps.
+    assert_eq!(s.owed(), 113 * 8);
+    s.on_updates(100);
+    assert_eq!(s.owed(), 113 * 8 - 100);
+    s.on_ingest(8000);
+    let ratio = (s.owed() + s.done) as f64 / s.ingested as f64;
+    assert!((ratio - 1.0).abs() < 0.02, "update-to-data ratio {ratio}");
+}
+
+#[test]
+fn resume_forgives_debt_only() {
+    let mut s = UpdateScheduler::new(2, 1, 0);
+    s.on_ingest(40);
+    s.on_updates(3);
+    assert_eq!(s.owed(), 17);
+    s.on_resume();
+    assert_eq!(s.owed(), 0);
+    s.on_ingest(1);
+    assert_eq!(s.owed(), 0);
+    s.on_ingest(1);
+    assert_eq!(s.owed(), 1);
+    let json = serde_json::to_string(&s).unwrap();
+    assert_eq!(serde_json::from_str::<UpdateScheduler>(&json).unwrap(), s);
+}

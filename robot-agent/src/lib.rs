@@ -1,0 +1,12 @@
+//! # kgrl-robot-agent
+//!
+//! The lean, embedded-style robot agent of the EU-KGRL system: it evaluates LC-NS-KMP plus the
+//! current policy at a fixed control rate behind a hardware-adapter trait and streams transitions.
+//! Pure Rust (nalgebra, clarabel): no libtorch, OpenCV or ONNX Runtime in this crate.
+
+pub mod control;
+pub mod link;
+pub mod policy;
+pub mod primitives;
+pub mod sim2d;
+pub mod task;

@@ -1,0 +1,132 @@
+//! The real `robot-agent run` process against a real Zenoh session standing in for the learner:
+//! every transition arrives (sequence numbers 0..n without gaps), unacknowledged transitions are
+//! resent while acks are withheld, episodes are summarised, and policy weights published
+//! mid-run are applied from a later episode on.
+
+use std::collections::BTreeSet;
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
+use kgrl_protocol::*;
+use zenoh::Wait;
+
+fn weights(version: u64) -> PolicyWeights {
+    let arch = PolicyArchitecture {
+        obs_dim: 2,
+        act_dim: 2,
+        hidden: vec![8],
+        activation: Activation::Relu,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+    };
+    let tensors = arch
+        .expected_tensors()
+        .into_iter()
+        .map(|(name, shape)| {
+            let n = shape.iter().product::<u32>() as usize;
+            NamedTensor { name, shape, data: (0..n).map(|i| (i % 5) as f32 * 0.01).collect() }
+        })
+        .collect();
+    PolicyWeights::new(version, 8 * version, arch, tensors)
+}
+
+#[test]
+fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+    let keys = KeySpace::new("linktest").unwrap();
+    // The stand-in learner listens; the agent connects.
+    let learner = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+
+    let received: Arc<Mutex<Vec<u64>>> = Arc::default();
+    let r = received.clone();
+    let _tsub = learner
+        .declare_subscriber(keys.all_agents("transitions"))
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::TransitionBatch(b), .. }) = decode(&s.payload().to_bytes()) {
+                r.lock().unwrap().extend(b.transitions.iter().map(|t| t.seq));
+            }
+        })
+        .wait()
+        .unwrap();
+    let episodes: Arc<Mutex<Vec<EpisodeSummary>>> = Arc::default();
+    let e = episodes.clone();
+    let _esub = learner
+        .declare_subscriber(keys.all_agents("episodes"))
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::EpisodeSummary(x), .. }) = decode(&s.payload().to_bytes()) {
+                e.lock().unwrap().push(x);
+            }
+        })
+        .wait()
+        .unwrap();
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_robot-agent"))
+        .args([
+            "run",
+            "--method",
+            "kgrl",
+            "--episodes",
+            "30",
+            "--seed",
+            "4",
+            "--agent-id",
+            "a7",
+            "--rate-hz",
+            "2000",
+        ])
+        .args(["--ack-grace-s", "30", "--prefix", "linktest", "--connect", &endpoint])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+
+    // Withhold acks for a while: the agent must resend (duplicates arrive).
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(6) {
+        std::thread::sleep(Duration::from_millis(100));
+        if episodes.lock().unwrap().len() >= 5 {
+            // Publish weights once; later episodes must use them.
+            let msg = Envelope::new(Header::new("learner", 1), Body::PolicyWeights(weights(1)));
+            learner.put(keys.learner_policy(), encode(&msg).unwrap()).wait().unwrap();
+            break;
+        }
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    // Now acknowledge everything received so far, repeatedly, until the agent exits.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        let seen: BTreeSet<u64> = received.lock().unwrap().iter().copied().collect();
+        let next = (0..).find(|s| !seen.contains(s)).unwrap();
+        let ack = Envelope::new(
+            Header::new("learner", 2),
+            Body::TransitionAck(TransitionAck { agent_id: "a7".into(), next_expected: next }),
+        );
+        learner.put(keys.agent_ack("a7").unwrap(), encode(&ack).unwrap()).wait().unwrap();
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "agent did not finish");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "agent exited with {status}");
+
+    let eps = episodes.lock().unwrap().clone();
+    assert_eq!(eps.len(), 30, "episode summaries");
+    let total: u64 = eps.iter().map(|e| e.length as u64).sum();
+    let seqs = received.lock().unwrap().clone();
+    let unique: BTreeSet<u64> = seqs.iter().copied().collect();
+    assert_eq!(unique.len() as u64, total, "every transition arrived");
+    assert_eq!(unique.iter().next_back().copied(), Some(total - 1), "no gaps: 0..{total}");
+    assert!(
+        seqs.len() > unique.len(),
+        "withheld acks caused resends ({} sent, {} unique)",
+        seqs.len(),
+        unique.len()
+    );
+    // Weights swapped only at an episode boundary, and used from then on.
+    let first_v1 = eps.iter().position(|e| e.policy_version == 1).expect("weights applied");
+    assert!(eps[..first_v1].iter().all(|e| e.policy_version == 0));
+    assert!(eps[first_v1..].iter().all(|e| e.policy_version == 1));
+    assert!(eps.iter().all(|e| e.method == Method::Kgrl && e.true_target.is_some()));
+}
