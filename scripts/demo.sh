@@ -6,8 +6,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 echo "demo: the simulated training is not built yet; running the dependency smoke checks instead"
-cargo test --release -p kgrl-tests --test zenoh_smoke
-cargo test --release -p kgrl-learner --test tch_smoke
-cargo test --release -p kgrl-vision --test opencv_smoke --test onnx_smoke
-cargo test --release -p kgrl-viz --test rerun_smoke
+# One `--workspace` invocation: the same feature unification as `make test`, so nothing rebuilds.
+cargo test --release --workspace \
+  --test zenoh_smoke --test tch_smoke --test opencv_smoke --test onnx_smoke --test rerun_smoke
 echo "demo: all smoke checks passed"
