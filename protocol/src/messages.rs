@@ -310,6 +310,27 @@ impl PolicyWeights {
         w
     }
 
+    /// Weights of `architecture` with every tensor filled by `value(tensor, element)` (the
+    /// tensor's index in [`PolicyArchitecture::expected_tensors`] order and the row-major element
+    /// index): for tests, examples and synthetic policies.
+    pub fn from_fn(
+        version: u64,
+        updates: u64,
+        architecture: PolicyArchitecture,
+        mut value: impl FnMut(usize, usize) -> f32,
+    ) -> Self {
+        let tensors = architecture
+            .expected_tensors()
+            .into_iter()
+            .enumerate()
+            .map(|(t, (name, shape))| {
+                let n = shape.iter().map(|&d| d as usize).product::<usize>();
+                NamedTensor { name, shape, data: (0..n).map(|i| value(t, i)).collect() }
+            })
+            .collect();
+        Self::new(version, updates, architecture, tensors)
+    }
+
     /// CRC-32 (IEEE) over the tensors' names, shapes and little-endian data.
     pub fn compute_checksum(&self) -> u32 {
         let mut h = crc32fast::Hasher::new();

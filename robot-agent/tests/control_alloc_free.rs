@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use crossbeam_queue::ArrayQueue;
-use kgrl_protocol::{Activation, NamedTensor, PolicyArchitecture, PolicyWeights};
+use kgrl_protocol::{Activation, PolicyArchitecture, PolicyWeights};
 use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
 use kgrl_robot_agent::policy::ActMode;
 use kgrl_robot_agent::primitives::Method;
@@ -49,19 +49,7 @@ fn actor(version: u64) -> PolicyWeights {
         action_low: vec![-1.0; 2],
         action_high: vec![1.0; 2],
     };
-    let tensors = arch
-        .expected_tensors()
-        .into_iter()
-        .map(|(name, shape)| {
-            let n = shape.iter().product::<u32>() as usize;
-            NamedTensor {
-                name,
-                shape,
-                data: (0..n).map(|i| ((i * 7919) % 101) as f32 / 1000.0 - 0.05).collect(),
-            }
-        })
-        .collect();
-    PolicyWeights::new(version, 0, arch, tensors)
+    PolicyWeights::from_fn(version, 0, arch, |_, i| ((i * 7919) % 101) as f32 / 1000.0 - 0.05)
 }
 
 #[test]

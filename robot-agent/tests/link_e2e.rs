@@ -21,15 +21,7 @@ fn weights(version: u64) -> PolicyWeights {
         action_low: vec![-1.0; 2],
         action_high: vec![1.0; 2],
     };
-    let tensors = arch
-        .expected_tensors()
-        .into_iter()
-        .map(|(name, shape)| {
-            let n = shape.iter().product::<u32>() as usize;
-            NamedTensor { name, shape, data: (0..n).map(|i| (i % 5) as f32 * 0.01).collect() }
-        })
-        .collect();
-    PolicyWeights::new(version, 8 * version, arch, tensors)
+    PolicyWeights::from_fn(version, 8 * version, arch, |_, i| (i % 5) as f32 * 0.01)
 }
 
 #[test]
@@ -92,7 +84,18 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
             break;
         }
     }
-    std::thread::sleep(Duration::from_secs(3));
+    // Keep withholding acks until the agent has resent something (it does after 2 s without ack
+    // progress).
+    let resend_deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let seqs = received.lock().unwrap().clone();
+        let unique: BTreeSet<u64> = seqs.iter().copied().collect();
+        if seqs.len() > unique.len() {
+            break;
+        }
+        assert!(Instant::now() < resend_deadline, "no resend while acks were withheld");
+        std::thread::sleep(Duration::from_millis(50));
+    }
     // Now acknowledge everything received so far, repeatedly, until the agent exits.
     let deadline = Instant::now() + Duration::from_secs(60);
     let status = loop {

@@ -15,18 +15,8 @@ fn weights(version: u64) -> Envelope {
         action_low: vec![-1.0; 2],
         action_high: vec![1.0; 2],
     };
-    let tensors = arch
-        .expected_tensors()
-        .into_iter()
-        .map(|(name, shape)| {
-            let n = shape.iter().product::<u32>() as usize;
-            NamedTensor { name, shape, data: (0..n).map(|i| i as f32 * 0.1).collect() }
-        })
-        .collect();
-    Envelope::new(
-        Header::new("learner", version),
-        Body::PolicyWeights(PolicyWeights::new(version, 8 * version, arch, tensors)),
-    )
+    let w = PolicyWeights::from_fn(version, 8 * version, arch, |_, i| i as f32 * 0.1);
+    Envelope::new(Header::new("learner", version), Body::PolicyWeights(w))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
