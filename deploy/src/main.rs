@@ -1,3 +1,216 @@
+//! `kgrl`: the launcher. Starts the whole system on this machine — a learner and robot agents as
+//! separate processes, peer-to-peer over Zenoh on loopback — and runs experiments.
+//!
+//! ```text
+//! kgrl run [--method eu-kgrl] [--seed 0] [--episodes 250] [--agents 1] [--out runs/main]
+//! kgrl experiment sim --methods kgrl,eu-kgrl,eu-kgrl-corrected,residual --seeds 10 --episodes 250 [--jobs 2]
+//! kgrl plot DIR [--methods …] [--seeds N]
+//! ```
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use kgrl_deploy::run::Binaries;
+use kgrl_deploy::study::{run_study, summarize, StudySpec, Summary};
+use kgrl_protocol::Method;
+
+#[derive(Parser)]
+#[command(name = "kgrl", version, about = "EU-KGRL launcher: learner + robot agents over Zenoh, experiments")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// The main job: one training run (default: EU-KGRL on the 2-D simulation, 250 episodes).
+    Run(RunArgs),
+    /// A study over methods × seeds.
+    Experiment {
+        #[command(subcommand)]
+        which: Experiment,
+    },
+    /// Re-derive summary.json and the figures of a study folder from its CSV files.
+    Plot {
+        dir: PathBuf,
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "kgrl,eu-kgrl,eu-kgrl-corrected,residual,residual-constrained"
+        )]
+        methods: Vec<Method>,
+        /// Seeds 0..N looked for.
+        #[arg(long, default_value_t = 10)]
+        seeds: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum Experiment {
+    /// The thesis's 2-D simulation study (Fig 6.1–6.5).
+    Sim(StudyArgs),
+}
+
+#[derive(Args)]
+struct Common {
+    /// Robot agents per run (each with its own goal seed `seed + i`).
+    #[arg(long, default_value_t = 1)]
+    agents: u32,
+    /// The learner's settings file (`learner --settings`); default: thesis 2-D hyperparameters.
+    #[arg(long)]
+    learner_settings: Option<PathBuf>,
+    /// libtorch threads per learner.
+    #[arg(long, default_value_t = 1)]
+    learner_threads: usize,
+    /// Folder of the `learner` and `robot-agent` executables (default: next to `kgrl`).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    #[arg(long, default_value = "eu-kgrl")]
+    method: Method,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 250)]
+    episodes: u64,
+    /// Output folder (a one-run study: <out>/<method>/seed-<seed>/…, summary.json, figures).
+    #[arg(long, default_value = "runs/main")]
+    out: PathBuf,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args)]
+struct StudyArgs {
+    #[arg(long, value_delimiter = ',', default_value = "kgrl,eu-kgrl,eu-kgrl-corrected,residual")]
+    methods: Vec<Method>,
+    /// Number of seeds (0..N, offset by --first-seed).
+    #[arg(long, default_value_t = 10)]
+    seeds: u64,
+    #[arg(long, default_value_t = 0)]
+    first_seed: u64,
+    #[arg(long, default_value_t = 250)]
+    episodes: u64,
+    /// Runs executed at the same time.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    #[arg(long, default_value = "results/sim-study")]
+    out: PathBuf,
+    #[command(flatten)]
+    common: Common,
+}
+
+/// Ctrl-C / SIGTERM set the flag; the runs then stop their children in order.
+fn stop_on_signal() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    std::thread::Builder::new().name("signals".into()).spawn(move || {
+        rt.block_on(async {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                .expect("SIGTERM handler");
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {},
+                _ = term.recv() => {},
+            }
+            tracing::warn!("stopping: agents first, then the learner (final checkpoint)");
+            flag.store(true, Ordering::Relaxed);
+        })
+    })?;
+    Ok(stop)
+}
+
+fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+fn print_summary(s: &Summary) {
+    println!(
+        "{:<22} {:>5} {:>8} {:>14} {:>10} {:>10} {:>10}",
+        "method", "seeds", "episodes", "final50 succ", "zone", "obstacle", "action"
+    );
+    for (m, ms) in &s.methods {
+        println!(
+            "{:<22} {:>5} {:>8} {:>14.3} {:>10} {:>10.3} {:>10.3}",
+            m,
+            ms.seeds,
+            ms.episodes,
+            ms.final50_success_mean,
+            ms.restricted_zone_entries,
+            ms.final50_obstacle_cost_mean,
+            ms.final50_action_cost_mean
+        );
+    }
+    if s.wall_clock_s > 0.0 {
+        println!("wall clock {:.0} s", s.wall_clock_s);
+    }
+}
+
 fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+    match Cli::parse().command {
+        Cmd::Run(a) => {
+            anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
+            let bins = Binaries::locate(a.common.bin_dir.as_deref())?;
+            let spec = StudySpec {
+                methods: vec![a.method],
+                seeds: vec![a.seed],
+                episodes: a.episodes,
+                agents: a.common.agents.max(1),
+                jobs: 1,
+                out: a.out.clone(),
+                learner_settings: a.common.learner_settings,
+                learner_threads: a.common.learner_threads.max(1),
+                command: command_line(),
+            };
+            let s = run_study(&spec, &bins, stop_on_signal()?)?;
+            print_summary(&s);
+            println!("results in {}", a.out.display());
+        }
+        Cmd::Experiment { which: Experiment::Sim(a) } => {
+            anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
+            anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
+            let bins = Binaries::locate(a.common.bin_dir.as_deref())?;
+            let spec = StudySpec {
+                methods: a.methods,
+                seeds: (a.first_seed..a.first_seed + a.seeds).collect(),
+                episodes: a.episodes,
+                agents: a.common.agents.max(1),
+                jobs: a.jobs.max(1),
+                out: a.out.clone(),
+                learner_settings: a.common.learner_settings,
+                learner_threads: a.common.learner_threads.max(1),
+                command: command_line(),
+            };
+            let s = run_study(&spec, &bins, stop_on_signal()?)?;
+            print_summary(&s);
+            println!("results in {}", a.out.display());
+        }
+        Cmd::Plot { dir, methods, seeds } => {
+            let seeds: Vec<u64> = (0..seeds).collect();
+            let mut s = summarize(&dir, &methods, &seeds).context("summarising")?;
+            // Keep the figures a real run recorded (wall clock, command) when re-plotting.
+            if let Ok(old) = std::fs::read(dir.join("summary.json")) {
+                if let Ok(old) = serde_json::from_slice::<Summary>(&old) {
+                    (s.wall_clock_s, s.command, s.jobs, s.machine) =
+                        (old.wall_clock_s, old.command, old.jobs, old.machine);
+                }
+            }
+            std::fs::write(dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
+            print_summary(&s);
+        }
+    }
     Ok(())
 }

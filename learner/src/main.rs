@@ -31,6 +31,15 @@ struct Cli {
     /// Plain log lines even when stderr is a terminal (no progress bar).
     #[arg(long)]
     no_progress: bool,
+    /// Overrides `[tqc] seed` (network initialisation, minibatch sampling, exploration noise).
+    #[arg(long, value_name = "N")]
+    seed: Option<u64>,
+    /// Overrides `[tqc] threads` (libtorch intra-op threads on CPU).
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
+    /// Overrides `[checkpoint] dir`.
+    #[arg(long, value_name = "DIR")]
+    checkpoint_dir: Option<PathBuf>,
     #[command(flatten)]
     net: kgrl_deploy::ConnectArgs,
 }
@@ -46,10 +55,20 @@ fn main() -> anyhow::Result<()> {
         .with_writer(|| LogWriter)
         .init();
 
-    let settings = match &cli.settings {
+    let mut settings = match &cli.settings {
         Some(path) => ServiceConfig::from_file(path)?,
         None => ServiceConfig::default(),
     };
+    if let Some(seed) = cli.seed {
+        settings.tqc.seed = seed;
+    }
+    if let Some(threads) = cli.threads {
+        anyhow::ensure!(threads >= 1, "--threads must be at least 1");
+        settings.tqc.threads = Some(threads);
+    }
+    if let Some(dir) = cli.checkpoint_dir {
+        settings.checkpoint.dir = dir;
+    }
     let resume = cli.resume.map(|dir| dir.unwrap_or_else(|| settings.checkpoint.dir.clone()));
     let exit_after = match cli.exit_after_seconds {
         Some(s) => Some(Duration::try_from_secs_f64(s).context("--exit-after-seconds")?),

@@ -173,9 +173,17 @@ impl Client {
             let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
             while let Ok(r) = tokio::time::timeout_at(deadline, self.acks.recv_async()).await {
                 let s = r.map_err(anyhow::Error::msg)?;
-                let Body::TransitionAck(ack) = decode_body(&s.payload().to_bytes(), "TransitionAck")?.body
-                else {
-                    unreachable!()
+                // The ack key also carries TrainingProgress (training caught up); not an answer.
+                let ack = match decode(&s.payload().to_bytes())?.body {
+                    Body::TransitionAck(ack) => ack,
+                    Body::TrainingProgress(p) => {
+                        ensure!(
+                            s.key_expr().as_str() == self.keys.agent_ack(&p.agent_id)?,
+                            "training progress on the wrong key"
+                        );
+                        continue;
+                    }
+                    other => bail!("unexpected {} on an ack key", other.kind()),
                 };
                 ensure!(s.key_expr().as_str() == self.keys.agent_ack(&ack.agent_id)?, "ack on the wrong key");
                 if ack.agent_id == agent {

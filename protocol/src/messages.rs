@@ -51,6 +51,7 @@ impl Envelope {
 pub enum Body {
     TransitionBatch(TransitionBatch),
     TransitionAck(TransitionAck),
+    TrainingProgress(TrainingProgress),
     EpisodeSummary(EpisodeSummary),
     PolicyWeights(PolicyWeights),
     PoseWithCovariance(PoseWithCovariance),
@@ -67,6 +68,7 @@ impl Body {
         match self {
             Body::TransitionBatch(_) => "TransitionBatch",
             Body::TransitionAck(_) => "TransitionAck",
+            Body::TrainingProgress(_) => "TrainingProgress",
             Body::EpisodeSummary(_) => "EpisodeSummary",
             Body::PolicyWeights(_) => "PolicyWeights",
             Body::PoseWithCovariance(_) => "PoseWithCovariance",
@@ -135,11 +137,25 @@ pub struct TransitionBatch {
 
 /// The learner's acknowledgement of the transitions it has stored for one agent: every
 /// sequence number `< next_expected` has been received (duplicates are ignored), so the agent can
-/// drop them from its resend buffer.
+/// drop them from its resend buffer. Sent in answer to every transition batch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TransitionAck {
     pub agent_id: String,
     pub next_expected: u64,
+}
+
+/// How far training has caught up with one agent's transitions, put on the agent's ack key
+/// whenever the learner owes no gradient steps for what it has stored: every step the
+/// update-to-data schedule owes for the transitions `< trained_through` has run, and
+/// `policy_version` is the newest policy published at that moment. An agent in lockstep with the
+/// learner waits at an episode boundary until `trained_through` covers its transitions and it
+/// holds weights of at least `policy_version` — the distributed equivalent of SB3's
+/// collect-then-train loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingProgress {
+    pub agent_id: String,
+    pub trained_through: u64,
+    pub policy_version: u64,
 }
 
 // ------------------------------------------------------------------------------------------------

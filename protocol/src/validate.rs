@@ -200,6 +200,12 @@ impl Validate for TransitionAck {
     }
 }
 
+impl Validate for TrainingProgress {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("training_progress.agent_id", &self.agent_id)
+    }
+}
+
 impl Validate for EpisodeSummary {
     fn validate(&self) -> Result<(), ValidationError> {
         non_empty_id("episode_summary.agent_id", &self.agent_id)?;
@@ -398,6 +404,7 @@ impl Validate for Body {
         match self {
             Body::TransitionBatch(m) => m.validate(),
             Body::TransitionAck(m) => m.validate(),
+            Body::TrainingProgress(m) => m.validate(),
             Body::EpisodeSummary(m) => m.validate(),
             Body::PolicyWeights(m) => m.validate(),
             Body::PoseWithCovariance(m) => m.validate(),

@@ -297,6 +297,9 @@ fn body() -> impl Strategy<Value = Body> {
             agent_id,
             next_expected
         })),
+        (id(), any::<u64>(), any::<u64>()).prop_map(|(agent_id, trained_through, policy_version)| {
+            Body::TrainingProgress(TrainingProgress { agent_id, trained_through, policy_version })
+        }),
         episode_summary().prop_map(Body::EpisodeSummary),
         policy_weights().prop_map(Body::PolicyWeights),
         pose().prop_map(Body::PoseWithCovariance),

@@ -5,7 +5,7 @@
 //! a bounded lock-free queue ([`crossbeam_queue::ArrayQueue`]) as fixed-size [`StepRecord`]s;
 //! new policy weights are taken from a latest-only [`WeightMailbox`] only between episodes.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -33,6 +33,10 @@ pub struct StepRecord {
     pub terms: RewardTerms,
     pub terminated: bool,
     pub truncated: bool,
+    /// Executed pose after the step (first `act_dim` entries; the primitive's output space).
+    pub pose: [f64; 6],
+    /// Commanded pose (the primitive's output) of the step, same layout.
+    pub commanded: [f64; 6],
 }
 
 /// Summary of a finished episode (fixed size; the network side turns it into a message).
@@ -70,6 +74,12 @@ impl WeightMailbox {
     pub fn take(&self) -> Option<PolicyWeights> {
         self.0.try_lock().ok().and_then(|mut s| s.take())
     }
+
+    /// Version of the weights waiting, if any (blocks briefly on the lock; not for the control
+    /// thread's steps).
+    pub fn waiting_version(&self) -> Option<u64> {
+        self.0.lock().ok().and_then(|s| s.as_ref().map(|w| w.version))
+    }
 }
 
 /// Counters the control thread shares with the rest of the agent.
@@ -84,6 +94,8 @@ pub struct LoopCounters {
     pub weight_version: AtomicU64,
     /// Wall-clock (ns since epoch) when weights were last accepted; 0 = never.
     pub weights_accepted_ns: AtomicU64,
+    /// The current episode runs with ζ = 0 because the policy is stale.
+    pub null_space_fallback: AtomicBool,
 }
 
 /// Timing of the loop.
@@ -193,6 +205,7 @@ impl<T: Task> ControlLoop<T> {
     pub fn run_episode(&mut self, episode_id: u64) -> Result<EpisodeRecord, AdapterFault> {
         let (od, ad) = (self.task.obs_dim(), self.primitive.o());
         let fallback = self.policy_is_stale();
+        self.counters.null_space_fallback.store(fallback, Ordering::Relaxed);
         self.primitive.reset();
         let targets = self.task.begin_episode(episode_id, &self.start[..ad])?;
         self.executed.clear();
@@ -247,8 +260,11 @@ impl<T: Task> ControlLoop<T> {
                 terms: s.terms,
                 terminated: s.terminated,
                 truncated: s.truncated,
+                pose: s.pose,
+                commanded: [0.0; 6],
             };
             record.action[..ad].copy_from_slice(&self.action[..ad]);
+            record.commanded[..ad].copy_from_slice(&self.p_cmd[..ad]);
             self.push(record);
             self.counters.steps.fetch_add(1, Ordering::Relaxed);
             self.obs = self.next_obs;

@@ -8,7 +8,19 @@
 //!   counts it;
 //! * publishes [`EpisodeSummary`]s on `<prefix>/agent/<id>/episodes`;
 //! * receives [`PolicyWeights`] (subscriber on `<prefix>/learner/policy`, plus one query at start
-//!   for a late joiner) into the latest-only [`WeightMailbox`].
+//!   for a late joiner) into the latest-only [`WeightMailbox`];
+//! * publishes every `state_every`-th step as an [`AgentState`] on `<prefix>/agent/<id>/state`
+//!   (for viewers and the experiment runner's exploration plots);
+//! * publishes an [`AgentStatus`] every `status_every` on `<prefix>/agent/<id>/status`, with the
+//!   learner link state taken from the learner's Zenoh liveliness token (`<prefix>/learner/alive`),
+//!   not from TCP;
+//! * answers queries on `<prefix>/agent/<id>/primitive` with the agent's [`PrimitiveSummary`]
+//!   (demonstrations, reference, null trajectory, exploration bound), and puts it once at start;
+//! * declares the agent's own liveliness token `<prefix>/agent/<id>/alive`.
+//!
+//! The ack key also carries the learner's [`kgrl_protocol::TrainingProgress`] (`trained_through`,
+//! `policy_version`); [`AgentLink::wait_for_learner`] uses it to keep an agent in lockstep with
+//! the learner at episode boundaries.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -18,12 +30,12 @@ use std::time::{Duration, Instant};
 
 use crossbeam_queue::ArrayQueue;
 use kgrl_protocol::{
-    decode, decode_body, encode, Body, Envelope, EpisodeSummary, Header, KeySpace, Method, SuccessSource,
-    Transition, TransitionBatch,
+    decode, decode_body, encode, AgentState, AgentStatus, Body, Envelope, EpisodeSummary, Header, KeySpace,
+    LinkState, Method, Phase, PrimitiveSummary, SuccessSource, Transition, TransitionBatch,
 };
 use zenoh::Wait;
 
-use crate::control::{EpisodeRecord, StepRecord, WeightMailbox};
+use crate::control::{EpisodeRecord, LoopCounters, StepRecord, WeightMailbox};
 
 /// Settings of the link.
 #[derive(Debug, Clone)]
@@ -37,6 +49,12 @@ pub struct LinkConfig {
     pub resend_capacity: usize,
     /// Resend everything unacknowledged when no ack has advanced for this long.
     pub resend_after: Duration,
+    /// Publish every `state_every`-th step as an `AgentState` (0 = none).
+    pub state_every: u32,
+    /// Period of `AgentStatus`.
+    pub status_every: Duration,
+    /// Served on `<prefix>/agent/<id>/primitive`.
+    pub primitive: Option<PrimitiveSummary>,
 }
 
 /// Counters of the link, shared with the agent's status.
@@ -50,12 +68,38 @@ pub struct LinkCounters {
     pub next_seq: AtomicU64,
     pub weights_received: AtomicU64,
     pub bad_messages: AtomicU64,
+    /// From `TrainingProgress`: every transition below this has had its gradient steps.
+    pub trained_through: AtomicU64,
+    /// From `TrainingProgress`: the newest policy version when training last caught up.
+    pub ack_policy_version: AtomicU64,
+    /// The learner's liveliness token is visible.
+    pub learner_alive: AtomicBool,
+    pub states_published: AtomicU64,
 }
 
 impl LinkCounters {
     pub fn unacked(&self) -> u64 {
         self.next_seq.load(Ordering::Relaxed).saturating_sub(self.acked.load(Ordering::Relaxed))
     }
+
+    pub fn learner_link(&self) -> LinkState {
+        if self.learner_alive.load(Ordering::Relaxed) {
+            LinkState::Connected
+        } else {
+            LinkState::Disconnected
+        }
+    }
+}
+
+/// How [`AgentLink::wait_for_learner`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LearnerSync {
+    /// Training covers every transition sent and the newest weights are here.
+    InStep { policy_version: u64 },
+    /// No learner liveliness token: nothing to wait for (act on the last weights).
+    NoLearner,
+    /// The deadline passed first.
+    TimedOut,
 }
 
 /// A running link thread.
@@ -73,6 +117,7 @@ impl AgentLink {
         cfg: LinkConfig,
         steps: Arc<ArrayQueue<StepRecord>>,
         mailbox: WeightMailbox,
+        loop_counters: Arc<LoopCounters>,
     ) -> anyhow::Result<Self> {
         let counters = Arc::new(LinkCounters::default());
         let episodes = Arc::new(ArrayQueue::new(1024));
@@ -106,6 +151,10 @@ impl AgentLink {
                 Ok(Envelope { body: Body::TransitionAck(a), .. }) if a.agent_id == agent => {
                     c.acked.fetch_max(a.next_expected, Ordering::Relaxed);
                 }
+                Ok(Envelope { body: Body::TrainingProgress(p), .. }) if p.agent_id == agent => {
+                    c.ack_policy_version.fetch_max(p.policy_version, Ordering::Relaxed);
+                    c.trained_through.fetch_max(p.trained_through, Ordering::Relaxed);
+                }
                 Ok(_) => {}
                 Err(e) => {
                     c.bad_messages.fetch_add(1, Ordering::Relaxed);
@@ -114,6 +163,53 @@ impl AgentLink {
             })
             .wait()
             .map_err(anyhow::Error::msg)?;
+        // Learner presence from its liveliness token (history: a token that exists already counts).
+        let c = counters.clone();
+        let alive_sub = session
+            .liveliness()
+            .declare_subscriber(cfg.keys.learner_alive())
+            .history(true)
+            .callback(move |s| {
+                let alive = s.kind() == zenoh::sample::SampleKind::Put;
+                c.learner_alive.store(alive, Ordering::Relaxed);
+                tracing::info!("learner link {}", if alive { "up" } else { "down" });
+            })
+            .wait()
+            .map_err(anyhow::Error::msg)?;
+        let own_token = session
+            .liveliness()
+            .declare_token(cfg.keys.agent_alive(&cfg.agent_id)?)
+            .wait()
+            .map_err(anyhow::Error::msg)?;
+        // The primitive summary: queryable, and one put for whoever listens already.
+        let primitive_key = cfg.keys.agent_primitive(&cfg.agent_id)?;
+        let primitive_bytes = match &cfg.primitive {
+            Some(p) => Some(encode(&Envelope::new(
+                Header::new(cfg.agent_id.clone(), 0),
+                Body::PrimitiveSummary(p.clone()),
+            ))?),
+            None => None,
+        };
+        let primitive_queryable = match primitive_bytes.clone() {
+            Some(bytes) => {
+                let key = primitive_key.clone();
+                Some(
+                    session
+                        .declare_queryable(&primitive_key)
+                        .callback(move |q| {
+                            if let Err(e) = q.reply(&key, bytes.clone()).wait() {
+                                tracing::warn!("primitive query reply failed: {e}");
+                            }
+                        })
+                        .wait()
+                        .map_err(anyhow::Error::msg)?,
+                )
+            }
+            None => None,
+        };
+        if let Some(bytes) = primitive_bytes {
+            session.put(&primitive_key, bytes).wait().map_err(anyhow::Error::msg)?;
+        }
         if let Ok(replies) = session.get(cfg.keys.learner_policy()).timeout(Duration::from_secs(2)).wait() {
             let ow = on_weights.clone();
             std::thread::spawn(move || {
@@ -127,10 +223,39 @@ impl AgentLink {
 
         let (st, ep, cn) = (stop.clone(), episodes.clone(), counters.clone());
         let handle = std::thread::Builder::new().name("agent-link".into()).spawn(move || {
-            let _keep = (weights_sub, ack_sub);
-            run(session, cfg, steps, ep, cn, st)
+            let _keep = (weights_sub, ack_sub, alive_sub, own_token, primitive_queryable);
+            run(session, cfg, steps, ep, cn, loop_counters, st)
         })?;
         Ok(Self { counters, episodes, stop, handle: Some(handle) })
+    }
+
+    /// Lockstep with the learner, called between episodes once `sent` transitions have been
+    /// pushed in total: waits until the learner reports that training covers all of them and
+    /// `mailbox` (or the policy in use, `in_use`) holds the newest weights it published. Returns
+    /// at once when no learner is alive.
+    pub fn wait_for_learner(
+        &self,
+        sent: u64,
+        mailbox: &WeightMailbox,
+        in_use: u64,
+        timeout: Duration,
+    ) -> LearnerSync {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let c = &self.counters;
+            if !c.learner_alive.load(Ordering::Relaxed) {
+                return LearnerSync::NoLearner;
+            }
+            let version = c.ack_policy_version.load(Ordering::Relaxed);
+            let have = mailbox.waiting_version().unwrap_or(0).max(in_use);
+            if c.trained_through.load(Ordering::Relaxed) >= sent && have >= version {
+                return LearnerSync::InStep { policy_version: version };
+            }
+            if Instant::now() >= deadline {
+                return LearnerSync::TimedOut;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
     }
 
     /// Flushes what is queued, waits up to `grace` for the learner to acknowledge everything,
@@ -164,6 +289,60 @@ fn to_transition(r: &StepRecord, seq: u64) -> Transition {
     }
 }
 
+fn agent_state(agent_id: &str, r: &StepRecord) -> AgentState {
+    let o = r.act_dim as usize;
+    AgentState {
+        agent_id: agent_id.to_owned(),
+        episode_id: r.episode_id,
+        step: r.step,
+        pose: r.pose[..o].to_vec(),
+        commanded_pose: r.commanded[..o].to_vec(),
+        wrench: None,
+        zeta: r.action[..o].iter().map(|&a| a as f64).collect(),
+        phase: Phase::Running,
+    }
+}
+
+/// Measures the loop rate between two status messages.
+struct StatusClock {
+    at: Instant,
+    steps: u64,
+}
+
+impl StatusClock {
+    fn new(c: &LoopCounters) -> Self {
+        Self { at: Instant::now(), steps: c.steps.load(Ordering::Relaxed) }
+    }
+
+    fn due(&self, every: Duration) -> bool {
+        !every.is_zero() && self.at.elapsed() >= every
+    }
+
+    fn status(&mut self, cfg: &LinkConfig, link: &LinkCounters, c: &LoopCounters) -> AgentStatus {
+        let steps = c.steps.load(Ordering::Relaxed);
+        let dt = self.at.elapsed().as_secs_f64();
+        let rate = if dt > 0.0 { (steps - self.steps) as f64 / dt } else { 0.0 };
+        (self.at, self.steps) = (Instant::now(), steps);
+        let accepted = c.weights_accepted_ns.load(Ordering::Relaxed);
+        AgentStatus {
+            agent_id: cfg.agent_id.clone(),
+            phase: if rate > 0.0 { Phase::Running } else { Phase::Idle },
+            method: cfg.method,
+            loop_rate_hz: rate,
+            deadline_misses: c.deadline_misses.load(Ordering::Relaxed),
+            weight_version: c.weight_version.load(Ordering::Relaxed),
+            weight_age_s: (accepted != 0)
+                .then(|| kgrl_protocol::now_ns().saturating_sub(accepted) as f64 * 1e-9),
+            null_space_fallback: c.null_space_fallback.load(Ordering::Relaxed),
+            learner_link: link.learner_link(),
+            episodes_done: c.episodes.load(Ordering::Relaxed),
+            unacked_transitions: link.unacked(),
+            dropped_transitions: link.dropped.load(Ordering::Relaxed),
+            rejected_weights: c.rejected_weights.load(Ordering::Relaxed),
+        }
+    }
+}
+
 fn summary(cfg: &LinkConfig, r: &EpisodeRecord) -> EpisodeSummary {
     let d = r.targets.dims;
     EpisodeSummary {
@@ -192,10 +371,14 @@ fn run(
     steps: Arc<ArrayQueue<StepRecord>>,
     episodes: Arc<ArrayQueue<EpisodeRecord>>,
     counters: Arc<LinkCounters>,
+    loop_counters: Arc<LoopCounters>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<()> {
     let tkey = cfg.keys.agent_transitions(&cfg.agent_id)?;
     let ekey = cfg.keys.agent_episodes(&cfg.agent_id)?;
+    let skey = cfg.keys.agent_state(&cfg.agent_id)?;
+    let status_key = cfg.keys.agent_status(&cfg.agent_id)?;
+    let mut status_clock = StatusClock::new(&loop_counters);
     let mut header_seq = 0u64;
     let mut envelope = |body: Body| {
         header_seq += 1;
@@ -209,6 +392,16 @@ fn run(
         let stopping = stop.load(Ordering::Relaxed);
         let mut flush = false;
         while let Some(r) = steps.pop() {
+            if cfg.state_every > 0
+                && (r.step % cfg.state_every == 0 || r.step == 1 || r.terminated || r.truncated)
+            {
+                let state = agent_state(&cfg.agent_id, &r);
+                session
+                    .put(&skey, encode(&envelope(Body::AgentState(state)))?)
+                    .wait()
+                    .map_err(anyhow::Error::msg)?;
+                counters.states_published.fetch_add(1, Ordering::Relaxed);
+            }
             let seq = counters.next_seq.fetch_add(1, Ordering::Relaxed);
             dims = (r.obs_dim as u32, r.act_dim as u32);
             flush |= r.terminated || r.truncated;
@@ -263,6 +456,13 @@ fn run(
         while let Some(e) = episodes.pop() {
             session
                 .put(&ekey, encode(&envelope(Body::EpisodeSummary(summary(&cfg, &e))))?)
+                .wait()
+                .map_err(anyhow::Error::msg)?;
+        }
+        if status_clock.due(cfg.status_every) {
+            let status = status_clock.status(&cfg, &counters, &loop_counters);
+            session
+                .put(&status_key, encode(&envelope(Body::AgentStatus(status)))?)
                 .wait()
                 .map_err(anyhow::Error::msg)?;
         }

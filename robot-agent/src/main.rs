@@ -19,7 +19,7 @@ enum Command {
         command: PrimitiveCommand,
     },
     /// Run episodes: the control loop on this thread, transitions and episodes over Zenoh.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// The thesis's 2-D simulation.
     Sim2d {
         #[command(subcommand)]
@@ -35,6 +35,9 @@ enum Sim2dCommand {
         #[arg(long, default_value = "robot-agent/data/sim2d")]
         out: PathBuf,
     },
+    /// Print the scene as JSON (walls, obstacle, restricted zone, μ_g, Σ_g, success radius) plus
+    /// the primitive's EU-KGRL switch index `t_s`, for plots.
+    Geometry,
 }
 
 #[derive(Subcommand)]
@@ -82,6 +85,22 @@ struct RunArgs {
     /// Wait this long at the end for the learner to acknowledge every transition.
     #[arg(long, default_value_t = 10.0)]
     ack_grace_s: f64,
+    /// Do not wait for the learner between episodes. By default an agent whose learner is alive
+    /// (liveliness) starts an episode only once training has caught up with every transition it
+    /// sent and it holds the weights published then (SB3's collect-then-train schedule, with the
+    /// policy changing only at episode boundaries).
+    #[arg(long)]
+    free_running: bool,
+    /// Longest wait for the learner between two episodes; then the episode starts anyway
+    /// (logged and counted).
+    #[arg(long, default_value_t = 300.0)]
+    lockstep_timeout_s: f64,
+    /// Publish every N-th control step as an `AgentState` for viewers (0 = none).
+    #[arg(long, default_value_t = 1)]
+    state_every: u32,
+    /// Period of the `AgentStatus` messages, seconds.
+    #[arg(long, default_value_t = 1.0)]
+    status_every_s: f64,
     #[command(flatten)]
     net: kgrl_deploy::ConnectArgs,
 }
@@ -89,10 +108,10 @@ struct RunArgs {
 fn run(args: RunArgs) -> anyhow::Result<()> {
     use kgrl_protocol::Method;
     use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
-    use kgrl_robot_agent::link::{AgentLink, LinkConfig};
+    use kgrl_robot_agent::link::{AgentLink, LearnerSync, LinkConfig};
     use kgrl_robot_agent::policy::ActMode;
     use kgrl_robot_agent::primitives::Method as PMethod;
-    use kgrl_robot_agent::sim2d::setup::{build, reference, Sim2dPrimitiveParams};
+    use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
     use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules};
     use kgrl_robot_agent::task::Sim2dTask;
     use std::sync::Arc;
@@ -112,20 +131,13 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let geometry = Sim2dGeometry::default();
     let params = Sim2dPrimitiveParams::default();
     let primitive = build(method, &params, &geometry, reference(&params)?)?;
-    let task = Sim2dTask::new(geometry, Sim2dRules::default(), args.seed);
+    let rules = Sim2dRules::default();
+    let summary = primitive_summary(&args.agent_id, args.method, &params, &primitive, rules.horizon)?;
+    let task = Sim2dTask::new(geometry, rules, args.seed);
     let keys = args.net.key_space()?;
-    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
-    let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
-    let mailbox = WeightMailbox::default();
-    let link_cfg = LinkConfig {
-        agent_id: args.agent_id.clone(),
-        keys,
-        method: args.method,
-        batch_size: args.batch,
-        resend_capacity: 1 << 20,
-        resend_after: Duration::from_secs(2),
-    };
-    let link = AgentLink::spawn(session, link_cfg, steps.clone(), mailbox.clone())?;
+    let lockstep_timeout =
+        Duration::try_from_secs_f64(args.lockstep_timeout_s).context("--lockstep-timeout-s")?;
+    let status_every = Duration::try_from_secs_f64(args.status_every_s).context("--status-every-s")?;
     let cfg = LoopConfig {
         mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
         rate: match args.rate_hz {
@@ -133,12 +145,44 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             Some(hz) => anyhow::bail!("--rate-hz must be a positive number, got {hz}"),
             None => Rate::AsFastAsPossible,
         },
-        weight_staleness: args.weight_staleness_s.map(Duration::from_secs_f64),
+        weight_staleness: args
+            .weight_staleness_s
+            .map(Duration::try_from_secs_f64)
+            .transpose()
+            .context("--weight-staleness-s")?,
         seed: args.seed.wrapping_add(0x5eed),
     };
-    let mut control = ControlLoop::new(task, primitive, cfg, steps, mailbox);
-    let mut successes = 0u64;
+    let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
+    let mailbox = WeightMailbox::default();
+    let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let link_cfg = LinkConfig {
+        agent_id: args.agent_id.clone(),
+        keys,
+        method: args.method,
+        batch_size: args.batch,
+        resend_capacity: 1 << 20,
+        resend_after: Duration::from_secs(2),
+        state_every: args.state_every,
+        status_every,
+        primitive: Some(summary),
+    };
+    let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+    let (mut successes, mut sent, mut sync_timeouts) = (0u64, 0u64, 0u64);
     for e in 0..args.episodes {
+        if !args.free_running {
+            let in_use = control.policy.version();
+            match link.wait_for_learner(sent, &mailbox, in_use, lockstep_timeout) {
+                LearnerSync::InStep { .. } | LearnerSync::NoLearner => {}
+                LearnerSync::TimedOut => {
+                    sync_timeouts += 1;
+                    tracing::warn!(
+                        "episode {e}: learner not caught up after {:.0} s; starting anyway ({sync_timeouts} so far)",
+                        lockstep_timeout.as_secs_f64()
+                    );
+                }
+            }
+        }
         match control.swap_weights() {
             Some(Ok(v)) => tracing::debug!("episode {e}: policy version {v}"),
             Some(Err(err)) => tracing::warn!("episode {e}: rejected weights: {err}"),
@@ -146,6 +190,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         }
         let rec = control.run_episode(e)?;
         successes += rec.success as u64;
+        sent += rec.length as u64;
         while link.episodes.push(rec).is_err() {
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -169,10 +214,11 @@ fn main() -> anyhow::Result<()> {
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Run(args) => run(args)?,
+        Command::Run(args) => run(*args)?,
         Command::Primitive { command: PrimitiveCommand::Eval { case, out } } => {
             let result = kgrl_robot_agent::primitives::case::evaluate_case_file(&case)
                 .with_context(|| format!("evaluating case {}", case.display()))?;
@@ -183,6 +229,15 @@ fn main() -> anyhow::Result<()> {
                 }
                 None => println!("{text}"),
             }
+        }
+        Command::Sim2d { command: Sim2dCommand::Geometry } => {
+            let geometry = kgrl_robot_agent::sim2d::Sim2dGeometry::default();
+            let params = kgrl_robot_agent::sim2d::setup::Sim2dPrimitiveParams::default();
+            let rules = kgrl_robot_agent::sim2d::Sim2dRules::default();
+            let mut v = serde_json::to_value(&geometry)?;
+            v["t_s"] = params.t_s.into();
+            v["horizon"] = rules.horizon.into();
+            println!("{}", serde_json::to_string_pretty(&v)?);
         }
         Command::Sim2d { command: Sim2dCommand::Demos { out } } => {
             let paths = kgrl_robot_agent::sim2d::demos::write_demos(&out)

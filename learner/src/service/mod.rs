@@ -23,7 +23,7 @@
 //! | key | direction | message |
 //! |---|---|---|
 //! | `<prefix>/agent/*/transitions` | subscribed | `TransitionBatch` (agent id from the key) |
-//! | `<prefix>/agent/<id>/ack` | put after each stored batch | `TransitionAck` |
+//! | `<prefix>/agent/<id>/ack` | put after each stored batch / when training caught up | `TransitionAck` / `TrainingProgress` |
 //! | `<prefix>/learner/policy` | put (latest only) + queryable answering the latest | `PolicyWeights` |
 //! | `<prefix>/learner/metrics` | put every `metrics_every_seconds` | `LearnerMetrics` |
 //! | `<prefix>/learner/alive` | liveliness token | — |
@@ -43,6 +43,10 @@
 //!   carries over and the ratio is kept; ingestion is never held up by training. It exports weights
 //!   after the first gradient steps and then every `[publish] every_updates` updates or
 //!   `every_seconds` seconds (whichever first), and checkpoints every `[checkpoint] every_updates`.
+//! * **Lockstep.** Whenever the schedule owes nothing for what is stored, training has *caught
+//!   up*: if an episode ended in the new data the weights are published, then every agent whose
+//!   data was new gets `TrainingProgress { trained_through, policy_version }` on its ack key. A
+//!   `robot-agent run` waits for it between episodes (see ARCHITECTURE.md, "Lockstep").
 //! * **Async tasks** ([`server`]) put acks and the latest weights, answer policy queries, publish
 //!   metrics and the progress display, and wait for SIGINT / SIGTERM.
 //!

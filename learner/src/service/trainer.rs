@@ -3,6 +3,7 @@
 //! schedule. It talks to the async side only through channels: acks on an unbounded channel,
 //! weights on a latest-only `watch`, a [`Snapshot`] for metrics on another `watch`.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
@@ -159,6 +160,14 @@ struct Trainer {
     last_ckpt_updates: u64,
     last_snapshot: Instant,
     ack_seq: u64,
+    /// Per agent: every transition `< trained_through` has had its owed gradient steps
+    /// (reported in each ack; lockstep agents wait on it at episode boundaries).
+    trained_through: BTreeMap<String, u64>,
+    /// Transitions were stored since training last caught up.
+    untrained: bool,
+    /// An episode ended in what was stored since training last caught up: publish the weights
+    /// as soon as it catches up, so that the agent starts its next episode with them.
+    episode_end_pending: bool,
 }
 
 impl Trainer {
@@ -196,6 +205,8 @@ impl Trainer {
             restored_from = Some(path);
         }
         let updates = learner.counters.updates;
+        // A resumed learner owes nothing (no catch-up burst): all it had stored counts as trained.
+        let trained_through = state.acks.next_expected.clone();
         Ok(Trainer {
             cfg: args.cfg,
             learner,
@@ -214,6 +225,9 @@ impl Trainer {
             last_ckpt_updates: updates,
             last_snapshot: Instant::now(),
             ack_seq: 0,
+            trained_through,
+            untrained: false,
+            episode_end_pending: false,
         })
     }
 
@@ -258,6 +272,9 @@ impl Trainer {
             let (n, stats) = self.learner.train_owed(Some(chunk));
             if let Some(s) = stats {
                 self.last_stats = Some(s);
+            }
+            if self.untrained && self.learner.scheduler.owed() == 0 {
+                self.caught_up();
             }
             if n > 0 {
                 if self.publish_due() {
@@ -322,8 +339,13 @@ impl Trainer {
             );
         }
         for &i in &adm.accepted {
-            self.learner.ingest(&to_buffer(&batch.transitions[i]));
+            let t = &batch.transitions[i];
+            self.learner.ingest(&to_buffer(t));
+            self.episode_end_pending |= t.terminated || t.truncated;
         }
+        self.untrained |= !adm.accepted.is_empty();
+        let first_seq = adm.next_expected - adm.accepted.len() as u64;
+        self.trained_through.entry(batch.agent_id.clone()).or_insert(first_seq);
         self.state.duplicates += adm.duplicates;
         self.state.after_gap += adm.after_gap;
         if adm.duplicates > 0 {
@@ -337,16 +359,58 @@ impl Trainer {
                 "gap in sequence numbers; transitions after it dropped until resent"
             );
         }
-        let ack = kgrl_protocol::TransitionAck {
-            agent_id: batch.agent_id.clone(),
-            next_expected: adm.next_expected,
-        };
-        let env =
-            Envelope::new(Header::new(self.cfg.sender_id.clone(), self.ack_seq), Body::TransitionAck(ack));
+        self.send_ack(&batch.agent_id);
+    }
+
+    /// Training owes nothing for what is stored: publish the weights if an episode ended in the
+    /// new data, then tell every agent how far training got (`TrainingProgress`).
+    fn caught_up(&mut self) {
+        let updated_since_publish = self
+            .last_publish
+            .map_or(self.learner.counters.updates > 0, |(_, u)| self.learner.counters.updates > u);
+        if self.episode_end_pending && updated_since_publish {
+            self.publish();
+        }
+        self.untrained = false;
+        self.episode_end_pending = false;
+        let behind: Vec<String> = self
+            .trained_through
+            .iter()
+            .filter(|(agent, &t)| self.state.acks.next_expected.get(*agent).is_some_and(|&n| n > t))
+            .map(|(agent, _)| agent.clone())
+            .collect();
+        for agent in behind {
+            let next = self.state.acks.next_expected[&agent];
+            self.trained_through.insert(agent.clone(), next);
+            self.send_progress(&agent);
+        }
+    }
+
+    /// `TransitionAck` (receipt) or `TrainingProgress` (caught up) on the agent's ack key.
+    fn send_ack(&mut self, agent_id: &str) {
+        let next_expected = self.state.acks.next_expected.get(agent_id).copied().unwrap_or(0);
+        let body = Body::TransitionAck(kgrl_protocol::TransitionAck {
+            agent_id: agent_id.to_owned(),
+            next_expected,
+        });
+        self.send_on_ack_key(agent_id, body);
+    }
+
+    fn send_progress(&mut self, agent_id: &str) {
+        let body = Body::TrainingProgress(kgrl_protocol::TrainingProgress {
+            agent_id: agent_id.to_owned(),
+            trained_through: self.trained_through.get(agent_id).copied().unwrap_or(0),
+            policy_version: self.learner.counters.policy_version,
+        });
+        self.send_on_ack_key(agent_id, body);
+    }
+
+    fn send_on_ack_key(&mut self, agent_id: &str, body: Body) {
+        let env = Envelope::new(Header::new(self.cfg.sender_id.clone(), self.ack_seq), body);
         self.ack_seq += 1;
         match encode(&env) {
             Ok(payload) => {
-                let _ = self.outbox.send(Outbound::Ack { agent_id: batch.agent_id.clone(), payload });
+                let _ = self.outbox.send(Outbound::Ack { agent_id: agent_id.to_owned(), payload });
             }
             Err(e) => tracing::error!(error = %e, "encoding an ack failed"),
         }
@@ -448,7 +512,7 @@ mod tests {
     use super::*;
     use crate::config::{DeviceChoice, TqcConfig};
     use crate::service::config::{CheckpointSettings, PublishSettings};
-    use kgrl_protocol::{decode_body, RewardTerms, Transition as WireTransition};
+    use kgrl_protocol::{RewardTerms, Transition as WireTransition};
     use std::sync::mpsc::sync_channel;
 
     fn batch(agent: &str, seqs: std::ops::Range<u64>) -> TransitionBatch {
@@ -475,6 +539,7 @@ mod tests {
 
     struct Run {
         acks: Vec<u64>,
+        progress: Vec<kgrl_protocol::TrainingProgress>,
         versions: Vec<u64>,
         finished: Finished,
         ready: Ready,
@@ -514,14 +579,15 @@ mod tests {
         let finished = handle.join().unwrap().unwrap();
         versions.extend(weights_rx.borrow_and_update().as_ref().map(|p| p.version));
         versions.dedup();
-        let mut acks = Vec::new();
+        let (mut acks, mut progress) = (Vec::new(), Vec::new());
         while let Ok(Outbound::Ack { payload, .. }) = out_rx.try_recv() {
-            match decode_body(&payload, "TransitionAck").unwrap().body {
+            match kgrl_protocol::decode(&payload).unwrap().body {
                 Body::TransitionAck(a) => acks.push(a.next_expected),
-                _ => unreachable!(),
+                Body::TrainingProgress(p) => progress.push(p),
+                other => panic!("unexpected {}", other.kind()),
             }
         }
-        Run { acks, versions, finished, ready }
+        Run { acks, progress, versions, finished, ready }
     }
 
     #[test]
@@ -545,6 +611,15 @@ mod tests {
         let batches = vec![batch("a0", 0..16), batch("a0", 8..16), batch("a0", 16..48)];
         let r = run(&cfg, false, batches, 32);
         assert_eq!(r.acks, vec![16, 16, 48]);
+        // Training caught up with everything stored: the last progress says so, with the last
+        // version; progress never goes back.
+        let last = r.progress.last().unwrap();
+        assert_eq!((last.trained_through, last.policy_version), (48, 4), "{:?}", r.progress);
+        assert!(
+            r.progress.windows(2).all(|w| w[0].trained_through < w[1].trained_through),
+            "{:?}",
+            r.progress
+        );
         assert_eq!(r.finished.updates, 32);
         // First weights after the first gradient steps, then every 8 updates: 4 versions.
         assert_eq!(r.finished.policy_version, 4);
@@ -562,6 +637,8 @@ mod tests {
         assert_eq!(r2.ready.restored_from.as_deref(), Some(r.finished.final_checkpoint.as_path()));
         assert_eq!((r2.ready.updates, r2.ready.env_steps), (32, 48));
         assert_eq!(r2.acks, vec![56]);
+        // Resumed: what was stored before counts as trained (no burst), the new 8 get their 8 steps.
+        assert_eq!(r2.progress.iter().map(|p| p.trained_through).collect::<Vec<_>>(), vec![56]);
         assert_eq!(r2.finished.updates, 40);
         assert!(r2.versions.iter().all(|&v| v > v_before), "{:?} after {v_before}", r2.versions);
         // The restored policy is served at once (v5), then once more after 8 updates (v6).

@@ -21,14 +21,14 @@
 //! Units: metres. All points are `[x, y]`.
 
 /// A wall: the segment from `a` to `b`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Wall {
     pub a: [f64; 2],
     pub b: [f64; 2],
 }
 
 /// A linear keep-out constraint `gᵀp ≥ c` enforced at reference steps `first..=last` (1-based).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct RestrictedZone {
     /// Unit normal pointing *out of* the zone.
     pub g: [f64; 2],
@@ -45,7 +45,7 @@ impl RestrictedZone {
 }
 
 /// Everything fixed about the simulated world.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Sim2dGeometry {
     pub walls: Vec<Wall>,
     /// Point obstacle; cost `−100 (d_o − d)` within `d_o` (method.md §14.1 `r_o`).

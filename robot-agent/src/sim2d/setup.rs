@@ -22,11 +22,13 @@ use std::sync::Arc;
 use nalgebra::{DMatrix, DVector};
 
 use crate::primitives::demos::DemoSet;
-use crate::primitives::gmm::{fit_gmm, GmmFitConfig};
+use crate::primitives::gmm::{fit_gmm, Gmm, GmmFitConfig};
 use crate::primitives::gmr::gmr;
 use crate::primitives::{
     ConstraintSet, EuConfig, EuMode, Method, Rbf, RecedingConfig, RecedingHorizon, Reference, Result, SigmaE,
 };
+
+use kgrl_protocol::{GmmComponent, Matrix, PrimitiveSummary};
 
 use super::geometry::Sim2dGeometry;
 
@@ -97,10 +99,66 @@ pub fn committed_demos() -> DemoSet {
 /// GMR reference of the committed demonstrations.
 pub fn reference(params: &Sim2dPrimitiveParams) -> Result<Reference> {
     let demos = committed_demos();
+    gmr(&fit(params, &demos)?, &demos.time_grid())
+}
+
+fn fit(params: &Sim2dPrimitiveParams, demos: &DemoSet) -> Result<Gmm> {
     let cfg =
         GmmFitConfig { n_components: params.gmm_components, seed: params.gmm_seed, ..Default::default() };
-    let fit = fit_gmm(&demos.data_matrix(), &cfg)?;
-    gmr(&fit.gmm, &demos.time_grid())
+    Ok(fit_gmm(&demos.data_matrix(), &cfg)?.gmm)
+}
+
+fn matrix(m: &DMatrix<f64>) -> Matrix {
+    // Row-major, as the protocol's Matrix is.
+    Matrix::new(m.nrows() as u32, m.ncols() as u32, m.transpose().as_slice().to_vec())
+}
+
+/// What the agent publishes about its primitive (`PrimitiveSummary`): the demonstrations, the
+/// GMM, the GMR reference, the null trajectory over the task's `horizon` (steps past `N` reuse
+/// index `N`) and the exploration bound (singular values of `S_r`) per step.
+pub fn primitive_summary(
+    agent_id: &str,
+    method: kgrl_protocol::Method,
+    params: &Sim2dPrimitiveParams,
+    primitive: &RecedingHorizon,
+    horizon: usize,
+) -> Result<PrimitiveSummary> {
+    let demos = committed_demos();
+    let gmm = fit(params, &demos)?;
+    let reference = gmr(&gmm, &demos.time_grid())?;
+    let (n, o) = (reference.n(), reference.o());
+    let null = primitive.null_trajectory();
+    let null_rows: Vec<f64> =
+        (1..=horizon).flat_map(|h| (0..o).map(move |d| null[(h.min(n) - 1, d)])).collect();
+    let bound: Vec<f64> = (1..=horizon)
+        .flat_map(|h| primitive.exploration_bound(h).singular_values.iter().copied().collect::<Vec<_>>())
+        .collect();
+    let mut cov = Vec::with_capacity(n * o * o);
+    for s in &reference.sigma {
+        cov.extend_from_slice(s.transpose().as_slice());
+    }
+    let t_s = match method {
+        kgrl_protocol::Method::EuKgrl | kgrl_protocol::Method::EuKgrlCorrected => params.t_s,
+        _ => n,
+    };
+    Ok(PrimitiveSummary {
+        agent_id: agent_id.to_owned(),
+        method,
+        output_dim: o as u32,
+        demos: demos.demos.iter().map(matrix).collect(),
+        gmm: (0..gmm.n_components())
+            .map(|c| GmmComponent {
+                weight: gmm.weights[c],
+                mean: gmm.means[c].as_slice().to_vec(),
+                covariance: matrix(&gmm.covariances[c]),
+            })
+            .collect(),
+        reference_mean: matrix(&reference.mu),
+        reference_cov: Matrix::new((n * o) as u32, o as u32, cov),
+        null_trajectory: Matrix::new(horizon as u32, o as u32, null_rows),
+        exploration_bound: Matrix::new(horizon as u32, o as u32, bound),
+        t_s: t_s as u32,
+    })
 }
 
 /// The restricted zone's constraints on `n` reference indices.

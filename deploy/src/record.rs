@@ -1,0 +1,342 @@
+//! What the launcher records from the Zenoh traffic of a run, and its files.
+//!
+//! * `episodes.csv` — one row per `EpisodeSummary`, written and flushed as each arrives (a run
+//!   stopped with Ctrl-C keeps every episode it finished);
+//! * `trajectories.csv` — the executed and commanded points (`AgentState`) of the episodes chosen
+//!   for the exploration plots (first and last five);
+//! * `null_trajectory.csv` — the agent's null trajectory (from its `PrimitiveSummary`).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use kgrl_protocol::{AgentState, EpisodeSummary};
+use serde::{Deserialize, Serialize};
+
+/// One episode, as the CSV holds it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRow {
+    pub episode: u64,
+    pub agent_id: String,
+    pub episode_return: f64,
+    pub success: bool,
+    pub action_cost: f64,
+    pub obstacle_cost: f64,
+    pub terminal_reward: f64,
+    pub length: u32,
+    pub truncated: bool,
+    /// The sampled goal (simulation: the true target), m.
+    pub goal_x: f64,
+    pub goal_y: f64,
+    pub policy_version: u64,
+    pub restricted_zone_entries: u32,
+}
+
+pub const EPISODE_COLUMNS: &str = "episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,length,truncated,goal_x,goal_y,policy_version,restricted_zone_entries";
+
+impl EpisodeRow {
+    pub fn from_summary(s: &EpisodeSummary) -> Self {
+        let goal = s.true_target.as_deref().unwrap_or(&s.target_estimate);
+        EpisodeRow {
+            episode: s.episode_id,
+            agent_id: s.agent_id.clone(),
+            episode_return: s.episode_return,
+            success: s.success,
+            action_cost: s.action_cost,
+            obstacle_cost: s.obstacle_cost,
+            terminal_reward: s.terminal_reward,
+            length: s.length,
+            truncated: s.truncated,
+            goal_x: goal.first().copied().unwrap_or(f64::NAN),
+            goal_y: goal.get(1).copied().unwrap_or(f64::NAN),
+            policy_version: s.policy_version,
+            restricted_zone_entries: s.restricted_zone_entries,
+        }
+    }
+
+    fn to_csv(&self) -> String {
+        format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            self.episode,
+            self.agent_id,
+            self.episode_return,
+            self.success as u8,
+            self.action_cost,
+            self.obstacle_cost,
+            self.terminal_reward,
+            self.length,
+            self.truncated as u8,
+            self.goal_x,
+            self.goal_y,
+            self.policy_version,
+            self.restricted_zone_entries
+        )
+    }
+
+    fn from_csv(line: &str) -> anyhow::Result<Self> {
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.len() != 13 {
+            bail!("expected 13 columns ({EPISODE_COLUMNS}), found {}", f.len());
+        }
+        let num = |i: usize| -> anyhow::Result<f64> {
+            f[i].parse::<f64>().with_context(|| format!("column {} `{}` is not a number", i + 1, f[i]))
+        };
+        let flag = |i: usize| -> anyhow::Result<bool> {
+            match f[i] {
+                "0" => Ok(false),
+                "1" => Ok(true),
+                other => bail!("column {} must be 0 or 1, found `{other}`", i + 1),
+            }
+        };
+        Ok(EpisodeRow {
+            episode: f[0].parse().with_context(|| format!("episode `{}`", f[0]))?,
+            agent_id: f[1].to_string(),
+            episode_return: num(2)?,
+            success: flag(3)?,
+            action_cost: num(4)?,
+            obstacle_cost: num(5)?,
+            terminal_reward: num(6)?,
+            length: f[7].parse().with_context(|| format!("length `{}`", f[7]))?,
+            truncated: flag(8)?,
+            goal_x: num(9)?,
+            goal_y: num(10)?,
+            policy_version: f[11].parse().with_context(|| format!("policy_version `{}`", f[11]))?,
+            restricted_zone_entries: f[12]
+                .parse()
+                .with_context(|| format!("restricted_zone_entries `{}`", f[12]))?,
+        })
+    }
+}
+
+/// Appends rows to `episodes.csv`, flushing each one.
+pub struct EpisodeCsv {
+    out: BufWriter<File>,
+}
+
+impl EpisodeCsv {
+    pub fn create(path: &Path) -> anyhow::Result<Self> {
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut out = BufWriter::new(file);
+        writeln!(out, "{EPISODE_COLUMNS}")?;
+        out.flush()?;
+        Ok(Self { out })
+    }
+
+    pub fn append(&mut self, row: &EpisodeRow) -> anyhow::Result<()> {
+        writeln!(self.out, "{}", row.to_csv())?;
+        self.out.flush()?;
+        Ok(())
+    }
+}
+
+/// Reads an `episodes.csv` written by [`EpisodeCsv`]; a bad line is an error naming file and line.
+pub fn read_episodes(path: &Path) -> anyhow::Result<Vec<EpisodeRow>> {
+    let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut rows = Vec::new();
+    for (i, line) in BufReader::new(file).lines().enumerate() {
+        let line = line.with_context(|| format!("reading {}", path.display()))?;
+        if i == 0 {
+            if line.trim() != EPISODE_COLUMNS {
+                bail!("{}: header must be `{EPISODE_COLUMNS}`, found `{line}`", path.display());
+            }
+            continue;
+        }
+        if line.trim().is_empty() {
+            continue;
+        }
+        rows.push(EpisodeRow::from_csv(&line).with_context(|| format!("{} line {}", path.display(), i + 1))?);
+    }
+    Ok(rows)
+}
+
+/// One recorded step: (1-based step, executed position, commanded position), m.
+pub type TrajectoryPoint = (u32, [f64; 2], [f64; 2]);
+
+/// Executed (`pose`) and commanded points per episode, for the episodes it was told to keep.
+#[derive(Debug, Default, Clone)]
+pub struct Trajectories {
+    pub keep: Vec<u64>,
+    /// episode → points in arrival order.
+    pub points: BTreeMap<u64, Vec<TrajectoryPoint>>,
+}
+
+impl Trajectories {
+    pub fn new(keep: Vec<u64>) -> Self {
+        Self { keep, points: BTreeMap::new() }
+    }
+
+    pub fn record(&mut self, s: &AgentState) {
+        if !self.keep.contains(&s.episode_id) || s.pose.len() < 2 || s.commanded_pose.len() < 2 {
+            return;
+        }
+        self.points.entry(s.episode_id).or_default().push((
+            s.step,
+            [s.pose[0], s.pose[1]],
+            [s.commanded_pose[0], s.commanded_pose[1]],
+        ));
+    }
+
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        let mut out =
+            BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
+        writeln!(out, "episode,step,x,y,cmd_x,cmd_y")?;
+        for (e, pts) in &self.points {
+            let mut pts = pts.clone();
+            pts.sort_by_key(|p| p.0);
+            for (step, p, c) in pts {
+                writeln!(out, "{e},{step},{},{},{},{}", p[0], p[1], c[0], c[1])?;
+            }
+        }
+        out.flush()?;
+        Ok(())
+    }
+
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let mut t = Trajectories::default();
+        for (i, line) in text.lines().enumerate().skip(1) {
+            let f: Vec<f64> = line
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("{} line {}", path.display(), i + 1))?;
+            if f.len() != 6 {
+                bail!("{} line {}: expected 6 columns, found {}", path.display(), i + 1, f.len());
+            }
+            let e = f[0] as u64;
+            if !t.keep.contains(&e) {
+                t.keep.push(e);
+            }
+            t.points.entry(e).or_default().push((f[1] as u32, [f[2], f[3]], [f[4], f[5]]));
+        }
+        Ok(t)
+    }
+}
+
+/// Writes `rows × 2` points as `step,x,y` (1-based steps).
+pub fn write_points(path: &Path, points: &[[f64; 2]]) -> anyhow::Result<()> {
+    let mut out = BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
+    writeln!(out, "step,x,y")?;
+    for (i, p) in points.iter().enumerate() {
+        writeln!(out, "{},{},{}", i + 1, p[0], p[1])?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+/// Reads what [`write_points`] wrote.
+pub fn read_points(path: &Path) -> anyhow::Result<Vec<[f64; 2]>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .skip(1)
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            let f: Vec<f64> = l
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("{} line {}", path.display(), i + 1))?;
+            match f.as_slice() {
+                [_, x, y] => Ok([*x, *y]),
+                _ => bail!("{} line {}: expected step,x,y", path.display(), i + 1),
+            }
+        })
+        .collect()
+}
+
+/// The 2-D scene, as `robot-agent sim2d geometry` prints it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scene {
+    pub walls: Vec<SceneWall>,
+    pub obstacle: [f64; 2],
+    pub obstacle_cost_radius: f64,
+    pub zone: SceneZone,
+    pub mu_g: [f64; 2],
+    /// Row-major 2×2.
+    pub sigma_g: [f64; 4],
+    pub success_radius: f64,
+    pub t_s: usize,
+    pub horizon: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneWall {
+    pub a: [f64; 2],
+    pub b: [f64; 2],
+}
+
+/// `gᵀp ≥ c` on steps `first..=last`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneZone {
+    pub g: [f64; 2],
+    pub c: f64,
+    pub first: usize,
+    pub last: usize,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(e: u64) -> EpisodeRow {
+        EpisodeRow {
+            episode: e,
+            agent_id: "a0".into(),
+            episode_return: -1.5,
+            success: e.is_multiple_of(2),
+            action_cost: -0.25,
+            obstacle_cost: 0.0,
+            terminal_reward: 200.0,
+            length: 301,
+            truncated: false,
+            goal_x: 0.47,
+            goal_y: 0.09,
+            policy_version: e,
+            restricted_zone_entries: 0,
+        }
+    }
+
+    #[test]
+    fn episodes_csv_round_trips_and_names_bad_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episodes.csv");
+        let mut csv = EpisodeCsv::create(&path).unwrap();
+        for e in 0..3 {
+            csv.append(&row(e)).unwrap();
+        }
+        drop(csv);
+        assert_eq!(read_episodes(&path).unwrap(), (0..3).map(row).collect::<Vec<_>>());
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("3,a0,x,1,0,0,0,1,0,0,0,0,0\n");
+        std::fs::write(&path, text).unwrap();
+        let err = format!("{:#}", read_episodes(&path).unwrap_err());
+        assert!(err.contains("line 5") && err.contains("`x` is not a number"), "{err}");
+    }
+
+    #[test]
+    fn trajectories_keep_only_chosen_episodes() {
+        let mut t = Trajectories::new(vec![1]);
+        let state = |e: u64, step: u32| AgentState {
+            agent_id: "a0".into(),
+            episode_id: e,
+            step,
+            pose: vec![0.1, 0.2],
+            commanded_pose: vec![0.1, 0.25],
+            wrench: None,
+            zeta: vec![0.0, 0.0],
+            phase: kgrl_protocol::Phase::Running,
+        };
+        t.record(&state(0, 1));
+        t.record(&state(1, 2));
+        t.record(&state(1, 1));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.csv");
+        t.write(&path).unwrap();
+        let back = Trajectories::read(&path).unwrap();
+        assert_eq!(back.points.len(), 1);
+        assert_eq!(back.points[&1].iter().map(|p| p.0).collect::<Vec<_>>(), vec![1, 2]);
+    }
+}

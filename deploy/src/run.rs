@@ -1,0 +1,426 @@
+//! One training run on this machine: a learner and one or more `sim2d` agents as separate OS
+//! processes, peer-to-peer over Zenoh on loopback (explicit endpoints, no scouting), and the
+//! launcher's own Zenoh session recording what they publish.
+//!
+//! Topology (every process is a Zenoh peer; gossip and multicast scouting are off, so links are
+//! exactly these):
+//!
+//! ```text
+//! launcher  listens tcp/127.0.0.1:P0          (records episodes, states, primitive, metrics)
+//! learner   listens tcp/127.0.0.1:P1, connects P0
+//! agent a_i connects P0 and P1
+//! ```
+//!
+//! The run directory gets `episodes.csv`, `trajectories.csv`, `null_trajectory.csv`, `run.json`,
+//! the learner's checkpoints (`checkpoints/`) and one log file per process. Stopping (Ctrl-C, or
+//! the caller's stop flag): the agents get SIGTERM, then the learner, which saves its final
+//! checkpoint; nothing already recorded is lost.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use indicatif::ProgressBar;
+use kgrl_protocol::{decode, decode_body, Body, Envelope, Method};
+use serde::{Deserialize, Serialize};
+use zenoh::Wait;
+
+use crate::record::{write_points, EpisodeCsv, EpisodeRow, Trajectories};
+use crate::session::{free_loopback_port, ConnectArgs};
+
+/// Where the `learner` and `robot-agent` executables are.
+#[derive(Debug, Clone)]
+pub struct Binaries {
+    pub learner: PathBuf,
+    pub agent: PathBuf,
+}
+
+impl Binaries {
+    /// `dir/learner` and `dir/robot-agent`; `dir` defaults to the folder of the running `kgrl`
+    /// (cargo puts all workspace binaries there).
+    pub fn locate(dir: Option<&Path>) -> anyhow::Result<Self> {
+        let dir = match dir {
+            Some(d) => d.to_path_buf(),
+            None => std::env::current_exe()
+                .context("locating the kgrl executable")?
+                .parent()
+                .context("the kgrl executable has no folder")?
+                .to_path_buf(),
+        };
+        let b = Binaries { learner: dir.join("learner"), agent: dir.join("robot-agent") };
+        for p in [&b.learner, &b.agent] {
+            if !p.is_file() {
+                bail!(
+                    "{} not found; build the workspace binaries (`cargo build --release --workspace --bins`) \
+                     or pass --bin-dir",
+                    p.display()
+                );
+            }
+        }
+        Ok(b)
+    }
+}
+
+/// What one run trains.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSpec {
+    pub method: Method,
+    /// Seeds the goals (agent `i` uses `seed + i`) and the learner (`seed`).
+    pub seed: u64,
+    pub episodes: u64,
+    pub agents: u32,
+    pub out_dir: PathBuf,
+    /// Zenoh key prefix of this run (runs side by side use different prefixes).
+    pub prefix: String,
+    /// The learner's settings file (`learner --settings`); `None`: thesis 2-D defaults.
+    pub learner_settings: Option<PathBuf>,
+    /// libtorch threads of the learner.
+    pub learner_threads: usize,
+    /// Episodes kept for the exploration plots: the first and last `trajectory_episodes`.
+    pub trajectory_episodes: u64,
+    /// Longest wait for the learner to come up (libtorch start-up).
+    pub learner_start_timeout: Duration,
+}
+
+/// What a run produced.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunResult {
+    pub spec: RunSpec,
+    pub rows: Vec<EpisodeRow>,
+    pub wall_clock_s: f64,
+    /// The run was stopped before every agent finished.
+    pub interrupted: bool,
+    pub learner_updates: Option<u64>,
+    pub t_s: Option<u32>,
+}
+
+#[derive(Default)]
+struct Recorded {
+    rows: Vec<EpisodeRow>,
+    csv_error: Option<String>,
+    trajectories: Trajectories,
+    learner_updates: Option<u64>,
+    bad_messages: u64,
+}
+
+/// A child process in its own process group (Ctrl-C in the terminal reaches only the launcher,
+/// which then stops the children in order).
+struct Proc {
+    name: String,
+    child: Child,
+}
+
+impl Proc {
+    fn spawn(name: &str, program: &Path, args: &[String], log: &Path) -> anyhow::Result<Self> {
+        use std::os::unix::process::CommandExt;
+        let file = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let child = Command::new(program)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()))
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("starting {}", program.display()))?;
+        tracing::debug!(name, pid = child.id(), "started");
+        Ok(Proc { name: name.to_string(), child })
+    }
+
+    fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on a pid we own; failure (already gone) is harmless.
+        unsafe {
+            libc::kill(self.child.id() as i32, sig);
+        }
+    }
+
+    fn exited(&mut self) -> anyhow::Result<Option<std::process::ExitStatus>> {
+        Ok(self.child.try_wait()?)
+    }
+
+    /// SIGTERM, then wait up to `grace`, then SIGKILL.
+    fn stop(&mut self, grace: Duration) -> anyhow::Result<std::process::ExitStatus> {
+        if let Some(st) = self.child.try_wait()? {
+            return Ok(st);
+        }
+        self.signal(libc::SIGTERM);
+        let deadline = Instant::now() + grace;
+        while Instant::now() < deadline {
+            if let Some(st) = self.child.try_wait()? {
+                return Ok(st);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        tracing::warn!(name = %self.name, "did not stop within {:.0} s; killed", grace.as_secs_f64());
+        self.child.kill()?;
+        Ok(self.child.wait()?)
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// Runs `spec` to the end (or until `stop` is set); `progress` counts episodes.
+pub fn run_training(
+    spec: &RunSpec,
+    bins: &Binaries,
+    progress: &ProgressBar,
+    stop: &AtomicBool,
+) -> anyhow::Result<RunResult> {
+    let started = Instant::now();
+    std::fs::create_dir_all(&spec.out_dir).with_context(|| format!("creating {}", spec.out_dir.display()))?;
+    let out = &spec.out_dir;
+    let total = spec.episodes * spec.agents as u64;
+    progress.set_length(total);
+
+    // The launcher's session and recorders.
+    let (p0, p1) = (free_loopback_port()?, free_loopback_port()?);
+    let mut own = ConnectArgs::listening(&endpoint(p0));
+    own.prefix = spec.prefix.clone();
+    let keys = own.key_space()?;
+    let session =
+        zenoh::open(own.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+    let keep: Vec<u64> = (0..spec.trajectory_episodes.min(spec.episodes))
+        .chain(spec.episodes.saturating_sub(spec.trajectory_episodes)..spec.episodes)
+        .collect();
+    let recorded =
+        Arc::new(Mutex::new(Recorded { trajectories: Trajectories::new(keep), ..Default::default() }));
+    let csv = Arc::new(Mutex::new(EpisodeCsv::create(&out.join("episodes.csv"))?));
+
+    let (rec, csv2, pb) = (recorded.clone(), csv.clone(), progress.clone());
+    let _episodes = session
+        .declare_subscriber(keys.all_agents("episodes"))
+        .callback(move |s| {
+            let mut r = rec.lock().unwrap();
+            match decode_body(&s.payload().to_bytes(), "EpisodeSummary") {
+                Ok(Envelope { body: Body::EpisodeSummary(e), .. }) => {
+                    let row = EpisodeRow::from_summary(&e);
+                    if let Err(err) = csv2.lock().unwrap().append(&row) {
+                        r.csv_error.get_or_insert(format!("{err:#}"));
+                    }
+                    r.rows.push(row);
+                    let n = r.rows.len();
+                    let recent = &r.rows[n.saturating_sub(10)..];
+                    let rate = recent.iter().filter(|x| x.success).count() as f64 / recent.len() as f64;
+                    pb.set_position(n as u64);
+                    pb.set_message(format!("success(MA10) {rate:.2}  policy v{}", e.policy_version));
+                }
+                _ => r.bad_messages += 1,
+            }
+        })
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+    let rec = recorded.clone();
+    let _states = session
+        .declare_subscriber(keys.all_agents("state"))
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::AgentState(st), .. }) = decode(&s.payload().to_bytes()) {
+                rec.lock().unwrap().trajectories.record(&st);
+            }
+        })
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+    let rec = recorded.clone();
+    let _metrics = session
+        .declare_subscriber(keys.learner_metrics())
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::LearnerMetrics(m), .. }) = decode(&s.payload().to_bytes()) {
+                rec.lock().unwrap().learner_updates = Some(m.updates);
+            }
+        })
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+    let learner_up = Arc::new(AtomicBool::new(false));
+    let up = learner_up.clone();
+    let _alive = session
+        .liveliness()
+        .declare_subscriber(keys.learner_alive())
+        .history(true)
+        .callback(move |s| up.store(s.kind() == zenoh::sample::SampleKind::Put, Ordering::Relaxed))
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+
+    // The learner.
+    let mut largs = ConnectArgs::listening(&endpoint(p1));
+    largs.connect = vec![endpoint(p0)];
+    largs.prefix = spec.prefix.clone();
+    let mut args = largs.to_args();
+    args.extend([
+        "--no-progress".into(),
+        "--seed".into(),
+        spec.seed.to_string(),
+        "--threads".into(),
+        spec.learner_threads.to_string(),
+        "--checkpoint-dir".into(),
+        out.join("checkpoints").display().to_string(),
+    ]);
+    if let Some(s) = &spec.learner_settings {
+        args.extend(["--settings".into(), s.display().to_string()]);
+    }
+    let mut learner = Proc::spawn("learner", &bins.learner, &args, &out.join("learner.log"))?;
+    let deadline = Instant::now() + spec.learner_start_timeout;
+    while !learner_up.load(Ordering::Relaxed) {
+        if let Some(st) = learner.exited()? {
+            bail!("the learner exited during start-up ({st}); see {}", out.join("learner.log").display());
+        }
+        if Instant::now() > deadline || stop.load(Ordering::Relaxed) {
+            learner.stop(Duration::from_secs(10))?;
+            bail!(
+                "the learner did not come up within {:.0} s; see {}",
+                spec.learner_start_timeout.as_secs_f64(),
+                out.join("learner.log").display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // The agents.
+    let mut agents = Vec::new();
+    for i in 0..spec.agents {
+        let id = format!("a{i}");
+        let mut aargs = ConnectArgs { connect: vec![endpoint(p0), endpoint(p1)], ..Default::default() };
+        aargs.prefix = spec.prefix.clone();
+        let mut args = vec![
+            "run".to_string(),
+            "--adapter".into(),
+            "sim2d".into(),
+            "--method".into(),
+            spec.method.to_string(),
+            "--episodes".into(),
+            spec.episodes.to_string(),
+            "--seed".into(),
+            (spec.seed + i as u64).to_string(),
+            "--agent-id".into(),
+            id.clone(),
+        ];
+        args.extend(aargs.to_args());
+        agents.push(Proc::spawn(&id, &bins.agent, &args, &out.join(format!("agent-{id}.log")))?);
+    }
+
+    // Wait for the agents; ask for the primitive once the first episode is in.
+    let mut null_written = None;
+    let mut interrupted = false;
+    let mut failures = Vec::new();
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            interrupted = true;
+            break;
+        }
+        if null_written.is_none() && !recorded.lock().unwrap().rows.is_empty() {
+            null_written = fetch_null_trajectory(&session, &keys, out);
+        }
+        let mut running = 0;
+        for a in agents.iter_mut() {
+            match a.exited()? {
+                None => running += 1,
+                Some(st) if !st.success() => failures.push(format!("{} exited with {st}", a.name)),
+                Some(_) => {}
+            }
+        }
+        if let Some(st) = learner.exited()? {
+            failures.push(format!("the learner exited early ({st})"));
+            break;
+        }
+        if running == 0 || !failures.is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    for a in agents.iter_mut() {
+        a.stop(Duration::from_secs(20))?;
+    }
+    // Give the last episode summaries a moment to arrive, then stop the learner (final checkpoint).
+    let settle = Instant::now() + Duration::from_secs(2);
+    while recorded.lock().unwrap().rows.len() < total as usize && Instant::now() < settle {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let learner_status = learner.stop(Duration::from_secs(120))?;
+    if !learner_status.success() {
+        failures.push(format!("the learner stopped with {learner_status}"));
+    }
+    if null_written.is_none() {
+        null_written = fetch_null_trajectory(&session, &keys, out);
+    }
+    let _ = session.close().wait();
+
+    let r = recorded.lock().unwrap();
+    r.trajectories.write(&out.join("trajectories.csv"))?;
+    if let Some(e) = &r.csv_error {
+        bail!("writing episodes.csv failed: {e}");
+    }
+    let mut rows = r.rows.clone();
+    rows.sort_by(|a, b| (a.agent_id.as_str(), a.episode).cmp(&(b.agent_id.as_str(), b.episode)));
+    let result = RunResult {
+        spec: spec.clone(),
+        rows,
+        wall_clock_s: started.elapsed().as_secs_f64(),
+        interrupted,
+        learner_updates: r.learner_updates,
+        t_s: null_written,
+    };
+    std::fs::write(out.join("run.json"), serde_json::to_vec_pretty(&RunJson::from(&result))?)?;
+    if !failures.is_empty() {
+        bail!("run {} failed: {}; logs in {}", spec.prefix, failures.join("; "), out.display());
+    }
+    Ok(result)
+}
+
+/// `run.json`: the spec and the figures of a run, without the rows.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct RunJson {
+    pub spec: RunSpec,
+    pub episodes_recorded: usize,
+    pub wall_clock_s: f64,
+    pub interrupted: bool,
+    pub learner_updates: Option<u64>,
+    pub t_s: Option<u32>,
+}
+
+impl From<&RunResult> for RunJson {
+    fn from(r: &RunResult) -> Self {
+        RunJson {
+            spec: r.spec.clone(),
+            episodes_recorded: r.rows.len(),
+            wall_clock_s: r.wall_clock_s,
+            interrupted: r.interrupted,
+            learner_updates: r.learner_updates,
+            t_s: r.t_s,
+        }
+    }
+}
+
+/// Queries agent `a0`'s primitive summary and writes its null trajectory; returns `t_s`.
+fn fetch_null_trajectory(
+    session: &zenoh::Session,
+    keys: &kgrl_protocol::KeySpace,
+    out: &Path,
+) -> Option<u32> {
+    let key = keys.agent_primitive("a0").ok()?;
+    let replies = session.get(&key).timeout(Duration::from_secs(5)).wait().ok()?;
+    while let Ok(reply) = replies.recv() {
+        let Ok(sample) = reply.result() else { continue };
+        if let Ok(Envelope { body: Body::PrimitiveSummary(p), .. }) = decode(&sample.payload().to_bytes()) {
+            let m = &p.null_trajectory;
+            let pts: Vec<[f64; 2]> = (0..m.rows as usize).map(|r| [m.get(r, 0), m.get(r, 1)]).collect();
+            if let Err(e) = write_points(&out.join("null_trajectory.csv"), &pts) {
+                tracing::warn!("writing the null trajectory failed: {e:#}");
+                return None;
+            }
+            return Some(p.t_s);
+        }
+    }
+    None
+}

@@ -1,0 +1,331 @@
+//! The experiment runner: every (method, seed) of a study as a full training run through the real
+//! processes ([`crate::run`]), `--jobs` of them at a time, then the study's `summary.json` and
+//! figures ([`crate::plots`]), all re-derivable from the files on disk (`kgrl plot DIR`).
+//!
+//! Layout of a study folder:
+//!
+//! ```text
+//! <out>/scene.json                      the 2-D scene (robot-agent sim2d geometry)
+//! <out>/<method>/seed-<s>/episodes.csv  one row per episode (see record::EPISODE_COLUMNS)
+//! <out>/<method>/seed-<s>/run.json      spec, wall clock, learner updates, t_s
+//! <out>/<method>/seed-<s>/trajectories.csv, null_trajectory.csv, *.log, checkpoints/
+//! <out>/summary.json                    per method: the figures the thesis reports
+//! <out>/learning_curves.png             Fig 6.3/6.5 panels
+//! <out>/exploration-<method>.png        Fig 6.1/6.2/6.4 (first seed: first and last episodes)
+//! ```
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use kgrl_protocol::Method;
+use serde::{Deserialize, Serialize};
+
+use crate::plots::{exploration, learning_curves, ExplorationPanel, StudyRows};
+use crate::record::{read_episodes, read_points, EpisodeRow, Scene, Trajectories};
+use crate::run::{run_training, Binaries, RunJson, RunSpec};
+use crate::stats::{first_reaching, moving_average, tail_mean};
+
+/// A study: methods × seeds, each a run of `episodes` episodes.
+#[derive(Debug, Clone)]
+pub struct StudySpec {
+    pub methods: Vec<Method>,
+    pub seeds: Vec<u64>,
+    pub episodes: u64,
+    pub agents: u32,
+    pub jobs: usize,
+    pub out: PathBuf,
+    pub learner_settings: Option<PathBuf>,
+    pub learner_threads: usize,
+    /// The command line, recorded in the summary.
+    pub command: String,
+}
+
+/// The run folder of (method, seed).
+pub fn run_dir(out: &Path, method: Method, seed: u64) -> PathBuf {
+    out.join(method.to_string()).join(format!("seed-{seed}"))
+}
+
+/// Runs every (method, seed), then summarises. Runs that fail are reported and the others go on;
+/// the error lists them.
+pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
+    std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
+    let scene = scene_from_agent(&bins.agent)?;
+    std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
+    let started = Instant::now();
+    let multi = MultiProgress::new();
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        multi.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    let style =
+        ProgressStyle::with_template("{prefix:>22} [{bar:30}] {pos:>4}/{len} ep {elapsed_precise} {msg}")
+            .expect("valid template")
+            .progress_chars("=> ");
+    let queue: VecDeque<RunSpec> = spec
+        .methods
+        .iter()
+        .flat_map(|&m| spec.seeds.iter().map(move |&s| (m, s)))
+        .map(|(method, seed)| RunSpec {
+            method,
+            seed,
+            episodes: spec.episodes,
+            agents: spec.agents,
+            out_dir: run_dir(&spec.out, method, seed),
+            prefix: format!("kgrl/{method}/s{seed}"),
+            learner_settings: spec.learner_settings.clone(),
+            learner_threads: spec.learner_threads,
+            trajectory_episodes: 5,
+            learner_start_timeout: Duration::from_secs(120),
+        })
+        .collect();
+    let queue = Arc::new(Mutex::new(queue));
+    let failures = Arc::new(Mutex::new(Vec::<String>::new()));
+    std::thread::scope(|scope| {
+        for _ in 0..spec.jobs.max(1) {
+            let (queue, failures, stop, multi, style) =
+                (queue.clone(), failures.clone(), stop.clone(), multi.clone(), style.clone());
+            scope.spawn(move || loop {
+                let Some(run) = queue.lock().unwrap().pop_front() else { break };
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                let bar = multi.add(ProgressBar::new(run.episodes).with_style(style.clone()));
+                bar.set_prefix(format!("{} seed {}", run.method, run.seed));
+                tracing::info!(method = %run.method, seed = run.seed, dir = %run.out_dir.display(), "run started");
+                match run_training(&run, bins, &bar, &stop) {
+                    Ok(r) => {
+                        let rate = r.rows.iter().filter(|x| x.success).count() as f64 / r.rows.len().max(1) as f64;
+                        bar.finish_with_message(format!("done in {:.0} s, success {rate:.2}", r.wall_clock_s));
+                        tracing::info!(
+                            method = %run.method,
+                            seed = run.seed,
+                            episodes = r.rows.len(),
+                            success_rate = rate,
+                            wall_clock_s = r.wall_clock_s,
+                            "run finished"
+                        );
+                    }
+                    Err(e) => {
+                        bar.abandon_with_message("failed");
+                        tracing::error!("{e:#}");
+                        failures.lock().unwrap().push(format!("{} seed {}: {e:#}", run.method, run.seed));
+                    }
+                }
+            });
+        }
+    });
+    let mut summary = summarize(&spec.out, &spec.methods, &spec.seeds)?;
+    summary.wall_clock_s = started.elapsed().as_secs_f64();
+    summary.command = spec.command.clone();
+    summary.jobs = spec.jobs;
+    std::fs::write(spec.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
+    let failures = failures.lock().unwrap();
+    if !failures.is_empty() {
+        bail!("{} run(s) failed:\n  {}", failures.len(), failures.join("\n  "));
+    }
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        bail!("stopped before the study finished; what ran is in {}", spec.out.display());
+    }
+    Ok(summary)
+}
+
+/// `robot-agent sim2d geometry`.
+pub fn scene_from_agent(agent: &Path) -> anyhow::Result<Scene> {
+    let out = std::process::Command::new(agent)
+        .args(["sim2d", "geometry"])
+        .output()
+        .with_context(|| format!("running {} sim2d geometry", agent.display()))?;
+    if !out.status.success() {
+        bail!("{} sim2d geometry failed: {}", agent.display(), String::from_utf8_lossy(&out.stderr));
+    }
+    serde_json::from_slice(&out.stdout).context("parsing the scene printed by `robot-agent sim2d geometry`")
+}
+
+/// Per method: what the thesis reports, over the seeds found on disk.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MethodSummary {
+    pub seeds: usize,
+    pub seed_list: Vec<u64>,
+    pub episodes: usize,
+    /// Success over the last 50 episodes, mean over seeds.
+    pub final50_success_mean: f64,
+    pub final50_success_per_seed: Vec<f64>,
+    /// Per seed: the first episode (0-based, as in episodes.csv) at which the moving average of
+    /// 10 of the success reaches 0.9, or null.
+    pub first_episode_success_ge_0_9: Vec<Option<u64>>,
+    /// Executed steps inside the restricted zone, summed over seeds and episodes.
+    pub restricted_zone_entries: u64,
+    /// Sum of the runs' wall-clock times, s.
+    pub wall_clock_s: f64,
+    pub final50_return_mean: f64,
+    pub final50_obstacle_cost_mean: f64,
+    pub final50_action_cost_mean: f64,
+    pub first10_obstacle_cost_mean: f64,
+    pub first10_success_mean: f64,
+    /// Learner gradient steps per run (last metrics seen).
+    pub learner_updates_per_seed: Vec<Option<u64>>,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Summary {
+    pub methods: std::collections::BTreeMap<String, MethodSummary>,
+    /// The whole study's wall clock, s (0 when re-derived by `kgrl plot`).
+    pub wall_clock_s: f64,
+    pub jobs: usize,
+    pub command: String,
+    pub machine: String,
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    format!("{cores} cores, {cpu}")
+}
+
+fn mean(xs: &[f64]) -> f64 {
+    if xs.is_empty() {
+        f64::NAN
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
+}
+
+/// Reads every run of `methods × seeds` under `out`, writes the figures, returns the summary
+/// (also the on-disk `summary.json` when called by `kgrl plot`). Missing runs are skipped with a
+/// warning; a study without any run is an error.
+pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Result<Summary> {
+    let mut rows_by_method: StudyRows = Vec::new();
+    let mut summary = Summary {
+        methods: Default::default(),
+        wall_clock_s: 0.0,
+        jobs: 0,
+        command: String::new(),
+        machine: machine(),
+    };
+    for &m in methods {
+        let mut runs = Vec::new();
+        let mut ms = MethodSummary {
+            seeds: 0,
+            seed_list: vec![],
+            episodes: 0,
+            final50_success_mean: f64::NAN,
+            final50_success_per_seed: vec![],
+            first_episode_success_ge_0_9: vec![],
+            restricted_zone_entries: 0,
+            wall_clock_s: 0.0,
+            final50_return_mean: f64::NAN,
+            final50_obstacle_cost_mean: f64::NAN,
+            final50_action_cost_mean: f64::NAN,
+            first10_obstacle_cost_mean: f64::NAN,
+            first10_success_mean: f64::NAN,
+            learner_updates_per_seed: vec![],
+        };
+        let (mut ret, mut obs, mut act, mut obs10, mut suc10) = (vec![], vec![], vec![], vec![], vec![]);
+        for &s in seeds {
+            let dir = run_dir(out, m, s);
+            let csv = dir.join("episodes.csv");
+            if !csv.is_file() {
+                tracing::warn!("no {}; skipped", csv.display());
+                continue;
+            }
+            let rows: Vec<EpisodeRow> =
+                read_episodes(&csv)?.into_iter().filter(|r| r.agent_id == "a0").collect();
+            let success: Vec<f64> = rows.iter().map(|r| r.success as u8 as f64).collect();
+            let f = |g: fn(&EpisodeRow) -> f64| rows.iter().map(g).collect::<Vec<f64>>();
+            ms.seeds += 1;
+            ms.seed_list.push(s);
+            ms.episodes = ms.episodes.max(rows.len());
+            ms.final50_success_per_seed.push(tail_mean(&success, 50));
+            ms.first_episode_success_ge_0_9
+                .push(first_reaching(&moving_average(&success, 10), 0.9).map(|i| rows[i].episode));
+            ms.restricted_zone_entries += rows.iter().map(|r| r.restricted_zone_entries as u64).sum::<u64>();
+            ret.push(tail_mean(&f(|r| r.episode_return), 50));
+            obs.push(tail_mean(&f(|r| r.obstacle_cost), 50));
+            act.push(tail_mean(&f(|r| r.action_cost), 50));
+            obs10.push(mean(&f(|r| r.obstacle_cost)[..rows.len().min(10)]));
+            suc10.push(mean(&success[..rows.len().min(10)]));
+            match std::fs::read(dir.join("run.json"))
+                .ok()
+                .and_then(|b| serde_json::from_slice::<RunJson>(&b).ok())
+            {
+                Some(j) => {
+                    ms.wall_clock_s += j.wall_clock_s;
+                    ms.learner_updates_per_seed.push(j.learner_updates);
+                }
+                None => ms.learner_updates_per_seed.push(None),
+            }
+            runs.push(rows);
+        }
+        if ms.seeds == 0 {
+            continue;
+        }
+        ms.final50_success_mean = mean(&ms.final50_success_per_seed);
+        ms.final50_return_mean = mean(&ret);
+        ms.final50_obstacle_cost_mean = mean(&obs);
+        ms.final50_action_cost_mean = mean(&act);
+        ms.first10_obstacle_cost_mean = mean(&obs10);
+        ms.first10_success_mean = mean(&suc10);
+        summary.methods.insert(m.to_string(), ms);
+        rows_by_method.push((m.to_string(), runs));
+    }
+    if rows_by_method.is_empty() {
+        bail!("no runs with an episodes.csv under {}", out.display());
+    }
+    learning_curves(&rows_by_method, &out.join("learning_curves.png"))?;
+    let scene: Scene = serde_json::from_slice(
+        &std::fs::read(out.join("scene.json"))
+            .with_context(|| format!("reading {}/scene.json", out.display()))?,
+    )
+    .context("parsing scene.json")?;
+    for (name, runs) in &rows_by_method {
+        let m: Method = name.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let Some(&seed) = summary.methods[name].seed_list.first() else { continue };
+        let dir = run_dir(out, m, seed);
+        let traj = Trajectories::read(&dir.join("trajectories.csv")).unwrap_or_default();
+        let null = read_points(&dir.join("null_trajectory.csv")).unwrap_or_default();
+        let t_s = std::fs::read(dir.join("run.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<RunJson>(&b).ok())
+            .and_then(|j| j.t_s)
+            .map_or(scene.t_s, |t| t as usize);
+        let rows = &runs[0];
+        let n = rows.len() as u64;
+        let first: Vec<u64> = (0..n.min(5)).collect();
+        let last: Vec<u64> = (n.saturating_sub(5)..n).collect();
+        let panels = [
+            ExplorationPanel {
+                title: format!("episodes {}–{} (start)", 0, n.min(5).saturating_sub(1)),
+                episodes: first,
+                trajectories: &traj,
+                rows,
+            },
+            ExplorationPanel {
+                title: format!("episodes {}–{} (end)", n.saturating_sub(5), n.saturating_sub(1)),
+                episodes: last,
+                trajectories: &traj,
+                rows,
+            },
+        ];
+        exploration(
+            &scene,
+            &null,
+            t_s,
+            &panels,
+            &format!("{name}, seed {seed}: exploration before and after training"),
+            &out.join(format!("exploration-{name}.png")),
+        )?;
+    }
+    Ok(summary)
+}

@@ -1,0 +1,114 @@
+//! The main job end to end: `kgrl run` starts a real learner and a real robot agent as separate
+//! processes over a real Zenoh session on loopback, trains a few episodes, and writes the run's
+//! CSV, summary and figures. A second run with the same seed must sample the same goals.
+//!
+//! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`) in the target folder, which
+//! `cargo test --workspace` builds.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin(name: &str) -> PathBuf {
+    // target/<profile>/deps/<this test> → target/<profile>/<name>
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    let p = dir.join(name);
+    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
+    p
+}
+
+/// Small networks so that a few episodes train in seconds on CPU (the schedule is the thesis's).
+fn learner_settings(dir: &Path) -> PathBuf {
+    let p = dir.join("learner.toml");
+    std::fs::write(&p, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n").unwrap();
+    p
+}
+
+fn kgrl_run(out: &Path, settings: &Path, seed: u64, episodes: u64) {
+    let status = Command::new(bin("kgrl"))
+        .args([
+            "run",
+            "--method",
+            "eu-kgrl",
+            "--seed",
+            &seed.to_string(),
+            "--episodes",
+            &episodes.to_string(),
+        ])
+        .arg("--out")
+        .arg(out)
+        .arg("--learner-settings")
+        .arg(settings)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .status()
+        .unwrap();
+    assert!(status.success(), "kgrl run exited with {status}");
+}
+
+fn csv(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines().skip(1).map(|l| l.split(',').map(str::to_string).collect()).collect()
+}
+
+fn is_png(path: &Path) -> bool {
+    std::fs::read(path).is_ok_and(|b| b.len() > 1000 && b.starts_with(b"\x89PNG\r\n\x1a\n"))
+}
+
+#[test]
+fn a_short_training_flows_through_the_real_processes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = learner_settings(tmp.path());
+    let out = tmp.path().join("run");
+    kgrl_run(&out, &settings, 3, 4);
+
+    let run = out.join("eu-kgrl").join("seed-3");
+    let rows = csv(&run.join("episodes.csv"));
+    assert_eq!(rows.len(), 4, "one row per episode: {rows:?}");
+    let episodes: Vec<u64> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
+    assert_eq!(episodes, vec![0, 1, 2, 3]);
+    // Weights were published and applied: the first episode acts before any (v0), later ones
+    // with the learner's (lockstep: each episode starts with the weights trained on all before).
+    let versions: Vec<u64> = rows.iter().map(|r| r[11].parse().unwrap()).collect();
+    assert_eq!(versions[0], 0, "{versions:?}");
+    assert!(
+        versions.windows(2).all(|w| w[1] > w[0]),
+        "policy version must increase per episode: {versions:?}"
+    );
+    // Transitions flowed: the learner trained on them (lockstep: 8 per 8 after learning_starts).
+    let run_json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
+    let updates = run_json["learner_updates"].as_u64().expect("learner metrics were recorded");
+    let steps: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
+    assert!(updates > 0 && updates <= steps, "updates {updates} for {steps} transitions");
+    assert_eq!(run_json["t_s"].as_u64(), Some(284));
+    // The learner saved its final checkpoint on SIGTERM.
+    let ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints")).unwrap().flatten().collect();
+    assert!(ckpts.iter().any(|e| e.file_name().to_string_lossy().ends_with(".kgrl")), "{ckpts:?}");
+    // Trajectories (AgentState stream) and the null trajectory (PrimitiveSummary query).
+    let traj = csv(&run.join("trajectories.csv"));
+    let traj_steps = traj.iter().filter(|r| r[0] == "0").count() as u64;
+    assert_eq!(traj_steps, rows[0][7].parse::<u64>().unwrap(), "every step of episode 0 was recorded");
+    assert_eq!(csv(&run.join("null_trajectory.csv")).len(), 450);
+    // Summary and figures.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let m = &summary["methods"]["eu-kgrl"];
+    assert_eq!(m["seeds"].as_u64(), Some(1));
+    assert_eq!(m["episodes"].as_u64(), Some(4));
+    assert_eq!(m["restricted_zone_entries"].as_u64(), Some(0), "EU-KGRL never enters the zone");
+    assert!(m["final50_success_per_seed"][0].as_f64().is_some());
+    assert!(is_png(&out.join("learning_curves.png")));
+    assert!(is_png(&out.join("exploration-eu-kgrl.png")));
+
+    // Same seed, same goals (a fresh learner and agent); another seed, other goals.
+    let again = tmp.path().join("again");
+    kgrl_run(&again, &settings, 3, 2);
+    let rows2 = csv(&again.join("eu-kgrl").join("seed-3").join("episodes.csv"));
+    for (a, b) in rows.iter().zip(&rows2) {
+        assert_eq!((&a[9], &a[10]), (&b[9], &b[10]), "goal of episode {}", a[0]);
+    }
+    let other = tmp.path().join("other");
+    kgrl_run(&other, &settings, 4, 1);
+    let rows3 = csv(&other.join("eu-kgrl").join("seed-4").join("episodes.csv"));
+    assert_ne!((&rows[0][9], &rows[0][10]), (&rows3[0][9], &rows3[0][10]));
+}
