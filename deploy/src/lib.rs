@@ -7,8 +7,10 @@
 //! * [`study`] — the experiment runner (methods × seeds, `--jobs`), `summary.json`;
 //! * [`record`] — what the launcher records (episode CSV, trajectories) and reads back;
 //! * [`plots`] — the study's PNG figures (plotters);
-//! * [`stats`] — moving averages and confidence bands.
+//! * [`stats`] — moving averages and confidence bands;
+//! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`).
 
+pub mod operator;
 pub mod plots;
 pub mod record;
 pub mod run;

@@ -5,6 +5,7 @@
 //! kgrl run [--method eu-kgrl] [--seed 0] [--episodes 250] [--agents 1] [--out runs/main]
 //! kgrl experiment sim --methods kgrl,eu-kgrl,eu-kgrl-corrected,residual --seeds 10 --episodes 250 [--jobs 2]
 //! kgrl plot DIR [--methods …] [--seeds N]
+//! kgrl operator [--agent ID] [connection flags]      # start/stop/e-stop/pause from the keyboard
 //! ```
 
 use std::io::IsTerminal;
@@ -33,6 +34,15 @@ enum Cmd {
     Experiment {
         #[command(subcommand)]
         which: Experiment,
+    },
+    /// Human in the loop: read commands from the keyboard (one per line: start, stop, estop,
+    /// pause, resume, label EP success|failure, reward EP VALUE, quit) and send them.
+    Operator {
+        /// Send to this agent only (training pause/resume always goes to everyone).
+        #[arg(long)]
+        agent: Option<String>,
+        #[command(flatten)]
+        net: kgrl_deploy::ConnectArgs,
     },
     /// Re-derive summary.json and the figures of a study folder from its CSV files.
     Plot {
@@ -197,6 +207,28 @@ fn main() -> anyhow::Result<()> {
             let s = run_study(&spec, &bins, stop_on_signal()?)?;
             print_summary(&s);
             println!("results in {}", a.out.display());
+        }
+        Cmd::Operator { agent, net } => {
+            use zenoh::Wait;
+            if let Some(a) = &agent {
+                kgrl_protocol::keys::check_id(a).map_err(|e| anyhow::anyhow!("--agent: {e}"))?;
+            }
+            let keys = net.key_space()?;
+            let session =
+                zenoh::open(net.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+            eprintln!("operator: one command per line (start, stop, estop, pause, resume, label EP success|failure, reward EP VALUE, quit)");
+            let stdin = std::io::stdin();
+            let sent = kgrl_deploy::operator::run(
+                &session,
+                &keys,
+                agent.as_deref(),
+                stdin.lock(),
+                std::io::stdout(),
+            )?;
+            // Let the last put leave before the session closes.
+            std::thread::sleep(std::time::Duration::from_millis(200));
+            session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+            eprintln!("operator: {sent} command(s) sent");
         }
         Cmd::Plot { dir, methods, seeds } => {
             let seeds: Vec<u64> = (0..seeds).collect();

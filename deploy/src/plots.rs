@@ -102,15 +102,19 @@ fn draw_panel(area: &Area<'_>, title: &str, study: &StudyRows, curves: &Curves) 
     let bands: Vec<(usize, Vec<(f64, f64)>)> =
         study.iter().enumerate().map(|(i, (m, _))| (i, band(&curves[m]))).collect();
     let len = bands.iter().map(|(_, b)| b.len()).max().unwrap_or(1).max(2);
+    // The y range follows the means (bands are clipped to it): with few seeds the t-based band
+    // is very wide and would flatten every curve.
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for (_, b) in &bands {
-        for &(m, h) in b {
+        for &(m, _) in b {
             if m.is_finite() {
-                lo = lo.min(m - h);
-                hi = hi.max(m + h);
+                lo = lo.min(m);
+                hi = hi.max(m);
             }
         }
     }
+    let widen = 0.25 * (hi - lo).max(1e-3);
+    (lo, hi) = (lo - widen, hi + widen);
     if !lo.is_finite() || !hi.is_finite() {
         (lo, hi) = (0.0, 1.0);
     }

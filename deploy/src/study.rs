@@ -154,8 +154,8 @@ pub struct MethodSummary {
     /// Success over the last 50 episodes, mean over seeds.
     pub final50_success_mean: f64,
     pub final50_success_per_seed: Vec<f64>,
-    /// Per seed: the first episode (0-based, as in episodes.csv) at which the moving average of
-    /// 10 of the success reaches 0.9, or null.
+    /// Per seed: the first episode (0-based, as in episodes.csv; at least 9, a full window) at
+    /// which the moving average of 10 of the success reaches 0.9, or null.
     pub first_episode_success_ge_0_9: Vec<Option<u64>>,
     /// Executed steps inside the restricted zone, summed over seeds and episodes.
     pub restricted_zone_entries: u64,
@@ -248,8 +248,10 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
             ms.seed_list.push(s);
             ms.episodes = ms.episodes.max(rows.len());
             ms.final50_success_per_seed.push(tail_mean(&success, 50));
+            // The moving average of 10 counts from the 10th episode on (a full window).
+            let ma = moving_average(&success, 10);
             ms.first_episode_success_ge_0_9
-                .push(first_reaching(&moving_average(&success, 10), 0.9).map(|i| rows[i].episode));
+                .push(first_reaching(ma.get(9..).unwrap_or(&[]), 0.9).map(|i| rows[i + 9].episode));
             ms.restricted_zone_entries += rows.iter().map(|r| r.restricted_zone_entries as u64).sum::<u64>();
             ret.push(tail_mean(&f(|r| r.episode_return), 50));
             obs.push(tail_mean(&f(|r| r.obstacle_cost), 50));

@@ -56,6 +56,8 @@ pub struct EpisodeRecord {
     pub restricted_zone_entries: u32,
     /// The policy was stale and the episode ran with ζ = 0.
     pub null_space_fallback: bool,
+    /// The episode was ended by an emergency stop (it also counts as truncated).
+    pub estopped: bool,
 }
 
 /// Latest-only slot for policy weights: the network side overwrites, the control loop takes.
@@ -137,6 +139,9 @@ pub struct ControlLoop<T: Task> {
     start: [f64; 6],
     /// Executed poses of the last episode (for plots; capacity reserved up front).
     pub executed: Vec<[f64; 2]>,
+    /// Emergency stop, checked before every step (set from the operator's `EStop`): the episode
+    /// ends at once and nothing more is commanded.
+    pub estop: Arc<AtomicBool>,
 }
 
 impl<T: Task> ControlLoop<T> {
@@ -172,6 +177,7 @@ impl<T: Task> ControlLoop<T> {
             p_cmd: [0.0; 6],
             start,
             executed: Vec::with_capacity(horizon + 1),
+            estop: Arc::new(AtomicBool::new(false)),
         }
     }
 
@@ -225,6 +231,11 @@ impl<T: Task> ControlLoop<T> {
         };
         let mut next_deadline = Instant::now();
         for n in 1..=horizon {
+            if self.estop.load(Ordering::Relaxed) {
+                rec.estopped = true;
+                rec.truncated = true;
+                break;
+            }
             // Policy: ζ ∈ [−1, 1]^A (or 0 when the policy is stale).
             if fallback {
                 self.action[..ad].fill(0.0);

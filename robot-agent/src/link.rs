@@ -30,8 +30,9 @@ use std::time::{Duration, Instant};
 
 use crossbeam_queue::ArrayQueue;
 use kgrl_protocol::{
-    decode, decode_body, encode, AgentState, AgentStatus, Body, Envelope, EpisodeSummary, Header, KeySpace,
-    LinkState, Method, Phase, PrimitiveSummary, SuccessSource, Transition, TransitionBatch,
+    decode, decode_body, encode, AgentState, AgentStatus, Body, CommandKind, CommandTarget, Envelope,
+    EpisodeSummary, Header, KeySpace, LinkState, Method, Phase, PrimitiveSummary, SuccessSource, Transition,
+    TransitionBatch,
 };
 use zenoh::Wait;
 
@@ -55,6 +56,8 @@ pub struct LinkConfig {
     pub status_every: Duration,
     /// Served on `<prefix>/agent/<id>/primitive`.
     pub primitive: Option<PrimitiveSummary>,
+    /// Run episodes from the start (`false`: wait for the operator's `Start`).
+    pub start_running: bool,
 }
 
 /// Counters of the link, shared with the agent's status.
@@ -75,6 +78,72 @@ pub struct LinkCounters {
     /// The learner's liveliness token is visible.
     pub learner_alive: AtomicBool,
     pub states_published: AtomicU64,
+    /// Operator commands (thesis §4.3), set by the command subscriber.
+    pub operator: Arc<OperatorFlags>,
+}
+
+/// What the operator's `Command`s asked for; read by the agent's main loop and (e-stop) by the
+/// control thread at every step.
+#[derive(Debug)]
+pub struct OperatorFlags {
+    /// Run episodes (cleared by an e-stop; set by `Start`).
+    pub running: AtomicBool,
+    /// Stop after the current episode (`Stop`).
+    pub stop: AtomicBool,
+    /// Emergency stop: the control loop ends the episode at once and commands nothing more.
+    pub estop: Arc<AtomicBool>,
+    /// `PauseTraining`: the learner does not train, so the agent does not wait for it.
+    pub training_paused: AtomicBool,
+    pub commands: AtomicU64,
+}
+
+impl Default for OperatorFlags {
+    fn default() -> Self {
+        Self::new(true)
+    }
+}
+
+impl OperatorFlags {
+    pub fn new(running: bool) -> Self {
+        Self {
+            running: AtomicBool::new(running),
+            stop: AtomicBool::new(false),
+            estop: Arc::new(AtomicBool::new(false)),
+            training_paused: AtomicBool::new(false),
+            commands: AtomicU64::new(0),
+        }
+    }
+
+    /// Applies one command meant for this agent.
+    pub fn apply(&self, kind: &CommandKind) {
+        self.commands.fetch_add(1, Ordering::Relaxed);
+        match kind {
+            CommandKind::Start => {
+                self.estop.store(false, Ordering::Relaxed);
+                self.running.store(true, Ordering::Relaxed);
+                tracing::info!("operator: start");
+            }
+            CommandKind::Stop => {
+                self.stop.store(true, Ordering::Relaxed);
+                tracing::info!("operator: stop after this episode");
+            }
+            CommandKind::EStop => {
+                self.estop.store(true, Ordering::Relaxed);
+                self.running.store(false, Ordering::Relaxed);
+                tracing::warn!("operator: EMERGENCY STOP (send Start to resume)");
+            }
+            CommandKind::PauseTraining(p) => {
+                self.training_paused.store(*p, Ordering::Relaxed);
+                tracing::info!("operator: training {}", if *p { "paused" } else { "resumed" });
+            }
+            CommandKind::Label { episode_id, .. } | CommandKind::ManualReward { episode_id, .. } => {
+                tracing::warn!(
+                    episode_id,
+                    "operator: labels and manual rewards are not supported yet; ignored"
+                );
+            }
+        }
+    }
 }
 
 impl LinkCounters {
@@ -98,6 +167,8 @@ pub enum LearnerSync {
     InStep { policy_version: u64 },
     /// No learner liveliness token: nothing to wait for (act on the last weights).
     NoLearner,
+    /// Training is paused by the operator (or the agent is e-stopped): nothing to wait for.
+    Paused,
     /// The deadline passed first.
     TimedOut,
 }
@@ -119,7 +190,10 @@ impl AgentLink {
         mailbox: WeightMailbox,
         loop_counters: Arc<LoopCounters>,
     ) -> anyhow::Result<Self> {
-        let counters = Arc::new(LinkCounters::default());
+        let counters = Arc::new(LinkCounters {
+            operator: Arc::new(OperatorFlags::new(cfg.start_running)),
+            ..LinkCounters::default()
+        });
         let episodes = Arc::new(ArrayQueue::new(1024));
         let stop = Arc::new(AtomicBool::new(false));
 
@@ -163,6 +237,29 @@ impl AgentLink {
             })
             .wait()
             .map_err(anyhow::Error::msg)?;
+        // Operator commands: for this agent, or for all.
+        let mut command_subs = Vec::new();
+        for key in [cfg.keys.agent_command(&cfg.agent_id)?, cfg.keys.command_all()] {
+            let (c, me) = (counters.clone(), cfg.agent_id.clone());
+            command_subs.push(
+                session
+                    .declare_subscriber(&key)
+                    .callback(move |s| match decode_body(&s.payload().to_bytes(), "Command") {
+                        Ok(Envelope { body: Body::Command(cmd), .. }) => match &cmd.target {
+                            CommandTarget::All => c.operator.apply(&cmd.kind),
+                            CommandTarget::Agent(id) if *id == me => c.operator.apply(&cmd.kind),
+                            CommandTarget::Agent(_) => {}
+                        },
+                        Ok(_) => {}
+                        Err(e) => {
+                            c.bad_messages.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!("rejected command: {e}");
+                        }
+                    })
+                    .wait()
+                    .map_err(anyhow::Error::msg)?,
+            );
+        }
         // Learner presence from its liveliness token (history: a token that exists already counts).
         let c = counters.clone();
         let alive_sub = session
@@ -223,7 +320,7 @@ impl AgentLink {
 
         let (st, ep, cn) = (stop.clone(), episodes.clone(), counters.clone());
         let handle = std::thread::Builder::new().name("agent-link".into()).spawn(move || {
-            let _keep = (weights_sub, ack_sub, alive_sub, own_token, primitive_queryable);
+            let _keep = (weights_sub, ack_sub, alive_sub, own_token, primitive_queryable, command_subs);
             run(session, cfg, steps, ep, cn, loop_counters, st)
         })?;
         Ok(Self { counters, episodes, stop, handle: Some(handle) })
@@ -245,6 +342,10 @@ impl AgentLink {
             let c = &self.counters;
             if !c.learner_alive.load(Ordering::Relaxed) {
                 return LearnerSync::NoLearner;
+            }
+            if c.operator.training_paused.load(Ordering::Relaxed) || c.operator.estop.load(Ordering::Relaxed)
+            {
+                return LearnerSync::Paused;
             }
             let version = c.ack_policy_version.load(Ordering::Relaxed);
             let have = mailbox.waiting_version().unwrap_or(0).max(in_use);
@@ -324,9 +425,19 @@ impl StatusClock {
         let rate = if dt > 0.0 { (steps - self.steps) as f64 / dt } else { 0.0 };
         (self.at, self.steps) = (Instant::now(), steps);
         let accepted = c.weights_accepted_ns.load(Ordering::Relaxed);
+        let op = &link.operator;
+        let phase = if op.estop.load(Ordering::Relaxed) {
+            Phase::EStopped
+        } else if !op.running.load(Ordering::Relaxed) {
+            Phase::Paused
+        } else if rate > 0.0 {
+            Phase::Running
+        } else {
+            Phase::Idle
+        };
         AgentStatus {
             agent_id: cfg.agent_id.clone(),
-            phase: if rate > 0.0 { Phase::Running } else { Phase::Idle },
+            phase,
             method: cfg.method,
             loop_rate_hz: rate,
             deadline_misses: c.deadline_misses.load(Ordering::Relaxed),
@@ -422,6 +533,11 @@ fn run(
                 .wait()
                 .map_err(anyhow::Error::msg)?;
             counters.published.fetch_add(batch.transitions.len() as u64, Ordering::Relaxed);
+            if unacked.is_empty() {
+                // The resend clock runs only while something is unacknowledged: a first batch
+                // after an idle spell (say, a lockstep wait) must not look overdue at once.
+                last_progress.0 = Instant::now();
+            }
             for t in batch.transitions {
                 if unacked.len() >= cfg.resend_capacity {
                     unacked.pop_front();

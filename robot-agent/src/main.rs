@@ -101,6 +101,9 @@ struct RunArgs {
     /// Period of the `AgentStatus` messages, seconds.
     #[arg(long, default_value_t = 1.0)]
     status_every_s: f64,
+    /// Do not run episodes until an operator's `Start` command arrives (`kgrl operator`).
+    #[arg(long)]
+    wait_for_start: bool,
     #[command(flatten)]
     net: kgrl_deploy::ConnectArgs,
 }
@@ -114,6 +117,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
     use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules};
     use kgrl_robot_agent::task::Sim2dTask;
+    use std::sync::atomic::Ordering;
     use std::sync::Arc;
     use std::time::Duration;
     use zenoh::Wait;
@@ -166,14 +170,28 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         state_every: args.state_every,
         status_every,
         primitive: Some(summary),
+        start_running: !args.wait_for_start,
     };
     let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+    let operator = link.counters.operator.clone();
+    control.estop = operator.estop.clone();
     let (mut successes, mut sent, mut sync_timeouts) = (0u64, 0u64, 0u64);
     for e in 0..args.episodes {
+        // Operator: hold while not running (before Start, after an e-stop); leave on Stop.
+        if !operator.running.load(Ordering::Relaxed) && !operator.stop.load(Ordering::Relaxed) {
+            tracing::info!("episode {e}: waiting for the operator's Start");
+            while !operator.running.load(Ordering::Relaxed) && !operator.stop.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        if operator.stop.load(Ordering::Relaxed) {
+            tracing::info!("stopping on the operator's request after {e} episodes");
+            break;
+        }
         if !args.free_running {
             let in_use = control.policy.version();
             match link.wait_for_learner(sent, &mailbox, in_use, lockstep_timeout) {
-                LearnerSync::InStep { .. } | LearnerSync::NoLearner => {}
+                LearnerSync::InStep { .. } | LearnerSync::NoLearner | LearnerSync::Paused => {}
                 LearnerSync::TimedOut => {
                     sync_timeouts += 1;
                     tracing::warn!(
@@ -189,6 +207,9 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             None => {}
         }
         let rec = control.run_episode(e)?;
+        if rec.estopped {
+            tracing::warn!("episode {e} ended by the emergency stop after {} steps", rec.length);
+        }
         successes += rec.success as u64;
         sent += rec.length as u64;
         while link.episodes.push(rec).is_err() {

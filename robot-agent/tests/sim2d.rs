@@ -216,3 +216,66 @@ fn random_exploration_reaches_goals_with_eu_kgrl_far_more_often_than_with_kgrl()
     assert!(eu > 0.85, "EU-KGRL random success {eu}");
     assert!(eu > kgrl + 0.1, "EU-KGRL {eu} vs KGRL {kgrl}");
 }
+
+#[test]
+fn stale_weights_fall_back_to_the_null_space_action_between_episodes() {
+    use kgrl_protocol::{Activation, PolicyArchitecture, PolicyWeights};
+    let g = Sim2dGeometry::default();
+    let p = Sim2dPrimitiveParams::default();
+    let prim = build(Method::Kgrl, &p, &g, reference(&p).unwrap()).unwrap();
+    let null = prim.null_trajectory().clone();
+    let task = Sim2dTask::new(g, Sim2dRules::default(), 3);
+    let queue = Arc::new(ArrayQueue::new(4096));
+    let mailbox = WeightMailbox::default();
+    let staleness = std::time::Duration::from_millis(200);
+    let cfg = LoopConfig {
+        mode: ActMode::Stochastic,
+        rate: Rate::AsFastAsPossible,
+        weight_staleness: Some(staleness),
+        seed: 5,
+    };
+    let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), mailbox.clone());
+    let arch = PolicyArchitecture {
+        obs_dim: 2,
+        act_dim: 2,
+        hidden: vec![16, 16],
+        activation: Activation::Relu,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+    };
+    // A policy whose mean is far from zero (tensor 5 = mean.bias), so its episodes visibly leave
+    // the null trajectory.
+    mailbox.post(PolicyWeights::from_fn(
+        1,
+        10,
+        arch,
+        |t, i| if t == 5 { 0.8 } else { (i % 7) as f32 * 0.01 },
+    ));
+    assert_eq!(lp.swap_weights().map(|r| r.is_ok()), Some(true));
+    let fresh = lp.run_episode(0).unwrap();
+    assert!(!fresh.null_space_fallback);
+    let left_null = lp.executed.iter().enumerate().skip(1).any(|(i, q)| {
+        let r = i.min(400);
+        (q[0] - null[(r - 1, 0)]).abs() + (q[1] - null[(r - 1, 1)]).abs() > 1e-6
+    });
+    assert!(left_null, "fresh weights modulate the primitive");
+    while queue.pop().is_some() {}
+
+    // No new weights for longer than the staleness limit: the next episode runs with ζ = 0,
+    // i.e. exactly the null trajectory, and says so; the weights themselves are kept.
+    std::thread::sleep(staleness + std::time::Duration::from_millis(50));
+    let stale = lp.run_episode(1).unwrap();
+    assert!(stale.null_space_fallback);
+    assert_eq!(stale.policy_version, 1, "the last accepted weights stay loaded");
+    for (i, q) in lp.executed.iter().enumerate().skip(1) {
+        let r = i.min(400);
+        assert_eq!(*q, [null[(r - 1, 0)], null[(r - 1, 1)]], "step {i}");
+    }
+    assert!(lp.counters.null_space_fallback.load(std::sync::atomic::Ordering::Relaxed));
+    let mut n = 0;
+    while let Some(s) = queue.pop() {
+        assert_eq!(&s.action[..2], &[0.0, 0.0], "step {} of the fallback episode", s.step);
+        n += 1;
+    }
+    assert_eq!(n, stale.length);
+}

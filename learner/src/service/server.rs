@@ -156,6 +156,34 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             .await
             .map_err(anyhow::Error::msg)?
     };
+    // Human-in-the-loop: PauseTraining on <prefix>/command (ingestion and acks go on; the
+    // schedule's debt is kept, so the update-to-data ratio holds after resuming).
+    let _commands = {
+        let shared = shared.clone();
+        session
+            .declare_subscriber(keys.command_all())
+            .callback(move |sample| {
+                match kgrl_protocol::decode_body(&sample.payload().to_bytes(), "Command") {
+                    Ok(kgrl_protocol::Envelope { body: kgrl_protocol::Body::Command(c), .. }) => {
+                        if let kgrl_protocol::CommandKind::PauseTraining(paused) = c.kind {
+                            shared.paused.store(paused, Ordering::Relaxed);
+                            tracing::info!(
+                                paused,
+                                "operator: training {}",
+                                if paused { "paused" } else { "resumed" }
+                            );
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        shared.rejected.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(error = %e, "command rejected");
+                    }
+                }
+            })
+            .await
+            .map_err(anyhow::Error::msg)?
+    };
     tracing::info!(
         transitions = %keys.all_agents("transitions"),
         policy = %policy_key,

@@ -33,6 +33,8 @@ pub struct Shared {
     pub queue_full: AtomicU64,
     /// Set by the async side: stop training, drain the queue, save, return.
     pub stop: AtomicBool,
+    /// Operator's `PauseTraining`: no gradient steps while set (ingestion and acks go on).
+    pub paused: AtomicBool,
 }
 
 /// The latest published weights.
@@ -265,7 +267,8 @@ impl Trainer {
                     Err(TryRecvError::Disconnected) => break,
                 }
             }
-            let mut chunk = self.cfg.updates_per_loop;
+            let mut chunk =
+                if self.shared.paused.load(Ordering::Relaxed) { 0 } else { self.cfg.updates_per_loop };
             if let Some(max) = self.max_updates {
                 chunk = chunk.min(max.saturating_sub(self.learner.counters.updates));
             }

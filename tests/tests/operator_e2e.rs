@@ -1,0 +1,108 @@
+//! The human in the loop over real processes: a `robot-agent run --wait-for-start` holds until
+//! `kgrl operator` sends `start`, ends its episode at once on `estop` (status `EStopped`, no more
+//! episodes), and exits cleanly on `stop`. Real Zenoh session on loopback; no learner (the agent
+//! then does not wait for one).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use kgrl_protocol::{decode, Body, Phase};
+use zenoh::Wait;
+
+fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let p = exe.parent().unwrap().parent().unwrap().join(name);
+    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
+    p
+}
+
+fn operator(endpoint: &str, lines: &str) {
+    let mut child = Command::new(bin("kgrl"))
+        .args(["operator", "--agent", "a3", "--connect", endpoint, "--prefix", "op"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    child.stdin.take().unwrap().write_all(lines.as_bytes()).unwrap();
+    assert!(child.wait().unwrap().success());
+}
+
+fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + limit;
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn start_estop_and_stop_from_the_operator_tool() {
+    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut agent = Command::new(bin("robot-agent"))
+        .args(["run", "--wait-for-start", "--episodes", "100000", "--agent-id", "a3", "--state-every", "0"])
+        .args(["--status-every-s", "0.1", "--ack-grace-s", "0", "--listen", &endpoint, "--prefix", "op"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+
+    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&endpoint);
+    cfg.prefix = "op".into();
+    let keys = cfg.key_space().unwrap();
+    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let episodes = Arc::new(Mutex::new(0u64));
+    let phase = Arc::new(Mutex::new(None::<Phase>));
+    let e = episodes.clone();
+    let _ep = session
+        .declare_subscriber(keys.agent_episodes("a3").unwrap())
+        .callback(move |_| *e.lock().unwrap() += 1)
+        .wait()
+        .unwrap();
+    let ph = phase.clone();
+    let _st = session
+        .declare_subscriber(keys.agent_status("a3").unwrap())
+        .callback(move |s| {
+            if let Ok(env) = decode(&s.payload().to_bytes()) {
+                if let Body::AgentStatus(st) = env.body {
+                    *ph.lock().unwrap() = Some(st.phase);
+                }
+            }
+        })
+        .wait()
+        .unwrap();
+
+    // Before Start: the agent holds (status Paused) and runs no episode.
+    wait_until("a Paused status", Duration::from_secs(30), || *phase.lock().unwrap() == Some(Phase::Paused));
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(*episodes.lock().unwrap(), 0, "no episode before Start");
+
+    operator(&endpoint, "start\n");
+    wait_until("episodes after Start", Duration::from_secs(30), || *episodes.lock().unwrap() >= 3);
+
+    // E-stop: the status says so and episodes stop coming (at most the one in flight ends).
+    operator(&endpoint, "bogus line\nestop\n");
+    wait_until("an EStopped status", Duration::from_secs(10), || {
+        *phase.lock().unwrap() == Some(Phase::EStopped)
+    });
+    let after_estop = *episodes.lock().unwrap();
+    std::thread::sleep(Duration::from_millis(600));
+    assert!(*episodes.lock().unwrap() <= after_estop + 1, "episodes went on after the e-stop");
+    assert!(agent.try_wait().unwrap().is_none(), "an e-stopped agent waits for the operator");
+
+    // Stop: the agent leaves cleanly.
+    operator(&endpoint, "stop\nquit\n");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(st) = agent.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "agent did not stop");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "agent exited with {status}");
+    assert!(*episodes.lock().unwrap() < 100000);
+}
