@@ -162,6 +162,33 @@ fn print_summary(s: &Summary) {
     }
 }
 
+/// Runs methods × seeds (a single run for `kgrl run`) and prints the summary.
+fn study(
+    c: Common,
+    methods: Vec<Method>,
+    seeds: Vec<u64>,
+    episodes: u64,
+    jobs: usize,
+    out: PathBuf,
+) -> anyhow::Result<()> {
+    let bins = Binaries::locate(c.bin_dir.as_deref())?;
+    let spec = StudySpec {
+        methods,
+        seeds,
+        episodes,
+        agents: c.agents.max(1),
+        jobs: jobs.max(1),
+        out: out.clone(),
+        learner_settings: c.learner_settings,
+        learner_threads: c.learner_threads.max(1),
+        command: command_line(),
+    };
+    let s = run_study(&spec, &bins, stop_on_signal()?)?;
+    print_summary(&s);
+    println!("results in {}", out.display());
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -173,40 +200,13 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Run(a) => {
             anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-            let bins = Binaries::locate(a.common.bin_dir.as_deref())?;
-            let spec = StudySpec {
-                methods: vec![a.method],
-                seeds: vec![a.seed],
-                episodes: a.episodes,
-                agents: a.common.agents.max(1),
-                jobs: 1,
-                out: a.out.clone(),
-                learner_settings: a.common.learner_settings,
-                learner_threads: a.common.learner_threads.max(1),
-                command: command_line(),
-            };
-            let s = run_study(&spec, &bins, stop_on_signal()?)?;
-            print_summary(&s);
-            println!("results in {}", a.out.display());
+            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out)?;
         }
         Cmd::Experiment { which: Experiment::Sim(a) } => {
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
             anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
-            let bins = Binaries::locate(a.common.bin_dir.as_deref())?;
-            let spec = StudySpec {
-                methods: a.methods,
-                seeds: (a.first_seed..a.first_seed + a.seeds).collect(),
-                episodes: a.episodes,
-                agents: a.common.agents.max(1),
-                jobs: a.jobs.max(1),
-                out: a.out.clone(),
-                learner_settings: a.common.learner_settings,
-                learner_threads: a.common.learner_threads.max(1),
-                command: command_line(),
-            };
-            let s = run_study(&spec, &bins, stop_on_signal()?)?;
-            print_summary(&s);
-            println!("results in {}", a.out.display());
+            let seeds = (a.first_seed..a.first_seed + a.seeds).collect();
+            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out)?;
         }
         Cmd::Operator { agent, net } => {
             use zenoh::Wait;
