@@ -13,4 +13,4 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 # One `--workspace` invocation: the same feature unification as `make test`, so nothing rebuilds.
 cargo build --release --workspace --bins
 # shellcheck disable=SC2086  # ARGS is a list of flags
-exec "$CARGO_TARGET_DIR/release/kgrl" run --out runs/main ${ARGS:-}
+exec "$CARGO_TARGET_DIR/release/kgrl" run ${ARGS:-}   # default --out runs/main
