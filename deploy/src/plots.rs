@@ -67,16 +67,18 @@ pub type StudyRows = Vec<(String, Vec<Vec<EpisodeRow>>)>;
 pub fn learning_curves(study: &StudyRows, path: &Path) -> anyhow::Result<()> {
     ensure_font()?;
     type Metric = fn(&EpisodeRow) -> f64;
-    let panels: [(&str, Metric); 4] = [
-        ("total reward", |r| r.episode_return),
-        ("success rate", |r| r.success as u8 as f64),
-        ("obstacle cost", |r| r.obstacle_cost),
-        ("action cost", |r| r.action_cost),
+    type YRange = Option<(f64, f64)>;
+    // (title, value per episode, fixed y range)
+    let panels: [(&str, Metric, YRange); 4] = [
+        ("total reward", |r| r.episode_return, None),
+        ("success rate", |r| r.success as u8 as f64, Some((0.0, 1.0))),
+        ("obstacle cost", |r| r.obstacle_cost, None),
+        ("action cost", |r| r.action_cost, None),
     ];
     let root = BitMapBackend::new(path, (1600, 1100)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let areas = root.split_evenly((2, 2));
-    for ((title, metric), area) in panels.iter().zip(areas.iter()) {
+    for ((title, metric, range), area) in panels.iter().zip(areas.iter()) {
         let mut curves: Curves = BTreeMap::new();
         for (method, runs) in study {
             let c: Vec<Vec<f64>> = runs
@@ -85,7 +87,8 @@ pub fn learning_curves(study: &StudyRows, path: &Path) -> anyhow::Result<()> {
                 .collect();
             curves.insert(method.clone(), c);
         }
-        draw_panel(area, title, study, &curves).with_context(|| format!("drawing the {title} panel"))?;
+        draw_panel(area, title, *range, study, &curves)
+            .with_context(|| format!("drawing the {title} panel"))?;
     }
     root.present().map_err(|e| anyhow!("writing {}: {e}", path.display()))?;
     Ok(())
@@ -98,7 +101,13 @@ fn de<T, E: std::fmt::Display>(r: Result<T, E>) -> anyhow::Result<T> {
     r.map_err(|e| anyhow!("{e}"))
 }
 
-fn draw_panel(area: &Area<'_>, title: &str, study: &StudyRows, curves: &Curves) -> anyhow::Result<()> {
+fn draw_panel(
+    area: &Area<'_>,
+    title: &str,
+    range: Option<(f64, f64)>,
+    study: &StudyRows,
+    curves: &Curves,
+) -> anyhow::Result<()> {
     let bands: Vec<(usize, Vec<(f64, f64)>)> =
         study.iter().enumerate().map(|(i, (m, _))| (i, band(&curves[m]))).collect();
     let len = bands.iter().map(|(_, b)| b.len()).max().unwrap_or(1).max(2);
@@ -118,10 +127,8 @@ fn draw_panel(area: &Area<'_>, title: &str, study: &StudyRows, curves: &Curves) 
     if !lo.is_finite() || !hi.is_finite() {
         (lo, hi) = (0.0, 1.0);
     }
-    if title == "success rate" {
-        (lo, hi) = (0.0, 1.0);
-    } else if hi - lo < 1e-9 {
-        (lo, hi) = (lo - 0.5, hi + 0.5);
+    if let Some(r) = range {
+        (lo, hi) = r;
     }
     let pad = 0.05 * (hi - lo);
     let mut chart = ChartBuilder::on(area)

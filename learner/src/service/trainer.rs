@@ -165,8 +165,6 @@ struct Trainer {
     /// Per agent: every transition `< trained_through` has had its owed gradient steps
     /// (reported in each ack; lockstep agents wait on it at episode boundaries).
     trained_through: BTreeMap<String, u64>,
-    /// Transitions were stored since training last caught up.
-    untrained: bool,
     /// An episode ended in what was stored since training last caught up: publish the weights
     /// as soon as it catches up, so that the agent starts its next episode with them.
     episode_end_pending: bool,
@@ -228,7 +226,6 @@ impl Trainer {
             last_snapshot: Instant::now(),
             ack_seq: 0,
             trained_through,
-            untrained: false,
             episode_end_pending: false,
         })
     }
@@ -276,7 +273,7 @@ impl Trainer {
             if let Some(s) = stats {
                 self.last_stats = Some(s);
             }
-            if self.untrained && self.learner.scheduler.owed() == 0 {
+            if self.learner.scheduler.owed() == 0 && !self.agents_behind().is_empty() {
                 self.caught_up();
             }
             if n > 0 {
@@ -346,7 +343,6 @@ impl Trainer {
             self.learner.ingest(&to_buffer(t));
             self.episode_end_pending |= t.terminated || t.truncated;
         }
-        self.untrained |= !adm.accepted.is_empty();
         let first_seq = adm.next_expected - adm.accepted.len() as u64;
         self.trained_through.entry(batch.agent_id.clone()).or_insert(first_seq);
         self.state.duplicates += adm.duplicates;
@@ -374,22 +370,24 @@ impl Trainer {
         if self.episode_end_pending && updated_since_publish {
             self.publish();
         }
-        self.untrained = false;
         self.episode_end_pending = false;
-        let behind: Vec<String> = self
-            .trained_through
-            .iter()
-            .filter(|(agent, &t)| self.state.acks.next_expected.get(*agent).is_some_and(|&n| n > t))
-            .map(|(agent, _)| agent.clone())
-            .collect();
-        for agent in behind {
+        for agent in self.agents_behind() {
             let next = self.state.acks.next_expected[&agent];
             self.trained_through.insert(agent.clone(), next);
             self.send_progress(&agent);
         }
     }
 
-    /// `TransitionAck` (receipt) or `TrainingProgress` (caught up) on the agent's ack key.
+    /// Agents with stored transitions that training has not been reported caught up on.
+    fn agents_behind(&self) -> Vec<String> {
+        self.trained_through
+            .iter()
+            .filter(|(agent, &t)| self.state.acks.next_expected.get(*agent).is_some_and(|&n| n > t))
+            .map(|(agent, _)| agent.clone())
+            .collect()
+    }
+
+    /// `TransitionAck` (receipt of a batch) on the agent's ack key.
     fn send_ack(&mut self, agent_id: &str) {
         let next_expected = self.state.acks.next_expected.get(agent_id).copied().unwrap_or(0);
         let body = Body::TransitionAck(kgrl_protocol::TransitionAck {
