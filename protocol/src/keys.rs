@@ -19,6 +19,8 @@
 //! | `<prefix>/learner/metrics` | [`crate::LearnerMetrics`] | learner |
 //! | `<prefix>/learner/alive` | liveliness token | learner |
 //! | `<prefix>/vision/<camera>/target/<object>` | [`crate::PoseWithCovariance`] | vision |
+//! | `<prefix>/robot/<robot>/state` | [`crate::RobotStateReport`] | robot controller |
+//! | `<prefix>/robot/<robot>/target` | [`crate::TargetPose`] | agent (`external` adapter) |
 
 use thiserror::Error;
 
@@ -135,6 +137,15 @@ impl KeySpace {
         check_id(object)?;
         Ok(format!("{}/vision/{camera}/target/{object}", self.prefix))
     }
+    pub fn robot_state(&self, robot: &str) -> Result<String, KeyError> {
+        check_id(robot)?;
+        Ok(format!("{}/robot/{robot}/state", self.prefix))
+    }
+    pub fn robot_target(&self, robot: &str) -> Result<String, KeyError> {
+        check_id(robot)?;
+        Ok(format!("{}/robot/{robot}/target", self.prefix))
+    }
+
     /// `<prefix>/vision/*/target/<object>`: estimates of one object from any camera.
     pub fn vision_target_any_camera(&self, object: &str) -> Result<String, KeyError> {
         check_id(object)?;
@@ -156,6 +167,9 @@ mod tests {
         assert_eq!(k.agent_id_of("lab1/sim/agent/a0/transitions"), Some("a0"));
         assert_eq!(k.agent_id_of("other/agent/a0/transitions"), None);
         assert_eq!(KeySpace::default().command_all(), "kgrl/command");
+        assert_eq!(k.robot_state("r0").unwrap(), "lab1/sim/robot/r0/state");
+        assert_eq!(k.robot_target("r0").unwrap(), "lab1/sim/robot/r0/target");
+        assert!(k.robot_target("r/0").is_err());
     }
 
     #[test]

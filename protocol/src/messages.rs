@@ -60,6 +60,8 @@ pub enum Body {
     Command(Command),
     LearnerMetrics(LearnerMetrics),
     PrimitiveSummary(PrimitiveSummary),
+    RobotStateReport(RobotStateReport),
+    TargetPose(TargetPose),
 }
 
 impl Body {
@@ -77,6 +79,8 @@ impl Body {
             Body::Command(_) => "Command",
             Body::LearnerMetrics(_) => "LearnerMetrics",
             Body::PrimitiveSummary(_) => "PrimitiveSummary",
+            Body::RobotStateReport(_) => "RobotStateReport",
+            Body::TargetPose(_) => "TargetPose",
         }
     }
 }
@@ -457,6 +461,9 @@ pub struct AgentStatus {
     pub dropped_transitions: u64,
     /// Weight messages rejected (bad shape, version, non-finite).
     pub rejected_weights: u64,
+    /// The adapter fault that stopped the agent (with [`Phase::Fault`]): a stale robot state, a
+    /// collision, a controller's protective stop. Cleared by the operator's `Start`.
+    pub fault: Option<String>,
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -570,4 +577,39 @@ pub struct PrimitiveSummary {
     pub exploration_bound: Matrix,
     /// EU-KGRL switch index (1-based; `N` for KGRL).
     pub t_s: u32,
+}
+
+// ------------------------------------------------------------------------------------------------
+// External robot controller (the `external` hardware adapter)
+// ------------------------------------------------------------------------------------------------
+
+/// What a robot controller reports, at its own rate (e.g. an impedance controller at 1 kHz), on
+/// `<prefix>/robot/<robot_id>/state`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotStateReport {
+    pub robot_id: String,
+    /// Measured pose, `O` entries in the agent's output space (2-D position, m; or
+    /// `[x y z a_z a_y a_x]`, m and rad).
+    pub pose: Vec<f64>,
+    /// Measured velocity, same layout as `pose` (m/s, rad/s).
+    pub velocity: Vec<f64>,
+    /// Wrench `[fx fy fz tx ty tz]` (N, N·m) where the controller measures one.
+    pub wrench: Option<[f64; 6]>,
+    /// Controller clock, seconds since it started.
+    pub controller_time_s: f64,
+    /// `seq` of the last [`TargetPose`] the controller applied (0 = none yet).
+    pub last_target_seq: u64,
+    /// A fault the controller raised (protective stop, collision, limit); it holds position and
+    /// ignores targets while this is set.
+    pub fault: Option<String>,
+}
+
+/// A target pose for the robot controller, on `<prefix>/robot/<robot_id>/target`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TargetPose {
+    pub robot_id: String,
+    /// Monotone per agent (1, 2, …); a controller ignores a target older than one it applied.
+    pub seq: u64,
+    /// Target pose, same layout as [`RobotStateReport::pose`].
+    pub pose: Vec<f64>,
 }

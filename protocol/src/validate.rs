@@ -322,6 +322,12 @@ impl Validate for AgentStatus {
     fn validate(&self) -> Result<(), ValidationError> {
         non_empty_id("agent_status.agent_id", &self.agent_id)?;
         finite64("agent_status.loop_rate_hz", &[self.loop_rate_hz])?;
+        if self.fault.is_some() && self.phase != Phase::Fault {
+            return Err(ValidationError::Invalid {
+                field: "agent_status.fault".into(),
+                problem: format!("a fault is reported in phase {:?}; only in Fault", self.phase),
+            });
+        }
         if let Some(a) = self.weight_age_s {
             finite64("agent_status.weight_age_s", &[a])?;
         }
@@ -399,6 +405,42 @@ impl Validate for PrimitiveSummary {
     }
 }
 
+/// Largest pose dimension a robot message may carry (`[x y z a_z a_y a_x]`).
+pub const MAX_POSE_DIM: usize = 6;
+
+fn pose_vector(field: &str, pose: &[f64]) -> Result<(), ValidationError> {
+    if pose.is_empty() {
+        return Err(ValidationError::Empty { field: field.into() });
+    }
+    if pose.len() > MAX_POSE_DIM {
+        return Err(ValidationError::Invalid {
+            field: field.into(),
+            problem: format!("{} entries; at most {MAX_POSE_DIM}", pose.len()),
+        });
+    }
+    finite64(field, pose)
+}
+
+impl Validate for RobotStateReport {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("robot_state.robot_id", &self.robot_id)?;
+        pose_vector("robot_state.pose", &self.pose)?;
+        len("robot_state.velocity", self.velocity.len(), self.pose.len())?;
+        finite64("robot_state.velocity", &self.velocity)?;
+        if let Some(w) = &self.wrench {
+            finite64("robot_state.wrench", w)?;
+        }
+        finite64("robot_state.controller_time_s", &[self.controller_time_s])
+    }
+}
+
+impl Validate for TargetPose {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("target_pose.robot_id", &self.robot_id)?;
+        pose_vector("target_pose.pose", &self.pose)
+    }
+}
+
 impl Validate for Body {
     fn validate(&self) -> Result<(), ValidationError> {
         match self {
@@ -413,6 +455,8 @@ impl Validate for Body {
             Body::Command(m) => m.validate(),
             Body::LearnerMetrics(m) => m.validate(),
             Body::PrimitiveSummary(m) => m.validate(),
+            Body::RobotStateReport(m) => m.validate(),
+            Body::TargetPose(m) => m.validate(),
         }
     }
 }

@@ -216,7 +216,30 @@ fn agent_status() -> impl Strategy<Value = AgentStatus> {
             unacked_transitions: n % 11,
             dropped_transitions: 0,
             rejected_weights: 1,
+            fault: (phase == Phase::Fault).then(|| "robot state is stale".to_string()),
         })
+}
+
+fn robot_state_report() -> impl Strategy<Value = RobotStateReport> {
+    (id(), 1usize..=6, vec(-10f64..10.0, 12), any::<bool>(), 0f64..1e6, any::<u64>(), any::<bool>()).prop_map(
+        |(robot_id, o, v, has_wrench, t, seq, fault)| RobotStateReport {
+            robot_id,
+            pose: v[..o].to_vec(),
+            velocity: v[6..6 + o].to_vec(),
+            wrench: has_wrench.then(|| [v[0], v[1], v[2], v[3], v[4], v[5]]),
+            controller_time_s: t,
+            last_target_seq: seq,
+            fault: fault.then(|| "protective stop".to_string()),
+        },
+    )
+}
+
+fn target_pose() -> impl Strategy<Value = TargetPose> {
+    (id(), any::<u64>(), vec(-10f64..10.0, 1..=6)).prop_map(|(robot_id, seq, pose)| TargetPose {
+        robot_id,
+        seq,
+        pose,
+    })
 }
 
 fn command() -> impl Strategy<Value = Command> {
@@ -308,6 +331,8 @@ fn body() -> impl Strategy<Value = Body> {
         command().prop_map(Body::Command),
         learner_metrics().prop_map(Body::LearnerMetrics),
         primitive_summary().prop_map(Body::PrimitiveSummary),
+        robot_state_report().prop_map(Body::RobotStateReport),
+        target_pose().prop_map(Body::TargetPose),
     ]
 }
 
@@ -562,4 +587,54 @@ fn jacobi_eigenvalues_match_an_analytic_case() {
     let mut e = validate::symmetric_eigenvalues(&[2.0, 1.0, 1.0, 2.0], 2);
     e.sort_by(f64::total_cmp);
     assert!((e[0] - 1.0).abs() < 1e-12 && (e[1] - 3.0).abs() < 1e-12, "{e:?}");
+}
+
+#[test]
+fn bad_robot_messages_are_rejected() {
+    let good = RobotStateReport {
+        robot_id: "r0".into(),
+        pose: vec![0.1, 0.2],
+        velocity: vec![0.0, 0.0],
+        wrench: None,
+        controller_time_s: 1.0,
+        last_target_seq: 3,
+        fault: None,
+    };
+    let mut r = good.clone();
+    r.pose[1] = f64::NAN;
+    assert!(matches!(
+        decode_bad(Body::RobotStateReport(r)),
+        DecodeError::Invalid(ValidationError::NonFinite { ref field, index: 1 }) if field == "robot_state.pose"
+    ));
+    let mut r = good.clone();
+    r.velocity.pop();
+    assert!(matches!(
+        decode_bad(Body::RobotStateReport(r)),
+        DecodeError::Invalid(ValidationError::ShapeMismatch { expected: 2, found: 1, .. })
+    ));
+    let mut r = good.clone();
+    r.pose = vec![0.0; 7];
+    r.velocity = vec![0.0; 7];
+    assert!(matches!(
+        decode_bad(Body::RobotStateReport(r)),
+        DecodeError::Invalid(ValidationError::Invalid { ref field, .. }) if field == "robot_state.pose"
+    ));
+    let t = TargetPose { robot_id: "r0".into(), seq: 1, pose: vec![] };
+    assert!(matches!(decode_bad(Body::TargetPose(t)), DecodeError::Invalid(ValidationError::Empty { .. })));
+    let t = TargetPose { robot_id: "r0".into(), seq: 1, pose: vec![f64::INFINITY] };
+    assert!(matches!(
+        decode_bad(Body::TargetPose(t)),
+        DecodeError::Invalid(ValidationError::NonFinite { .. })
+    ));
+}
+
+#[test]
+fn a_fault_outside_the_fault_phase_is_rejected() {
+    let mut s = sample(agent_status());
+    s.phase = Phase::Running;
+    s.fault = Some("stale".into());
+    assert!(matches!(
+        decode_bad(Body::AgentStatus(s)),
+        DecodeError::Invalid(ValidationError::Invalid { ref field, .. }) if field == "agent_status.fault"
+    ));
 }

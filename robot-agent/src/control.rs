@@ -1,4 +1,5 @@
-//! The control loop: per step `observe → policy → LC-NS-KMP step → command → reward → queue`.
+//! The control loop: per step `observe → policy → LC-NS-KMP step → command → (wait one period
+//! in fixed-rate mode) → outcome: reward and termination → queue`.
 //!
 //! [`ControlLoop::run_episode`] runs one episode on the calling thread (the agent's dedicated
 //! control thread). In steady state it does not allocate and does not block: transitions go into
@@ -246,7 +247,19 @@ impl<T: Task> ControlLoop<T> {
             self.primitive
                 .step(n, &self.zeta[..ad], &mut self.p_cmd[..ad])
                 .map_err(|e| AdapterFault::Other(format!("primitive step {n}: {e}")))?;
-            let s = self.task.apply(&self.p_cmd[..ad])?;
+            self.task.command(&self.p_cmd[..ad])?;
+            // Fixed rate: the robot moves for one period before the step is judged.
+            if let Some(p) = period {
+                next_deadline += p;
+                let now = Instant::now();
+                if now > next_deadline {
+                    self.counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
+                    next_deadline = now;
+                } else {
+                    std::thread::sleep(next_deadline - now);
+                }
+            }
+            let s = self.task.outcome()?;
             self.task.observe(&mut self.next_obs[..od])?;
             if self.executed.len() < self.executed.capacity() {
                 self.executed.push([s.pose[0], s.pose[1]]);
@@ -279,16 +292,6 @@ impl<T: Task> ControlLoop<T> {
             self.push(record);
             self.counters.steps.fetch_add(1, Ordering::Relaxed);
             self.obs = self.next_obs;
-            if let Some(p) = period {
-                next_deadline += p;
-                let now = Instant::now();
-                if now > next_deadline {
-                    self.counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
-                    next_deadline = now;
-                } else {
-                    std::thread::sleep(next_deadline - now);
-                }
-            }
             if s.terminated || s.truncated {
                 rec.success = s.success;
                 rec.truncated = s.truncated;

@@ -5,8 +5,10 @@
 //! Pure Rust (nalgebra, clarabel): no libtorch, OpenCV or ONNX Runtime in this crate.
 
 pub mod control;
+pub mod external;
 pub mod link;
 pub mod policy;
 pub mod primitives;
 pub mod sim2d;
+pub mod target;
 pub mod task;

@@ -24,7 +24,7 @@
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -78,6 +78,9 @@ pub struct LinkCounters {
     /// The learner's liveliness token is visible.
     pub learner_alive: AtomicBool,
     pub states_published: AtomicU64,
+    /// The agent waits for a fresh target estimate before its next episode (phase
+    /// `WaitingForTarget`).
+    pub waiting_for_target: AtomicBool,
     /// Operator commands (thesis §4.3), set by the command subscriber.
     pub operator: Arc<OperatorFlags>,
 }
@@ -95,6 +98,11 @@ pub struct OperatorFlags {
     /// `PauseTraining`: the learner does not train, so the agent does not wait for it.
     pub training_paused: AtomicBool,
     pub commands: AtomicU64,
+    /// The adapter fault the agent stopped on (status phase `Fault`); `Start` clears it.
+    pub fault: Mutex<Option<String>>,
+    /// `Label` / `ManualReward` commands for the link thread, which re-publishes the episode's
+    /// summary with them applied.
+    pub corrections: ArrayQueue<CommandKind>,
 }
 
 impl Default for OperatorFlags {
@@ -111,7 +119,21 @@ impl OperatorFlags {
             estop: Arc::new(AtomicBool::new(false)),
             training_paused: AtomicBool::new(false),
             commands: AtomicU64::new(0),
+            fault: Mutex::new(None),
+            corrections: ArrayQueue::new(256),
         }
+    }
+
+    /// Records the fault the agent stopped on and holds it (not running) until `Start`.
+    pub fn set_fault(&self, why: String) {
+        self.running.store(false, Ordering::Relaxed);
+        if let Ok(mut f) = self.fault.lock() {
+            *f = Some(why);
+        }
+    }
+
+    pub fn fault(&self) -> Option<String> {
+        self.fault.lock().ok().and_then(|f| f.clone())
     }
 
     /// Applies one command meant for this agent.
@@ -120,6 +142,9 @@ impl OperatorFlags {
         match kind {
             CommandKind::Start => {
                 self.estop.store(false, Ordering::Relaxed);
+                if let Some(f) = self.fault.lock().ok().and_then(|mut f| f.take()) {
+                    tracing::info!("operator: fault cleared ({f})");
+                }
                 self.running.store(true, Ordering::Relaxed);
                 tracing::info!("operator: start");
             }
@@ -137,10 +162,12 @@ impl OperatorFlags {
                 tracing::info!("operator: training {}", if *p { "paused" } else { "resumed" });
             }
             CommandKind::Label { episode_id, .. } | CommandKind::ManualReward { episode_id, .. } => {
-                tracing::warn!(
-                    episode_id,
-                    "operator: labels and manual rewards are not supported yet; ignored"
-                );
+                if self.corrections.push(kind.clone()).is_err() {
+                    tracing::warn!(
+                        episode_id,
+                        "operator: too many labels/rewards waiting; this one is dropped"
+                    );
+                }
             }
         }
     }
@@ -426,10 +453,15 @@ impl StatusClock {
         (self.at, self.steps) = (Instant::now(), steps);
         let accepted = c.weights_accepted_ns.load(Ordering::Relaxed);
         let op = &link.operator;
-        let phase = if op.estop.load(Ordering::Relaxed) {
+        let fault = op.fault();
+        let phase = if fault.is_some() {
+            Phase::Fault
+        } else if op.estop.load(Ordering::Relaxed) {
             Phase::EStopped
         } else if !op.running.load(Ordering::Relaxed) {
             Phase::Paused
+        } else if link.waiting_for_target.load(Ordering::Relaxed) {
+            Phase::WaitingForTarget
         } else if rate > 0.0 {
             Phase::Running
         } else {
@@ -450,6 +482,7 @@ impl StatusClock {
             unacked_transitions: link.unacked(),
             dropped_transitions: link.dropped.load(Ordering::Relaxed),
             rejected_weights: c.rejected_weights.load(Ordering::Relaxed),
+            fault,
         }
     }
 }
@@ -476,6 +509,84 @@ fn summary(cfg: &LinkConfig, r: &EpisodeRecord) -> EpisodeSummary {
     }
 }
 
+/// The operator's labels and manual rewards applied to episode summaries (thesis §4.3).
+///
+/// A `Label` sets the episode's `success` (with `success_source = Operator`); a `ManualReward` is
+/// added to its `episode_return` (the learner adds the same reward to the episode's final
+/// transition). A command for a published episode re-publishes its corrected summary at once; one
+/// for an episode still running is applied when it ends; one for an episode older than the last
+/// [`Corrections::KEPT`] is refused (logged).
+#[derive(Debug, Default)]
+pub struct Corrections {
+    recent: VecDeque<EpisodeSummary>,
+    waiting: Vec<CommandKind>,
+}
+
+impl Corrections {
+    /// Summaries kept for late corrections.
+    pub const KEPT: usize = 256;
+
+    fn episode_of(kind: &CommandKind) -> Option<u64> {
+        match kind {
+            CommandKind::Label { episode_id, .. } | CommandKind::ManualReward { episode_id, .. } => {
+                Some(*episode_id)
+            }
+            _ => None,
+        }
+    }
+
+    fn correct(s: &mut EpisodeSummary, kind: &CommandKind) {
+        match kind {
+            CommandKind::Label { success, .. } => {
+                s.success = *success;
+                s.success_source = SuccessSource::Operator;
+                tracing::info!(episode = s.episode_id, success, "operator: episode labelled");
+            }
+            CommandKind::ManualReward { reward, .. } => {
+                s.episode_return += reward;
+                tracing::info!(episode = s.episode_id, reward, "operator: manual reward");
+            }
+            _ => {}
+        }
+    }
+
+    /// A summary about to be published: applies what waits for it and keeps it.
+    pub fn on_episode(&mut self, s: &mut EpisodeSummary) {
+        let id = s.episode_id;
+        self.waiting.retain(|k| {
+            let mine = Self::episode_of(k) == Some(id);
+            if mine {
+                Self::correct(s, k);
+            }
+            !mine
+        });
+        if self.recent.len() >= Self::KEPT {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(s.clone());
+    }
+
+    /// One command: the corrected summary to re-publish, if its episode was published already.
+    pub fn apply(&mut self, kind: CommandKind) -> Option<EpisodeSummary> {
+        let id = Self::episode_of(&kind)?;
+        if let Some(s) = self.recent.iter_mut().find(|s| s.episode_id == id) {
+            Self::correct(s, &kind);
+            return Some(s.clone());
+        }
+        match self.recent.back() {
+            Some(last) if id <= last.episode_id => {
+                tracing::warn!(episode = id, "operator: episode too old to correct (or never run); ignored");
+            }
+            _ => {
+                if self.waiting.len() < Self::KEPT {
+                    self.waiting.push(kind);
+                }
+            }
+        }
+        None
+    }
+}
+
 fn run(
     session: zenoh::Session,
     cfg: LinkConfig,
@@ -499,6 +610,7 @@ fn run(
     let mut unacked: VecDeque<Transition> = VecDeque::new();
     let mut last_progress = (Instant::now(), 0u64);
     let mut dims = (0u32, 0u32);
+    let mut corrections = Corrections::default();
     loop {
         let stopping = stop.load(Ordering::Relaxed);
         let mut flush = false;
@@ -570,10 +682,20 @@ fn run(
             last_progress.0 = Instant::now();
         }
         while let Some(e) = episodes.pop() {
+            let mut s = summary(&cfg, &e);
+            corrections.on_episode(&mut s);
             session
-                .put(&ekey, encode(&envelope(Body::EpisodeSummary(summary(&cfg, &e))))?)
+                .put(&ekey, encode(&envelope(Body::EpisodeSummary(s)))?)
                 .wait()
                 .map_err(anyhow::Error::msg)?;
+        }
+        while let Some(kind) = counters.operator.corrections.pop() {
+            if let Some(s) = corrections.apply(kind) {
+                session
+                    .put(&ekey, encode(&envelope(Body::EpisodeSummary(s)))?)
+                    .wait()
+                    .map_err(anyhow::Error::msg)?;
+            }
         }
         if status_clock.due(cfg.status_every) {
             let status = status_clock.status(&cfg, &counters, &loop_counters);

@@ -25,6 +25,36 @@ enum Command {
         #[command(subcommand)]
         command: Sim2dCommand,
     },
+    /// The reference robot controller of the `external` adapter: a point mass under an impedance
+    /// law at a fixed rate, publishing `RobotStateReport`s and following `TargetPose`s.
+    PointMass(Box<PointMassArgs>),
+}
+
+#[derive(clap::Args)]
+struct PointMassArgs {
+    /// The robot id the agent's `--robot-id` names.
+    #[arg(long, default_value = "r0")]
+    robot_id: String,
+    /// Pose dimension.
+    #[arg(long, default_value_t = 2)]
+    dims: usize,
+    /// Control and publish rate, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    rate_hz: f64,
+    #[arg(long, default_value_t = 1.0)]
+    mass_kg: f64,
+    #[arg(long, default_value_t = 2500.0)]
+    stiffness_n_m: f64,
+    #[arg(long, default_value_t = 100.0)]
+    damping_n_s_m: f64,
+    /// Start position, comma-separated (default: the origin).
+    #[arg(long, value_delimiter = ',')]
+    start: Vec<f64>,
+    /// A target farther than this from the mass is a protective stop (m).
+    #[arg(long, default_value_t = 1.0)]
+    max_target_jump_m: f64,
+    #[command(flatten)]
+    net: kgrl_deploy::ConnectArgs,
 }
 
 #[derive(Subcommand)]
@@ -52,11 +82,40 @@ enum PrimitiveCommand {
     },
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Adapter {
+    /// The thesis's 2-D simulation, in this process.
+    Sim2d,
+    /// A robot controller in its own process over Zenoh (`robot-agent point-mass` is the
+    /// reference one); the 2-D scene's rules are judged on the poses it reports.
+    External,
+}
+
 #[derive(clap::Args)]
 struct RunArgs {
-    /// Hardware adapter (`sim2d`: the thesis's 2-D simulation).
-    #[arg(long, default_value = "sim2d")]
-    adapter: String,
+    /// Hardware adapter.
+    #[arg(long, value_enum, default_value = "sim2d")]
+    adapter: Adapter,
+    /// `external`: the controller's robot id.
+    #[arg(long, default_value = "r0")]
+    robot_id: String,
+    /// `external`: a robot state older than this (ms) is a fault: the agent stops commanding.
+    #[arg(long, default_value_t = 100.0)]
+    state_timeout_ms: f64,
+    /// `external`: longest wait for the robot to settle at the start pose, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    reset_timeout_s: f64,
+    /// Take the target estimate (frame of the observation) and, from the first one, the external
+    /// covariance Σ_E from the vision host's pose-with-covariance of this object. Each episode
+    /// waits for a fresh estimate.
+    #[arg(long)]
+    target_object: Option<String>,
+    /// Camera of `--target-object` (default: any camera).
+    #[arg(long, requires = "target_object")]
+    target_camera: Option<String>,
+    /// An estimate older than this (seconds since it arrived) is not fresh.
+    #[arg(long, default_value_t = 1.0)]
+    target_max_age_s: f64,
     /// kgrl | eu-kgrl | eu-kgrl-corrected | residual | residual-constrained
     #[arg(long, default_value = "eu-kgrl")]
     method: kgrl_protocol::Method,
@@ -73,7 +132,7 @@ struct RunArgs {
     #[arg(long)]
     eval: bool,
     /// Run the control loop at this fixed rate (Hz, deadline misses counted) instead of as fast
-    /// as possible.
+    /// as possible (`external` default: 100 Hz).
     #[arg(long)]
     rate_hz: Option<f64>,
     /// Transitions per published batch.
@@ -109,60 +168,85 @@ struct RunArgs {
 }
 
 fn run(args: RunArgs) -> anyhow::Result<()> {
-    use kgrl_protocol::Method;
     use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
-    use kgrl_robot_agent::link::{AgentLink, LearnerSync, LinkConfig};
+    use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
+    use kgrl_robot_agent::link::{AgentLink, LinkConfig};
     use kgrl_robot_agent::policy::ActMode;
     use kgrl_robot_agent::primitives::Method as PMethod;
     use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
-    use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules};
+    use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules, Sim2dSceneTask};
+    use kgrl_robot_agent::target::{planar_covariance, TargetEstimates};
     use kgrl_robot_agent::task::Sim2dTask;
-    use std::sync::atomic::Ordering;
     use std::sync::Arc;
     use std::time::Duration;
     use zenoh::Wait;
 
-    anyhow::ensure!(args.adapter == "sim2d", "--adapter `{}`: only `sim2d` exists so far", args.adapter);
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
-    let method = match args.method {
-        Method::Kgrl => PMethod::Kgrl,
-        Method::EuKgrl => PMethod::EuKgrl,
-        Method::EuKgrlCorrected => PMethod::EuKgrlCorrected,
-        Method::Residual => PMethod::Residual,
-        Method::ResidualConstrained => PMethod::ResidualConstrained,
-    };
-    let geometry = Sim2dGeometry::default();
-    let params = Sim2dPrimitiveParams::default();
-    let primitive = build(method, &params, &geometry, reference(&params)?)?;
-    let rules = Sim2dRules::default();
-    let summary = primitive_summary(&args.agent_id, args.method, &params, &primitive, rules.horizon)?;
-    let task = Sim2dTask::new(geometry, rules, args.seed);
+    let seconds = |v: f64, flag: &str| Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"));
+    let lockstep_timeout = seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?;
+    let status_every = seconds(args.status_every_s, "--status-every-s")?;
+    let target_max_age = seconds(args.target_max_age_s, "--target-max-age-s")?;
     let keys = args.net.key_space()?;
-    let lockstep_timeout =
-        Duration::try_from_secs_f64(args.lockstep_timeout_s).context("--lockstep-timeout-s")?;
-    let status_every = Duration::try_from_secs_f64(args.status_every_s).context("--status-every-s")?;
+    let rate_hz = match (args.rate_hz, args.adapter) {
+        (Some(hz), _) => Some(hz),
+        (None, Adapter::External) => Some(100.0),
+        (None, Adapter::Sim2d) => None,
+    };
     let cfg = LoopConfig {
         mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
-        rate: match args.rate_hz {
+        rate: match rate_hz {
             Some(hz) if hz.is_finite() && hz > 0.0 => Rate::Fixed(hz),
             Some(hz) => anyhow::bail!("--rate-hz must be a positive number, got {hz}"),
             None => Rate::AsFastAsPossible,
         },
-        weight_staleness: args
-            .weight_staleness_s
-            .map(Duration::try_from_secs_f64)
-            .transpose()
-            .context("--weight-staleness-s")?,
+        weight_staleness: args.weight_staleness_s.map(|s| seconds(s, "--weight-staleness-s")).transpose()?,
         seed: args.seed.wrapping_add(0x5eed),
     };
+    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+
+    // The target estimate: Σ_E comes from the first fresh one (method.md §11.2).
+    let estimates = match &args.target_object {
+        Some(object) => {
+            let e = TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object)?;
+            tracing::info!("waiting for a target estimate on {}", e.key());
+            Some(e)
+        }
+        None => None,
+    };
+    let mut params = Sim2dPrimitiveParams::default();
+    if let Some(e) = &estimates {
+        let first = e.wait_fresh(target_max_age, || false).expect("waits until one arrives");
+        let sigma_e = planar_covariance(&first);
+        tracing::info!(
+            "Σ_E from {}'s estimate of `{}`: [[{:.3e}, {:.3e}], [{:.3e}, {:.3e}]] m²",
+            first.camera_id,
+            first.object_id,
+            sigma_e[0],
+            sigma_e[1],
+            sigma_e[2],
+            sigma_e[3]
+        );
+        params.sigma_e = Some(sigma_e);
+    }
+    let geometry = Sim2dGeometry::default();
+    let method = match args.method {
+        kgrl_protocol::Method::Kgrl => PMethod::Kgrl,
+        kgrl_protocol::Method::EuKgrl => PMethod::EuKgrl,
+        kgrl_protocol::Method::EuKgrlCorrected => PMethod::EuKgrlCorrected,
+        kgrl_protocol::Method::Residual => PMethod::Residual,
+        kgrl_protocol::Method::ResidualConstrained => PMethod::ResidualConstrained,
+    };
+    let primitive = build(method, &params, &geometry, reference(&params)?).context(
+        "building the primitive (with a live Σ_E: is the estimate's x-y covariance positive definite?)",
+    )?;
+    let rules = Sim2dRules::default();
+    let summary = primitive_summary(&args.agent_id, args.method, &params, &primitive, rules.horizon)?;
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();
-    let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
-    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
     let link_cfg = LinkConfig {
         agent_id: args.agent_id.clone(),
-        keys,
+        keys: keys.clone(),
         method: args.method,
         batch_size: args.batch,
         resend_capacity: 1 << 20,
@@ -172,12 +256,48 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         primitive: Some(summary),
         start_running: !args.wait_for_start,
     };
-    let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+    match args.adapter {
+        Adapter::Sim2d => {
+            let task = Sim2dTask::new(geometry, rules, args.seed);
+            let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+            drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
+        }
+        Adapter::External => {
+            let mut ext = ExternalConfig::new(args.robot_id.clone(), 2);
+            ext.staleness = seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
+            ext.reset_timeout = seconds(args.reset_timeout_s, "--reset-timeout-s")?;
+            let robot = ExternalRobot::connect(&session, &keys, ext)?;
+            let task = Sim2dSceneTask::new(robot, geometry, rules, args.seed).map_err(anyhow::Error::msg)?;
+            let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+            drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
+        }
+    }
+}
+
+/// The episode loop: operator holds, target estimate, lockstep with the learner, weight swap,
+/// one episode, its summary. An adapter fault stops commanding, is reported in the status
+/// (`Fault`) and holds the agent until the operator's `Start`.
+fn drive<T: kgrl_robot_agent::task::Task>(
+    args: &RunArgs,
+    mut control: kgrl_robot_agent::control::ControlLoop<T>,
+    link: kgrl_robot_agent::link::AgentLink,
+    mailbox: &kgrl_robot_agent::control::WeightMailbox,
+    estimates: Option<&kgrl_robot_agent::target::TargetEstimates>,
+    target_max_age: std::time::Duration,
+    lockstep_timeout: std::time::Duration,
+) -> anyhow::Result<()> {
+    use kgrl_robot_agent::link::LearnerSync;
+    use std::sync::atomic::Ordering;
+    use std::time::Duration;
+
     let operator = link.counters.operator.clone();
     control.estop = operator.estop.clone();
-    let (mut successes, mut sent, mut sync_timeouts) = (0u64, 0u64, 0u64);
-    for e in 0..args.episodes {
-        // Operator: hold while not running (before Start, after an e-stop); leave on Stop.
+    let (mut successes, mut sent, mut sync_timeouts, mut done) = (0u64, 0u64, 0u64, 0u64);
+    let mut e = 0u64;
+    while done < args.episodes {
+        // Operator: hold while not running (before Start, after an e-stop or a fault); leave on Stop.
         if !operator.running.load(Ordering::Relaxed) && !operator.stop.load(Ordering::Relaxed) {
             tracing::info!("episode {e}: waiting for the operator's Start");
             while !operator.running.load(Ordering::Relaxed) && !operator.stop.load(Ordering::Relaxed) {
@@ -185,12 +305,22 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             }
         }
         if operator.stop.load(Ordering::Relaxed) {
-            tracing::info!("stopping on the operator's request after {e} episodes");
+            tracing::info!("stopping on the operator's request after {done} episodes");
             break;
+        }
+        if let Some(est) = estimates {
+            link.counters.waiting_for_target.store(true, Ordering::Relaxed);
+            let give_up = || operator.stop.load(Ordering::Relaxed);
+            let fresh = est.wait_fresh(target_max_age, give_up);
+            link.counters.waiting_for_target.store(false, Ordering::Relaxed);
+            match fresh {
+                Some(p) => control.task.set_target_estimate(p.position),
+                None => continue,
+            }
         }
         if !args.free_running {
             let in_use = control.policy.version();
-            match link.wait_for_learner(sent, &mailbox, in_use, lockstep_timeout) {
+            match link.wait_for_learner(sent, mailbox, in_use, lockstep_timeout) {
                 LearnerSync::InStep { .. } | LearnerSync::NoLearner | LearnerSync::Paused => {}
                 LearnerSync::TimedOut => {
                     sync_timeouts += 1;
@@ -206,28 +336,75 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             Some(Err(err)) => tracing::warn!("episode {e}: rejected weights: {err}"),
             None => {}
         }
-        let rec = control.run_episode(e)?;
+        let before = control.counters.steps.load(Ordering::Relaxed);
+        let rec = match control.run_episode(e) {
+            Ok(rec) => rec,
+            Err(fault) => {
+                sent += control.counters.steps.load(Ordering::Relaxed) - before;
+                tracing::error!("episode {e}: {fault}; stopped commanding, waiting for the operator's Start");
+                operator.set_fault(format!("episode {e}: {fault}"));
+                e += 1;
+                continue;
+            }
+        };
         if rec.estopped {
             tracing::warn!("episode {e} ended by the emergency stop after {} steps", rec.length);
         }
         successes += rec.success as u64;
         sent += rec.length as u64;
+        done += 1;
         while link.episodes.push(rec).is_err() {
             std::thread::sleep(Duration::from_millis(1));
         }
-        if (e + 1) % 10 == 0 || e + 1 == args.episodes {
+        if done % 10 == 0 || done == args.episodes {
             tracing::info!(
                 "{}: episode {}/{} return {:.1} success rate so far {:.2} policy v{}",
                 args.agent_id,
-                e + 1,
+                done,
                 args.episodes,
                 rec.episode_return,
-                successes as f64 / (e + 1) as f64,
+                successes as f64 / done as f64,
                 rec.policy_version
             );
         }
+        e += 1;
     }
     link.shutdown(Duration::from_secs_f64(args.ack_grace_s))
+}
+
+fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
+    use kgrl_robot_agent::external::{run_point_mass, PointMassConfig};
+    use std::sync::atomic::AtomicBool;
+    use zenoh::Wait;
+
+    kgrl_protocol::keys::check_id(&a.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
+    let mut cfg = PointMassConfig::new(a.robot_id, a.dims);
+    cfg.rate_hz = a.rate_hz;
+    cfg.mass_kg = a.mass_kg;
+    cfg.stiffness_n_m = a.stiffness_n_m;
+    cfg.damping_n_s_m = a.damping_n_s_m;
+    cfg.max_target_jump_m = a.max_target_jump_m;
+    if !a.start.is_empty() {
+        cfg.start = a.start;
+    }
+    cfg.validate().context("point-mass parameters")?;
+    let keys = a.net.key_space()?;
+    let session = zenoh::open(a.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    // Runs until killed (SIGINT / SIGTERM): a simulated robot has nothing to save.
+    let stop = AtomicBool::new(false);
+    tracing::info!(
+        "point mass `{}` ({} D) at {} Hz: m = {} kg, K = {} N/m, D = {} N·s/m",
+        cfg.robot_id,
+        cfg.dims,
+        cfg.rate_hz,
+        cfg.mass_kg,
+        cfg.stiffness_n_m,
+        cfg.damping_n_s_m
+    );
+    let ticks = run_point_mass(&session, &keys, &cfg, &stop)?;
+    tracing::info!("point mass stopped after {ticks} ticks");
+    session.close().wait().map_err(anyhow::Error::msg)?;
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -240,6 +417,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => run(*args)?,
+        Command::PointMass(a) => point_mass(*a)?,
         Command::Primitive { command: PrimitiveCommand::Eval { case, out } } => {
             let result = kgrl_robot_agent::primitives::case::evaluate_case_file(&case)
                 .with_context(|| format!("evaluating case {}", case.display()))?;

@@ -87,8 +87,21 @@ pub trait Task: Send {
     fn begin_episode(&mut self, episode: u64, start: &[f64]) -> Result<EpisodeTargets, AdapterFault>;
     /// The policy's observation of the current state into `obs` (`obs_dim` entries).
     fn observe(&mut self, obs: &mut [f32]) -> Result<(), AdapterFault>;
-    /// Commands `p_cmd` for one step and judges the result.
-    fn apply(&mut self, p_cmd: &[f64]) -> Result<TaskStep, AdapterFault>;
+    /// Sends the step's target `p_cmd` (the primitive's output, `output_dim` entries).
+    fn command(&mut self, p_cmd: &[f64]) -> Result<(), AdapterFault>;
+    /// Judges the step commanded last: reads the robot and scores what it did. In fixed-rate mode
+    /// the control loop calls this one period after [`Task::command`], so the motion the target
+    /// caused is what gets scored.
+    fn outcome(&mut self) -> Result<TaskStep, AdapterFault>;
+    /// Commands `p_cmd` and judges the result at once (simulators; tests).
+    fn apply(&mut self, p_cmd: &[f64]) -> Result<TaskStep, AdapterFault> {
+        self.command(p_cmd)?;
+        self.outcome()
+    }
+    /// A new estimate of the target's position (m; `output_dim` entries used), e.g. from the
+    /// vision host: the frame of the observation `p − g̃` and the episode's reported estimate from
+    /// the next [`Task::begin_episode`] on.
+    fn set_target_estimate(&mut self, position: [f64; 3]);
 }
 
 /// The 2-D simulation as a task: a new true goal per episode from a seeded sampler.
@@ -96,13 +109,18 @@ pub trait Task: Send {
 pub struct Sim2dTask {
     sim: Sim2d,
     goals: GoalSampler,
+    /// The target estimate `g̃` (default `μ_g`): frame of the observation.
+    estimate: [f64; 2],
+    /// The target of the step in progress (set by `command`, executed by `outcome`).
+    pending: [f64; 2],
 }
 
 impl Sim2dTask {
     /// `seed` fixes the sequence of goals (the same seed gives the same goals).
     pub fn new(geometry: Sim2dGeometry, rules: Sim2dRules, seed: u64) -> Self {
         let goals = GoalSampler::new(geometry.mu_g, geometry.sigma_g, seed);
-        Self { sim: Sim2d::new(geometry, rules), goals }
+        let estimate = geometry.mu_g;
+        Self { sim: Sim2d::new(geometry, rules), goals, estimate, pending: [f64::NAN; 2] }
     }
 
     pub fn sim(&self) -> &Sim2d {
@@ -156,19 +174,26 @@ impl Task for Sim2dTask {
     fn begin_episode(&mut self, _episode: u64, start: &[f64]) -> Result<EpisodeTargets, AdapterFault> {
         let goal = self.goals.sample();
         self.sim.reset([start[0], start[1]], goal);
-        let mu = self.sim.geometry.mu_g;
-        Ok(EpisodeTargets { estimate: [mu[0], mu[1], 0.0], truth: Some([goal[0], goal[1], 0.0]), dims: 2 })
+        let g = self.estimate;
+        Ok(EpisodeTargets { estimate: [g[0], g[1], 0.0], truth: Some([goal[0], goal[1], 0.0]), dims: 2 })
     }
 
     fn observe(&mut self, obs: &mut [f32]) -> Result<(), AdapterFault> {
-        let o = self.sim.observation();
-        obs[0] = o[0] as f32;
-        obs[1] = o[1] as f32;
+        let p = self.sim.position();
+        obs[0] = (p[0] - self.estimate[0]) as f32;
+        obs[1] = (p[1] - self.estimate[1]) as f32;
         Ok(())
     }
 
-    fn apply(&mut self, p_cmd: &[f64]) -> Result<TaskStep, AdapterFault> {
-        let s = self.sim.step([p_cmd[0], p_cmd[1]]);
+    fn command(&mut self, p_cmd: &[f64]) -> Result<(), AdapterFault> {
+        self.pending = [p_cmd[0], p_cmd[1]];
+        Ok(())
+    }
+
+    fn outcome(&mut self) -> Result<TaskStep, AdapterFault> {
+        // A non-finite pending target (no command since the last outcome) is refused by the wall
+        // rule like any non-finite command.
+        let s = self.sim.step(std::mem::replace(&mut self.pending, [f64::NAN; 2]));
         Ok(TaskStep {
             terms: RewardTerms {
                 action: s.action_cost as f32,
@@ -182,5 +207,9 @@ impl Task for Sim2dTask {
             in_zone: s.in_zone,
             pose: [s.p[0], s.p[1], 0.0, 0.0, 0.0, 0.0],
         })
+    }
+
+    fn set_target_estimate(&mut self, position: [f64; 3]) {
+        self.estimate = [position[0], position[1]];
     }
 }

@@ -27,6 +27,7 @@
 //! | `<prefix>/learner/policy` | put (latest only) + queryable answering the latest | `PolicyWeights` |
 //! | `<prefix>/learner/metrics` | put every `metrics_every_seconds` | `LearnerMetrics` |
 //! | `<prefix>/learner/alive` | liveliness token | — |
+//! | `<prefix>/command`, `<prefix>/agent/*/command` | subscribed | `Command`: `PauseTraining`, `ManualReward` |
 //!
 //! # Threads
 //!
@@ -61,6 +62,13 @@
 //! (`ckpt-<seq>.service.json`, next to `ckpt-<seq>.kgrl`), so a resumed learner still ignores
 //! what it had stored.
 //!
+//! # Human in the loop
+//!
+//! `PauseTraining(true)` stops gradient steps (ingestion and acks go on; the schedule's debt is
+//! kept). `ManualReward { episode_id, reward }` is added to the reward of that episode's final
+//! transition in the replay buffer ([`manual_reward`]): at once if it is stored, when it arrives
+//! if the episode is still running, refused (logged) if it was overwritten.
+//!
 //! # Shutdown
 //!
 //! SIGINT / SIGTERM: the subscriber is undeclared, the training thread stores what is queued
@@ -69,6 +77,7 @@
 
 pub mod config;
 pub mod ingest;
+pub mod manual_reward;
 pub mod progress;
 pub mod server;
 pub mod trainer;

@@ -158,32 +158,46 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     };
     // Human-in-the-loop: PauseTraining on <prefix>/command (ingestion and acks go on; the
     // schedule's debt is kept, so the update-to-data ratio holds after resuming).
-    let _commands = {
+    // ManualReward (on the all-agents key or one agent's) goes to the training thread, which adds
+    // it to the episode's final transition in the replay buffer.
+    let mut _commands = Vec::new();
+    for key in [keys.command_all(), keys.all_agents("command")] {
         let shared = shared.clone();
-        session
-            .declare_subscriber(keys.command_all())
-            .callback(move |sample| {
-                match kgrl_protocol::decode_body(&sample.payload().to_bytes(), "Command") {
-                    Ok(kgrl_protocol::Envelope { body: kgrl_protocol::Body::Command(c), .. }) => {
-                        if let kgrl_protocol::CommandKind::PauseTraining(paused) = c.kind {
-                            shared.paused.store(paused, Ordering::Relaxed);
-                            tracing::info!(
-                                paused,
-                                "operator: training {}",
-                                if paused { "paused" } else { "resumed" }
-                            );
+        _commands.push(
+            session
+                .declare_subscriber(key)
+                .callback(move |sample| {
+                    use kgrl_protocol::CommandKind;
+                    match kgrl_protocol::decode_body(&sample.payload().to_bytes(), "Command") {
+                        Ok(kgrl_protocol::Envelope { body: kgrl_protocol::Body::Command(c), .. }) => {
+                            match c.kind {
+                                CommandKind::PauseTraining(paused) => {
+                                    shared.paused.store(paused, Ordering::Relaxed);
+                                    tracing::info!(
+                                        paused,
+                                        "operator: training {}",
+                                        if paused { "paused" } else { "resumed" }
+                                    );
+                                }
+                                CommandKind::ManualReward { episode_id, reward } => {
+                                    if let Ok(mut m) = shared.manual_rewards.lock() {
+                                        m.push((c.target, episode_id, reward));
+                                    }
+                                }
+                                _ => {}
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(e) => {
+                            shared.rejected.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!(error = %e, "command rejected");
                         }
                     }
-                    Ok(_) => {}
-                    Err(e) => {
-                        shared.rejected.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(error = %e, "command rejected");
-                    }
-                }
-            })
-            .await
-            .map_err(anyhow::Error::msg)?
-    };
+                })
+                .await
+                .map_err(anyhow::Error::msg)?,
+        );
+    }
     tracing::info!(
         transitions = %keys.all_agents("transitions"),
         policy = %policy_key,

@@ -7,18 +7,19 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use kgrl_protocol::{encode, Body, Envelope, Header, TransitionBatch};
+use kgrl_protocol::{encode, Body, CommandTarget, Envelope, Header, TransitionBatch};
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, watch};
 use zenoh::bytes::ZBytes;
 
 use super::config::ServiceConfig;
 use super::ingest::{to_buffer, AckTable};
+use super::manual_reward::{Applied, ManualRewardLedger};
 use super::weights::policy_weights;
 use crate::checkpoint::{write_atomic, CheckpointManager};
 use crate::learner::Learner;
@@ -35,6 +36,8 @@ pub struct Shared {
     pub stop: AtomicBool,
     /// Operator's `PauseTraining`: no gradient steps while set (ingestion and acks go on).
     pub paused: AtomicBool,
+    /// Operator's `ManualReward`s, `(target, episode_id, reward)`, for the training thread.
+    pub manual_rewards: Mutex<Vec<(CommandTarget, u64, f64)>>,
 }
 
 /// The latest published weights.
@@ -97,6 +100,25 @@ pub struct Ready {
     pub updates: u64,
     pub env_steps: u64,
     pub policy_version: u64,
+}
+
+fn log_manual_reward(a: &Applied) {
+    match a {
+        Applied::Now { agent, episode, slot } => {
+            tracing::info!(
+                agent,
+                episode,
+                slot,
+                "operator: manual reward added to the episode's final transition"
+            )
+        }
+        Applied::Pending { agent, episode } => {
+            tracing::info!(agent, episode, "operator: manual reward waits for the episode to end")
+        }
+        Applied::Refused { agent, episode, why } => {
+            tracing::warn!(agent, episode, "operator: manual reward refused: {why}")
+        }
+    }
 }
 
 /// How the training thread ended.
@@ -168,6 +190,7 @@ struct Trainer {
     /// An episode ended in what was stored since training last caught up: publish the weights
     /// as soon as it catches up, so that the agent starts its next episode with them.
     episode_end_pending: bool,
+    manual_rewards: ManualRewardLedger,
 }
 
 impl Trainer {
@@ -227,6 +250,7 @@ impl Trainer {
             ack_seq: 0,
             trained_through,
             episode_end_pending: false,
+            manual_rewards: ManualRewardLedger::default(),
         })
     }
 
@@ -263,6 +287,21 @@ impl Trainer {
                     Err(TryRecvError::Empty) => break,
                     Err(TryRecvError::Disconnected) => break,
                 }
+            }
+            let manual =
+                std::mem::take(&mut *self.shared.manual_rewards.lock().unwrap_or_else(|p| p.into_inner()));
+            for (target, episode, reward) in manual {
+                let stored = self.learner.counters.env_steps;
+                let applied =
+                    self.manual_rewards.apply(&target, episode, reward, stored, &mut self.learner.buffer);
+                if applied.is_empty() {
+                    tracing::warn!(
+                        episode,
+                        reward,
+                        "manual reward for all agents, but no agent is known yet; ignored"
+                    );
+                }
+                applied.iter().for_each(log_manual_reward);
             }
             let mut chunk =
                 if self.shared.paused.load(Ordering::Relaxed) { 0 } else { self.cfg.updates_per_loop };
@@ -340,8 +379,20 @@ impl Trainer {
         }
         for &i in &adm.accepted {
             let t = &batch.transitions[i];
+            let slot = self.learner.buffer.pos;
             self.learner.ingest(&to_buffer(t));
-            self.episode_end_pending |= t.terminated || t.truncated;
+            if t.terminated || t.truncated {
+                self.episode_end_pending = true;
+                let stored = self.learner.counters.env_steps;
+                let applied = self.manual_rewards.on_final(
+                    &batch.agent_id,
+                    t.episode_id,
+                    slot,
+                    stored,
+                    &mut self.learner.buffer,
+                );
+                applied.iter().for_each(log_manual_reward);
+            }
         }
         let first_seq = adm.next_expected - adm.accepted.len() as u64;
         self.trained_through.entry(batch.agent_id.clone()).or_insert(first_seq);

@@ -6,5 +6,8 @@ pub mod geometry;
 pub mod sim;
 
 pub use geometry::{RestrictedZone, Sim2dGeometry, Wall};
-pub use sim::{GoalSampler, Sim2d, Sim2dRules, Sim2dStep};
+pub use sim::{GoalSampler, MoveScore, Sim2d, Sim2dRules, Sim2dStep};
+pub mod scene_task;
 pub mod setup;
+
+pub use scene_task::Sim2dSceneTask;

@@ -58,6 +58,8 @@ pub struct Sim2dPrimitiveParams {
     pub t_s: usize,
     /// EU-KGRL covariance modifier (thesis: 40).
     pub c_mod: f64,
+    /// External covariance `Σ_E` (row-major 2×2, m²); `None`: the simulation's `Σ_g` (thesis).
+    pub sigma_e: Option<[f64; 4]>,
 }
 
 impl Default for Sim2dPrimitiveParams {
@@ -71,6 +73,7 @@ impl Default for Sim2dPrimitiveParams {
             gmm_seed: 0,
             t_s: 284,
             c_mod: 40.0,
+            sigma_e: None,
         }
     }
 }
@@ -173,7 +176,8 @@ pub fn zone_constraints(geometry: &Sim2dGeometry, n: usize) -> Result<Constraint
     ConstraintSet::per_step(2, per)
 }
 
-/// The receding-horizon primitive for `method`, with `Σ_E = sigma_e` (the simulation: `Σ_g`).
+/// The receding-horizon primitive for `method`, with `Σ_E = params.sigma_e` (default: the
+/// simulation's `Σ_g`).
 pub fn build(
     method: Method,
     params: &Sim2dPrimitiveParams,
@@ -188,7 +192,11 @@ pub fn build(
     cfg.eu = Some(EuConfig {
         t_s: params.t_s,
         c_mod: params.c_mod,
-        sigma_e: SigmaE::Constant(DMatrix::from_row_slice(2, 2, &geometry.sigma_g)),
+        sigma_e: SigmaE::Constant(DMatrix::from_row_slice(
+            2,
+            2,
+            params.sigma_e.as_ref().unwrap_or(&geometry.sigma_g),
+        )),
         mode: EuMode::Replace,
     });
     RecedingHorizon::new(cfg)

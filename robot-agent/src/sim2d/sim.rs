@@ -44,6 +44,31 @@ impl Default for Sim2dRules {
     }
 }
 
+/// The reward terms and success of one move `prev → p` (m) towards the true goal `goal`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MoveScore {
+    pub action_cost: f64,
+    pub obstacle_cost: f64,
+    pub terminal_reward: f64,
+    pub success: bool,
+}
+
+impl Sim2dRules {
+    /// Scores the executed move `prev → p`: `r_a = −w_a δpᵀδp`, `r_o = −w_o (d_o − d)` within the
+    /// obstacle's cost radius `d_o`, and `r_T` when the segment passes within the success radius of
+    /// `goal`. Used by the simulation and by the scene task over a measured robot.
+    pub fn score(&self, geometry: &Sim2dGeometry, prev: [f64; 2], p: [f64; 2], goal: [f64; 2]) -> MoveScore {
+        let dp = [p[0] - prev[0], p[1] - prev[1]];
+        let action_cost = -self.action_weight * (dp[0] * dp[0] + dp[1] * dp[1]);
+        let d = geometry.obstacle_distance(p);
+        let r0 = geometry.obstacle_cost_radius;
+        let obstacle_cost = if d <= r0 { -self.obstacle_weight * (r0 - d) } else { 0.0 };
+        let success = segment_distance(goal, prev, p) < geometry.success_radius;
+        let terminal_reward = if success { self.success_reward } else { 0.0 };
+        MoveScore { action_cost, obstacle_cost, terminal_reward, success }
+    }
+}
+
 /// What one step did.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Sim2dStep {
@@ -132,13 +157,8 @@ impl Sim2d {
             self.p = p_cmd;
             self.blocked = 0;
         }
-        let dp = [self.p[0] - prev[0], self.p[1] - prev[1]];
-        let action_cost = -self.rules.action_weight * (dp[0] * dp[0] + dp[1] * dp[1]);
-        let d = self.geometry.obstacle_distance(self.p);
-        let r0 = self.geometry.obstacle_cost_radius;
-        let obstacle_cost = if d <= r0 { -self.rules.obstacle_weight * (r0 - d) } else { 0.0 };
-        let success = segment_distance(self.goal, prev, self.p) < self.geometry.success_radius;
-        let terminal_reward = if success { self.rules.success_reward } else { 0.0 };
+        let MoveScore { action_cost, obstacle_cost, terminal_reward, success } =
+            self.rules.score(&self.geometry, prev, self.p, self.goal);
         let terminated = success || self.blocked >= self.rules.block_limit;
         let truncated = !terminated && self.n >= self.rules.horizon;
         self.done = terminated || truncated;

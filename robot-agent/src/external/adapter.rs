@@ -1,0 +1,346 @@
+//! [`ExternalRobot`]: the hardware adapter for a robot controller in its own process.
+//!
+//! The controller (an impedance controller at 1 kHz, say) publishes [`RobotStateReport`]s on
+//! `<prefix>/robot/<id>/state` and follows the [`TargetPose`]s on `<prefix>/robot/<id>/target`.
+//! Nothing here touches Zenoh on the control thread:
+//!
+//! * a Zenoh subscriber (network thread) validates each report and stores it in a lock-free
+//!   [`LatestSlot`] together with its receipt time;
+//! * [`HardwareAdapter::read_state`] copies the slot; a report older than the staleness limit is a
+//!   [`AdapterFault::Stale`] and the control loop stops commanding;
+//! * [`HardwareAdapter::command`] writes the target into a second slot and unparks the publisher
+//!   thread, which sends the newest target (latest-only: a target superseded before it was sent
+//!   is not sent).
+//!
+//! [`HardwareAdapter::reset`] (between episodes) moves the target from the measured pose to the
+//! start pose along a straight line at `approach_speed_m_s` and waits until the robot stands
+//! there: within `reset_tolerance_m` and slower than `reset_speed_m_s`. The approach line knows
+//! no obstacles: on a real robot, keep it clear (or home the robot by other means first).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use kgrl_protocol::{decode_body, encode, Body, Envelope, Header, KeySpace, RobotStateReport, TargetPose};
+use zenoh::Wait;
+
+use super::slot::LatestSlot;
+use crate::task::{AdapterFault, Capabilities, HardwareAdapter, RobotState};
+
+/// Settings of the adapter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExternalConfig {
+    /// The controller's id (a key chunk).
+    pub robot_id: String,
+    /// Dimension `O` of the commanded pose.
+    pub output_dim: usize,
+    /// A state report older than this is stale: the agent stops commanding and reports a fault.
+    pub staleness: Duration,
+    /// `reset` gives up after this long.
+    pub reset_timeout: Duration,
+    /// `reset` is done within this distance of the start pose (m, Euclidean over the pose)…
+    pub reset_tolerance_m: f64,
+    /// …and below this speed (m/s).
+    pub reset_speed_m_s: f64,
+    /// `reset` moves the target from the measured pose to the start pose along a straight line
+    /// at this speed (m/s), so the controller never sees a jump.
+    pub approach_speed_m_s: f64,
+}
+
+impl ExternalConfig {
+    pub fn new(robot_id: impl Into<String>, output_dim: usize) -> Self {
+        Self {
+            robot_id: robot_id.into(),
+            output_dim,
+            staleness: Duration::from_millis(100),
+            reset_timeout: Duration::from_secs(10),
+            reset_tolerance_m: 0.002,
+            reset_speed_m_s: 0.01,
+            approach_speed_m_s: 0.5,
+        }
+    }
+}
+
+// Word layout of the state slot.
+const POSE: usize = 0;
+const VEL: usize = 6;
+const WRENCH: usize = 12;
+const HAS_WRENCH: usize = 18;
+const TIME: usize = 19;
+const RECEIVED_NS: usize = 20;
+const FAULT: usize = 21;
+const STATE_WORDS: usize = 22;
+const TARGET_WORDS: usize = 6;
+
+/// Counters of the adapter's network side.
+#[derive(Debug, Default)]
+pub struct ExternalCounters {
+    pub reports: AtomicU64,
+    pub rejected_reports: AtomicU64,
+    pub targets_sent: AtomicU64,
+}
+
+struct Shared {
+    epoch: Instant,
+    state: LatestSlot<STATE_WORDS>,
+    /// Serialises the subscriber's writes.
+    state_writer: Mutex<()>,
+    /// The controller's fault text while its report carries one.
+    fault_text: Mutex<Option<String>>,
+    target: LatestSlot<TARGET_WORDS>,
+    stop: AtomicBool,
+    counters: ExternalCounters,
+}
+
+/// The `external` hardware adapter (see the module docs).
+pub struct ExternalRobot {
+    cfg: ExternalConfig,
+    shared: Arc<Shared>,
+    publisher: Option<JoinHandle<()>>,
+    publisher_thread: std::thread::Thread,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    target_words: [u64; TARGET_WORDS],
+}
+
+impl ExternalRobot {
+    /// Subscribes to the controller's state and starts the target publisher on `session`.
+    pub fn connect(session: &zenoh::Session, keys: &KeySpace, cfg: ExternalConfig) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            (1..=6).contains(&cfg.output_dim),
+            "external adapter: output dimension {} is not in 1..=6",
+            cfg.output_dim
+        );
+        let shared = Arc::new(Shared {
+            epoch: Instant::now(),
+            state: LatestSlot::default(),
+            state_writer: Mutex::new(()),
+            fault_text: Mutex::new(None),
+            target: LatestSlot::default(),
+            stop: AtomicBool::new(false),
+            counters: ExternalCounters::default(),
+        });
+        let (sh, robot, dims) = (shared.clone(), cfg.robot_id.clone(), cfg.output_dim);
+        let subscriber = session
+            .declare_subscriber(keys.robot_state(&cfg.robot_id)?)
+            .callback(move |s| match decode_body(&s.payload().to_bytes(), "RobotStateReport") {
+                Ok(Envelope { body: Body::RobotStateReport(r), .. }) => store_report(&sh, &robot, dims, r),
+                Ok(_) => {}
+                Err(e) => {
+                    sh.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("rejected robot state report: {e}");
+                }
+            })
+            .wait()
+            .map_err(anyhow::Error::msg)?;
+        let publisher = session
+            .declare_publisher(keys.robot_target(&cfg.robot_id)?)
+            .wait()
+            .map_err(anyhow::Error::msg)?;
+        let (sh, robot) = (shared.clone(), cfg.robot_id.clone());
+        let handle = std::thread::Builder::new()
+            .name("robot-target".into())
+            .spawn(move || publish_targets(&sh, &robot, dims, publisher))?;
+        let publisher_thread = handle.thread().clone();
+        Ok(Self {
+            cfg,
+            shared,
+            publisher: Some(handle),
+            publisher_thread,
+            _subscriber: subscriber,
+            target_words: [0; TARGET_WORDS],
+        })
+    }
+
+    pub fn counters(&self) -> &ExternalCounters {
+        &self.shared.counters
+    }
+
+    fn now_ns(&self) -> u64 {
+        self.shared.epoch.elapsed().as_nanos() as u64
+    }
+
+    /// The latest report, its age and whether the controller reports a fault; `None` before the
+    /// first report.
+    fn latest(&self) -> Option<(RobotState, [f64; 6], Duration, bool)> {
+        let (w, writes) = self.shared.state.read();
+        if writes == 0 {
+            return None;
+        }
+        let f = |i: usize| f64::from_bits(w[i]);
+        let state = RobotState {
+            pose: std::array::from_fn(|i| f(POSE + i)),
+            wrench: if w[HAS_WRENCH] != 0 { std::array::from_fn(|i| f(WRENCH + i)) } else { [0.0; 6] },
+            time_s: f(TIME),
+        };
+        let velocity = std::array::from_fn(|i| f(VEL + i));
+        let age = Duration::from_nanos(self.now_ns().saturating_sub(w[RECEIVED_NS]));
+        Some((state, velocity, age, w[FAULT] != 0))
+    }
+}
+
+fn store_report(shared: &Shared, robot: &str, dims: usize, r: RobotStateReport) {
+    if r.robot_id != robot || r.pose.len() != dims {
+        shared.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(
+            "robot state report from `{}` with {} pose entries refused: this adapter drives `{robot}` with {dims}",
+            r.robot_id,
+            r.pose.len()
+        );
+        return;
+    }
+    let mut w = [0u64; STATE_WORDS];
+    for i in 0..dims {
+        w[POSE + i] = r.pose[i].to_bits();
+        w[VEL + i] = r.velocity[i].to_bits();
+    }
+    if let Some(wrench) = r.wrench {
+        for (i, x) in wrench.iter().enumerate() {
+            w[WRENCH + i] = x.to_bits();
+        }
+        w[HAS_WRENCH] = 1;
+    }
+    w[TIME] = r.controller_time_s.to_bits();
+    w[FAULT] = r.fault.is_some() as u64;
+    let _guard = shared.state_writer.lock().unwrap_or_else(|p| p.into_inner());
+    if let Ok(mut text) = shared.fault_text.lock() {
+        *text = r.fault;
+    }
+    w[RECEIVED_NS] = shared.epoch.elapsed().as_nanos() as u64;
+    shared.state.write(&w);
+    shared.counters.reports.fetch_add(1, Ordering::Relaxed);
+}
+
+fn publish_targets(shared: &Shared, robot: &str, dims: usize, publisher: zenoh::pubsub::Publisher<'static>) {
+    let mut sent = 0u64;
+    while !shared.stop.load(Ordering::Relaxed) {
+        let (w, writes) = shared.target.read();
+        if writes > sent {
+            sent = writes;
+            let target = TargetPose {
+                robot_id: robot.to_owned(),
+                seq: writes,
+                pose: (0..dims).map(|i| f64::from_bits(w[i])).collect(),
+            };
+            match encode(&Envelope::new(Header::new(robot, writes), Body::TargetPose(target))) {
+                Ok(bytes) => match publisher.put(bytes).wait() {
+                    Ok(()) => {
+                        shared.counters.targets_sent.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(e) => tracing::warn!("target pose not sent: {e}"),
+                },
+                Err(e) => tracing::warn!("target pose refused: {e}"),
+            }
+            continue;
+        }
+        std::thread::park_timeout(Duration::from_millis(20));
+    }
+}
+
+impl Drop for ExternalRobot {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Relaxed);
+        self.publisher_thread.unpark();
+        if let Some(h) = self.publisher.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+impl HardwareAdapter for ExternalRobot {
+    fn capabilities(&self) -> Capabilities {
+        Capabilities { output_dim: self.cfg.output_dim, has_wrench: false }
+    }
+
+    fn reset(&mut self, start: &[f64]) -> Result<(), AdapterFault> {
+        let o = self.cfg.output_dim;
+        let t0 = Instant::now();
+        // Wait for a fresh state, then approach the start pose along a line.
+        let from = loop {
+            match self.latest() {
+                Some((state, _, age, _)) if age <= self.cfg.staleness => break state.pose,
+                _ if t0.elapsed() >= self.cfg.reset_timeout => {
+                    return Err(AdapterFault::Stale {
+                        age_s: self.latest().map_or(f64::INFINITY, |l| l.2.as_secs_f64()),
+                        limit_s: self.cfg.staleness.as_secs_f64(),
+                    })
+                }
+                _ => std::thread::sleep(Duration::from_millis(2)),
+            }
+        };
+        let dist = (0..o).map(|i| (from[i] - start[i]).powi(2)).sum::<f64>().sqrt();
+        let approach = Duration::from_secs_f64(dist / self.cfg.approach_speed_m_s);
+        let t1 = Instant::now();
+        let mut target = [0.0; 6];
+        while t1.elapsed() < approach {
+            let u = t1.elapsed().as_secs_f64() / approach.as_secs_f64();
+            for i in 0..o {
+                target[i] = from[i] + u * (start[i] - from[i]);
+            }
+            self.command(&target[..o])?;
+            // Once the robot was seen, a stale state or a fault ends the reset at once.
+            self.read_state()?;
+            if let Some(f) = self.fault() {
+                return Err(f);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.command(start)?;
+        loop {
+            let (state, velocity, _, _) = self.latest().expect("a state was seen above");
+            self.read_state()?;
+            if let Some(f) = self.fault() {
+                return Err(f);
+            }
+            let dist = (0..o).map(|i| (state.pose[i] - start[i]).powi(2)).sum::<f64>().sqrt();
+            let speed = velocity[..o].iter().map(|v| v * v).sum::<f64>().sqrt();
+            if dist <= self.cfg.reset_tolerance_m && speed <= self.cfg.reset_speed_m_s {
+                return Ok(());
+            }
+            if t0.elapsed() >= self.cfg.reset_timeout {
+                return Err(AdapterFault::Other(format!(
+                    "robot `{}` did not settle at the start pose within {:.1} s ({dist:.4} m away, {speed:.4} m/s)",
+                    self.cfg.robot_id,
+                    self.cfg.reset_timeout.as_secs_f64()
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn read_state(&mut self) -> Result<RobotState, AdapterFault> {
+        let limit_s = self.cfg.staleness.as_secs_f64();
+        match self.latest() {
+            None => Err(AdapterFault::Stale { age_s: f64::INFINITY, limit_s }),
+            Some((_, _, age, _)) if age > self.cfg.staleness => {
+                Err(AdapterFault::Stale { age_s: age.as_secs_f64(), limit_s })
+            }
+            Some((state, ..)) => Ok(state),
+        }
+    }
+
+    fn command(&mut self, target: &[f64]) -> Result<(), AdapterFault> {
+        let o = self.cfg.output_dim;
+        if let Some(i) = target[..o].iter().position(|x| !x.is_finite()) {
+            return Err(AdapterFault::Other(format!("non-finite target pose entry {i}")));
+        }
+        for (w, x) in self.target_words.iter_mut().zip(&target[..o]) {
+            *w = x.to_bits();
+        }
+        self.shared.target.write(&self.target_words);
+        self.publisher_thread.unpark();
+        Ok(())
+    }
+
+    fn fault(&mut self) -> Option<AdapterFault> {
+        let (_, _, _, faulted) = self.latest()?;
+        faulted.then(|| {
+            let text = self.shared.fault_text.lock().ok().and_then(|t| t.clone());
+            AdapterFault::Other(format!(
+                "controller of `{}`: {}",
+                self.cfg.robot_id,
+                text.unwrap_or_else(|| "fault".into())
+            ))
+        })
+    }
+}
