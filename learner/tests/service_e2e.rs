@@ -338,12 +338,30 @@ async fn run(tmp: &Path, settings: &Path, ckpt_dir: &Path) -> anyhow::Result<()>
     ensure!(latest == *last, "query gave version {}, last published {}", latest.version, last.version);
     let last_version = last.version;
 
+    // Operator's manual reward for a0's episode 0 (seqs 0..50, final transition seq 49): added to
+    // that one transition in the replay buffer (every stored reward is an action cost ≤ 0).
+    let reward = kgrl_protocol::Command {
+        target: CommandTarget::Agent("a0".into()),
+        kind: CommandKind::ManualReward { episode_id: 0, reward: 1000.0 },
+    };
+    let env = Envelope::new(Header::new("operator", 1), Body::Command(reward));
+    c.session.put(c.keys.agent_command("a0")?, encode(&env)?).await.map_err(anyhow::Error::msg)?;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
     // ---- SIGTERM: exit 0 with a checkpoint -------------------------------------------------
     let status = learner.terminate().await?;
     ensure!(status.success(), "learner exited with {status}\n{}", learner.log_text());
     let files = checkpoints(ckpt_dir);
     let ckpt = files.iter().find(|f| f.ends_with(".kgrl")).context("no checkpoint file")?;
     kgrl_learner::checkpoint::verify(&ckpt_dir.join(ckpt))?;
+    let cfg = kgrl_learner::service::ServiceConfig::from_file(settings)?;
+    let mut restored = kgrl_learner::learner::Learner::new(cfg.tqc.clone(), cfg.env.spec()?)?;
+    kgrl_learner::checkpoint::decode_into(&mut restored, &std::fs::read(ckpt_dir.join(ckpt))?)?;
+    let b = &restored.buffer;
+    let rewarded: Vec<usize> = (0..b.len).filter(|&i| b.rewards[i] > 500.0).collect();
+    ensure!(rewarded.len() == 1, "manual reward landed on slots {rewarded:?}\n{}", learner.log_text());
+    ensure!(b.truncated[rewarded[0]] == 1.0, "the rewarded transition is not an episode's last");
+    ensure!(learner.log_text().contains("manual reward added"), "no log line of the manual reward");
     ensure!(files.iter().any(|f| f.ends_with(".service.json")), "no service sidecar: {files:?}");
     drop(c);
 

@@ -524,7 +524,7 @@ pub struct Corrections {
 
 impl Corrections {
     /// Summaries kept for late corrections.
-    pub const KEPT: usize = 256;
+    pub const KEPT: usize = 4096;
 
     fn episode_of(kind: &CommandKind) -> Option<u64> {
         match kind {

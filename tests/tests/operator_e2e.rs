@@ -1,5 +1,6 @@
 //! The human in the loop over real processes: a `robot-agent run --wait-for-start` holds until
-//! `kgrl operator` sends `start`, ends its episode at once on `estop` (status `EStopped`, no more
+//! `kgrl operator` sends `start`, re-publishes an episode's summary with the operator's label and
+//! manual reward applied, ends its episode at once on `estop` (status `EStopped`, no more
 //! episodes), and exits cleanly on `stop`. Real Zenoh session on loopback; no learner (the agent
 //! then does not wait for one).
 
@@ -9,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use kgrl_protocol::{decode, Body, Phase};
+use kgrl_protocol::{decode, Body, EpisodeSummary, Phase, SuccessSource};
 use zenoh::Wait;
 
 fn bin(name: &str) -> PathBuf {
@@ -45,6 +46,8 @@ fn start_estop_and_stop_from_the_operator_tool() {
     let mut agent = Command::new(bin("robot-agent"))
         .args(["run", "--wait-for-start", "--episodes", "100000", "--agent-id", "a3", "--state-every", "0"])
         .args(["--status-every-s", "0.1", "--ack-grace-s", "0", "--listen", &endpoint, "--prefix", "op"])
+        // At 1 kHz (≤ 0.45 s an episode) the labelled episodes are still among the recent ones.
+        .args(["--rate-hz", "1000"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -55,11 +58,23 @@ fn start_estop_and_stop_from_the_operator_tool() {
     let keys = cfg.key_space().unwrap();
     let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
     let episodes = Arc::new(Mutex::new(0u64));
+    let summaries = Arc::new(Mutex::new(Vec::<EpisodeSummary>::new()));
     let phase = Arc::new(Mutex::new(None::<Phase>));
-    let e = episodes.clone();
+    let (e, all) = (episodes.clone(), summaries.clone());
     let _ep = session
         .declare_subscriber(keys.agent_episodes("a3").unwrap())
-        .callback(move |_| *e.lock().unwrap() += 1)
+        .callback(move |s| {
+            if let Ok(kgrl_protocol::Envelope { body: Body::EpisodeSummary(x), .. }) =
+                decode(&s.payload().to_bytes())
+            {
+                let mut all = all.lock().unwrap_or_else(|p| p.into_inner());
+                // A re-published (corrected) summary is not a new episode.
+                if !all.iter().any(|y| y.episode_id == x.episode_id) {
+                    *e.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+                }
+                all.push(x);
+            }
+        })
         .wait()
         .unwrap();
     let ph = phase.clone();
@@ -82,6 +97,24 @@ fn start_estop_and_stop_from_the_operator_tool() {
 
     operator(&endpoint, "start\n");
     wait_until("episodes after Start", Duration::from_secs(30), || *episodes.lock().unwrap() >= 3);
+
+    // Label and manual reward: the agent re-publishes the corrected summaries.
+    let first = |id: u64| summaries.lock().unwrap().iter().find(|x| x.episode_id == id).cloned().unwrap();
+    let (ep0, ep1) = (first(0), first(1));
+    operator(
+        &endpoint,
+        &format!("label 0 {}\nreward 1 -5\n", if ep0.success { "failure" } else { "success" }),
+    );
+    wait_until("the corrected summaries", Duration::from_secs(10), || {
+        let all = summaries.lock().unwrap();
+        let labelled = all.iter().any(|x| {
+            x.episode_id == 0 && x.success_source == SuccessSource::Operator && x.success != ep0.success
+        });
+        let rewarded = all
+            .iter()
+            .any(|x| x.episode_id == 1 && (x.episode_return - (ep1.episode_return - 5.0)).abs() < 1e-9);
+        labelled && rewarded
+    });
 
     // E-stop: the status says so and episodes stop coming (at most the one in flight ends).
     operator(&endpoint, "bogus line\nestop\n");
