@@ -92,6 +92,9 @@ struct RunArgs {
     /// Output folder (a one-run study: <out>/<method>/seed-<seed>/…, summary.json, figures).
     #[arg(long, default_value = "runs/main")]
     out: PathBuf,
+    /// Do not record the run for the Rerun viewer (default: `<run>/recording.rrd`).
+    #[arg(long)]
+    no_recording: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -112,6 +115,9 @@ struct StudyArgs {
     jobs: usize,
     #[arg(long, default_value = "results/sim-study")]
     out: PathBuf,
+    /// Record every run for the Rerun viewer (`<run>/recording.rrd`).
+    #[arg(long)]
+    recording: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -170,6 +176,7 @@ fn study(
     episodes: u64,
     jobs: usize,
     out: PathBuf,
+    rerun_recording: bool,
 ) -> anyhow::Result<()> {
     let bins = Binaries::locate(c.bin_dir.as_deref())?;
     let spec = StudySpec {
@@ -182,6 +189,7 @@ fn study(
         learner_settings: c.learner_settings,
         learner_threads: c.learner_threads.max(1),
         command: command_line(),
+        rerun_recording,
     };
     let s = run_study(&spec, &bins, stop_on_signal()?)?;
     print_summary(&s);
@@ -200,13 +208,13 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Run(a) => {
             anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out)?;
+            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, !a.no_recording)?;
         }
         Cmd::Experiment { which: Experiment::Sim(a) } => {
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
             anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
             let seeds = (a.first_seed..a.first_seed + a.seeds).collect();
-            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out)?;
+            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out, a.recording)?;
         }
         Cmd::Operator { agent, net } => {
             use zenoh::Wait;

@@ -9,6 +9,7 @@
 //! launcher  listens tcp/127.0.0.1:P0          (records episodes, states, primitive, metrics)
 //! learner   listens tcp/127.0.0.1:P1, connects P0
 //! agent a_i connects P0 and P1
+//! viz       listens tcp/127.0.0.1:P2 (with a Rerun recording); learner and agents also connect P2
 //! ```
 //!
 //! The run directory gets `episodes.csv`, `trajectories.csv`, `null_trajectory.csv`, `run.json`,
@@ -36,6 +37,8 @@ use crate::session::{free_loopback_port, ConnectArgs};
 pub struct Binaries {
     pub learner: PathBuf,
     pub agent: PathBuf,
+    /// The Rerun recorder (`viz`), when it was built.
+    pub viz: Option<PathBuf>,
 }
 
 impl Binaries {
@@ -50,7 +53,8 @@ impl Binaries {
                 .context("the kgrl executable has no folder")?
                 .to_path_buf(),
         };
-        let b = Binaries { learner: dir.join("learner"), agent: dir.join("robot-agent") };
+        let viz = Some(dir.join("viz")).filter(|p| p.is_file());
+        let b = Binaries { learner: dir.join("learner"), agent: dir.join("robot-agent"), viz };
         for p in [&b.learner, &b.agent] {
             if !p.is_file() {
                 bail!(
@@ -83,6 +87,10 @@ pub struct RunSpec {
     pub trajectory_episodes: u64,
     /// Longest wait for the learner to come up (libtorch start-up).
     pub learner_start_timeout: Duration,
+    /// Record the run for the Rerun viewer (`viz --save <out_dir>/recording.rrd`) with this
+    /// sim2d scene file.
+    #[serde(default)]
+    pub rerun_scene: Option<PathBuf>,
 }
 
 /// What a run produced.
@@ -253,9 +261,31 @@ pub fn run_training(
         .wait()
         .map_err(anyhow::Error::msg)?;
 
+    // The Rerun recorder: peers do not forward each other's traffic, so it listens and the
+    // learner and the agents connect to it.
+    let mut extra_connect = Vec::new();
+    let mut viz = None;
+    if let Some(scene) = &spec.rerun_scene {
+        let exe = bins.viz.as_ref().context(
+            "a Rerun recording needs the `viz` binary next to `kgrl` (cargo build --release --workspace --bins)",
+        )?;
+        let p2 = free_loopback_port()?;
+        let mut vargs = ConnectArgs::listening(&endpoint(p2));
+        vargs.prefix = spec.prefix.clone();
+        let mut args = vec![
+            "--save".to_string(),
+            out.join("recording.rrd").display().to_string(),
+            "--sim2d-scene".into(),
+            scene.display().to_string(),
+        ];
+        args.extend(vargs.to_args());
+        viz = Some(Proc::spawn("viz", exe, &args, &out.join("viz.log"))?);
+        extra_connect.push(endpoint(p2));
+    }
+
     // The learner.
     let mut largs = ConnectArgs::listening(&endpoint(p1));
-    largs.connect = vec![endpoint(p0)];
+    largs.connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
     largs.prefix = spec.prefix.clone();
     let mut args = largs.to_args();
     args.extend([
@@ -291,7 +321,8 @@ pub fn run_training(
     let mut agents = Vec::new();
     for i in 0..spec.agents {
         let id = format!("a{i}");
-        let mut aargs = ConnectArgs { connect: vec![endpoint(p0), endpoint(p1)], ..Default::default() };
+        let connect = [vec![endpoint(p0), endpoint(p1)], extra_connect.clone()].concat();
+        let mut aargs = ConnectArgs { connect, ..Default::default() };
         aargs.prefix = spec.prefix.clone();
         let mut args = vec![
             "run".to_string(),
@@ -353,6 +384,18 @@ pub fn run_training(
     }
     if null_written.is_none() {
         null_written = fetch_null_trajectory(&session, &keys, out);
+    }
+    if let Some(mut v) = viz {
+        // SIGTERM: viz flushes the recording and exits.
+        let st = v.stop(Duration::from_secs(30))?;
+        if st.success() {
+            tracing::info!(
+                "Rerun recording: {} (open it with `rerun {0}`)",
+                out.join("recording.rrd").display()
+            );
+        } else {
+            failures.push(format!("viz stopped with {st}; see {}", out.join("viz.log").display()));
+        }
     }
     let _ = session.close().wait();
 

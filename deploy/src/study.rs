@@ -43,6 +43,8 @@ pub struct StudySpec {
     pub learner_threads: usize,
     /// The command line, recorded in the summary.
     pub command: String,
+    /// Record every run for the Rerun viewer (`<run>/recording.rrd`).
+    pub rerun_recording: bool,
 }
 
 /// The run folder of (method, seed).
@@ -80,6 +82,7 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             learner_threads: spec.learner_threads,
             trajectory_episodes: 5,
             learner_start_timeout: Duration::from_secs(120),
+            rerun_scene: spec.rerun_recording.then(|| spec.out.join("scene.json")),
         })
         .collect();
     let queue = Arc::new(Mutex::new(queue));

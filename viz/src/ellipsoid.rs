@@ -107,6 +107,51 @@ mod tests {
         assert!((angle - 30f64.to_radians()).abs() < 1e-9, "{angle}");
     }
 
+    /// Rotation matrix (row-major) of a unit quaternion `[x, y, z, w]`.
+    fn rotation(q: [f32; 4]) -> [[f64; 3]; 3] {
+        let [x, y, z, w] = q.map(f64::from);
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+        ]
+    }
+
+    #[test]
+    fn rotated_anisotropic_covariance_gives_its_axes_and_a_proper_rotation() {
+        // Σ = R diag(9, 4, 0.25) Rᵀ with R = R_z(40°) R_x(25°).
+        let (a, b) = (40f64.to_radians(), 25f64.to_radians());
+        let rz = [[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]];
+        let rx = [[1.0, 0.0, 0.0], [0.0, b.cos(), -b.sin()], [0.0, b.sin(), b.cos()]];
+        let r: [[f64; 3]; 3] =
+            std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| rz[i][k] * rx[k][j]).sum()));
+        let d = [9.0, 4.0, 0.25];
+        let cov: [f64; 9] = std::array::from_fn(|ij| {
+            let (i, j) = (ij / 3, ij % 3);
+            (0..3).map(|k| r[i][k] * d[k] * r[j][k]).sum()
+        });
+        let k = 2.0;
+        let (half, q) = covariance_ellipsoid(&cov, k);
+        let m = rotation(q);
+        let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+        assert!((det - 1.0).abs() < 1e-5, "det {det}");
+        // Half-axes are k·√λ, and the quaternion's rotation maps the ellipsoid back onto Σ:
+        // M diag(half/k)² Mᵀ = Σ.
+        let mut sorted = half;
+        sorted.sort_by(f32::total_cmp);
+        for (h, want) in sorted.iter().zip([k * 0.5, k * 2.0, k * 3.0]) {
+            assert!((*h as f64 - want).abs() < 1e-5, "half sizes {half:?}");
+        }
+        for i in 0..3 {
+            for j in 0..3 {
+                let back: f64 = (0..3).map(|c| m[i][c] * (half[c] as f64 / k).powi(2) * m[j][c]).sum();
+                assert!((back - cov[i * 3 + j]).abs() < 1e-4, "({i},{j}): {back} vs {}", cov[i * 3 + j]);
+            }
+        }
+    }
+
     #[test]
     fn eigenvectors_reconstruct_the_covariance() {
         let m = [2.0, 0.5, 0.1, 0.5, 1.0, -0.3, 0.1, -0.3, 3.0];

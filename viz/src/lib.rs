@@ -1,10 +1,12 @@
 //! # kgrl-viz
 //!
 //! Rerun logging for the EU-KGRL system (`rerun` crate 0.36.3, `sdk` feature only). This crate
-//! opens recordings ([`sink`]) and draws covariances as ellipsoids ([`ellipsoid`]); the viewer
-//! process that subscribes to the system's Zenoh topics builds on it.
+//! opens recordings to a live viewer and/or a file ([`sink`]), draws covariances as ellipsoids
+//! ([`ellipsoid`]) and turns the system's messages into entities with a default layout
+//! ([`scene`]). The `viz` binary subscribes to one key prefix over Zenoh and logs everything.
 
 pub mod ellipsoid;
+pub mod scene;
 pub mod sink;
 
-pub use sink::{open_recording, Sink};
+pub use sink::{open_recording, Output, Sink};

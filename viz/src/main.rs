@@ -1,3 +1,193 @@
+//! `viz`: subscribes to one prefix of the system over Zenoh and logs it to Rerun (a live viewer
+//! and/or an `.rrd` file). Entity paths: `kgrl_viz::scene`.
+//!
+//! ```text
+//! viz [--save FILE.rrd] [--spawn | --connect URL | --serve [--grpc-port P] [--web-port W]]
+//!     [--sim2d-scene FILE.json] [--exit-after-s S] [zenoh connection flags]
+//! ```
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Parser;
+use kgrl_protocol::{decode, Body};
+use kgrl_viz::scene::{blueprint, SceneLogger, Sim2dScene};
+use kgrl_viz::sink::{check_viewer_version, open, Live, Output};
+use zenoh::Wait;
+
+#[derive(Parser)]
+#[command(name = "viz", version, about = "Log the EU-KGRL system's Zenoh traffic to Rerun")]
+struct Cli {
+    /// Write the recording to this `.rrd` file (possible together with a live viewer).
+    #[arg(long, value_name = "FILE")]
+    save: Option<PathBuf>,
+    /// Start the installed Rerun viewer and stream to it.
+    #[arg(long, conflicts_with_all = ["connect", "serve"])]
+    spawn: bool,
+    /// Stream to a viewer elsewhere, e.g. `rerun+http://10.0.0.5:9876/proxy`.
+    #[arg(long, value_name = "URL", conflicts_with = "serve")]
+    connect: Option<String>,
+    /// Serve the recording: gRPC for native viewers on --grpc-port, the web viewer on --web-port.
+    #[arg(long)]
+    serve: bool,
+    #[arg(long, default_value_t = 9876, requires = "serve")]
+    grpc_port: u16,
+    #[arg(long, default_value_t = 9090, requires = "serve")]
+    web_port: u16,
+    /// The 2-D simulation's scene (`robot-agent sim2d geometry > scene.json`): walls, obstacle,
+    /// restricted zone, μ_g and Σ_g are drawn.
+    #[arg(long, value_name = "FILE")]
+    sim2d_scene: Option<PathBuf>,
+    /// Stop after this many seconds (otherwise at SIGINT / SIGTERM).
+    #[arg(long)]
+    exit_after_s: Option<f64>,
+    /// The Rerun viewer executable whose version must match the SDK's.
+    #[arg(long, default_value = "rerun")]
+    rerun: String,
+    #[command(flatten)]
+    net: kgrl_deploy::ConnectArgs,
+}
+
+fn stop_on_signals(stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    std::thread::Builder::new().name("signals".into()).spawn(move || {
+        rt.block_on(async {
+            use tokio::signal::unix::{signal, SignalKind};
+            let (Ok(mut term), Ok(mut int)) =
+                (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
+            else {
+                return;
+            };
+            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+            stop.store(true, Ordering::Relaxed);
+        })
+    })?;
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let cli = Cli::parse();
+    let live = match (&cli.connect, cli.spawn, cli.serve) {
+        (Some(url), _, _) => Live::Connect(url.clone()),
+        (None, true, _) => Live::Spawn,
+        (None, false, true) => Live::Serve { grpc_port: cli.grpc_port, web_port: cli.web_port },
+        (None, false, false) => Live::None,
+    };
+    if live != Live::None {
+        let v = check_viewer_version(&cli.rerun)?;
+        tracing::info!("Rerun viewer {v} matches the SDK");
+    }
+    let scene = match &cli.sim2d_scene {
+        Some(p) => Some(
+            Sim2dScene::from_json(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("in {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let exit_after =
+        cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
+    let out = Output { live, save: cli.save.clone() };
+    let (rec, mut server) = open("kgrl", &out, Some(blueprint()))?;
+    if let Some(p) = &cli.save {
+        tracing::info!("recording to {}; open it with `rerun {}`", p.display(), p.display());
+    }
+    if let Live::Serve { grpc_port, web_port } = out.live {
+        tracing::info!(
+            "serving: browsers at http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy, \
+             viewers with `rerun --connect rerun+http://127.0.0.1:{grpc_port}/proxy`"
+        );
+    }
+    let mut logger = SceneLogger::new(rec);
+    if let Some(s) = &scene {
+        logger.log_sim2d_scene(s)?;
+    }
+
+    let keys = cli.net.key_space()?;
+    let session = zenoh::open(cli.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let (tx, rx) = std::sync::mpsc::channel::<Vec<u8>>();
+    let t = tx.clone();
+    let _all = session
+        .declare_subscriber(format!("{}/**", keys.prefix()))
+        .callback(move |s| {
+            let _ = t.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+    let query_primitive = |key: String| {
+        let tx = tx.clone();
+        if let Ok(replies) = session.get(key).timeout(Duration::from_secs(2)).wait() {
+            std::thread::spawn(move || {
+                while let Ok(r) = replies.recv() {
+                    if let Ok(s) = r.result() {
+                        let _ = tx.send(s.payload().to_bytes().into_owned());
+                    }
+                }
+            });
+        }
+    };
+    query_primitive(keys.all_agents("primitive"));
+
+    let stop = Arc::new(AtomicBool::new(false));
+    stop_on_signals(stop.clone())?;
+    let started = Instant::now();
+    let mut asked: std::collections::BTreeSet<String> = Default::default();
+    let mut bad = 0u64;
+    while !stop.load(Ordering::Relaxed) && exit_after.is_none_or(|d| started.elapsed() < d) {
+        let Ok(bytes) = rx.recv_timeout(Duration::from_millis(100)) else { continue };
+        let body = match decode(&bytes) {
+            Ok(env) => env.body,
+            Err(e) => {
+                bad += 1;
+                if bad.is_power_of_two() {
+                    tracing::warn!("{bad} undecodable message(s) so far; latest: {e}");
+                }
+                continue;
+            }
+        };
+        // A late-joining viewer asks each agent it hears from for its primitive once.
+        let agent = match &body {
+            Body::AgentState(s) => Some(&s.agent_id),
+            Body::AgentStatus(s) => Some(&s.agent_id),
+            Body::EpisodeSummary(s) => Some(&s.agent_id),
+            _ => None,
+        };
+        if let Some(a) = agent {
+            if !logger.knows_primitive(a) && asked.insert(a.clone()) {
+                query_primitive(keys.agent_primitive(a)?);
+            }
+        }
+        if let Err(e) = logger.on_message(&body) {
+            tracing::warn!("logging a {} failed: {e:#}", body.kind());
+        }
+    }
+    let l = logger.logged.clone();
+    tracing::info!(
+        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s)",
+        l.primitives,
+        l.episodes,
+        l.states,
+        l.statuses,
+        l.metrics,
+        l.estimates
+    );
+    logger.recording().flush_blocking().context("flushing the recording")?;
+    drop(logger);
+    if let Some(child) = server.as_mut() {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    session.close().wait().map_err(anyhow::Error::msg)?;
     Ok(())
 }

@@ -166,13 +166,19 @@ mod tests {
         let r = ledger.on_final("a0", 1, s, stored, &mut b);
         assert_eq!(r, vec![Applied::Now { agent: "a0".into(), episode: 1, slot: 2 }]);
         assert_eq!(b.rewards[2], -2.5);
-        // Never: two more stores overwrite slot 1 (capacity 4).
+        // Still there after two more stores (slots 3 and 0; capacity 4)…
         push(&mut b, 0.0, false);
         push(&mut b, 0.0, false);
         stored += 2;
+        let r = ledger.apply(&CommandTarget::Agent("a0".into()), 0, 0.5, stored, &mut b);
+        assert_eq!(r, vec![Applied::Now { agent: "a0".into(), episode: 0, slot: 1 }]);
+        assert_eq!(b.rewards[1], 8.0);
+        // …never after the third overwrites slot 1.
+        push(&mut b, 0.0, false);
+        stored += 1;
         let r = ledger.apply(&CommandTarget::Agent("a0".into()), 0, 1.0, stored, &mut b);
         assert!(matches!(&r[..], [Applied::Refused { why, .. }] if why.contains("overwritten")), "{r:?}");
-        assert_eq!(b.rewards[0], 0.0, "the overwriting transition must not be touched");
+        assert_eq!(b.rewards[1], 0.0, "the overwriting transition must not be touched");
         // An old episode id that was never stored here is refused, not left pending.
         let s = push(&mut b, 1.0, true);
         stored += 1;

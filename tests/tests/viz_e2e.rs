@@ -1,0 +1,141 @@
+//! The Rerun recording of a short real run: `viz --save` subscribed to a `robot-agent run` over a
+//! real Zenoh session, read back with the installed viewer's CLI (`rerun rrd verify`, `rerun rrd
+//! print`): every documented entity path is there, the GMM has one ellipsoid entity per component,
+//! and each episode curve has one scalar row per episode.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let p = exe.parent().unwrap().parent().unwrap().join(name);
+    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
+    p
+}
+
+fn rerun_cli() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join(".venv/bin/rerun")
+}
+
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn wait_exit(p: &mut Proc, limit: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Some(st) = p.0.try_wait().unwrap() {
+            return st;
+        }
+        assert!(Instant::now() < deadline, "process did not exit in {limit:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Rows per entity path over all chunks of `rerun rrd print` (summary lines
+/// `Chunk(…) with N rows (…) - /entity/path - data columns: […]`).
+fn rows_per_entity(text: &str) -> BTreeMap<String, u64> {
+    let mut rows = BTreeMap::new();
+    for line in text.lines().filter(|l| l.starts_with("Chunk(")) {
+        let n: u64 = line
+            .split(" with ")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap();
+        let path = line.split(" - ").nth(1).unwrap().trim().to_string();
+        *rows.entry(path).or_default() += n;
+    }
+    rows
+}
+
+#[test]
+fn a_short_run_is_recorded_with_every_documented_entity() {
+    const EPISODES: u64 = 3;
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, rrd) = (dir.path().join("scene.json"), dir.path().join("run.rrd"));
+    let geometry = Command::new(bin("robot-agent")).args(["sim2d", "geometry"]).output().unwrap();
+    assert!(geometry.status.success());
+    std::fs::write(&scene, &geometry.stdout).unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let mut viz = Proc(
+        Command::new(bin("viz"))
+            .arg("--save")
+            .arg(&rrd)
+            .arg("--sim2d-scene")
+            .arg(&scene)
+            .args(["--listen", &endpoint, "--prefix", "vz"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let mut agent = Proc(
+        Command::new(bin("robot-agent"))
+            .args(["run", "--episodes", &EPISODES.to_string(), "--free-running", "--agent-id", "a1"])
+            .args(["--rate-hz", "2000", "--status-every-s", "0.2", "--ack-grace-s", "0"])
+            .args(["--connect", &endpoint, "--prefix", "vz"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_exit(&mut agent, Duration::from_secs(60)).success());
+    std::thread::sleep(Duration::from_millis(800));
+    let term = Command::new("kill").args(["-TERM", &viz.0.id().to_string()]).status().unwrap();
+    assert!(term.success());
+    let st = wait_exit(&mut viz, Duration::from_secs(30));
+    assert!(st.success(), "viz exited with {st}");
+
+    let verify = Command::new(rerun_cli()).args(["rrd", "verify"]).arg(&rrd).output().unwrap();
+    assert!(verify.status.success(), "rrd verify: {}", String::from_utf8_lossy(&verify.stderr));
+    let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
+    assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));
+    let rows = rows_per_entity(&String::from_utf8_lossy(&print.stdout));
+    let mut missing = Vec::new();
+    for e in [
+        "/world/scene/walls",
+        "/world/scene/obstacle",
+        "/world/scene/zone_boundary",
+        "/world/target/estimate",
+        "/world/target/cov_1sigma",
+        "/world/target/cov_2sigma",
+        "/world/target/true_goals",
+        "/world/agents/a1/demos",
+        "/world/agents/a1/reference/mean",
+        "/world/agents/a1/reference/band_2sigma",
+        "/world/agents/a1/null_trajectory",
+        "/world/agents/a1/exploration_bound",
+        "/world/agents/a1/episode/before_ts",
+        "/world/agents/a1/episode/after_ts",
+        "/world/agents/a1/recent/0",
+        "/status/a1/loop_rate_hz",
+        "/status/a1/deadline_misses",
+        "/status/a1/weight_version",
+        "/status/a1/learner_link",
+    ] {
+        if !rows.contains_key(e) {
+            missing.push(e);
+        }
+    }
+    assert!(missing.is_empty(), "missing entities {missing:?} in {:?}", rows.keys().collect::<Vec<_>>());
+    // One ellipsoid entity per GMM component (the simulation's primitive has 5).
+    let gmm = rows.keys().filter(|k| k.starts_with("/world/agents/a1/gmm_2sigma/")).count();
+    assert_eq!(gmm, 5, "GMM ellipsoids");
+    // One scalar row per episode on every episode curve.
+    for curve in
+        ["return", "success", "success_ma", "length", "terms/action", "terms/obstacle", "terms/terminal"]
+    {
+        assert_eq!(rows.get(&format!("/curves/a1/{curve}")), Some(&EPISODES), "rows of /curves/a1/{curve}");
+    }
+    // The blueprint travels with the recording.
+    assert!(rows.contains_key("/viewport"), "no blueprint in the recording");
+}

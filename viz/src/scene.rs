@@ -1,0 +1,472 @@
+//! [`SceneLogger`]: the system's messages as Rerun entities.
+//!
+//! Positions are metres in the world frame; a 2-D pose is drawn in the plane `z = 0`, a 6-D pose
+//! by its first three entries. Entity paths (also in ARCHITECTURE.md):
+//!
+//! | entity | archetype | from |
+//! |---|---|---|
+//! | `world/scene/walls`, `world/scene/zone_boundary` | `LineStrips3D` (static) | `--sim2d-scene` |
+//! | `world/scene/obstacle` | `Ellipsoids3D` (cost radius, static) | `--sim2d-scene` |
+//! | `world/target/estimate`, `world/target/cov_1sigma`, `world/target/cov_2sigma` | `Points3D`, `Ellipsoids3D` | `PoseWithCovariance`, else the scene's `μ_g, Σ_g` |
+//! | `world/target/true_goals` | `Points3D` (all so far) | `EpisodeSummary.true_target` |
+//! | `world/agents/<id>/demos` | `LineStrips3D`, one strip per demonstration | `PrimitiveSummary` |
+//! | `world/agents/<id>/gmm_2sigma/<k>` | `Ellipsoids3D`, component `k`'s positional block | `PrimitiveSummary` |
+//! | `world/agents/<id>/reference/mean`, `…/reference/band_2sigma` | `LineStrips3D`, `Ellipsoids3D` every 10th step | `PrimitiveSummary` |
+//! | `world/agents/<id>/null_trajectory` | `LineStrips3D` | `PrimitiveSummary` |
+//! | `world/agents/<id>/exploration_bound` | `Ellipsoids3D` every 10th step: half-axes = singular values of `S_r` | `PrimitiveSummary` |
+//! | `world/agents/<id>/episode/before_ts`, `…/after_ts` | `LineStrips3D`, growing live | `AgentState` |
+//! | `world/agents/<id>/recent/<k>` | `LineStrips3D`, the last 5 episodes, fading | `AgentState` |
+//! | `curves/<id>/{return,success,success_ma,length}`, `curves/<id>/terms/{action,obstacle,force,terminal}` | `Scalars` on the `episode` timeline | `EpisodeSummary` |
+//! | `learner/{updates_per_s,critic_loss,actor_loss,ent_coef,buffer_fill,policy_version}` | `Scalars` on `wall_time` | `LearnerMetrics` |
+//! | `status/<id>/{loop_rate_hz,deadline_misses,weight_version,learner_link}` | `Scalars` on `wall_time` | `AgentStatus` |
+
+use std::collections::{BTreeMap, VecDeque};
+
+use kgrl_protocol::{
+    AgentState, AgentStatus, Body, EpisodeSummary, LearnerMetrics, LinkState, PoseWithCovariance,
+    PrimitiveSummary,
+};
+use rerun::RecordingStream;
+use serde::Deserialize;
+
+use crate::ellipsoid::covariance_ellipsoid;
+
+/// Episodes kept faded behind the current one.
+pub const RECENT_EPISODES: usize = 5;
+/// Window of the success moving average (episodes).
+pub const SUCCESS_WINDOW: usize = 20;
+/// Every this many reference steps a band / bound ellipse is drawn.
+pub const BAND_STRIDE: usize = 10;
+/// The growing trajectory is re-logged every this many states.
+const LIVE_STRIDE: usize = 5;
+
+/// The 2-D simulation's scene, as `robot-agent sim2d geometry` prints it.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct Sim2dScene {
+    pub walls: Vec<Segment>,
+    pub obstacle: [f64; 2],
+    pub obstacle_cost_radius: f64,
+    pub zone: Zone,
+    pub mu_g: [f64; 2],
+    pub sigma_g: [f64; 4],
+    pub success_radius: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct Segment {
+    pub a: [f64; 2],
+    pub b: [f64; 2],
+}
+
+/// The restricted zone `gᵀp < c` (steps `first..=last`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct Zone {
+    pub g: [f64; 2],
+    pub c: f64,
+    pub first: usize,
+    pub last: usize,
+}
+
+impl Sim2dScene {
+    /// Parses the JSON of `robot-agent sim2d geometry`; the error names the problem.
+    pub fn from_json(text: &str) -> anyhow::Result<Self> {
+        let s: Self = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("sim2d scene JSON: {e}"))?;
+        let nums = s.walls.iter().flat_map(|w| w.a.into_iter().chain(w.b)).chain(s.obstacle).chain(s.mu_g);
+        anyhow::ensure!(
+            nums.chain(s.sigma_g)
+                .chain([s.obstacle_cost_radius, s.success_radius, s.zone.c])
+                .all(f64::is_finite),
+            "sim2d scene JSON: non-finite number"
+        );
+        anyhow::ensure!(s.zone.g[0] != 0.0 || s.zone.g[1] != 0.0, "sim2d scene JSON: zone normal g is zero");
+        Ok(s)
+    }
+}
+
+fn p3(p: &[f64]) -> [f32; 3] {
+    [p[0] as f32, p.get(1).copied().unwrap_or(0.0) as f32, p.get(2).copied().unwrap_or(0.0) as f32]
+}
+
+/// The positional `3×3` block (padded with zeros for `O < 3`) of an `n×n` row-major covariance
+/// whose positional entries start at index `offset`.
+fn position_block(cov: &[f64], n: usize, offset: usize, o: usize) -> [f64; 9] {
+    let mut b = [0.0; 9];
+    for i in 0..o.min(3) {
+        for j in 0..o.min(3) {
+            b[i * 3 + j] = cov[(offset + i) * n + offset + j];
+        }
+    }
+    b
+}
+
+fn ellipsoids(centers: Vec<[f32; 3]>, covs: &[[f64; 9]], k: f64, color: rerun::Color) -> rerun::Ellipsoids3D {
+    let (halves, quats): (Vec<[f32; 3]>, Vec<rerun::Quaternion>) = covs
+        .iter()
+        .map(|c| {
+            let (h, q) = covariance_ellipsoid(c, k);
+            (h, rerun::Quaternion::from_xyzw(q))
+        })
+        .unzip();
+    rerun::Ellipsoids3D::from_centers_and_half_sizes(centers, halves)
+        .with_quaternions(quats)
+        .with_colors([color])
+        .with_fill_mode(rerun::FillMode::MajorWireframe)
+}
+
+#[derive(Debug, Default)]
+struct AgentView {
+    t_s: Option<u32>,
+    episode: Option<u64>,
+    before: Vec<[f32; 3]>,
+    after: Vec<[f32; 3]>,
+    since_logged: usize,
+    recent: VecDeque<Vec<[f32; 3]>>,
+    successes: VecDeque<bool>,
+}
+
+/// Counts of what was logged (tests and the progress line).
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Logged {
+    pub primitives: u64,
+    pub episodes: u64,
+    pub states: u64,
+    pub statuses: u64,
+    pub metrics: u64,
+    pub estimates: u64,
+}
+
+/// Turns messages into Rerun entities (see the module docs).
+pub struct SceneLogger {
+    rec: RecordingStream,
+    agents: BTreeMap<String, AgentView>,
+    true_goals: Vec<[f32; 3]>,
+    have_estimate: bool,
+    pub logged: Logged,
+}
+
+impl SceneLogger {
+    pub fn new(rec: RecordingStream) -> Self {
+        Self {
+            rec,
+            agents: BTreeMap::new(),
+            true_goals: Vec::new(),
+            have_estimate: false,
+            logged: Logged::default(),
+        }
+    }
+
+    pub fn recording(&self) -> &RecordingStream {
+        &self.rec
+    }
+
+    /// Whether a `PrimitiveSummary` of `agent` was logged.
+    pub fn knows_primitive(&self, agent: &str) -> bool {
+        self.agents.get(agent).is_some_and(|a| a.t_s.is_some())
+    }
+
+    /// Logs the static scene of the 2-D simulation, and its `μ_g, Σ_g` as the target until a
+    /// vision estimate arrives.
+    pub fn log_sim2d_scene(&mut self, s: &Sim2dScene) -> anyhow::Result<()> {
+        let gray = rerun::Color::from_rgb(120, 120, 120);
+        let walls: Vec<Vec<[f32; 3]>> = s.walls.iter().map(|w| vec![p3(&w.a), p3(&w.b)]).collect();
+        self.rec.log_static(
+            "world/scene/walls",
+            &rerun::LineStrips3D::new(walls).with_colors([gray]).with_radii([0.004]),
+        )?;
+        self.rec.log_static(
+            "world/scene/obstacle",
+            &rerun::Ellipsoids3D::from_centers_and_half_sizes(
+                [p3(&s.obstacle)],
+                [[s.obstacle_cost_radius as f32, s.obstacle_cost_radius as f32, 0.0]],
+            )
+            .with_colors([rerun::Color::from_rgb(200, 60, 60)]),
+        )?;
+        // The zone's boundary gᵀp = c over the scene's x range.
+        let (g, c) = (s.zone.g, s.zone.c);
+        let (x0, x1) = (-0.3, 1.0);
+        let line = if g[1].abs() > 1e-9 {
+            vec![[x0, (c - g[0] * x0) / g[1]], [x1, (c - g[0] * x1) / g[1]]]
+        } else {
+            vec![[c / g[0], -0.2], [c / g[0], 1.0]]
+        };
+        self.rec.log_static(
+            "world/scene/zone_boundary",
+            &rerun::LineStrips3D::new([line.iter().map(|p| p3(p)).collect::<Vec<_>>()])
+                .with_colors([rerun::Color::from_rgb(230, 140, 20)])
+                .with_labels([format!(
+                    "restricted zone gᵀp < {c:.3}, steps {}–{}",
+                    s.zone.first, s.zone.last
+                )]),
+        )?;
+        let cov = [s.sigma_g[0], s.sigma_g[1], 0.0, s.sigma_g[2], s.sigma_g[3], 0.0, 0.0, 0.0, 0.0];
+        self.log_target([s.mu_g[0], s.mu_g[1], 0.0], &cov, true)
+    }
+
+    fn log_target(&mut self, position: [f64; 3], cov: &[f64; 9], as_static: bool) -> anyhow::Result<()> {
+        let c = [p3(&position)];
+        let point =
+            rerun::Points3D::new(c).with_radii([0.006]).with_colors([rerun::Color::from_rgb(20, 160, 60)]);
+        let one = ellipsoids(c.to_vec(), &[*cov], 1.0, rerun::Color::from_rgb(20, 160, 60));
+        let two = ellipsoids(c.to_vec(), &[*cov], 2.0, rerun::Color::from_rgb(120, 200, 120));
+        if as_static {
+            self.rec.log_static("world/target/estimate", &point)?;
+            self.rec.log_static("world/target/cov_1sigma", &one)?;
+            self.rec.log_static("world/target/cov_2sigma", &two)?;
+        } else {
+            self.rec.log("world/target/estimate", &point)?;
+            self.rec.log("world/target/cov_1sigma", &one)?;
+            self.rec.log("world/target/cov_2sigma", &two)?;
+        }
+        Ok(())
+    }
+
+    /// Logs one decoded message that arrived on `key` (`agent` from the key where it names one).
+    pub fn on_message(&mut self, body: &Body) -> anyhow::Result<()> {
+        self.rec.reset_time();
+        self.rec.set_timestamp_nanos_since_epoch("wall_time", kgrl_protocol::now_ns() as i64);
+        match body {
+            Body::PrimitiveSummary(p) => self.on_primitive(p),
+            Body::EpisodeSummary(e) => self.on_episode(e),
+            Body::AgentState(s) => self.on_state(s),
+            Body::AgentStatus(s) => self.on_status(s),
+            Body::LearnerMetrics(m) => self.on_metrics(m),
+            Body::PoseWithCovariance(p) => self.on_estimate(p),
+            _ => Ok(()),
+        }
+    }
+
+    fn on_primitive(&mut self, p: &PrimitiveSummary) -> anyhow::Result<()> {
+        let o = p.output_dim as usize;
+        let base = format!("world/agents/{}", p.agent_id);
+        let rows = |m: &kgrl_protocol::Matrix, skip: usize| -> Vec<[f32; 3]> {
+            (0..m.rows as usize)
+                .map(|r| p3(&m.data[r * m.cols as usize + skip..(r + 1) * m.cols as usize]))
+                .collect()
+        };
+        let demos: Vec<Vec<[f32; 3]>> = p.demos.iter().map(|d| rows(d, 1)).collect();
+        self.rec.log_static(
+            format!("{base}/demos"),
+            &rerun::LineStrips3D::new(demos)
+                .with_colors([rerun::Color::from_unmultiplied_rgba(90, 90, 200, 110)]),
+        )?;
+        // One entity per GMM component (each can be hidden on its own), labelled with its weight.
+        for (k, c) in p.gmm.iter().enumerate() {
+            let cov = position_block(&c.covariance.data, 1 + o, 1, o);
+            self.rec.log_static(
+                format!("{base}/gmm_2sigma/{k}"),
+                &ellipsoids(vec![p3(&c.mean[1..])], &[cov], 2.0, rerun::Color::from_rgb(150, 80, 200))
+                    .with_labels([format!("GMM {k}: weight {:.2}, t = {:.2}", c.weight, c.mean[0])]),
+            )?;
+        }
+        let mean = rows(&p.reference_mean, 0);
+        self.rec.log_static(
+            format!("{base}/reference/mean"),
+            &rerun::LineStrips3D::new([mean.clone()]).with_colors([rerun::Color::from_rgb(150, 80, 200)]),
+        )?;
+        let n = p.reference_mean.rows as usize;
+        let picks: Vec<usize> = (0..n).step_by(BAND_STRIDE).collect();
+        let band_covs: Vec<[f64; 9]> = picks
+            .iter()
+            .map(|&r| position_block(&p.reference_cov.data[r * o * o..(r + 1) * o * o], o, 0, o))
+            .collect();
+        self.rec.log_static(
+            format!("{base}/reference/band_2sigma"),
+            &ellipsoids(
+                picks.iter().map(|&r| mean[r]).collect(),
+                &band_covs,
+                2.0,
+                rerun::Color::from_unmultiplied_rgba(150, 80, 200, 90),
+            ),
+        )?;
+        let null = rows(&p.null_trajectory, 0);
+        self.rec.log_static(
+            format!("{base}/null_trajectory"),
+            &rerun::LineStrips3D::new([null.clone()]).with_colors([rerun::Color::from_rgb(0, 0, 0)]),
+        )?;
+        // The exploration bound: at every BAND_STRIDE-th step, an ellipse with the singular values
+        // of S_r as half-axes (axis-aligned: the summary carries the values, not the directions).
+        let h = p.exploration_bound.rows as usize;
+        let steps: Vec<usize> = (0..h.min(null.len())).step_by(BAND_STRIDE).collect();
+        let halves: Vec<[f32; 3]> = steps
+            .iter()
+            .map(|&r| {
+                let sv = &p.exploration_bound.data[r * o..(r + 1) * o];
+                [
+                    sv[0] as f32,
+                    sv.get(1).copied().unwrap_or(0.0) as f32,
+                    sv.get(2).copied().unwrap_or(0.0) as f32,
+                ]
+            })
+            .collect();
+        self.rec.log_static(
+            format!("{base}/exploration_bound"),
+            &rerun::Ellipsoids3D::from_centers_and_half_sizes(steps.iter().map(|&r| null[r]), halves)
+                .with_colors([rerun::Color::from_unmultiplied_rgba(230, 140, 20, 120)])
+                .with_fill_mode(rerun::FillMode::MajorWireframe),
+        )?;
+        self.agents.entry(p.agent_id.clone()).or_default().t_s = Some(p.t_s);
+        self.logged.primitives += 1;
+        Ok(())
+    }
+
+    fn on_state(&mut self, s: &AgentState) -> anyhow::Result<()> {
+        let view = self.agents.entry(s.agent_id.clone()).or_default();
+        if view.episode != Some(s.episode_id) {
+            Self::finish_episode(&self.rec, &s.agent_id, view)?;
+            view.episode = Some(s.episode_id);
+        }
+        let p = p3(&s.pose);
+        match view.t_s {
+            Some(t) if s.step > t => {
+                if view.after.is_empty() {
+                    if let Some(last) = view.before.last() {
+                        view.after.push(*last);
+                    }
+                }
+                view.after.push(p);
+            }
+            _ => view.before.push(p),
+        }
+        view.since_logged += 1;
+        self.logged.states += 1;
+        if view.since_logged >= LIVE_STRIDE {
+            view.since_logged = 0;
+            self.rec.set_time_sequence("episode", s.episode_id as i64);
+            Self::log_current(&self.rec, &s.agent_id, view)?;
+        }
+        Ok(())
+    }
+
+    fn log_current(rec: &RecordingStream, agent: &str, view: &AgentView) -> anyhow::Result<()> {
+        let base = format!("world/agents/{agent}/episode");
+        rec.log(
+            format!("{base}/before_ts"),
+            &rerun::LineStrips3D::new([view.before.clone()])
+                .with_colors([rerun::Color::from_rgb(30, 110, 230)]),
+        )?;
+        rec.log(
+            format!("{base}/after_ts"),
+            &rerun::LineStrips3D::new([view.after.clone()])
+                .with_colors([rerun::Color::from_rgb(240, 120, 0)]),
+        )?;
+        Ok(())
+    }
+
+    /// Moves the current trajectory to the faded recent ones.
+    fn finish_episode(rec: &RecordingStream, agent: &str, view: &mut AgentView) -> anyhow::Result<()> {
+        if view.before.is_empty() {
+            return Ok(());
+        }
+        Self::log_current(rec, agent, view)?;
+        let mut whole = std::mem::take(&mut view.before);
+        whole.extend(view.after.drain(..).skip(1));
+        if view.recent.len() >= RECENT_EPISODES {
+            view.recent.pop_back();
+        }
+        view.recent.push_front(whole);
+        for (k, strip) in view.recent.iter().enumerate() {
+            let alpha = (160.0 * (1.0 - k as f32 / RECENT_EPISODES as f32)) as u8 + 20;
+            rec.log(
+                format!("world/agents/{agent}/recent/{k}"),
+                &rerun::LineStrips3D::new([strip.clone()])
+                    .with_colors([rerun::Color::from_unmultiplied_rgba(60, 60, 60, alpha)]),
+            )?;
+        }
+        view.since_logged = 0;
+        Ok(())
+    }
+
+    fn on_episode(&mut self, e: &EpisodeSummary) -> anyhow::Result<()> {
+        let view = self.agents.entry(e.agent_id.clone()).or_default();
+        if view.episode == Some(e.episode_id) {
+            Self::finish_episode(&self.rec, &e.agent_id, view)?;
+        }
+        view.successes.push_back(e.success);
+        if view.successes.len() > SUCCESS_WINDOW {
+            view.successes.pop_front();
+        }
+        let ma = view.successes.iter().filter(|&&s| s).count() as f64 / view.successes.len() as f64;
+        self.rec.set_time_sequence("episode", e.episode_id as i64);
+        let base = format!("curves/{}", e.agent_id);
+        for (name, v) in [
+            ("return", e.episode_return),
+            ("success", e.success as u8 as f64),
+            ("success_ma", ma),
+            ("length", e.length as f64),
+            ("terms/action", e.action_cost),
+            ("terms/obstacle", e.obstacle_cost),
+            ("terms/force", e.force_cost),
+            ("terms/terminal", e.terminal_reward),
+        ] {
+            self.rec.log(format!("{base}/{name}"), &rerun::Scalars::single(v))?;
+        }
+        if let Some(t) = &e.true_target {
+            self.true_goals.push(p3(t));
+            self.rec.log(
+                "world/target/true_goals",
+                &rerun::Points3D::new(self.true_goals.clone())
+                    .with_radii([0.003])
+                    .with_colors([rerun::Color::from_rgb(20, 120, 40)]),
+            )?;
+        }
+        self.logged.episodes += 1;
+        Ok(())
+    }
+
+    fn on_status(&mut self, s: &AgentStatus) -> anyhow::Result<()> {
+        let base = format!("status/{}", s.agent_id);
+        let link = matches!(s.learner_link, LinkState::Connected) as u8 as f64;
+        for (name, v) in [
+            ("loop_rate_hz", s.loop_rate_hz),
+            ("deadline_misses", s.deadline_misses as f64),
+            ("weight_version", s.weight_version as f64),
+            ("learner_link", link),
+        ] {
+            self.rec.log(format!("{base}/{name}"), &rerun::Scalars::single(v))?;
+        }
+        self.logged.statuses += 1;
+        Ok(())
+    }
+
+    fn on_metrics(&mut self, m: &LearnerMetrics) -> anyhow::Result<()> {
+        let fill = if m.buffer_capacity > 0 { m.buffer_len as f64 / m.buffer_capacity as f64 } else { 0.0 };
+        for (name, v) in [
+            ("updates_per_s", m.updates_per_s),
+            ("critic_loss", m.critic_loss),
+            ("actor_loss", m.actor_loss),
+            ("ent_coef", m.ent_coef),
+            ("buffer_fill", fill),
+            ("policy_version", m.policy_version as f64),
+        ] {
+            self.rec.log(format!("learner/{name}"), &rerun::Scalars::single(v))?;
+        }
+        self.logged.metrics += 1;
+        Ok(())
+    }
+
+    fn on_estimate(&mut self, p: &PoseWithCovariance) -> anyhow::Result<()> {
+        let cov = position_block(&p.covariance, 6, 0, 3);
+        if !self.have_estimate {
+            tracing::info!("target estimates from camera `{}` replace the scene's μ_g, Σ_g", p.camera_id);
+            self.have_estimate = true;
+        }
+        self.log_target(p.position, &cov, false)?;
+        self.logged.estimates += 1;
+        Ok(())
+    }
+}
+
+/// The default layout: the scene in 3-D on the left; episode curves, learner and agent health on
+/// the right.
+pub fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TimeSeriesView, Vertical};
+    Blueprint::new(Horizontal::new([
+        Spatial3DView::new("scene").with_origin("/world").into(),
+        Vertical::new([
+            TimeSeriesView::new("episodes").with_origin("/curves").into(),
+            TimeSeriesView::new("learner").with_origin("/learner").into(),
+            TimeSeriesView::new("agent health").with_origin("/status").into(),
+        ])
+        .into(),
+    ]))
+}
