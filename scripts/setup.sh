@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs everything the build, the tests and the main job need, idempotently:
 #   * Debian packages (OpenCV 4.6 + libclang for the `opencv` crate, pkg-config, DejaVu fonts for
-#     the study plots),
+#     the study plots, Chromium for the headless web-viewer check of the Rerun recording),
 #   * a project-local Python venv `.venv` with torch (libtorch for `tch`), onnxruntime (for `ort`),
 #     onnx and rerun-sdk (viewer + CLI), pinned in scripts/requirements.txt.
 # A second run with everything present returns in well under a second.
@@ -9,7 +9,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 
-APT_PACKAGES=(libopencv-dev clang libclang-dev pkg-config fonts-dejavu-core)
+APT_PACKAGES=(libopencv-dev clang libclang-dev pkg-config fonts-dejavu-core chromium)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -103,7 +103,12 @@ fn a_short_training_flows_through_the_real_processes() {
     let rrd = run.join("recording.rrd");
     let rerun = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/rerun");
     let print = Command::new(&rerun).args(["rrd", "print"]).arg(&rrd).output().unwrap();
-    assert!(print.status.success(), "rerun rrd print {}: {}", rrd.display(), String::from_utf8_lossy(&print.stderr));
+    assert!(
+        print.status.success(),
+        "rerun rrd print {}: {}",
+        rrd.display(),
+        String::from_utf8_lossy(&print.stderr)
+    );
     let text = String::from_utf8_lossy(&print.stdout);
     for entity in ["/learner/updates_per_s", "/curves/a0/return", "/world/agents/a0/null_trajectory"] {
         assert!(text.contains(entity), "{entity} missing from the recording");

@@ -1,7 +1,9 @@
 //! The Rerun recording of a short real run: `viz --save` subscribed to a `robot-agent run` over a
 //! real Zenoh session, read back with the installed viewer's CLI (`rerun rrd verify`, `rerun rrd
 //! print`): every documented entity path is there, the GMM has one ellipsoid entity per component,
-//! and each episode curve has one scalar row per episode.
+//! and each episode curve has one scalar row per episode. Then the browser check: the recording
+//! served by `rerun --serve-web`, loaded in headless Chromium (`scripts/web_viewer_screenshot.py`),
+//! gives a screenshot whose 3-D view is not blank.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -138,4 +140,20 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     }
     // The blueprint travels with the recording.
     assert!(rows.contains_key("/viewport"), "no blueprint in the recording");
+
+    // The web viewer renders it (software WebGL in headless Chromium).
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let png = dir.path().join("viewer.png");
+    let shot = Command::new(root.join(".venv/bin/python"))
+        .arg(root.join("scripts/web_viewer_screenshot.py"))
+        .arg(&rrd)
+        .arg(&png)
+        .args(["--wait-s", "20"])
+        .output()
+        .unwrap();
+    assert!(shot.status.success(), "screenshot failed: {}", String::from_utf8_lossy(&shot.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&shot.stdout).expect("one JSON line");
+    let (colors, drawn) =
+        (report["distinct_colors"].as_u64().unwrap(), report["scene_nonbackground"].as_f64().unwrap());
+    assert!(colors > 1000 && drawn > 0.1, "the web viewer's canvas looks blank: {report}");
 }

@@ -13,7 +13,7 @@
 //! | `world/agents/<id>/gmm_2sigma/<k>` | `Ellipsoids3D`, component `k`'s positional block | `PrimitiveSummary` |
 //! | `world/agents/<id>/reference/mean`, `…/reference/band_2sigma` | `LineStrips3D`, `Ellipsoids3D` every 10th step | `PrimitiveSummary` |
 //! | `world/agents/<id>/null_trajectory` | `LineStrips3D` | `PrimitiveSummary` |
-//! | `world/agents/<id>/exploration_bound` | `Ellipsoids3D` every 10th step: half-axes = singular values of `S_r` | `PrimitiveSummary` |
+//! | `world/agents/<id>/exploration_bound` | `Ellipsoids3D` every 25th step: half-axes = singular values of `S_r` | `PrimitiveSummary` |
 //! | `world/agents/<id>/episode/before_ts`, `…/after_ts` | `LineStrips3D`, growing live | `AgentState` |
 //! | `world/agents/<id>/recent/<k>` | `LineStrips3D`, the last 5 episodes, fading | `AgentState` |
 //! | `curves/<id>/{return,success,success_ma,length}`, `curves/<id>/terms/{action,obstacle,force,terminal}` | `Scalars` on the `episode` timeline | `EpisodeSummary` |
@@ -37,6 +37,8 @@ pub const RECENT_EPISODES: usize = 5;
 pub const SUCCESS_WINDOW: usize = 20;
 /// Every this many reference steps a band / bound ellipse is drawn.
 pub const BAND_STRIDE: usize = 10;
+/// Every this many steps an exploration-bound ellipse is drawn.
+pub const BOUND_STRIDE: usize = 25;
 /// The growing trajectory is re-logged every this many states.
 const LIVE_STRIDE: usize = 5;
 
@@ -145,7 +147,12 @@ pub struct SceneLogger {
 }
 
 impl SceneLogger {
+    /// A logger on `rec`; the world frame is declared right-handed with z up (2-D scenes lie in
+    /// the `z = 0` plane and are seen from above at first).
     pub fn new(rec: RecordingStream) -> Self {
+        if let Err(e) = rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()) {
+            tracing::warn!("could not set the world's view coordinates: {e}");
+        }
         Self {
             rec,
             agents: BTreeMap::new(),
@@ -283,10 +290,10 @@ impl SceneLogger {
             format!("{base}/null_trajectory"),
             &rerun::LineStrips3D::new([null.clone()]).with_colors([rerun::Color::from_rgb(0, 0, 0)]),
         )?;
-        // The exploration bound: at every BAND_STRIDE-th step, an ellipse with the singular values
+        // The exploration bound: at every BOUND_STRIDE-th step, an ellipse with the singular values
         // of S_r as half-axes (axis-aligned: the summary carries the values, not the directions).
         let h = p.exploration_bound.rows as usize;
-        let steps: Vec<usize> = (0..h.min(null.len())).step_by(BAND_STRIDE).collect();
+        let steps: Vec<usize> = (0..h.min(null.len())).step_by(BOUND_STRIDE).collect();
         let halves: Vec<[f32; 3]> = steps
             .iter()
             .map(|&r| {
