@@ -2,6 +2,7 @@
 """Screenshot of a recording in Rerun's web viewer, from headless Chromium.
 
     web_viewer_screenshot.py RECORDING.rrd OUT.png [--wait-s 25] [--size 1400x900]
+    web_viewer_screenshot.py --url VIEWER_URL OUT.png …     (a viewer already served, e.g. `viz --serve`)
 
 Serves RECORDING with the venv's `rerun --serve-web` (gRPC + web viewer on free ports), opens the
 viewer in headless Chromium (Debian's `chromium`, software WebGL) and writes OUT.png once the page
@@ -17,6 +18,7 @@ import http.server
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -73,28 +75,36 @@ def hold_page_server(viewer_url, hold_s):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("recording")
+    ap.add_argument("recording", nargs="?")
     ap.add_argument("out")
+    ap.add_argument("--url", help="screenshot this web-viewer URL instead of serving RECORDING")
     ap.add_argument("--wait-s", type=float, default=25.0)
     ap.add_argument("--size", default="1400x900")
     ap.add_argument("--rerun", default=os.path.join(os.path.dirname(sys.executable), "rerun"))
     ap.add_argument("--chromium", default=shutil.which("chromium") or "chromium")
     a = ap.parse_args()
-    if not os.path.isfile(a.recording):
-        sys.exit(f"no recording at {a.recording}")
+    if a.url is None and (a.recording is None or not os.path.isfile(a.recording)):
+        sys.exit(f"no recording at {a.recording} (give RECORDING.rrd or --url)")
     if not shutil.which(a.chromium) and not os.path.isfile(a.chromium):
         sys.exit("headless Chromium not found: install Debian's `chromium` (scripts/setup.sh does)")
-    grpc, web = free_port(), free_port()
-    viewer = subprocess.Popen(
-        [a.rerun, "--serve-web", "--port", str(grpc), "--web-viewer-port", str(web), a.recording],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    viewer = None
+    if a.url is None:
+        grpc, web = free_port(), free_port()
+        viewer = subprocess.Popen(
+            [a.rerun, "--serve-web", "--port", str(grpc), "--web-viewer-port", str(web), a.recording],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,  # the venv's `rerun` wraps the native viewer: stop the group
+        )
     try:
-        wait_port(grpc)
-        wait_port(web)
-        proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
-        page = hold_page_server(f"http://127.0.0.1:{web}/?url={proxy}", a.wait_s)
+        if viewer is not None:
+            wait_port(grpc)
+            wait_port(web)
+            proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+            url = f"http://127.0.0.1:{web}/?url={proxy}"
+        else:
+            url = a.url
+        page = hold_page_server(url, a.wait_s)
         w, h = a.size.split("x")
         cmd = [
             a.chromium, "--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
@@ -106,8 +116,12 @@ def main():
         if done.returncode != 0 or not os.path.isfile(a.out):
             sys.exit(f"chromium failed ({done.returncode}): {done.stderr.decode(errors='replace')[-2000:]}")
     finally:
-        viewer.kill()
-        viewer.wait()
+        if viewer is not None:
+            try:
+                os.killpg(viewer.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            viewer.wait()
     im = Image.open(a.out).convert("RGB")
     width, height = im.size
     colors = im.getcolors(1 << 24)

@@ -116,6 +116,16 @@ struct RunArgs {
     /// An estimate older than this (seconds since it arrived) is not fresh.
     #[arg(long, default_value_t = 1.0)]
     target_max_age_s: f64,
+    /// External covariance Σ_E, row-major 2×2 in m² (`xx,xy,yx,yy`); default: the simulation's
+    /// Σ_g (thesis). Must be symmetric positive definite. `--target-object` overrides it.
+    #[arg(long, value_delimiter = ',', conflicts_with = "target_object")]
+    sigma_e: Option<Vec<f64>>,
+    /// EU-KGRL switch index t_s (thesis: 284 for the simulation).
+    #[arg(long)]
+    t_s: Option<usize>,
+    /// EU-KGRL covariance modifier C_mod (thesis: 40).
+    #[arg(long)]
+    c_mod: Option<f64>,
     /// kgrl | eu-kgrl | eu-kgrl-corrected | residual | residual-constrained
     #[arg(long, default_value = "eu-kgrl")]
     method: kgrl_protocol::Method,
@@ -215,6 +225,17 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut params = Sim2dPrimitiveParams::default();
+    if let Some(t_s) = args.t_s {
+        anyhow::ensure!(t_s <= 400, "--t-s {t_s}: must be at most the reference length 400");
+        params.t_s = t_s;
+    }
+    if let Some(c) = args.c_mod {
+        anyhow::ensure!(c.is_finite() && c > 0.0, "--c-mod must be a positive number, got {c}");
+        params.c_mod = c;
+    }
+    if let Some(v) = &args.sigma_e {
+        params.sigma_e = Some(check_sigma_e(v)?);
+    }
     if let Some(e) = &estimates {
         let first = e.wait_fresh(target_max_age, || false).expect("waits until one arrives");
         let sigma_e = planar_covariance(&first);
@@ -274,6 +295,26 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
     }
+}
+
+/// Σ_E from the command line: four finite numbers forming a symmetric positive definite 2×2.
+fn check_sigma_e(v: &[f64]) -> anyhow::Result<[f64; 4]> {
+    anyhow::ensure!(v.len() == 4, "--sigma-e needs 4 numbers (xx,xy,yx,yy), got {}", v.len());
+    anyhow::ensure!(v.iter().all(|x| x.is_finite()), "--sigma-e: non-finite entry in {v:?}");
+    let tol = 1e-12 * v.iter().fold(1.0f64, |m, x| m.max(x.abs()));
+    anyhow::ensure!(
+        (v[1] - v[2]).abs() <= tol,
+        "--sigma-e is not symmetric: xy = {} but yx = {}",
+        v[1],
+        v[2]
+    );
+    let det = v[0] * v[3] - v[1] * v[2];
+    anyhow::ensure!(
+        v[0] > 0.0 && det > 0.0,
+        "--sigma-e is not positive definite (xx = {}, det = {det:e})",
+        v[0]
+    );
+    Ok([v[0], v[1], v[2], v[3]])
 }
 
 /// The episode loop: operator holds, target estimate, lockstep with the learner, weight swap,

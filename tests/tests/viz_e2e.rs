@@ -157,3 +157,74 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
         (report["distinct_colors"].as_u64().unwrap(), report["scene_nonbackground"].as_f64().unwrap());
     assert!(colors > 1000 && drawn > 0.1, "the web viewer's canvas looks blank: {report}");
 }
+
+/// `viz --serve`: the recorder starts the installed viewer's web server and streams to it live;
+/// a browser sees the run while `viz` is still up; SIGTERM ends both.
+#[test]
+fn viz_serves_a_live_run_to_a_browser() {
+    let dir = tempfile::tempdir().unwrap();
+    let free = || kgrl_deploy::session::free_loopback_port().unwrap();
+    let (endpoint, grpc, web) = (format!("tcp/127.0.0.1:{}", free()), free(), free());
+    // The viewer's version is checked first: `rerun` from the venv.
+    let venv_bin = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join(".venv/bin");
+    let path = format!("{}:{}", venv_bin.display(), std::env::var("PATH").unwrap_or_default());
+    let mut viz = Proc(
+        Command::new(bin("viz"))
+            .args(["--serve", "--grpc-port", &grpc.to_string(), "--web-port", &web.to_string()])
+            .args(["--listen", &endpoint, "--prefix", "vs"])
+            .env("PATH", &path)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::net::TcpStream::connect(("127.0.0.1", web)).is_err() {
+        assert!(Instant::now() < deadline, "viz --serve did not open the web viewer port");
+        assert!(viz.0.try_wait().unwrap().is_none(), "viz exited early");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut agent = Proc(
+        Command::new(bin("robot-agent"))
+            .args(["run", "--episodes", "2", "--free-running", "--agent-id", "a2", "--rate-hz", "2000"])
+            .args(["--ack-grace-s", "0", "--connect", &endpoint, "--prefix", "vs"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_exit(&mut agent, Duration::from_secs(60)).success());
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let png = dir.path().join("live.png");
+    let url = format!("http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy");
+    let shot = Command::new(root.join(".venv/bin/python"))
+        .arg(root.join("scripts/web_viewer_screenshot.py"))
+        .args(["--url", &url])
+        .arg(&png)
+        .args(["--wait-s", "20"])
+        .output()
+        .unwrap();
+    assert!(shot.status.success(), "screenshot failed: {}", String::from_utf8_lossy(&shot.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&shot.stdout).expect("one JSON line");
+    assert!(
+        report["distinct_colors"].as_u64().unwrap() > 1000
+            && report["scene_nonbackground"].as_f64().unwrap() > 0.1,
+        "the live web viewer looks blank: {report}"
+    );
+    assert!(Command::new("kill").args(["-TERM", &viz.0.id().to_string()]).status().unwrap().success());
+    assert!(wait_exit(&mut viz, Duration::from_secs(30)).success());
+    assert!(std::net::TcpStream::connect(("127.0.0.1", web)).is_err(), "the web viewer outlived viz");
+}
+
+/// A viewer whose version differs from the SDK's is refused with both versions named.
+#[test]
+fn a_viewer_version_mismatch_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = dir.path().join("rerun");
+    std::fs::write(&fake, "#!/bin/sh\necho 'rerun-cli 0.35.1 (fake)'\n").unwrap();
+    std::process::Command::new("chmod").arg("+x").arg(&fake).status().unwrap();
+    let out = Command::new(bin("viz")).arg("--spawn").arg("--rerun").arg(&fake).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("0.35.1") && err.contains("0.36.3"), "{err}");
+}

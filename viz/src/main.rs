@@ -98,7 +98,7 @@ fn main() -> anyhow::Result<()> {
     };
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
-    let out = Output { live, save: cli.save.clone() };
+    let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
     let (rec, mut server) = open("kgrl", &out, Some(blueprint()))?;
     if let Some(p) = &cli.save {
         tracing::info!("recording to {}; open it with `rerun {}`", p.display(), p.display());
@@ -185,8 +185,7 @@ fn main() -> anyhow::Result<()> {
     logger.recording().flush_blocking().context("flushing the recording")?;
     drop(logger);
     if let Some(child) = server.as_mut() {
-        let _ = child.kill();
-        let _ = child.wait();
+        kgrl_viz::sink::stop_server(child);
     }
     session.close().wait().map_err(anyhow::Error::msg)?;
     Ok(())

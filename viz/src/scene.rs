@@ -147,10 +147,10 @@ pub struct SceneLogger {
 }
 
 impl SceneLogger {
-    /// A logger on `rec`; the world frame is declared right-handed with z up (2-D scenes lie in
-    /// the `z = 0` plane and are seen from above at first).
+    /// A logger on `rec`; the world frame is declared right-handed with y up, so that a 2-D scene
+    /// (the `z = 0` plane) faces the default camera.
     pub fn new(rec: RecordingStream) -> Self {
-        if let Err(e) = rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()) {
+        if let Err(e) = rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_UP()) {
             tracing::warn!("could not set the world's view coordinates: {e}");
         }
         Self {
@@ -201,7 +201,7 @@ impl SceneLogger {
             &rerun::LineStrips3D::new([line.iter().map(|p| p3(p)).collect::<Vec<_>>()])
                 .with_colors([rerun::Color::from_rgb(230, 140, 20)])
                 .with_labels([format!(
-                    "restricted zone gᵀp < {c:.3}, steps {}–{}",
+                    "restricted zone g·p < {c:.3}, steps {}–{}",
                     s.zone.first, s.zone.last
                 )]),
         )?;

@@ -1,6 +1,7 @@
 //! Where a recording goes: a live viewer (spawned, connected to, or served for browsers) and/or an
 //! `.rrd` file, at the same time.
 
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 
@@ -27,6 +28,8 @@ pub struct Output {
     pub live: Live,
     /// Also write an `.rrd` file.
     pub save: Option<PathBuf>,
+    /// The viewer executable for [`Live::Spawn`] and [`Live::Serve`] (default `rerun` on `PATH`).
+    pub rerun_exe: String,
 }
 
 /// Backwards-compatible single destination (used by the smoke test).
@@ -40,9 +43,11 @@ pub enum Sink {
 /// Opens a recording with application id `app_id` to one destination.
 pub fn open_recording(app_id: &'static str, sink: &Sink) -> anyhow::Result<rerun::RecordingStream> {
     let out = match sink {
-        Sink::File(p) => Output { live: Live::None, save: Some(p.clone()) },
-        Sink::Connect(url) => Output { live: Live::Connect(url.clone()), save: None },
-        Sink::Spawn => Output { live: Live::Spawn, save: None },
+        Sink::File(p) => Output { live: Live::None, save: Some(p.clone()), rerun_exe: "rerun".into() },
+        Sink::Connect(url) => {
+            Output { live: Live::Connect(url.clone()), save: None, rerun_exe: "rerun".into() }
+        }
+        Sink::Spawn => Output { live: Live::Spawn, save: None, rerun_exe: "rerun".into() },
     };
     Ok(open(app_id, &out, None)?.0)
 }
@@ -105,13 +110,16 @@ pub fn open(
     match &out.live {
         Live::None => {}
         Live::Spawn => {
-            let opts = rerun::SpawnOptions::default();
+            let opts =
+                rerun::SpawnOptions { executable_path: Some(out.rerun_exe.clone()), ..Default::default() };
             rerun::spawn(&opts).map_err(|e| anyhow::anyhow!("starting the Rerun viewer: {e}"))?;
             sinks.push(Box::new(grpc_sink(&format!("rerun+http://127.0.0.1:{}/proxy", opts.port))?));
         }
         Live::Connect(url) => sinks.push(Box::new(grpc_sink(url)?)),
         Live::Serve { grpc_port, web_port } => {
-            let child = Command::new("rerun")
+            // Its own process group: the venv's `rerun` is a Python wrapper around the native
+            // viewer, and stopping must reach both (see `stop_server`).
+            let child = Command::new(&out.rerun_exe)
                 .args([
                     "--serve-web",
                     "--port",
@@ -121,6 +129,7 @@ pub fn open(
                 ])
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
+                .process_group(0)
                 .spawn()
                 .map_err(|e| anyhow::anyhow!("starting `rerun --serve-web`: {e}"))?;
             wait_for_port(*grpc_port)?;
@@ -150,4 +159,24 @@ fn wait_for_port(port: u16) -> anyhow::Result<()> {
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     Ok(())
+}
+
+/// Stops a viewer started for [`Live::Serve`]: SIGTERM to its process group, then SIGKILL to
+/// whatever of the group is left once the wrapper is gone (or after 5 s).
+pub fn stop_server(child: &mut Child) {
+    let group = -(child.id() as i32);
+    // SAFETY: kill(2) on the process group this process created; failure (already gone) is
+    // harmless.
+    unsafe {
+        libc::kill(group, libc::SIGTERM);
+    }
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while std::time::Instant::now() < deadline && !matches!(child.try_wait(), Ok(Some(_))) {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // SAFETY: as above.
+    unsafe {
+        libc::kill(group, libc::SIGKILL);
+    }
+    let _ = child.wait();
 }
