@@ -213,7 +213,14 @@ fn viz_serves_a_live_run_to_a_browser() {
     );
     assert!(Command::new("kill").args(["-TERM", &viz.0.id().to_string()]).status().unwrap().success());
     assert!(wait_exit(&mut viz, Duration::from_secs(30)).success());
-    assert!(std::net::TcpStream::connect(("127.0.0.1", web)).is_err(), "the web viewer outlived viz");
+    // The served viewer (the venv's wrapper and the native viewer under it) is gone with viz.
+    std::thread::sleep(Duration::from_millis(300));
+    let left = Command::new("pgrep").args(["-f", &format!("web-viewer-port {web}")]).output().unwrap();
+    assert!(
+        left.stdout.is_empty(),
+        "the web viewer outlived viz: pids {}",
+        String::from_utf8_lossy(&left.stdout)
+    );
 }
 
 /// A viewer whose version differs from the SDK's is refused with both versions named.
