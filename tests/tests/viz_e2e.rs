@@ -142,20 +142,37 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     assert!(rows.contains_key("/viewport"), "no blueprint in the recording");
 
     // The web viewer renders it (software WebGL in headless Chromium).
+    assert_drawn_in_browser(&[rrd.as_os_str().to_str().unwrap()], &dir.path().join("viewer.png"));
+}
+
+/// Headless Chromium runs one at a time here (two at once on two cores starve each other).
+static BROWSER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Screenshots the web viewer (`source`: a recording path, or `--url URL`) with
+/// `scripts/web_viewer_screenshot.py` and asserts the canvas was drawn: many colours and a 3-D
+/// view that is not one colour. A still-loading page is retried once with a longer wait.
+fn assert_drawn_in_browser(source: &[&str], png: &std::path::Path) {
+    let _one = BROWSER.lock().unwrap_or_else(|p| p.into_inner());
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
-    let png = dir.path().join("viewer.png");
-    let shot = Command::new(root.join(".venv/bin/python"))
-        .arg(root.join("scripts/web_viewer_screenshot.py"))
-        .arg(&rrd)
-        .arg(&png)
-        .args(["--wait-s", "20"])
-        .output()
-        .unwrap();
-    assert!(shot.status.success(), "screenshot failed: {}", String::from_utf8_lossy(&shot.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&shot.stdout).expect("one JSON line");
-    let (colors, drawn) =
-        (report["distinct_colors"].as_u64().unwrap(), report["scene_nonbackground"].as_f64().unwrap());
-    assert!(colors > 1000 && drawn > 0.1, "the web viewer's canvas looks blank: {report}");
+    let mut report = serde_json::Value::Null;
+    for wait in ["25", "60"] {
+        let shot = Command::new(root.join(".venv/bin/python"))
+            .arg(root.join("scripts/web_viewer_screenshot.py"))
+            .args(source)
+            .arg(png)
+            .args(["--wait-s", wait])
+            .output()
+            .unwrap();
+        assert!(shot.status.success(), "screenshot failed: {}", String::from_utf8_lossy(&shot.stderr));
+        report = serde_json::from_slice(&shot.stdout).expect("one JSON line");
+        if report["distinct_colors"].as_u64().unwrap() > 1000
+            && report["scene_nonbackground"].as_f64().unwrap() > 0.1
+        {
+            return;
+        }
+        eprintln!("web viewer not drawn after {wait} s ({report}); retrying");
+    }
+    panic!("the web viewer's canvas looks blank: {report}");
 }
 
 /// `viz --serve`: the recorder starts the installed viewer's web server and streams to it live;
@@ -194,23 +211,8 @@ fn viz_serves_a_live_run_to_a_browser() {
             .unwrap(),
     );
     assert!(wait_exit(&mut agent, Duration::from_secs(60)).success());
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
-    let png = dir.path().join("live.png");
     let url = format!("http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy");
-    let shot = Command::new(root.join(".venv/bin/python"))
-        .arg(root.join("scripts/web_viewer_screenshot.py"))
-        .args(["--url", &url])
-        .arg(&png)
-        .args(["--wait-s", "20"])
-        .output()
-        .unwrap();
-    assert!(shot.status.success(), "screenshot failed: {}", String::from_utf8_lossy(&shot.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&shot.stdout).expect("one JSON line");
-    assert!(
-        report["distinct_colors"].as_u64().unwrap() > 1000
-            && report["scene_nonbackground"].as_f64().unwrap() > 0.1,
-        "the live web viewer looks blank: {report}"
-    );
+    assert_drawn_in_browser(&["--url", &url], &dir.path().join("live.png"));
     assert!(Command::new("kill").args(["-TERM", &viz.0.id().to_string()]).status().unwrap().success());
     assert!(wait_exit(&mut viz, Duration::from_secs(30)).success());
     // The served viewer (the venv's wrapper and the native viewer under it) is gone with viz.

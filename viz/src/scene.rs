@@ -8,7 +8,7 @@
 //! | `world/scene/walls`, `world/scene/zone_boundary` | `LineStrips3D` (static) | `--sim2d-scene` |
 //! | `world/scene/obstacle` | `Ellipsoids3D` (cost radius, static) | `--sim2d-scene` |
 //! | `world/target/estimate`, `world/target/cov_1sigma`, `world/target/cov_2sigma` | `Points3D`, `Ellipsoids3D` | `PoseWithCovariance`, else the scene's `μ_g, Σ_g` |
-//! | `world/target/true_goals` | `Points3D` (all so far) | `EpisodeSummary.true_target` |
+//! | `world/target/true_goals` | `Points3D` (the last 1000) | `EpisodeSummary.true_target` |
 //! | `world/agents/<id>/demos` | `LineStrips3D`, one strip per demonstration | `PrimitiveSummary` |
 //! | `world/agents/<id>/gmm_2sigma/<k>` | `Ellipsoids3D`, component `k`'s positional block | `PrimitiveSummary` |
 //! | `world/agents/<id>/reference/mean`, `…/reference/band_2sigma` | `LineStrips3D`, `Ellipsoids3D` every 10th step | `PrimitiveSummary` |
@@ -39,6 +39,8 @@ pub const SUCCESS_WINDOW: usize = 20;
 pub const BAND_STRIDE: usize = 10;
 /// Every this many steps an exploration-bound ellipse is drawn.
 pub const BOUND_STRIDE: usize = 25;
+/// True goals drawn (the newest).
+pub const TRUE_GOALS_KEPT: usize = 1000;
 /// The growing trajectory is re-logged every this many states.
 const LIVE_STRIDE: usize = 5;
 
@@ -408,6 +410,9 @@ impl SceneLogger {
             self.rec.log(format!("{base}/{name}"), &rerun::Scalars::single(v))?;
         }
         if let Some(t) = &e.true_target {
+            if self.true_goals.len() >= TRUE_GOALS_KEPT {
+                self.true_goals.remove(0);
+            }
             self.true_goals.push(p3(t));
             self.rec.log(
                 "world/target/true_goals",
