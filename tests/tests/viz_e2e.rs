@@ -24,7 +24,16 @@ fn rerun_cli() -> PathBuf {
 struct Proc(Child);
 
 impl Drop for Proc {
+    /// SIGTERM first (a failing assertion must not leave `viz --serve`'s viewer behind: `viz`
+    /// stops it on SIGTERM), SIGKILL after 5 s.
     fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status();
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while Instant::now() < deadline && matches!(self.0.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
