@@ -575,6 +575,9 @@ pub struct PrimitiveSummary {
     pub null_trajectory: Matrix,
     /// Largest offset the projector allows per step (`H × O`: the singular values of `S_r`).
     pub exploration_bound: Matrix,
+    /// The soft projector `S_r` itself per step (`H` blocks of `O × O` stacked: `(H·O) × O`,
+    /// row-major; the reachable offsets for `|ζ| ≤ 1` are the ellipsoid `S_r · unit ball`).
+    pub exploration_map: Matrix,
     /// EU-KGRL switch index (1-based; `N` for KGRL).
     pub t_s: u32,
 }

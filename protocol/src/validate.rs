@@ -395,6 +395,13 @@ impl Validate for PrimitiveSummary {
             m.validate()?;
             len(&format!("primitive_summary.{name}.cols"), m.cols as usize, o)?;
         }
+        self.exploration_map.validate()?;
+        len("primitive_summary.exploration_map.cols", self.exploration_map.cols as usize, o)?;
+        len(
+            "primitive_summary.exploration_map.rows",
+            self.exploration_map.rows as usize,
+            self.exploration_bound.rows as usize * o,
+        )?;
         self.reference_cov.validate()?;
         len(
             "primitive_summary.reference_cov.rows",

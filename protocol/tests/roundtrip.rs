@@ -288,8 +288,9 @@ fn primitive_summary() -> impl Strategy<Value = PrimitiveSummary> {
             matrix(n * o, o),
             matrix(n + 1, o),
             matrix(n + 1, o),
+            matrix((n + 1) * o, o),
         )
-            .prop_map(move |(demos, comps, mean, cov, null, bound)| PrimitiveSummary {
+            .prop_map(move |(demos, comps, mean, cov, null, bound, map)| PrimitiveSummary {
                 agent_id: agent_id.clone(),
                 method,
                 output_dim: o as u32,
@@ -308,6 +309,7 @@ fn primitive_summary() -> impl Strategy<Value = PrimitiveSummary> {
                 reference_cov: cov,
                 null_trajectory: null,
                 exploration_bound: bound,
+                exploration_map: map,
                 t_s: n as u32,
             })
     })

@@ -279,3 +279,35 @@ fn stale_weights_fall_back_to_the_null_space_action_between_episodes() {
     }
     assert_eq!(n, stale.length);
 }
+
+#[test]
+fn the_primitive_summary_carries_s_r_consistent_with_its_singular_values() {
+    use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
+    let g = Sim2dGeometry::default();
+    let p = Sim2dPrimitiveParams::default();
+    let prim = build(kgrl_robot_agent::primitives::Method::EuKgrl, &p, &g, reference(&p).unwrap()).unwrap();
+    let s = primitive_summary("a0", kgrl_protocol::Method::EuKgrl, &p, &prim, 450).unwrap();
+    assert_eq!((s.exploration_map.rows, s.exploration_map.cols), (900, 2));
+    for step in [1usize, 140, 284, 285, 400, 450] {
+        let r = step - 1;
+        let block = &s.exploration_map.data[r * 4..(r + 1) * 4];
+        let want = prim.exploration_bound(step).s;
+        for i in 0..2 {
+            for j in 0..2 {
+                assert!((block[i * 2 + j] - want[(i, j)]).abs() < 1e-15, "step {step} S_r[{i},{j}]");
+            }
+        }
+        // Singular values of the 2×2 block from its Gram matrix agree with the summary's.
+        let (a, b, c, d) = (block[0], block[1], block[2], block[3]);
+        let (t, det) = (a * a + b * b + c * c + d * d, (a * d - b * c).abs());
+        let s1 = ((t + ((t * t - 4.0 * det * det).max(0.0)).sqrt()) / 2.0).sqrt();
+        let sv = &s.exploration_bound.data[r * 2..r * 2 + 2];
+        assert!((s1 - sv[0]).abs() <= 1e-9 * s1.max(1e-12), "step {step}: {s1} vs {}", sv[0]);
+    }
+    // It survives the wire (validation of the new field's shape).
+    let env = kgrl_protocol::Envelope::new(
+        kgrl_protocol::Header::new("a0", 1),
+        kgrl_protocol::Body::PrimitiveSummary(s),
+    );
+    assert_eq!(kgrl_protocol::decode(&kgrl_protocol::encode(&env).unwrap()).unwrap(), env);
+}

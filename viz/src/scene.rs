@@ -13,7 +13,7 @@
 //! | `world/agents/<id>/gmm_2sigma/<k>` | `Ellipsoids3D`, component `k`'s positional block | `PrimitiveSummary` |
 //! | `world/agents/<id>/reference/mean`, `…/reference/band_2sigma` | `LineStrips3D`, `Ellipsoids3D` every 10th step | `PrimitiveSummary` |
 //! | `world/agents/<id>/null_trajectory` | `LineStrips3D` | `PrimitiveSummary` |
-//! | `world/agents/<id>/exploration_bound` | `Ellipsoids3D` every 25th step: half-axes = singular values of `S_r` | `PrimitiveSummary` |
+//! | `world/agents/<id>/exploration_bound` | `Ellipsoids3D` every 25th step: `S_r · unit ball` (half-axes = singular values of `S_r`, axes its left singular vectors) | `PrimitiveSummary` |
 //! | `world/agents/<id>/episode/before_ts`, `…/after_ts` | `LineStrips3D`, growing live | `AgentState` |
 //! | `world/agents/<id>/recent/<k>` | `LineStrips3D`, the last 5 episodes, fading | `AgentState` |
 //! | `curves/<id>/{return,success,success_ma,length}`, `curves/<id>/terms/{action,obstacle,force,terminal}` | `Scalars` on the `episode` timeline | `EpisodeSummary` |
@@ -292,26 +292,32 @@ impl SceneLogger {
             format!("{base}/null_trajectory"),
             &rerun::LineStrips3D::new([null.clone()]).with_colors([rerun::Color::from_rgb(0, 0, 0)]),
         )?;
-        // The exploration bound: at every BOUND_STRIDE-th step, an ellipse with the singular values
-        // of S_r as half-axes (axis-aligned: the summary carries the values, not the directions).
+        // The exploration bound: at every BOUND_STRIDE-th step the ellipsoid S_r · unit ball of
+        // the offsets |ζ| ≤ 1 can reach (half-axes = singular values of S_r, axes = its left
+        // singular vectors: the ellipsoid of the "covariance" S_r S_rᵀ with k = 1).
         let h = p.exploration_bound.rows as usize;
         let steps: Vec<usize> = (0..h.min(null.len())).step_by(BOUND_STRIDE).collect();
-        let halves: Vec<[f32; 3]> = steps
+        let maps: Vec<[f64; 9]> = steps
             .iter()
             .map(|&r| {
-                let sv = &p.exploration_bound.data[r * o..(r + 1) * o];
-                [
-                    sv[0] as f32,
-                    sv.get(1).copied().unwrap_or(0.0) as f32,
-                    sv.get(2).copied().unwrap_or(0.0) as f32,
-                ]
+                let s_r = &p.exploration_map.data[r * o * o..(r + 1) * o * o];
+                let mut sst = vec![0.0; o * o];
+                for i in 0..o {
+                    for j in 0..o {
+                        sst[i * o + j] = (0..o).map(|k| s_r[i * o + k] * s_r[j * o + k]).sum();
+                    }
+                }
+                position_block(&sst, o, 0, o)
             })
             .collect();
         self.rec.log_static(
             format!("{base}/exploration_bound"),
-            &rerun::Ellipsoids3D::from_centers_and_half_sizes(steps.iter().map(|&r| null[r]), halves)
-                .with_colors([rerun::Color::from_unmultiplied_rgba(230, 140, 20, 120)])
-                .with_fill_mode(rerun::FillMode::MajorWireframe),
+            &ellipsoids(
+                steps.iter().map(|&r| null[r]).collect(),
+                &maps,
+                1.0,
+                rerun::Color::from_unmultiplied_rgba(230, 140, 20, 120),
+            ),
         )?;
         self.agents.entry(p.agent_id.clone()).or_default().t_s = Some(p.t_s);
         self.logged.primitives += 1;

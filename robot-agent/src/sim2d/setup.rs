@@ -118,7 +118,7 @@ fn matrix(m: &DMatrix<f64>) -> Matrix {
 
 /// What the agent publishes about its primitive (`PrimitiveSummary`): the demonstrations, the
 /// GMM, the GMR reference, the null trajectory over the task's `horizon` (steps past `N` reuse
-/// index `N`) and the exploration bound (singular values of `S_r`) per step.
+/// index `N`) and the exploration bound per step (`S_r` and its singular values).
 pub fn primitive_summary(
     agent_id: &str,
     method: kgrl_protocol::Method,
@@ -133,9 +133,10 @@ pub fn primitive_summary(
     let null = primitive.null_trajectory();
     let null_rows: Vec<f64> =
         (1..=horizon).flat_map(|h| (0..o).map(move |d| null[(h.min(n) - 1, d)])).collect();
-    let bound: Vec<f64> = (1..=horizon)
-        .flat_map(|h| primitive.exploration_bound(h).singular_values.iter().copied().collect::<Vec<_>>())
-        .collect();
+    let bounds: Vec<_> = (1..=horizon).map(|h| primitive.exploration_bound(h)).collect();
+    let bound: Vec<f64> = bounds.iter().flat_map(|b| b.singular_values.iter().copied()).collect();
+    // S_r row-major, one O × O block per step.
+    let map: Vec<f64> = bounds.iter().flat_map(|b| b.s.transpose().as_slice().to_vec()).collect();
     let mut cov = Vec::with_capacity(n * o * o);
     for s in &reference.sigma {
         cov.extend_from_slice(s.transpose().as_slice());
@@ -160,6 +161,7 @@ pub fn primitive_summary(
         reference_cov: Matrix::new((n * o) as u32, o as u32, cov),
         null_trajectory: Matrix::new(horizon as u32, o as u32, null_rows),
         exploration_bound: Matrix::new(horizon as u32, o as u32, bound),
+        exploration_map: Matrix::new((horizon * o) as u32, o as u32, map),
         t_s: t_s as u32,
     })
 }
