@@ -193,6 +193,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
 
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
+    kgrl_protocol::keys::check_id(&args.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
     let seconds = |v: f64, flag: &str| Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"));
     let lockstep_timeout = seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?;
     let status_every = seconds(args.status_every_s, "--status-every-s")?;

@@ -19,6 +19,7 @@ fn bad_run_flags_are_named() {
         (&["run", "--rate-hz", "0"][..], "--rate-hz"),
         (&["run", "--adapter", "robot9000"][..], "robot9000"),
         (&["run", "--agent-id", "a/b"][..], "--agent-id"),
+        (&["run", "--adapter", "external", "--robot-id", "r#1"][..], "--robot-id"),
         (&["run", "--target-camera", "cam0"][..], "--target-object"),
     ] {
         let (ok, err) = agent(args);
