@@ -184,7 +184,8 @@ pub struct Summary {
     pub machine: String,
 }
 
-fn machine() -> String {
+/// This machine in one line, for recorded results: `"<cores> cores, <CPU model>"`.
+pub fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {

@@ -218,17 +218,9 @@ fn main() -> anyhow::Result<()> {
     stop.store(true, Ordering::Relaxed);
     let consumed = consumer.join().unwrap();
 
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_default();
     let doc = json!({
         "command": "cargo run --release -p kgrl-robot-agent --example bench_agent",
-        "machine": format!("{} cores, {cpu}", std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0)),
+        "machine": kgrl_deploy::study::machine(),
         "episodes_per_case": episodes,
         "transitions_consumed": consumed,
         "target": "p99 <= 1000 us per control step on one core",

@@ -1,1 +1,81 @@
-//! workspace-level end-to-end tests live in tests/tests/
+//! Helpers shared by the workspace-level end-to-end tests in `tests/tests/`: the built binaries,
+//! child processes that cannot outlive a failing test, and polling with a deadline.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+/// A workspace binary next to the running test (`target/<profile>/deps/<test>` →
+/// `target/<profile>/<name>`). Panics with the build command if it is missing.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("the test's own path");
+    let p = exe.parent().and_then(Path::parent).expect("target/<profile>/deps").join(name);
+    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
+    p
+}
+
+/// The repository root (`.venv`, `scripts/`).
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ is in the repository").to_path_buf()
+}
+
+/// A child process that is stopped when dropped: SIGTERM first (so that it can clean up, e.g.
+/// `viz --serve` stops its viewer), SIGKILL after 5 s. A failing assertion leaves nothing behind.
+pub struct Proc(pub Child);
+
+impl Proc {
+    pub fn spawn(cmd: &mut Command) -> Self {
+        Proc(cmd.spawn().expect("starting a test process"))
+    }
+
+    /// Sends SIGTERM.
+    pub fn terminate(&self) {
+        let _ = Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status();
+    }
+
+    /// Waits for the exit, at most `limit`.
+    pub fn wait_exit(&mut self, limit: Duration) -> ExitStatus {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(st) = self.0.try_wait().expect("polling a test process") {
+                return st;
+            }
+            assert!(Instant::now() < deadline, "process {} did not exit in {limit:?}", self.0.id());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.0.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.is_running() {
+            self.terminate();
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while Instant::now() < deadline && self.is_running() {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Polls `f` every 20 ms until it holds; panics naming `what` after `limit`.
+pub fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + limit;
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits until something accepts TCP connections on `127.0.0.1:port`.
+pub fn wait_for_port(port: u16, limit: Duration) {
+    wait_until(&format!("port {port} to accept connections"), limit, || {
+        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+    });
+}

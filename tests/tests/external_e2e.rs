@@ -7,38 +7,13 @@
 //! agent report `Fault` (stale state) and stop commanding; a restarted controller plus the
 //! operator's `Start` lets the agent finish its episodes and exit cleanly.
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use kgrl_protocol::{decode, encode, Body, CommandKind, CommandTarget, Envelope, Header, Phase};
+use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::Wait;
-
-fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let p = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
-    p
-}
-
-/// Kills the process when dropped (a failing assertion must not leave processes behind).
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
-    let deadline = Instant::now() + limit;
-    while !f() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 /// The controller connects to the agent; it also listens on `own` so that the test can see its
 /// reports (peers do not forward each other's traffic).

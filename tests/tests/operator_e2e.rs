@@ -5,20 +5,13 @@
 //! then does not wait for one).
 
 use std::io::Write;
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use kgrl_protocol::{decode, Body, EpisodeSummary, Phase, SuccessSource};
+use kgrl_tests::{bin, wait_until};
 use zenoh::Wait;
-
-fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let p = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
-    p
-}
 
 fn operator(endpoint: &str, lines: &str) {
     let mut child = Command::new(bin("kgrl"))
@@ -29,14 +22,6 @@ fn operator(endpoint: &str, lines: &str) {
         .unwrap();
     child.stdin.take().unwrap().write_all(lines.as_bytes()).unwrap();
     assert!(child.wait().unwrap().success());
-}
-
-fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
-    let deadline = Instant::now() + limit;
-    while !f() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 #[test]

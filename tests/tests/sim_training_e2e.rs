@@ -5,17 +5,9 @@
 //! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`) in the target folder, which
 //! `cargo test --workspace` builds.
 
+use kgrl_tests::bin;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn bin(name: &str) -> PathBuf {
-    // target/<profile>/deps/<this test> → target/<profile>/<name>
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().unwrap().parent().unwrap();
-    let p = dir.join(name);
-    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
-    p
-}
 
 /// Small networks so that a few episodes train in seconds on CPU (the schedule is the thesis's).
 fn learner_settings(dir: &Path) -> PathBuf {

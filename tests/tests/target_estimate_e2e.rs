@@ -4,8 +4,7 @@
 //! the EU-KGRL Σ_E (visible in the served primitive's exploration bound after t_s), every episode
 //! reports the estimate it used, and when estimates stop the agent waits (`WaitingForTarget`).
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -14,31 +13,8 @@ use kgrl_protocol::{
     decode, encode, Body, CommandKind, CommandTarget, Envelope, EpisodeSummary, Header, Phase,
     PoseWithCovariance,
 };
+use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::Wait;
-
-fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let p = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
-    p
-}
-
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn wait_until(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
-    let deadline = Instant::now() + limit;
-    while !f() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 /// An estimate at (0.47, 0.10) with x-variance 0.004 m² (four times the simulation's Σ_g).
 fn estimate() -> PoseWithCovariance {

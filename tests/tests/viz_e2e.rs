@@ -5,49 +5,14 @@
 //! served by `rerun --serve-web`, loaded in headless Chromium (`scripts/web_viewer_screenshot.py`),
 //! gives a screenshot whose 3-D view is not blank.
 
+use kgrl_tests::{bin, repo_root, wait_for_port, wait_until, Proc};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
-
-fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let p = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(p.is_file(), "{} not built; run `cargo test --workspace`", p.display());
-    p
-}
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 fn rerun_cli() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join(".venv/bin/rerun")
-}
-
-struct Proc(Child);
-
-impl Drop for Proc {
-    /// SIGTERM first (a failing assertion must not leave `viz --serve`'s viewer behind: `viz`
-    /// stops it on SIGTERM), SIGKILL after 5 s.
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            let _ = Command::new("kill").args(["-TERM", &self.0.id().to_string()]).status();
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while Instant::now() < deadline && matches!(self.0.try_wait(), Ok(None)) {
-                std::thread::sleep(Duration::from_millis(50));
-            }
-        }
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn wait_exit(p: &mut Proc, limit: Duration) -> std::process::ExitStatus {
-    let deadline = Instant::now() + limit;
-    loop {
-        if let Some(st) = p.0.try_wait().unwrap() {
-            return st;
-        }
-        assert!(Instant::now() < deadline, "process did not exit in {limit:?}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    repo_root().join(".venv/bin/rerun")
 }
 
 /// Rows per entity path over all chunks of `rerun rrd print` (summary lines
@@ -75,7 +40,8 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     let geometry = Command::new(bin("robot-agent")).args(["sim2d", "geometry"]).output().unwrap();
     assert!(geometry.status.success());
     std::fs::write(&scene, &geometry.stdout).unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let viz_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{viz_port}");
     let mut viz = Proc(
         Command::new(bin("viz"))
             .arg("--save")
@@ -88,7 +54,7 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
             .spawn()
             .unwrap(),
     );
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_port(viz_port, Duration::from_secs(30));
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
             .args(["run", "--episodes", &EPISODES.to_string(), "--free-running", "--agent-id", "a1"])
@@ -99,11 +65,10 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
             .spawn()
             .unwrap(),
     );
-    assert!(wait_exit(&mut agent, Duration::from_secs(60)).success());
-    std::thread::sleep(Duration::from_millis(800));
-    let term = Command::new("kill").args(["-TERM", &viz.0.id().to_string()]).status().unwrap();
-    assert!(term.success());
-    let st = wait_exit(&mut viz, Duration::from_secs(30));
+    assert!(agent.wait_exit(Duration::from_secs(60)).success());
+    // SIGTERM right away: viz takes in what has arrived until its input is quiet, then flushes.
+    viz.terminate();
+    let st = viz.wait_exit(Duration::from_secs(30));
     assert!(st.success(), "viz exited with {st}");
 
     let verify = Command::new(rerun_cli()).args(["rrd", "verify"]).arg(&rrd).output().unwrap();
@@ -162,7 +127,7 @@ static BROWSER: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// view that is not one colour. A still-loading page is retried once with a longer wait.
 fn assert_drawn_in_browser(source: &[&str], png: &std::path::Path) {
     let _one = BROWSER.lock().unwrap_or_else(|p| p.into_inner());
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let root = repo_root();
     let mut report = serde_json::Value::Null;
     for wait in ["25", "60"] {
         let shot = Command::new(root.join(".venv/bin/python"))
@@ -192,7 +157,7 @@ fn viz_serves_a_live_run_to_a_browser() {
     let free = || kgrl_deploy::session::free_loopback_port().unwrap();
     let (endpoint, grpc, web) = (format!("tcp/127.0.0.1:{}", free()), free(), free());
     // The viewer's version is checked first: `rerun` from the venv.
-    let venv_bin = PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join(".venv/bin");
+    let venv_bin = repo_root().join(".venv/bin");
     let path = format!("{}:{}", venv_bin.display(), std::env::var("PATH").unwrap_or_default());
     let mut viz = Proc(
         Command::new(bin("viz"))
@@ -204,12 +169,8 @@ fn viz_serves_a_live_run_to_a_browser() {
             .spawn()
             .unwrap(),
     );
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while std::net::TcpStream::connect(("127.0.0.1", web)).is_err() {
-        assert!(Instant::now() < deadline, "viz --serve did not open the web viewer port");
-        assert!(viz.0.try_wait().unwrap().is_none(), "viz exited early");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    wait_for_port(web, Duration::from_secs(30));
+    assert!(viz.is_running(), "viz exited early");
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
             .args(["run", "--episodes", "2", "--free-running", "--agent-id", "a2", "--rate-hz", "2000"])
@@ -219,19 +180,16 @@ fn viz_serves_a_live_run_to_a_browser() {
             .spawn()
             .unwrap(),
     );
-    assert!(wait_exit(&mut agent, Duration::from_secs(60)).success());
+    assert!(agent.wait_exit(Duration::from_secs(60)).success());
     let url = format!("http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy");
     assert_drawn_in_browser(&["--url", &url], &dir.path().join("live.png"));
-    assert!(Command::new("kill").args(["-TERM", &viz.0.id().to_string()]).status().unwrap().success());
-    assert!(wait_exit(&mut viz, Duration::from_secs(30)).success());
+    viz.terminate();
+    assert!(viz.wait_exit(Duration::from_secs(30)).success());
     // The served viewer (the venv's wrapper and the native viewer under it) is gone with viz.
-    std::thread::sleep(Duration::from_millis(300));
-    let left = Command::new("pgrep").args(["-f", &format!("web-viewer-port {web}")]).output().unwrap();
-    assert!(
-        left.stdout.is_empty(),
-        "the web viewer outlived viz: pids {}",
-        String::from_utf8_lossy(&left.stdout)
-    );
+    let pattern = format!("web-viewer-port {web}");
+    wait_until("the served viewer to be gone with viz", Duration::from_secs(5), || {
+        Command::new("pgrep").args(["-f", &pattern]).output().unwrap().stdout.is_empty()
+    });
 }
 
 /// A viewer whose version differs from the SDK's is refused with both versions named.

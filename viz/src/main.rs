@@ -172,6 +172,18 @@ fn main() -> anyhow::Result<()> {
             tracing::warn!("logging a {} failed: {e:#}", body.kind());
         }
     }
+    // Stopping: take in what has already arrived (until the input is quiet for 300 ms, at most
+    // 2 s while others keep publishing), so that a recorder stopped right after the run still has
+    // the run's last messages.
+    let drain_until = Instant::now() + Duration::from_secs(2);
+    while Instant::now() < drain_until {
+        let Ok(bytes) = rx.recv_timeout(Duration::from_millis(300)) else { break };
+        if let Ok(env) = decode(&bytes) {
+            if let Err(e) = logger.on_message(&env.body) {
+                tracing::warn!("logging a {} failed: {e:#}", env.body.kind());
+            }
+        }
+    }
     let l = logger.logged.clone();
     tracing::info!(
         "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s)",
