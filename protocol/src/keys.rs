@@ -18,7 +18,9 @@
 //! | `<prefix>/learner/policy` | [`crate::PolicyWeights`] (latest-only; also a queryable) | learner |
 //! | `<prefix>/learner/metrics` | [`crate::LearnerMetrics`] | learner |
 //! | `<prefix>/learner/alive` | liveliness token | learner |
-//! | `<prefix>/vision/<camera>/target/<object>` | [`crate::PoseWithCovariance`] | vision |
+//! | `<prefix>/vision/<camera>/target/<object>` | [`crate::PoseWithCovariance`] (per frame) | vision |
+//! | `<prefix>/vision/<camera>/status/<object>` | [`crate::VisionStatus`] (per frame) | vision |
+//! | `<prefix>/vision/<camera>/estimate/<object>` | queryable: [`crate::EstimateRequest`] → [`crate::PoseWithCovariance`] | vision |
 //! | `<prefix>/robot/<robot>/state` | [`crate::RobotStateReport`] | robot controller |
 //! | `<prefix>/robot/<robot>/target` | [`crate::TargetPose`] | agent (`external` adapter) |
 
@@ -136,6 +138,16 @@ impl KeySpace {
         check_id(camera)?;
         check_id(object)?;
         Ok(format!("{}/vision/{camera}/target/{object}", self.prefix))
+    }
+    pub fn vision_status(&self, camera: &str, object: &str) -> Result<String, KeyError> {
+        check_id(camera)?;
+        check_id(object)?;
+        Ok(format!("{}/vision/{camera}/status/{object}", self.prefix))
+    }
+    pub fn vision_estimate(&self, camera: &str, object: &str) -> Result<String, KeyError> {
+        check_id(camera)?;
+        check_id(object)?;
+        Ok(format!("{}/vision/{camera}/estimate/{object}", self.prefix))
     }
     pub fn robot_state(&self, robot: &str) -> Result<String, KeyError> {
         check_id(robot)?;

@@ -36,4 +36,4 @@ pub use validate::{check_covariance, Validate, ValidationError, COVARIANCE_TOLER
 pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, EncodeError};
 
 /// The protocol version this build speaks. Bump on any change of a message's wire layout.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;

@@ -62,6 +62,8 @@ pub enum Body {
     PrimitiveSummary(PrimitiveSummary),
     RobotStateReport(RobotStateReport),
     TargetPose(TargetPose),
+    VisionStatus(VisionStatus),
+    EstimateRequest(EstimateRequest),
 }
 
 impl Body {
@@ -81,6 +83,8 @@ impl Body {
             Body::PrimitiveSummary(_) => "PrimitiveSummary",
             Body::RobotStateReport(_) => "RobotStateReport",
             Body::TargetPose(_) => "TargetPose",
+            Body::VisionStatus(_) => "VisionStatus",
+            Body::EstimateRequest(_) => "EstimateRequest",
         }
     }
 }
@@ -394,6 +398,46 @@ pub struct PoseWithCovariance {
     pub frames_used: u32,
     pub camera_id: String,
     pub object_id: String,
+}
+
+/// What the vision host made of one frame for one object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum VisionOutcome {
+    /// A pose was estimated and published on the object's `target` key.
+    Estimated,
+    /// No pose from this frame (empty frame, wrong size, no detection, …); nothing was published.
+    NoEstimate { reason: String },
+}
+
+/// Per frame and object: the vision host's status, so a consumer can tell "no estimate" from
+/// "no news" and see how old the last estimate is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VisionStatus {
+    pub camera_id: String,
+    pub object_id: String,
+    /// Capture time of the frame, ns since the UNIX epoch.
+    pub frame_stamp_ns: u64,
+    /// Index of the frame in its source (0-based).
+    pub frame_index: u64,
+    pub outcome: VisionOutcome,
+    /// Frames processed and frames that gave no estimate, since start.
+    pub frames_total: u64,
+    pub frames_rejected: u64,
+    /// Capture time of the last published estimate (0: none yet).
+    pub last_estimate_stamp_ns: u64,
+    /// Processing time of this frame, µs.
+    pub latency_us: u32,
+}
+
+/// The query of the thesis's pose service: "estimate now from the next `frames` frames". The
+/// reply is a [`PoseWithCovariance`] with the mean pose and the empirical covariance
+/// (`numpy.cov` semantics) of those frames, or an error naming why not.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EstimateRequest {
+    /// Number of fresh frames to average (≥ 2).
+    pub frames: u32,
+    /// Give up after this long, ms.
+    pub timeout_ms: u32,
 }
 
 // ------------------------------------------------------------------------------------------------

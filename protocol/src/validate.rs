@@ -301,6 +301,43 @@ impl Validate for PoseWithCovariance {
     }
 }
 
+impl Validate for VisionStatus {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("vision_status.camera_id", &self.camera_id)?;
+        non_empty_id("vision_status.object_id", &self.object_id)?;
+        if self.frames_rejected > self.frames_total {
+            return Err(ValidationError::Invalid {
+                field: "vision_status.frames_rejected".into(),
+                problem: format!("{} rejected of {} frames", self.frames_rejected, self.frames_total),
+            });
+        }
+        if let VisionOutcome::NoEstimate { reason } = &self.outcome {
+            if reason.is_empty() {
+                return Err(ValidationError::Empty { field: "vision_status.outcome.reason".into() });
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Validate for EstimateRequest {
+    fn validate(&self) -> Result<(), ValidationError> {
+        if self.frames < 2 {
+            return Err(ValidationError::Invalid {
+                field: "estimate_request.frames".into(),
+                problem: format!("an empirical covariance needs ≥ 2 frames, got {}", self.frames),
+            });
+        }
+        if self.timeout_ms == 0 {
+            return Err(ValidationError::Invalid {
+                field: "estimate_request.timeout_ms".into(),
+                problem: "must be > 0".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
 impl Validate for AgentState {
     fn validate(&self) -> Result<(), ValidationError> {
         non_empty_id("agent_state.agent_id", &self.agent_id)?;
@@ -464,6 +501,8 @@ impl Validate for Body {
             Body::PrimitiveSummary(m) => m.validate(),
             Body::RobotStateReport(m) => m.validate(),
             Body::TargetPose(m) => m.validate(),
+            Body::VisionStatus(m) => m.validate(),
+            Body::EstimateRequest(m) => m.validate(),
         }
     }
 }

@@ -242,6 +242,27 @@ fn target_pose() -> impl Strategy<Value = TargetPose> {
     })
 }
 
+fn vision_status() -> impl Strategy<Value = VisionStatus> {
+    let outcome = prop_oneof![
+        Just(VisionOutcome::Estimated),
+        "[a-z ]{1,30}".prop_map(|reason| VisionOutcome::NoEstimate { reason }),
+    ];
+    (id(), id(), any::<u64>(), any::<u64>(), outcome, 0u64..1000, 0u64..1000, any::<u64>(), any::<u32>())
+        .prop_map(|(camera_id, object_id, frame_stamp_ns, frame_index, outcome, a, b, last, latency_us)| {
+            VisionStatus {
+                camera_id,
+                object_id,
+                frame_stamp_ns,
+                frame_index,
+                outcome,
+                frames_total: a.max(b),
+                frames_rejected: a.min(b),
+                last_estimate_stamp_ns: last,
+                latency_us,
+            }
+        })
+}
+
 fn command() -> impl Strategy<Value = Command> {
     let target = prop_oneof![Just(CommandTarget::All), id().prop_map(CommandTarget::Agent)];
     let kind = prop_oneof![
@@ -335,6 +356,9 @@ fn body() -> impl Strategy<Value = Body> {
         primitive_summary().prop_map(Body::PrimitiveSummary),
         robot_state_report().prop_map(Body::RobotStateReport),
         target_pose().prop_map(Body::TargetPose),
+        vision_status().prop_map(Body::VisionStatus),
+        (2u32..1000, 1u32..100_000)
+            .prop_map(|(frames, timeout_ms)| Body::EstimateRequest(EstimateRequest { frames, timeout_ms })),
     ]
 }
 
@@ -639,4 +663,28 @@ fn a_fault_outside_the_fault_phase_is_rejected() {
         decode_bad(Body::AgentStatus(s)),
         DecodeError::Invalid(ValidationError::Invalid { ref field, .. }) if field == "agent_status.fault"
     ));
+}
+
+#[test]
+fn vision_status_and_estimate_requests_are_validated() {
+    let status = VisionStatus {
+        camera_id: "cam0".into(),
+        object_id: "board".into(),
+        frame_stamp_ns: 1,
+        frame_index: 0,
+        outcome: VisionOutcome::NoEstimate { reason: String::new() },
+        frames_total: 1,
+        frames_rejected: 1,
+        last_estimate_stamp_ns: 0,
+        latency_us: 10,
+    };
+    assert!(matches!(
+        decode_bad(Body::VisionStatus(status.clone())),
+        DecodeError::Invalid(ValidationError::Empty { .. })
+    ));
+    let more_rejected =
+        VisionStatus { outcome: VisionOutcome::Estimated, frames_total: 1, frames_rejected: 2, ..status };
+    assert!(decode_bad(Body::VisionStatus(more_rejected)).to_string().contains("frames_rejected"));
+    let one_frame = EstimateRequest { frames: 1, timeout_ms: 100 };
+    assert!(decode_bad(Body::EstimateRequest(one_frame)).to_string().contains("≥ 2 frames"));
 }
