@@ -4,6 +4,22 @@ downloads). Usage: make_onnx_models.py OUT_DIR
 
 dense_relu.onnx:  Y = Relu(X @ W + B), X: [batch, 4] float32, W: 4x3, B: 3 (dynamic batch).
 W[i, j] = (i + 1) * (j - 1) + 0.5 * j,  B[j] = 0.25 * j - 0.5  (the Rust test recomputes these).
+
+bright_v8.onnx, bright_v5.onnx:  constructed "detectors" of bright regions, in the two YOLO output
+layouts (vision/src/yolo.rs). Input `images`: [1, 3, 384, 640] float32 (NCHW, H=384, W=640, RGB in
+[0, 1]). C = 2 classes ("plate", "other"), A = 8 anchors; boxes are (cx, cy, w, h) in input pixels.
+  mask = mean over channels > 0.5; the box of the mask is [x_min, y_min, x_max + 1, y_max + 1]
+  (pixel edges; x/y min/max via Where on coordinate grids + ReduceMin/ReduceMax).
+  anchor 0: the box, class-0 score 0.9
+  anchor 1: the box shifted by (+2, +2) px, class-0 score 0.8   (NMS removes it)
+  anchor 2: the box shifted by (-3, -3) px, class-0 score 0.7   (NMS removes it)
+  anchor 3: the box, class-1 score 0.6, class-0 score 0.05      (class-aware NMS keeps it, class 1)
+  anchors 4..7: 8x8 px boxes near the corners, class-0 score 0.01 (below any sane threshold)
+  With no bright pixel, boxes and scores are all 0 (everything is multiplied by ReduceMax(mask)).
+bright_v8.onnx: output `output0` [1, 4 + C, A] = [1, 6, 8], columns (cx, cy, w, h, class scores).
+bright_v5.onnx: output `output0` [1, A, 5 + C] = [1, 8, 7], rows (cx, cy, w, h, objectness, class
+  scores); objectness 0.95 for anchors 0..3 with the class scores above, so objectness x class =
+  0.855, 0.76, 0.665, 0.57 (class 1); anchors 4..7: objectness 0.1, class-0 score 0.1 (0.01).
 """
 import sys
 from pathlib import Path
@@ -33,11 +49,107 @@ def dense_relu():
     return model
 
 
+YOLO_H, YOLO_W = 384, 640
+YOLO_CLASSES = 2
+# (cx, cy, w, h) of anchors 4..7, in input pixels.
+YOLO_SMALL_BOXES = [
+    [20.0, 20.0, 8.0, 8.0],
+    [620.0, 20.0, 8.0, 8.0],
+    [20.0, 364.0, 8.0, 8.0],
+    [620.0, 364.0, 8.0, 8.0],
+]
+
+
+def bright_detector(layout):
+    """The bright-region "detector" of the module docstring; layout "v8" or "v5"."""
+    c = YOLO_CLASSES
+    ys, xs = np.meshgrid(
+        np.arange(YOLO_H, dtype=np.float32), np.arange(YOLO_W, dtype=np.float32), indexing="ij"
+    )  # [H, W] pixel coordinates
+    shifts = np.array([[0, 0, 0, 0], [2, 2, 0, 0], [-3, -3, 0, 0], [0, 0, 0, 0]], dtype=np.float32)
+    # Per anchor: v8 (class 0, class 1) scores; v5 (objectness, class 0, class 1).
+    big = [[0.9, 0.0], [0.8, 0.0], [0.7, 0.0], [0.05, 0.6]]
+    if layout == "v5":
+        scores = np.array([[0.95] + s for s in big] + [[0.1, 0.1, 0.0]] * 4, dtype=np.float32)
+    else:
+        scores = np.array(big + [[0.01, 0.0]] * 4, dtype=np.float32)
+    consts = {
+        "half": np.array(0.5, dtype=np.float32),
+        "one": np.array(1.0, dtype=np.float32),
+        "two": np.array(2.0, dtype=np.float32),
+        "big": np.array(1e6, dtype=np.float32),
+        "neg_big": np.array(-1e6, dtype=np.float32),
+        "xs": xs[None],
+        "ys": ys[None],
+        "shifts": shifts,
+        "small_boxes": np.array(YOLO_SMALL_BOXES, dtype=np.float32),
+        "scores": scores,
+    }
+    n = helper.make_node
+    nodes = [
+        n("ReduceMean", ["images"], ["mean"], axes=[1], keepdims=0),  # [1, H, W]
+        n("Greater", ["mean", "half"], ["mask"]),
+        n("Cast", ["mask"], ["mask_f"], to=TensorProto.FLOAT),
+        n("ReduceMax", ["mask_f"], ["any"], keepdims=0),  # scalar: 1 if any bright pixel, else 0
+    ]
+    for axis, grid in (("x", "xs"), ("y", "ys")):
+        nodes += [
+            n("Where", ["mask", grid, "big"], [f"{axis}_in_lo"]),
+            n("Where", ["mask", grid, "neg_big"], [f"{axis}_in_hi"]),
+            n("ReduceMin", [f"{axis}_in_lo"], [f"{axis}0"], axes=[0, 1, 2], keepdims=0),  # scalar
+            n("ReduceMax", [f"{axis}_in_hi"], [f"{axis}_last"], axes=[0, 1, 2], keepdims=0),
+            n("Add", [f"{axis}_last", "one"], [f"{axis}1"]),  # pixel edge after the last bright pixel
+            n("Add", [f"{axis}0", f"{axis}1"], [f"{axis}_sum"]),
+            n("Div", [f"{axis}_sum", "two"], [f"c{axis}"]),
+            n("Sub", [f"{axis}1", f"{axis}0"], [f"{axis}_size"]),
+        ]
+    nodes += [
+        n("Unsqueeze", ["cx", "ax0"], ["cx1"]),
+        n("Unsqueeze", ["cy", "ax0"], ["cy1"]),
+        n("Unsqueeze", ["x_size", "ax0"], ["w1"]),
+        n("Unsqueeze", ["y_size", "ax0"], ["h1"]),
+        n("Concat", ["cx1", "cy1", "w1", "h1"], ["box"], axis=0),  # [4]
+        n("Add", ["box", "shifts"], ["big_boxes"]),  # [4, 4]: anchors 0..3
+        n("Concat", ["big_boxes", "small_boxes"], ["boxes"], axis=0),  # [A, 4]
+        n("Mul", ["boxes", "any"], ["boxes_g"]),
+        n("Mul", ["scores", "any"], ["scores_g"]),
+        n("Concat", ["boxes_g", "scores_g"], ["rows"], axis=1),  # [A, 4 + C] or [A, 5 + C]
+    ]
+    if layout == "v8":
+        nodes += [
+            n("Transpose", ["rows"], ["cols"], perm=[1, 0]),  # [4 + C, A]
+            n("Unsqueeze", ["cols", "ax0"], ["output0"]),
+        ]
+        out_shape = [1, 4 + c, 8]
+    else:
+        nodes += [n("Unsqueeze", ["rows", "ax0"], ["output0"])]
+        out_shape = [1, 8, 5 + c]
+    init = [numpy_helper.from_array(v, k) for k, v in consts.items()]
+    init.append(numpy_helper.from_array(np.array([0], dtype=np.int64), "ax0"))
+    graph = helper.make_graph(
+        nodes,
+        f"bright_{layout}",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, YOLO_H, YOLO_W])],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, out_shape)],
+        initializer=init,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="kgrl")
+    model.ir_version = 8
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
 def main():
     out = Path(sys.argv[1])
     out.mkdir(parents=True, exist_ok=True)
-    onnx.save(dense_relu(), out / "dense_relu.onnx")
-    print(f"wrote {out / 'dense_relu.onnx'}")
+    models = {
+        "dense_relu.onnx": dense_relu(),
+        "bright_v8.onnx": bright_detector("v8"),
+        "bright_v5.onnx": bright_detector("v5"),
+    }
+    for name, model in models.items():
+        onnx.save(model, out / name)
+        print(f"wrote {out / name}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 //! Pinhole camera model and undistortion.
 
-use opencv::core::{Mat, Rect, Size, CV_32FC1, CV_64F};
+use opencv::core::{Mat, Rect, Size, CV_16SC2, CV_64F};
 use opencv::prelude::*;
 use opencv::{calib3d, core, imgproc};
 
@@ -72,13 +72,15 @@ impl Undistorter {
         let mut roi = Rect::default();
         let new_k = calib3d::get_optimal_new_camera_matrix(&k, &d, size, alpha, size, Some(&mut roi), false)?;
         let (mut map1, mut map2) = (Mat::default(), Mat::default());
+        // Fixed-point maps (CV_16SC2 + interpolation table indices): remap is about twice as fast
+        // as with float maps, at 1/32 px resolution of the map.
         calib3d::init_undistort_rectify_map(
             &k,
             &d,
             &core::no_array(),
             &new_k,
             size,
-            CV_32FC1,
+            CV_16SC2,
             &mut map1,
             &mut map2,
         )?;
@@ -90,6 +92,17 @@ impl Undistorter {
         &self.new_k
     }
 
+    /// The camera matrix of undistorted frames as a 3×3 (px).
+    pub fn new_k(&self) -> Result<nalgebra::Matrix3<f64>, VisionError> {
+        let mut k = nalgebra::Matrix3::zeros();
+        for r in 0..3 {
+            for c in 0..3 {
+                k[(r, c)] = *self.new_k.at_2d::<f64>(r as i32, c as i32)?;
+            }
+        }
+        Ok(k)
+    }
+
     /// Region of valid pixels in undistorted frames.
     pub fn valid_roi(&self) -> Rect {
         self.roi
@@ -98,15 +111,21 @@ impl Undistorter {
     /// Undistorts one frame (bilinear).
     pub fn undistort(&self, frame: &Mat) -> Result<Mat, VisionError> {
         let mut out = Mat::default();
+        self.undistort_into(frame, &mut out)?;
+        Ok(out)
+    }
+
+    /// Undistorts one frame into `out` (reusing its buffer when the size and type match).
+    pub fn undistort_into(&self, frame: &Mat, out: &mut Mat) -> Result<(), VisionError> {
         imgproc::remap(
             frame,
-            &mut out,
+            out,
             &self.map1,
             &self.map2,
             imgproc::INTER_LINEAR,
             core::BORDER_CONSTANT,
             core::Scalar::all(0.0),
         )?;
-        Ok(out)
+        Ok(())
     }
 }

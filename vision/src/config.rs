@@ -1,0 +1,270 @@
+//! `vision.toml`: the cameras, what each looks for, and the network.
+//!
+//! ```toml
+//! [network]                       # optional; the command-line flags override it
+//! prefix = "kgrl"
+//! connect = ["tcp/127.0.0.1:7447"]
+//!
+//! [[camera]]
+//! id = "cam0"
+//! calibration = "cam0.yaml"       # OpenCV YAML/XML or ROS camera_info (relative to this file)
+//! extrinsics = "cam0_robot.yaml"  # robot_T_camera; or inside the calibration file
+//! rate_hz = 30.0                  # pacing of file and synthetic sources
+//! source = { kind = "v4l2", device = 0, width = 1280, height = 720 }
+//!
+//! [[camera.object]]
+//! id = "board"
+//! model = "pi_board"
+//! covariance = "reprojection"     # per frame; or "window": mean and numpy.cov of the last `window`
+//! window = 50
+//! bias_correction = "bias.toml"   # from `vision analyze` or your own fit
+//! detector = { model = "det.onnx", classes = ["plate"], class = "plate" }   # optional
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+
+use crate::calibration::{load_calibration, load_extrinsics, CameraCalibration};
+use crate::estimator::EstimatorParams;
+use crate::render::SyntheticSpec;
+use crate::source::SourceSpec;
+use crate::yolo::YoloConfig;
+use crate::VisionError;
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    #[serde(default)]
+    pub network: NetworkConfig,
+    #[serde(rename = "camera")]
+    pub cameras: Vec<CameraConfig>,
+}
+
+/// Zenoh connection settings (the same meaning as every binary's connection flags).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkConfig {
+    pub prefix: Option<String>,
+    #[serde(default)]
+    pub connect: Vec<String>,
+    #[serde(default)]
+    pub listen: Vec<String>,
+    pub mode: Option<String>,
+    /// A Zenoh JSON5 config file (relative to the vision.toml).
+    pub zenoh_config: Option<PathBuf>,
+}
+
+/// Where a camera's frames come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum CameraSource {
+    /// `kind = "synthetic"`: the synthetic camera (renders with this camera's calibration).
+    Synthetic(SyntheticSource),
+    /// `kind = "images" | "video" | "v4l2"`.
+    Capture(SourceSpec),
+}
+
+/// `{ kind = "synthetic", … }` (see [`SyntheticSpec`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SyntheticSource {
+    pub kind: SyntheticKind,
+    #[serde(flatten)]
+    pub spec: SyntheticSpec,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SyntheticKind {
+    Synthetic,
+}
+
+/// One camera.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub id: String,
+    /// Frame the poses are published in (the extrinsics' parent).
+    #[serde(default = "default_frame")]
+    pub frame_id: String,
+    pub calibration: PathBuf,
+    pub extrinsics: Option<PathBuf>,
+    /// `getOptimalNewCameraMatrix`'s alpha (0: only valid pixels).
+    #[serde(default)]
+    pub alpha: f64,
+    /// Frames per second for file and synthetic sources (live cameras run at their own rate).
+    #[serde(default = "default_rate")]
+    pub rate_hz: f64,
+    pub source: CameraSource,
+    #[serde(rename = "object")]
+    pub objects: Vec<ObjectConfig>,
+}
+
+/// How a published pose's covariance is made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CovarianceMode {
+    /// Per frame, from the reprojection Jacobian (`frames_used = 1`).
+    #[default]
+    Reprojection,
+    /// Mean pose and `numpy.cov` of the last `window` estimates (published once the window is full).
+    Window,
+}
+
+/// A detector in front of the pose stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectorConfig {
+    /// The class whose best box the pose stage searches.
+    pub class: String,
+    #[serde(flatten)]
+    pub yolo: YoloConfig,
+}
+
+/// One object a camera looks for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectConfig {
+    pub id: String,
+    #[serde(default = "default_model")]
+    pub model: String,
+    #[serde(default)]
+    pub covariance: CovarianceMode,
+    #[serde(default = "default_window")]
+    pub window: usize,
+    pub bias_correction: Option<PathBuf>,
+    pub detector: Option<DetectorConfig>,
+    #[serde(default)]
+    pub estimator: EstimatorParams,
+}
+
+fn default_frame() -> String {
+    "robot_base".into()
+}
+fn default_rate() -> f64 {
+    30.0
+}
+fn default_model() -> String {
+    "pi_board".into()
+}
+fn default_window() -> usize {
+    50
+}
+
+impl VisionConfig {
+    /// Reads and checks `path`; relative paths inside are resolved against its folder.
+    pub fn load(path: &Path) -> Result<Self, VisionError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| VisionError::Invalid(format!("vision config {}: {e}", path.display())))?;
+        let mut cfg: Self = toml::from_str(&text)
+            .map_err(|e| VisionError::Invalid(format!("vision config {}: {e}", path.display())))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        cfg.resolve(base);
+        cfg.validate().map_err(|e| VisionError::Invalid(format!("vision config {}: {e}", path.display())))?;
+        Ok(cfg)
+    }
+
+    fn resolve(&mut self, base: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        if let Some(z) = &mut self.network.zenoh_config {
+            fix(z);
+        }
+        for c in &mut self.cameras {
+            fix(&mut c.calibration);
+            if let Some(e) = &mut c.extrinsics {
+                fix(e);
+            }
+            match &mut c.source {
+                CameraSource::Synthetic(s) => {
+                    if s.spec.model.ends_with(".obj") || s.spec.model.ends_with(".ply") {
+                        s.spec.model = base.join(&s.spec.model).display().to_string();
+                    }
+                }
+                CameraSource::Capture(SourceSpec::Images { path, .. } | SourceSpec::Video { path }) => {
+                    fix(path)
+                }
+                CameraSource::Capture(_) => {}
+            }
+            for o in &mut c.objects {
+                if let Some(b) = &mut o.bias_correction {
+                    fix(b);
+                }
+                if let Some(d) = &mut o.detector {
+                    fix(&mut d.yolo.model);
+                }
+            }
+        }
+    }
+
+    /// Checks ids, rates and windows (files are checked when opened).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.cameras.is_empty() {
+            return Err("no [[camera]]".into());
+        }
+        let mut ids = std::collections::HashSet::new();
+        for c in &self.cameras {
+            kgrl_protocol::KeySpace::default()
+                .vision_target(&c.id, "x")
+                .map_err(|e| format!("camera id `{}`: {e}", c.id))?;
+            if !ids.insert(&c.id) {
+                return Err(format!("camera id `{}` appears twice", c.id));
+            }
+            if !(c.rate_hz.is_finite() && c.rate_hz > 0.0) {
+                return Err(format!("camera `{}`: rate_hz must be > 0, got {}", c.id, c.rate_hz));
+            }
+            if !(0.0..=1.0).contains(&c.alpha) {
+                return Err(format!("camera `{}`: alpha must be in [0, 1], got {}", c.id, c.alpha));
+            }
+            if c.objects.is_empty() {
+                return Err(format!("camera `{}`: no [[camera.object]]", c.id));
+            }
+            let mut oids = std::collections::HashSet::new();
+            for o in &c.objects {
+                kgrl_protocol::KeySpace::default()
+                    .vision_target("x", &o.id)
+                    .map_err(|e| format!("camera `{}`, object id `{}`: {e}", c.id, o.id))?;
+                if !oids.insert(&o.id) {
+                    return Err(format!("camera `{}`: object id `{}` appears twice", c.id, o.id));
+                }
+                if o.window < 2 {
+                    return Err(format!("camera `{}`, object `{}`: window must be ≥ 2", c.id, o.id));
+                }
+                if let Some(d) = &o.detector {
+                    if !d.yolo.classes.contains(&d.class) {
+                        return Err(format!(
+                            "camera `{}`, object `{}`: detector class `{}` is not in its classes {:?}",
+                            c.id, o.id, d.class, d.yolo.classes
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl CameraConfig {
+    /// The calibration with the extrinsics resolved: `extrinsics` file, else `robot_T_camera` in
+    /// the calibration file; a camera without either is refused (poses would be in an unknown
+    /// frame).
+    pub fn load_calibration(&self) -> Result<(CameraCalibration, Isometry3<f64>), VisionError> {
+        let calib = load_calibration(&self.calibration)?;
+        let robot_from_camera = match (&self.extrinsics, calib.robot_from_camera) {
+            (Some(p), _) => load_extrinsics(p)?,
+            (None, Some(e)) => e,
+            (None, None) => {
+                return Err(VisionError::Invalid(format!(
+                    "camera `{}`: no extrinsics (set `extrinsics = \"…\"` or put robot_T_camera in {})",
+                    self.id,
+                    self.calibration.display()
+                )))
+            }
+        };
+        Ok((calib, robot_from_camera))
+    }
+}

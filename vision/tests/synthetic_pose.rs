@@ -1,0 +1,107 @@
+//! The markerless estimator against the synthetic camera's ground truth (real OpenCV rendering,
+//! undistortion, contours, PnP).
+
+use kgrl_vision::camera::PinholeCamera;
+use kgrl_vision::estimator::{EstimatorParams, QuadFeatureEstimator};
+use kgrl_vision::geometry::look_at;
+use kgrl_vision::model::TargetModel;
+use kgrl_vision::pipeline::PosePipeline;
+use kgrl_vision::render::{RenderSettings, SyntheticCamera};
+use kgrl_vision::VisionError;
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use opencv::core::{Mat, Scalar, CV_8UC3};
+
+fn camera() -> PinholeCamera {
+    PinholeCamera {
+        fx: 910.0,
+        fy: 908.0,
+        cx: 641.3,
+        cy: 362.7,
+        distortion: vec![0.11, -0.24, 0.0006, -0.0004, 0.09],
+        size: (1280, 720),
+    }
+}
+
+/// The model at `distance` along a ray through pixel `(u, v)`, tilted so the camera sees it at an angle.
+fn scene_pose(cam: &PinholeCamera, u: f64, v: f64, distance: f64, yaw: f64, tilt: f64) -> Isometry3<f64> {
+    let ray = Vector3::new((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0).normalize();
+    let centre = ray * distance;
+    // Model z towards the camera, then yaw about the model's z and a tilt about its x.
+    let facing = look_at(Vector3::zeros(), -ray, Vector3::y()).rotation;
+    let r = facing * UnitQuaternion::from_euler_angles(tilt, 0.0, yaw);
+    // look_at's z points along −ray (out of the plate towards the camera).
+    Isometry3::from_parts(centre.into(), r)
+}
+
+#[test]
+fn poses_are_recovered_across_the_working_range() {
+    let cam = camera();
+    let model = TargetModel::pi_board_on_plate();
+    let features = model.features.clone().unwrap();
+    let features_points = features.points();
+    let mut render = SyntheticCamera::new(cam.clone(), model, RenderSettings::default(), 7).unwrap();
+    let mut pipe = PosePipeline::new(
+        &cam,
+        0.0,
+        QuadFeatureEstimator::new(features, EstimatorParams::default()),
+        Isometry3::identity(),
+    )
+    .unwrap();
+    let cases = [
+        (640.0, 360.0, 0.30, 0.2, 0.35),
+        (400.0, 250.0, 0.45, -0.7, 0.5),
+        (900.0, 480.0, 0.60, 2.4, -0.4),
+        (700.0, 300.0, 0.75, -2.0, 0.3),
+    ];
+    for (u, v, d, yaw, tilt) in cases {
+        let truth = scene_pose(&cam, u, v, d, yaw, tilt);
+        let frame = render.render(&truth).unwrap();
+        let est = pipe.process(&frame).unwrap_or_else(|e| panic!("case {d} m: {e}"));
+        let dp = (est.pose.translation.vector - truth.translation.vector).norm();
+        let dr = est.pose.rotation.angle_to(&truth.rotation).to_degrees();
+        let k = pipe.new_camera_matrix();
+        // Every measured corner (undistorted frame) is where the ideal pinhole camera with the
+        // undistorter's new matrix sees the model corner: sub-pixel edges, no distortion left.
+        for (i, (c, m)) in est.camera.corners.iter().zip(features_points.iter()).enumerate() {
+            let q = truth * nalgebra::Point3::from(Vector3::from(*m));
+            let u = k * q.coords;
+            let err = ((c[0] - u.x / u.z).powi(2) + (c[1] - u.y / u.z).powi(2)).sqrt();
+            // (The board's pale 1.6 mm cut edge beside its dark top shifts its corners by up to
+            // ~0.7 px at grazing views: a systematic error the bias correction partly absorbs.)
+            assert!(err < 1.0, "case {d} m, corner {i}: {err:.3} px from its true image");
+        }
+        println!(
+            "d {d}: position error {:.3} mm, rotation {:.3}°, rms {:.3} px, {:.0} µs",
+            dp * 1e3,
+            dr,
+            est.camera.rms_px,
+            est.timings.total_us
+        );
+        assert!(dp < 1e-3, "case {d} m: position error {:.3} mm", dp * 1e3);
+        assert!(dr < 0.5, "case {d} m: rotation error {dr:.3}°");
+        assert!(est.camera.rms_px < 0.5);
+    }
+}
+
+#[test]
+fn bad_frames_give_no_estimate_with_a_reason() {
+    let cam = camera();
+    let model = TargetModel::pi_board_on_plate();
+    let mut pipe = PosePipeline::new(
+        &cam,
+        0.0,
+        QuadFeatureEstimator::new(model.features.unwrap(), EstimatorParams::default()),
+        Isometry3::identity(),
+    )
+    .unwrap();
+    let reason = |r: Result<_, VisionError>| match r {
+        Err(VisionError::NoEstimate(why)) => why,
+        other => panic!("expected NoEstimate, got {other:?}"),
+    };
+    assert!(reason(pipe.process(&Mat::default())).contains("empty"));
+    let small = Mat::new_rows_cols_with_default(480, 640, CV_8UC3, Scalar::all(80.0)).unwrap();
+    assert!(reason(pipe.process(&small)).contains("640×480"));
+    let blank = Mat::new_rows_cols_with_default(720, 1280, CV_8UC3, Scalar::all(80.0)).unwrap();
+    let r = reason(pipe.process(&blank));
+    assert!(r.contains("plate"), "{r}");
+}
