@@ -1,0 +1,256 @@
+//! The vision host over real processes: `vision --config vision.toml` with a synthetic camera
+//! (ground truth known) and a camera whose frames are bad, a test session subscribing and
+//! querying, and a `robot-agent run --target-object board` consuming the published estimates.
+//!
+//! Checked: per-frame poses within 1 mm of the truth with PSD covariances elongated along the
+//! viewing ray and fresh stamps; the "estimate now with N frames" query answers the mean and
+//! `numpy.cov` of N new frames; a bad request and a camera that never sees the object give named
+//! errors and a `NoEstimate` status per frame, never a pose; the agent's episodes use the vision
+//! estimate; SIGTERM stops the service cleanly.
+
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use kgrl_protocol::{
+    decode, Body, Envelope, EpisodeSummary, EstimateRequest, Header, PoseWithCovariance, VisionOutcome,
+    VisionStatus,
+};
+use kgrl_tests::{bin, wait_until, Proc};
+use kgrl_vision::analysis::{analysis_camera, analysis_robot_from_camera};
+use kgrl_vision::calibration::{save_opencv, CameraCalibration};
+use nalgebra::{Matrix3, Vector3};
+use opencv::core::{Mat, Scalar, CV_8UC3};
+use zenoh::Wait;
+
+/// A uniform frame of the calibrated size (no object: "no plate") and one of the wrong size.
+fn write_bad_frames(dir: &std::path::Path) {
+    for (name, w, h) in [("a_blank.png", 1280, 720), ("b_small.png", 640, 480)] {
+        let img = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(90.0)).unwrap();
+        assert!(opencv::imgcodecs::imwrite_def(dir.join(name).to_str().unwrap(), &img).unwrap());
+    }
+}
+
+const TRUTH: [f64; 3] = [0.47, 0.10, 0.0];
+const YAW_DEG: f64 = 20.0;
+
+fn request(frames: u32, timeout_ms: u32) -> Vec<u8> {
+    kgrl_protocol::encode_unvalidated(&Envelope::new(
+        Header::new("test", 1),
+        Body::EstimateRequest(EstimateRequest { frames, timeout_ms }),
+    ))
+    .unwrap()
+}
+
+fn position_block(p: &PoseWithCovariance) -> Matrix3<f64> {
+    Matrix3::from_fn(|r, c| p.covariance[r * 6 + c])
+}
+
+#[test]
+fn vision_service_publishes_answers_and_feeds_an_agent() {
+    let dir = tempfile::tempdir().unwrap();
+    let calib = CameraCalibration {
+        camera: analysis_camera(),
+        robot_from_camera: Some(analysis_robot_from_camera()),
+        name: Some("cam0".into()),
+    };
+    save_opencv(&dir.path().join("cam.yaml"), &calib).unwrap();
+    let bad = dir.path().join("bad");
+    std::fs::create_dir(&bad).unwrap();
+    write_bad_frames(&bad);
+    let config = format!(
+        r#"
+[[camera]]
+id = "cam0"
+calibration = "cam.yaml"
+rate_hz = 25.0
+source = {{ kind = "synthetic", model = "pi_board", position = [{}, {}, {}], rpy_deg = [0, 0, {YAW_DEG}], seed = 3 }}
+[[camera.object]]
+id = "board"
+
+[[camera]]
+id = "cam1"
+calibration = "cam.yaml"
+rate_hz = 20.0
+source = {{ kind = "images", path = "bad", looping = true }}
+[[camera.object]]
+id = "board"
+"#,
+        TRUTH[0], TRUTH[1], TRUTH[2]
+    );
+    std::fs::write(dir.path().join("vision.toml"), config).unwrap();
+
+    let vision_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let test_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let vision_ep = format!("tcp/127.0.0.1:{vision_port}");
+    let test_ep = format!("tcp/127.0.0.1:{test_port}");
+    let mut vision = Proc(
+        Command::new(bin("vision"))
+            .arg("--config")
+            .arg(dir.path().join("vision.toml"))
+            .args(["--listen", &vision_ep, "--prefix", "vt"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&vision_ep);
+    cfg.listen.push(test_ep.clone());
+    cfg.prefix = "vt".into();
+    let keys = cfg.key_space().unwrap();
+    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+
+    let poses = Arc::new(Mutex::new(Vec::<(PoseWithCovariance, u64)>::new()));
+    let p = poses.clone();
+    let _poses = session
+        .declare_subscriber("vt/vision/*/target/board")
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::PoseWithCovariance(x), .. }) = decode(&s.payload().to_bytes()) {
+                p.lock().unwrap().push((x, kgrl_protocol::now_ns()));
+            }
+        })
+        .wait()
+        .unwrap();
+    let statuses = Arc::new(Mutex::new(Vec::<VisionStatus>::new()));
+    let st = statuses.clone();
+    let _statuses = session
+        .declare_subscriber("vt/vision/*/status/board")
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::VisionStatus(x), .. }) = decode(&s.payload().to_bytes()) {
+                st.lock().unwrap().push(x);
+            }
+        })
+        .wait()
+        .unwrap();
+
+    wait_until("20 poses from cam0", Duration::from_secs(60), || poses.lock().unwrap().len() >= 20);
+    let camera_position = analysis_robot_from_camera().translation.vector;
+    {
+        let poses = poses.lock().unwrap();
+        let mut last_stamp = 0;
+        for (p, received_ns) in poses.iter() {
+            assert_eq!(p.camera_id, "cam0", "a pose came from the camera that never sees the object");
+            assert_eq!((p.frame_id.as_str(), p.frames_used), ("robot_base", 1));
+            let err = (Vector3::from(p.position) - Vector3::from(TRUTH)).norm();
+            assert!(err < 1e-3, "pose {:.2} mm from the truth", err * 1e3);
+            assert!(
+                p.stamp_ns > last_stamp && p.stamp_ns <= *received_ns,
+                "stamps must be capture times, increasing"
+            );
+            assert!(
+                received_ns - p.stamp_ns < 2_000_000_000,
+                "a pose arrived {} ms after capture",
+                (received_ns - p.stamp_ns) / 1_000_000
+            );
+            last_stamp = p.stamp_ns;
+            // Depth uncertainty dominates: the position covariance's principal axis is the ray.
+            let eig = position_block(p).symmetric_eigen();
+            let axis = eig.eigenvectors.column(eig.eigenvalues.imax()).into_owned();
+            let ray = (Vector3::from(TRUTH) - camera_position).normalize();
+            let angle = axis.dot(&ray).abs().min(1.0).acos().to_degrees();
+            assert!(angle < 10.0, "principal axis {angle:.1}° off the viewing ray");
+            assert!(eig.eigenvalues.min() > 0.0, "covariance must be positive definite here");
+        }
+        let q = &poses.last().unwrap().0.orientation;
+        let [x, y, z, w] = *q;
+        let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+        assert!((yaw.to_degrees() - YAW_DEG).abs() < 0.5, "yaw {}°", yaw.to_degrees());
+    }
+
+    // "Estimate now with 20 frames": mean and numpy.cov of 20 new frames.
+    let asked_at = kgrl_protocol::now_ns();
+    let replies = session
+        .get("vt/vision/cam0/estimate/board")
+        .payload(request(20, 10_000))
+        .timeout(Duration::from_secs(15))
+        .wait()
+        .unwrap();
+    let reply = replies.recv().unwrap();
+    let est = match decode(&reply.result().expect("an estimate").payload().to_bytes()).unwrap().body {
+        Body::PoseWithCovariance(p) => p,
+        other => panic!("estimate query answered {}", other.kind()),
+    };
+    assert_eq!(est.frames_used, 20);
+    assert!(est.stamp_ns > asked_at, "the estimate must come from frames after the request");
+    assert!((Vector3::from(est.position) - Vector3::from(TRUTH)).norm() < 1e-3);
+    let empirical = position_block(&est).trace().sqrt();
+    let per_frame = position_block(&poses.lock().unwrap().last().unwrap().0).trace().sqrt();
+    assert!(
+        empirical > 0.0 && (0.2..5.0).contains(&(empirical / per_frame)),
+        "σ̃ {empirical} vs per-frame {per_frame}"
+    );
+
+    // A bad request and a camera that never sees the object: named errors, never a pose.
+    let replies = session.get("vt/vision/cam0/estimate/board").payload(request(1, 100)).wait().unwrap();
+    let err =
+        replies.recv().unwrap().result().err().map(|e| e.payload().try_to_string().unwrap().into_owned());
+    assert!(err.as_deref().is_some_and(|e| e.contains("bad request") && e.contains("frames")), "{err:?}");
+    let replies = session.get("vt/vision/cam1/estimate/board").payload(request(5, 400)).wait().unwrap();
+    let err =
+        replies.recv().unwrap().result().err().map(|e| e.payload().try_to_string().unwrap().into_owned());
+    assert!(err.as_deref().is_some_and(|e| e.contains("timeout: 0 of 5")), "{err:?}");
+    wait_until("cam1 statuses", Duration::from_secs(10), || {
+        statuses.lock().unwrap().iter().filter(|s| s.camera_id == "cam1").count() >= 6
+    });
+    {
+        let statuses = statuses.lock().unwrap();
+        let cam1: Vec<&VisionStatus> = statuses.iter().filter(|s| s.camera_id == "cam1").collect();
+        let reasons: Vec<String> = cam1
+            .iter()
+            .map(|s| match &s.outcome {
+                VisionOutcome::NoEstimate { reason } => reason.clone(),
+                VisionOutcome::Estimated => panic!("cam1 reported an estimate"),
+            })
+            .collect();
+        assert!(reasons.iter().any(|r| r.contains("plate")), "{reasons:?}");
+        assert!(reasons.iter().any(|r| r.contains("640×480")), "{reasons:?}");
+        let last = cam1.last().unwrap();
+        assert_eq!((last.frames_rejected, last.last_estimate_stamp_ns), (last.frames_total, 0));
+        let cam0_ok = statuses
+            .iter()
+            .filter(|s| s.camera_id == "cam0" && s.outcome == VisionOutcome::Estimated)
+            .count();
+        assert!(cam0_ok >= 20);
+    }
+    assert!(poses.lock().unwrap().iter().all(|(p, _)| p.camera_id == "cam0"));
+
+    // An agent takes its target from the vision host.
+    let episodes = Arc::new(Mutex::new(Vec::<EpisodeSummary>::new()));
+    let e = episodes.clone();
+    let _ep = session
+        .declare_subscriber(keys.agent_episodes("a1").unwrap())
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::EpisodeSummary(x), .. }) = decode(&s.payload().to_bytes()) {
+                e.lock().unwrap().push(x);
+            }
+        })
+        .wait()
+        .unwrap();
+    let mut agent = Proc(
+        Command::new(bin("robot-agent"))
+            .args(["run", "--target-object", "board", "--target-camera", "cam0", "--target-max-age-s", "1.0"])
+            .args(["--episodes", "100000", "--agent-id", "a1", "--free-running", "--state-every", "0"])
+            .args(["--ack-grace-s", "0", "--connect", &vision_ep, "--connect", &test_ep, "--prefix", "vt"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    wait_until("an episode on the vision estimate", Duration::from_secs(60), || {
+        !episodes.lock().unwrap().is_empty()
+    });
+    let first = episodes.lock().unwrap()[0].clone();
+    assert_eq!(first.target_estimate.len(), 2);
+    assert!(
+        (first.target_estimate[0] - TRUTH[0]).abs() < 1e-3
+            && (first.target_estimate[1] - TRUTH[1]).abs() < 1e-3,
+        "the episode used {:?}",
+        first.target_estimate
+    );
+    agent.terminate();
+    let _ = agent.wait_exit(Duration::from_secs(20));
+
+    vision.terminate();
+    let status = vision.wait_exit(Duration::from_secs(20));
+    assert!(status.success(), "vision exited with {status}");
+}
