@@ -39,7 +39,7 @@ use crate::VisionError;
 pub struct VisionConfig {
     #[serde(default)]
     pub network: NetworkConfig,
-    #[serde(rename = "camera")]
+    #[serde(rename = "camera", default)]
     pub cameras: Vec<CameraConfig>,
 }
 
@@ -98,7 +98,7 @@ pub struct CameraConfig {
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
     pub source: CameraSource,
-    #[serde(rename = "object")]
+    #[serde(rename = "object", default)]
     pub objects: Vec<ObjectConfig>,
 }
 
