@@ -114,3 +114,22 @@ fn bad_vision_configs_are_refused_with_the_problem() {
     let e = cfg.cameras[0].load_calibration().unwrap_err().to_string();
     assert!(e.contains("no extrinsics"), "{e}");
 }
+
+#[test]
+fn the_shipped_example_config_loads_and_sees_its_target() {
+    let cfg = VisionConfig::load(&root().join("deploy/configs/vision.toml")).unwrap();
+    let cam = &cfg.cameras[0];
+    let (calib, robot_from_camera) = cam.load_calibration().unwrap();
+    assert_eq!(calib.camera, analysis_camera());
+    assert!(
+        (robot_from_camera.to_homogeneous() - analysis_robot_from_camera().to_homogeneous()).norm() < 1e-12
+    );
+    let (mut source, paced) =
+        kgrl_vision::service::open_camera_source(cam, &calib, &robot_from_camera).unwrap();
+    assert!(paced);
+    let mut pipe = build_pipeline(&calib.camera, cam.alpha, robot_from_camera, &cam.objects[0]).unwrap();
+    let frame = source.next_frame().unwrap().unwrap();
+    let est = pipe.process(&frame.image).unwrap();
+    let err = (est.pose.translation.vector - nalgebra::Vector3::new(0.47, 0.10, 0.0)).norm();
+    assert!(err < 1e-3, "{:.3} mm", err * 1e3);
+}
