@@ -20,6 +20,27 @@ bright_v8.onnx: output `output0` [1, 4 + C, A] = [1, 6, 8], columns (cx, cy, w, 
 bright_v5.onnx: output `output0` [1, A, 5 + C] = [1, 8, 7], rows (cx, cy, w, h, objectness, class
   scores); objectness 0.95 for anchors 0..3 with the class scores above, so objectness x class =
   0.855, 0.76, 0.665, 0.57 (class 1); anchors 4..7: objectness 0.1, class-0 score 0.1 (0.01).
+
+corner_heatmaps.onnx:  a constructed corner-keypoint network (vision/src/keypoints.rs, `heatmaps`
+output). Input `image`: [1, 1, 256, 256] float32 (grey in [0, 1]). Output `heatmaps`:
+[1, 4, 64, 64] float32, one channel per corner type of a bright quadrilateral on a dark background,
+in the order top-left, top-right, bottom-right, bottom-left (the bright region lies below-right,
+below-left, above-left, above-right of the corner).
+  Pad 4 px (edge mode, so the frame border is no edge), then one Conv (8 output channels, 9x9,
+  weights on the offsets dx, dy in -4..4, 0 on the centre row and column):
+    channels 0..3 "quadrant": +1 in the quadrant the bright region occupies for that corner type,
+      -1/3 in the other three (sums to 0: no response on flat regions);
+    channels 4..7 "saddle": +1 in that quadrant and the diagonally opposite one, -1 in the other
+      two (no response on flat regions nor along straight edges, but the same response to the
+      opposite corner type).
+  AveragePool 4x4, stride 4 (heatmap pixel i covers input pixels [4i, 4i + 4), centre
+  4i + 1.5 = (i + 0.5) * 4 - 0.5), then per corner type Min(quadrant, saddle) and Relu: the
+  quadrant kernel alone also answers along the two edges at 2/3 of its corner peak, which skews
+  the peak into the quadrilateral by about 1.5 input px; the saddle has no edge response, the
+  quadrant kernel tells the corner types apart. Finally divided by the largest pooled response of
+  an ideal contrast-1 axis-aligned corner (corner_peak(): 12.25, over the 16 placements of the
+  corner in a pooling cell; the kernels' positive mass is 16), so a clean corner of contrast c
+  peaks near c (the tests' 25 -> 230 corners: 0.5 to 0.8).
 """
 import sys
 from pathlib import Path
@@ -139,6 +160,96 @@ def bright_detector(layout):
     return model
 
 
+CORNER_SIZE = 256
+CORNER_HEATMAP = 64
+CORNER_RADIUS = 4
+CORNER_POOL = CORNER_SIZE // CORNER_HEATMAP
+# Sign of (dx, dy) of the bright quadrant for the corner types top-left, top-right, bottom-right,
+# bottom-left.
+CORNER_QUADRANTS = [(1, 1), (-1, 1), (-1, -1), (1, -1)]
+
+
+def corner_kernels():
+    """The 8 Conv kernels of corner_heatmaps.onnx: [8, 1, 9, 9], quadrant then saddle kernels."""
+    r = CORNER_RADIUS
+    d = np.arange(-r, r + 1)
+    dy, dx = np.meshgrid(d, d, indexing="ij")
+    sx, sy = np.sign(dx), np.sign(dy)
+    quadrant = np.zeros((4, 1, 2 * r + 1, 2 * r + 1), dtype=np.float32)
+    saddle = np.zeros_like(quadrant)
+    for c, (bx, by) in enumerate(CORNER_QUADRANTS):
+        bright = (sx == bx) & (sy == by)
+        quadrant[c, 0][bright] = 1.0
+        quadrant[c, 0][(sx != 0) & (sy != 0) & ~bright] = -1.0 / 3.0
+        saddle[c, 0] = sx * sy * bx * by
+    return np.concatenate([quadrant, saddle])
+
+
+def corner_response(image, kernels):
+    """Numpy reference of the model before the normalisation: [4, H / 4, W / 4]."""
+    r = CORNER_RADIUS
+    padded = np.pad(image, r, mode="edge")
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1))
+    conv = np.einsum("yxij,kij->kyx", windows, kernels[:, 0])
+    h, w = image.shape
+    p = CORNER_POOL
+    pooled = conv.reshape(8, h // p, p, w // p, p).mean(axis=(2, 4))
+    return np.maximum(np.minimum(pooled[:4], pooled[4:]), 0.0)
+
+
+def corner_peak(kernels):
+    """The largest pooled top-left response to an ideal contrast-1 corner, over its 16 placements
+    in a pooling cell (the normalisation of corner_heatmaps.onnx)."""
+    n = 8 * CORNER_POOL
+    best = 0.0
+    for oy in range(CORNER_POOL):
+        for ox in range(CORNER_POOL):
+            image = np.zeros((n, n))
+            image[n // 2 + oy :, n // 2 + ox :] = 1.0
+            best = max(best, float(corner_response(image, kernels)[0].max()))
+    return best
+
+
+def corner_heatmaps():
+    """The corner keypoint network of the module docstring."""
+    r = CORNER_RADIUS
+    kernels = corner_kernels()
+    peak = corner_peak(kernels)
+    n = helper.make_node
+    init = [
+        numpy_helper.from_array(kernels, "W"),
+        numpy_helper.from_array(np.array([0, 0, r, r, 0, 0, r, r], dtype=np.int64), "pads"),
+        numpy_helper.from_array(np.array([4, 4], dtype=np.int64), "split"),
+        numpy_helper.from_array(np.array(peak, dtype=np.float32), "peak"),
+    ]
+    nodes = [
+        n("Pad", ["image", "pads"], ["padded"], mode="edge"),
+        n("Conv", ["padded", "W"], ["response"], kernel_shape=[2 * r + 1, 2 * r + 1]),  # [1, 8, 256, 256]
+        n(
+            "AveragePool",
+            ["response"],
+            ["pooled"],
+            kernel_shape=[CORNER_POOL, CORNER_POOL],
+            strides=[CORNER_POOL, CORNER_POOL],
+        ),  # [1, 8, 64, 64]
+        n("Split", ["pooled", "split"], ["quadrant", "saddle"], axis=1),
+        n("Min", ["quadrant", "saddle"], ["both"]),
+        n("Relu", ["both"], ["positive"]),
+        n("Div", ["positive", "peak"], ["heatmaps"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "corner_heatmaps",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 1, CORNER_SIZE, CORNER_SIZE])],
+        [helper.make_tensor_value_info("heatmaps", TensorProto.FLOAT, [1, 4, CORNER_HEATMAP, CORNER_HEATMAP])],
+        initializer=init,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="kgrl")
+    model.ir_version = 8
+    onnx.checker.check_model(model, full_check=True)
+    return model
+
+
 def main():
     out = Path(sys.argv[1])
     out.mkdir(parents=True, exist_ok=True)
@@ -146,6 +257,7 @@ def main():
         "dense_relu.onnx": dense_relu(),
         "bright_v8.onnx": bright_detector("v8"),
         "bright_v5.onnx": bright_detector("v5"),
+        "corner_heatmaps.onnx": corner_heatmaps(),
     }
     for name, model in models.items():
         onnx.save(model, out / name)

@@ -19,6 +19,7 @@
 //! window = 50
 //! bias_correction = "bias.toml"   # from `vision analyze` or your own fit
 //! detector = { model = "det.onnx", classes = ["plate"], class = "plate" }   # optional
+//! # keypoints = { model = "kp.onnx", output = "heatmaps", model_points = [[…], …] }  # pose stage: ONNX keypoints + PnP
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -28,6 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::calibration::{load_calibration, load_extrinsics, CameraCalibration};
 use crate::estimator::EstimatorParams;
+use crate::keypoints::KeypointConfig;
 use crate::render::SyntheticSpec;
 use crate::source::SourceSpec;
 use crate::yolo::YoloConfig;
@@ -135,8 +137,11 @@ pub struct ObjectConfig {
     pub window: usize,
     pub bias_correction: Option<PathBuf>,
     pub detector: Option<DetectorConfig>,
+    /// Tuning of the markerless estimator (the default pose stage).
     #[serde(default)]
     pub estimator: EstimatorParams,
+    /// Use an ONNX keypoint model + PnP as the pose stage instead of the markerless estimator.
+    pub keypoints: Option<KeypointConfig>,
 }
 
 fn default_frame() -> String {
@@ -196,6 +201,9 @@ impl VisionConfig {
                 }
                 if let Some(d) = &mut o.detector {
                     fix(&mut d.yolo.model);
+                }
+                if let Some(k) = &mut o.keypoints {
+                    fix(&mut k.model);
                 }
             }
         }

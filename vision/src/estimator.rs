@@ -87,8 +87,33 @@ pub struct CameraEstimate {
     /// RMS corner noise behind the covariance (propagated from the edge fits, with
     /// [`EstimatorParams::min_sigma_px`] added in quadrature), px.
     pub sigma_px: f64,
-    /// The 8 measured corners (plate, then board; px) in model-point order.
+    /// The measured image points (px) in model-point order (the markerless estimator: 8
+    /// corners, plate then board).
     pub corners: Vec<[f64; 2]>,
+}
+
+/// The pluggable pose stage: a model pose from an undistorted grey frame.
+pub trait PoseEstimator: Send {
+    /// Estimates `camera_from_model` in an undistorted 8-bit grey frame whose camera matrix is
+    /// `k` (3×3, px; no distortion left). `roi` (px, e.g. a detector's box) limits the search.
+    /// A frame without a usable view of the object gives [`VisionError::NoEstimate`].
+    fn estimate(
+        &mut self,
+        grey: &Mat,
+        k: &Matrix3<f64>,
+        roi: Option<Rect>,
+    ) -> Result<CameraEstimate, VisionError>;
+}
+
+impl PoseEstimator for QuadFeatureEstimator {
+    fn estimate(
+        &mut self,
+        grey: &Mat,
+        k: &Matrix3<f64>,
+        roi: Option<Rect>,
+    ) -> Result<CameraEstimate, VisionError> {
+        QuadFeatureEstimator::estimate(self, grey, k, roi)
+    }
 }
 
 /// The model-based markerless estimator (see the module docs).

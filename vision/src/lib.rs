@@ -31,6 +31,7 @@ pub mod covariance;
 pub mod detector;
 pub mod estimator;
 pub mod geometry;
+pub mod keypoints;
 pub mod model;
 pub mod onnx;
 pub mod pipeline;

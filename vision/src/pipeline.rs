@@ -14,7 +14,7 @@ use crate::bias::BiasCorrection;
 use crate::camera::{PinholeCamera, Undistorter};
 use crate::covariance::{rotate_covariance, row_major, symmetrize};
 use crate::detector::Detector;
-use crate::estimator::{CameraEstimate, QuadFeatureEstimator};
+use crate::estimator::{CameraEstimate, PoseEstimator};
 use crate::geometry::{isometry_from_pose, quaternion_xyzw};
 use crate::VisionError;
 
@@ -50,7 +50,7 @@ pub struct DetectionStage {
 pub struct PosePipeline {
     undistorter: Undistorter,
     new_k: Matrix3<f64>,
-    estimator: QuadFeatureEstimator,
+    estimator: Box<dyn PoseEstimator>,
     detection: Option<DetectionStage>,
     robot_from_camera: Isometry3<f64>,
     correction: Option<BiasCorrection>,
@@ -64,7 +64,7 @@ impl PosePipeline {
     pub fn new(
         camera: &PinholeCamera,
         alpha: f64,
-        estimator: QuadFeatureEstimator,
+        estimator: impl PoseEstimator + 'static,
         robot_from_camera: Isometry3<f64>,
     ) -> Result<Self, VisionError> {
         let undistorter = Undistorter::new(camera, alpha)?;
@@ -72,7 +72,7 @@ impl PosePipeline {
         Ok(Self {
             undistorter,
             new_k,
-            estimator,
+            estimator: Box::new(estimator),
             detection: None,
             robot_from_camera,
             correction: None,
@@ -154,13 +154,13 @@ impl PosePipeline {
                         stage.class_id
                     )));
                 };
+                // Grown by 10 % + 8 px: a detector's box is tight, and features on its edge
+                // (outline, keypoints) need their surroundings.
                 let [x0, y0, x1, y1] = d.bbox;
-                Some(Rect::new(
-                    x0.floor() as i32,
-                    y0.floor() as i32,
-                    (x1 - x0).ceil() as i32 + 1,
-                    (y1 - y0).ceil() as i32 + 1,
-                ))
+                let (mx, my) = (0.1 * (x1 - x0) + 8.0, 0.1 * (y1 - y0) + 8.0);
+                let (x0, y0, x1, y1) = (x0 - mx, y0 - my, x1 + mx, y1 + my);
+                let r = Rect::new(x0.floor() as i32, y0.floor() as i32, (x1 - x0).ceil() as i32 + 1, (y1 - y0).ceil() as i32 + 1);
+                Some(r & Rect::new(0, 0, self.size.0, self.size.1))
             }
             None => None,
         };

@@ -31,6 +31,7 @@ use crate::bias::BiasCorrection;
 use crate::config::{CameraConfig, CameraSource, CovarianceMode, ObjectConfig, VisionConfig};
 use crate::covariance::EstimateWindow;
 use crate::estimator::QuadFeatureEstimator;
+use crate::keypoints::OnnxKeypointEstimator;
 use crate::model::TargetModel;
 use crate::pipeline::{pose_message, DetectionStage, PosePipeline};
 use crate::render::SyntheticSource;
@@ -77,19 +78,16 @@ pub fn build_pipeline(
     robot_from_camera: nalgebra::Isometry3<f64>,
     object: &ObjectConfig,
 ) -> Result<PosePipeline, VisionError> {
-    let model = TargetModel::builtin(&object.model)?;
-    let features = model.features.ok_or_else(|| {
-        VisionError::Invalid(format!(
-            "object `{}`: model `{}` has no estimator features",
-            object.id, object.model
-        ))
-    })?;
-    let mut pipeline = PosePipeline::new(
-        camera,
-        alpha,
-        QuadFeatureEstimator::new(features, object.estimator.clone()),
-        robot_from_camera,
-    )?;
+    let mut pipeline = match &object.keypoints {
+        Some(k) => PosePipeline::new(camera, alpha, OnnxKeypointEstimator::new(k.clone())?, robot_from_camera)?,
+        None => {
+            let model = TargetModel::builtin(&object.model)?;
+            let features = model.features.ok_or_else(|| {
+                VisionError::Invalid(format!("object `{}`: model `{}` has no estimator features", object.id, object.model))
+            })?;
+            PosePipeline::new(camera, alpha, QuadFeatureEstimator::new(features, object.estimator.clone()), robot_from_camera)?
+        }
+    };
     if let Some(d) = &object.detector {
         let class_id = d.yolo.classes.iter().position(|c| c == &d.class).ok_or_else(|| {
             VisionError::Invalid(format!(
