@@ -11,6 +11,7 @@
 //! | `p`, `pause` / `r`, `resume` | `PauseTraining(true / false)` |
 //! | `label EPISODE success\|failure` | `Label` |
 //! | `reward EPISODE VALUE` | `ManualReward` |
+//! | `d`, `discard` | `Discard` (demonstration recording: throw the current one away) |
 //! | `q`, `quit` | leave |
 //!
 //! A line that is not a command gets an error naming it and the tool goes on.
@@ -38,6 +39,7 @@ pub fn parse_line(line: &str) -> anyhow::Result<OperatorLine> {
         "s" | "start" => CommandKind::Start,
         "x" | "stop" => CommandKind::Stop,
         "e" | "estop" | "e-stop" => CommandKind::EStop,
+        "d" | "discard" => CommandKind::Discard,
         "p" | "pause" => CommandKind::PauseTraining(true),
         "r" | "resume" => CommandKind::PauseTraining(false),
         "q" | "quit" | "exit" => return Ok(OperatorLine::Quit),
@@ -114,6 +116,7 @@ mod tests {
         assert_eq!(parse_line("s").unwrap(), OperatorLine::Send(CommandKind::Start));
         assert_eq!(parse_line("  ESTOP ").unwrap(), OperatorLine::Send(CommandKind::EStop));
         assert_eq!(parse_line("pause").unwrap(), OperatorLine::Send(CommandKind::PauseTraining(true)));
+        assert_eq!(parse_line("d").unwrap(), OperatorLine::Send(CommandKind::Discard));
         assert_eq!(
             parse_line("label 12 failure").unwrap(),
             OperatorLine::Send(CommandKind::Label { episode_id: 12, success: false })

@@ -536,6 +536,9 @@ pub enum CommandKind {
     ManualReward { episode_id: u64, reward: f64 },
     /// Emergency stop: stop commanding at once.
     EStop,
+    /// Demonstration recording (`robot-agent record`): throw away the demonstration being
+    /// recorded (`Start` begins one, `Stop` ends and keeps it).
+    Discard,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -274,6 +274,7 @@ fn command() -> impl Strategy<Value = Command> {
         (any::<u64>(), -100f64..100.0)
             .prop_map(|(episode_id, reward)| CommandKind::ManualReward { episode_id, reward }),
         Just(CommandKind::EStop),
+        Just(CommandKind::Discard),
     ];
     (target, kind).prop_map(|(target, kind)| Command { target, kind })
 }

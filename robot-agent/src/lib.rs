@@ -9,6 +9,7 @@ pub mod external;
 pub mod link;
 pub mod policy;
 pub mod primitives;
+pub mod record;
 pub mod sim2d;
 pub mod target;
 pub mod task;

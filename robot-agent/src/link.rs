@@ -169,6 +169,7 @@ impl OperatorFlags {
                     );
                 }
             }
+            CommandKind::Discard => tracing::info!("operator: `discard` is for demonstration recording; ignored"),
         }
     }
 }

@@ -28,6 +28,244 @@ enum Command {
     /// The reference robot controller of the `external` adapter: a point mass under an impedance
     /// law at a fixed rate, publishing `RobotStateReport`s and following `TargetPose`s.
     PointMass(Box<PointMassArgs>),
+    /// Record demonstrations through an adapter: start / stop / discard each one with the operator
+    /// tool's `Start` / `Stop` / `Discard` (or let a scripted operator do it), save them resampled
+    /// (CSV + NPY + meta.json), then fit the primitive and report what the demonstrations allow.
+    Record(Box<RecordArgs>),
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum OperatorMode {
+    /// Commands from `kgrl operator` (`s` start, `x` stop and keep, `d` discard) start and end
+    /// each demonstration.
+    Keyboard,
+    /// `sim2d` only: a scripted demonstrator starts and ends each demonstration itself.
+    Scripted,
+}
+
+#[derive(clap::Args)]
+struct RecordArgs {
+    /// Hardware adapter: `sim2d` (the demonstrator's motion is simulated: a scripted hand on the
+    /// point) or `external` (the robot in gravity compensation or teleoperated; poses and wrenches
+    /// from its controller's `RobotStateReport`s).
+    #[arg(long, value_enum, default_value = "sim2d")]
+    adapter: Adapter,
+    /// Output folder (created; demonstrations already in it are kept and numbered after).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value = "keyboard")]
+    operator: OperatorMode,
+    /// Stop after this many saved demonstrations.
+    #[arg(long, default_value_t = 5)]
+    demos: usize,
+    /// Steps each demonstration is resampled to.
+    #[arg(long, default_value_t = 400)]
+    steps: usize,
+    /// `sim2d`: sampling rate, Hz (`external`: the controller's rate).
+    #[arg(long, default_value_t = 100.0)]
+    rate_hz: f64,
+    /// `sim2d`: mean duration of one demonstrated motion, s.
+    #[arg(long, default_value_t = 4.0)]
+    duration_s: f64,
+    /// Fastest plausible motion (m/s); a faster step between two samples is a jump and the
+    /// demonstration is refused.
+    #[arg(long, default_value_t = 3.0)]
+    max_speed_m_s: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// `external`: the controller's robot id.
+    #[arg(long, default_value = "r0")]
+    robot_id: String,
+    /// The id commands are addressed to (`kgrl operator --agent ID`) and the primitive and live
+    /// poses are published under.
+    #[arg(long, default_value = "rec")]
+    agent_id: String,
+    #[command(flatten)]
+    net: kgrl_deploy::ConnectArgs,
+}
+
+fn record(args: RecordArgs) -> anyhow::Result<()> {
+    use kgrl_protocol::{decode, encode, AgentState, Body, CommandKind, Envelope, Header, Phase};
+    use kgrl_robot_agent::record::{sim2d_report, DemoFolder, DemoMeta, RawDemo, RecordLimits, ScriptedOperator};
+    use std::sync::mpsc;
+    use std::time::{Duration, Instant};
+    use zenoh::Wait;
+
+    kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
+    anyhow::ensure!(args.demos >= 1, "--demos must be at least 1");
+    anyhow::ensure!(args.steps >= 2, "--steps must be at least 2");
+    anyhow::ensure!(args.rate_hz.is_finite() && args.rate_hz > 0.0, "--rate-hz must be positive, got {}", args.rate_hz);
+    anyhow::ensure!(args.duration_s.is_finite() && args.duration_s > 0.0, "--duration-s must be positive");
+    if args.operator == OperatorMode::Scripted && args.adapter == Adapter::External {
+        anyhow::bail!("--operator scripted exists only for --adapter sim2d; a real robot is moved by a person (use keyboard)");
+    }
+    let keys = args.net.key_space()?;
+    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let robot = match args.adapter {
+        Adapter::Sim2d => "sim2d".to_string(),
+        Adapter::External => format!("external:{}", args.robot_id),
+    };
+    let limits = RecordLimits { max_speed_m_s: args.max_speed_m_s, ..RecordLimits::default() };
+    let meta = DemoMeta::new(&robot, &["x", "y"], args.rate_hz, args.steps);
+    let mut folder = DemoFolder::open(&args.out, meta, limits, 2)?;
+    let already = folder.meta().demos.len();
+
+    // Operator commands (this id, and all).
+    let (tx, commands) = mpsc::channel::<CommandKind>();
+    let mut subs = Vec::new();
+    for key in [keys.agent_command(&args.agent_id)?, keys.command_all()] {
+        let tx = tx.clone();
+        subs.push(
+            session
+                .declare_subscriber(key)
+                .callback(move |s| {
+                    if let Ok(Envelope { body: Body::Command(c), .. }) = decode(&s.payload().to_bytes()) {
+                        let _ = tx.send(c.kind);
+                    }
+                })
+                .wait()
+                .map_err(anyhow::Error::msg)?,
+        );
+    }
+    // `external`: the controller's reports.
+    let (rtx, reports) = mpsc::sync_channel::<(f64, Vec<f64>, Option<[f64; 6]>)>(4096);
+    if args.adapter == Adapter::External {
+        let robot_id = args.robot_id.clone();
+        subs.push(
+            session
+                .declare_subscriber(keys.robot_state(&args.robot_id)?)
+                .callback(move |s| {
+                    if let Ok(Envelope { body: Body::RobotStateReport(r), .. }) = decode(&s.payload().to_bytes()) {
+                        if r.robot_id == robot_id {
+                            let _ = rtx.try_send((r.controller_time_s, r.pose, r.wrench));
+                        }
+                    }
+                })
+                .wait()
+                .map_err(anyhow::Error::msg)?,
+        );
+    }
+    let state_key = keys.agent_state(&args.agent_id)?;
+    let mut seq = 0u64;
+    let mut publish_pose = |episode: u64, step: u32, pose: &[f64], wrench: Option<[f64; 6]>| {
+        seq += 1;
+        let st = AgentState {
+            agent_id: args.agent_id.clone(),
+            episode_id: episode,
+            step,
+            pose: pose.to_vec(),
+            commanded_pose: pose.to_vec(),
+            wrench,
+            zeta: vec![0.0; pose.len()],
+            phase: Phase::Running,
+        };
+        if let Ok(b) = encode(&Envelope::new(Header::new(&args.agent_id, seq), Body::AgentState(st))) {
+            let _ = session.put(&state_key, b).wait();
+        }
+    };
+
+    let mut scripted = ScriptedOperator::new(args.seed, args.duration_s);
+    let period = Duration::from_secs_f64(1.0 / args.rate_hz);
+    let target = already + args.demos;
+    tracing::info!(
+        "recording {} demonstrations into {} ({}); {}",
+        args.demos,
+        args.out.display(),
+        robot,
+        match args.operator {
+            OperatorMode::Keyboard => format!(
+                "`kgrl operator --agent {}`: s = start, x = stop and keep, d = discard",
+                args.agent_id
+            ),
+            OperatorMode::Scripted => "scripted demonstrator".into(),
+        }
+    );
+    while folder.meta().demos.len() < target {
+        let k = folder.meta().demos.len() as u64 + 1;
+        if args.operator == OperatorMode::Keyboard {
+            tracing::info!("demonstration {k}: waiting for start");
+            loop {
+                match commands.recv().map_err(|_| anyhow::anyhow!("command subscription closed"))? {
+                    CommandKind::Start => break,
+                    CommandKind::EStop => anyhow::bail!("emergency stop"),
+                    _ => {}
+                }
+            }
+            while reports.try_recv().is_ok() {} // only samples after the start
+        }
+        tracing::info!("demonstration {k}: recording");
+        let mut raw = RawDemo::default();
+        let motion = scripted.draw();
+        let t0 = Instant::now();
+        let mut next = t0;
+        let mut ended: Option<bool> = None; // Some(keep)
+        while ended.is_none() {
+            match args.adapter {
+                Adapter::Sim2d => {
+                    let tau = raw.len() as f64 * period.as_secs_f64();
+                    let p = motion.position(tau);
+                    raw.push(tau, &p, None);
+                    publish_pose(k, raw.len() as u32, &p, None);
+                    if args.operator == OperatorMode::Scripted && tau >= motion.duration {
+                        ended = Some(true);
+                    }
+                    next += period;
+                    if let Some(d) = next.checked_duration_since(Instant::now()) {
+                        std::thread::sleep(d);
+                    }
+                }
+                Adapter::External => {
+                    if let Ok((t, pose, wrench)) = reports.recv_timeout(Duration::from_millis(20)) {
+                        raw.push(t, &pose, wrench);
+                        if raw.len() % 5 == 0 {
+                            publish_pose(k, raw.len() as u32, &pose, wrench);
+                        }
+                    }
+                }
+            }
+            while let Ok(c) = commands.try_recv() {
+                match c {
+                    CommandKind::Stop => ended = Some(true),
+                    CommandKind::Discard => ended = Some(false),
+                    CommandKind::EStop => anyhow::bail!("emergency stop (demonstrations saved so far are kept)"),
+                    _ => {}
+                }
+            }
+        }
+        if ended == Some(false) {
+            folder.discard(&raw, "operator discarded it")?;
+            tracing::info!("demonstration {k}: discarded ({} samples)", raw.len());
+            continue;
+        }
+        match folder.save(&raw)? {
+            Ok(path) => tracing::info!("demonstration {k}: saved {} ({} samples, {:.2} s)", path.display(), raw.len(), raw.duration_s()),
+            Err(why) if args.operator == OperatorMode::Scripted => {
+                anyhow::bail!("scripted demonstration {k} refused: {why} (the next would be too: a longer --duration-s?)")
+            }
+            Err(why) => tracing::warn!("demonstration {k}: refused: {why}"),
+        }
+    }
+
+    let set = folder.demo_set()?;
+    let report = sim2d_report(&set)?;
+    println!("{report}");
+    std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    // The fitted primitive for viewers (`viz` draws the demonstrations, GMM and bound).
+    {
+        use kgrl_robot_agent::primitives::Method;
+        use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
+        let params = Sim2dPrimitiveParams { demos: Some(set), ..Default::default() };
+        let prim = build(Method::Kgrl, &params, &kgrl_robot_agent::sim2d::Sim2dGeometry::default(), reference(&params)?)?;
+        let horizon = kgrl_robot_agent::sim2d::Sim2dRules::default().horizon;
+        let summary = primitive_summary(&args.agent_id, kgrl_protocol::Method::Kgrl, &params, &prim, horizon)?;
+        if let Ok(b) = encode(&Envelope::new(Header::new(&args.agent_id, seq + 1), Body::PrimitiveSummary(summary))) {
+            let _ = session.put(keys.agent_primitive(&args.agent_id)?, b).wait();
+        }
+    }
+    println!("{} demonstrations in {} (meta.json, report.json); train on them with `kgrl run --demos {}`", folder.meta().demos.len(), args.out.display(), args.out.display());
+    drop(subs);
+    session.close().wait().map_err(anyhow::Error::msg)?;
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -120,6 +358,11 @@ struct RunArgs {
     /// Σ_g (thesis). Must be symmetric positive definite. `--target-object` overrides it.
     #[arg(long, value_delimiter = ',', conflicts_with = "target_object")]
     sigma_e: Option<Vec<f64>>,
+    /// Fit the primitive on these demonstrations instead of the committed ones: a folder's
+    /// `demo_*.csv` (as `robot-agent record` writes them) or files (`.csv`, `.json`, `.npy`,
+    /// `.npz`).
+    #[arg(long, value_name = "DIR|FILE", num_args = 1..)]
+    demos: Vec<PathBuf>,
     /// EU-KGRL switch index t_s (thesis: 284 for the simulation).
     #[arg(long)]
     t_s: Option<usize>,
@@ -236,6 +479,17 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(v) = &args.sigma_e {
         params.sigma_e = Some(check_sigma_e(v)?);
+    }
+    if !args.demos.is_empty() {
+        let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
+        let n = set.demos[0].nrows();
+        anyhow::ensure!(
+            n >= params.t_s,
+            "--demos: demonstrations have {n} steps, fewer than t_s = {} (resample them to 400, as `robot-agent record` does)",
+            params.t_s
+        );
+        tracing::info!("primitive fitted on {} demonstrations from {:?}", set.demos.len(), args.demos);
+        params.demos = Some(set);
     }
     if let Some(e) = &estimates {
         let first = e.wait_fresh(target_max_age, || false).expect("waits until one arrives");
@@ -460,6 +714,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run(args) => run(*args)?,
         Command::PointMass(a) => point_mass(*a)?,
+        Command::Record(a) => record(*a)?,
         Command::Primitive { command: PrimitiveCommand::Eval { case, out } } => {
             let result = kgrl_robot_agent::primitives::case::evaluate_case_file(&case)
                 .with_context(|| format!("evaluating case {}", case.display()))?;

@@ -60,6 +60,9 @@ pub struct Sim2dPrimitiveParams {
     pub c_mod: f64,
     /// External covariance `Σ_E` (row-major 2×2, m²); `None`: the simulation's `Σ_g` (thesis).
     pub sigma_e: Option<[f64; 4]>,
+    /// The demonstrations (`robot-agent run --demos DIR`, e.g. recorded with `robot-agent
+    /// record`); `None`: the committed ones.
+    pub demos: Option<DemoSet>,
 }
 
 impl Default for Sim2dPrimitiveParams {
@@ -74,6 +77,7 @@ impl Default for Sim2dPrimitiveParams {
             t_s: 284,
             c_mod: 40.0,
             sigma_e: None,
+            demos: None,
         }
     }
 }
@@ -99,9 +103,16 @@ pub fn committed_demos() -> DemoSet {
     DemoSet::from_arrays(arrays, "robot-agent/data/sim2d").expect("committed demos are valid")
 }
 
-/// GMR reference of the committed demonstrations.
+impl Sim2dPrimitiveParams {
+    /// The demonstrations the primitive is fitted on.
+    pub fn demo_set(&self) -> DemoSet {
+        self.demos.clone().unwrap_or_else(committed_demos)
+    }
+}
+
+/// GMR reference of the demonstrations (`params.demos`, default the committed ones).
 pub fn reference(params: &Sim2dPrimitiveParams) -> Result<Reference> {
-    let demos = committed_demos();
+    let demos = params.demo_set();
     gmr(&fit(params, &demos)?, &demos.time_grid())
 }
 
@@ -126,7 +137,7 @@ pub fn primitive_summary(
     primitive: &RecedingHorizon,
     horizon: usize,
 ) -> Result<PrimitiveSummary> {
-    let demos = committed_demos();
+    let demos = params.demo_set();
     let gmm = fit(params, &demos)?;
     let reference = gmr(&gmm, &demos.time_grid())?;
     let (n, o) = (reference.n(), reference.o());
