@@ -4,8 +4,7 @@
 //! through `ort`, heatmap decoding, the way back to frame pixels, SQPnP and the covariance,
 //! checked against a square drawn with OpenCV at a known pose.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use kgrl_vision::covariance::row_major;
 use kgrl_vision::estimator::PoseEstimator;
@@ -17,23 +16,8 @@ use opencv::core::{Mat, Point, Rect, Scalar, Vector, CV_64F, CV_8UC1};
 use opencv::imgproc;
 use opencv::prelude::*;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-/// Writes the test models into a fresh temporary folder.
-fn models() -> tempfile::TempDir {
-    let dir = tempfile::tempdir().unwrap();
-    let python = root().join(".venv/bin/python");
-    let status = Command::new(&python)
-        .arg(root().join("scripts/make_onnx_models.py"))
-        .arg(dir.path())
-        .stdout(std::process::Stdio::null())
-        .status()
-        .unwrap_or_else(|e| panic!("running {} (did scripts/setup.sh run?): {e}", python.display()));
-    assert!(status.success());
-    dir
-}
+mod common;
+use common::models;
 
 const SIDE: f64 = 0.10;
 

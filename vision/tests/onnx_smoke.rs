@@ -1,25 +1,13 @@
 //! ONNX Runtime for real: a tiny model built by scripts/make_onnx_models.py (the `onnx` package),
 //! run through `ort` with the PyPI onnxruntime library, numbers checked against a Rust reference.
 
-use std::path::PathBuf;
-use std::process::Command;
-
 use kgrl_vision::onnx::OnnxModel;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
+mod common;
 
 #[test]
 fn tiny_dense_relu_model_gives_exact_numbers() {
-    let dir = tempfile::tempdir().unwrap();
-    let python = root().join(".venv/bin/python");
-    let status = Command::new(&python)
-        .arg(root().join("scripts/make_onnx_models.py"))
-        .arg(dir.path())
-        .status()
-        .unwrap_or_else(|e| panic!("running {} (did scripts/setup.sh run?): {e}", python.display()));
-    assert!(status.success());
+    let dir = common::models();
     let mut model = OnnxModel::load(&dir.path().join("dense_relu.onnx")).unwrap();
 
     let x: Vec<f32> = vec![1.0, 2.0, 3.0, 4.0, -1.0, 0.5, 2.0, -3.0];

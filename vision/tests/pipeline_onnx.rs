@@ -2,9 +2,6 @@
 //! `vision.toml` the way the service builds it: synthetic frame → undistortion → YOLO (v8 layout,
 //! letterboxed) → search inside the detected box → pose.
 
-use std::path::PathBuf;
-use std::process::Command;
-
 use kgrl_vision::analysis::{analysis_camera, analysis_pose, analysis_robot_from_camera, AnalysisConfig};
 use kgrl_vision::config::VisionConfig;
 use kgrl_vision::model::TargetModel;
@@ -12,20 +9,12 @@ use kgrl_vision::render::{RenderSettings, SyntheticCamera};
 use kgrl_vision::service::build_pipeline;
 use kgrl_vision::VisionError;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
+mod common;
+use common::{models, root};
 
 #[test]
 fn a_detector_box_guides_the_estimator_to_the_same_pose() {
-    let dir = tempfile::tempdir().unwrap();
-    let python = root().join(".venv/bin/python");
-    let ok = Command::new(&python)
-        .arg(root().join("scripts/make_onnx_models.py"))
-        .arg(dir.path())
-        .status()
-        .unwrap();
-    assert!(ok.success());
+    let dir = models();
     std::fs::write(dir.path().join("cam.yaml"), "").unwrap();
     let toml = format!(
         r#"

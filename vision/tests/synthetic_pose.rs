@@ -11,15 +11,9 @@ use kgrl_vision::VisionError;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, Scalar, CV_8UC3};
 
+/// The analysis's RealSense-like camera (1280×720, with distortion).
 fn camera() -> PinholeCamera {
-    PinholeCamera {
-        fx: 910.0,
-        fy: 908.0,
-        cx: 641.3,
-        cy: 362.7,
-        distortion: vec![0.11, -0.24, 0.0006, -0.0004, 0.09],
-        size: (1280, 720),
-    }
+    kgrl_vision::analysis::analysis_camera()
 }
 
 /// The model at `distance` along a ray through pixel `(u, v)`, tilted so the camera sees it at an angle.

@@ -3,31 +3,15 @@
 //! input [1, 3, 384, 640]) run through `ort`, letterboxing, decoding, NMS and the way back to
 //! frame pixels checked against a rectangle drawn with OpenCV.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use kgrl_vision::detector::{Detection, Detector};
 use kgrl_vision::yolo::{OnnxYoloDetector, YoloConfig, YoloLayout};
 use opencv::core::{Mat, Rect, Scalar, CV_32FC3, CV_8UC1, CV_8UC3};
 use opencv::imgproc;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-/// Writes the test models into a fresh temporary folder.
-fn models() -> tempfile::TempDir {
-    let dir = tempfile::tempdir().unwrap();
-    let python = root().join(".venv/bin/python");
-    let status = Command::new(&python)
-        .arg(root().join("scripts/make_onnx_models.py"))
-        .arg(dir.path())
-        .stdout(std::process::Stdio::null())
-        .status()
-        .unwrap_or_else(|e| panic!("running {} (did scripts/setup.sh run?): {e}", python.display()));
-    assert!(status.success());
-    dir
-}
+mod common;
+use common::models;
 
 fn config(dir: &Path, model: &str) -> YoloConfig {
     YoloConfig::new(dir.join(model), vec!["plate".into(), "other".into()])

@@ -1,0 +1,24 @@
+//! Shared by the vision integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::process::Command;
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// Writes the test ONNX models (`scripts/make_onnx_models.py`) into a fresh temporary folder.
+pub fn models() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let python = root().join(".venv/bin/python");
+    let status = Command::new(&python)
+        .arg(root().join("scripts/make_onnx_models.py"))
+        .arg(dir.path())
+        .stdout(std::process::Stdio::null())
+        .status()
+        .unwrap_or_else(|e| panic!("running {} (did scripts/setup.sh run?): {e}", python.display()));
+    assert!(status.success());
+    dir
+}
