@@ -6,10 +6,14 @@
 //! * [`run`] — one training run: learner + agents as OS processes over loopback Zenoh;
 //! * [`study`] — the experiment runner (methods × seeds, `--jobs`), `summary.json`;
 //! * [`record`] — what the launcher records (episode CSV, trajectories) and reads back;
+//! * [`mcap_log`] — MCAP logs of the Zenoh traffic (`--mcap FILE`, the launcher's `run.mcap`);
+//! * [`log_tool`] — `kgrl log`: list, summary, filter and replay of those logs;
 //! * [`plots`] — the study's PNG figures (plotters);
 //! * [`stats`] — moving averages and confidence bands;
 //! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`).
 
+pub mod log_tool;
+pub mod mcap_log;
 pub mod operator;
 pub mod plots;
 pub mod record;
@@ -18,4 +22,5 @@ pub mod session;
 pub mod stats;
 pub mod study;
 
+pub use mcap_log::{McapRecorder, RecorderStats};
 pub use session::{ConnectArgs, SessionError};

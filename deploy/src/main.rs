@@ -6,6 +6,7 @@
 //! kgrl experiment sim --methods kgrl,eu-kgrl,eu-kgrl-corrected,residual --seeds 10 --episodes 250 [--jobs 2]
 //! kgrl plot DIR [--methods …] [--seeds N]
 //! kgrl operator [--agent ID] [connection flags]      # start/stop/e-stop/pause from the keyboard
+//! kgrl log list|summary|filter|replay FILE …         # the MCAP logs of runs (run.mcap, --mcap)
 //! ```
 
 use std::io::IsTerminal;
@@ -44,6 +45,11 @@ enum Cmd {
         #[command(flatten)]
         net: kgrl_deploy::ConnectArgs,
     },
+    /// The MCAP logs of runs (`<run>/run.mcap`, `--mcap FILE`): list, summary, filter, replay.
+    Log {
+        #[command(subcommand)]
+        which: LogCmd,
+    },
     /// Re-derive summary.json and the figures of a study folder from its CSV files.
     Plot {
         dir: PathBuf,
@@ -57,6 +63,78 @@ enum Cmd {
         #[arg(long, default_value_t = 10)]
         seeds: u64,
     },
+}
+
+#[derive(Subcommand)]
+enum LogCmd {
+    /// The channels: key, kind, count, bytes, first / last time (s since the first message), rate.
+    List {
+        file: PathBuf,
+        /// JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Episodes per agent, policy versions, sequence gaps, rejected messages, time span.
+    Summary {
+        file: PathBuf,
+        /// JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the messages of some keys / one kind / a time window to a new MCAP file.
+    Filter {
+        file: PathBuf,
+        /// Keep keys included in this Zenoh key expression (`*` one chunk, `**` any number),
+        /// e.g. `kgrl/agent/*/episodes`.
+        #[arg(long, value_name = "GLOB")]
+        key: Option<String>,
+        /// Keep this message kind (`EpisodeSummary`, `PolicyWeights`, …, `Rejected`).
+        #[arg(long)]
+        kind: Option<String>,
+        /// Keep messages received at or after S seconds since the log's first message.
+        #[arg(long, value_name = "S")]
+        from_s: Option<f64>,
+        /// Keep messages received at or before S seconds since the log's first message.
+        #[arg(long, value_name = "S")]
+        to_s: Option<f64>,
+        /// The MCAP file to write.
+        #[arg(long, value_name = "FILE2")]
+        out: PathBuf,
+    },
+    /// Re-publish every message onto Zenoh with its original relative timing (payloads unchanged).
+    Replay(ReplayArgs),
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    file: PathBuf,
+    /// Playback speed: 2 plays twice as fast as recorded.
+    #[arg(long, default_value_t = 1.0, value_name = "X")]
+    speed: f64,
+    /// Publish one message after the other without waiting.
+    #[arg(long, conflicts_with = "speed")]
+    as_fast_as_possible: bool,
+    /// Publish under this key prefix instead of the recorded one.
+    #[arg(long, value_name = "NEW")]
+    prefix: Option<String>,
+    /// The recorded prefix that --prefix replaces (default: the one the log records).
+    #[arg(long, value_name = "OLD", requires = "prefix")]
+    from_prefix: Option<String>,
+    /// Wait up to S seconds for a subscriber of the replayed keys before publishing.
+    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    wait_for_subscribers: f64,
+    /// A Zenoh JSON5 config file; the flags below override it.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Endpoint(s) to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Endpoint(s) to listen on (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// Zenoh mode: `peer` (default), `client` or `router`.
+    #[arg(long, value_name = "MODE")]
+    mode: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -79,6 +157,10 @@ struct Common {
     /// Folder of the `learner` and `robot-agent` executables (default: next to `kgrl`).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
+    /// Fit the agents' primitive on these demonstrations (a `robot-agent record` folder or
+    /// files) instead of the committed ones.
+    #[arg(long, value_name = "DIR|FILE", num_args = 1..)]
+    demos: Vec<PathBuf>,
 }
 
 #[derive(Args)]
@@ -95,6 +177,9 @@ struct RunArgs {
     /// Do not record the run for the Rerun viewer (default: `<run>/recording.rrd`).
     #[arg(long)]
     no_recording: bool,
+    /// Do not log the run's messages (default: `<run>/run.mcap`, see `kgrl log`).
+    #[arg(long)]
+    no_mcap: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -118,6 +203,9 @@ struct StudyArgs {
     /// Record every run for the Rerun viewer (`<run>/recording.rrd`).
     #[arg(long)]
     recording: bool,
+    /// Log every run's messages to `<run>/run.mcap` (see `kgrl log`).
+    #[arg(long)]
+    mcap: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -168,6 +256,12 @@ fn print_summary(s: &Summary) {
     }
 }
 
+/// What a study records besides the CSV files.
+struct Records {
+    rerun: bool,
+    mcap: bool,
+}
+
 /// Runs methods × seeds (a single run for `kgrl run`) and prints the summary.
 fn study(
     c: Common,
@@ -176,7 +270,7 @@ fn study(
     episodes: u64,
     jobs: usize,
     out: PathBuf,
-    rerun_recording: bool,
+    records: Records,
 ) -> anyhow::Result<()> {
     let bins = Binaries::locate(c.bin_dir.as_deref())?;
     let spec = StudySpec {
@@ -189,11 +283,81 @@ fn study(
         learner_settings: c.learner_settings,
         learner_threads: c.learner_threads.max(1),
         command: command_line(),
-        rerun_recording,
+        rerun_recording: records.rerun,
+        mcap_log: records.mcap,
+        demos: c.demos.iter().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())).collect(),
     };
     let s = run_study(&spec, &bins, stop_on_signal()?)?;
     print_summary(&s);
     println!("results in {}", out.display());
+    Ok(())
+}
+
+/// `kgrl log …`.
+fn log(which: LogCmd) -> anyhow::Result<()> {
+    use kgrl_deploy::log_tool::{self, FilterSpec, LogFile, ReplayOptions};
+    use zenoh::Wait;
+    let warn = |file: &std::path::Path, problem: &Option<String>| {
+        if let Some(p) = problem {
+            eprintln!("warning: {}: {p}", file.display());
+        }
+    };
+    match which {
+        LogCmd::List { file, json } => {
+            let l = log_tool::list(&LogFile::open(&file)?);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&l)?);
+                warn(&file, &l.problem);
+            } else {
+                print!("{l}");
+            }
+        }
+        LogCmd::Summary { file, json } => {
+            let s = log_tool::summarize(&LogFile::open(&file)?);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+                warn(&file, &s.problem);
+            } else {
+                print!("{s}");
+            }
+        }
+        LogCmd::Filter { file, key, kind, from_s, to_s, out } => {
+            let spec = FilterSpec { key, kind, from_s, to_s };
+            let r = log_tool::filter(&LogFile::open(&file)?, &spec, &out)?;
+            warn(&file, &r.problem);
+            println!("kept {} of {} message(s) in {}", r.kept, r.of, r.out.display());
+        }
+        LogCmd::Replay(a) => {
+            let speed = if a.as_fast_as_possible { None } else { Some(log_tool::check_speed(a.speed)?) };
+            anyhow::ensure!(
+                a.wait_for_subscribers.is_finite() && a.wait_for_subscribers >= 0.0,
+                "--wait-for-subscribers must be a number of seconds ≥ 0, got {}",
+                a.wait_for_subscribers
+            );
+            let file = LogFile::open(&a.file)?;
+            let net = kgrl_deploy::ConnectArgs {
+                config: a.config,
+                connect: a.connect,
+                listen: a.listen,
+                mode: a.mode,
+                ..Default::default()
+            };
+            let session =
+                zenoh::open(net.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+            let opts = ReplayOptions {
+                speed,
+                prefix: a.prefix,
+                from_prefix: a.from_prefix,
+                wait_for_subscribers: std::time::Duration::from_secs_f64(a.wait_for_subscribers),
+            };
+            let r = log_tool::replay(&file, &session, &opts)?;
+            // Let the last puts leave before the session closes (as `kgrl operator`).
+            std::thread::sleep(std::time::Duration::from_millis(200));
+            session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+            warn(&a.file, &r.problem);
+            println!("replayed {} message(s) on {} key(s) in {:.3} s", r.published, r.keys, r.elapsed_s);
+        }
+    }
     Ok(())
 }
 
@@ -208,13 +372,15 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Run(a) => {
             anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, !a.no_recording)?;
+            let records = Records { rerun: !a.no_recording, mcap: !a.no_mcap };
+            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, records)?;
         }
         Cmd::Experiment { which: Experiment::Sim(a) } => {
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
             anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
             let seeds = (a.first_seed..a.first_seed + a.seeds).collect();
-            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out, a.recording)?;
+            let records = Records { rerun: a.recording, mcap: a.mcap };
+            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out, records)?;
         }
         Cmd::Operator { agent, net } => {
             use zenoh::Wait;
@@ -224,6 +390,7 @@ fn main() -> anyhow::Result<()> {
             let keys = net.key_space()?;
             let session =
                 zenoh::open(net.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+            let mcap = net.start_mcap(&session, "operator")?;
             eprintln!("operator: one command per line (start, stop, estop, pause, resume, label EP success|failure, reward EP VALUE, quit)");
             let stdin = std::io::stdin();
             let sent = kgrl_deploy::operator::run(
@@ -235,9 +402,13 @@ fn main() -> anyhow::Result<()> {
             )?;
             // Let the last put leave before the session closes.
             std::thread::sleep(std::time::Duration::from_millis(200));
+            if let Some(m) = mcap {
+                m.finish()?;
+            }
             session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
             eprintln!("operator: {sent} command(s) sent");
         }
+        Cmd::Log { which } => log(which)?,
         Cmd::Plot { dir, methods, seeds } => {
             let seeds: Vec<u64> = (0..seeds).collect();
             let mut s = summarize(&dir, &methods, &seeds).context("summarising")?;

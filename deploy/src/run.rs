@@ -13,9 +13,10 @@
 //! ```
 //!
 //! The run directory gets `episodes.csv`, `trajectories.csv`, `null_trajectory.csv`, `run.json`,
-//! the learner's checkpoints (`checkpoints/`) and one log file per process. Stopping (Ctrl-C, or
-//! the caller's stop flag): the agents get SIGTERM, then the learner, which saves its final
-//! checkpoint; nothing already recorded is lost.
+//! the learner's checkpoints (`checkpoints/`), one log file per process and, with
+//! [`RunSpec::mcap_log`], `run.mcap`: every message under the run's prefix as the launcher
+//! received it ([`crate::mcap_log`]). Stopping (Ctrl-C, or the caller's stop flag): the agents get
+//! SIGTERM, then the learner, which saves its final checkpoint; nothing already recorded is lost.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -29,8 +30,12 @@ use kgrl_protocol::{decode, decode_body, Body, Envelope, Method};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
+use crate::mcap_log::{McapRecorder, RecorderOptions};
 use crate::record::{write_points, EpisodeCsv, EpisodeRow, Trajectories};
 use crate::session::{free_loopback_port, ConnectArgs};
+
+/// The run's MCAP log, in its folder.
+pub const MCAP_FILE: &str = "run.mcap";
 
 /// Where the `learner` and `robot-agent` executables are.
 #[derive(Debug, Clone)]
@@ -91,6 +96,14 @@ pub struct RunSpec {
     /// sim2d scene file.
     #[serde(default)]
     pub rerun_scene: Option<PathBuf>,
+    /// Log every message under the run's prefix to `<out_dir>/run.mcap` (the launcher's own
+    /// session records it; see [`crate::mcap_log`]).
+    #[serde(default)]
+    pub mcap_log: bool,
+    /// Demonstrations the agents fit their primitive on (`robot-agent run --demos`); empty: the
+    /// committed ones.
+    #[serde(default)]
+    pub demos: Vec<PathBuf>,
 }
 
 /// What a run produced.
@@ -201,6 +214,14 @@ pub fn run_training(
     let keys = own.key_space()?;
     let session =
         zenoh::open(own.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+    // The MCAP log of everything under the prefix, started before any other process.
+    let mcap = if spec.mcap_log {
+        let opts = RecorderOptions { prefix: Some(spec.prefix.clone()), ..Default::default() };
+        let all = [format!("{}/**", keys.prefix())];
+        Some(McapRecorder::start_with(&session, out.join(MCAP_FILE), "kgrl", &all, opts)?)
+    } else {
+        None
+    };
     let keep: Vec<u64> = (0..spec.trajectory_episodes.min(spec.episodes))
         .chain(spec.episodes.saturating_sub(spec.trajectory_episodes)..spec.episodes)
         .collect();
@@ -337,6 +358,10 @@ pub fn run_training(
             "--agent-id".into(),
             id.clone(),
         ];
+        if !spec.demos.is_empty() {
+            args.push("--demos".into());
+            args.extend(spec.demos.iter().map(|d| d.display().to_string()));
+        }
         args.extend(aargs.to_args());
         agents.push(Proc::spawn(&id, &bins.agent, &args, &out.join(format!("agent-{id}.log")))?);
     }
@@ -395,6 +420,19 @@ pub fn run_training(
             );
         } else {
             failures.push(format!("viz stopped with {st}; see {}", out.join("viz.log").display()));
+        }
+    }
+    if let Some(m) = mcap {
+        match m.finish() {
+            Ok(s) if s.dropped > 0 => {
+                tracing::warn!(
+                    "{}: {} message(s) dropped (writer behind)",
+                    out.join(MCAP_FILE).display(),
+                    s.dropped
+                )
+            }
+            Ok(_) => tracing::info!("MCAP log: {} (read it with `kgrl log`)", out.join(MCAP_FILE).display()),
+            Err(e) => failures.push(format!("the MCAP log failed: {e}")),
         }
     }
     let _ = session.close().wait();

@@ -11,6 +11,8 @@ use thiserror::Error;
 
 use kgrl_protocol::KeySpace;
 
+use crate::mcap_log::{McapLogError, McapRecorder, RecorderOptions};
+
 /// The connection flags every binary of the system takes.
 #[derive(Debug, Clone, Default, Args, PartialEq)]
 pub struct ConnectArgs {
@@ -29,6 +31,10 @@ pub struct ConnectArgs {
     /// Key-expression prefix of this fleet / experiment.
     #[arg(long, default_value = KeySpace::DEFAULT_PREFIX)]
     pub prefix: String,
+    /// Log every message this process sees under `<prefix>/**` to this MCAP file (written as
+    /// `FILE.part`, renamed on exit; read it with `kgrl log`).
+    #[arg(long, value_name = "FILE")]
+    pub mcap: Option<std::path::PathBuf>,
 }
 
 /// Why a session could not be configured or opened.
@@ -46,6 +52,8 @@ pub enum SessionError {
     BadPrefix(#[from] kgrl_protocol::KeyError),
     #[error("opening the zenoh session failed: {0}")]
     Open(String),
+    #[error("--mcap: {0}")]
+    Mcap(#[from] McapLogError),
 }
 
 impl ConnectArgs {
@@ -80,7 +88,26 @@ impl ConnectArgs {
             out.extend(["--mode".to_string(), m.clone()]);
         }
         out.extend(["--prefix".to_string(), self.prefix.clone()]);
+        if let Some(p) = &self.mcap {
+            out.extend(["--mcap".to_string(), p.display().to_string()]);
+        }
         out
+    }
+
+    /// With `--mcap FILE`: starts recording `<prefix>/**` on `session` to FILE for `process`
+    /// (see [`crate::mcap_log`]). Keep the recorder alive until exit and call
+    /// [`McapRecorder::finish`] on a clean exit (dropping it finishes too). `None` without the
+    /// flag.
+    pub fn start_mcap(
+        &self,
+        session: &zenoh::Session,
+        process: &str,
+    ) -> Result<Option<McapRecorder>, SessionError> {
+        let Some(path) = &self.mcap else { return Ok(None) };
+        let keys = self.key_space()?;
+        let opts = RecorderOptions { prefix: Some(keys.prefix().to_string()), ..Default::default() };
+        let all = format!("{}/**", keys.prefix());
+        Ok(Some(McapRecorder::start_with(session, path, process, &[all], opts)?))
     }
 
     /// Builds the Zenoh config: file (if any), then the embedded defaults for anything the file
@@ -166,6 +193,7 @@ mod tests {
             connect: vec!["tcp/127.0.0.1:7447".into()],
             mode: Some("client".into()),
             prefix: "lab/x".into(),
+            mcap: Some("/tmp/x.mcap".into()),
             ..Default::default()
         };
         let mut argv = vec!["bin".to_string()];

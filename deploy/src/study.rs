@@ -9,6 +9,7 @@
 //! <out>/<method>/seed-<s>/episodes.csv  one row per episode (see record::EPISODE_COLUMNS)
 //! <out>/<method>/seed-<s>/run.json      spec, wall clock, learner updates, t_s
 //! <out>/<method>/seed-<s>/trajectories.csv, null_trajectory.csv, *.log, checkpoints/
+//! <out>/<method>/seed-<s>/run.mcap      every message of the run (`kgrl run`; `--no-mcap`)
 //! <out>/summary.json                    per method: the figures the thesis reports
 //! <out>/learning_curves.png             Fig 6.3/6.5 panels
 //! <out>/exploration-<method>.png        Fig 6.1/6.2/6.4 (first seed: first and last episodes)
@@ -45,6 +46,10 @@ pub struct StudySpec {
     pub command: String,
     /// Record every run for the Rerun viewer (`<run>/recording.rrd`).
     pub rerun_recording: bool,
+    /// Log every run's messages to `<run>/run.mcap`.
+    pub mcap_log: bool,
+    /// Demonstrations for the agents' primitive (`robot-agent run --demos`); empty: committed.
+    pub demos: Vec<PathBuf>,
 }
 
 /// The run folder of (method, seed).
@@ -83,6 +88,8 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             trajectory_episodes: 5,
             learner_start_timeout: Duration::from_secs(120),
             rerun_scene: spec.rerun_recording.then(|| spec.out.join("scene.json")),
+            mcap_log: spec.mcap_log,
+            demos: spec.demos.clone(),
         })
         .collect();
     let queue = Arc::new(Mutex::new(queue));

@@ -169,7 +169,9 @@ impl OperatorFlags {
                     );
                 }
             }
-            CommandKind::Discard => tracing::info!("operator: `discard` is for demonstration recording; ignored"),
+            CommandKind::Discard => {
+                tracing::info!("operator: `discard` is for demonstration recording; ignored")
+            }
         }
     }
 }

@@ -86,7 +86,9 @@ struct RecordArgs {
 
 fn record(args: RecordArgs) -> anyhow::Result<()> {
     use kgrl_protocol::{decode, encode, AgentState, Body, CommandKind, Envelope, Header, Phase};
-    use kgrl_robot_agent::record::{sim2d_report, DemoFolder, DemoMeta, RawDemo, RecordLimits, ScriptedOperator};
+    use kgrl_robot_agent::record::{
+        sim2d_report, DemoFolder, DemoMeta, RawDemo, RecordLimits, ScriptedOperator,
+    };
     use std::sync::mpsc;
     use std::time::{Duration, Instant};
     use zenoh::Wait;
@@ -94,13 +96,18 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
     kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
     anyhow::ensure!(args.demos >= 1, "--demos must be at least 1");
     anyhow::ensure!(args.steps >= 2, "--steps must be at least 2");
-    anyhow::ensure!(args.rate_hz.is_finite() && args.rate_hz > 0.0, "--rate-hz must be positive, got {}", args.rate_hz);
+    anyhow::ensure!(
+        args.rate_hz.is_finite() && args.rate_hz > 0.0,
+        "--rate-hz must be positive, got {}",
+        args.rate_hz
+    );
     anyhow::ensure!(args.duration_s.is_finite() && args.duration_s > 0.0, "--duration-s must be positive");
     if args.operator == OperatorMode::Scripted && args.adapter == Adapter::External {
         anyhow::bail!("--operator scripted exists only for --adapter sim2d; a real robot is moved by a person (use keyboard)");
     }
     let keys = args.net.key_space()?;
     let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
     let robot = match args.adapter {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
@@ -135,7 +142,9 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
             session
                 .declare_subscriber(keys.robot_state(&args.robot_id)?)
                 .callback(move |s| {
-                    if let Ok(Envelope { body: Body::RobotStateReport(r), .. }) = decode(&s.payload().to_bytes()) {
+                    if let Ok(Envelope { body: Body::RobotStateReport(r), .. }) =
+                        decode(&s.payload().to_bytes())
+                    {
                         if r.robot_id == robot_id {
                             let _ = rtx.try_send((r.controller_time_s, r.pose, r.wrench));
                         }
@@ -227,7 +236,9 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
                 match c {
                     CommandKind::Stop => ended = Some(true),
                     CommandKind::Discard => ended = Some(false),
-                    CommandKind::EStop => anyhow::bail!("emergency stop (demonstrations saved so far are kept)"),
+                    CommandKind::EStop => {
+                        anyhow::bail!("emergency stop (demonstrations saved so far are kept)")
+                    }
                     _ => {}
                 }
             }
@@ -238,7 +249,12 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
             continue;
         }
         match folder.save(&raw)? {
-            Ok(path) => tracing::info!("demonstration {k}: saved {} ({} samples, {:.2} s)", path.display(), raw.len(), raw.duration_s()),
+            Ok(path) => tracing::info!(
+                "demonstration {k}: saved {} ({} samples, {:.2} s)",
+                path.display(),
+                raw.len(),
+                raw.duration_s()
+            ),
             Err(why) if args.operator == OperatorMode::Scripted => {
                 anyhow::bail!("scripted demonstration {k} refused: {why} (the next would be too: a longer --duration-s?)")
             }
@@ -255,14 +271,27 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         use kgrl_robot_agent::primitives::Method;
         use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
         let params = Sim2dPrimitiveParams { demos: Some(set), ..Default::default() };
-        let prim = build(Method::Kgrl, &params, &kgrl_robot_agent::sim2d::Sim2dGeometry::default(), reference(&params)?)?;
+        let prim = build(
+            Method::Kgrl,
+            &params,
+            &kgrl_robot_agent::sim2d::Sim2dGeometry::default(),
+            reference(&params)?,
+        )?;
         let horizon = kgrl_robot_agent::sim2d::Sim2dRules::default().horizon;
-        let summary = primitive_summary(&args.agent_id, kgrl_protocol::Method::Kgrl, &params, &prim, horizon)?;
-        if let Ok(b) = encode(&Envelope::new(Header::new(&args.agent_id, seq + 1), Body::PrimitiveSummary(summary))) {
+        let summary =
+            primitive_summary(&args.agent_id, kgrl_protocol::Method::Kgrl, &params, &prim, horizon)?;
+        if let Ok(b) =
+            encode(&Envelope::new(Header::new(&args.agent_id, seq + 1), Body::PrimitiveSummary(summary)))
+        {
             let _ = session.put(keys.agent_primitive(&args.agent_id)?, b).wait();
         }
     }
-    println!("{} demonstrations in {} (meta.json, report.json); train on them with `kgrl run --demos {}`", folder.meta().demos.len(), args.out.display(), args.out.display());
+    println!(
+        "{} demonstrations in {} (meta.json, report.json); train on them with `kgrl run --demos {}`",
+        folder.meta().demos.len(),
+        args.out.display(),
+        args.out.display()
+    );
     drop(subs);
     session.close().wait().map_err(anyhow::Error::msg)?;
     Ok(())
@@ -458,6 +487,8 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         seed: args.seed.wrapping_add(0x5eed),
     };
     let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    // `--mcap FILE`: everything under the prefix, finished when this function returns.
+    let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
 
     // The target estimate: Σ_E comes from the first fresh one (method.md §11.2).
     let estimates = match &args.target_object {
@@ -686,6 +717,7 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     cfg.validate().context("point-mass parameters")?;
     let keys = a.net.key_space()?;
     let session = zenoh::open(a.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let _mcap = a.net.start_mcap(&session, &cfg.robot_id)?;
     // Runs until killed (SIGINT / SIGTERM): a simulated robot has nothing to save.
     let stop = AtomicBool::new(false);
     tracing::info!(

@@ -126,7 +126,13 @@ impl RawDemo {
             }
             let d = (0..k).map(|j| (self.pose[i][j] - self.pose[i - 1][j]).powi(2)).sum::<f64>().sqrt();
             if d / dt > limits.max_speed_m_s && d > 1e-3 {
-                return Err(Refused::Jump { index: i, distance_m: d, dt_s: dt, speed: d / dt, limit: limits.max_speed_m_s });
+                return Err(Refused::Jump {
+                    index: i,
+                    distance_m: d,
+                    dt_s: dt,
+                    speed: d / dt,
+                    limit: limits.max_speed_m_s,
+                });
             }
         }
         Ok(())
@@ -250,7 +256,8 @@ fn csv(header: &[String], m: &DMatrix<f64>) -> String {
 
 /// `.npy` (v1.0, little-endian float64, C order) of a matrix.
 pub fn npy_bytes(m: &DMatrix<f64>) -> Vec<u8> {
-    let mut header = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({}, {}), }}", m.nrows(), m.ncols());
+    let mut header =
+        format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({}, {}), }}", m.nrows(), m.ncols());
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
     }
@@ -277,7 +284,12 @@ pub struct DemoFolder {
 }
 
 impl DemoFolder {
-    pub fn open(dir: &Path, meta: DemoMeta, limits: RecordLimits, position_dims: usize) -> Result<Self, RecordError> {
+    pub fn open(
+        dir: &Path,
+        meta: DemoMeta,
+        limits: RecordLimits,
+        position_dims: usize,
+    ) -> Result<Self, RecordError> {
         if meta.steps < 2 {
             return Err(RecordError::Invalid(format!("steps must be ≥ 2, got {}", meta.steps)));
         }
@@ -337,7 +349,8 @@ impl DemoFolder {
         let wrench_file = match &wrench {
             Some(w) => {
                 let name = format!("demo_{k}_wrench.csv");
-                let header: Vec<String> = ["t", "fx", "fy", "fz", "tx", "ty", "tz"].map(String::from).to_vec();
+                let header: Vec<String> =
+                    ["t", "fx", "fy", "fz", "tx", "ty", "tz"].map(String::from).to_vec();
                 write_atomic(&self.dir.join(&name), csv(&header, w).as_bytes())?;
                 Some(name)
             }
@@ -517,7 +530,10 @@ pub fn sim2d_report(demos: &DemoSet) -> Result<DemoReport, PrimitiveError> {
         log_likelihood: *fit.lower_bounds.last().unwrap_or(&f64::NAN),
         em_converged: fit.converged,
         checkpoints,
-        kgrl_bound_range: [bounds.iter().copied().fold(f64::INFINITY, f64::min), bounds.iter().copied().fold(0.0, f64::max)],
+        kgrl_bound_range: [
+            bounds.iter().copied().fold(f64::INFINITY, f64::min),
+            bounds.iter().copied().fold(0.0, f64::max),
+        ],
     })
 }
 
@@ -532,7 +548,11 @@ impl std::fmt::Display for DemoReport {
             self.log_likelihood,
             if self.em_converged { "" } else { " (EM did not converge)" }
         )?;
-        writeln!(f, "{:>5} {:>11} {:>22} {:>13} {:>15}", "step", "spread [m]", "null trajectory [m]", "KGRL bound", "EU-KGRL bound")?;
+        writeln!(
+            f,
+            "{:>5} {:>11} {:>22} {:>13} {:>15}",
+            "step", "spread [m]", "null trajectory [m]", "KGRL bound", "EU-KGRL bound"
+        )?;
         for r in &self.checkpoints {
             let null: Vec<String> = r.null.iter().map(|v| format!("{v:.3}")).collect();
             writeln!(
@@ -621,7 +641,10 @@ mod tests {
         let f2 = DemoFolder::open(dir.path(), meta, RecordLimits::default(), 2).unwrap();
         assert_eq!((f2.meta().demos.len(), f2.meta().refused.len(), f2.meta().discarded.len()), (2, 1, 1));
         let other = DemoMeta::new("sim2d", &["x", "y", "z"], 100.0, 50);
-        assert!(DemoFolder::open(dir.path(), other, RecordLimits::default(), 3).unwrap_err().to_string().contains("another --out"));
+        assert!(DemoFolder::open(dir.path(), other, RecordLimits::default(), 3)
+            .unwrap_err()
+            .to_string()
+            .contains("another --out"));
         let set = f2.demo_set().unwrap();
         assert_eq!(set.demos.len(), 2);
         assert_eq!(set.demos[0].nrows(), 50);

@@ -23,7 +23,17 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
     let ep = format!("tcp/127.0.0.1:{port}");
     let mut rec = Proc(
         Command::new(bin("robot-agent"))
-            .args(["record", "--operator", "keyboard", "--demos", "2", "--rate-hz", "200", "--duration-s", "1.0"])
+            .args([
+                "record",
+                "--operator",
+                "keyboard",
+                "--demos",
+                "2",
+                "--rate-hz",
+                "200",
+                "--duration-s",
+                "1.0",
+            ])
             .arg("--out")
             .arg(&out)
             .args(["--agent-id", "rec", "--listen", &ep, "--prefix", "rt"])
@@ -78,7 +88,9 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
     send(CommandKind::Start);
     wait_until("a first sample", Duration::from_secs(10), recorded(1));
     send(CommandKind::Stop);
-    wait_until("the refusal in meta.json", Duration::from_secs(10), || meta(&out)["refused"].as_array().unwrap().len() == 1);
+    wait_until("the refusal in meta.json", Duration::from_secs(10), || {
+        meta(&out)["refused"].as_array().unwrap().len() == 1
+    });
     let reason = meta(&out)["refused"][0]["reason"].as_str().unwrap().to_string();
     assert!(reason.starts_with("too short"), "{reason}");
     // 3 and 4: kept (the scripted motion ends after ~1 s and holds; stop after 250 samples).
@@ -87,7 +99,9 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
         send(CommandKind::Start);
         wait_until("250 samples", Duration::from_secs(10), recorded(250));
         send(CommandKind::Stop);
-        wait_until("the saved demo", Duration::from_secs(10), || meta(&out)["demos"].as_array().unwrap().len() == k);
+        wait_until("the saved demo", Duration::from_secs(10), || {
+            meta(&out)["demos"].as_array().unwrap().len() == k
+        });
     }
     let status = rec.wait_exit(Duration::from_secs(60));
     assert!(status.success(), "recorder exited with {status}");
@@ -130,7 +144,11 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("jump at sample"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("jump at sample"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(out.join("demo_5.csv").is_file() && out.join("report.json").is_file());
 
     // Train on them: the agent fits its primitive on the recorded demonstrations.
@@ -143,10 +161,37 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
         .status()
         .unwrap();
     assert!(st.success(), "robot-agent run --demos failed: {st}");
+    // The main job trains on them: `kgrl run --demos` hands them to its agents.
+    let settings = dir.path().join("learner.toml");
+    std::fs::write(&settings, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n")
+        .unwrap();
+    let run = dir.path().join("run");
+    let st = Command::new(bin("kgrl"))
+        .args(["run", "--episodes", "2", "--no-recording", "--no-mcap", "--demos"])
+        .arg(&out)
+        .arg("--out")
+        .arg(&run)
+        .arg("--learner-settings")
+        .arg(&settings)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success(), "kgrl run --demos failed: {st}");
+    let log = std::fs::read_to_string(run.join("eu-kgrl/seed-0/agent-a0.log")).unwrap();
+    assert!(log.contains("primitive fitted on 5 demonstrations"), "{log}");
     // A folder without demonstrations is refused with the reason.
     let empty = dir.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
-    let o = Command::new(bin("robot-agent")).args(["run", "--episodes", "1", "--demos"]).arg(&empty).output().unwrap();
+    let o = Command::new(bin("robot-agent"))
+        .args(["run", "--episodes", "1", "--demos"])
+        .arg(&empty)
+        .output()
+        .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("no demo_<k>.csv"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no demo_<k>.csv"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }

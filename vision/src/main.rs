@@ -39,6 +39,10 @@ struct Cli {
     /// Key-expression prefix of the fleet.
     #[arg(long)]
     prefix: Option<String>,
+    /// Write everything under the prefix (what this host publishes and what it hears) to an
+    /// MCAP file (`kgrl log list|summary|replay`).
+    #[arg(long, value_name = "FILE")]
+    mcap: Option<PathBuf>,
     #[command(subcommand)]
     command: Option<Cmd>,
 }
@@ -192,12 +196,18 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
             .clone()
             .or(net.prefix.clone())
             .unwrap_or_else(|| kgrl_protocol::KeySpace::DEFAULT_PREFIX.into()),
+        mcap: cli.mcap.clone(),
     };
     let keys = args.key_space()?;
     let session = zenoh::open(args.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let mcap = args.start_mcap(&session, "vision")?;
     let stop = Arc::new(AtomicBool::new(false));
     stop_on_signals(stop.clone())?;
     kgrl_vision::service::run_service(&config, &session, &keys, stop)?;
+    if let Some(m) = mcap {
+        let stats = m.finish()?;
+        tracing::info!(?stats, "MCAP log finished");
+    }
     session.close().wait().map_err(anyhow::Error::msg)?;
     Ok(())
 }

@@ -159,7 +159,12 @@ impl PosePipeline {
                 let [x0, y0, x1, y1] = d.bbox;
                 let (mx, my) = (0.1 * (x1 - x0) + 8.0, 0.1 * (y1 - y0) + 8.0);
                 let (x0, y0, x1, y1) = (x0 - mx, y0 - my, x1 + mx, y1 + my);
-                let r = Rect::new(x0.floor() as i32, y0.floor() as i32, (x1 - x0).ceil() as i32 + 1, (y1 - y0).ceil() as i32 + 1);
+                let r = Rect::new(
+                    x0.floor() as i32,
+                    y0.floor() as i32,
+                    (x1 - x0).ceil() as i32 + 1,
+                    (y1 - y0).ceil() as i32 + 1,
+                );
                 Some(r & Rect::new(0, 0, self.size.0, self.size.1))
             }
             None => None,

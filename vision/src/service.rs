@@ -79,13 +79,23 @@ pub fn build_pipeline(
     object: &ObjectConfig,
 ) -> Result<PosePipeline, VisionError> {
     let mut pipeline = match &object.keypoints {
-        Some(k) => PosePipeline::new(camera, alpha, OnnxKeypointEstimator::new(k.clone())?, robot_from_camera)?,
+        Some(k) => {
+            PosePipeline::new(camera, alpha, OnnxKeypointEstimator::new(k.clone())?, robot_from_camera)?
+        }
         None => {
             let model = TargetModel::builtin(&object.model)?;
             let features = model.features.ok_or_else(|| {
-                VisionError::Invalid(format!("object `{}`: model `{}` has no estimator features", object.id, object.model))
+                VisionError::Invalid(format!(
+                    "object `{}`: model `{}` has no estimator features",
+                    object.id, object.model
+                ))
             })?;
-            PosePipeline::new(camera, alpha, QuadFeatureEstimator::new(features, object.estimator.clone()), robot_from_camera)?
+            PosePipeline::new(
+                camera,
+                alpha,
+                QuadFeatureEstimator::new(features, object.estimator.clone()),
+                robot_from_camera,
+            )?
         }
     };
     if let Some(d) = &object.detector {

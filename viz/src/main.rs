@@ -116,6 +116,7 @@ fn main() -> anyhow::Result<()> {
 
     let keys = cli.net.key_space()?;
     let session = zenoh::open(cli.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let mcap = cli.net.start_mcap(&session, "viz")?;
     let (tx, rx) = std::sync::mpsc::channel::<Vec<u8>>();
     let t = tx.clone();
     let _all = session
@@ -198,6 +199,9 @@ fn main() -> anyhow::Result<()> {
     drop(logger);
     if let Some(child) = server.as_mut() {
         kgrl_viz::sink::stop_server(child);
+    }
+    if let Some(m) = mcap {
+        m.finish()?;
     }
     session.close().wait().map_err(anyhow::Error::msg)?;
     Ok(())

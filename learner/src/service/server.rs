@@ -110,6 +110,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
 
     // Zenoh.
     let session = opts.net.open().await?;
+    let mcap = opts.net.start_mcap(&session, &cfg.sender_id)?;
     let token = session.liveliness().declare_token(keys.learner_alive()).await.map_err(anyhow::Error::msg)?;
     let policy_key = keys.learner_policy();
     let queryable = {
@@ -324,6 +325,9 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     let _ = publisher.await;
     queryable.undeclare().await.map_err(anyhow::Error::msg)?;
     token.undeclare().await.map_err(anyhow::Error::msg)?;
+    if let Some(m) = mcap {
+        m.finish()?;
+    }
     session.close().await.map_err(anyhow::Error::msg)?;
     let finished = finished?;
     Ok(Outcome {
