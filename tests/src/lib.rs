@@ -16,7 +16,14 @@ pub fn bin(name: &str) -> PathBuf {
 
 /// The repository root (`.venv`, `scripts/`).
 pub fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ is in the repository").to_path_buf()
+    // At run time first: cargo sets it for the test process, and a target dir shared between
+    // checkouts (CI's persistent CARGO_TARGET_DIR) may hold a binary compiled in another one.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .parent()
+        .expect("tests/ is in the repository")
+        .to_path_buf()
 }
 
 /// A child process that is stopped when dropped: SIGTERM first (so that it can clean up, e.g.

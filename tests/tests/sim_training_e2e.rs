@@ -93,7 +93,7 @@ fn a_short_training_flows_through_the_real_processes() {
     assert!(is_png(&out.join("exploration-eu-kgrl.png")));
     // The main job records the run for the Rerun viewer (learner metrics included).
     let rrd = run.join("recording.rrd");
-    let rerun = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/rerun");
+    let rerun = kgrl_tests::repo_root().join(".venv/bin/rerun");
     let print = Command::new(&rerun).args(["rrd", "print"]).arg(&rrd).output().unwrap();
     assert!(
         print.status.success(),

@@ -11,7 +11,11 @@ use kgrl_vision::camera::PinholeCamera;
 use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
 
 fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name)
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("tests/data")
+        .join(name)
 }
 
 fn calibration(distortion: Vec<f64>, extrinsics: bool) -> CameraCalibration {

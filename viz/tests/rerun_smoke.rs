@@ -8,7 +8,12 @@ use kgrl_viz::ellipsoid::covariance_ellipsoid;
 use kgrl_viz::{open_recording, Sink};
 
 fn rerun_cli() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().join(".venv/bin/rerun")
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .parent()
+        .unwrap()
+        .join(".venv/bin/rerun")
 }
 
 #[test]

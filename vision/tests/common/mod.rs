@@ -6,7 +6,13 @@ use std::process::Command;
 
 /// The repository root.
 pub fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    // At run time first (a shared target dir may hold a binary compiled in another checkout).
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// Writes the test ONNX models (`scripts/make_onnx_models.py`) into a fresh temporary folder.
