@@ -19,6 +19,7 @@ pub mod plots;
 pub mod record;
 pub mod run;
 pub mod session;
+pub mod signals;
 pub mod stats;
 pub mod study;
 

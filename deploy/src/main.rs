@@ -11,7 +11,7 @@
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -213,19 +213,8 @@ struct StudyArgs {
 /// Ctrl-C / SIGTERM set the flag; the runs then stop their children in order.
 fn stop_on_signal() -> anyhow::Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    std::thread::Builder::new().name("signals".into()).spawn(move || {
-        rt.block_on(async {
-            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                .expect("SIGTERM handler");
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {},
-                _ = term.recv() => {},
-            }
-            tracing::warn!("stopping: agents first, then the learner (final checkpoint)");
-            flag.store(true, Ordering::Relaxed);
-        })
+    kgrl_deploy::signals::stop_on_signals(stop.clone(), || {
+        tracing::warn!("stopping: agents first, then the learner (final checkpoint)")
     })?;
     Ok(stop)
 }

@@ -8,7 +8,7 @@
 //! ```
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -80,23 +80,6 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
-}
-
-fn stop_on_signals(stop: Arc<AtomicBool>) -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    std::thread::Builder::new().name("signals".into()).spawn(move || {
-        rt.block_on(async {
-            use tokio::signal::unix::{signal, SignalKind};
-            let (Ok(mut term), Ok(mut int)) =
-                (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
-            else {
-                return;
-            };
-            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
-            stop.store(true, Ordering::Relaxed);
-        })
-    })?;
-    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -202,7 +185,7 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
     let session = zenoh::open(args.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
     let mcap = args.start_mcap(&session, "vision")?;
     let stop = Arc::new(AtomicBool::new(false));
-    stop_on_signals(stop.clone())?;
+    kgrl_deploy::signals::stop_on_signals(stop.clone(), || {})?;
     kgrl_vision::service::run_service(&config, &session, &keys, stop)?;
     if let Some(m) = mcap {
         let stats = m.finish()?;

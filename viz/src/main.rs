@@ -51,23 +51,6 @@ struct Cli {
     net: kgrl_deploy::ConnectArgs,
 }
 
-fn stop_on_signals(stop: Arc<AtomicBool>) -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    std::thread::Builder::new().name("signals".into()).spawn(move || {
-        rt.block_on(async {
-            use tokio::signal::unix::{signal, SignalKind};
-            let (Ok(mut term), Ok(mut int)) =
-                (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
-            else {
-                return;
-            };
-            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
-            stop.store(true, Ordering::Relaxed);
-        })
-    })?;
-    Ok(())
-}
-
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -141,7 +124,7 @@ fn main() -> anyhow::Result<()> {
     query_primitive(keys.all_agents("primitive"));
 
     let stop = Arc::new(AtomicBool::new(false));
-    stop_on_signals(stop.clone())?;
+    kgrl_deploy::signals::stop_on_signals(stop.clone(), || {})?;
     let started = Instant::now();
     let mut asked: std::collections::BTreeSet<String> = Default::default();
     let mut bad = 0u64;
