@@ -99,3 +99,61 @@ fn bad_frames_give_no_estimate_with_a_reason() {
     let r = reason(pipe.process(&blank));
     assert!(r.contains("plate"), "{r}");
 }
+
+#[test]
+fn a_mesh_file_is_rendered_where_it_projects() {
+    // A 10 cm cube from an OBJ file (mm), 0.5 m in front of the camera: its pixels differ from the
+    // background inside its projected footprint and nowhere far outside it.
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("cube.obj");
+    let mut text = String::new();
+    for k in 0..8 {
+        let c = |b: usize| if k & b == 0 { -50.0 } else { 50.0 };
+        text.push_str(&format!("v {} {} {}\n", c(1), c(2), c(4)));
+    }
+    for f in ["5 6 8 7", "1 3 4 2", "1 2 6 5", "3 7 8 4", "1 5 7 3", "2 4 8 6"] {
+        text.push_str(&format!("f {f}\n"));
+    }
+    std::fs::write(&obj, text).unwrap();
+    let spec = kgrl_vision::render::SyntheticSpec {
+        model: obj.display().to_string(),
+        mesh_scale: 0.001,
+        position: [0.0, 0.0, 0.5],
+        rpy_deg: [0.0, 0.0, 0.0],
+        seed: 1,
+        frames: Some(1),
+        render: RenderSettings {
+            noise_std: 0.0,
+            gain_jitter: 0.0,
+            gradient: 0.0,
+            ..RenderSettings::default()
+        },
+    };
+    let cam = camera();
+    let mut source = kgrl_vision::render::SyntheticSource::new(
+        &spec,
+        cam.clone(),
+        &Isometry3::identity(),
+        std::path::Path::new("."),
+    )
+    .unwrap();
+    use kgrl_vision::source::FrameSource;
+    let frame = source.next_frame().unwrap().unwrap();
+    assert!(source.next_frame().unwrap().is_none(), "frames = 1");
+    let grey = {
+        let mut g = Mat::default();
+        opencv::imgproc::cvt_color_def(&frame.image, &mut g, opencv::imgproc::COLOR_BGR2GRAY).unwrap();
+        g
+    };
+    use opencv::prelude::*;
+    let px = |u: i32, v: i32| *grey.at_2d::<u8>(v, u).unwrap() as i32;
+    let bg = px(20, 20);
+    // The front face (z = 0.45 m) spans ±0.05·fx/0.45 ≈ ±101 px around the principal point.
+    let (cu, cv) = (cam.cx.round() as i32, cam.cy.round() as i32);
+    for (du, dv) in [(0, 0), (60, 40), (-60, -40), (80, -70)] {
+        assert!((px(cu + du, cv + dv) - bg).abs() > 10, "({du}, {dv}) inside the cube looks like background");
+    }
+    for (du, dv) in [(200, 0), (0, 180), (-220, 150)] {
+        assert!((px(cu + du, cv + dv) - bg).abs() <= 2, "({du}, {dv}) outside the cube is not background");
+    }
+}
