@@ -262,7 +262,18 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         }
     }
 
-    let set = folder.demo_set()?;
+    let set = match folder.demo_set() {
+        Ok(set) => set,
+        Err(kgrl_robot_agent::primitives::PrimitiveError::TooFew(why)) => {
+            println!(
+                "{} demonstration(s) in {}; no report yet: {why}",
+                folder.meta().demos.len(),
+                args.out.display()
+            );
+            return Ok(());
+        }
+        Err(e) => return Err(e.into()),
+    };
     let report = sim2d_report(&set)?;
     println!("{report}");
     std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;

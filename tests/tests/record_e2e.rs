@@ -195,3 +195,104 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+#[test]
+fn a_teleoperated_robot_is_recorded_through_the_external_adapter() {
+    // The robot: the reference impedance controller. The "teleoperation": this test sends it
+    // targets along x (0 → 0.2 m in 1 s). The recorder samples the controller's reports.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demos");
+    let rec_ep = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let ctrl_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let ctrl_ep = format!("tcp/127.0.0.1:{ctrl_port}");
+    let mut rec = Proc(
+        Command::new(bin("robot-agent"))
+            .args([
+                "record",
+                "--adapter",
+                "external",
+                "--robot-id",
+                "r9",
+                "--demos",
+                "1",
+                "--agent-id",
+                "rec",
+            ])
+            .arg("--out")
+            .arg(&out)
+            .args(["--listen", &rec_ep, "--prefix", "rx"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let _ctrl = Proc(
+        Command::new(bin("robot-agent"))
+            .args(["point-mass", "--robot-id", "r9", "--rate-hz", "500"])
+            .args(["--listen", &ctrl_ep, "--connect", &rec_ep, "--prefix", "rx"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    kgrl_tests::wait_for_port(ctrl_port, Duration::from_secs(30));
+    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&rec_ep);
+    cfg.connect.push(ctrl_ep.clone());
+    cfg.prefix = "rx".into();
+    let keys = cfg.key_space().unwrap();
+    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let last_x = Arc::new(std::sync::Mutex::new(f64::NAN));
+    let samples = Arc::new(AtomicU64::new(0));
+    let (lx, n) = (last_x.clone(), samples.clone());
+    let _states = session
+        .declare_subscriber(keys.agent_state("rec").unwrap())
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::AgentState(st), .. }) = decode(&s.payload().to_bytes()) {
+                *lx.lock().unwrap() = st.pose[0];
+                n.store(st.step as u64, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .unwrap();
+    let mut seq = 0;
+    let mut command = |kind: CommandKind| {
+        seq += 1;
+        let c = kgrl_protocol::Command { target: CommandTarget::Agent("rec".into()), kind };
+        let env = Envelope::new(Header::new("operator", seq), Body::Command(c));
+        session.put(keys.agent_command("rec").unwrap(), encode(&env).unwrap()).wait().unwrap();
+    };
+    wait_until("the recorder to start on `s`", Duration::from_secs(30), || {
+        command(CommandKind::Start);
+        std::thread::sleep(Duration::from_millis(100));
+        samples.load(Ordering::Relaxed) > 0
+    });
+    let target_key = keys.robot_target("r9").unwrap();
+    for i in 0..=100u64 {
+        let t = kgrl_protocol::TargetPose {
+            robot_id: "r9".into(),
+            seq: i + 1,
+            pose: vec![0.002 * i as f64, 0.0],
+        };
+        let env = Envelope::new(Header::new("teleop", i + 1), Body::TargetPose(t));
+        session.put(&target_key, encode(&env).unwrap()).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(10)); // the teleoperator's 100 Hz
+    }
+    wait_until("the robot at the end of the motion", Duration::from_secs(10), || {
+        *last_x.lock().unwrap() > 0.199
+    });
+    command(CommandKind::Stop);
+    let status = rec.wait_exit(Duration::from_secs(30));
+    assert!(status.success(), "recorder exited with {status}");
+    let m = meta(&out);
+    assert_eq!(m["robot"], "external:r9");
+    assert_eq!(m["demos"].as_array().unwrap().len(), 1, "{m}");
+    let set = kgrl_robot_agent::record::load_demo_dir(std::slice::from_ref(&out)).unwrap_err();
+    assert!(set.to_string().contains("at least 2"), "one demonstration is not a set yet: {set}");
+    let csv = std::fs::read_to_string(out.join("demo_1.csv")).unwrap();
+    let rows: Vec<Vec<f64>> =
+        csv.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.len(), 400);
+    assert!(rows[0][1].abs() < 0.01, "starts near x = 0: {}", rows[0][1]);
+    assert!((rows[399][1] - 0.2).abs() < 0.005, "ends near x = 0.2: {}", rows[399][1]);
+    assert!(rows.windows(2).all(|w| w[1][1] >= w[0][1] - 1e-4), "a monotone motion along x");
+}
