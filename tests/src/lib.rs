@@ -14,6 +14,15 @@ pub fn bin(name: &str) -> PathBuf {
     p
 }
 
+/// A learner settings file with small networks, so that a few episodes train in seconds on CPU
+/// (the schedule is the thesis's): `dir/learner.toml`.
+pub fn small_learner_settings(dir: &Path) -> PathBuf {
+    let p = dir.join("learner.toml");
+    std::fs::write(&p, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n")
+        .expect("writing learner.toml");
+    p
+}
+
 /// The repository root (`.venv`, `scripts/`).
 pub fn repo_root() -> PathBuf {
     // At run time first: cargo sets it for the test process, and a target dir shared between

@@ -6,7 +6,6 @@
 //! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`), which `cargo test --workspace`
 //! builds.
 
-use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -15,13 +14,6 @@ use kgrl_deploy::log_tool::LogFile;
 use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
 use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::Wait;
-
-/// Small networks so that a few episodes train in seconds on CPU (as sim_training_e2e).
-fn learner_settings(dir: &Path) -> PathBuf {
-    let p = dir.join("learner.toml");
-    std::fs::write(&p, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n").unwrap();
-    p
-}
 
 /// A received or logged message: key and payload.
 type Sample = (String, Vec<u8>);
@@ -46,7 +38,7 @@ fn fails_naming(args: &[&str], needle: &str) {
 #[test]
 fn the_main_job_logs_every_message_and_the_log_replays_onto_zenoh() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = learner_settings(tmp.path());
+    let settings = kgrl_tests::small_learner_settings(tmp.path());
     let out = tmp.path().join("run");
     let episodes = 3u64;
     let status = Command::new(bin("kgrl"))
@@ -199,7 +191,7 @@ fn bad_log_commands_name_the_problem() {
 #[test]
 fn learner_and_viz_log_with_the_mcap_flag() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = learner_settings(tmp.path());
+    let settings = kgrl_tests::small_learner_settings(tmp.path());
     let port = free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let (lfile, vfile) = (tmp.path().join("learner.mcap"), tmp.path().join("viz.mcap"));

@@ -162,9 +162,7 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
         .unwrap();
     assert!(st.success(), "robot-agent run --demos failed: {st}");
     // The main job trains on them: `kgrl run --demos` hands them to its agents.
-    let settings = dir.path().join("learner.toml");
-    std::fs::write(&settings, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n")
-        .unwrap();
+    let settings = kgrl_tests::small_learner_settings(dir.path());
     let run = dir.path().join("run");
     let st = Command::new(bin("kgrl"))
         .args(["run", "--episodes", "2", "--no-recording", "--no-mcap", "--demos"])

@@ -11,9 +11,7 @@ use kgrl_tests::{bin, repo_root, wait_for_port, Proc};
 #[test]
 fn a_logged_run_replays_into_a_recording() {
     let dir = tempfile::tempdir().unwrap();
-    let settings = dir.path().join("learner.toml");
-    std::fs::write(&settings, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n")
-        .unwrap();
+    let settings = kgrl_tests::small_learner_settings(dir.path());
     let run = dir.path().join("run");
     let st = Command::new(bin("kgrl"))
         .args(["run", "--episodes", "2", "--no-recording", "--out"])

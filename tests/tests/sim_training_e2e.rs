@@ -6,15 +6,8 @@
 //! `cargo test --workspace` builds.
 
 use kgrl_tests::bin;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-
-/// Small networks so that a few episodes train in seconds on CPU (the schedule is the thesis's).
-fn learner_settings(dir: &Path) -> PathBuf {
-    let p = dir.join("learner.toml");
-    std::fs::write(&p, "[tqc]\npreset = \"thesis-sim\"\nnet_arch = [32, 32]\nbatch_size = 32\n").unwrap();
-    p
-}
 
 fn kgrl_run(out: &Path, settings: &Path, seed: u64, episodes: u64) {
     let status = Command::new(bin("kgrl"))
@@ -49,7 +42,7 @@ fn is_png(path: &Path) -> bool {
 #[test]
 fn a_short_training_flows_through_the_real_processes() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = learner_settings(tmp.path());
+    let settings = kgrl_tests::small_learner_settings(tmp.path());
     let out = tmp.path().join("run");
     kgrl_run(&out, &settings, 3, 4);
 
