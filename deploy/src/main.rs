@@ -9,7 +9,6 @@
 //! kgrl log list|summary|filter|replay FILE …         # the MCAP logs of runs (run.mcap, --mcap)
 //! ```
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -351,13 +350,7 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=error".into()),
-        )
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+    kgrl_deploy::signals::init_logging("info,zenoh=error");
     match Cli::parse().command {
         Cmd::Run(a) => {
             anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");

@@ -1,4 +1,4 @@
-//! SIGINT / SIGTERM as a stop flag, for the long-running binaries (`kgrl`, `viz`, `vision`).
+//! What the binaries share at start-up: SIGINT / SIGTERM as a stop flag, and logging.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -25,4 +25,15 @@ pub fn stop_on_signals(
         })
     })?;
     Ok(())
+}
+
+/// Logs (to standard output) with `RUST_LOG` if set, else `default_filter` (e.g. `"info,zenoh=warn"`);
+/// colours only when standard error is a terminal. Shared by the binaries (`kgrl`, `robot-agent`, `viz`, `vision`).
+pub fn init_logging(default_filter: &str) {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default_filter.into()),
+        )
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
 }

@@ -747,12 +747,7 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    kgrl_deploy::signals::init_logging("info");
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => run(*args)?,

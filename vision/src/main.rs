@@ -83,13 +83,7 @@ enum Cmd {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    kgrl_deploy::signals::init_logging("info,zenoh=warn");
     let cli = Cli::parse();
     match &cli.command {
         Some(Cmd::Analyze { out, frames, positions, offset_mm, offset_deg, seed }) => {

@@ -52,13 +52,7 @@ struct Cli {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    kgrl_deploy::signals::init_logging("info,zenoh=warn");
     let cli = Cli::parse();
     let live = match (&cli.connect, cli.spawn, cli.serve) {
         (Some(url), _, _) => Live::Connect(url.clone()),
