@@ -1122,6 +1122,8 @@ mod tests {
             true_target: None,
             policy_version: episode_id,
             restricted_zone_entries: 0,
+            null_space_fallback: false,
+            rng_word_pos: 0,
         });
         let mut h = Header::new(agent, seq);
         h.stamp_ns = 1_000 * seq; // deterministic bytes

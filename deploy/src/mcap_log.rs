@@ -634,6 +634,8 @@ mod tests {
                 true_target: None,
                 policy_version: episode_id,
                 restricted_zone_entries: 0,
+                null_space_fallback: false,
+                rng_word_pos: 0,
             }),
         )
     }
@@ -703,7 +705,7 @@ mod tests {
             ("lab/agent/a0/ack", encode(&a0).unwrap(), 11),
             ("lab/agent/a0/ack", encode(&p0).unwrap(), 12),
             ("lab/agent/a0/episodes", encode(&e1).unwrap(), 13),
-            ("lab/agent/a0/episodes", vec![4, 1, 2, 3], 14), // version 4, then garbage
+            ("lab/agent/a0/episodes", vec![PROTOCOL_VERSION as u8, 1, 2, 3], 14), // this version, then garbage
             ("lab/agent/a0/episodes", vec![], 15),
         ];
         let mut outcomes = Vec::new();

@@ -99,6 +99,10 @@ impl KeySpace {
     pub fn agent_primitive(&self, id: &str) -> Result<String, KeyError> {
         self.agent(id, "primitive")
     }
+    /// `<prefix>/agent/<id>/config`: the agent's `AgentRunConfig` (put once at start).
+    pub fn agent_config(&self, id: &str) -> Result<String, KeyError> {
+        self.agent(id, "config")
+    }
     pub fn agent_alive(&self, id: &str) -> Result<String, KeyError> {
         self.agent(id, "alive")
     }
@@ -173,6 +177,7 @@ mod tests {
     fn keys_are_built_under_the_prefix() {
         let k = KeySpace::new("lab1/sim").unwrap();
         assert_eq!(k.agent_transitions("a0").unwrap(), "lab1/sim/agent/a0/transitions");
+        assert_eq!(k.agent_config("a0").unwrap(), "lab1/sim/agent/a0/config");
         assert_eq!(k.learner_policy(), "lab1/sim/learner/policy");
         assert_eq!(k.vision_target("cam0", "rj45").unwrap(), "lab1/sim/vision/cam0/target/rj45");
         assert_eq!(k.all_agents("transitions"), "lab1/sim/agent/*/transitions");

@@ -11,6 +11,12 @@
 //!   unknown versions, and runs [`Validate::validate`] on the body (finite numbers, consistent
 //!   shapes, symmetric PSD covariances, unit quaternions, weight checksums).
 //! * **Key expressions**: built in one place, [`keys::KeySpace`], under a configurable prefix.
+//! * **Re-simulation**: an agent's log is complete enough to re-run its control code bit for bit
+//!   (`robot-agent resim`): [`AgentRunConfig`] (put once at start: method, act mode, loop seed,
+//!   primitive parameters incl. Σ_E / t_s / C_mod, digests of the demonstrations and of the null
+//!   trajectory), per episode [`EpisodeSummary`]'s policy version, RNG position and ζ = 0
+//!   fallback, per step [`TransitionBatch`] (observations, actions) and [`AgentState`]
+//!   (commanded pose, every `state_every`-th step).
 //!
 //! Units: positions in metres, angles in radians, covariances in m² / rad², times in
 //! nanoseconds since the UNIX epoch (`stamp_ns`) unless a field says otherwise.
@@ -36,4 +42,8 @@ pub use validate::{check_covariance, Validate, ValidationError, COVARIANCE_TOLER
 pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, EncodeError};
 
 /// The protocol version this build speaks. Bump on any change of a message's wire layout.
-pub const PROTOCOL_VERSION: u16 = 4;
+///
+/// Version 5: [`AgentRunConfig`] (`<prefix>/agent/<id>/config`) and
+/// [`EpisodeSummary::null_space_fallback`] / [`EpisodeSummary::rng_word_pos`], what a
+/// re-simulation of an agent from its log needs.
+pub const PROTOCOL_VERSION: u16 = 5;

@@ -64,6 +64,7 @@ pub enum Body {
     TargetPose(TargetPose),
     VisionStatus(VisionStatus),
     EstimateRequest(EstimateRequest),
+    AgentRunConfig(AgentRunConfig),
 }
 
 impl Body {
@@ -85,6 +86,7 @@ impl Body {
             Body::TargetPose(_) => "TargetPose",
             Body::VisionStatus(_) => "VisionStatus",
             Body::EstimateRequest(_) => "EstimateRequest",
+            Body::AgentRunConfig(_) => "AgentRunConfig",
         }
     }
 }
@@ -253,6 +255,12 @@ pub struct EpisodeSummary {
     pub policy_version: u64,
     /// Executed steps that were inside a restricted zone (simulation; 0 elsewhere).
     pub restricted_zone_entries: u32,
+    /// The policy was stale when the episode started and it ran with ζ = 0 (the primitive alone).
+    pub null_space_fallback: bool,
+    /// Position of the control loop's ChaCha8 RNG (`get_word_pos`, in 32-bit words) when the
+    /// episode started: with [`AgentRunConfig::loop_seed`] it fixes the episode's exploration
+    /// noise, so that the episode can be re-simulated on its own (`robot-agent resim`).
+    pub rng_word_pos: u128,
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -662,4 +670,80 @@ pub struct TargetPose {
     pub seq: u64,
     /// Target pose, same layout as [`RobotStateReport::pose`].
     pub pose: Vec<f64>,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Agent run configuration (re-simulation)
+// ------------------------------------------------------------------------------------------------
+
+/// How the agent's policy picks its action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ActionMode {
+    /// Sample from the squashed Gaussian (training).
+    Stochastic,
+    /// `tanh(mean)` (evaluation, `--eval`).
+    Deterministic,
+    /// ζ = 0 whatever the weights.
+    Zero,
+}
+
+/// The hyperparameters an agent built its movement primitive with (method.md §5–§11).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PrimitiveParams {
+    /// KMP regularisation λ.
+    pub lambda: f64,
+    /// LC-KMP constraint weight β.
+    pub beta: f64,
+    /// RBF kernel length scale ℓ (in normalised time).
+    pub length_scale: f64,
+    /// Receding-horizon look-ahead h (reference steps).
+    pub h: u32,
+    pub gmm_components: u32,
+    pub gmm_seed: u64,
+    /// EU-KGRL switch index t_s (1-based).
+    pub t_s: u32,
+    /// EU-KGRL covariance modifier C_mod.
+    pub c_mod: f64,
+    /// External covariance Σ_E, row-major 2×2 in m² (from `--sigma-e` or the first target
+    /// estimate); `None`: the simulation's Σ_g.
+    pub sigma_e: Option<[f64; 4]>,
+}
+
+/// What an agent's control code is made of, put once at start on
+/// `<prefix>/agent/<id>/config`: with the logged observations ([`TransitionBatch`]), weights
+/// ([`PolicyWeights`]) and per-episode facts ([`EpisodeSummary::policy_version`],
+/// [`EpisodeSummary::rng_word_pos`], [`EpisodeSummary::null_space_fallback`]) it is everything a
+/// re-simulation of the agent needs (`robot-agent resim`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentRunConfig {
+    pub agent_id: String,
+    pub method: Method,
+    /// The hardware adapter's CLI name (`sim2d`, `external`, …).
+    pub adapter: String,
+    pub act_mode: ActionMode,
+    /// Seed of the control loop's ChaCha8 RNG (`seed_from_u64`).
+    pub loop_seed: u64,
+    pub obs_dim: u32,
+    /// Action dimension = the primitive's output dimension `O`.
+    pub act_dim: u32,
+    /// Episode horizon, steps.
+    pub horizon: u32,
+    pub primitive: PrimitiveParams,
+    /// Where the demonstrations came from (`robot-agent/data/sim2d`, or the `--demos` paths).
+    pub demos_source: String,
+    /// Number of demonstrations and a 64-bit FNV-1a digest of them (per demonstration: rows and
+    /// columns as u64 LE, then the values row-major as f64 LE bits); the demonstrations
+    /// themselves are in the agent's [`PrimitiveSummary`].
+    pub demos_count: u32,
+    pub demos_digest: u64,
+    /// FNV-1a digest of the primitive's null trajectory (ζ ≡ 0, `N × O`, row-major f64 LE bits):
+    /// a rebuilt primitive must give the same one.
+    pub null_trajectory_digest: u64,
+    /// Every `state_every`-th step is published as an [`AgentState`] (with its commanded pose);
+    /// 0 = none.
+    pub state_every: u32,
+    /// Fixed control rate, Hz (`None`: as fast as possible).
+    pub rate_hz: Option<f64>,
+    /// The agent acts with ζ = 0 after this long without fresh weights, s (`None`: never).
+    pub weight_staleness_s: Option<f64>,
 }

@@ -485,6 +485,58 @@ impl Validate for TargetPose {
     }
 }
 
+impl Validate for AgentRunConfig {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("agent_run_config.agent_id", &self.agent_id)?;
+        non_empty_id("agent_run_config.adapter", &self.adapter)?;
+        let positive = |field: &str, n: u32| {
+            if n == 0 {
+                return Err(ValidationError::Invalid {
+                    field: field.into(),
+                    problem: "must be positive".into(),
+                });
+            }
+            Ok(())
+        };
+        positive("agent_run_config.obs_dim", self.obs_dim)?;
+        positive("agent_run_config.act_dim", self.act_dim)?;
+        positive("agent_run_config.horizon", self.horizon)?;
+        positive("agent_run_config.primitive.t_s", self.primitive.t_s)?;
+        positive("agent_run_config.primitive.gmm_components", self.primitive.gmm_components)?;
+        let p = &self.primitive;
+        finite64("agent_run_config.primitive", &[p.lambda, p.beta, p.length_scale, p.c_mod])?;
+        for (field, v) in [
+            ("agent_run_config.primitive.lambda", p.lambda),
+            ("agent_run_config.primitive.length_scale", p.length_scale),
+            ("agent_run_config.primitive.c_mod", p.c_mod),
+        ] {
+            if v <= 0.0 {
+                return Err(ValidationError::Invalid {
+                    field: field.into(),
+                    problem: format!("{v} is not positive"),
+                });
+            }
+        }
+        if let Some(s) = &p.sigma_e {
+            check_covariance("agent_run_config.primitive.sigma_e", s, 2)?;
+        }
+        for (field, v) in [
+            ("agent_run_config.rate_hz", self.rate_hz),
+            ("agent_run_config.weight_staleness_s", self.weight_staleness_s),
+        ] {
+            if let Some(v) = v {
+                if !v.is_finite() || v < 0.0 {
+                    return Err(ValidationError::Invalid {
+                        field: field.into(),
+                        problem: format!("{v} is not a finite, non-negative number"),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Validate for Body {
     fn validate(&self) -> Result<(), ValidationError> {
         match self {
@@ -503,6 +555,7 @@ impl Validate for Body {
             Body::TargetPose(m) => m.validate(),
             Body::VisionStatus(m) => m.validate(),
             Body::EstimateRequest(m) => m.validate(),
+            Body::AgentRunConfig(m) => m.validate(),
         }
     }
 }

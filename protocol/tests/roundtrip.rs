@@ -85,6 +85,8 @@ fn episode_summary() -> impl Strategy<Value = EpisodeSummary> {
             true_target: sim.then(|| target.iter().map(|x| x + 0.01).collect()),
             policy_version: episode_id / 2,
             restricted_zone_entries: 0,
+            null_space_fallback: sim && success,
+            rng_word_pos: (episode_id as u128) << 40 | length as u128,
         })
 }
 
@@ -337,6 +339,38 @@ fn primitive_summary() -> impl Strategy<Value = PrimitiveSummary> {
     })
 }
 
+fn agent_run_config() -> impl Strategy<Value = AgentRunConfig> {
+    (id(), method(), 1u32..33, 1u32..9, any::<u64>(), 1u32..500, any::<bool>(), 1e-6f64..1e-2, any::<u64>())
+        .prop_map(|(agent_id, method, obs_dim, act_dim, seed, t_s, eval, var, digest)| AgentRunConfig {
+            agent_id,
+            method,
+            adapter: "sim2d".into(),
+            act_mode: if eval { ActionMode::Deterministic } else { ActionMode::Stochastic },
+            loop_seed: seed,
+            obs_dim,
+            act_dim,
+            horizon: 450,
+            primitive: PrimitiveParams {
+                lambda: 50.0,
+                beta: 200.0,
+                length_scale: 0.1,
+                h: 0,
+                gmm_components: 5,
+                gmm_seed: seed,
+                t_s,
+                c_mod: 40.0,
+                sigma_e: eval.then_some([var, 0.1 * var, 0.1 * var, 2.0 * var]),
+            },
+            demos_source: "robot-agent/data/sim2d".into(),
+            demos_count: 9,
+            demos_digest: digest,
+            null_trajectory_digest: !digest,
+            state_every: 1,
+            rate_hz: (!eval).then_some(100.0),
+            weight_staleness_s: eval.then_some(2.5),
+        })
+}
+
 fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         transition_batch().prop_map(Body::TransitionBatch),
@@ -360,6 +394,7 @@ fn body() -> impl Strategy<Value = Body> {
         vision_status().prop_map(Body::VisionStatus),
         (2u32..1000, 1u32..100_000)
             .prop_map(|(frames, timeout_ms)| Body::EstimateRequest(EstimateRequest { frames, timeout_ms })),
+        agent_run_config().prop_map(Body::AgentRunConfig),
     ]
 }
 
@@ -688,4 +723,31 @@ fn vision_status_and_estimate_requests_are_validated() {
     assert!(decode_bad(Body::VisionStatus(more_rejected)).to_string().contains("frames_rejected"));
     let one_frame = EstimateRequest { frames: 1, timeout_ms: 100 };
     assert!(decode_bad(Body::EstimateRequest(one_frame)).to_string().contains("≥ 2 frames"));
+}
+
+#[test]
+fn bad_agent_run_configs_are_rejected() {
+    let good = sample(agent_run_config());
+    let mut c = good.clone();
+    c.primitive.sigma_e = Some([1e-4, 2e-4, -2e-4, 1e-4]);
+    assert!(matches!(
+        decode_bad(Body::AgentRunConfig(c)),
+        DecodeError::Invalid(ValidationError::NotSymmetric { ref field, .. })
+            if field == "agent_run_config.primitive.sigma_e"
+    ));
+    let mut c = good.clone();
+    c.primitive.c_mod = f64::NAN;
+    assert!(matches!(
+        decode_bad(Body::AgentRunConfig(c)),
+        DecodeError::Invalid(ValidationError::NonFinite { index: 3, .. })
+    ));
+    let mut c = good.clone();
+    c.horizon = 0;
+    assert!(decode_bad(Body::AgentRunConfig(c)).to_string().contains("agent_run_config.horizon"));
+    let mut c = good.clone();
+    c.adapter = "sim/2d".into();
+    assert!(decode_bad(Body::AgentRunConfig(c)).to_string().contains("agent_run_config.adapter"));
+    let mut c = good;
+    c.weight_staleness_s = Some(-1.0);
+    assert!(decode_bad(Body::AgentRunConfig(c)).to_string().contains("weight_staleness_s"));
 }

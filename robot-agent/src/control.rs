@@ -59,6 +59,8 @@ pub struct EpisodeRecord {
     pub null_space_fallback: bool,
     /// The episode was ended by an emergency stop (it also counts as truncated).
     pub estopped: bool,
+    /// Position of the loop's RNG (`ChaCha8Rng::get_word_pos`) when the episode started.
+    pub rng_word_pos: u128,
 }
 
 /// Latest-only slot for policy weights: the network side overwrites, the control loop takes.
@@ -208,10 +210,33 @@ impl<T: Task> ControlLoop<T> {
         accepted != 0 && kgrl_protocol::now_ns().saturating_sub(accepted) > limit.as_nanos() as u64
     }
 
-    /// Runs one episode; transitions go to the queue as they happen.
+    /// Position of the loop's RNG in 32-bit words (`ChaCha8Rng::get_word_pos`): with
+    /// [`LoopConfig::seed`] it fixes every random number the loop draws from here on.
+    pub fn rng_word_pos(&self) -> u128 {
+        self.rng.get_word_pos()
+    }
+
+    /// Moves the loop's RNG to `pos` (re-simulation of one episode from its logged position).
+    pub fn set_rng_word_pos(&mut self, pos: u128) {
+        self.rng.set_word_pos(pos);
+    }
+
+    /// Runs one episode; transitions go to the queue as they happen. The episode acts with ζ = 0
+    /// when the policy is stale ([`LoopConfig::weight_staleness`]).
     pub fn run_episode(&mut self, episode_id: u64) -> Result<EpisodeRecord, AdapterFault> {
-        let (od, ad) = (self.task.obs_dim(), self.primitive.o());
         let fallback = self.policy_is_stale();
+        self.run_episode_with(episode_id, fallback)
+    }
+
+    /// [`ControlLoop::run_episode`] with the ζ = 0 fallback decided by the caller (`fallback`)
+    /// instead of by the wall clock: what a re-simulation uses to replay a logged episode.
+    pub fn run_episode_with(
+        &mut self,
+        episode_id: u64,
+        fallback: bool,
+    ) -> Result<EpisodeRecord, AdapterFault> {
+        let (od, ad) = (self.task.obs_dim(), self.primitive.o());
+        let rng_word_pos = self.rng.get_word_pos();
         self.counters.null_space_fallback.store(fallback, Ordering::Relaxed);
         self.primitive.reset();
         let targets = self.task.begin_episode(episode_id, &self.start[..ad])?;
@@ -222,6 +247,7 @@ impl<T: Task> ControlLoop<T> {
             targets,
             policy_version: self.policy.version(),
             null_space_fallback: fallback,
+            rng_word_pos,
             ..Default::default()
         };
         self.task.observe(&mut self.obs[..od])?;

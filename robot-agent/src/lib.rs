@@ -10,6 +10,7 @@ pub mod link;
 pub mod policy;
 pub mod primitives;
 pub mod record;
+pub mod resim;
 pub mod sim2d;
 pub mod target;
 pub mod task;

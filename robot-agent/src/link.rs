@@ -30,9 +30,9 @@ use std::time::{Duration, Instant};
 
 use crossbeam_queue::ArrayQueue;
 use kgrl_protocol::{
-    decode, decode_body, encode, AgentState, AgentStatus, Body, CommandKind, CommandTarget, Envelope,
-    EpisodeSummary, Header, KeySpace, LinkState, Method, Phase, PrimitiveSummary, SuccessSource, Transition,
-    TransitionBatch,
+    decode, decode_body, encode, AgentRunConfig, AgentState, AgentStatus, Body, CommandKind, CommandTarget,
+    Envelope, EpisodeSummary, Header, KeySpace, LinkState, Method, Phase, PrimitiveSummary, SuccessSource,
+    Transition, TransitionBatch,
 };
 use zenoh::Wait;
 
@@ -58,6 +58,9 @@ pub struct LinkConfig {
     pub primitive: Option<PrimitiveSummary>,
     /// Run episodes from the start (`false`: wait for the operator's `Start`).
     pub start_running: bool,
+    /// Put once at start on `<prefix>/agent/<id>/config` (what a re-simulation needs; see
+    /// [`crate::resim`]).
+    pub run_config: Option<AgentRunConfig>,
 }
 
 /// Counters of the link, shared with the agent's status.
@@ -308,6 +311,14 @@ impl AgentLink {
             .declare_token(cfg.keys.agent_alive(&cfg.agent_id)?)
             .wait()
             .map_err(anyhow::Error::msg)?;
+        // The run configuration, once, before any transition (recorders listen already).
+        if let Some(c) = &cfg.run_config {
+            let bytes = encode(&Envelope::new(
+                Header::new(cfg.agent_id.clone(), 0),
+                Body::AgentRunConfig(c.clone()),
+            ))?;
+            session.put(cfg.keys.agent_config(&cfg.agent_id)?, bytes).wait().map_err(anyhow::Error::msg)?;
+        }
         // The primitive summary: queryable, and one put for whoever listens already.
         let primitive_key = cfg.keys.agent_primitive(&cfg.agent_id)?;
         let primitive_bytes = match &cfg.primitive {
@@ -404,7 +415,8 @@ impl AgentLink {
     }
 }
 
-fn to_transition(r: &StepRecord, seq: u64) -> Transition {
+/// The transition of step record `r`, numbered `seq` (what the learner receives).
+pub fn to_transition(r: &StepRecord, seq: u64) -> Transition {
     let (od, ad) = (r.obs_dim as usize, r.act_dim as usize);
     Transition {
         seq,
@@ -420,7 +432,8 @@ fn to_transition(r: &StepRecord, seq: u64) -> Transition {
     }
 }
 
-fn agent_state(agent_id: &str, r: &StepRecord) -> AgentState {
+/// The `AgentState` of step record `r` (measured and commanded pose, ζ = the action).
+pub fn agent_state(agent_id: &str, r: &StepRecord) -> AgentState {
     let o = r.act_dim as usize;
     AgentState {
         agent_id: agent_id.to_owned(),
@@ -491,11 +504,16 @@ impl StatusClock {
 }
 
 fn summary(cfg: &LinkConfig, r: &EpisodeRecord) -> EpisodeSummary {
+    episode_summary(&cfg.agent_id, cfg.method, r)
+}
+
+/// The `EpisodeSummary` of episode record `r` of agent `agent_id` running `method`.
+pub fn episode_summary(agent_id: &str, method: Method, r: &EpisodeRecord) -> EpisodeSummary {
     let d = r.targets.dims;
     EpisodeSummary {
-        agent_id: cfg.agent_id.clone(),
+        agent_id: agent_id.to_owned(),
         episode_id: r.episode_id,
-        method: cfg.method,
+        method,
         episode_return: r.episode_return,
         success: r.success,
         success_source: SuccessSource::Automatic,
@@ -509,6 +527,8 @@ fn summary(cfg: &LinkConfig, r: &EpisodeRecord) -> EpisodeSummary {
         true_target: r.targets.truth.map(|t| t[..d].to_vec()),
         policy_version: r.policy_version,
         restricted_zone_entries: r.restricted_zone_entries,
+        null_space_fallback: r.null_space_fallback,
+        rng_word_pos: r.rng_word_pos,
     }
 }
 

@@ -32,6 +32,10 @@ enum Command {
     /// tool's `Start` / `Stop` / `Discard` (or let a scripted operator do it), save them resampled
     /// (CSV + NPY + meta.json), then fit the primitive and report what the demonstrations allow.
     Record(Box<RecordArgs>),
+    /// Re-simulate a logged run: re-run the agent's control code (policy, primitive) on the
+    /// observations, weights and per-episode facts of an MCAP log and check that it produces the
+    /// logged actions and commanded poses bit for bit (exit status 1 on the first difference).
+    Resim(Box<ResimArgs>),
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -573,11 +577,30 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         status_every,
         primitive: Some(summary),
         start_running: !args.wait_for_start,
+        run_config: None,
     };
+    // What a re-simulation of this run needs (`robot-agent resim`), put once by the link.
+    let adapter_name = clap::ValueEnum::to_possible_value(&args.adapter)
+        .map(|v| v.get_name().to_owned())
+        .unwrap_or_default();
+    let demos_source = match args.demos.as_slice() {
+        [] => "robot-agent/data/sim2d".to_owned(),
+        paths => paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(","),
+    };
+    let facts = kgrl_robot_agent::resim::RunFacts {
+        agent_id: &args.agent_id,
+        method: args.method,
+        adapter: &adapter_name,
+        params: &params,
+        demos_source: &demos_source,
+        state_every: args.state_every,
+    };
+    let with_config = |cfg: LinkConfig, run_config| LinkConfig { run_config: Some(run_config), ..cfg };
     match args.adapter {
         Adapter::Sim2d => {
             let task = Sim2dTask::new(geometry, rules, args.seed);
             let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
@@ -588,6 +611,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             let robot = ExternalRobot::connect(&session, &keys, ext)?;
             let task = Sim2dSceneTask::new(robot, geometry, rules, args.seed).map_err(anyhow::Error::msg)?;
             let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
@@ -710,6 +734,106 @@ fn drive<T: kgrl_robot_agent::task::Task>(
     link.shutdown(Duration::from_secs_f64(args.ack_grace_s))
 }
 
+#[derive(clap::Args)]
+struct ResimArgs {
+    /// The MCAP log: a run's `<run>/run.mcap` (`kgrl run`) or an agent's own `--mcap FILE`.
+    #[arg(long)]
+    log: PathBuf,
+    /// The agent to re-simulate.
+    #[arg(long, default_value = "a0")]
+    agent: String,
+    /// Re-simulate this episode only (default: every episode of the agent in the log).
+    #[arg(long)]
+    episode: Option<u64>,
+    /// The run's key prefix, where the log holds several runs with this agent id.
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `robot-agent resim`: reads the log (`kgrl_deploy::log_tool`), gathers the agent's messages
+/// under its run's prefix and re-simulates them (`kgrl_robot_agent::resim`).
+fn resim(a: ResimArgs) -> anyhow::Result<()> {
+    use kgrl_deploy::log_tool::LogFile;
+    use kgrl_protocol::Body;
+    use kgrl_robot_agent::resim::{resimulate, AgentLog};
+    use std::collections::{BTreeMap, BTreeSet};
+
+    kgrl_protocol::keys::check_id(&a.agent).map_err(|e| anyhow::anyhow!("--agent `{}`: {e}", a.agent))?;
+    let file = LogFile::open(&a.log)?;
+    const NEEDED: [&str; 6] = [
+        "AgentRunConfig",
+        "PrimitiveSummary",
+        "EpisodeSummary",
+        "AgentState",
+        "TransitionBatch",
+        "PolicyWeights",
+    ];
+    let (mut messages, mut undecodable, mut total) = (Vec::new(), BTreeMap::<String, u64>::new(), 0u64);
+    let end = file.scan(|m| {
+        total += 1;
+        if m.channel.kind == "Rejected" {
+            let why = m.channel.metadata.get("error").cloned().unwrap_or_default();
+            *undecodable.entry(why).or_default() += 1;
+        } else if NEEDED.contains(&m.channel.kind.as_str()) {
+            match kgrl_protocol::decode(m.data) {
+                Ok(env) => messages.push((m.channel.key.clone(), env.body)),
+                Err(e) => *undecodable.entry(e.to_string()).or_default() += 1,
+            }
+        }
+    });
+    if let Some(problem) = &end.problem {
+        tracing::warn!("{}: {problem}", a.log.display());
+    }
+    if messages.is_empty() {
+        let why = match undecodable.iter().next() {
+            Some((e, n)) => format!("; {n} message(s) fail to decode: {e}"),
+            None => String::new(),
+        };
+        anyhow::bail!(
+            "{} holds {total} message(s), none an agent message this build (protocol version {}) can re-simulate from{why}",
+            a.log.display(),
+            kgrl_protocol::PROTOCOL_VERSION
+        );
+    }
+    // The run's prefix: where this agent put its config.
+    let leaf = format!("/agent/{}/config", a.agent);
+    let prefixes: BTreeSet<String> = messages
+        .iter()
+        .filter(|(_, b)| matches!(b, Body::AgentRunConfig(c) if c.agent_id == a.agent))
+        .filter_map(|(k, _)| k.strip_suffix(&leaf).map(str::to_owned))
+        .collect();
+    let prefix = match (&a.prefix, prefixes.len()) {
+        (Some(p), _) => Some(p.clone()),
+        (None, 0) => None,
+        (None, 1) => prefixes.into_iter().next(),
+        (None, _) => anyhow::bail!(
+            "{} holds runs of agent `{}` under several prefixes ({}); choose one with --prefix",
+            a.log.display(),
+            a.agent,
+            prefixes.into_iter().collect::<Vec<_>>().join(", ")
+        ),
+    };
+    let mut log = AgentLog::new(&a.agent);
+    for (key, body) in messages {
+        if prefix.as_ref().is_none_or(|p| key.starts_with(&format!("{p}/"))) {
+            log.add(body);
+        }
+    }
+    let report = resimulate(&log, a.episode).with_context(|| format!("re-simulating {}", a.log.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{report}");
+    }
+    if let Some(m) = report.first_mismatch() {
+        anyhow::bail!("the re-simulation of `{}` differs from {}: {m}", a.agent, a.log.display());
+    }
+    Ok(())
+}
+
 fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::external::{run_point_mass, PointMassConfig};
     use std::sync::atomic::AtomicBool;
@@ -753,6 +877,7 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => run(*args)?,
         Command::PointMass(a) => point_mass(*a)?,
         Command::Record(a) => record(*a)?,
+        Command::Resim(a) => resim(*a)?,
         Command::Primitive { command: PrimitiveCommand::Eval { case, out } } => {
             let result = kgrl_robot_agent::primitives::case::evaluate_case_file(&case)
                 .with_context(|| format!("evaluating case {}", case.display()))?;
