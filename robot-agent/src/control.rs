@@ -273,6 +273,7 @@ impl<T: Task> ControlLoop<T> {
             self.primitive
                 .step(n, &self.zeta[..ad], &mut self.p_cmd[..ad])
                 .map_err(|e| AdapterFault::Other(format!("primitive step {n}: {e}")))?;
+            self.task.note_action(&self.action[..ad]);
             self.task.command(&self.p_cmd[..ad])?;
             // Fixed rate: the robot moves for one period before the step is judged.
             if let Some(p) = period {

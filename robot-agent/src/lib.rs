@@ -6,11 +6,13 @@
 
 pub mod control;
 pub mod external;
+pub mod insertion;
 pub mod link;
 pub mod policy;
 pub mod primitives;
 pub mod record;
 pub mod resim;
 pub mod sim2d;
+pub mod summary;
 pub mod target;
 pub mod task;

@@ -4,6 +4,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
+mod insertion_cli;
+
 #[derive(Parser)]
 #[command(name = "robot-agent", version, about = "EU-KGRL robot agent")]
 struct Cli {
@@ -20,6 +22,11 @@ enum Command {
     },
     /// Run episodes: the control loop on this thread, transitions and episodes over Zenoh.
     Run(Box<RunArgs>),
+    /// The insertion simulation: demonstrations, exploration bound, null-trajectory check.
+    Insertion {
+        #[command(subcommand)]
+        command: insertion_cli::InsertionCommand,
+    },
     /// The thesis's 2-D simulation.
     Sim2d {
         #[command(subcommand)]
@@ -898,6 +905,7 @@ fn main() -> anyhow::Result<()> {
             v["horizon"] = rules.horizon.into();
             println!("{}", serde_json::to_string_pretty(&v)?);
         }
+        Command::Insertion { command } => insertion_cli::insertion(command)?,
         Command::Sim2d { command: Sim2dCommand::Demos { out } } => {
             let paths = kgrl_robot_agent::sim2d::demos::write_demos(&out)
                 .with_context(|| format!("writing demonstrations to {}", out.display()))?;

@@ -87,6 +87,10 @@ pub trait Task: Send {
     fn begin_episode(&mut self, episode: u64, start: &[f64]) -> Result<EpisodeTargets, AdapterFault>;
     /// The policy's observation of the current state into `obs` (`obs_dim` entries).
     fn observe(&mut self, obs: &mut [f32]) -> Result<(), AdapterFault>;
+    /// The policy's action `ζ ∈ [−1, 1]^A` of the step about to be commanded (before
+    /// [`Task::command`]); tasks whose reward or observation uses it (insertion: `r_a` and
+    /// `ζ̃_{t−1}`) keep it. Default: ignored.
+    fn note_action(&mut self, _zeta: &[f32]) {}
     /// Sends the step's target `p_cmd` (the primitive's output, `output_dim` entries).
     fn command(&mut self, p_cmd: &[f64]) -> Result<(), AdapterFault>;
     /// Judges the step commanded last: reads the robot and scores what it did. In fixed-rate mode

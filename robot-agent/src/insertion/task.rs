@@ -1,0 +1,372 @@
+//! The insertion task over any 6-D hardware adapter (method.md §14.2): the thesis's 19-D
+//! observation, its reward, success and collision rules, and the estimated target frame.
+//!
+//! Frames: the world (robot base) `W`; the true target `T` (the port; known in simulation, taught
+//! once on a real robot); the **estimated** target `T̃` (from the vision host, or the R1 schedule
+//! of artificial estimates). The primitive lives in `T̃`: it outputs the plug-tip pose
+//! `p = [x y z a_z a_y a_x]` in `T̃`, which the task sends to the adapter as `X_WT̃ · X(p)`.
+//!
+//! Observation `q_t ∈ ℝ¹⁹` (each block scaled to order one; the thesis does not give units):
+//!
+//! | entries | what | unit |
+//! |---|---|---|
+//! | 0 | time step `t / horizon` | – |
+//! | 1..4 | tip position in `T̃` | cm |
+//! | 4..7 | Euler angles `a_z a_y a_x` in `T̃` | 0.1 rad |
+//! | 7..10 | measured force (tool frame) | 10 N |
+//! | 10..13 | measured torque (tool frame) | 0.1 N·m |
+//! | 13..19 | previous action `ζ̃_{t−1}` (`ζ̃_0 = 0`) | – |
+//!
+//! Reward `r_t = r_a + r_f + r_T`: `r_a = −0.01 ζ_tᵀζ_t`, `r_f = −0.01 f_tᵀf_t` (force in N),
+//! `r_T = +60` on success (terminal), `−50` on a collision the adapter reports (terminal). Success:
+//! the tip within `success_depth` of the true target along its `z` and `success_lateral`
+//! laterally.
+
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use super::pose::{isometry, pose6};
+use crate::task::{AdapterFault, EpisodeTargets, HardwareAdapter, RobotState, Task, TaskStep};
+use kgrl_protocol::RewardTerms;
+
+/// The R1 true target of the thesis (eq. 6.12 with Δx = 0): translation `(0.4428, 0.8496,
+/// 0.3800)` m, rotation rows `(0,1,0), (0,0,1), (1,0,0)` — the port's `z` (insertion axis, out of
+/// the port) is the world's `y`, its `y` the world's `x`.
+pub fn thesis_target() -> Isometry3<f64> {
+    let r = Rotation3::from_matrix_unchecked(Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0));
+    Isometry3::from_parts(Translation3::new(0.4428, 0.8496, 0.38), UnitQuaternion::from_rotation_matrix(&r))
+}
+
+/// The thesis's R1 covariance `Σ̃_g = diag(1e−3, 1e−4, 1e−4, 1e−6, 1e−6, 1e−6)`, world frame
+/// (m², rad²), as a row-major 6×6.
+pub fn thesis_sigma_world() -> [f64; 36] {
+    let mut s = [0.0; 36];
+    for (i, v) in [1e-3, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6].iter().enumerate() {
+        s[i * 6 + i] = *v;
+    }
+    s
+}
+
+/// The R1 offset cycle (eq. 6.12): `Δx = 0, +1, −1, +2, −2` mm along the world's `x` for
+/// training episode `k mod 5`.
+pub const R1_OFFSETS_MM: [f64; 5] = [0.0, 1.0, -1.0, 2.0, -2.0];
+
+/// A world-frame covariance of `[x y z | rotation vector]` expressed in the target frame `T` with
+/// the pose layout `[x y z a_z a_y a_x]` (small angles: `a_z, a_y, a_x ≈ ω_z, ω_y, ω_x`).
+/// `sigma` is row-major 6×6; the result too.
+pub fn covariance_in_target(target: &Isometry3<f64>, sigma: &[f64; 36]) -> [f64; 36] {
+    let r = target.rotation.to_rotation_matrix().into_inner(); // T → W
+    let s = nalgebra::SMatrix::<f64, 6, 6>::from_row_slice(sigma);
+    let mut rot = nalgebra::SMatrix::<f64, 6, 6>::zeros();
+    rot.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+    rot.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
+    let local = rot.transpose() * s * rot; // [x y z ω_x ω_y ω_z] in T
+                                           // Reorder the rotation block to [a_z a_y a_x].
+    let perm = [0, 1, 2, 5, 4, 3];
+    let mut out = [0.0; 36];
+    for i in 0..6 {
+        for j in 0..6 {
+            out[i * 6 + j] = local[(perm[i], perm[j])];
+        }
+    }
+    out
+}
+
+/// The task's constants (thesis values as defaults).
+#[derive(Debug, Clone, PartialEq)]
+pub struct InsertionRules {
+    /// Episode horizon (steps; the demonstrations' length).
+    pub horizon: usize,
+    pub action_weight: f64,
+    pub force_weight: f64,
+    pub success_reward: f64,
+    pub collision_reward: f64,
+    /// Success: `|z|` of the tip in the true target frame at most this (m)…
+    pub success_depth: f64,
+    /// … and `|x|, |y|` at most this (m).
+    pub success_lateral: f64,
+}
+
+impl Default for InsertionRules {
+    fn default() -> Self {
+        Self {
+            horizon: 400,
+            action_weight: 0.01,
+            force_weight: 0.01,
+            success_reward: 60.0,
+            collision_reward: -50.0,
+            success_depth: 0.5e-3,
+            success_lateral: 1e-3,
+        }
+    }
+}
+
+/// Where each episode's target estimate comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EstimateSchedule {
+    /// The latest [`Task::set_target_estimate`] (the vision host); the truth until one arrives.
+    Live,
+    /// R1: the truth shifted by `offsets[k mod len]` (world frame, m) in episode `k`.
+    Cycle(Vec<[f64; 3]>),
+}
+
+/// The insertion task over a 6-D adapter (the simulator, or a real arm through `external`).
+pub struct InsertionTask<A: HardwareAdapter> {
+    adapter: A,
+    pub rules: InsertionRules,
+    truth: Isometry3<f64>,
+    estimate: Isometry3<f64>,
+    live: Option<[f64; 3]>,
+    schedule: EstimateSchedule,
+    state: RobotState,
+    step: usize,
+    action: [f32; 6],
+    prev_action: [f32; 6],
+}
+
+impl<A: HardwareAdapter> InsertionTask<A> {
+    /// `truth`: the true target in the world (for success); the estimate's rotation is the
+    /// truth's (the thesis estimates translation only).
+    pub fn new(
+        adapter: A,
+        rules: InsertionRules,
+        truth: Isometry3<f64>,
+        schedule: EstimateSchedule,
+    ) -> Result<Self, String> {
+        let caps = adapter.capabilities();
+        if caps.output_dim != 6 || !caps.has_wrench {
+            return Err(format!(
+                "the insertion task needs a 6-D adapter with a force-torque sensor (got output_dim {}, wrench {})",
+                caps.output_dim, caps.has_wrench
+            ));
+        }
+        if let EstimateSchedule::Cycle(c) = &schedule {
+            if c.is_empty() || !c.iter().flatten().all(|v| v.is_finite()) {
+                return Err(format!("the estimate cycle needs finite offsets, got {c:?}"));
+            }
+        }
+        Ok(Self {
+            adapter,
+            rules,
+            truth,
+            estimate: truth,
+            live: None,
+            schedule,
+            state: RobotState::default(),
+            step: 0,
+            action: [0.0; 6],
+            prev_action: [0.0; 6],
+        })
+    }
+
+    pub fn adapter(&self) -> &A {
+        &self.adapter
+    }
+
+    /// The estimated target frame of the current episode.
+    pub fn estimate(&self) -> &Isometry3<f64> {
+        &self.estimate
+    }
+
+    /// The tip's pose in the true target frame (from the last measured state).
+    pub fn pose_in_truth(&self) -> [f64; 6] {
+        pose6(&(self.truth.inverse() * isometry(&self.state.pose)))
+    }
+
+    fn pose_in_estimate(&self) -> [f64; 6] {
+        pose6(&(self.estimate.inverse() * isometry(&self.state.pose)))
+    }
+}
+
+impl<A: HardwareAdapter> Task for InsertionTask<A> {
+    fn obs_dim(&self) -> usize {
+        19
+    }
+
+    fn output_dim(&self) -> usize {
+        6
+    }
+
+    fn horizon(&self) -> usize {
+        self.rules.horizon
+    }
+
+    fn begin_episode(&mut self, episode: u64, start: &[f64]) -> Result<EpisodeTargets, AdapterFault> {
+        let t = self.truth.translation.vector;
+        let offset = match &self.schedule {
+            EstimateSchedule::Cycle(c) => Vector3::from(c[(episode % c.len() as u64) as usize]),
+            EstimateSchedule::Live => self.live.map(|p| Vector3::from(p) - t).unwrap_or_else(Vector3::zeros),
+        };
+        self.estimate = Isometry3::from_parts(Translation3::from(t + offset), self.truth.rotation);
+        let world = pose6(&(self.estimate * isometry(start)));
+        self.adapter.reset(&world)?;
+        let _ = self.adapter.fault(); // a fault before the episode is not this episode's
+        self.state = self.adapter.read_state()?;
+        self.step = 0;
+        self.action = [0.0; 6];
+        self.prev_action = [0.0; 6];
+        let e = self.estimate.translation.vector;
+        Ok(EpisodeTargets { estimate: [e.x, e.y, e.z], truth: Some([t.x, t.y, t.z]), dims: 3 })
+    }
+
+    fn observe(&mut self, obs: &mut [f32]) -> Result<(), AdapterFault> {
+        let p = self.pose_in_estimate();
+        let w = &self.state.wrench;
+        obs[0] = (self.step as f64 / self.rules.horizon as f64) as f32;
+        for i in 0..3 {
+            obs[1 + i] = (p[i] * 100.0) as f32;
+            obs[4 + i] = (p[3 + i] * 10.0) as f32;
+            obs[7 + i] = (w[i] / 10.0) as f32;
+            obs[10 + i] = (w[3 + i] * 10.0) as f32;
+        }
+        obs[13..19].copy_from_slice(&self.prev_action);
+        Ok(())
+    }
+
+    fn note_action(&mut self, zeta: &[f32]) {
+        self.action.copy_from_slice(&zeta[..6]);
+    }
+
+    fn command(&mut self, p_cmd: &[f64]) -> Result<(), AdapterFault> {
+        let world = pose6(&(self.estimate * isometry(p_cmd)));
+        self.adapter.command(&world)
+    }
+
+    fn outcome(&mut self) -> Result<TaskStep, AdapterFault> {
+        self.step += 1;
+        self.state = self.adapter.read_state()?;
+        let collision = match self.adapter.fault() {
+            None => false,
+            Some(AdapterFault::Collision { .. }) => true,
+            Some(other) => return Err(other),
+        };
+        let t = self.pose_in_truth();
+        let success = !collision
+            && t[2].abs() <= self.rules.success_depth
+            && t[0].abs() <= self.rules.success_lateral
+            && t[1].abs() <= self.rules.success_lateral;
+        let zz: f64 = self.action.iter().map(|z| (*z as f64).powi(2)).sum();
+        let ff: f64 = self.state.wrench[..3].iter().map(|f| f * f).sum();
+        let terminal = if success {
+            self.rules.success_reward
+        } else if collision {
+            self.rules.collision_reward
+        } else {
+            0.0
+        };
+        self.prev_action = self.action;
+        let terminated = success || collision;
+        Ok(TaskStep {
+            terms: RewardTerms {
+                action: (-self.rules.action_weight * zz) as f32,
+                obstacle: 0.0,
+                force: (-self.rules.force_weight * ff) as f32,
+                terminal: terminal as f32,
+            },
+            success,
+            terminated,
+            truncated: !terminated && self.step >= self.rules.horizon,
+            in_zone: false,
+            pose: self.pose_in_estimate(),
+        })
+    }
+
+    fn set_target_estimate(&mut self, position: [f64; 3]) {
+        self.live = Some(position);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::insertion::sim::{InsertionParams, InsertionSim};
+
+    #[test]
+    fn the_thesis_target_maps_port_axes_onto_world_axes() {
+        let t = thesis_target();
+        let r = t.rotation;
+        assert!((r * Vector3::z() - Vector3::y()).norm() < 1e-12, "insertion axis = world y");
+        assert!((r * Vector3::y() - Vector3::x()).norm() < 1e-12, "port y = world x (the R1 offset)");
+        assert!((r * Vector3::x() - Vector3::z()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn the_world_covariance_rotates_into_the_target_frame() {
+        let s = covariance_in_target(&thesis_target(), &thesis_sigma_world());
+        let diag: Vec<f64> = (0..6).map(|i| s[i * 6 + i]).collect();
+        // World x (1e-3) is the port's y.
+        assert_eq!(diag, vec![1e-4, 1e-3, 1e-4, 1e-6, 1e-6, 1e-6]);
+        for i in 0..6 {
+            for j in 0..6 {
+                assert_eq!(s[i * 6 + j], s[j * 6 + i], "symmetric");
+            }
+        }
+    }
+
+    fn task(cycle: Vec<[f64; 3]>) -> InsertionTask<InsertionSim> {
+        let params = InsertionParams { port: thesis_target(), ..Default::default() };
+        let sim = InsertionSim::new(params, 0).unwrap();
+        InsertionTask::new(sim, InsertionRules::default(), thesis_target(), EstimateSchedule::Cycle(cycle))
+            .unwrap()
+    }
+
+    #[test]
+    fn the_observation_is_the_pose_in_the_estimated_frame_plus_wrench_and_last_action() {
+        let mut t = task(vec![[0.002, 0.0, 0.0]]);
+        let start = [0.0, 0.0, 0.05, 0.0, 0.0, 0.0];
+        let targets = t.begin_episode(0, &start).unwrap();
+        assert!((targets.estimate[0] - 0.4448).abs() < 1e-12 && targets.truth.unwrap()[0] == 0.4428);
+        let mut obs = [0f32; 19];
+        t.observe(&mut obs).unwrap();
+        assert_eq!(obs[0], 0.0);
+        assert!((obs[3] - 5.0).abs() < 1e-5, "z = 5 cm in the estimated frame: {obs:?}");
+        assert!(obs[1].abs() < 1e-5 && obs[2].abs() < 1e-5);
+        // In the true frame the plug is 2 mm off along the port's y (world x).
+        let truth = t.pose_in_truth();
+        assert!((truth[1] - 0.002).abs() < 1e-12, "{truth:?}");
+        t.note_action(&[0.5, 0.0, 0.0, 0.0, 0.0, -0.5]);
+        t.command(&start).unwrap();
+        let s = t.outcome().unwrap();
+        assert!((s.terms.action + 0.005).abs() < 1e-7, "r_a = −0.01·0.5 = {}", s.terms.action);
+        t.observe(&mut obs).unwrap();
+        assert!((obs[0] - 1.0 / 400.0).abs() < 1e-7);
+        assert_eq!(&obs[13..19], &[0.5, 0.0, 0.0, 0.0, 0.0, -0.5]);
+    }
+
+    #[test]
+    fn a_seated_plug_succeeds_and_a_collision_ends_the_episode_with_minus_50() {
+        let mut t = task(vec![[0.0; 3]]);
+        t.begin_episode(0, &[0.0, 0.0, 0.02, 0.0, 0.0, 0.0]).unwrap();
+        let mut last = TaskStep::default();
+        for k in 1..=80 {
+            let z = (0.02 - 0.0005 * k as f64).max(0.0);
+            t.command(&[0.0, 0.0, z, 0.0, 0.0, 0.0]).unwrap();
+            last = t.outcome().unwrap();
+            if last.terminated {
+                break;
+            }
+        }
+        assert!(last.success && last.terminated && last.terms.terminal == 60.0, "{last:?}");
+
+        let mut t = task(vec![[0.003, 0.0, 0.0]]); // 3 mm off: lands on the rim
+        t.begin_episode(0, &[0.0, 0.0, 0.014, 0.0, 0.0, 0.0]).unwrap();
+        let mut last = TaskStep::default();
+        for _ in 0..40 {
+            t.command(&[0.0, 0.0, -0.06, 0.0, 0.0, 0.0]).unwrap(); // shove 6 cm through the rim
+            last = t.outcome().unwrap();
+            if last.terminated {
+                break;
+            }
+        }
+        assert!(!last.success && last.terminated && last.terms.terminal == -50.0, "{last:?}");
+    }
+
+    #[test]
+    fn a_planar_adapter_is_refused_with_a_reason() {
+        let sim2d = crate::sim2d::Sim2d::new(Default::default(), Default::default());
+        let err =
+            InsertionTask::new(sim2d, InsertionRules::default(), thesis_target(), EstimateSchedule::Live)
+                .err()
+                .unwrap();
+        assert!(err.contains("6-D adapter"), "{err}");
+    }
+}
