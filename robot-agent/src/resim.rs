@@ -252,9 +252,10 @@ impl fmt::Display for ResimReport {
         match self.first_mismatch() {
             None => write!(
                 f,
-                "{}: {} episodes, {} steps identical (actions at every step, commanded poses at {} steps, bit for bit)",
+                "{}: {} episode{}, {} steps identical (actions at every step, commanded poses at {} steps, bit for bit)",
                 self.agent_id,
                 self.episodes.len(),
+                if self.episodes.len() == 1 { "" } else { "s" },
                 self.steps(),
                 self.commanded_checked()
             ),
@@ -636,19 +637,22 @@ pub fn resimulate(log: &AgentLog, only: Option<u64>) -> Result<ResimReport, Resi
             .collect();
         // The weights of the episode's version, in a fresh policy (version 0: none, uniform).
         let v = summary.policy_version;
-        if !policies.contains_key(&v) {
-            let mut p = PolicyMlp::untrained(od, ad);
-            if v > 0 {
-                let w = log.weights.get(&v).ok_or_else(|| ResimError::MissingWeights {
-                    episode: e,
-                    version: v,
-                    available: list(log.weights.keys()),
-                })?;
-                p.load(w).map_err(|source| ResimError::Weights { version: v, source })?;
+        let policy = match policies.entry(v) {
+            std::collections::btree_map::Entry::Occupied(p) => p.into_mut(),
+            std::collections::btree_map::Entry::Vacant(slot) => {
+                let mut p = PolicyMlp::untrained(od, ad);
+                if v > 0 {
+                    let w = log.weights.get(&v).ok_or_else(|| ResimError::MissingWeights {
+                        episode: e,
+                        version: v,
+                        available: list(log.weights.keys()),
+                    })?;
+                    p.load(w).map_err(|source| ResimError::Weights { version: v, source })?;
+                }
+                slot.insert(p)
             }
-            policies.insert(v, p);
-        }
-        control.policy = policies[&v].clone();
+        };
+        control.policy = policy.clone();
         control.set_rng_word_pos(summary.rng_word_pos);
         control.task.load(steps, poses, summary);
         let rec = control
