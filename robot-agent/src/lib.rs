@@ -3,6 +3,9 @@
 //! The lean, embedded-style robot agent of the EU-KGRL system: it evaluates LC-NS-KMP plus the
 //! current policy at a fixed control rate behind a hardware-adapter trait and streams transitions.
 //! Pure Rust (nalgebra, clarabel): no libtorch, OpenCV or ONNX Runtime in this crate.
+//!
+//! [`resim`] re-runs the control code on a logged run's inputs and checks that it reproduces the
+//! logged actions and commanded poses bit for bit (`robot-agent resim`).
 
 pub mod control;
 pub mod external;

@@ -14,6 +14,8 @@
 //! * publishes an [`AgentStatus`] every `status_every` on `<prefix>/agent/<id>/status`, with the
 //!   learner link state taken from the learner's Zenoh liveliness token (`<prefix>/learner/alive`),
 //!   not from TCP;
+//! * puts the agent's [`AgentRunConfig`] once at start on `<prefix>/agent/<id>/config` (what a
+//!   re-simulation of the run needs, [`crate::resim`]);
 //! * answers queries on `<prefix>/agent/<id>/primitive` with the agent's [`PrimitiveSummary`]
 //!   (demonstrations, reference, null trajectory, exploration bound), and puts it once at start;
 //! * declares the agent's own liveliness token `<prefix>/agent/<id>/alive`.
