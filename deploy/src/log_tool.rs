@@ -1201,13 +1201,13 @@ mod tests {
         put(&mut w, "p/agent/a0/episodes", episode("a0", 1, 4, true, 1.0));
         put(&mut w, "p/learner/policy", weights(2));
         put(&mut w, "p/agent/a0/status", status("a0", 5));
-        put(&mut w, "p/agent/a0/state", vec![4, 0xff]);
+        put(&mut w, "p/agent/a0/state", vec![PROTOCOL_VERSION as u8, 0xff]);
         put(&mut w, "p/learner/metrics", metrics(2));
         put(&mut w, "p/agent/a0/episodes", episode("a0", 2, 7, true, 2.0));
         put(&mut w, "p/learner/policy", weights(4));
         put(&mut w, "p/agent/a0/status", status("a0", 8));
         put(&mut w, "p/learner/metrics", metrics(3));
-        put(&mut w, "p/agent/a0/state", vec![4, 0xff]);
+        put(&mut w, "p/agent/a0/state", vec![PROTOCOL_VERSION as u8, 0xff]);
         w.finish(&BTreeMap::new()).unwrap();
         path
     }
