@@ -313,13 +313,21 @@ impl AgentLink {
             .declare_token(cfg.keys.agent_alive(&cfg.agent_id)?)
             .wait()
             .map_err(anyhow::Error::msg)?;
-        // The run configuration, once, before any transition (recorders listen already).
+        // The run configuration, once, before any transition (recorders listen already). A
+        // diagnostic message: refusing it stops re-simulation of this run, not the run.
         if let Some(c) = &cfg.run_config {
-            let bytes = encode(&Envelope::new(
+            match encode(&Envelope::new(
                 Header::new(cfg.agent_id.clone(), 0),
                 Body::AgentRunConfig(c.clone()),
-            ))?;
-            session.put(cfg.keys.agent_config(&cfg.agent_id)?, bytes).wait().map_err(anyhow::Error::msg)?;
+            )) {
+                Ok(bytes) => session
+                    .put(cfg.keys.agent_config(&cfg.agent_id)?, bytes)
+                    .wait()
+                    .map_err(anyhow::Error::msg)?,
+                Err(e) => {
+                    tracing::warn!("run configuration not published (no re-simulation of this run): {e}")
+                }
+            }
         }
         // The primitive summary: queryable, and one put for whoever listens already.
         let primitive_key = cfg.keys.agent_primitive(&cfg.agent_id)?;
