@@ -5,6 +5,7 @@
 //! * [`session`] — the Zenoh session flags and configuration of every binary;
 //! * [`run`] — one training run: learner + agents as OS processes over loopback Zenoh;
 //! * [`study`] — the experiment runner (methods × seeds, `--jobs`), `summary.json`;
+//! * [`insertion_study`] — the connector-insertion studies (R1, the estimate-error sweep);
 //! * [`record`] — what the launcher records (episode CSV, trajectories) and reads back;
 //! * [`mcap_log`] — MCAP logs of the Zenoh traffic (`--mcap FILE`, the launcher's `run.mcap`);
 //! * [`log_tool`] — `kgrl log`: list, summary, filter and replay of those logs;
@@ -12,6 +13,7 @@
 //! * [`stats`] — moving averages and confidence bands;
 //! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`).
 
+pub mod insertion_study;
 pub mod log_tool;
 pub mod mcap_log;
 pub mod operator;

@@ -140,6 +140,52 @@ struct ReplayArgs {
 enum Experiment {
     /// The thesis's 2-D simulation study (Fig 6.1–6.5).
     Sim(StudyArgs),
+    /// The connector-insertion studies (method.md §14.2): `r1` (artificial estimates cycling
+    /// 0, +1, −1, +2, −2 mm; Fig 6.15) or `sweep` (success against the estimate error).
+    Insertion(InsertionArgs),
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum InsertionStudy {
+    R1,
+    Sweep,
+}
+
+#[derive(Args)]
+struct InsertionArgs {
+    #[arg(long, value_enum, default_value = "r1")]
+    study: InsertionStudy,
+    #[arg(long, value_delimiter = ',', default_value = "kgrl,eu-kgrl")]
+    methods: Vec<Method>,
+    /// Number of seeds (0..N, offset by --first-seed).
+    #[arg(long, default_value_t = 5)]
+    seeds: u64,
+    #[arg(long, default_value_t = 0)]
+    first_seed: u64,
+    #[arg(long, default_value_t = 50)]
+    episodes: u64,
+    /// `r1`: the estimate offsets cycled through (mm along the world x).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_value = "0,1,-1,2,-2")]
+    offsets_mm: Vec<f64>,
+    /// `sweep`: the estimate errors (mm); each run alternates +e, −e.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.5,1,1.5,2,2.5,3")]
+    errors_mm: Vec<f64>,
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Default: results/insertion-r1 or results/insertion-sweep.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Log every run's messages to `<run>/run.mcap`.
+    #[arg(long)]
+    mcap: bool,
+    /// The learner's settings (default: the committed deploy/configs/learner-insertion.toml,
+    /// copied into the study folder).
+    #[arg(long)]
+    learner_settings: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    learner_threads: usize,
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -160,6 +206,14 @@ struct Common {
     /// files) instead of the committed ones.
     #[arg(long, value_name = "DIR|FILE", num_args = 1..)]
     demos: Vec<PathBuf>,
+    /// The agents' adapter: `sim2d` (the thesis's 2-D simulation) or `insertion` (connector
+    /// insertion; give `--learner-settings deploy/configs/learner-insertion.toml`).
+    #[arg(long, default_value = "sim2d", value_parser = ["sim2d", "insertion"])]
+    adapter: String,
+    /// More `robot-agent run` arguments for every agent, e.g. `--agent-args=--offsets-mm=2,-2`
+    /// (repeatable).
+    #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
+    agent_args: Vec<String>,
 }
 
 #[derive(Args)]
@@ -261,6 +315,36 @@ fn study(
     records: Records,
 ) -> anyhow::Result<()> {
     let bins = Binaries::locate(c.bin_dir.as_deref())?;
+    if c.adapter == "insertion" {
+        // The insertion has its own study layout and summary (R1's estimate cycle unless
+        // `--agent-args=--offsets-mm=…` says otherwise).
+        use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
+        anyhow::ensure!(c.demos.is_empty(), "--demos: the insertion uses its committed demonstrations");
+        let offsets = c
+            .agent_args
+            .iter()
+            .find_map(|a| a.strip_prefix("--offsets-mm="))
+            .map(|v| v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<Vec<_>, _>>())
+            .transpose()
+            .context("--agent-args=--offsets-mm=…: not a list of numbers")?
+            .unwrap_or_else(|| vec![0.0, 1.0, -1.0, 2.0, -2.0]);
+        let spec = InsertionStudySpec {
+            kind: InsertionStudyKind::R1 { offsets_mm: offsets },
+            methods,
+            seeds,
+            episodes,
+            jobs: jobs.max(1),
+            out: out.clone(),
+            learner_settings: c.learner_settings,
+            learner_threads: c.learner_threads.max(1),
+            command: command_line(),
+            mcap_log: records.mcap,
+        };
+        let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
+        println!("{}", serde_json::to_string_pretty(&s.methods)?);
+        println!("results in {}", out.display());
+        return Ok(());
+    }
     let spec = StudySpec {
         methods,
         seeds,
@@ -274,6 +358,8 @@ fn study(
         rerun_recording: records.rerun,
         mcap_log: records.mcap,
         demos: c.demos.iter().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())).collect(),
+        adapter: c.adapter,
+        agent_args: c.agent_args,
     };
     let s = run_study(&spec, &bins, stop_on_signal()?)?;
     print_summary(&s);
@@ -356,6 +442,51 @@ fn main() -> anyhow::Result<()> {
             anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
             let records = Records { rerun: !a.no_recording, mcap: !a.no_mcap };
             study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, records)?;
+        }
+        Cmd::Experiment { which: Experiment::Insertion(a) } => {
+            use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
+            anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
+            anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
+            let (kind, default_out) = match a.study {
+                InsertionStudy::R1 => {
+                    (InsertionStudyKind::R1 { offsets_mm: a.offsets_mm }, "results/insertion-r1")
+                }
+                InsertionStudy::Sweep => {
+                    (InsertionStudyKind::Sweep { errors_mm: a.errors_mm }, "results/insertion-sweep")
+                }
+            };
+            let out = a.out.unwrap_or_else(|| default_out.into());
+            let spec = InsertionStudySpec {
+                kind,
+                methods: a.methods,
+                seeds: (a.first_seed..a.first_seed + a.seeds).collect(),
+                episodes: a.episodes,
+                jobs: a.jobs.max(1),
+                out: out.clone(),
+                learner_settings: a.learner_settings,
+                learner_threads: a.learner_threads.max(1),
+                command: command_line(),
+                mcap_log: a.mcap,
+            };
+            let bins = Binaries::locate(a.bin_dir.as_deref())?;
+            let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
+            println!(
+                "{:<12} {:>5} {:>8} {:>14} {:>16} {:>16}",
+                "method", "seeds", "episodes", "final10 succ", "force first10", "force last10"
+            );
+            for (m, ms) in &s.methods {
+                println!(
+                    "{:<12} {:>5} {:>8} {:>14.3} {:>16.2} {:>16.2}   by offset {:?}",
+                    m,
+                    ms.seeds,
+                    ms.episodes,
+                    ms.final10_success_mean,
+                    ms.force_cost_first10_mean,
+                    ms.force_cost_last10_mean,
+                    ms.success_by_offset_mm
+                );
+            }
+            println!("results in {}", out.display());
         }
         Cmd::Experiment { which: Experiment::Sim(a) } => {
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");

@@ -63,21 +63,44 @@ type Curves = BTreeMap<String, Vec<Vec<f64>>>;
 /// Per method (display name) the runs' episode rows (one `Vec` per seed), in legend order.
 pub type StudyRows = Vec<(String, Vec<Vec<EpisodeRow>>)>;
 
-/// The four-panel learning-curve figure.
+/// One panel of a learning-curve figure: title, the value per episode, a fixed y range.
+pub type CurvePanel = (&'static str, fn(&EpisodeRow) -> f64, Option<(f64, f64)>);
+
+/// The four-panel learning-curve figure of the 2-D simulation.
 pub fn learning_curves(study: &StudyRows, path: &Path) -> anyhow::Result<()> {
-    ensure_font()?;
-    type Metric = fn(&EpisodeRow) -> f64;
-    type YRange = Option<(f64, f64)>;
-    // (title, value per episode, fixed y range)
-    let panels: [(&str, Metric, YRange); 4] = [
+    let panels: [CurvePanel; 4] = [
         ("total reward", |r| r.episode_return, None),
         ("success rate", |r| r.success as u8 as f64, Some((0.0, 1.0))),
         ("obstacle cost", |r| r.obstacle_cost, None),
         ("action cost", |r| r.action_cost, None),
     ];
-    let root = BitMapBackend::new(path, (1600, 1100)).into_drawing_area();
+    curve_figure(study, path, &panels, (2, 2))
+}
+
+/// The insertion's learning curves (thesis Fig 6.15/6.16): total reward, success rate, force
+/// cost and action cost.
+pub fn insertion_curves(study: &StudyRows, path: &Path) -> anyhow::Result<()> {
+    let panels: [CurvePanel; 4] = [
+        ("total reward", |r| r.episode_return, None),
+        ("success rate", |r| r.success as u8 as f64, Some((0.0, 1.0))),
+        ("force cost", |r| r.force_cost, None),
+        ("action cost", |r| r.action_cost, None),
+    ];
+    curve_figure(study, path, &panels, (2, 2))
+}
+
+/// Panels of moving averages (10 episodes) over episodes, mean over seeds with a 95 % band, one
+/// colour per method, on a `grid` of (rows, columns).
+pub fn curve_figure(
+    study: &StudyRows,
+    path: &Path,
+    panels: &[CurvePanel],
+    grid: (usize, usize),
+) -> anyhow::Result<()> {
+    ensure_font()?;
+    let root = BitMapBackend::new(path, (800 * grid.1 as u32, 550 * grid.0 as u32)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let areas = root.split_evenly((2, 2));
+    let areas = root.split_evenly(grid);
     for ((title, metric, range), area) in panels.iter().zip(areas.iter()) {
         let mut curves: Curves = BTreeMap::new();
         for (method, runs) in study {
@@ -91,6 +114,51 @@ pub fn learning_curves(study: &StudyRows, path: &Path) -> anyhow::Result<()> {
             .with_context(|| format!("drawing the {title} panel"))?;
     }
     root.present().map_err(|e| anyhow!("writing {}: {e}", path.display()))?;
+    Ok(())
+}
+
+/// Success against the estimate's error: per method (legend name) points `(error mm, mean,
+/// 95 % half-width)`.
+pub fn success_vs_error(
+    series: &[(String, Vec<(f64, f64, f64)>)],
+    title: &str,
+    path: &Path,
+) -> anyhow::Result<()> {
+    ensure_font()?;
+    let root = BitMapBackend::new(path, (1000, 650)).into_drawing_area();
+    de(root.fill(&WHITE))?;
+    let xmax = series.iter().flat_map(|(_, p)| p.iter().map(|q| q.0)).fold(0.0f64, f64::max).max(0.5);
+    let mut chart = de(ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(16)
+        .x_label_area_size(46)
+        .y_label_area_size(70)
+        .build_cartesian_2d(-0.1..xmax + 0.1, -0.05f64..1.05))?;
+    de(chart
+        .configure_mesh()
+        .x_desc("|estimate error| along the uncertain axis (mm)")
+        .y_desc("success rate")
+        .label_style(("sans-serif", 16))
+        .draw())?;
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let color = PALETTE[i % PALETTE.len()];
+        let upper = pts.iter().map(|&(x, m, h)| (x, (m + h).min(1.05)));
+        let lower = pts.iter().rev().map(|&(x, m, h)| (x, (m - h).max(-0.05)));
+        let poly: Vec<(f64, f64)> = upper.chain(lower).filter(|p| p.1.is_finite()).collect();
+        de(chart.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.18)))))?;
+        de(chart.draw_series(LineSeries::new(pts.iter().map(|&(x, m, _)| (x, m)), color.stroke_width(2))))?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3)));
+        de(chart.draw_series(pts.iter().map(|&(x, m, _)| Circle::new((x, m), 5, color.filled()))))?;
+    }
+    de(chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerLeft)
+        .label_font(("sans-serif", 18))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw())?;
+    de(root.present()).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 

@@ -32,9 +32,21 @@ pub struct EpisodeRow {
     pub goal_y: f64,
     pub policy_version: u64,
     pub restricted_zone_entries: u32,
+    /// Force cost `Σ r_f` (0 in the 2-D simulation).
+    pub force_cost: f64,
+    /// The target estimate the episode used, m (2-D: `z` is 0).
+    pub estimate_x: f64,
+    pub estimate_y: f64,
+    pub estimate_z: f64,
+    /// The true target's `z`, m (2-D: 0).
+    pub goal_z: f64,
 }
 
-pub const EPISODE_COLUMNS: &str = "episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,length,truncated,goal_x,goal_y,policy_version,restricted_zone_entries";
+pub const EPISODE_COLUMNS: &str = "episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,length,truncated,goal_x,goal_y,policy_version,restricted_zone_entries,force_cost,estimate_x,estimate_y,estimate_z,goal_z";
+
+/// The header of the files written before the force cost and the estimate were recorded (read
+/// with those columns as 0 / NaN).
+pub const EPISODE_COLUMNS_V1: &str = "episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,length,truncated,goal_x,goal_y,policy_version,restricted_zone_entries";
 
 impl EpisodeRow {
     pub fn from_summary(s: &EpisodeSummary) -> Self {
@@ -53,12 +65,22 @@ impl EpisodeRow {
             goal_y: goal.get(1).copied().unwrap_or(f64::NAN),
             policy_version: s.policy_version,
             restricted_zone_entries: s.restricted_zone_entries,
+            force_cost: s.force_cost,
+            estimate_x: s.target_estimate.first().copied().unwrap_or(f64::NAN),
+            estimate_y: s.target_estimate.get(1).copied().unwrap_or(f64::NAN),
+            estimate_z: s.target_estimate.get(2).copied().unwrap_or(0.0),
+            goal_z: goal.get(2).copied().unwrap_or(0.0),
         }
+    }
+
+    /// The estimate's error along the world `x` (estimate − truth), mm: the R1 offset.
+    pub fn estimate_error_x_mm(&self) -> f64 {
+        (self.estimate_x - self.goal_x) * 1e3
     }
 
     fn to_csv(&self) -> String {
         format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             self.episode,
             self.agent_id,
             self.episode_return,
@@ -71,14 +93,19 @@ impl EpisodeRow {
             self.goal_x,
             self.goal_y,
             self.policy_version,
-            self.restricted_zone_entries
+            self.restricted_zone_entries,
+            self.force_cost,
+            self.estimate_x,
+            self.estimate_y,
+            self.estimate_z,
+            self.goal_z
         )
     }
 
     fn from_csv(line: &str) -> anyhow::Result<Self> {
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        if f.len() != 13 {
-            bail!("expected 13 columns ({EPISODE_COLUMNS}), found {}", f.len());
+        if f.len() != 13 && f.len() != 18 {
+            bail!("expected 18 columns ({EPISODE_COLUMNS}) or the 13 of older files, found {}", f.len());
         }
         let num = |i: usize| -> anyhow::Result<f64> {
             f[i].parse::<f64>().with_context(|| format!("column {} `{}` is not a number", i + 1, f[i]))
@@ -106,6 +133,11 @@ impl EpisodeRow {
             restricted_zone_entries: f[12]
                 .parse()
                 .with_context(|| format!("restricted_zone_entries `{}`", f[12]))?,
+            force_cost: if f.len() > 13 { num(13)? } else { 0.0 },
+            estimate_x: if f.len() > 13 { num(14)? } else { f64::NAN },
+            estimate_y: if f.len() > 13 { num(15)? } else { f64::NAN },
+            estimate_z: if f.len() > 13 { num(16)? } else { 0.0 },
+            goal_z: if f.len() > 13 { num(17)? } else { 0.0 },
         })
     }
 }
@@ -138,7 +170,7 @@ pub fn read_episodes(path: &Path) -> anyhow::Result<Vec<EpisodeRow>> {
     for (i, line) in BufReader::new(file).lines().enumerate() {
         let line = line.with_context(|| format!("reading {}", path.display()))?;
         if i == 0 {
-            if line.trim() != EPISODE_COLUMNS {
+            if line.trim() != EPISODE_COLUMNS && line.trim() != EPISODE_COLUMNS_V1 {
                 bail!("{}: header must be `{EPISODE_COLUMNS}`, found `{line}`", path.display());
             }
             continue;
@@ -296,7 +328,23 @@ mod tests {
             goal_y: 0.09,
             policy_version: e,
             restricted_zone_entries: 0,
+            force_cost: -0.5 * e as f64,
+            estimate_x: 0.471,
+            estimate_y: 0.088,
+            estimate_z: 0.0,
+            goal_z: 0.0,
         }
+    }
+
+    #[test]
+    fn files_of_the_13_column_format_still_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episodes.csv");
+        std::fs::write(&path, format!("{EPISODE_COLUMNS_V1}\n0,a0,-1.5,1,-0.25,0,200,301,0,0.47,0.09,0,0\n"))
+            .unwrap();
+        let rows = read_episodes(&path).unwrap();
+        assert_eq!(rows.len(), 1);
+        assert!(rows[0].success && rows[0].force_cost == 0.0 && rows[0].estimate_x.is_nan());
     }
 
     #[test]
@@ -310,7 +358,7 @@ mod tests {
         drop(csv);
         assert_eq!(read_episodes(&path).unwrap(), (0..3).map(row).collect::<Vec<_>>());
         let mut text = std::fs::read_to_string(&path).unwrap();
-        text.push_str("3,a0,x,1,0,0,0,1,0,0,0,0,0\n");
+        text.push_str("3,a0,x,1,0,0,0,1,0,0,0,0,0,0,0,0,0,0\n");
         std::fs::write(&path, text).unwrap();
         let err = format!("{:#}", read_episodes(&path).unwrap_err());
         assert!(err.contains("line 5") && err.contains("`x` is not a number"), "{err}");

@@ -104,6 +104,16 @@ pub struct RunSpec {
     /// committed ones.
     #[serde(default)]
     pub demos: Vec<PathBuf>,
+    /// The agents' hardware adapter (`robot-agent run --adapter`): `sim2d` or `insertion`.
+    #[serde(default = "default_adapter")]
+    pub adapter: String,
+    /// More `robot-agent run` arguments, the same for every agent (e.g. `--offsets-mm 2`).
+    #[serde(default)]
+    pub agent_args: Vec<String>,
+}
+
+fn default_adapter() -> String {
+    "sim2d".into()
 }
 
 /// What a run produced.
@@ -348,7 +358,7 @@ pub fn run_training(
         let mut args = vec![
             "run".to_string(),
             "--adapter".into(),
-            "sim2d".into(),
+            spec.adapter.clone(),
             "--method".into(),
             spec.method.to_string(),
             "--episodes".into(),
@@ -362,6 +372,7 @@ pub fn run_training(
             args.push("--demos".into());
             args.extend(spec.demos.iter().map(|d| d.display().to_string()));
         }
+        args.extend(spec.agent_args.iter().cloned());
         args.extend(aargs.to_args());
         agents.push(Proc::spawn(&id, &bins.agent, &args, &out.join(format!("agent-{id}.log")))?);
     }

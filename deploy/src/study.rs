@@ -50,6 +50,10 @@ pub struct StudySpec {
     pub mcap_log: bool,
     /// Demonstrations for the agents' primitive (`robot-agent run --demos`); empty: committed.
     pub demos: Vec<PathBuf>,
+    /// The agents' adapter (`sim2d`, `insertion`).
+    pub adapter: String,
+    /// More `robot-agent run` arguments for every agent.
+    pub agent_args: Vec<String>,
 }
 
 /// The run folder of (method, seed).
@@ -61,18 +65,13 @@ pub fn run_dir(out: &Path, method: Method, seed: u64) -> PathBuf {
 /// the error lists them.
 pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
-    let scene = scene_from_agent(&bins.agent)?;
-    std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
-    let started = Instant::now();
-    let multi = MultiProgress::new();
-    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-        multi.set_draw_target(ProgressDrawTarget::hidden());
+    let sim2d = spec.adapter == "sim2d";
+    if sim2d {
+        let scene = scene_from_agent(&bins.agent)?;
+        std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
     }
-    let style =
-        ProgressStyle::with_template("{prefix:>22} [{bar:30}] {pos:>4}/{len} ep {elapsed_precise} {msg}")
-            .expect("valid template")
-            .progress_chars("=> ");
-    let queue: VecDeque<RunSpec> = spec
+    let started = Instant::now();
+    let runs: Vec<RunSpec> = spec
         .methods
         .iter()
         .flat_map(|&m| spec.seeds.iter().map(move |&s| (m, s)))
@@ -87,15 +86,44 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             learner_threads: spec.learner_threads,
             trajectory_episodes: 5,
             learner_start_timeout: Duration::from_secs(120),
-            rerun_scene: spec.rerun_recording.then(|| spec.out.join("scene.json")),
+            rerun_scene: (spec.rerun_recording && sim2d).then(|| spec.out.join("scene.json")),
             mcap_log: spec.mcap_log,
             demos: spec.demos.clone(),
+            adapter: spec.adapter.clone(),
+            agent_args: spec.agent_args.clone(),
         })
         .collect();
-    let queue = Arc::new(Mutex::new(queue));
+    let failures = execute_runs(runs, bins, &stop, spec.jobs);
+    let mut summary = summarize(&spec.out, &spec.methods, &spec.seeds)?;
+    summary.wall_clock_s = started.elapsed().as_secs_f64();
+    summary.command = spec.command.clone();
+    summary.jobs = spec.jobs;
+    std::fs::write(spec.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
+    if !failures.is_empty() {
+        bail!("{} run(s) failed:\n  {}", failures.len(), failures.join("\n  "));
+    }
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        bail!("stopped before the study finished; what ran is in {}", spec.out.display());
+    }
+    Ok(summary)
+}
+
+/// Runs every spec in `runs` through the real processes, `jobs` at a time, with a progress bar
+/// each; returns one line per failed run (the others go on). Stops taking new runs once `stop` is
+/// set.
+pub fn execute_runs(runs: Vec<RunSpec>, bins: &Binaries, stop: &Arc<AtomicBool>, jobs: usize) -> Vec<String> {
+    let multi = MultiProgress::new();
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        multi.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    let style =
+        ProgressStyle::with_template("{prefix:>28} [{bar:30}] {pos:>4}/{len} ep {elapsed_precise} {msg}")
+            .expect("valid template")
+            .progress_chars("=> ");
+    let queue = Arc::new(Mutex::new(VecDeque::from(runs)));
     let failures = Arc::new(Mutex::new(Vec::<String>::new()));
     std::thread::scope(|scope| {
-        for _ in 0..spec.jobs.max(1) {
+        for _ in 0..jobs.max(1) {
             let (queue, failures, stop, multi, style) =
                 (queue.clone(), failures.clone(), stop.clone(), multi.clone(), style.clone());
             scope.spawn(move || loop {
@@ -103,16 +131,22 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
                 if stop.load(std::sync::atomic::Ordering::Relaxed) {
                     break;
                 }
+                let label = run.out_dir.display().to_string();
                 let bar = multi.add(ProgressBar::new(run.episodes).with_style(style.clone()));
                 bar.set_prefix(format!("{} seed {}", run.method, run.seed));
-                tracing::info!(method = %run.method, seed = run.seed, dir = %run.out_dir.display(), "run started");
+                tracing::info!(method = %run.method, seed = run.seed, dir = %label, "run started");
                 match run_training(&run, bins, &bar, &stop) {
                     Ok(r) => {
-                        let rate = r.rows.iter().filter(|x| x.success).count() as f64 / r.rows.len().max(1) as f64;
-                        bar.finish_with_message(format!("done in {:.0} s, success {rate:.2}", r.wall_clock_s));
+                        let rate =
+                            r.rows.iter().filter(|x| x.success).count() as f64 / r.rows.len().max(1) as f64;
+                        bar.finish_with_message(format!(
+                            "done in {:.0} s, success {rate:.2}",
+                            r.wall_clock_s
+                        ));
                         tracing::info!(
                             method = %run.method,
                             seed = run.seed,
+                            dir = %label,
                             episodes = r.rows.len(),
                             success_rate = rate,
                             wall_clock_s = r.wall_clock_s,
@@ -122,25 +156,14 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
                     Err(e) => {
                         bar.abandon_with_message("failed");
                         tracing::error!("{e:#}");
-                        failures.lock().unwrap().push(format!("{} seed {}: {e:#}", run.method, run.seed));
+                        failures.lock().unwrap().push(format!("{label}: {e:#}"));
                     }
                 }
             });
         }
     });
-    let mut summary = summarize(&spec.out, &spec.methods, &spec.seeds)?;
-    summary.wall_clock_s = started.elapsed().as_secs_f64();
-    summary.command = spec.command.clone();
-    summary.jobs = spec.jobs;
-    std::fs::write(spec.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
-    let failures = failures.lock().unwrap();
-    if !failures.is_empty() {
-        bail!("{} run(s) failed:\n  {}", failures.len(), failures.join("\n  "));
-    }
-    if stop.load(std::sync::atomic::Ordering::Relaxed) {
-        bail!("stopped before the study finished; what ran is in {}", spec.out.display());
-    }
-    Ok(summary)
+    let failures = std::mem::take(&mut *failures.lock().unwrap());
+    failures
 }
 
 /// `robot-agent sim2d geometry`.

@@ -106,3 +106,159 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// Σ_E of the insertion from `--sigma-e`: 6 numbers (a diagonal) or 36 (row-major 6×6), world
+/// frame `[x y z | rotation]` in m² and rad², symmetric positive definite.
+pub fn check_sigma_e6(v: &[f64]) -> anyhow::Result<[f64; 36]> {
+    let mut s = [0.0; 36];
+    match v.len() {
+        6 => (0..6).for_each(|i| s[i * 6 + i] = v[i]),
+        36 => s.copy_from_slice(v),
+        n => anyhow::bail!("--sigma-e for the insertion needs 6 numbers (a diagonal) or 36 (6×6), got {n}"),
+    }
+    anyhow::ensure!(s.iter().all(|x| x.is_finite()), "--sigma-e: non-finite entry in {v:?}");
+    let m = nalgebra::SMatrix::<f64, 6, 6>::from_row_slice(&s);
+    let asym = (m - m.transpose()).abs().max();
+    anyhow::ensure!(
+        asym <= 1e-12 * m.abs().max(),
+        "--sigma-e is not symmetric (largest |Σ − Σᵀ| = {asym:e})"
+    );
+    anyhow::ensure!(m.cholesky().is_some(), "--sigma-e is not positive definite");
+    Ok(s)
+}
+
+/// `robot-agent run --adapter insertion`: the insertion simulator, this process, the thesis's
+/// R1 estimate cycle by default (`--offsets-mm`), or the vision host's estimates
+/// (`--target-object`, Σ_E from the first one: its position block plus `1e−6 I₃` for the angles,
+/// as the thesis's R2).
+pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
+    use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
+    use kgrl_robot_agent::insertion::task::{covariance_in_target, thesis_sigma_world};
+    use kgrl_robot_agent::link::{AgentLink, LinkConfig};
+    use kgrl_robot_agent::policy::ActMode;
+    use kgrl_robot_agent::target::TargetEstimates;
+    use std::sync::Arc;
+    use std::time::Duration;
+    use zenoh::Wait;
+
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
+    let seconds = |v: f64, flag: &str| Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"));
+    let lockstep_timeout = seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?;
+    let status_every = seconds(args.status_every_s, "--status-every-s")?;
+    let target_max_age = seconds(args.target_max_age_s, "--target-max-age-s")?;
+    let keys = args.net.key_space()?;
+    let sim_params = InsertionParams::default();
+    let cfg = LoopConfig {
+        mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
+        rate: match args.rate_hz {
+            Some(hz) if hz.is_finite() && hz > 0.0 => Rate::Fixed(hz),
+            Some(hz) => anyhow::bail!("--rate-hz must be a positive number, got {hz}"),
+            None => Rate::AsFastAsPossible,
+        },
+        weight_staleness: args.weight_staleness_s.map(|s| seconds(s, "--weight-staleness-s")).transpose()?,
+        seed: args.seed.wrapping_add(0x5eed),
+    };
+    let mut params = InsertionPrimitiveParams::default();
+    if let Some(t_s) = args.t_s {
+        anyhow::ensure!(t_s <= 400, "--t-s {t_s}: must be at most the reference length 400");
+        params.t_s = t_s;
+    }
+    if let Some(c) = args.c_mod {
+        anyhow::ensure!(c.is_finite() && c > 0.0, "--c-mod must be a positive number, got {c}");
+        params.c_mod = c;
+    }
+    let truth = thesis_target();
+    if let Some(v) = &args.sigma_e {
+        params.sigma_e = covariance_in_target(&truth, &check_sigma_e6(v)?);
+    }
+    if !args.demos.is_empty() {
+        let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
+        anyhow::ensure!(
+            set.o() == 6,
+            "--demos: the insertion needs 6-D poses [x y z a_z a_y a_x], got {} columns",
+            set.o()
+        );
+        params.demos = Some(set);
+    }
+    anyhow::ensure!(
+        !matches!(args.method, kgrl_protocol::Method::Residual | kgrl_protocol::Method::ResidualConstrained),
+        "--method {:?}: the insertion runs kgrl, eu-kgrl or eu-kgrl-corrected",
+        args.method
+    );
+    if let Some(o) = &args.offsets_mm {
+        anyhow::ensure!(
+            !o.is_empty() && o.iter().all(|d| d.is_finite() && d.abs() <= 20.0),
+            "--offsets-mm must be finite offsets within the ±20 mm constraint tube, got {o:?}"
+        );
+    }
+    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
+    let estimates = match &args.target_object {
+        Some(object) => {
+            let e = TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object)?;
+            tracing::info!("waiting for a target estimate on {}", e.key());
+            let first = e.wait_fresh(target_max_age, || false).expect("waits until one arrives");
+            let c = &first.covariance;
+            let mut world = thesis_sigma_world();
+            for i in 0..3 {
+                for j in 0..3 {
+                    world[i * 6 + j] = c[i * 6 + j];
+                }
+            }
+            params.sigma_e = covariance_in_target(&truth, &world);
+            tracing::info!("Σ_E position block from {}'s estimate of `{}`", first.camera_id, first.object_id);
+            Some(e)
+        }
+        None => None,
+    };
+    let schedule = match (&args.offsets_mm, &args.target_object) {
+        (_, Some(_)) => EstimateSchedule::Live,
+        (Some(o), None) => EstimateSchedule::Cycle(o.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect()),
+        (None, None) => EstimateSchedule::Cycle(R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect()),
+    };
+    let method = crate::primitive_method(args.method);
+    let primitive = build(method, &params, params.reference()?)
+        .context("building the insertion primitive (is Σ_E positive definite?)")?;
+    let rules = InsertionRules::default();
+    let demos = params.demo_set();
+    let gmm = params.fit(&demos)?;
+    let summary = kgrl_robot_agent::summary::primitive_summary(
+        &args.agent_id,
+        args.method,
+        &demos,
+        &gmm,
+        &primitive,
+        rules.horizon,
+        params.t_s,
+    )?;
+    let sim = InsertionSim::new(sim_params, args.seed).map_err(anyhow::Error::msg)?;
+    let task = InsertionTask::new(sim, rules, truth, schedule).map_err(anyhow::Error::msg)?;
+    let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
+    let mailbox = WeightMailbox::default();
+    let link_cfg = LinkConfig {
+        agent_id: args.agent_id.clone(),
+        keys: keys.clone(),
+        method: args.method,
+        batch_size: args.batch,
+        resend_capacity: 1 << 20,
+        resend_after: Duration::from_secs(2),
+        state_every: args.state_every,
+        status_every,
+        primitive: Some(summary),
+        start_running: !args.wait_for_start,
+        // Re-simulation (`robot-agent resim`) rebuilds the 2-D simulation's primitive only.
+        run_config: None,
+    };
+    tracing::info!(
+        "insertion: {:?}, t_s = {}, C_mod = {}, {} Hz agent / {} Hz controller",
+        args.method,
+        params.t_s,
+        params.c_mod,
+        sim_params.agent_hz,
+        sim_params.control_hz
+    );
+    let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+    let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+    crate::drive(args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
+}

@@ -122,6 +122,9 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
     let robot = match args.adapter {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
+        Adapter::Insertion => anyhow::bail!(
+            "record --adapter insertion: not available yet; the insertion's demonstrations come from `robot-agent insertion demos`"
+        ),
     };
     let limits = RecordLimits { max_speed_m_s: args.max_speed_m_s, ..RecordLimits::default() };
     let meta = DemoMeta::new(&robot, &["x", "y"], args.rate_hz, args.steps);
@@ -234,6 +237,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
                         std::thread::sleep(d);
                     }
                 }
+                Adapter::Insertion => unreachable!("refused above"),
                 Adapter::External => {
                     if let Ok((t, pose, wrench)) = reports.recv_timeout(Duration::from_millis(20)) {
                         raw.push(t, &pose, wrench);
@@ -378,6 +382,8 @@ enum Adapter {
     /// A robot controller in its own process over Zenoh (`robot-agent point-mass` is the
     /// reference one); the 2-D scene's rules are judged on the poses it reports.
     External,
+    /// The connector-insertion simulator (6-D, wrench, collisions), in this process.
+    Insertion,
 }
 
 #[derive(clap::Args)]
@@ -406,7 +412,9 @@ struct RunArgs {
     #[arg(long, default_value_t = 1.0)]
     target_max_age_s: f64,
     /// External covariance Σ_E, row-major 2×2 in m² (`xx,xy,yx,yy`); default: the simulation's
-    /// Σ_g (thesis). Must be symmetric positive definite. `--target-object` overrides it.
+    /// Σ_g (thesis). `insertion`: 6 numbers (diagonal) or 36 (6×6), world frame, m² and rad²
+    /// (default: the thesis's Σ̃_g). Must be symmetric positive definite. `--target-object`
+    /// overrides it.
     #[arg(long, value_delimiter = ',', conflicts_with = "target_object")]
     sigma_e: Option<Vec<f64>>,
     /// Fit the primitive on these demonstrations instead of the committed ones: a folder's
@@ -414,7 +422,12 @@ struct RunArgs {
     /// `.npz`).
     #[arg(long, value_name = "DIR|FILE", num_args = 1..)]
     demos: Vec<PathBuf>,
-    /// EU-KGRL switch index t_s (thesis: 284 for the simulation).
+    /// `insertion`: the estimates of the target cycle through these offsets along the world x
+    /// (mm), one per episode (default: the thesis's R1 cycle 0,1,-1,2,-2). Ignored with
+    /// `--target-object`.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    offsets_mm: Option<Vec<f64>>,
+    /// EU-KGRL switch index t_s (thesis: 284 for the simulation, 200 for the insertion).
     #[arg(long)]
     t_s: Option<usize>,
     /// EU-KGRL covariance modifier C_mod (thesis: 40).
@@ -476,7 +489,6 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
     use kgrl_robot_agent::link::{AgentLink, LinkConfig};
     use kgrl_robot_agent::policy::ActMode;
-    use kgrl_robot_agent::primitives::Method as PMethod;
     use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
     use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules, Sim2dSceneTask};
     use kgrl_robot_agent::target::{planar_covariance, TargetEstimates};
@@ -485,6 +497,9 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     use std::time::Duration;
     use zenoh::Wait;
 
+    if args.adapter == Adapter::Insertion {
+        return insertion_cli::run(&args);
+    }
     anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
     kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
     kgrl_protocol::keys::check_id(&args.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
@@ -496,7 +511,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let rate_hz = match (args.rate_hz, args.adapter) {
         (Some(hz), _) => Some(hz),
         (None, Adapter::External) => Some(100.0),
-        (None, Adapter::Sim2d) => None,
+        (None, Adapter::Sim2d | Adapter::Insertion) => None,
     };
     let cfg = LoopConfig {
         mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
@@ -559,13 +574,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         params.sigma_e = Some(sigma_e);
     }
     let geometry = Sim2dGeometry::default();
-    let method = match args.method {
-        kgrl_protocol::Method::Kgrl => PMethod::Kgrl,
-        kgrl_protocol::Method::EuKgrl => PMethod::EuKgrl,
-        kgrl_protocol::Method::EuKgrlCorrected => PMethod::EuKgrlCorrected,
-        kgrl_protocol::Method::Residual => PMethod::Residual,
-        kgrl_protocol::Method::ResidualConstrained => PMethod::ResidualConstrained,
-    };
+    let method = primitive_method(args.method);
     let primitive = build(method, &params, &geometry, reference(&params)?).context(
         "building the primitive (with a live Σ_E: is the estimate's x-y covariance positive definite?)",
     )?;
@@ -622,6 +631,19 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
+        Adapter::Insertion => unreachable!("handled by insertion_cli::run"),
+    }
+}
+
+/// The primitive's variant of a protocol method.
+fn primitive_method(m: kgrl_protocol::Method) -> kgrl_robot_agent::primitives::Method {
+    use kgrl_robot_agent::primitives::Method as PMethod;
+    match m {
+        kgrl_protocol::Method::Kgrl => PMethod::Kgrl,
+        kgrl_protocol::Method::EuKgrl => PMethod::EuKgrl,
+        kgrl_protocol::Method::EuKgrlCorrected => PMethod::EuKgrlCorrected,
+        kgrl_protocol::Method::Residual => PMethod::Residual,
+        kgrl_protocol::Method::ResidualConstrained => PMethod::ResidualConstrained,
     }
 }
 

@@ -1,0 +1,450 @@
+//! The connector-insertion studies (method.md §14.2) through the real processes: every (method,
+//! estimate setting, seed) is a full training run ([`crate::run`]) of `robot-agent run --adapter
+//! insertion` against a learner with the thesis's robot hyperparameters.
+//!
+//! * **R1** — artificial target estimates cycling through `Δx = 0, +1, −1, +2, −2` mm (eq. 6.12)
+//!   along the world `x`, the thesis's `Σ̃_g`. Layout `<out>/<method>/seed-<s>/…`.
+//! * **Sweep** — success as a function of the estimate error (the future work the thesis names):
+//!   for each error `e` the estimate alternates `+e, −e` per episode. Layout
+//!   `<out>/<method>/err-<e>mm/seed-<s>/…`.
+//!
+//! Each study writes `summary.json` (per method: `seeds`, `episodes`, `final10_success_mean`,
+//! `success_by_offset_mm`, `force_cost_first10_mean`, `force_cost_last10_mean`, …) and its figures:
+//! `learning_curves.png` (reward, success rate, force cost, action cost: moving average of 10,
+//! mean ± 95 % band over seeds, like the thesis's Fig 6.15/6.16) and, for the sweep,
+//! `success_vs_error.png`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use kgrl_protocol::Method;
+use serde::{Deserialize, Serialize};
+
+use crate::plots::{insertion_curves, success_vs_error, StudyRows};
+use crate::record::{read_episodes, EpisodeRow};
+use crate::run::{Binaries, RunJson, RunSpec};
+use crate::stats::{first_reaching, mean_ci95, moving_average, tail_mean};
+use crate::study::{execute_runs, machine};
+
+/// The learner settings of the insertion (`deploy/configs/learner-insertion.toml`), written into
+/// every study folder so a study is self-contained.
+pub const LEARNER_SETTINGS: &str = include_str!("../configs/learner-insertion.toml");
+
+/// Which insertion study.
+#[derive(Debug, Clone, PartialEq)]
+pub enum InsertionStudyKind {
+    /// The thesis's R1: one run per (method, seed) with the offset cycle.
+    R1 { offsets_mm: Vec<f64> },
+    /// Success against the estimate error: one run per (method, error, seed).
+    Sweep { errors_mm: Vec<f64> },
+}
+
+/// An insertion study.
+#[derive(Debug, Clone)]
+pub struct InsertionStudySpec {
+    pub kind: InsertionStudyKind,
+    pub methods: Vec<Method>,
+    pub seeds: Vec<u64>,
+    pub episodes: u64,
+    pub jobs: usize,
+    pub out: PathBuf,
+    /// `None`: [`LEARNER_SETTINGS`].
+    pub learner_settings: Option<PathBuf>,
+    pub learner_threads: usize,
+    pub command: String,
+    pub mcap_log: bool,
+}
+
+/// The label of an error setting (`err-1.5mm`).
+pub fn error_label(e: f64) -> String {
+    format!("err-{e}mm")
+}
+
+fn offsets_arg(offsets: &[f64]) -> String {
+    // `+ 0.0` turns −0 into 0.
+    let v: Vec<String> = offsets.iter().map(|o| (o + 0.0).to_string()).collect();
+    format!("--offsets-mm={}", v.join(","))
+}
+
+/// Every run of the study: (folder, `--offsets-mm` argument).
+fn settings(kind: &InsertionStudyKind) -> Vec<(Option<String>, String)> {
+    match kind {
+        InsertionStudyKind::R1 { offsets_mm } => vec![(None, offsets_arg(offsets_mm))],
+        InsertionStudyKind::Sweep { errors_mm } => {
+            errors_mm.iter().map(|&e| (Some(error_label(e)), offsets_arg(&[e, -e]))).collect()
+        }
+    }
+}
+
+fn run_folder(out: &Path, method: Method, label: Option<&str>, seed: u64) -> PathBuf {
+    let m = out.join(method.to_string());
+    match label {
+        Some(l) => m.join(l),
+        None => m,
+    }
+    .join(format!("seed-{seed}"))
+}
+
+/// Runs the study, then summarises it (also after failed runs: what ran is summarised).
+pub fn run_insertion_study(
+    spec: &InsertionStudySpec,
+    bins: &Binaries,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<InsertionSummary> {
+    let (InsertionStudyKind::Sweep { errors_mm } | InsertionStudyKind::R1 { offsets_mm: errors_mm }) =
+        &spec.kind;
+    {
+        anyhow::ensure!(!errors_mm.is_empty(), "the study needs at least one offset / error");
+        anyhow::ensure!(
+            errors_mm.iter().all(|e| e.is_finite() && e.abs() <= 20.0),
+            "offsets must be finite and within the ±20 mm constraint tube, got {errors_mm:?}"
+        );
+    }
+    std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
+    let settings_file = match &spec.learner_settings {
+        Some(p) => std::path::absolute(p).unwrap_or_else(|_| p.clone()),
+        None => {
+            let p = std::path::absolute(spec.out.join("learner-insertion.toml"))?;
+            std::fs::write(&p, LEARNER_SETTINGS).with_context(|| format!("writing {}", p.display()))?;
+            p
+        }
+    };
+    let started = Instant::now();
+    let mut runs = Vec::new();
+    for &method in &spec.methods {
+        for (label, offsets) in settings(&spec.kind) {
+            for &seed in &spec.seeds {
+                let tag = label.as_deref().map(|l| format!("/{}", l.replace('.', "p"))).unwrap_or_default();
+                runs.push(RunSpec {
+                    method,
+                    seed,
+                    episodes: spec.episodes,
+                    agents: 1,
+                    out_dir: run_folder(&spec.out, method, label.as_deref(), seed),
+                    prefix: format!("kgrl/insertion/{method}{tag}/s{seed}"),
+                    learner_settings: Some(settings_file.clone()),
+                    learner_threads: spec.learner_threads,
+                    trajectory_episodes: 5,
+                    learner_start_timeout: Duration::from_secs(120),
+                    rerun_scene: None,
+                    mcap_log: spec.mcap_log,
+                    demos: vec![],
+                    adapter: "insertion".into(),
+                    agent_args: vec![offsets.clone()],
+                });
+            }
+        }
+    }
+    let failures = execute_runs(runs, bins, &stop, spec.jobs);
+    let mut summary = summarize_insertion(&spec.out, &spec.kind, &spec.methods, &spec.seeds)?;
+    summary.wall_clock_s = started.elapsed().as_secs_f64();
+    summary.command = spec.command.clone();
+    summary.jobs = spec.jobs;
+    std::fs::write(spec.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
+    if !failures.is_empty() {
+        bail!("{} run(s) failed:\n  {}", failures.len(), failures.join("\n  "));
+    }
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        bail!("stopped before the study finished; what ran is in {}", spec.out.display());
+    }
+    Ok(summary)
+}
+
+/// Per method (and, in a sweep, per error): what the thesis reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct InsertionMethodSummary {
+    pub seeds: usize,
+    pub seed_list: Vec<u64>,
+    pub episodes: usize,
+    /// Success over the last 10 episodes, mean over seeds (and per seed).
+    pub final10_success_mean: f64,
+    pub final10_success_per_seed: Vec<f64>,
+    /// Success rate per estimate offset (mm, estimate − truth along the world x), over every
+    /// episode of every seed…
+    pub success_by_offset_mm: BTreeMap<String, f64>,
+    /// … and over the last 10 episodes.
+    pub success_by_offset_mm_last10: BTreeMap<String, f64>,
+    pub force_cost_first10_mean: f64,
+    pub force_cost_last10_mean: f64,
+    pub return_first10_mean: f64,
+    pub return_last10_mean: f64,
+    /// Per seed: the first episode (0-based, at least 9: a full window) at which the moving
+    /// average of 10 of the success reaches 0.9, or null.
+    pub first_episode_success_ge_0_9: Vec<Option<u64>>,
+    /// Episodes ended by a collision (terminal reward −50), over seeds.
+    pub collisions: u64,
+    pub learner_updates_per_seed: Vec<Option<u64>>,
+    /// Sum of the runs' wall-clock times, s.
+    pub wall_clock_s: f64,
+}
+
+/// `summary.json` of an insertion study.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct InsertionSummary {
+    pub study: String,
+    /// R1: per method. Sweep: per method the runs of all errors together.
+    pub methods: BTreeMap<String, InsertionMethodSummary>,
+    /// Sweep only: per method, per error label.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub by_error: BTreeMap<String, BTreeMap<String, InsertionMethodSummary>>,
+    pub wall_clock_s: f64,
+    pub jobs: usize,
+    pub command: String,
+    pub machine: String,
+}
+
+fn mean(xs: &[f64]) -> f64 {
+    if xs.is_empty() {
+        f64::NAN
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
+}
+
+fn offset_key(mm: f64) -> String {
+    // The offsets are whole tenths of a millimetre; print them without float noise.
+    let r = (mm * 10.0).round() / 10.0;
+    if r == 0.0 {
+        "0".into()
+    } else {
+        format!("{r}")
+    }
+}
+
+/// The summary of the runs found in `folders` (one per seed).
+fn summarize_runs(
+    folders: &[(u64, PathBuf)],
+) -> anyhow::Result<Option<(InsertionMethodSummary, Vec<Vec<EpisodeRow>>)>> {
+    let mut ms = InsertionMethodSummary {
+        seeds: 0,
+        seed_list: vec![],
+        episodes: 0,
+        final10_success_mean: f64::NAN,
+        final10_success_per_seed: vec![],
+        success_by_offset_mm: BTreeMap::new(),
+        success_by_offset_mm_last10: BTreeMap::new(),
+        force_cost_first10_mean: f64::NAN,
+        force_cost_last10_mean: f64::NAN,
+        return_first10_mean: f64::NAN,
+        return_last10_mean: f64::NAN,
+        first_episode_success_ge_0_9: vec![],
+        collisions: 0,
+        learner_updates_per_seed: vec![],
+        wall_clock_s: 0.0,
+    };
+    let (mut f10, mut l10, mut r10, mut rl10) = (vec![], vec![], vec![], vec![]);
+    let mut by_offset: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    let mut by_offset_last: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    let mut runs = Vec::new();
+    for (seed, dir) in folders {
+        let csv = dir.join("episodes.csv");
+        if !csv.is_file() {
+            tracing::warn!("no {}; skipped", csv.display());
+            continue;
+        }
+        let rows: Vec<EpisodeRow> = read_episodes(&csv)?.into_iter().filter(|r| r.agent_id == "a0").collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let success: Vec<f64> = rows.iter().map(|r| r.success as u8 as f64).collect();
+        let force: Vec<f64> = rows.iter().map(|r| r.force_cost).collect();
+        let ret: Vec<f64> = rows.iter().map(|r| r.episode_return).collect();
+        ms.seeds += 1;
+        ms.seed_list.push(*seed);
+        ms.episodes = ms.episodes.max(rows.len());
+        ms.final10_success_per_seed.push(tail_mean(&success, 10));
+        let ma = moving_average(&success, 10);
+        ms.first_episode_success_ge_0_9
+            .push(first_reaching(ma.get(9..).unwrap_or(&[]), 0.9).map(|i| rows[i + 9].episode));
+        ms.collisions += rows.iter().filter(|r| r.terminal_reward < -1.0).count() as u64;
+        let n10 = rows.len().min(10);
+        f10.push(mean(&force[..n10]));
+        l10.push(tail_mean(&force, 10));
+        r10.push(mean(&ret[..n10]));
+        rl10.push(tail_mean(&ret, 10));
+        let last_from = rows.len().saturating_sub(10);
+        for (i, r) in rows.iter().enumerate() {
+            let k = offset_key(r.estimate_error_x_mm());
+            let e = by_offset.entry(k.clone()).or_default();
+            e.0 += r.success as u64;
+            e.1 += 1;
+            if i >= last_from {
+                let e = by_offset_last.entry(k).or_default();
+                e.0 += r.success as u64;
+                e.1 += 1;
+            }
+        }
+        match std::fs::read(dir.join("run.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<RunJson>(&b).ok())
+        {
+            Some(j) => {
+                ms.wall_clock_s += j.wall_clock_s;
+                ms.learner_updates_per_seed.push(j.learner_updates);
+            }
+            None => ms.learner_updates_per_seed.push(None),
+        }
+        runs.push(rows);
+    }
+    if ms.seeds == 0 {
+        return Ok(None);
+    }
+    ms.final10_success_mean = mean(&ms.final10_success_per_seed);
+    ms.force_cost_first10_mean = mean(&f10);
+    ms.force_cost_last10_mean = mean(&l10);
+    ms.return_first10_mean = mean(&r10);
+    ms.return_last10_mean = mean(&rl10);
+    ms.success_by_offset_mm = by_offset.into_iter().map(|(k, (s, n))| (k, s as f64 / n as f64)).collect();
+    ms.success_by_offset_mm_last10 =
+        by_offset_last.into_iter().map(|(k, (s, n))| (k, s as f64 / n as f64)).collect();
+    Ok(Some((ms, runs)))
+}
+
+/// Reads every run of the study under `out`, writes the figures, returns the summary. Missing
+/// runs are skipped with a warning; a study without any run is an error.
+pub fn summarize_insertion(
+    out: &Path,
+    kind: &InsertionStudyKind,
+    methods: &[Method],
+    seeds: &[u64],
+) -> anyhow::Result<InsertionSummary> {
+    let mut summary = InsertionSummary {
+        study: match kind {
+            InsertionStudyKind::R1 { .. } => "insertion-r1".into(),
+            InsertionStudyKind::Sweep { .. } => "insertion-sweep".into(),
+        },
+        methods: BTreeMap::new(),
+        by_error: BTreeMap::new(),
+        wall_clock_s: 0.0,
+        jobs: 0,
+        command: String::new(),
+        machine: machine(),
+    };
+    let mut rows_by_method: StudyRows = Vec::new();
+    let mut sweep_series = Vec::new();
+    for &m in methods {
+        match kind {
+            InsertionStudyKind::R1 { .. } => {
+                let folders: Vec<(u64, PathBuf)> =
+                    seeds.iter().map(|&s| (s, run_folder(out, m, None, s))).collect();
+                if let Some((ms, runs)) = summarize_runs(&folders)? {
+                    summary.methods.insert(m.to_string(), ms);
+                    rows_by_method.push((m.to_string(), runs));
+                }
+            }
+            InsertionStudyKind::Sweep { errors_mm } => {
+                let mut all = Vec::new();
+                let mut per_error = BTreeMap::new();
+                let mut points = Vec::new();
+                for &e in errors_mm {
+                    let label = error_label(e);
+                    let folders: Vec<(u64, PathBuf)> =
+                        seeds.iter().map(|&s| (s, run_folder(out, m, Some(&label), s))).collect();
+                    if let Some((ms, _)) = summarize_runs(&folders)? {
+                        let (mean, half) = mean_ci95(&ms.final10_success_per_seed);
+                        points.push((e, mean, half));
+                        per_error.insert(label, ms);
+                    }
+                    all.extend(folders);
+                }
+                if let Some((ms, _)) = summarize_runs(&all)? {
+                    summary.methods.insert(m.to_string(), ms);
+                }
+                if !per_error.is_empty() {
+                    summary.by_error.insert(m.to_string(), per_error);
+                    sweep_series.push((m.to_string(), points));
+                }
+            }
+        }
+    }
+    if summary.methods.is_empty() {
+        bail!("no runs with an episodes.csv under {}", out.display());
+    }
+    if !rows_by_method.is_empty() {
+        insertion_curves(&rows_by_method, &out.join("learning_curves.png"))?;
+    }
+    if !sweep_series.is_empty() {
+        success_vs_error(
+            &sweep_series,
+            "insertion: success over the last 10 episodes vs estimate error (mean ± 95 % CI over seeds)",
+            &out.join("success_vs_error.png"),
+        )?;
+    }
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{EpisodeCsv, EpisodeRow};
+
+    fn row(e: u64, offset_mm: f64, success: bool, force: f64) -> EpisodeRow {
+        EpisodeRow {
+            episode: e,
+            agent_id: "a0".into(),
+            episode_return: if success { 50.0 } else { -80.0 },
+            success,
+            action_cost: -1.0,
+            obstacle_cost: 0.0,
+            terminal_reward: if success { 60.0 } else { 0.0 },
+            length: 380,
+            truncated: !success,
+            goal_x: 0.4428,
+            goal_y: 0.8496,
+            policy_version: e,
+            restricted_zone_entries: 0,
+            force_cost: force,
+            estimate_x: 0.4428 + offset_mm * 1e-3,
+            estimate_y: 0.8496,
+            estimate_z: 0.38,
+            goal_z: 0.38,
+        }
+    }
+
+    #[test]
+    fn r1_summary_counts_success_per_offset_and_force_costs() {
+        let dir = tempfile::tempdir().unwrap();
+        let cycle = [0.0, 1.0, -1.0, 2.0, -2.0];
+        for seed in 0..2u64 {
+            let run = run_folder(dir.path(), Method::Kgrl, None, seed);
+            std::fs::create_dir_all(&run).unwrap();
+            let mut csv = EpisodeCsv::create(&run.join("episodes.csv")).unwrap();
+            for e in 0..20u64 {
+                let off = cycle[(e % 5) as usize];
+                // The KGRL pattern: ±2 mm fail.
+                csv.append(&row(e, off, off.abs() < 1.5, if e < 10 { -10.0 } else { -4.0 })).unwrap();
+            }
+        }
+        let kind = InsertionStudyKind::R1 { offsets_mm: cycle.to_vec() };
+        let s = match summarize_insertion(dir.path(), &kind, &[Method::Kgrl], &[0, 1]) {
+            Ok(s) => s,
+            // Plots need a font; the numbers are what this test is about.
+            Err(e) if format!("{e:#}").contains("font") => return,
+            Err(e) => panic!("{e:#}"),
+        };
+        let k = &s.methods["kgrl"];
+        assert_eq!((k.seeds, k.episodes), (2, 20));
+        assert_eq!(k.success_by_offset_mm["0"], 1.0);
+        assert_eq!(k.success_by_offset_mm["1"], 1.0);
+        assert_eq!(k.success_by_offset_mm["-1"], 1.0);
+        assert_eq!(k.success_by_offset_mm["2"], 0.0);
+        assert_eq!(k.success_by_offset_mm["-2"], 0.0);
+        assert!((k.final10_success_mean - 0.6).abs() < 1e-12);
+        assert_eq!((k.force_cost_first10_mean, k.force_cost_last10_mean), (-10.0, -4.0));
+        assert_eq!(k.first_episode_success_ge_0_9, vec![None, None]);
+        assert!(dir.path().join("learning_curves.png").is_file());
+    }
+
+    #[test]
+    fn sweep_runs_alternate_plus_and_minus_the_error() {
+        let s = settings(&InsertionStudyKind::Sweep { errors_mm: vec![0.0, 1.5] });
+        assert_eq!(s[0], (Some("err-0mm".into()), "--offsets-mm=0,0".into()));
+        assert_eq!(s[1], (Some("err-1.5mm".into()), "--offsets-mm=1.5,-1.5".into()));
+        assert_eq!(offset_key(2.0000000000000018), "2");
+        assert_eq!(offset_key(-0.0000000001), "0");
+    }
+}

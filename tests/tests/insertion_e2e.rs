@@ -1,0 +1,163 @@
+//! The connector insertion end to end: `kgrl experiment insertion --study r1` starts a real
+//! learner (19-D observation, 6-D action) and a real `robot-agent run --adapter insertion` as
+//! separate processes over Zenoh, with the thesis's R1 estimate cycle.
+//!
+//! KGRL's exploration bound is micrometres, so whatever its (barely trained) policy does, its
+//! plug follows the null trajectory: the ±1 mm episodes are caught by the chamfer and seat, the
+//! ±2 mm ones jam on the rim with a force cost — the thesis's three-successes-two-failures
+//! pattern. EU-KGRL's commanded poses move millimetres off the null trajectory after `t_s`, along
+//! the port's `y` (world `x`) only.
+//!
+//! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`) in the target folder.
+
+use kgrl_tests::bin;
+use std::path::Path;
+use std::process::Command;
+
+fn csv(path: &Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap_or(f64::NAN)).collect())
+        .collect()
+}
+
+fn small_settings(dir: &Path) -> std::path::PathBuf {
+    let p = dir.join("learner-insertion.toml");
+    std::fs::write(
+        &p,
+        "[env]\nobs_dim = 19\nact_dim = 6\n[tqc]\npreset = \"thesis-robot\"\nnet_arch = [32, 32]\nbatch_size = 32\ngradient_steps = 1\n",
+    )
+    .unwrap();
+    p
+}
+
+fn run_r1(out: &Path, settings: &Path, methods: &str) {
+    let status = Command::new(bin("kgrl"))
+        .args([
+            "experiment",
+            "insertion",
+            "--study",
+            "r1",
+            "--methods",
+            methods,
+            "--seeds",
+            "1",
+            "--episodes",
+            "5",
+        ])
+        .arg("--out")
+        .arg(out)
+        .arg("--learner-settings")
+        .arg(settings)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .status()
+        .unwrap();
+    assert!(status.success(), "kgrl experiment insertion exited with {status}");
+}
+
+#[test]
+fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = small_settings(tmp.path());
+    let out = tmp.path().join("r1");
+    run_r1(&out, &settings, "kgrl,eu-kgrl");
+
+    // episodes.csv: episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,
+    // length,truncated,goal_x,goal_y,policy_version,zone,force_cost,estimate_x,estimate_y,
+    // estimate_z,goal_z
+    let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));
+    assert_eq!(kgrl.len(), 5, "{kgrl:?}");
+    let offsets: Vec<f64> = kgrl.iter().map(|r| ((r[14] - r[9]) * 1e4).round() / 10.0).collect();
+    assert_eq!(offsets, vec![0.0, 1.0, -1.0, 2.0, -2.0], "the R1 cycle (eq. 6.12) along the world x");
+    let success: Vec<f64> = kgrl.iter().map(|r| r[3]).collect();
+    assert_eq!(success, vec![1.0, 1.0, 1.0, 0.0, 0.0], "KGRL: 0 and ±1 mm seat, ±2 mm jam");
+    for r in &kgrl {
+        assert_eq!(r[6], if r[3] == 1.0 { 60.0 } else { 0.0 }, "terminal reward {r:?}");
+        assert!(r[13] < 0.0, "every episode has a force cost: {r:?}");
+    }
+    assert!(kgrl[3][13] < 10.0 * kgrl[0][13], "jamming costs force: {} vs {}", kgrl[3][13], kgrl[0][13]);
+    assert_eq!((kgrl[3][7], kgrl[3][8]), (400.0, 1.0), "a jam runs to the horizon (truncated)");
+
+    // Commanded poses against the null trajectory (trajectories.csv: episode,step,x,y,cmd_x,cmd_y;
+    // null_trajectory.csv: step,x,y), after t_s = 200.
+    let deviation = |method: &str| {
+        let run = out.join(method).join("seed-0");
+        let null = csv(&run.join("null_trajectory.csv"));
+        assert_eq!(null.len(), 400);
+        let (mut dx, mut dy) = (0.0f64, 0.0f64);
+        for p in csv(&run.join("trajectories.csv")) {
+            let step = p[1] as usize;
+            if step > 200 {
+                assert_eq!(null[step - 1][0] as usize, step);
+                dx = dx.max((p[4] - null[step - 1][1]).abs());
+                dy = dy.max((p[5] - null[step - 1][2]).abs());
+            }
+        }
+        (dx, dy)
+    };
+    let (kx, ky) = deviation("kgrl");
+    assert!(kx < 5e-5 && ky < 5e-5, "KGRL stays on its null trajectory: {kx} {ky} m");
+    let (ex, ey) = deviation("eu-kgrl");
+    assert!(ey > 1e-3, "EU-KGRL explores millimetres along the uncertain axis: {ey} m");
+    assert!(ey < 0.0040 && ex < 0.0005, "within its exploration bound (3.6 / 0.36 mm): {ex} {ey}");
+
+    // The summary the issue names, per method.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let k = &summary["methods"]["kgrl"];
+    assert_eq!(k["seeds"], 1);
+    assert_eq!(k["episodes"], 5);
+    assert_eq!(k["final10_success_mean"].as_f64(), Some(0.6));
+    for (off, want) in [("0", 1.0), ("1", 1.0), ("-1", 1.0), ("2", 0.0), ("-2", 0.0)] {
+        assert_eq!(k["success_by_offset_mm"][off].as_f64(), Some(want), "offset {off}: {k}");
+    }
+    assert!(k["force_cost_first10_mean"].as_f64().unwrap() < 0.0);
+    assert!(k["force_cost_last10_mean"].as_f64().unwrap() < 0.0);
+    assert_eq!(summary["methods"]["eu-kgrl"]["episodes"], 5, "{summary}");
+    let png = std::fs::read(out.join("learning_curves.png")).unwrap();
+    assert!(png.len() > 1000 && png.starts_with(b"\x89PNG"), "learning curves drawn");
+}
+
+#[test]
+fn bad_insertion_flags_are_named() {
+    let out = Command::new(bin("robot-agent"))
+        .args(["run", "--adapter", "insertion", "--sigma-e", "1e-3,1e-4", "--episodes", "1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("6 numbers (a diagonal) or 36"), "{err}");
+    let out = Command::new(bin("robot-agent"))
+        .args([
+            "run",
+            "--adapter",
+            "insertion",
+            "--sigma-e",
+            "1e-3,1e-4,-1e-4,1e-6,1e-6,1e-6",
+            "--episodes",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not positive definite"));
+    let out = Command::new(bin("robot-agent"))
+        .args(["run", "--adapter", "insertion", "--method", "residual", "--episodes", "1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("kgrl, eu-kgrl or eu-kgrl-corrected"));
+    let out = Command::new(bin("kgrl"))
+        .args(["experiment", "insertion", "--offsets-mm", "0,25", "--seeds", "1", "--episodes", "1"])
+        .arg("--out")
+        .arg(tempfile::tempdir().unwrap().path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("±20 mm"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
