@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::plots::{insertion_curves, success_vs_error, StudyRows};
 use crate::record::{read_episodes, EpisodeRow};
 use crate::run::{Binaries, RunJson, RunSpec};
-use crate::stats::{first_reaching, mean_ci95, moving_average, tail_mean};
+use crate::stats::{first_reaching, mean, mean_ci95, moving_average, tail_mean};
 use crate::study::{execute_runs, machine};
 
 /// The learner settings of the insertion (`deploy/configs/learner-insertion.toml`), written into
@@ -195,14 +195,6 @@ pub struct InsertionSummary {
     pub jobs: usize,
     pub command: String,
     pub machine: String,
-}
-
-fn mean(xs: &[f64]) -> f64 {
-    if xs.is_empty() {
-        f64::NAN
-    } else {
-        xs.iter().sum::<f64>() / xs.len() as f64
-    }
 }
 
 fn offset_key(mm: f64) -> String {

@@ -32,6 +32,15 @@ pub fn t_975(df: usize) -> f64 {
     }
 }
 
+/// Mean of `xs` (NaN when empty).
+pub fn mean(xs: &[f64]) -> f64 {
+    if xs.is_empty() {
+        f64::NAN
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
+}
+
 /// Mean of `values` and the half-width of its 95 % confidence interval (0 for a single value).
 pub fn mean_ci95(values: &[f64]) -> (f64, f64) {
     let n = values.len();

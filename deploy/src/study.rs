@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::plots::{exploration, learning_curves, ExplorationPanel, StudyRows};
 use crate::record::{read_episodes, read_points, EpisodeRow, Scene, Trajectories};
 use crate::run::{run_training, Binaries, RunJson, RunSpec};
-use crate::stats::{first_reaching, moving_average, tail_mean};
+use crate::stats::{first_reaching, mean, moving_average, tail_mean};
 
 /// A study: methods × seeds, each a run of `episodes` episodes.
 #[derive(Debug, Clone)]
@@ -226,14 +226,6 @@ pub fn machine() -> String {
         .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
     format!("{cores} cores, {cpu}")
-}
-
-fn mean(xs: &[f64]) -> f64 {
-    if xs.is_empty() {
-        f64::NAN
-    } else {
-        xs.iter().sum::<f64>() / xs.len() as f64
-    }
 }
 
 /// Reads every run of `methods × seeds` under `out`, writes the figures, returns the summary

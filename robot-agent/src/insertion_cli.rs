@@ -132,33 +132,17 @@ pub fn check_sigma_e6(v: &[f64]) -> anyhow::Result<[f64; 36]> {
 /// (`--target-object`, Σ_E from the first one: its position block plus `1e−6 I₃` for the angles,
 /// as the thesis's R2).
 pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
-    use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
+    use kgrl_robot_agent::control::{ControlLoop, WeightMailbox};
     use kgrl_robot_agent::insertion::task::{covariance_in_target, thesis_sigma_world};
-    use kgrl_robot_agent::link::{AgentLink, LinkConfig};
-    use kgrl_robot_agent::policy::ActMode;
+    use kgrl_robot_agent::link::AgentLink;
     use kgrl_robot_agent::target::TargetEstimates;
     use std::sync::Arc;
-    use std::time::Duration;
     use zenoh::Wait;
 
-    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
-    kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
-    let seconds = |v: f64, flag: &str| Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"));
-    let lockstep_timeout = seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?;
-    let status_every = seconds(args.status_every_s, "--status-every-s")?;
-    let target_max_age = seconds(args.target_max_age_s, "--target-max-age-s")?;
+    let crate::RunTimes { lockstep_timeout, status_every, target_max_age } = crate::run_times(args)?;
     let keys = args.net.key_space()?;
     let sim_params = InsertionParams::default();
-    let cfg = LoopConfig {
-        mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
-        rate: match args.rate_hz {
-            Some(hz) if hz.is_finite() && hz > 0.0 => Rate::Fixed(hz),
-            Some(hz) => anyhow::bail!("--rate-hz must be a positive number, got {hz}"),
-            None => Rate::AsFastAsPossible,
-        },
-        weight_staleness: args.weight_staleness_s.map(|s| seconds(s, "--weight-staleness-s")).transpose()?,
-        seed: args.seed.wrapping_add(0x5eed),
-    };
+    let cfg = crate::loop_config(args, args.rate_hz)?;
     let mut params = InsertionPrimitiveParams::default();
     if let Some(t_s) = args.t_s {
         anyhow::ensure!(t_s <= 400, "--t-s {t_s}: must be at most the reference length 400");
@@ -236,20 +220,9 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let task = InsertionTask::new(sim, rules, truth, schedule).map_err(anyhow::Error::msg)?;
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();
-    let link_cfg = LinkConfig {
-        agent_id: args.agent_id.clone(),
-        keys: keys.clone(),
-        method: args.method,
-        batch_size: args.batch,
-        resend_capacity: 1 << 20,
-        resend_after: Duration::from_secs(2),
-        state_every: args.state_every,
-        status_every,
-        primitive: Some(summary),
-        start_running: !args.wait_for_start,
-        // Re-simulation (`robot-agent resim`) rebuilds the 2-D simulation's primitive only.
-        run_config: None,
-    };
+    // Re-simulation (`robot-agent resim`) rebuilds the 2-D simulation's primitive only: no run
+    // configuration for it.
+    let link_cfg = crate::link_config(args, &keys, status_every, summary);
     tracing::info!(
         "insertion: {:?}, t_s = {}, C_mod = {}, {} Hz agent / {} Hz controller",
         args.method,

@@ -485,44 +485,28 @@ struct RunArgs {
 }
 
 fn run(args: RunArgs) -> anyhow::Result<()> {
-    use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
+    use kgrl_robot_agent::control::{ControlLoop, WeightMailbox};
     use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
     use kgrl_robot_agent::link::{AgentLink, LinkConfig};
-    use kgrl_robot_agent::policy::ActMode;
     use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
     use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules, Sim2dSceneTask};
     use kgrl_robot_agent::target::{planar_covariance, TargetEstimates};
     use kgrl_robot_agent::task::Sim2dTask;
     use std::sync::Arc;
-    use std::time::Duration;
     use zenoh::Wait;
 
     if args.adapter == Adapter::Insertion {
         return insertion_cli::run(&args);
     }
-    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
-    kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
     kgrl_protocol::keys::check_id(&args.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
-    let seconds = |v: f64, flag: &str| Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"));
-    let lockstep_timeout = seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?;
-    let status_every = seconds(args.status_every_s, "--status-every-s")?;
-    let target_max_age = seconds(args.target_max_age_s, "--target-max-age-s")?;
+    let RunTimes { lockstep_timeout, status_every, target_max_age } = run_times(&args)?;
     let keys = args.net.key_space()?;
     let rate_hz = match (args.rate_hz, args.adapter) {
         (Some(hz), _) => Some(hz),
         (None, Adapter::External) => Some(100.0),
         (None, Adapter::Sim2d | Adapter::Insertion) => None,
     };
-    let cfg = LoopConfig {
-        mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
-        rate: match rate_hz {
-            Some(hz) if hz.is_finite() && hz > 0.0 => Rate::Fixed(hz),
-            Some(hz) => anyhow::bail!("--rate-hz must be a positive number, got {hz}"),
-            None => Rate::AsFastAsPossible,
-        },
-        weight_staleness: args.weight_staleness_s.map(|s| seconds(s, "--weight-staleness-s")).transpose()?,
-        seed: args.seed.wrapping_add(0x5eed),
-    };
+    let cfg = loop_config(&args, rate_hz)?;
     let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
     // `--mcap FILE`: everything under the prefix, finished when this function returns.
     let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
@@ -582,19 +566,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let summary = primitive_summary(&args.agent_id, args.method, &params, &primitive, rules.horizon)?;
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();
-    let link_cfg = LinkConfig {
-        agent_id: args.agent_id.clone(),
-        keys: keys.clone(),
-        method: args.method,
-        batch_size: args.batch,
-        resend_capacity: 1 << 20,
-        resend_after: Duration::from_secs(2),
-        state_every: args.state_every,
-        status_every,
-        primitive: Some(summary),
-        start_running: !args.wait_for_start,
-        run_config: None,
-    };
+    let link_cfg = link_config(&args, &keys, status_every, summary);
     // What a re-simulation of this run needs (`robot-agent resim`), put once by the link.
     let adapter_name = clap::ValueEnum::to_possible_value(&args.adapter)
         .map(|v| v.get_name().to_owned())
@@ -632,6 +604,72 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
         Adapter::Insertion => unreachable!("handled by insertion_cli::run"),
+    }
+}
+
+/// The durations of `robot-agent run`'s flags, checked.
+struct RunTimes {
+    lockstep_timeout: std::time::Duration,
+    status_every: std::time::Duration,
+    target_max_age: std::time::Duration,
+}
+
+/// A flag's seconds as a `Duration` (the error names the flag).
+fn seconds(v: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
+    std::time::Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"))
+}
+
+/// Checks the flags every adapter shares (batch, agent id) and returns the durations.
+fn run_times(args: &RunArgs) -> anyhow::Result<RunTimes> {
+    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
+    kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
+    Ok(RunTimes {
+        lockstep_timeout: seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?,
+        status_every: seconds(args.status_every_s, "--status-every-s")?,
+        target_max_age: seconds(args.target_max_age_s, "--target-max-age-s")?,
+    })
+}
+
+/// The control loop's configuration from the flags (`rate_hz`: the fixed rate, or `None` for as
+/// fast as possible).
+fn loop_config(
+    args: &RunArgs,
+    rate_hz: Option<f64>,
+) -> anyhow::Result<kgrl_robot_agent::control::LoopConfig> {
+    use kgrl_robot_agent::control::{LoopConfig, Rate};
+    use kgrl_robot_agent::policy::ActMode;
+    Ok(LoopConfig {
+        mode: if args.eval { ActMode::Deterministic } else { ActMode::Stochastic },
+        rate: match rate_hz {
+            Some(hz) if hz.is_finite() && hz > 0.0 => Rate::Fixed(hz),
+            Some(hz) => anyhow::bail!("--rate-hz must be a positive number, got {hz}"),
+            None => Rate::AsFastAsPossible,
+        },
+        weight_staleness: args.weight_staleness_s.map(|s| seconds(s, "--weight-staleness-s")).transpose()?,
+        seed: args.seed.wrapping_add(0x5eed),
+    })
+}
+
+/// The network link's configuration from the flags, serving `summary` (no run configuration:
+/// the caller adds the one re-simulation needs where it has one).
+fn link_config(
+    args: &RunArgs,
+    keys: &kgrl_protocol::KeySpace,
+    status_every: std::time::Duration,
+    summary: kgrl_protocol::PrimitiveSummary,
+) -> kgrl_robot_agent::link::LinkConfig {
+    kgrl_robot_agent::link::LinkConfig {
+        agent_id: args.agent_id.clone(),
+        keys: keys.clone(),
+        method: args.method,
+        batch_size: args.batch,
+        resend_capacity: 1 << 20,
+        resend_after: std::time::Duration::from_secs(2),
+        state_every: args.state_every,
+        status_every,
+        primitive: Some(summary),
+        start_running: !args.wait_for_start,
+        run_config: None,
     }
 }
 

@@ -249,6 +249,16 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_insertion_settings_are_the_thesis_robot_on_19_by_6() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/learner-insertion.toml");
+        let c = ServiceConfig::from_file(Path::new(path)).unwrap();
+        assert_eq!(c.tqc, TqcConfig::thesis_robot());
+        let spec = c.env.spec().unwrap();
+        assert_eq!((spec.obs_dim, spec.act_dim), (19, 6));
+        assert_eq!(spec.action_low, vec![-1.0; 6]);
+    }
+
+    #[test]
     fn tqc_keys_override_the_preset() {
         let c = ServiceConfig::from_toml(
             "[tqc]\nlearning_starts = 50\nbatch_size = 32\nthreads = 1\n[publish]\nevery_updates = 16\n",

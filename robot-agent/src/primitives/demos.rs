@@ -39,6 +39,30 @@ fn io_err(file: &Path, e: std::io::Error) -> PrimitiveError {
 }
 
 impl DemoSet {
+    /// Demonstrations compiled into the binary (`include_str!` of committed CSV files with a
+    /// header line, all numeric, the same columns each), labelled `label`. Panics on bad data:
+    /// the files are part of the source and tested.
+    pub fn committed_csv(texts: &[&str], label: &str) -> Self {
+        let arrays = texts
+            .iter()
+            .map(|text| {
+                let rows: Vec<Vec<f64>> = text
+                    .lines()
+                    .skip(1)
+                    .filter(|l| !l.trim().is_empty())
+                    .map(|l| {
+                        l.split(',')
+                            .map(|v| v.trim().parse::<f64>().expect("committed demo is numeric"))
+                            .collect()
+                    })
+                    .collect();
+                let cols = rows.first().map_or(0, Vec::len);
+                DMatrix::from_fn(rows.len(), cols, |i, j| rows[i][j])
+            })
+            .collect();
+        Self::from_arrays(arrays, label).expect("committed demos are valid")
+    }
+
     /// Loads every file (format by extension: `.csv`, `.json`, `.npy`, `.npz`) and validates.
     pub fn load<P: AsRef<Path>>(paths: &[P]) -> Result<Self> {
         let mut demos = Vec::new();

@@ -84,23 +84,7 @@ impl Default for Sim2dPrimitiveParams {
 
 /// Parses the committed CSV demonstrations.
 pub fn committed_demos() -> DemoSet {
-    let arrays = DEMO_CSV
-        .iter()
-        .map(|text| {
-            let rows: Vec<Vec<f64>> = text
-                .lines()
-                .skip(1)
-                .filter(|l| !l.trim().is_empty())
-                .map(|l| {
-                    l.split(',')
-                        .map(|v| v.trim().parse::<f64>().expect("committed demo is numeric"))
-                        .collect()
-                })
-                .collect();
-            DMatrix::from_fn(rows.len(), 3, |i, j| rows[i][j])
-        })
-        .collect();
-    DemoSet::from_arrays(arrays, "robot-agent/data/sim2d").expect("committed demos are valid")
+    DemoSet::committed_csv(&DEMO_CSV, "robot-agent/data/sim2d")
 }
 
 impl Sim2dPrimitiveParams {
