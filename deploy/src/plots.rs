@@ -117,10 +117,13 @@ pub fn curve_figure(
     Ok(())
 }
 
-/// Success against the estimate's error: per method (legend name) points `(error mm, mean,
-/// 95 % half-width)`.
+/// One method's curve of [`success_vs_error`]: legend name and points `(error mm, mean, 95 %
+/// half-width)`.
+pub type ErrorSeries = (String, Vec<(f64, f64, f64)>);
+
+/// Success against the estimate's error, one curve per method.
 pub fn success_vs_error(
-    series: &[(String, Vec<(f64, f64, f64)>)],
+    series: &[ErrorSeries],
     title: &str,
     path: &Path,
 ) -> anyhow::Result<()> {

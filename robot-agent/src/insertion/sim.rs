@@ -435,8 +435,8 @@ mod tests {
         let start = pose6(&(sim.port * Isometry3::translation(0.001, -0.002, 0.05)));
         sim.reset(&start).unwrap();
         let s = sim.read_state().unwrap();
-        for i in 0..6 {
-            assert!((s.pose[i] - start[i]).abs() < 1e-12, "{i}");
+        for (i, (got, want)) in s.pose.iter().zip(&start).enumerate() {
+            assert!((got - want).abs() < 1e-12, "{i}");
         }
         assert!(s.wrench.iter().all(|v| v.abs() < 0.05), "free: noise only {:?}", s.wrench);
         assert!(sim.command(&[f64::NAN; 6]).is_err());
