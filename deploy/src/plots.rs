@@ -122,11 +122,7 @@ pub fn curve_figure(
 pub type ErrorSeries = (String, Vec<(f64, f64, f64)>);
 
 /// Success against the estimate's error, one curve per method.
-pub fn success_vs_error(
-    series: &[ErrorSeries],
-    title: &str,
-    path: &Path,
-) -> anyhow::Result<()> {
+pub fn success_vs_error(series: &[ErrorSeries], title: &str, path: &Path) -> anyhow::Result<()> {
     ensure_font()?;
     let root = BitMapBackend::new(path, (1000, 650)).into_drawing_area();
     de(root.fill(&WHITE))?;
