@@ -270,10 +270,7 @@ fn summarize_runs(
                 e.1 += 1;
             }
         }
-        match std::fs::read(dir.join("run.json"))
-            .ok()
-            .and_then(|b| serde_json::from_slice::<RunJson>(&b).ok())
-        {
+        match RunJson::read(dir) {
             Some(j) => {
                 ms.wall_clock_s += j.wall_clock_s;
                 ms.learner_updates_per_seed.push(j.learner_updates);

@@ -481,6 +481,13 @@ pub struct RunJson {
     pub t_s: Option<u32>,
 }
 
+impl RunJson {
+    /// The `run.json` in run folder `dir`, if there is a readable one.
+    pub fn read(dir: &Path) -> Option<Self> {
+        std::fs::read(dir.join("run.json")).ok().and_then(|b| serde_json::from_slice(&b).ok())
+    }
+}
+
 impl From<&RunResult> for RunJson {
     fn from(r: &RunResult) -> Self {
         RunJson {

@@ -284,10 +284,7 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
             act.push(tail_mean(&f(|r| r.action_cost), 50));
             obs10.push(mean(&f(|r| r.obstacle_cost)[..rows.len().min(10)]));
             suc10.push(mean(&success[..rows.len().min(10)]));
-            match std::fs::read(dir.join("run.json"))
-                .ok()
-                .and_then(|b| serde_json::from_slice::<RunJson>(&b).ok())
-            {
+            match RunJson::read(&dir) {
                 Some(j) => {
                     ms.wall_clock_s += j.wall_clock_s;
                     ms.learner_updates_per_seed.push(j.learner_updates);
@@ -323,11 +320,7 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
         let dir = run_dir(out, m, seed);
         let traj = Trajectories::read(&dir.join("trajectories.csv")).unwrap_or_default();
         let null = read_points(&dir.join("null_trajectory.csv")).unwrap_or_default();
-        let t_s = std::fs::read(dir.join("run.json"))
-            .ok()
-            .and_then(|b| serde_json::from_slice::<RunJson>(&b).ok())
-            .and_then(|j| j.t_s)
-            .map_or(scene.t_s, |t| t as usize);
+        let t_s = RunJson::read(&dir).and_then(|j| j.t_s).map_or(scene.t_s, |t| t as usize);
         let rows = &runs[0];
         let n = rows.len() as u64;
         let first: Vec<u64> = (0..n.min(5)).collect();
