@@ -28,7 +28,7 @@ use crate::plots::{insertion_curves, success_vs_error, StudyRows};
 use crate::record::{read_episodes, EpisodeRow};
 use crate::run::{Binaries, RunJson, RunSpec};
 use crate::stats::{first_reaching, mean, mean_ci95, moving_average, tail_mean};
-use crate::study::{execute_runs, machine};
+use crate::study::{execute_runs, finish_study, machine};
 
 /// The learner settings of the insertion (`deploy/configs/learner-insertion.toml`), written into
 /// every study folder so a study is self-contained.
@@ -144,13 +144,7 @@ pub fn run_insertion_study(
     summary.wall_clock_s = started.elapsed().as_secs_f64();
     summary.command = spec.command.clone();
     summary.jobs = spec.jobs;
-    std::fs::write(spec.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
-    if !failures.is_empty() {
-        bail!("{} run(s) failed:\n  {}", failures.len(), failures.join("\n  "));
-    }
-    if stop.load(std::sync::atomic::Ordering::Relaxed) {
-        bail!("stopped before the study finished; what ran is in {}", spec.out.display());
-    }
+    finish_study(&spec.out, &summary, &failures, &stop)?;
     Ok(summary)
 }
 

@@ -98,14 +98,26 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
     summary.wall_clock_s = started.elapsed().as_secs_f64();
     summary.command = spec.command.clone();
     summary.jobs = spec.jobs;
-    std::fs::write(spec.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
+    finish_study(&spec.out, &summary, &failures, &stop)?;
+    Ok(summary)
+}
+
+/// Writes a study's `summary.json` into `out`, then turns failed runs or an early stop into the
+/// study's error (what ran stays on disk and in the summary).
+pub fn finish_study(
+    out: &Path,
+    summary: &impl Serialize,
+    failures: &[String],
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
+    std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(summary)?)?;
     if !failures.is_empty() {
         bail!("{} run(s) failed:\n  {}", failures.len(), failures.join("\n  "));
     }
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
-        bail!("stopped before the study finished; what ran is in {}", spec.out.display());
+        bail!("stopped before the study finished; what ran is in {}", out.display());
     }
-    Ok(summary)
+    Ok(())
 }
 
 /// Runs every spec in `runs` through the real processes, `jobs` at a time, with a progress bar
