@@ -4,6 +4,12 @@
 //!
 //! * **R1** — artificial target estimates cycling through `Δx = 0, +1, −1, +2, −2` mm (eq. 6.12)
 //!   along the world `x`, the thesis's `Σ̃_g`. Layout `<out>/<method>/seed-<s>/…`.
+//! * **R2** — target estimates from a vision host's synthetic camera (`vision` with
+//!   [`VISION_CONFIG`]: the port's housing seen 0.63 m away as the thesis's RealSense saw it).
+//!   EU-KGRL's agent asks for an estimate over 50 frames before training (`Σ_g` for
+//!   `Σ̃_g = blockdiag(Σ_g, 10⁻⁶ I₃)`, and the bias correction aligning their mean to the true
+//!   target) and takes a new estimate from a new frame every episode; KGRL then trains on the
+//!   estimates EU-KGRL logged, seed by seed (`--estimates-from`). Layout as R1.
 //! * **Sweep** — success as a function of the estimate error (the future work the thesis names):
 //!   for each error `e` the estimate alternates `+e, −e` per episode. Layout
 //!   `<out>/<method>/err-<e>mm/seed-<s>/…`.
@@ -34,6 +40,14 @@ use crate::study::{execute_runs, finish_study, machine};
 /// every study folder so a study is self-contained.
 pub const LEARNER_SETTINGS: &str = include_str!("../configs/learner-insertion.toml");
 
+/// R2's vision host (`deploy/configs/vision-insertion.toml`) and its camera calibration
+/// (`cam-insertion.yaml`), written into the study folder.
+pub const VISION_CONFIG: &str = include_str!("../configs/vision-insertion.toml");
+pub const CAMERA_CALIBRATION: &str = include_str!("../configs/cam-insertion.yaml");
+/// The camera and object ids of [`VISION_CONFIG`].
+pub const R2_CAMERA: &str = "cam_r2";
+pub const R2_OBJECT: &str = "port";
+
 /// Which insertion study.
 #[derive(Debug, Clone, PartialEq)]
 pub enum InsertionStudyKind {
@@ -41,6 +55,10 @@ pub enum InsertionStudyKind {
     R1 { offsets_mm: Vec<f64> },
     /// Success against the estimate error: one run per (method, error, seed).
     Sweep { errors_mm: Vec<f64> },
+    /// The thesis's R2: vision estimates (EU-KGRL live, KGRL on EU-KGRL's logged ones).
+    /// `vision_config`: `None` is [`VISION_CONFIG`] (a replacement must keep the ids
+    /// [`R2_CAMERA`] and [`R2_OBJECT`]).
+    R2 { estimate_frames: u32, vision_config: Option<PathBuf> },
 }
 
 /// An insertion study.
@@ -77,7 +95,48 @@ fn settings(kind: &InsertionStudyKind) -> Vec<(Option<String>, String)> {
         InsertionStudyKind::Sweep { errors_mm } => {
             errors_mm.iter().map(|&e| (Some(error_label(e)), offsets_arg(&[e, -e]))).collect()
         }
+        InsertionStudyKind::R2 { .. } => vec![],
     }
+}
+
+/// R2's runs in two rounds: the methods on live vision estimates first, then KGRL on the
+/// estimates the first of them logged (same seed).
+fn r2_runs(
+    spec: &InsertionStudySpec,
+    estimate_frames: u32,
+    vision_config: &Path,
+    base: impl Fn(Method, u64, Option<&str>) -> RunSpec,
+) -> anyhow::Result<(Vec<RunSpec>, Vec<RunSpec>)> {
+    let live: Vec<Method> = spec.methods.iter().copied().filter(|m| *m != Method::Kgrl).collect();
+    let mut first = Vec::new();
+    for &m in &live {
+        for &seed in &spec.seeds {
+            let mut r = base(m, seed, None);
+            r.agent_args = vec![
+                "--target-object".into(),
+                R2_OBJECT.into(),
+                "--target-camera".into(),
+                R2_CAMERA.into(),
+                format!("--estimate-frames={estimate_frames}"),
+                "--align-estimates".into(),
+            ];
+            r.vision_config = Some(vision_config.to_path_buf());
+            first.push(r);
+        }
+    }
+    let mut second = Vec::new();
+    if spec.methods.contains(&Method::Kgrl) {
+        let Some(&source) = live.first() else {
+            bail!("R2 trains KGRL on the estimates an EU-KGRL run logged: add eu-kgrl to --methods");
+        };
+        for &seed in &spec.seeds {
+            let mut r = base(Method::Kgrl, seed, None);
+            let logged = run_folder(&spec.out, source, None, seed).join("episodes.csv");
+            r.agent_args = vec![format!("--estimates-from={}", std::path::absolute(&logged)?.display())];
+            second.push(r);
+        }
+    }
+    Ok((first, second))
 }
 
 fn run_folder(out: &Path, method: Method, label: Option<&str>, seed: u64) -> PathBuf {
@@ -95,8 +154,8 @@ pub fn run_insertion_study(
     bins: &Binaries,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<InsertionSummary> {
-    let (InsertionStudyKind::Sweep { errors_mm } | InsertionStudyKind::R1 { offsets_mm: errors_mm }) =
-        &spec.kind;
+    if let InsertionStudyKind::Sweep { errors_mm } | InsertionStudyKind::R1 { offsets_mm: errors_mm } =
+        &spec.kind
     {
         anyhow::ensure!(!errors_mm.is_empty(), "the study needs at least one offset / error");
         anyhow::ensure!(
@@ -105,41 +164,73 @@ pub fn run_insertion_study(
         );
     }
     std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
+    let write = |name: &str, text: &str| -> anyhow::Result<PathBuf> {
+        let p = std::path::absolute(spec.out.join(name))?;
+        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+        Ok(p)
+    };
     let settings_file = match &spec.learner_settings {
         Some(p) => std::path::absolute(p).unwrap_or_else(|_| p.clone()),
-        None => {
-            let p = std::path::absolute(spec.out.join("learner-insertion.toml"))?;
-            std::fs::write(&p, LEARNER_SETTINGS).with_context(|| format!("writing {}", p.display()))?;
-            p
-        }
+        None => write("learner-insertion.toml", LEARNER_SETTINGS)?,
     };
     let started = Instant::now();
-    let mut runs = Vec::new();
-    for &method in &spec.methods {
-        for (label, offsets) in settings(&spec.kind) {
-            for &seed in &spec.seeds {
-                let tag = label.as_deref().map(|l| format!("/{}", l.replace('.', "p"))).unwrap_or_default();
-                runs.push(RunSpec {
-                    method,
-                    seed,
-                    episodes: spec.episodes,
-                    agents: 1,
-                    out_dir: run_folder(&spec.out, method, label.as_deref(), seed),
-                    prefix: format!("kgrl/insertion/{method}{tag}/s{seed}"),
-                    learner_settings: Some(settings_file.clone()),
-                    learner_threads: spec.learner_threads,
-                    trajectory_episodes: 5,
-                    learner_start_timeout: Duration::from_secs(120),
-                    rerun_scene: None,
-                    mcap_log: spec.mcap_log,
-                    demos: vec![],
-                    adapter: "insertion".into(),
-                    agent_args: vec![offsets.clone()],
-                });
+    let base = |method: Method, seed: u64, label: Option<&str>| {
+        let tag = label.map(|l| format!("/{}", l.replace('.', "p"))).unwrap_or_default();
+        RunSpec {
+            method,
+            seed,
+            episodes: spec.episodes,
+            agents: 1,
+            out_dir: run_folder(&spec.out, method, label, seed),
+            prefix: format!("kgrl/insertion/{method}{tag}/s{seed}"),
+            learner_settings: Some(settings_file.clone()),
+            learner_threads: spec.learner_threads,
+            trajectory_episodes: 5,
+            learner_start_timeout: Duration::from_secs(120),
+            rerun_scene: None,
+            mcap_log: spec.mcap_log,
+            demos: vec![],
+            adapter: "insertion".into(),
+            agent_args: vec![],
+            vision_config: None,
+        }
+    };
+    let mut rounds = Vec::new();
+    match &spec.kind {
+        InsertionStudyKind::R2 { estimate_frames, vision_config } => {
+            anyhow::ensure!(
+                (2..=10_000).contains(estimate_frames),
+                "R2: the estimate over {estimate_frames} frames must use 2 to 10000 frames"
+            );
+            let config = match vision_config {
+                Some(p) => std::path::absolute(p)?,
+                None => {
+                    write("cam-insertion.yaml", CAMERA_CALIBRATION)?;
+                    write("vision-insertion.toml", VISION_CONFIG)?
+                }
+            };
+            let (first, second) = r2_runs(spec, *estimate_frames, &config, base)?;
+            rounds.push(first);
+            rounds.push(second);
+        }
+        kind => {
+            let mut runs = Vec::new();
+            for &method in &spec.methods {
+                for (label, offsets) in settings(kind) {
+                    for &seed in &spec.seeds {
+                        let mut r = base(method, seed, label.as_deref());
+                        r.agent_args = vec![offsets.clone()];
+                        runs.push(r);
+                    }
+                }
             }
+            rounds.push(runs);
         }
     }
-    let failures = execute_runs(runs, bins, &stop, spec.jobs);
+    let mut failures = Vec::new();
+    for runs in rounds {
+        failures.extend(execute_runs(runs, bins, &stop, spec.jobs));
+    }
     let mut summary = summarize_insertion(&spec.out, &spec.kind, &spec.methods, &spec.seeds)?;
     summary.wall_clock_s = started.elapsed().as_secs_f64();
     summary.command = spec.command.clone();
@@ -169,6 +260,12 @@ pub struct InsertionMethodSummary {
     /// Per seed: the first episode (0-based, at least 9: a full window) at which the moving
     /// average of 10 of the success reaches 0.9, or null.
     pub first_episode_success_ge_0_9: Vec<Option<u64>>,
+    /// Per seed: the mean and the largest distance of the episodes' target estimates from the
+    /// true target (mm, 3-D; the thesis's MPE and MaxPE of Table 6.17).
+    #[serde(default)]
+    pub estimate_mpe_mm_per_seed: Vec<f64>,
+    #[serde(default)]
+    pub estimate_maxpe_mm_per_seed: Vec<f64>,
     /// Episodes ended by a collision (terminal reward −50), over seeds.
     pub collisions: u64,
     pub learner_updates_per_seed: Vec<Option<u64>>,
@@ -201,9 +298,11 @@ fn offset_key(mm: f64) -> String {
     }
 }
 
-/// The summary of the runs found in `folders` (one per seed).
+/// The summary of the runs found in `folders` (one per seed); `by_offset`: success per estimate
+/// offset (R1, sweep; R2's estimates are not on a grid).
 fn summarize_runs(
     folders: &[(u64, PathBuf)],
+    per_offset: bool,
 ) -> anyhow::Result<Option<(InsertionMethodSummary, Vec<Vec<EpisodeRow>>)>> {
     let mut ms = InsertionMethodSummary {
         seeds: 0,
@@ -218,6 +317,8 @@ fn summarize_runs(
         return_first10_mean: f64::NAN,
         return_last10_mean: f64::NAN,
         first_episode_success_ge_0_9: vec![],
+        estimate_mpe_mm_per_seed: vec![],
+        estimate_maxpe_mm_per_seed: vec![],
         collisions: 0,
         learner_updates_per_seed: vec![],
         wall_clock_s: 0.0,
@@ -253,7 +354,10 @@ fn summarize_runs(
         r10.push(mean(&ret[..n10]));
         rl10.push(tail_mean(&ret, 10));
         let last_from = rows.len().saturating_sub(10);
-        for (i, r) in rows.iter().enumerate() {
+        let errors: Vec<f64> = rows.iter().map(|r| r.estimate_error_mm()).filter(|e| e.is_finite()).collect();
+        ms.estimate_mpe_mm_per_seed.push(mean(&errors));
+        ms.estimate_maxpe_mm_per_seed.push(errors.iter().copied().fold(f64::NAN, f64::max));
+        for (i, r) in rows.iter().enumerate().filter(|_| per_offset) {
             let k = offset_key(r.estimate_error_x_mm());
             let e = by_offset.entry(k.clone()).or_default();
             e.0 += r.success as u64;
@@ -299,6 +403,7 @@ pub fn summarize_insertion(
         study: match kind {
             InsertionStudyKind::R1 { .. } => "insertion-r1".into(),
             InsertionStudyKind::Sweep { .. } => "insertion-sweep".into(),
+            InsertionStudyKind::R2 { .. } => "insertion-r2".into(),
         },
         methods: BTreeMap::new(),
         by_error: BTreeMap::new(),
@@ -311,10 +416,11 @@ pub fn summarize_insertion(
     let mut sweep_series = Vec::new();
     for &m in methods {
         match kind {
-            InsertionStudyKind::R1 { .. } => {
+            InsertionStudyKind::R1 { .. } | InsertionStudyKind::R2 { .. } => {
                 let folders: Vec<(u64, PathBuf)> =
                     seeds.iter().map(|&s| (s, run_folder(out, m, None, s))).collect();
-                if let Some((ms, runs)) = summarize_runs(&folders)? {
+                let by_offset = matches!(kind, InsertionStudyKind::R1 { .. });
+                if let Some((ms, runs)) = summarize_runs(&folders, by_offset)? {
                     summary.methods.insert(m.to_string(), ms);
                     rows_by_method.push((m.to_string(), runs));
                 }
@@ -327,14 +433,14 @@ pub fn summarize_insertion(
                     let label = error_label(e);
                     let folders: Vec<(u64, PathBuf)> =
                         seeds.iter().map(|&s| (s, run_folder(out, m, Some(&label), s))).collect();
-                    if let Some((ms, _)) = summarize_runs(&folders)? {
+                    if let Some((ms, _)) = summarize_runs(&folders, true)? {
                         let (mean, half) = mean_ci95(&ms.final10_success_per_seed);
                         points.push((e, mean, half));
                         per_error.insert(label, ms);
                     }
                     all.extend(folders);
                 }
-                if let Some((ms, _)) = summarize_runs(&all)? {
+                if let Some((ms, _)) = summarize_runs(&all, true)? {
                     summary.methods.insert(m.to_string(), ms);
                 }
                 if !per_error.is_empty() {

@@ -141,13 +141,15 @@ enum Experiment {
     /// The thesis's 2-D simulation study (Fig 6.1–6.5).
     Sim(StudyArgs),
     /// The connector-insertion studies (method.md §14.2): `r1` (artificial estimates cycling
-    /// 0, +1, −1, +2, −2 mm; Fig 6.15) or `sweep` (success against the estimate error).
+    /// 0, +1, −1, +2, −2 mm; Fig 6.15), `r2` (a vision host's synthetic-camera estimates; KGRL
+    /// on EU-KGRL's logged ones) or `sweep` (success against the estimate error).
     Insertion(InsertionArgs),
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum InsertionStudy {
     R1,
+    R2,
     Sweep,
 }
 
@@ -167,12 +169,20 @@ struct InsertionArgs {
     /// `r1`: the estimate offsets cycled through (mm along the world x).
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_value = "0,1,-1,2,-2")]
     offsets_mm: Vec<f64>,
+    /// `r2`: the frames of the estimate before training (Σ_g and the bias correction).
+    #[arg(long, default_value_t = 50)]
+    estimate_frames: u32,
+    /// `r2`: the vision host's config (default: the committed deploy/configs/vision-insertion.toml,
+    /// copied into the study folder with its camera calibration). It must name camera `cam_r2`
+    /// and object `port`.
+    #[arg(long)]
+    vision_config: Option<PathBuf>,
     /// `sweep`: the estimate errors (mm); each run alternates +e, −e.
     #[arg(long, value_delimiter = ',', default_value = "0,0.5,1,1.5,2,2.5,3")]
     errors_mm: Vec<f64>,
     #[arg(long, default_value_t = 1)]
     jobs: usize,
-    /// Default: results/insertion-r1 or results/insertion-sweep.
+    /// Default: results/insertion-r1, results/insertion-r2 or results/insertion-sweep.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Log every run's messages to `<run>/run.mcap`.
@@ -451,6 +461,13 @@ fn main() -> anyhow::Result<()> {
                 InsertionStudy::R1 => {
                     (InsertionStudyKind::R1 { offsets_mm: a.offsets_mm }, "results/insertion-r1")
                 }
+                InsertionStudy::R2 => (
+                    InsertionStudyKind::R2 {
+                        estimate_frames: a.estimate_frames,
+                        vision_config: a.vision_config,
+                    },
+                    "results/insertion-r2",
+                ),
                 InsertionStudy::Sweep => {
                     (InsertionStudyKind::Sweep { errors_mm: a.errors_mm }, "results/insertion-sweep")
                 }
@@ -476,14 +493,15 @@ fn main() -> anyhow::Result<()> {
             );
             for (m, ms) in &s.methods {
                 println!(
-                    "{:<12} {:>5} {:>8} {:>14.3} {:>16.2} {:>16.2}   by offset {:?}",
+                    "{:<12} {:>5} {:>8} {:>14.3} {:>16.2} {:>16.2}   by offset {:?}, estimate MPE {:.2} mm",
                     m,
                     ms.seeds,
                     ms.episodes,
                     ms.final10_success_mean,
                     ms.force_cost_first10_mean,
                     ms.force_cost_last10_mean,
-                    ms.success_by_offset_mm
+                    ms.success_by_offset_mm,
+                    kgrl_deploy::stats::mean(&ms.estimate_mpe_mm_per_seed)
                 );
             }
             println!("results in {}", out.display());

@@ -78,6 +78,13 @@ impl EpisodeRow {
         (self.estimate_x - self.goal_x) * 1e3
     }
 
+    /// The distance of the estimate from the truth (3-D; 2-D scenes have `z = 0` in both), mm;
+    /// NaN when the row has no estimate.
+    pub fn estimate_error_mm(&self) -> f64 {
+        let d = [self.estimate_x - self.goal_x, self.estimate_y - self.goal_y, self.estimate_z - self.goal_z];
+        d.iter().map(|v| v * v).sum::<f64>().sqrt() * 1e3
+    }
+
     fn to_csv(&self) -> String {
         format!(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",

@@ -44,6 +44,8 @@ pub struct Binaries {
     pub agent: PathBuf,
     /// The Rerun recorder (`viz`), when it was built.
     pub viz: Option<PathBuf>,
+    /// The vision host (`vision`), when it was built.
+    pub vision: Option<PathBuf>,
 }
 
 impl Binaries {
@@ -59,7 +61,8 @@ impl Binaries {
                 .to_path_buf(),
         };
         let viz = Some(dir.join("viz")).filter(|p| p.is_file());
-        let b = Binaries { learner: dir.join("learner"), agent: dir.join("robot-agent"), viz };
+        let vision = Some(dir.join("vision")).filter(|p| p.is_file());
+        let b = Binaries { learner: dir.join("learner"), agent: dir.join("robot-agent"), viz, vision };
         for p in [&b.learner, &b.agent] {
             if !p.is_file() {
                 bail!(
@@ -110,6 +113,10 @@ pub struct RunSpec {
     /// More `robot-agent run` arguments, the same for every agent (e.g. `--offsets-mm 2`).
     #[serde(default)]
     pub agent_args: Vec<String>,
+    /// Run a vision host with this `vision.toml` (`vision --config`, its synthetic cameras
+    /// seeded with the run's seed); the agents connect to it.
+    #[serde(default)]
+    pub vision_config: Option<PathBuf>,
 }
 
 fn default_adapter() -> String {
@@ -314,6 +321,27 @@ pub fn run_training(
         extra_connect.push(endpoint(p2));
     }
 
+    // The vision host: it listens, the agents connect to it.
+    let mut vision = None;
+    let mut vision_connect = Vec::new();
+    if let Some(config) = &spec.vision_config {
+        let exe = bins.vision.as_ref().context(
+            "this run needs the `vision` binary next to `kgrl` (cargo build --release --workspace --bins)",
+        )?;
+        let p3 = free_loopback_port()?;
+        let mut vargs = ConnectArgs::listening(&endpoint(p3));
+        vargs.prefix = spec.prefix.clone();
+        let mut args = vec![
+            "--config".to_string(),
+            config.display().to_string(),
+            "--synthetic-seed".into(),
+            spec.seed.to_string(),
+        ];
+        args.extend(vargs.to_args());
+        vision = Some(Proc::spawn("vision", exe, &args, &out.join("vision.log"))?);
+        vision_connect.push(endpoint(p3));
+    }
+
     // The learner.
     let mut largs = ConnectArgs::listening(&endpoint(p1));
     largs.connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
@@ -352,7 +380,8 @@ pub fn run_training(
     let mut agents = Vec::new();
     for i in 0..spec.agents {
         let id = format!("a{i}");
-        let connect = [vec![endpoint(p0), endpoint(p1)], extra_connect.clone()].concat();
+        let connect =
+            [vec![endpoint(p0), endpoint(p1)], extra_connect.clone(), vision_connect.clone()].concat();
         let mut aargs = ConnectArgs { connect, ..Default::default() };
         aargs.prefix = spec.prefix.clone();
         let mut args = vec![
@@ -401,6 +430,13 @@ pub fn run_training(
             failures.push(format!("the learner exited early ({st})"));
             break;
         }
+        if let Some(st) = vision.as_mut().map(|v| v.exited()).transpose()?.flatten() {
+            failures.push(format!(
+                "the vision host exited early ({st}); see {}",
+                out.join("vision.log").display()
+            ));
+            break;
+        }
         if running == 0 || !failures.is_empty() {
             break;
         }
@@ -408,6 +444,9 @@ pub fn run_training(
     }
     for a in agents.iter_mut() {
         a.stop(Duration::from_secs(20))?;
+    }
+    if let Some(mut v) = vision.take() {
+        v.stop(Duration::from_secs(10))?;
     }
     // Give the last episode summaries a moment to arrive, then stop the learner (final checkpoint).
     let settle = Instant::now() + Duration::from_secs(2);

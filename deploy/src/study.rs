@@ -91,6 +91,7 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             demos: spec.demos.clone(),
             adapter: spec.adapter.clone(),
             agent_args: spec.agent_args.clone(),
+            vision_config: None,
         })
         .collect();
     let failures = execute_runs(runs, bins, &stop, spec.jobs);

@@ -167,6 +167,11 @@ impl KeySpace {
         check_id(object)?;
         Ok(format!("{}/vision/*/target/{object}", self.prefix))
     }
+    /// The "estimate now" queryable of `object` on any camera (a wildcard, for `get`).
+    pub fn vision_estimate_any_camera(&self, object: &str) -> Result<String, KeyError> {
+        check_id(object)?;
+        Ok(format!("{}/vision/*/estimate/{object}", self.prefix))
+    }
 }
 
 #[cfg(test)]

@@ -25,13 +25,25 @@ pub enum InsertionCommand {
     },
     /// Print the exploration bound (largest output offset per unit ζ, per axis) along the null
     /// trajectory for KGRL and EU-KGRL, every 25 steps.
-    Bound,
+    Bound {
+        /// Σ_E as for `run --sigma-e` (6 numbers: a world diagonal, m² and rad²; or 36);
+        /// default: the thesis's R1 Σ̃_g.
+        #[arg(long, value_delimiter = ',')]
+        sigma_e: Option<Vec<f64>>,
+        /// The KMP regulariser λ (default: the insertion's 0.1).
+        #[arg(long)]
+        lambda: Option<f64>,
+    },
     /// Play the null trajectory (ζ ≡ 0) through the simulator for each R1 estimate offset and
     /// print success, steps and force cost: what KGRL without learning does.
     Check {
-        /// Estimate offsets along the world x, mm.
+        /// Estimate offsets along `--axis`, mm.
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_values_t = R1_OFFSETS_MM.to_vec())]
         offsets_mm: Vec<f64>,
+        /// The world axis of the offsets: x (the port's y, R1's), y (the insertion axis, outward)
+        /// or z (the port's x).
+        #[arg(long, default_value = "x", value_parser = ["x", "y", "z"])]
+        axis: String,
     },
 }
 
@@ -44,8 +56,17 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 println!("{}", p.display());
             }
         }
-        InsertionCommand::Bound => {
-            let params = InsertionPrimitiveParams::default();
+        InsertionCommand::Bound { sigma_e, lambda } => {
+            let mut params = InsertionPrimitiveParams::default();
+            if let Some(l) = lambda {
+                anyhow::ensure!(l.is_finite() && l > 0.0, "--lambda must be a positive number, got {l}");
+                params.lambda = l;
+            }
+            if let Some(v) = &sigma_e {
+                let world = check_sigma_e6(v)?;
+                params.sigma_e =
+                    kgrl_robot_agent::insertion::task::covariance_in_target(&thesis_target(), &world);
+            }
             let kgrl = build(Method::Kgrl, &params, params.reference()?)?;
             let eu = build(Method::EuKgrl, &params, params.reference()?)?;
             let null = eu.null_trajectory();
@@ -66,12 +87,24 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 );
             }
         }
-        InsertionCommand::Check { offsets_mm } => {
+        InsertionCommand::Check { offsets_mm, axis } => {
+            let i = match axis.as_str() {
+                "x" => 0,
+                "y" => 1,
+                _ => 2,
+            };
             let params = InsertionPrimitiveParams::default();
             let mut prim = build(Method::Kgrl, &params, params.reference()?)?;
             let null = prim.null_trajectory();
             let start: Vec<f64> = null.row(0).iter().copied().collect();
-            let offsets: Vec<[f64; 3]> = offsets_mm.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect();
+            let offsets: Vec<[f64; 3]> = offsets_mm
+                .iter()
+                .map(|d| {
+                    let mut o = [0.0; 3];
+                    o[i] = d * 1e-3;
+                    o
+                })
+                .collect();
             let sim = InsertionSim::new(InsertionParams::default(), 0).map_err(anyhow::Error::msg)?;
             let mut task = InsertionTask::new(
                 sim,
@@ -127,6 +160,51 @@ pub fn check_sigma_e6(v: &[f64]) -> anyhow::Result<[f64; 36]> {
     Ok(s)
 }
 
+/// The per-episode estimate offsets (estimate − truth, world, m) an earlier run logged in its
+/// `episodes.csv` (agent `a0`, episodes `0..` in order), for `--estimates-from`.
+pub fn logged_offsets(
+    csv: &std::path::Path,
+    truth: &nalgebra::Isometry3<f64>,
+    episodes: u64,
+) -> anyhow::Result<Vec<[f64; 3]>> {
+    let mut rows: Vec<_> =
+        kgrl_deploy::record::read_episodes(csv)?.into_iter().filter(|r| r.agent_id == "a0").collect();
+    rows.sort_by_key(|r| r.episode);
+    anyhow::ensure!(!rows.is_empty(), "--estimates-from {}: no episodes of agent a0", csv.display());
+    for (k, r) in rows.iter().enumerate() {
+        anyhow::ensure!(
+            r.episode == k as u64,
+            "--estimates-from {}: episode {k} is missing (found episode {} in its place)",
+            csv.display(),
+            r.episode
+        );
+        anyhow::ensure!(
+            r.estimate_x.is_finite() && r.estimate_y.is_finite() && r.estimate_z.is_finite(),
+            "--estimates-from {}: episode {k} has no target estimate (a file without the estimate columns?)",
+            csv.display()
+        );
+    }
+    anyhow::ensure!(
+        rows.len() as u64 >= episodes,
+        "--estimates-from {}: {} logged episodes, fewer than --episodes {episodes}",
+        csv.display(),
+        rows.len()
+    );
+    let t = truth.translation.vector;
+    let offsets: Vec<[f64; 3]> =
+        rows.iter().map(|r| [r.estimate_x - t.x, r.estimate_y - t.y, r.estimate_z - t.z]).collect();
+    if let Some(o) = offsets.iter().find(|o| o.iter().any(|v| v.abs() > 0.02)) {
+        anyhow::bail!(
+            "--estimates-from {}: an estimate ({:.1}, {:.1}, {:.1}) mm from the true target is outside the ±20 mm constraint tube",
+            csv.display(),
+            o[0] * 1e3,
+            o[1] * 1e3,
+            o[2] * 1e3
+        );
+    }
+    Ok(offsets)
+}
+
 /// `robot-agent run --adapter insertion`: the insertion simulator, this process, the thesis's
 /// R1 estimate cycle by default (`--offsets-mm`), or the vision host's estimates
 /// (`--target-object`, Σ_E from the first one: its position block plus `1e−6 I₃` for the angles,
@@ -178,12 +256,14 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     }
     let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
     let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
+    let mut correction = [0.0; 3];
     let estimates = match &args.target_object {
         Some(object) => {
             let e = TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
-            let first = e.wait_fresh(target_max_age, || false).expect("waits until one arrives");
+            let first = crate::external_covariance_source(args, &session, &keys, &e, target_max_age)?;
             let c = &first.covariance;
+            // R2: Σ̃_g = blockdiag(Σ_g, 1e−6 I₃) (method.md §14.2, note 10).
             let mut world = thesis_sigma_world();
             for i in 0..3 {
                 for j in 0..3 {
@@ -191,15 +271,37 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
                 }
             }
             params.sigma_e = covariance_in_target(&truth, &world);
-            tracing::info!("Σ_E position block from {}'s estimate of `{}`", first.camera_id, first.object_id);
+            tracing::info!(
+                "Σ_E position block from {}'s estimate of `{}` over {} frames: σ = ({:.3}, {:.3}, {:.3}) mm (world x, y, z)",
+                first.camera_id,
+                first.object_id,
+                first.frames_used,
+                c[0].sqrt() * 1e3,
+                c[7].sqrt() * 1e3,
+                c[14].sqrt() * 1e3
+            );
+            if args.align_estimates {
+                let t = truth.translation.vector;
+                correction = [t.x - first.position[0], t.y - first.position[1], t.z - first.position[2]];
+                tracing::info!(
+                    "bias correction (truth − mean of {} estimates): ({:.3}, {:.3}, {:.3}) mm",
+                    first.frames_used,
+                    correction[0] * 1e3,
+                    correction[1] * 1e3,
+                    correction[2] * 1e3
+                );
+            }
             Some(e)
         }
         None => None,
     };
-    let schedule = match (&args.offsets_mm, &args.target_object) {
-        (_, Some(_)) => EstimateSchedule::Live,
-        (Some(o), None) => EstimateSchedule::Cycle(o.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect()),
-        (None, None) => EstimateSchedule::Cycle(R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect()),
+    let schedule = match (&args.offsets_mm, &args.target_object, &args.estimates_from) {
+        (_, Some(_), _) => EstimateSchedule::Live,
+        (_, None, Some(csv)) => EstimateSchedule::Cycle(logged_offsets(csv, &truth, args.episodes)?),
+        (Some(o), None, None) => EstimateSchedule::Cycle(o.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect()),
+        (None, None, None) => {
+            EstimateSchedule::Cycle(R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect())
+        }
     };
     let method = crate::primitive_method(args.method);
     let primitive = build(method, &params, params.reference()?)
@@ -217,7 +319,8 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         params.t_s,
     )?;
     let sim = InsertionSim::new(sim_params, args.seed).map_err(anyhow::Error::msg)?;
-    let task = InsertionTask::new(sim, rules, truth, schedule).map_err(anyhow::Error::msg)?;
+    let mut task = InsertionTask::new(sim, rules, truth, schedule).map_err(anyhow::Error::msg)?;
+    task.set_estimate_correction(correction);
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();
     // Re-simulation (`robot-agent resim`) rebuilds the 2-D simulation's primitive only: no run

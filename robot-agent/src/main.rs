@@ -402,7 +402,7 @@ struct RunArgs {
     reset_timeout_s: f64,
     /// Take the target estimate (frame of the observation) and, from the first one, the external
     /// covariance Σ_E from the vision host's pose-with-covariance of this object. Each episode
-    /// waits for a fresh estimate.
+    /// waits for a fresh estimate from a newer frame than the previous episode's.
     #[arg(long)]
     target_object: Option<String>,
     /// Camera of `--target-object` (default: any camera).
@@ -411,6 +411,24 @@ struct RunArgs {
     /// An estimate older than this (seconds since it arrived) is not fresh.
     #[arg(long, default_value_t = 1.0)]
     target_max_age_s: f64,
+    /// With `--target-object`: Σ_E from the vision host's "estimate now" over this many new
+    /// frames (their empirical covariance; the thesis's R2 takes 50) instead of the first
+    /// estimate's own covariance.
+    #[arg(long, requires = "target_object", value_parser = clap::value_parser!(u32).range(2..=10_000))]
+    estimate_frames: Option<u32>,
+    /// Longest wait for the `--estimate-frames` answer, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    estimate_timeout_s: f64,
+    /// `insertion` with `--estimate-frames`: the thesis's R2 bias correction. The mean of those
+    /// frames is aligned to the simulator's true target (a translation) and every episode's
+    /// estimate is corrected by the same translation.
+    #[arg(long, requires = "estimate_frames")]
+    align_estimates: bool,
+    /// `insertion`: replay the per-episode target estimates of an earlier run (its
+    /// `episodes.csv`, agent a0): episode k uses row k's `estimate_x,y,z`. The thesis trains
+    /// KGRL on the estimates EU-KGRL logged in R2.
+    #[arg(long, value_name = "CSV", conflicts_with_all = ["target_object", "offsets_mm"])]
+    estimates_from: Option<PathBuf>,
     /// External covariance Σ_E, row-major 2×2 in m² (`xx,xy,yx,yy`); default: the simulation's
     /// Σ_g (thesis). `insertion`: 6 numbers (diagonal) or 36 (6×6), world frame, m² and rad²
     /// (default: the thesis's Σ̃_g). Must be symmetric positive definite. `--target-object`
@@ -498,6 +516,10 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     if args.adapter == Adapter::Insertion {
         return insertion_cli::run(&args);
     }
+    anyhow::ensure!(
+        !args.align_estimates && args.estimates_from.is_none(),
+        "--align-estimates and --estimates-from are for the insertion (--adapter insertion)"
+    );
     kgrl_protocol::keys::check_id(&args.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
     let RunTimes { lockstep_timeout, status_every, target_max_age } = run_times(&args)?;
     let keys = args.net.key_space()?;
@@ -544,12 +566,13 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         params.demos = Some(set);
     }
     if let Some(e) = &estimates {
-        let first = e.wait_fresh(target_max_age, || false).expect("waits until one arrives");
+        let first = external_covariance_source(&args, &session, &keys, e, target_max_age)?;
         let sigma_e = planar_covariance(&first);
         tracing::info!(
-            "Σ_E from {}'s estimate of `{}`: [[{:.3e}, {:.3e}], [{:.3e}, {:.3e}]] m²",
+            "Σ_E from {}'s estimate of `{}` ({} frames): [[{:.3e}, {:.3e}], [{:.3e}, {:.3e}]] m²",
             first.camera_id,
             first.object_id,
+            first.frames_used,
             sigma_e[0],
             sigma_e[1],
             sigma_e[2],
@@ -686,6 +709,40 @@ fn primitive_method(m: kgrl_protocol::Method) -> kgrl_robot_agent::primitives::M
 }
 
 /// Σ_E from the command line: four finite numbers forming a symmetric positive definite 2×2.
+/// The estimate whose covariance becomes Σ_E (method.md §11.2, "collected once before
+/// training"): the vision host's answer to "estimate now with `--estimate-frames` frames", or the
+/// first fresh estimate.
+fn external_covariance_source(
+    args: &RunArgs,
+    session: &zenoh::Session,
+    keys: &kgrl_protocol::KeySpace,
+    estimates: &kgrl_robot_agent::target::TargetEstimates,
+    target_max_age: std::time::Duration,
+) -> anyhow::Result<kgrl_protocol::PoseWithCovariance> {
+    match args.estimate_frames {
+        Some(frames) => {
+            let timeout = seconds(args.estimate_timeout_s, "--estimate-timeout-s")?;
+            let object = args.target_object.as_deref().expect("clap: requires --target-object");
+            tracing::info!("asking the vision host for an estimate over {frames} frames of `{object}`");
+            let est = kgrl_robot_agent::target::query_estimate(
+                session,
+                keys,
+                args.target_camera.as_deref(),
+                object,
+                frames,
+                timeout,
+            )?;
+            anyhow::ensure!(
+                est.frames_used == frames,
+                "the vision host answered with {} frames, asked for {frames}",
+                est.frames_used
+            );
+            Ok(est)
+        }
+        None => Ok(estimates.wait_fresh(target_max_age, || false).expect("waits until one arrives")),
+    }
+}
+
 fn check_sigma_e(v: &[f64]) -> anyhow::Result<[f64; 4]> {
     anyhow::ensure!(v.len() == 4, "--sigma-e needs 4 numbers (xx,xy,yx,yy), got {}", v.len());
     anyhow::ensure!(v.iter().all(|x| x.is_finite()), "--sigma-e: non-finite entry in {v:?}");
@@ -725,6 +782,7 @@ fn drive<T: kgrl_robot_agent::task::Task>(
     control.estop = operator.estop.clone();
     let (mut successes, mut sent, mut sync_timeouts, mut done) = (0u64, 0u64, 0u64, 0u64);
     let mut e = 0u64;
+    let mut last_estimate_stamp = None;
     while done < args.episodes {
         // Operator: hold while not running (before Start, after an e-stop or a fault); leave on Stop.
         if !operator.running.load(Ordering::Relaxed) && !operator.stop.load(Ordering::Relaxed) {
@@ -737,16 +795,6 @@ fn drive<T: kgrl_robot_agent::task::Task>(
             tracing::info!("stopping on the operator's request after {done} episodes");
             break;
         }
-        if let Some(est) = estimates {
-            link.counters.waiting_for_target.store(true, Ordering::Relaxed);
-            let give_up = || operator.stop.load(Ordering::Relaxed);
-            let fresh = est.wait_fresh(target_max_age, give_up);
-            link.counters.waiting_for_target.store(false, Ordering::Relaxed);
-            match fresh {
-                Some(p) => control.task.set_target_estimate(p.position),
-                None => continue,
-            }
-        }
         if !args.free_running {
             let in_use = control.policy.version();
             match link.wait_for_learner(sent, mailbox, in_use, lockstep_timeout) {
@@ -758,6 +806,20 @@ fn drive<T: kgrl_robot_agent::task::Task>(
                         lockstep_timeout.as_secs_f64()
                     );
                 }
+            }
+        }
+        // The episode's target estimate: fresh, and from a newer frame than the last episode's.
+        if let Some(est) = estimates {
+            link.counters.waiting_for_target.store(true, Ordering::Relaxed);
+            let give_up = || operator.stop.load(Ordering::Relaxed);
+            let fresh = est.wait_fresh_after(target_max_age, last_estimate_stamp, give_up);
+            link.counters.waiting_for_target.store(false, Ordering::Relaxed);
+            match fresh {
+                Some(p) => {
+                    last_estimate_stamp = Some(p.stamp_ns);
+                    control.task.set_target_estimate(p.position)
+                }
+                None => continue,
             }
         }
         match control.swap_weights() {

@@ -2,8 +2,8 @@
 //! on the network side, read by the agent between episodes.
 //!
 //! The agent subscribes to `<prefix>/vision/<camera>/target/<object>` (`<camera>` may be `*`),
-//! and before each episode waits until an estimate younger than its freshness limit exists
-//! (status phase `WaitingForTarget` meanwhile). Freshness is measured from the estimate's
+//! and before each episode waits until an estimate younger than its freshness limit exists, from
+//! a newer frame than the previous episode's (status phase `WaitingForTarget` meanwhile). Freshness is measured from the estimate's
 //! *arrival* on the agent's own monotonic clock, so hosts need no synchronised clocks. The first
 //! estimate's positional covariance is the EU-KGRL external covariance `Σ_E` (method.md §11.2:
 //! "collected once before training"); every episode's estimate sets the target frame `g̃`.
@@ -67,8 +67,19 @@ impl TargetEstimates {
     /// Waits until a fresh estimate exists or `give_up()` says to stop waiting (checked every
     /// 10 ms).
     pub fn wait_fresh(&self, max_age: Duration, give_up: impl Fn() -> bool) -> Option<PoseWithCovariance> {
+        self.wait_fresh_after(max_age, None, give_up)
+    }
+
+    /// As [`Self::wait_fresh`], and from a newer frame than `after` (a capture time,
+    /// `stamp_ns`): every episode gets an estimate from a new image.
+    pub fn wait_fresh_after(
+        &self,
+        max_age: Duration,
+        after: Option<u64>,
+        give_up: impl Fn() -> bool,
+    ) -> Option<PoseWithCovariance> {
         loop {
-            if let Some(p) = self.fresh(max_age) {
+            if let Some(p) = self.fresh(max_age).filter(|p| after.is_none_or(|t| p.stamp_ns > t)) {
                 return Some(p);
             }
             if give_up() {
@@ -76,6 +87,59 @@ impl TargetEstimates {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
+    }
+}
+
+/// "Estimate now with `frames` frames": asks the vision host's queryable
+/// `<prefix>/vision/<camera>/estimate/<object>` (`camera` `None`: any camera) for the mean pose and
+/// the empirical covariance of its next `frames` estimates (the thesis's `Σ_g` from 50
+/// estimates). Asks again every 200 ms while nobody answers (the vision host may start after
+/// the agent). Errors name what the vision host answered (timeout, bad request) or that nobody
+/// answered within `timeout`.
+pub fn query_estimate(
+    session: &zenoh::Session,
+    keys: &KeySpace,
+    camera: Option<&str>,
+    object: &str,
+    frames: u32,
+    timeout: Duration,
+) -> anyhow::Result<PoseWithCovariance> {
+    use kgrl_protocol::{encode, EstimateRequest, Header};
+    let key = match camera {
+        Some(c) => keys.vision_estimate(c, object)?,
+        None => keys.vision_estimate_any_camera(object)?,
+    };
+    let timeout_ms = u32::try_from(timeout.as_millis()).unwrap_or(u32::MAX);
+    let request = encode(&Envelope::new(
+        Header::new("robot-agent", 0),
+        Body::EstimateRequest(EstimateRequest { frames, timeout_ms }),
+    ))?;
+    // Nobody answers until the vision host is up: ask again until the deadline.
+    let deadline = std::time::Instant::now() + timeout;
+    let reply = loop {
+        let replies = session
+            .get(&key)
+            .payload(request.clone())
+            .timeout(timeout + Duration::from_secs(2))
+            .wait()
+            .map_err(anyhow::Error::msg)?;
+        if let Ok(reply) = replies.recv() {
+            break reply;
+        }
+        if std::time::Instant::now() >= deadline {
+            anyhow::bail!("no vision host answered `{key}` within {:.1} s", timeout.as_secs_f64());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    match reply.result() {
+        Ok(sample) => match decode_body(&sample.payload().to_bytes(), "PoseWithCovariance")? {
+            Envelope { body: Body::PoseWithCovariance(p), .. } => Ok(p),
+            other => anyhow::bail!("`{key}` answered a {} instead of a pose", other.body.kind()),
+        },
+        Err(e) => anyhow::bail!(
+            "the vision host refused the estimate on `{key}`: {}",
+            e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_else(|_| "(binary)".into())
+        ),
     }
 }
 

@@ -8,7 +8,9 @@
 //! pattern. EU-KGRL's commanded poses move millimetres off the null trajectory after `t_s`, along
 //! the port's `y` (world `x`) only.
 //!
-//! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`) in the target folder.
+//! R2 adds a `vision` host with the synthetic camera.
+//!
+//! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`, `vision`) in the target folder.
 
 use kgrl_tests::bin;
 use std::path::Path;
@@ -160,4 +162,127 @@ fn bad_insertion_flags_are_named() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// R2 through the real processes: a `vision` host renders the port's housing through the
+/// synthetic camera; EU-KGRL's agent asks it for an estimate over 50 frames (Σ_g, bias
+/// correction), then takes a new estimate from a new frame every episode; KGRL replays exactly
+/// the estimates EU-KGRL logged.
+#[test]
+fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = small_settings(tmp.path());
+    let out = tmp.path().join("r2");
+    let status = Command::new(bin("kgrl"))
+        .args(["experiment", "insertion", "--study", "r2", "--seeds", "1", "--episodes", "4"])
+        .arg("--out")
+        .arg(&out)
+        .arg("--learner-settings")
+        .arg(&settings)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .status()
+        .unwrap();
+    assert!(status.success(), "kgrl experiment insertion --study r2 exited with {status}");
+
+    let eu = csv(&out.join("eu-kgrl/seed-0/episodes.csv"));
+    let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));
+    assert_eq!((eu.len(), kgrl.len()), (4, 4));
+    let estimate = |r: &Vec<f64>| [r[14], r[15], r[16]];
+    let truth = |r: &Vec<f64>| [r[9], r[10], r[17]];
+    for (k, (e, g)) in eu.iter().zip(&kgrl).enumerate() {
+        assert_eq!(estimate(e), estimate(g), "episode {k}: KGRL replays EU-KGRL's estimate bit for bit");
+        let err: f64 = estimate(e).iter().zip(truth(e)).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+        // The camera's scatter is set to the thesis's error level (σ ≈ 0.7 mm along its axis).
+        assert!(err > 0.0 && err < 5e-3, "episode {k}: the estimate is {:.2} mm from the truth", err * 1e3);
+    }
+    for w in eu.windows(2) {
+        assert_ne!(estimate(&w[0]), estimate(&w[1]), "every episode gets a new frame's estimate");
+    }
+    // The agent's own account: Σ_g and the correction from 50 frames.
+    let log = std::fs::read_to_string(out.join("eu-kgrl/seed-0/agent-a0.log")).unwrap();
+    assert!(log.contains("over 50 frames") && log.contains("bias correction"), "{log}");
+    assert!(out.join("eu-kgrl/seed-0/vision.log").is_file() && !out.join("kgrl/seed-0/vision.log").exists());
+    // The summary with the estimates' errors (Table 6.17's MPE / MaxPE).
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["study"], "insertion-r2");
+    for m in ["kgrl", "eu-kgrl"] {
+        let s = &summary["methods"][m];
+        assert_eq!((s["seeds"].as_u64(), s["episodes"].as_u64()), (Some(1), Some(4)), "{s}");
+        let mpe = s["estimate_mpe_mm_per_seed"][0].as_f64().unwrap();
+        let maxpe = s["estimate_maxpe_mm_per_seed"][0].as_f64().unwrap();
+        assert!(mpe > 0.0 && maxpe >= mpe && maxpe < 5.0, "{m}: MPE {mpe}, MaxPE {maxpe}");
+        assert!(s["success_by_offset_mm"].as_object().unwrap().is_empty(), "no offset grid in R2");
+    }
+    assert_eq!(
+        summary["methods"]["kgrl"]["estimate_mpe_mm_per_seed"],
+        summary["methods"]["eu-kgrl"]["estimate_mpe_mm_per_seed"],
+        "the same estimates"
+    );
+}
+
+#[test]
+fn bad_r2_inputs_are_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    // KGRL alone has no estimates to replay.
+    let out = Command::new(bin("kgrl"))
+        .args([
+            "experiment",
+            "insertion",
+            "--study",
+            "r2",
+            "--methods",
+            "kgrl",
+            "--seeds",
+            "1",
+            "--episodes",
+            "1",
+        ])
+        .arg("--out")
+        .arg(tmp.path().join("r2"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("add eu-kgrl to --methods"), "{err}");
+    // Logged estimates: missing file, fewer episodes than asked, a file without estimates.
+    let agent = |csv: &Path, episodes: &str| {
+        let out = Command::new(bin("robot-agent"))
+            .args(["run", "--adapter", "insertion", "--method", "kgrl", "--episodes", episodes])
+            .arg("--estimates-from")
+            .arg(csv)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = agent(&tmp.path().join("none.csv"), "1");
+    assert!(err.contains("none.csv"), "{err}");
+    let short = tmp.path().join("short.csv");
+    std::fs::write(
+        &short,
+        "episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,length,truncated,goal_x,goal_y,policy_version,restricted_zone_entries,force_cost,estimate_x,estimate_y,estimate_z,goal_z\n\
+         0,a0,50,1,-1,0,60,380,0,0.4428,0.8496,0,0,-0.1,0.4431,0.8490,0.3801,0.38\n",
+    )
+    .unwrap();
+    let err = agent(&short, "3");
+    assert!(err.contains("1 logged episodes, fewer than --episodes 3"), "{err}");
+    let old = tmp.path().join("old.csv");
+    std::fs::write(
+        &old,
+        "episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,length,truncated,goal_x,goal_y,policy_version,restricted_zone_entries\n\
+         0,a0,50,1,-1,0,60,380,0,0.4428,0.8496,0,0\n",
+    )
+    .unwrap();
+    let err = agent(&old, "1");
+    assert!(err.contains("has no target estimate"), "{err}");
+    // The bias correction is the insertion's (the simulator knows the truth).
+    let out = Command::new(bin("robot-agent"))
+        .args(["run", "--adapter", "sim2d", "--episodes", "1", "--target-object", "board"])
+        .args(["--estimate-frames", "50", "--align-estimates"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("for the insertion"), "{err}");
 }

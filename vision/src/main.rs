@@ -43,6 +43,12 @@ struct Cli {
     /// MCAP file (`kgrl log list|summary|replay`).
     #[arg(long, value_name = "FILE")]
     mcap: Option<PathBuf>,
+    #[command(flatten)]
+    security: kgrl_deploy::SecurityArgs,
+    /// Seed of every synthetic camera's noise, lighting and pose jitter (camera `i` gets
+    /// `seed + i`), overriding the config's: one config, a different scene draw per run.
+    #[arg(long)]
+    synthetic_seed: Option<u64>,
     #[command(subcommand)]
     command: Option<Cmd>,
 }
@@ -161,7 +167,14 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
         .config
         .as_ref()
         .context("give --config vision.toml (or a subcommand: analyze, bench, fit-bias)")?;
-    let config = VisionConfig::load(path)?;
+    let mut config = VisionConfig::load(path)?;
+    if let Some(seed) = cli.synthetic_seed {
+        for (i, cam) in config.cameras.iter_mut().enumerate() {
+            if let kgrl_vision::config::CameraSource::Synthetic(s) = &mut cam.source {
+                s.spec.seed = seed.wrapping_add(i as u64);
+            }
+        }
+    }
     let net = &config.network;
     let args = kgrl_deploy::ConnectArgs {
         config: cli.zenoh_config.clone().or(net.zenoh_config.clone()),
@@ -174,6 +187,7 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
             .or(net.prefix.clone())
             .unwrap_or_else(|| kgrl_protocol::KeySpace::DEFAULT_PREFIX.into()),
         mcap: cli.mcap.clone(),
+        security: cli.security.clone(),
     };
     let keys = args.key_space()?;
     let session = zenoh::open(args.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;

@@ -42,6 +42,13 @@ pub struct RenderSettings {
     pub ambient: f64,
     /// Edge subdivisions per polygon side (distortion bends edges).
     pub subdivisions: usize,
+    /// Per-frame scatter of the rendered pose: Gaussian translation noise, std per axis of the
+    /// camera frame (`x` right, `y` down, `z` along the optical axis), mm. Zero by default. A
+    /// renderer of a still scene has none of a real camera's frame-to-frame error sources (depth
+    /// noise, specular highlights, changing segmentation); this stands in for them when a study
+    /// needs a camera with a given error level (the insertion's R2 sets the thesis's). The
+    /// ground truth stays the nominal pose.
+    pub pose_jitter_mm: [f64; 3],
 }
 
 impl Default for RenderSettings {
@@ -55,6 +62,7 @@ impl Default for RenderSettings {
             light_dir: [-0.3, -0.6, -1.0],
             ambient: 0.45,
             subdivisions: 16,
+            pose_jitter_mm: [0.0; 3],
         }
     }
 }
@@ -87,6 +95,12 @@ impl SyntheticCamera {
         if settings.subdivisions == 0 {
             return Err(VisionError::Invalid("render: subdivisions must be ≥ 1".into()));
         }
+        if !settings.pose_jitter_mm.iter().all(|j| j.is_finite() && *j >= 0.0) {
+            return Err(VisionError::Invalid(format!(
+                "render: pose_jitter_mm must be finite and ≥ 0, got {:?}",
+                settings.pose_jitter_mm
+            )));
+        }
         let (w, h) = camera.size;
         // Illumination gradient, left to right.
         let mut gradient = Mat::new_rows_cols_with_default(h, w, CV_32FC3, Scalar::all(1.0))?;
@@ -115,8 +129,21 @@ impl SyntheticCamera {
         &self.model
     }
 
-    /// Renders the model at `camera_from_model` (metres). Draws fresh lighting and noise.
+    /// Renders the model at `camera_from_model` (metres). Draws fresh lighting and noise (and
+    /// the pose jitter, when set).
     pub fn render(&mut self, camera_from_model: &Isometry3<f64>) -> Result<Mat, VisionError> {
+        let jittered;
+        let camera_from_model = if self.settings.pose_jitter_mm.iter().any(|&j| j > 0.0) {
+            let j = self.settings.pose_jitter_mm;
+            let mut d = Vector3::zeros();
+            for i in 0..3 {
+                d[i] = j[i] * 1e-3 * self.rng.sample::<f64, _>(rand_distr::StandardNormal);
+            }
+            jittered = nalgebra::Translation3::from(d) * camera_from_model;
+            &jittered
+        } else {
+            camera_from_model
+        };
         let (w, h) = self.camera.size;
         let s = &self.settings;
         let bg = Scalar::new(s.background[0] * 255.0, s.background[1] * 255.0, s.background[2] * 255.0, 0.0);

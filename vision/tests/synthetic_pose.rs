@@ -157,3 +157,46 @@ fn a_mesh_file_is_rendered_where_it_projects() {
         assert!((px(cu + du, cv + dv) - bg).abs() <= 2, "({du}, {dv}) outside the cube is not background");
     }
 }
+
+#[test]
+fn pose_jitter_scatters_the_estimates_by_its_std_per_camera_axis() {
+    let cam = camera();
+    let model = TargetModel::pi_board_on_plate();
+    let features = model.features.clone().unwrap();
+    let jitter = [0.3, 0.3, 0.9]; // mm: lateral, lateral, depth
+    let settings = RenderSettings { pose_jitter_mm: jitter, ..RenderSettings::default() };
+    let mut render = SyntheticCamera::new(cam.clone(), model, settings, 11).unwrap();
+    let mut pipe = PosePipeline::new(
+        &cam,
+        0.0,
+        QuadFeatureEstimator::new(features, EstimatorParams::default()),
+        Isometry3::identity(),
+    )
+    .unwrap();
+    let truth = scene_pose(&cam, 640.0, 360.0, 0.63, 0.3, 0.3);
+    let n = 60;
+    let errors: Vec<Vector3<f64>> = (0..n)
+        .map(|_| {
+            let est = pipe.process(&render.render(&truth).unwrap()).unwrap();
+            (est.pose.translation.vector - truth.translation.vector) * 1e3
+        })
+        .collect();
+    let mean = errors.iter().sum::<Vector3<f64>>() / n as f64;
+    for axis in 0..3 {
+        let var = errors.iter().map(|e| (e[axis] - mean[axis]).powi(2)).sum::<f64>() / (n - 1) as f64;
+        let std = var.sqrt();
+        // The std of 60 draws is within ±25 % of the true one with overwhelming probability;
+        // the estimator itself adds only micrometres at this range.
+        assert!(
+            (std - jitter[axis]).abs() < 0.25 * jitter[axis],
+            "axis {axis}: estimate std {std:.3} mm, jitter {} mm",
+            jitter[axis]
+        );
+    }
+    // The nominal pose is still the centre.
+    assert!(mean.norm() < 0.5, "mean error {:.3} mm", mean.norm());
+    // Bad settings are named.
+    let bad = RenderSettings { pose_jitter_mm: [0.0, f64::NAN, 0.0], ..RenderSettings::default() };
+    let err = SyntheticCamera::new(cam, TargetModel::pi_board_on_plate(), bad, 1).err().unwrap();
+    assert!(err.to_string().contains("pose_jitter_mm"), "{err}");
+}

@@ -103,9 +103,11 @@ impl Default for InsertionRules {
 /// Where each episode's target estimate comes from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum EstimateSchedule {
-    /// The latest [`Task::set_target_estimate`] (the vision host); the truth until one arrives.
+    /// The latest [`Task::set_target_estimate`] (the vision host) plus the bias correction of
+    /// [`InsertionTask::set_estimate_correction`]; the truth until one arrives.
     Live,
-    /// R1: the truth shifted by `offsets[k mod len]` (world frame, m) in episode `k`.
+    /// The truth shifted by `offsets[k mod len]` (world frame, m) in episode `k`: R1's cycle, or
+    /// an earlier run's logged estimates (R2's KGRL).
     Cycle(Vec<[f64; 3]>),
 }
 
@@ -116,6 +118,7 @@ pub struct InsertionTask<A: HardwareAdapter> {
     truth: Isometry3<f64>,
     estimate: Isometry3<f64>,
     live: Option<[f64; 3]>,
+    correction: Vector3<f64>,
     schedule: EstimateSchedule,
     state: RobotState,
     step: usize,
@@ -150,6 +153,7 @@ impl<A: HardwareAdapter> InsertionTask<A> {
             truth,
             estimate: truth,
             live: None,
+            correction: Vector3::zeros(),
             schedule,
             state: RobotState::default(),
             step: 0,
@@ -160,6 +164,13 @@ impl<A: HardwareAdapter> InsertionTask<A> {
 
     pub fn adapter(&self) -> &A {
         &self.adapter
+    }
+
+    /// The thesis's R2 bias correction (world frame, m): added to every live estimate. It is
+    /// `truth − mean` of the estimates collected before training, so that their mean is aligned
+    /// to the true target.
+    pub fn set_estimate_correction(&mut self, correction: [f64; 3]) {
+        self.correction = Vector3::from(correction);
     }
 
     /// The estimated target frame of the current episode.
@@ -194,7 +205,9 @@ impl<A: HardwareAdapter> Task for InsertionTask<A> {
         let t = self.truth.translation.vector;
         let offset = match &self.schedule {
             EstimateSchedule::Cycle(c) => Vector3::from(c[(episode % c.len() as u64) as usize]),
-            EstimateSchedule::Live => self.live.map(|p| Vector3::from(p) - t).unwrap_or_else(Vector3::zeros),
+            EstimateSchedule::Live => {
+                self.live.map(|p| Vector3::from(p) + self.correction - t).unwrap_or_else(Vector3::zeros)
+            }
         };
         self.estimate = Isometry3::from_parts(Translation3::from(t + offset), self.truth.rotation);
         let world = pose6(&(self.estimate * isometry(start)));
@@ -358,6 +371,31 @@ mod tests {
             }
         }
         assert!(!last.success && last.terminated && last.terms.terminal == -50.0, "{last:?}");
+    }
+
+    #[test]
+    fn live_estimates_are_bias_corrected_and_reported_as_used() {
+        let params = InsertionParams { port: thesis_target(), ..Default::default() };
+        let sim = InsertionSim::new(params, 0).unwrap();
+        let mut t =
+            InsertionTask::new(sim, InsertionRules::default(), thesis_target(), EstimateSchedule::Live)
+                .unwrap();
+        let start = [0.0, 0.0, 0.05, 0.0, 0.0, 0.0];
+        // No estimate yet: the truth.
+        let e = t.begin_episode(0, &start).unwrap().estimate;
+        assert_eq!(e, [0.4428, 0.8496, 0.38]);
+        // An estimate biased by (+3, −2, +1) mm and the correction that aligns it.
+        t.set_target_estimate([0.4458, 0.8476, 0.381]);
+        t.set_estimate_correction([-0.003, 0.002, -0.001]);
+        let e = t.begin_episode(1, &start).unwrap().estimate;
+        for (got, want) in e.iter().zip([0.4428, 0.8496, 0.38]) {
+            assert!((got - want).abs() < 1e-12, "{e:?}");
+        }
+        // The next frame's scatter stays in the estimate the episode uses.
+        t.set_target_estimate([0.4463, 0.8476, 0.381]);
+        let e = t.begin_episode(2, &start).unwrap().estimate;
+        assert!((e[0] - 0.4433).abs() < 1e-12, "{e:?}");
+        assert!((t.estimate().translation.x - 0.4433).abs() < 1e-12);
     }
 
     #[test]
