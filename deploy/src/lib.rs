@@ -26,4 +26,4 @@ pub mod stats;
 pub mod study;
 
 pub use mcap_log::{McapRecorder, RecorderStats};
-pub use session::{ConnectArgs, SessionError};
+pub use session::{ConnectArgs, SecurityArgs, SessionError};

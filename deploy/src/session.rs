@@ -13,8 +13,9 @@ use kgrl_protocol::KeySpace;
 
 use crate::mcap_log::{McapLogError, McapRecorder, RecorderOptions};
 
-/// The connection flags every binary of the system takes.
-#[derive(Debug, Clone, Default, Args, PartialEq)]
+/// The connection flags every binary of the system takes. `Default` is no flags at all (the
+/// default prefix, [`KeySpace::DEFAULT_PREFIX`]).
+#[derive(Debug, Clone, Args, PartialEq)]
 pub struct ConnectArgs {
     /// A Zenoh JSON5 config file (see deploy/zenoh/*.json5); the flags below override it.
     #[arg(long, value_name = "FILE")]
@@ -35,6 +36,46 @@ pub struct ConnectArgs {
     /// `FILE.part`, renamed on exit; read it with `kgrl log`).
     #[arg(long, value_name = "FILE")]
     pub mcap: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub security: SecurityArgs,
+}
+
+impl Default for ConnectArgs {
+    fn default() -> Self {
+        Self {
+            config: None,
+            connect: vec![],
+            listen: vec![],
+            mode: None,
+            prefix: KeySpace::DEFAULT_PREFIX.to_string(),
+            mcap: None,
+            security: SecurityArgs::default(),
+        }
+    }
+}
+
+/// TLS and user/password authentication (every binary; see deploy/zenoh/ and
+/// deploy/security/).
+#[derive(Debug, Clone, Default, Args, PartialEq)]
+pub struct SecurityArgs {
+    /// TLS with mutual authentication: the folder of `deploy/security/make-certs.sh` (`ca.pem`,
+    /// `<identity>.pem`, `<identity>-key.pem`). Needs `--identity`; use `tls/HOST:PORT`
+    /// endpoints.
+    #[arg(long, value_name = "DIR", requires = "identity")]
+    pub tls_certs: Option<std::path::PathBuf>,
+    /// This process's identity: its certificate's common name and its Zenoh username, the
+    /// subject the learner host's access control knows (`learner`, `vision`, `operator`, `viz`,
+    /// `agent-<id>`).
+    #[arg(long, value_name = "NAME")]
+    pub identity: Option<String>,
+    /// User/password authentication as `--identity`, the password read from this file (first
+    /// line).
+    #[arg(long, value_name = "FILE", requires = "identity")]
+    pub password_file: Option<std::path::PathBuf>,
+    /// The router's user/password dictionary (`user:password` per line): sessions that
+    /// connect to it must authenticate.
+    #[arg(long, value_name = "FILE")]
+    pub users_file: Option<std::path::PathBuf>,
 }
 
 /// Why a session could not be configured or opened.
@@ -54,6 +95,10 @@ pub enum SessionError {
     Open(String),
     #[error("--mcap: {0}")]
     Mcap(#[from] McapLogError),
+    #[error("{flag} {path}: {message}")]
+    SecurityFile { flag: &'static str, path: String, message: String },
+    #[error("--identity `{0}` must be letters, digits, `.`, `_` or `-`")]
+    BadIdentity(String),
 }
 
 impl ConnectArgs {
@@ -90,6 +135,16 @@ impl ConnectArgs {
         out.extend(["--prefix".to_string(), self.prefix.clone()]);
         if let Some(p) = &self.mcap {
             out.extend(["--mcap".to_string(), p.display().to_string()]);
+        }
+        for (flag, v) in [
+            ("--tls-certs", self.security.tls_certs.as_ref().map(|p| p.display().to_string())),
+            ("--identity", self.security.identity.clone()),
+            ("--password-file", self.security.password_file.as_ref().map(|p| p.display().to_string())),
+            ("--users-file", self.security.users_file.as_ref().map(|p| p.display().to_string())),
+        ] {
+            if let Some(v) = v {
+                out.extend([flag.to_string(), v]);
+            }
         }
         out
     }
@@ -144,6 +199,7 @@ impl ConnectArgs {
             let list = serde_json::to_string(endpoints).expect("strings serialise");
             insert(&mut config, key, &list)?;
         }
+        self.security.apply(&mut config)?;
         Ok(config)
     }
 
@@ -151,6 +207,66 @@ impl ConnectArgs {
     pub async fn open(&self) -> Result<zenoh::Session, SessionError> {
         let config = self.zenoh_config()?;
         zenoh::open(config).await.map_err(|e| SessionError::Open(e.to_string()))
+    }
+}
+
+impl SecurityArgs {
+    /// `--tls-certs`, `--password-file`, `--users-file` into `config`. The files must exist and
+    /// be readable, so that a typo is named here and not as a refused connection later.
+    pub fn apply(&self, config: &mut zenoh::Config) -> Result<(), SessionError> {
+        let check = |flag: &'static str, p: &std::path::Path| -> Result<String, SessionError> {
+            std::fs::metadata(p).map_err(|e| SessionError::SecurityFile {
+                flag,
+                path: p.display().to_string(),
+                message: e.to_string(),
+            })?;
+            Ok(serde_json::to_string(&p.display().to_string()).expect("strings serialise"))
+        };
+        if let Some(id) = &self.identity {
+            if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c)) {
+                return Err(SessionError::BadIdentity(id.clone()));
+            }
+        }
+        if let Some(dir) = &self.tls_certs {
+            let id = self.identity.as_deref().unwrap_or_default();
+            let ca = check("--tls-certs", &dir.join("ca.pem"))?;
+            let cert = check("--tls-certs", &dir.join(format!("{id}.pem")))?;
+            let key = check("--tls-certs", &dir.join(format!("{id}-key.pem")))?;
+            insert(config, "transport/link/tls/root_ca_certificate", &ca)?;
+            insert(config, "transport/link/tls/listen_certificate", &cert)?;
+            insert(config, "transport/link/tls/listen_private_key", &key)?;
+            insert(config, "transport/link/tls/connect_certificate", &cert)?;
+            insert(config, "transport/link/tls/connect_private_key", &key)?;
+            insert(config, "transport/link/tls/enable_mtls", "true")?;
+        }
+        if let Some(file) = &self.password_file {
+            check("--password-file", file)?;
+            let text = std::fs::read_to_string(file).map_err(|e| SessionError::SecurityFile {
+                flag: "--password-file",
+                path: file.display().to_string(),
+                message: e.to_string(),
+            })?;
+            let password = text.lines().next().unwrap_or_default().trim();
+            if password.is_empty() {
+                return Err(SessionError::SecurityFile {
+                    flag: "--password-file",
+                    path: file.display().to_string(),
+                    message: "the first line is empty".into(),
+                });
+            }
+            let user = self.identity.as_deref().unwrap_or_default();
+            insert(config, "transport/auth/usrpwd/user", &serde_json::to_string(user).expect("string"))?;
+            insert(
+                config,
+                "transport/auth/usrpwd/password",
+                &serde_json::to_string(password).expect("string"),
+            )?;
+        }
+        if let Some(file) = &self.users_file {
+            let path = check("--users-file", file)?;
+            insert(config, "transport/auth/usrpwd/dictionary_file", &path)?;
+        }
+        Ok(())
     }
 }
 

@@ -195,7 +195,7 @@ fn learner_and_viz_log_with_the_mcap_flag() {
     let port = free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let (lfile, vfile) = (tmp.path().join("learner.mcap"), tmp.path().join("viz.mcap"));
-    // viz's own `--connect` is a Rerun viewer URL: it listens, the learner connects (as in `kgrl run`).
+    // viz listens, the learner connects (as in `kgrl run`).
     let mut viz = Proc::spawn(
         Command::new(bin("viz"))
             .arg("--save")

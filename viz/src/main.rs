@@ -2,7 +2,7 @@
 //! and/or an `.rrd` file). Entity paths: `kgrl_viz::scene`.
 //!
 //! ```text
-//! viz [--save FILE.rrd] [--spawn | --connect URL | --serve [--grpc-port P] [--web-port W]]
+//! viz [--save FILE.rrd] [--spawn | --viewer URL | --serve [--grpc-port P] [--web-port W]]
 //!     [--sim2d-scene FILE.json] [--exit-after-s S] [zenoh connection flags]
 //! ```
 
@@ -25,11 +25,12 @@ struct Cli {
     #[arg(long, value_name = "FILE")]
     save: Option<PathBuf>,
     /// Start the installed Rerun viewer and stream to it.
-    #[arg(long, conflicts_with_all = ["connect", "serve"])]
+    #[arg(long, conflicts_with_all = ["viewer", "serve"])]
     spawn: bool,
-    /// Stream to a viewer elsewhere, e.g. `rerun+http://10.0.0.5:9876/proxy`.
+    /// Stream to a viewer elsewhere, e.g. `rerun+http://10.0.0.5:9876/proxy` (`--connect` is
+    /// the Zenoh endpoint, as in every binary).
     #[arg(long, value_name = "URL", conflicts_with = "serve")]
-    connect: Option<String>,
+    viewer: Option<String>,
     /// Serve the recording: gRPC for native viewers on --grpc-port, the web viewer on --web-port.
     #[arg(long)]
     serve: bool,
@@ -54,7 +55,7 @@ struct Cli {
 fn main() -> anyhow::Result<()> {
     kgrl_deploy::signals::init_logging("info,zenoh=warn");
     let cli = Cli::parse();
-    let live = match (&cli.connect, cli.spawn, cli.serve) {
+    let live = match (&cli.viewer, cli.spawn, cli.serve) {
         (Some(url), _, _) => Live::Connect(url.clone()),
         (None, true, _) => Live::Spawn,
         (None, false, true) => Live::Serve { grpc_port: cli.grpc_port, web_port: cli.web_port },

@@ -63,6 +63,8 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
 
     let cfg = opts.settings.clone();
     let keys: KeySpace = opts.net.key_space()?;
+    // The connection flags and their files are checked before anything starts.
+    let zenoh_config = opts.net.zenoh_config()?;
     let spec = cfg.env.spec()?;
     let checkpoint_dir = opts.resume.clone().unwrap_or_else(|| cfg.checkpoint.dir.clone());
 
@@ -108,8 +110,16 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
         None => tracing::info!(dir = %checkpoint_dir.display(), "fresh learner"),
     }
 
-    // Zenoh.
-    let session = opts.net.open().await?;
+    // Zenoh. If the session cannot open, the training thread is stopped before the error returns
+    // (the runtime would otherwise wait for it forever).
+    let session = match zenoh::open(zenoh_config).await {
+        Ok(s) => s,
+        Err(e) => {
+            shared.stop.store(true, Ordering::Relaxed);
+            let _ = join.await;
+            anyhow::bail!("opening the zenoh session failed: {e}");
+        }
+    };
     let mcap = opts.net.start_mcap(&session, &cfg.sender_id)?;
     let token = session.liveliness().declare_token(keys.learner_alive()).await.map_err(anyhow::Error::msg)?;
     let policy_key = keys.learner_policy();
