@@ -34,20 +34,11 @@ fn small_settings(dir: &Path) -> std::path::PathBuf {
     p
 }
 
-fn run_r1(out: &Path, settings: &Path, methods: &str) {
+/// `kgrl experiment insertion` with 1 seed, the small learner settings and `args`.
+fn run_study(out: &Path, settings: &Path, args: &[&str]) {
     let status = Command::new(bin("kgrl"))
-        .args([
-            "experiment",
-            "insertion",
-            "--study",
-            "r1",
-            "--methods",
-            methods,
-            "--seeds",
-            "1",
-            "--episodes",
-            "5",
-        ])
+        .args(["experiment", "insertion", "--seeds", "1"])
+        .args(args)
         .arg("--out")
         .arg(out)
         .arg("--learner-settings")
@@ -55,7 +46,11 @@ fn run_r1(out: &Path, settings: &Path, methods: &str) {
         .env("RUST_LOG", "info,zenoh=warn")
         .status()
         .unwrap();
-    assert!(status.success(), "kgrl experiment insertion exited with {status}");
+    assert!(status.success(), "kgrl experiment insertion {args:?} exited with {status}");
+}
+
+fn run_r1(out: &Path, settings: &Path, methods: &str) {
+    run_study(out, settings, &["--study", "r1", "--methods", methods, "--episodes", "5"]);
 }
 
 #[test]
@@ -173,16 +168,7 @@ fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
     let tmp = tempfile::tempdir().unwrap();
     let settings = small_settings(tmp.path());
     let out = tmp.path().join("r2");
-    let status = Command::new(bin("kgrl"))
-        .args(["experiment", "insertion", "--study", "r2", "--seeds", "1", "--episodes", "4"])
-        .arg("--out")
-        .arg(&out)
-        .arg("--learner-settings")
-        .arg(&settings)
-        .env("RUST_LOG", "info,zenoh=warn")
-        .status()
-        .unwrap();
-    assert!(status.success(), "kgrl experiment insertion --study r2 exited with {status}");
+    run_study(&out, &settings, &["--study", "r2", "--episodes", "4"]);
 
     let eu = csv(&out.join("eu-kgrl/seed-0/episodes.csv"));
     let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));

@@ -27,6 +27,17 @@ fn scene_pose(cam: &PinholeCamera, u: f64, v: f64, distance: f64, yaw: f64, tilt
     Isometry3::from_parts(centre.into(), r)
 }
 
+/// The markerless pipeline of `cam` in the camera frame (identity extrinsics).
+fn pipeline(cam: &PinholeCamera, features: kgrl_vision::model::QuadFeatures) -> PosePipeline {
+    PosePipeline::new(
+        cam,
+        0.0,
+        QuadFeatureEstimator::new(features, EstimatorParams::default()),
+        Isometry3::identity(),
+    )
+    .unwrap()
+}
+
 #[test]
 fn poses_are_recovered_across_the_working_range() {
     let cam = camera();
@@ -34,13 +45,7 @@ fn poses_are_recovered_across_the_working_range() {
     let features = model.features.clone().unwrap();
     let features_points = features.points();
     let mut render = SyntheticCamera::new(cam.clone(), model, RenderSettings::default(), 7).unwrap();
-    let mut pipe = PosePipeline::new(
-        &cam,
-        0.0,
-        QuadFeatureEstimator::new(features, EstimatorParams::default()),
-        Isometry3::identity(),
-    )
-    .unwrap();
+    let mut pipe = pipeline(&cam, features);
     let cases = [
         (640.0, 360.0, 0.30, 0.2, 0.35),
         (400.0, 250.0, 0.45, -0.7, 0.5),
@@ -166,13 +171,7 @@ fn pose_jitter_scatters_the_estimates_by_its_std_per_camera_axis() {
     let jitter = [0.3, 0.3, 0.9]; // mm: lateral, lateral, depth
     let settings = RenderSettings { pose_jitter_mm: jitter, ..RenderSettings::default() };
     let mut render = SyntheticCamera::new(cam.clone(), model, settings, 11).unwrap();
-    let mut pipe = PosePipeline::new(
-        &cam,
-        0.0,
-        QuadFeatureEstimator::new(features, EstimatorParams::default()),
-        Isometry3::identity(),
-    )
-    .unwrap();
+    let mut pipe = pipeline(&cam, features);
     let truth = scene_pose(&cam, 640.0, 360.0, 0.63, 0.3, 0.3);
     let n = 60;
     let errors: Vec<Vector3<f64>> = (0..n)
@@ -193,8 +192,28 @@ fn pose_jitter_scatters_the_estimates_by_its_std_per_camera_axis() {
             jitter[axis]
         );
     }
-    // The nominal pose is still the centre.
-    assert!(mean.norm() < 0.5, "mean error {:.3} mm", mean.norm());
+    // The jitter is zero-mean: the estimates centre on what the estimator sees without it (its
+    // own small systematic error at this view), within 4 standard errors per axis.
+    let mut still =
+        SyntheticCamera::new(cam.clone(), TargetModel::pi_board_on_plate(), RenderSettings::default(), 11)
+            .unwrap();
+    let reference: Vector3<f64> = (0..5)
+        .map(|_| {
+            (pipe.process(&still.render(&truth).unwrap()).unwrap().pose.translation.vector
+                - truth.translation.vector)
+                * 1e3
+        })
+        .sum::<Vector3<f64>>()
+        / 5.0;
+    for axis in 0..3 {
+        let se = jitter[axis] / (n as f64).sqrt();
+        assert!(
+            (mean[axis] - reference[axis]).abs() < 4.0 * se,
+            "axis {axis}: mean {:.3} mm vs {:.3} mm without jitter",
+            mean[axis],
+            reference[axis]
+        );
+    }
     // Bad settings are named.
     let bad = RenderSettings { pose_jitter_mm: [0.0, f64::NAN, 0.0], ..RenderSettings::default() };
     let err = SyntheticCamera::new(cam, TargetModel::pi_board_on_plate(), bad, 1).err().unwrap();
