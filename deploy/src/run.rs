@@ -207,6 +207,22 @@ impl Drop for Proc {
     }
 }
 
+/// Starts `exe args` listening on a free loopback port under `prefix`, logging to
+/// `out/<name>.log`; returns the process and the endpoint the others connect to.
+fn spawn_listener(
+    name: &str,
+    exe: &Path,
+    mut args: Vec<String>,
+    prefix: &str,
+    out: &Path,
+) -> anyhow::Result<(Proc, String)> {
+    let ep = endpoint(free_loopback_port()?);
+    let mut net = ConnectArgs::listening(&ep);
+    net.prefix = prefix.to_string();
+    args.extend(net.to_args());
+    Ok((Proc::spawn(name, exe, &args, &out.join(format!("{name}.log")))?, ep))
+}
+
 fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
@@ -307,18 +323,15 @@ pub fn run_training(
         let exe = bins.viz.as_ref().context(
             "a Rerun recording needs the `viz` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
-        let p2 = free_loopback_port()?;
-        let mut vargs = ConnectArgs::listening(&endpoint(p2));
-        vargs.prefix = spec.prefix.clone();
-        let mut args = vec![
+        let args = vec![
             "--save".to_string(),
             out.join("recording.rrd").display().to_string(),
             "--sim2d-scene".into(),
             scene.display().to_string(),
         ];
-        args.extend(vargs.to_args());
-        viz = Some(Proc::spawn("viz", exe, &args, &out.join("viz.log"))?);
-        extra_connect.push(endpoint(p2));
+        let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, out)?;
+        viz = Some(p);
+        extra_connect.push(ep);
     }
 
     // The vision host: it listens, the agents connect to it.
@@ -328,18 +341,15 @@ pub fn run_training(
         let exe = bins.vision.as_ref().context(
             "this run needs the `vision` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
-        let p3 = free_loopback_port()?;
-        let mut vargs = ConnectArgs::listening(&endpoint(p3));
-        vargs.prefix = spec.prefix.clone();
-        let mut args = vec![
+        let args = vec![
             "--config".to_string(),
             config.display().to_string(),
             "--synthetic-seed".into(),
             spec.seed.to_string(),
         ];
-        args.extend(vargs.to_args());
-        vision = Some(Proc::spawn("vision", exe, &args, &out.join("vision.log"))?);
-        vision_connect.push(endpoint(p3));
+        let (p, ep) = spawn_listener("vision", exe, args, &spec.prefix, out)?;
+        vision = Some(p);
+        vision_connect.push(ep);
     }
 
     // The learner.

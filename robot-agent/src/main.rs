@@ -708,7 +708,6 @@ fn primitive_method(m: kgrl_protocol::Method) -> kgrl_robot_agent::primitives::M
     }
 }
 
-/// Σ_E from the command line: four finite numbers forming a symmetric positive definite 2×2.
 /// The estimate whose covariance becomes Σ_E (method.md §11.2, "collected once before
 /// training"): the vision host's answer to "estimate now with `--estimate-frames` frames", or the
 /// first fresh estimate.
@@ -743,6 +742,7 @@ fn external_covariance_source(
     }
 }
 
+/// Σ_E from the command line: four finite numbers forming a symmetric positive definite 2×2.
 fn check_sigma_e(v: &[f64]) -> anyhow::Result<[f64; 4]> {
     anyhow::ensure!(v.len() == 4, "--sigma-e needs 4 numbers (xx,xy,yx,yy), got {}", v.len());
     anyhow::ensure!(v.iter().all(|x| x.is_finite()), "--sigma-e: non-finite entry in {v:?}");

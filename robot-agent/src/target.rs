@@ -3,10 +3,12 @@
 //!
 //! The agent subscribes to `<prefix>/vision/<camera>/target/<object>` (`<camera>` may be `*`),
 //! and before each episode waits until an estimate younger than its freshness limit exists, from
-//! a newer frame than the previous episode's (status phase `WaitingForTarget` meanwhile). Freshness is measured from the estimate's
-//! *arrival* on the agent's own monotonic clock, so hosts need no synchronised clocks. The first
-//! estimate's positional covariance is the EU-KGRL external covariance `Σ_E` (method.md §11.2:
-//! "collected once before training"); every episode's estimate sets the target frame `g̃`.
+//! a newer frame than the previous episode's (status phase `WaitingForTarget` meanwhile).
+//! Freshness is measured from the estimate's *arrival* on the agent's own monotonic clock, so
+//! hosts need no synchronised clocks. The first estimate's positional covariance (or, with
+//! `--estimate-frames`, the empirical one of [`query_estimate`]) is the EU-KGRL external
+//! covariance `Σ_E` (method.md §11.2: "collected once before training"); every episode's estimate
+//! sets the target frame `g̃`.
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
