@@ -646,11 +646,17 @@ mod tests {
         let body = if progress {
             Body::TrainingProgress(TrainingProgress {
                 agent_id: "a0".into(),
+                stream: 1,
                 trained_through: 8,
                 policy_version: 1,
             })
         } else {
-            Body::TransitionAck(TransitionAck { agent_id: "a0".into(), next_expected: 8 })
+            Body::TransitionAck(TransitionAck {
+                agent_id: "a0".into(),
+                stream: 1,
+                next_expected: 8,
+                durable_through: 0,
+            })
         };
         Envelope::new(h, body)
     }

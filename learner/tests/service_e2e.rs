@@ -24,6 +24,17 @@ use zenoh::sample::Sample;
 const PREFIX: &str = "e2e";
 const BATCH: u64 = 16;
 const WAIT: Duration = Duration::from_secs(30);
+/// The stand-in agents' stream (one process for the whole test).
+const STREAM: u64 = 1;
+
+/// Where a stand-in agent's sequence numbers start (what it keeps from the first batch on).
+fn first_seq(agent: &str) -> u64 {
+    if agent == "a1" {
+        1000
+    } else {
+        0
+    }
+}
 
 /// Kills the child if the test fails half-way.
 struct Learner {
@@ -95,6 +106,8 @@ fn transition(rng: &mut ChaCha8Rng, seq: u64, obs_dim: usize) -> Transition {
 fn batch_bytes(rng: &mut ChaCha8Rng, agent: &str, seqs: std::ops::Range<u64>, obs_dim: usize) -> Vec<u8> {
     let b = TransitionBatch {
         agent_id: agent.into(),
+        stream: STREAM,
+        oldest_kept: first_seq(agent),
         obs_dim: obs_dim as u32,
         act_dim: 2,
         transitions: seqs.clone().map(|s| transition(rng, s, obs_dim)).collect(),
@@ -264,7 +277,7 @@ async fn run(tmp: &Path, settings: &Path, ckpt_dir: &Path) -> anyhow::Result<()>
     let mut c = Client::connect(&endpoint).await?;
 
     // Two agents, stop-and-wait on the acks. Start at different sequence numbers.
-    let mut next = [(String::from("a0"), 0u64), (String::from("a1"), 1000u64)];
+    let mut next = [(String::from("a0"), first_seq("a0")), (String::from("a1"), first_seq("a1"))];
     let start_a1 = next[1].1;
     let mut stored = 0u64;
     for round in 0..12 {
@@ -281,6 +294,8 @@ async fn run(tmp: &Path, settings: &Path, ckpt_dir: &Path) -> anyhow::Result<()>
                 Header::new("a0", 0),
                 Body::TransitionBatch(TransitionBatch {
                     agent_id: "a0".into(),
+                    stream: STREAM,
+                    oldest_kept: 0,
                     obs_dim: 2,
                     act_dim: 2,
                     transitions: vec![transition(&mut rng, 0, 2)],

@@ -46,4 +46,10 @@ pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, Enc
 /// Version 5: [`AgentRunConfig`] (`<prefix>/agent/<id>/config`) and
 /// [`EpisodeSummary::null_space_fallback`] / [`EpisodeSummary::rng_word_pos`], what a
 /// re-simulation of an agent from its log needs.
-pub const PROTOCOL_VERSION: u16 = 5;
+///
+/// Version 6: [`TransitionBatch::stream`] (a restarted agent is a new stream, accepted from its
+/// first sequence number), [`TransitionBatch::oldest_kept`] (a gap the agent can no longer
+/// fill is skipped and counted as lost), [`TransitionAck::stream`] / [`TransitionAck::durable_through`] (what
+/// the learner's newest checkpoint holds: the agent keeps the rest for resending after a learner
+/// crash) and [`TrainingProgress::stream`].
+pub const PROTOCOL_VERSION: u16 = 6;

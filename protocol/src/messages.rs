@@ -140,18 +140,36 @@ pub struct Transition {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TransitionBatch {
     pub agent_id: String,
+    /// The sending process's stream: the agent's start time (ns since the Unix epoch), fixed for
+    /// the life of the process. Sequence numbers count within a stream, so a restarted agent
+    /// (a new, larger stream) starts afresh at 0 and the learner accepts it; a batch of an
+    /// earlier stream than the one the learner follows is stale and ignored.
+    pub stream: u64,
+    /// The oldest sequence number of this stream the agent still keeps for resending. A learner
+    /// whose `next_expected` is older skips to it and counts the transitions between as lost (an
+    /// agent whose resend buffer overflowed cannot send them again).
+    pub oldest_kept: u64,
     pub obs_dim: u32,
     pub act_dim: u32,
     pub transitions: Vec<Transition>,
 }
 
-/// The learner's acknowledgement of the transitions it has stored for one agent: every
-/// sequence number `< next_expected` has been received (duplicates are ignored), so the agent can
-/// drop them from its resend buffer. Sent in answer to every transition batch.
+/// The learner's acknowledgement of the transitions it has stored for one stream of one agent,
+/// sent in answer to every transition batch.
+///
+/// * every sequence number `< next_expected` has been received (duplicates are ignored): the
+///   agent resends from `next_expected` when acks stall, and at once when `next_expected` goes
+///   *back* (a learner restarted from a checkpoint);
+/// * every sequence number `< durable_through` (≤ `next_expected`) is in the learner's newest
+///   checkpoint and survives a learner crash: the agent may forget those, and keeps the rest for
+///   resending.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TransitionAck {
     pub agent_id: String,
+    /// The [`TransitionBatch::stream`] this ack is for.
+    pub stream: u64,
     pub next_expected: u64,
+    pub durable_through: u64,
 }
 
 /// How far training has caught up with one agent's transitions, put on the agent's ack key
@@ -164,6 +182,8 @@ pub struct TransitionAck {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainingProgress {
     pub agent_id: String,
+    /// The [`TransitionBatch::stream`] `trained_through` counts in.
+    pub stream: u64,
     pub trained_through: u64,
     pub policy_version: u64,
 }

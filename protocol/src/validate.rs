@@ -170,6 +170,15 @@ impl Validate for TransitionBatch {
         if self.transitions.is_empty() {
             return Err(ValidationError::Empty { field: "transition_batch.transitions".into() });
         }
+        if self.oldest_kept > self.transitions[0].seq {
+            return Err(ValidationError::Invalid {
+                field: "transition_batch.oldest_kept".into(),
+                problem: format!(
+                    "{} is past the batch's first sequence number {}",
+                    self.oldest_kept, self.transitions[0].seq
+                ),
+            });
+        }
         for (i, tr) in self.transitions.iter().enumerate() {
             len(&format!("transition_batch.transitions[{i}].obs"), tr.obs.len(), self.obs_dim as usize)?;
             len(
@@ -196,7 +205,17 @@ impl Validate for TransitionBatch {
 
 impl Validate for TransitionAck {
     fn validate(&self) -> Result<(), ValidationError> {
-        non_empty_id("transition_ack.agent_id", &self.agent_id)
+        non_empty_id("transition_ack.agent_id", &self.agent_id)?;
+        if self.durable_through > self.next_expected {
+            return Err(ValidationError::Invalid {
+                field: "transition_ack.durable_through".into(),
+                problem: format!(
+                    "{} is past next_expected {}: nothing can be checkpointed before it is received",
+                    self.durable_through, self.next_expected
+                ),
+            });
+        }
+        Ok(())
     }
 }
 

@@ -31,6 +31,8 @@ fn transition_batch() -> impl Strategy<Value = TransitionBatch> {
         vec((f32s(od), f32s(ad), reward_terms(), f32s(od), any::<bool>(), any::<bool>(), 1u32..500), n)
             .prop_map(move |rows| TransitionBatch {
                 agent_id: agent_id.clone(),
+                stream: 1_765_000_000_000_000_000 + seq0 as u64,
+                oldest_kept: seq0 as u64 / 2,
                 obs_dim: od as u32,
                 act_dim: ad as u32,
                 transitions: rows
@@ -374,13 +376,19 @@ fn agent_run_config() -> impl Strategy<Value = AgentRunConfig> {
 fn body() -> impl Strategy<Value = Body> {
     prop_oneof![
         transition_batch().prop_map(Body::TransitionBatch),
-        (id(), any::<u64>()).prop_map(|(agent_id, next_expected)| Body::TransitionAck(TransitionAck {
-            agent_id,
-            next_expected
-        })),
-        (id(), any::<u64>(), any::<u64>()).prop_map(|(agent_id, trained_through, policy_version)| {
-            Body::TrainingProgress(TrainingProgress { agent_id, trained_through, policy_version })
+        (id(), any::<u64>(), any::<u64>(), any::<u64>()).prop_map(|(agent_id, stream, a, b)| {
+            Body::TransitionAck(TransitionAck {
+                agent_id,
+                stream,
+                next_expected: a.max(b),
+                durable_through: a.min(b),
+            })
         }),
+        (id(), any::<u64>(), any::<u64>(), any::<u64>()).prop_map(
+            |(agent_id, stream, trained_through, policy_version)| {
+                Body::TrainingProgress(TrainingProgress { agent_id, stream, trained_through, policy_version })
+            }
+        ),
         episode_summary().prop_map(Body::EpisodeSummary),
         policy_weights().prop_map(Body::PolicyWeights),
         pose().prop_map(Body::PoseWithCovariance),
@@ -456,24 +464,44 @@ fn version_mismatch_names_both_versions() {
     assert!(matches!(encode(&msg), Err(EncodeError::WrongVersion { .. })));
 }
 
+/// A `TransitionAck` of stream 0 with nothing durable yet.
+fn ack(agent_id: &str, next_expected: u64) -> Body {
+    Body::TransitionAck(TransitionAck {
+        agent_id: agent_id.into(),
+        stream: 0,
+        next_expected,
+        durable_through: 0,
+    })
+}
+
+#[test]
+fn an_ack_cannot_call_durable_what_it_has_not_received() {
+    let body = Body::TransitionAck(TransitionAck {
+        agent_id: "a0".into(),
+        stream: 7,
+        next_expected: 10,
+        durable_through: 11,
+    });
+    let bytes = encode_unvalidated(&envelope(body)).unwrap();
+    let e = decode(&bytes).unwrap_err().to_string();
+    assert!(e.contains("transition_ack.durable_through") && e.contains("next_expected 10"), "{e}");
+}
+
 #[test]
 fn garbage_and_empty_input_are_malformed() {
     assert!(matches!(decode(&[]), Err(DecodeError::Malformed(_))));
-    let bytes =
-        encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 })))
-            .unwrap();
+    let bytes = encode(&envelope(ack("a", 3))).unwrap();
     let mut bad = bytes.clone();
-    // The agent id's length prefix now points far past the end of the input.
-    let pos = bad.len() - 3;
+    // The agent id's length prefix (before `a`, stream 0, next 3, durable 0) now points far past
+    // the end of the input.
+    let pos = bad.len() - 5;
     bad[pos] = 0x7f;
     assert!(decode(&bad).is_err());
 }
 
 #[test]
 fn wrong_kind_is_named() {
-    let bytes =
-        encode(&envelope(Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 3 })))
-            .unwrap();
+    let bytes = encode(&envelope(ack("a", 3))).unwrap();
     assert_eq!(
         decode_body(&bytes, "PolicyWeights"),
         Err(DecodeError::UnexpectedKind { expected: "PolicyWeights", found: "TransitionAck" })
@@ -620,9 +648,9 @@ fn corrupted_policy_weights_are_rejected() {
 
 #[test]
 fn bad_ids_are_rejected() {
-    let mut msg = envelope(Body::TransitionAck(TransitionAck { agent_id: "a/b".into(), next_expected: 0 }));
+    let mut msg = envelope(ack("a/b", 0));
     assert!(matches!(encode(&msg), Err(EncodeError::Invalid(ValidationError::Invalid { .. }))));
-    msg.body = Body::TransitionAck(TransitionAck { agent_id: "a".into(), next_expected: 0 });
+    msg.body = ack("a", 0);
     msg.header.sender = String::new();
     let bytes = encode_unvalidated(&msg).unwrap();
     assert!(matches!(decode(&bytes), Err(DecodeError::Invalid(ValidationError::Invalid { .. }))));

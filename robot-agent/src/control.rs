@@ -64,26 +64,29 @@ pub struct EpisodeRecord {
 }
 
 /// Latest-only slot for policy weights: the network side overwrites, the control loop takes.
+/// Each posting is stamped with its arrival time: how old the policy is counts from there, not
+/// from when an episode boundary let the control loop take it.
 #[derive(Debug, Default, Clone)]
-pub struct WeightMailbox(Arc<Mutex<Option<PolicyWeights>>>);
+pub struct WeightMailbox(Arc<Mutex<Option<(PolicyWeights, u64)>>>);
 
 impl WeightMailbox {
-    /// Replaces whatever is waiting with `w`.
+    /// Replaces whatever is waiting with `w`, received now.
     pub fn post(&self, w: PolicyWeights) {
         if let Ok(mut slot) = self.0.lock() {
-            *slot = Some(w);
+            *slot = Some((w, kgrl_protocol::now_ns()));
         }
     }
 
-    /// Takes the waiting weights, without blocking (`None` if empty or busy).
-    pub fn take(&self) -> Option<PolicyWeights> {
+    /// Takes the waiting weights and their arrival time (ns since the epoch), without blocking
+    /// (`None` if empty or busy).
+    pub fn take(&self) -> Option<(PolicyWeights, u64)> {
         self.0.try_lock().ok().and_then(|mut s| s.take())
     }
 
     /// Version of the weights waiting, if any (blocks briefly on the lock; not for the control
     /// thread's steps).
     pub fn waiting_version(&self) -> Option<u64> {
-        self.0.lock().ok().and_then(|s| s.as_ref().map(|w| w.version))
+        self.0.lock().ok().and_then(|s| s.as_ref().map(|(w, _)| w.version))
     }
 }
 
@@ -97,8 +100,9 @@ pub struct LoopCounters {
     pub dropped: AtomicU64,
     pub rejected_weights: AtomicU64,
     pub weight_version: AtomicU64,
-    /// Wall-clock (ns since epoch) when weights were last accepted; 0 = never.
-    pub weights_accepted_ns: AtomicU64,
+    /// Wall-clock (ns since epoch) when the weights in use arrived; 0 = none yet. The policy's
+    /// age (status, `weight_staleness`) counts from here.
+    pub weights_received_ns: AtomicU64,
     /// The current episode runs with ζ = 0 because the policy is stale.
     pub null_space_fallback: AtomicBool,
 }
@@ -187,11 +191,11 @@ impl<T: Task> ControlLoop<T> {
     /// Takes new weights if any wait (called between episodes only). Rejected weights are counted
     /// and returned; the previous policy stays.
     pub fn swap_weights(&mut self) -> Option<Result<u64, PolicyError>> {
-        let w = self.mailbox.take()?;
+        let (w, received_ns) = self.mailbox.take()?;
         Some(match self.policy.load(&w) {
             Ok(()) => {
                 self.counters.weight_version.store(w.version, Ordering::Relaxed);
-                self.counters.weights_accepted_ns.store(kgrl_protocol::now_ns(), Ordering::Relaxed);
+                self.counters.weights_received_ns.store(received_ns, Ordering::Relaxed);
                 Ok(w.version)
             }
             Err(e) => {
@@ -203,7 +207,7 @@ impl<T: Task> ControlLoop<T> {
 
     fn policy_is_stale(&self) -> bool {
         let (Some(limit), accepted) =
-            (self.config.weight_staleness, self.counters.weights_accepted_ns.load(Ordering::Relaxed))
+            (self.config.weight_staleness, self.counters.weights_received_ns.load(Ordering::Relaxed))
         else {
             return false;
         };

@@ -2,13 +2,19 @@
 //!
 //! * drains the control loop's [`StepRecord`] queue, numbers transitions with the agent's
 //!   sequence numbers and publishes [`TransitionBatch`]es on `<prefix>/agent/<id>/transitions`;
-//! * keeps every transition the learner has not acknowledged ([`TransitionAck`] on
-//!   `<prefix>/agent/<id>/ack`) in a bounded resend buffer and publishes it again when no ack
-//!   moved for `resend_after` (after a disconnect, say); a full buffer drops its oldest entry and
-//!   counts it;
+//! * keeps every transition the learner has not checkpointed (`durable_through` of the
+//!   [`TransitionAck`]s on `<prefix>/agent/<id>/ack`) in a bounded resend buffer, and publishes
+//!   those from the learner's `next_expected` on again when no ack moved for `resend_after` (after
+//!   a disconnect, say) or at once when `next_expected` went back (a learner restarted from its
+//!   checkpoint after a crash); a full buffer drops its oldest entry and counts it, and every batch
+//!   says which is the oldest kept (`oldest_kept`), so that the learner skips what can never come;
+//! * numbers its transitions within its *stream*, the process's start time: a restarted agent is
+//!   a new stream the learner follows from its first batch, and acks of another stream are not
+//!   this process's;
 //! * publishes [`EpisodeSummary`]s on `<prefix>/agent/<id>/episodes`;
 //! * receives [`PolicyWeights`] (subscriber on `<prefix>/learner/policy`, plus one query at start
-//!   for a late joiner) into the latest-only [`WeightMailbox`];
+//!   for a late joiner and one whenever the learner's liveliness token comes back) into the
+//!   latest-only [`WeightMailbox`];
 //! * publishes every `state_every`-th step as an [`AgentState`] on `<prefix>/agent/<id>/state`
 //!   (for viewers and the experiment runner's exploration plots);
 //! * publishes an [`AgentStatus`] every `status_every` on `<prefix>/agent/<id>/status`, with the
@@ -44,11 +50,13 @@ use crate::control::{EpisodeRecord, LoopCounters, StepRecord, WeightMailbox};
 #[derive(Debug, Clone)]
 pub struct LinkConfig {
     pub agent_id: String,
+    /// This process's stream ([`TransitionBatch::stream`]): its start time, ns since the epoch.
+    pub stream: u64,
     pub keys: KeySpace,
     pub method: Method,
     /// Transitions per published batch (a batch is also sent at every episode end).
     pub batch_size: usize,
-    /// Unacknowledged transitions kept for resending.
+    /// Transitions kept for resending (everything the learner has not checkpointed).
     pub resend_capacity: usize,
     /// Resend everything unacknowledged when no ack has advanced for this long.
     pub resend_after: Duration,
@@ -71,8 +79,16 @@ pub struct LinkCounters {
     pub published: AtomicU64,
     pub resent: AtomicU64,
     pub dropped: AtomicU64,
-    /// Next sequence number the learner expects (everything below is acknowledged).
+    /// Next sequence number the learner expects (everything below is acknowledged), as of its
+    /// latest ack: it goes back when a learner restarts from an older checkpoint.
     pub acked: AtomicU64,
+    /// Everything below is in the learner's newest checkpoint (no longer kept for resending).
+    pub durable: AtomicU64,
+    /// The learner's `next_expected` went back: resend from it at once.
+    pub rewound: AtomicBool,
+    /// Transitions kept for resending (at most `resend_capacity`), and the most ever kept.
+    pub kept: AtomicU64,
+    pub kept_max: AtomicU64,
     pub next_seq: AtomicU64,
     pub weights_received: AtomicU64,
     pub bad_messages: AtomicU64,
@@ -82,6 +98,8 @@ pub struct LinkCounters {
     pub ack_policy_version: AtomicU64,
     /// The learner's liveliness token is visible.
     pub learner_alive: AtomicBool,
+    /// The token has been seen at least once (a later appearance is a learner coming back).
+    pub learner_seen: AtomicBool,
     pub states_published: AtomicU64,
     /// The agent waits for a fresh target estimate before its next episode (phase
     /// `WaitingForTarget`).
@@ -253,14 +271,29 @@ impl AgentLink {
             .wait()
             .map_err(anyhow::Error::msg)?;
         let c = counters.clone();
-        let agent = cfg.agent_id.clone();
+        let (agent, stream) = (cfg.agent_id.clone(), cfg.stream);
         let ack_sub = session
             .declare_subscriber(cfg.keys.agent_ack(&cfg.agent_id)?)
             .callback(move |s| match decode(&s.payload().to_bytes()) {
-                Ok(Envelope { body: Body::TransitionAck(a), .. }) if a.agent_id == agent => {
-                    c.acked.fetch_max(a.next_expected, Ordering::Relaxed);
+                Ok(Envelope { body: Body::TransitionAck(a), .. })
+                    if a.agent_id == agent && a.stream == stream =>
+                {
+                    // The latest ack rules (the learner's acks come in order): after a learner
+                    // crash and `--resume` it asks again from its checkpoint.
+                    let before = c.acked.swap(a.next_expected, Ordering::Relaxed);
+                    if a.next_expected < before {
+                        tracing::warn!(
+                            next_expected = a.next_expected,
+                            before,
+                            "the learner went back (restarted from a checkpoint): resending"
+                        );
+                        c.rewound.store(true, Ordering::Relaxed);
+                    }
+                    c.durable.fetch_max(a.durable_through, Ordering::Relaxed);
                 }
-                Ok(Envelope { body: Body::TrainingProgress(p), .. }) if p.agent_id == agent => {
+                Ok(Envelope { body: Body::TrainingProgress(p), .. })
+                    if p.agent_id == agent && p.stream == stream =>
+                {
                     c.ack_policy_version.fetch_max(p.policy_version, Ordering::Relaxed);
                     c.trained_through.fetch_max(p.trained_through, Ordering::Relaxed);
                 }
@@ -296,15 +329,31 @@ impl AgentLink {
             );
         }
         // Learner presence from its liveliness token (history: a token that exists already counts).
+        // When it comes back (a restarted learner, a link restored), ask for its latest weights
+        // at once: a learner resumed from a checkpoint put them before this agent was back.
         let c = counters.clone();
+        let (ow, requery, policy_key) = (on_weights.clone(), session.clone(), cfg.keys.learner_policy());
         let alive_sub = session
             .liveliness()
             .declare_subscriber(cfg.keys.learner_alive())
             .history(true)
             .callback(move |s| {
                 let alive = s.kind() == zenoh::sample::SampleKind::Put;
-                c.learner_alive.store(alive, Ordering::Relaxed);
+                let was = c.learner_alive.swap(alive, Ordering::Relaxed);
+                let seen_before = c.learner_seen.swap(true, Ordering::Relaxed);
                 tracing::info!("learner link {}", if alive { "up" } else { "down" });
+                if alive && !was && seen_before {
+                    let (ow, session, key) = (ow.clone(), requery.clone(), policy_key.clone());
+                    std::thread::spawn(move || {
+                        if let Ok(replies) = session.get(key).timeout(Duration::from_secs(2)).wait() {
+                            while let Ok(r) = replies.recv() {
+                                if let Ok(s) = r.result() {
+                                    ow(&s.payload().to_bytes());
+                                }
+                            }
+                        }
+                    });
+                }
             })
             .wait()
             .map_err(anyhow::Error::msg)?;
@@ -477,7 +526,7 @@ impl StatusClock {
         let dt = self.at.elapsed().as_secs_f64();
         let rate = if dt > 0.0 { (steps - self.steps) as f64 / dt } else { 0.0 };
         (self.at, self.steps) = (Instant::now(), steps);
-        let accepted = c.weights_accepted_ns.load(Ordering::Relaxed);
+        let accepted = c.weights_received_ns.load(Ordering::Relaxed);
         let op = &link.operator;
         let fault = op.fault();
         let phase = if fault.is_some() {
@@ -620,6 +669,13 @@ impl Corrections {
     }
 }
 
+/// The oldest sequence number still kept for resending as `batch` goes out (its own first one
+/// when nothing older is kept).
+fn oldest_kept(kept: &VecDeque<Transition>, batch: &TransitionBatch) -> u64 {
+    let first = batch.transitions.first().map_or(0, |t| t.seq);
+    kept.front().map_or(first, |t| t.seq.min(first))
+}
+
 fn run(
     session: zenoh::Session,
     cfg: LinkConfig,
@@ -640,7 +696,8 @@ fn run(
         Envelope::new(Header::new(cfg.agent_id.clone(), header_seq), body)
     };
     let mut pending: Vec<Transition> = Vec::with_capacity(cfg.batch_size);
-    let mut unacked: VecDeque<Transition> = VecDeque::new();
+    // Everything not yet durable at the learner, oldest first (bounded by `resend_capacity`).
+    let mut kept: VecDeque<Transition> = VecDeque::new();
     let mut last_progress = (Instant::now(), 0u64);
     let mut dims = (0u32, 0u32);
     let mut corrections = Corrections::default();
@@ -669,39 +726,54 @@ fn run(
         if !pending.is_empty() && (flush || pending.len() >= cfg.batch_size || stopping) {
             let batch = TransitionBatch {
                 agent_id: cfg.agent_id.clone(),
+                stream: cfg.stream,
+                oldest_kept: 0,
                 obs_dim: dims.0,
                 act_dim: dims.1,
                 transitions: std::mem::take(&mut pending),
             };
+            if batch.transitions[0].seq <= counters.acked.load(Ordering::Relaxed) {
+                // The resend clock runs only while something is unacknowledged: a first batch
+                // after an idle spell (say, a lockstep wait) must not look overdue at once.
+                last_progress.0 = Instant::now();
+            }
+            for t in &batch.transitions {
+                if kept.len() >= cfg.resend_capacity {
+                    kept.pop_front();
+                    counters.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                kept.push_back(t.clone());
+            }
+            let batch = TransitionBatch { oldest_kept: oldest_kept(&kept, &batch), ..batch };
             session
                 .put(&tkey, encode(&envelope(Body::TransitionBatch(batch.clone())))?)
                 .wait()
                 .map_err(anyhow::Error::msg)?;
             counters.published.fetch_add(batch.transitions.len() as u64, Ordering::Relaxed);
-            if unacked.is_empty() {
-                // The resend clock runs only while something is unacknowledged: a first batch
-                // after an idle spell (say, a lockstep wait) must not look overdue at once.
-                last_progress.0 = Instant::now();
-            }
-            for t in batch.transitions {
-                if unacked.len() >= cfg.resend_capacity {
-                    unacked.pop_front();
-                    counters.dropped.fetch_add(1, Ordering::Relaxed);
-                }
-                unacked.push_back(t);
-            }
         }
-        // Forget what the learner acknowledged; resend the rest when acks stall.
+        // Forget what the learner has checkpointed; resend from its `next_expected` when acks
+        // stall, or at once when it went back.
+        let durable = counters.durable.load(Ordering::Relaxed);
+        while kept.front().is_some_and(|t| t.seq < durable) {
+            kept.pop_front();
+        }
+        counters.kept.store(kept.len() as u64, Ordering::Relaxed);
+        counters.kept_max.fetch_max(kept.len() as u64, Ordering::Relaxed);
         let acked = counters.acked.load(Ordering::Relaxed);
-        while unacked.front().is_some_and(|t| t.seq < acked) {
-            unacked.pop_front();
-        }
-        if acked != last_progress.1 {
+        let rewound = counters.rewound.swap(false, Ordering::Relaxed);
+        // Published but not acknowledged (`pending` is not published yet).
+        let sent_through = counters.next_seq.load(Ordering::Relaxed) - pending.len() as u64;
+        let missing = sent_through > acked;
+        if acked != last_progress.1 && !rewound {
             last_progress = (Instant::now(), acked);
-        } else if !unacked.is_empty() && last_progress.0.elapsed() >= cfg.resend_after {
-            for chunk in unacked.make_contiguous().chunks(cfg.batch_size.max(1)) {
+        } else if missing && (rewound || last_progress.0.elapsed() >= cfg.resend_after) {
+            let from = kept.partition_point(|t| t.seq < acked);
+            let resend: Vec<Transition> = kept.range(from..).cloned().collect();
+            for chunk in resend.chunks(cfg.batch_size.max(1)) {
                 let batch = TransitionBatch {
                     agent_id: cfg.agent_id.clone(),
+                    stream: cfg.stream,
+                    oldest_kept: kept.front().map_or(chunk[0].seq, |t| t.seq.min(chunk[0].seq)),
                     obs_dim: dims.0,
                     act_dim: dims.1,
                     transitions: chunk.to_vec(),
@@ -712,7 +784,7 @@ fn run(
                     .map_err(anyhow::Error::msg)?;
                 counters.resent.fetch_add(chunk.len() as u64, Ordering::Relaxed);
             }
-            last_progress.0 = Instant::now();
+            last_progress = (Instant::now(), acked);
         }
         while let Some(e) = episodes.pop() {
             let mut s = summary(&cfg, &e);

@@ -479,6 +479,11 @@ struct RunArgs {
     /// Wait this long at the end for the learner to acknowledge every transition.
     #[arg(long, default_value_t = 10.0)]
     ack_grace_s: f64,
+    /// Transitions kept for resending: everything the learner has not yet checkpointed, so that
+    /// none is lost when the learner crashes and resumes. Over this bound the oldest is dropped
+    /// (counted in the status's `dropped_transitions`; the learner counts it lost).
+    #[arg(long, default_value_t = 1 << 20, value_parser = clap::value_parser!(u64).range(1..))]
+    resend_capacity: u64,
     /// Do not wait for the learner between episodes. By default an agent whose learner is alive
     /// (liveliness) starts an episode only once training has caught up with every transition it
     /// sent and it holds the weights published then (SB3's collect-then-train schedule, with the
@@ -686,7 +691,8 @@ fn link_config(
         keys: keys.clone(),
         method: args.method,
         batch_size: args.batch,
-        resend_capacity: 1 << 20,
+        stream: kgrl_protocol::now_ns(),
+        resend_capacity: args.resend_capacity as usize,
         resend_after: std::time::Duration::from_secs(2),
         state_every: args.state_every,
         status_every,

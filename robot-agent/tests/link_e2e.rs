@@ -32,12 +32,16 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
     let learner = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
 
     let received: Arc<Mutex<Vec<u64>>> = Arc::default();
-    let r = received.clone();
+    let stream: Arc<Mutex<Option<u64>>> = Arc::default();
+    let (r, st) = (received.clone(), stream.clone());
     let _tsub = learner
         .declare_subscriber(keys.all_agents("transitions"))
         .callback(move |s| {
             if let Ok(Envelope { body: Body::TransitionBatch(b), .. }) = decode(&s.payload().to_bytes()) {
                 r.lock().unwrap().extend(b.transitions.iter().map(|t| t.seq));
+                let mut st = st.lock().unwrap();
+                assert!(st.is_none_or(|s| s == b.stream), "one agent process, one stream");
+                *st = Some(b.stream);
             }
         })
         .wait()
@@ -103,7 +107,12 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
         let next = (0..).find(|s| !seen.contains(s)).unwrap();
         let ack = Envelope::new(
             Header::new("learner", 2),
-            Body::TransitionAck(TransitionAck { agent_id: "a7".into(), next_expected: next }),
+            Body::TransitionAck(TransitionAck {
+                agent_id: "a7".into(),
+                stream: stream.lock().unwrap().expect("batches came"),
+                next_expected: next,
+                durable_through: next,
+            }),
         );
         learner.put(keys.agent_ack("a7").unwrap(), encode(&ack).unwrap()).wait().unwrap();
         if let Some(st) = child.try_wait().unwrap() {

@@ -88,6 +88,8 @@ fn capture() -> Vec<Body> {
         for chunk in records.chunks(8) {
             out.push(Body::TransitionBatch(TransitionBatch {
                 agent_id: "a0".into(),
+                stream: 1,
+                oldest_kept: 0,
                 obs_dim: 2,
                 act_dim: 2,
                 transitions: chunk

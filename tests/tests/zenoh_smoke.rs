@@ -44,6 +44,8 @@ async fn two_peers_exchange_messages_by_pub_sub_and_query() -> anyhow::Result<()
 
     let batch = TransitionBatch {
         agent_id: "a0".into(),
+        stream: 1,
+        oldest_kept: 0,
         obs_dim: 2,
         act_dim: 2,
         transitions: vec![Transition {

@@ -1,12 +1,17 @@
 //! Incoming transitions: screening in the Zenoh callback ([`screen`]) and per-agent sequence
 //! bookkeeping in the training thread ([`AckTable`]).
 //!
-//! Ack rule (per agent, contiguous): the table keeps `next_expected`. A transition with
-//! `seq < next_expected` is a duplicate and ignored; `seq == next_expected` is stored and advances
-//! `next_expected`; `seq > next_expected` is a gap: it and the rest of its batch are dropped
-//! (counted), so that the acknowledgement `next_expected` tells the agent to resend from the gap.
-//! The first batch ever seen from an agent sets its starting point (an agent that joins, or
-//! reconnects to a learner started without `--resume`, is not asked for history it dropped).
+//! Ack rule (per agent and stream, contiguous): the table keeps the agent's stream and
+//! `next_expected`. A transition with `seq < next_expected` is a duplicate and ignored;
+//! `seq == next_expected` is stored and advances `next_expected`; `seq > next_expected` is a gap:
+//! it and the rest of its batch are dropped (counted), so that the acknowledgement `next_expected`
+//! tells the agent to resend from the gap. The first batch ever seen from an agent sets its
+//! starting point at the batch's `oldest_kept` (an agent that joins, or reconnects to a learner
+//! started without `--resume`, is asked for what it still has, not for history it dropped), and
+//! so does the first batch of a *later* stream (a restarted agent process, which counts from 0
+//! again). A batch of an *earlier* stream is stale.
+//! A gap below the batch's `oldest_kept` can never be filled (the agent's resend buffer dropped
+//! it): `next_expected` skips to `oldest_kept` and the skipped transitions are counted as lost.
 
 use std::collections::BTreeMap;
 
@@ -90,35 +95,80 @@ pub struct Admitted {
     pub duplicates: u64,
     /// Transitions dropped after a gap (`seq > next_expected`); the agent resends them.
     pub after_gap: u64,
-    /// The agent's `next_expected` after this batch (what the ack carries).
+    /// The whole batch came from an earlier stream of the agent than the one followed (a process
+    /// of the agent that has since restarted): ignored, and not acknowledged.
+    pub stale: u64,
+    /// Transitions the agent can no longer send (`seq < oldest_kept`, a resend buffer that
+    /// overflowed): skipped over and counted.
+    pub lost: u64,
+    /// The batch started a new stream of a known agent (it restarted): the earlier stream's.
+    pub restarted_from: Option<u64>,
+    /// The agent's stream and `next_expected` after this batch (what the ack carries).
+    pub position: StreamPosition,
+}
+
+impl Admitted {
+    pub fn next_expected(&self) -> u64 {
+        self.position.next_expected
+    }
+}
+
+/// Where one agent's stream stands: the stream followed and the next sequence number expected
+/// in it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StreamPosition {
+    /// [`TransitionBatch::stream`]: the agent process's start time, ns.
+    pub stream: u64,
     pub next_expected: u64,
 }
 
-/// Per-agent `next_expected`, saved next to each checkpoint.
+/// Per-agent [`StreamPosition`], saved next to each checkpoint.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct AckTable {
-    pub next_expected: BTreeMap<String, u64>,
+    pub agents: BTreeMap<String, StreamPosition>,
 }
 
 impl AckTable {
-    /// Sort one (screened) batch into stored, duplicate and after-gap transitions, and advance
-    /// the agent's `next_expected` over the stored ones.
+    /// The next sequence number expected from `agent` (in the stream followed), if known.
+    pub fn next_expected(&self, agent: &str) -> Option<u64> {
+        self.agents.get(agent).map(|p| p.next_expected)
+    }
+
+    /// Sort one (screened) batch into stored, duplicate, after-gap and stale transitions, and
+    /// advance the agent's `next_expected` over the stored ones. A first batch from an unknown
+    /// agent, or from a later stream of a known one (a restarted agent), sets the starting point
+    /// at its `oldest_kept`: the oldest transition the agent can still send.
     pub fn admit(&mut self, batch: &TransitionBatch) -> Admitted {
-        let first = batch.transitions.first().map_or(0, |t| t.seq);
-        let next = self.next_expected.entry(batch.agent_id.clone()).or_insert(first);
+        // From the oldest transition the agent still has: a first batch that overtook older ones
+        // (say, sent before the link was up and resent after) must not hide them.
+        let fresh = StreamPosition { stream: batch.stream, next_expected: batch.oldest_kept };
         let mut out = Admitted::default();
+        let pos = self.agents.entry(batch.agent_id.clone()).or_insert(fresh);
+        if batch.stream < pos.stream {
+            out.stale = batch.transitions.len() as u64;
+            out.position = *pos;
+            return out;
+        }
+        if batch.stream > pos.stream {
+            out.restarted_from = Some(pos.stream);
+            *pos = fresh;
+        }
+        if pos.next_expected < batch.oldest_kept {
+            out.lost = batch.oldest_kept - pos.next_expected;
+            pos.next_expected = batch.oldest_kept;
+        }
         for (i, t) in batch.transitions.iter().enumerate() {
-            if t.seq < *next {
+            if t.seq < pos.next_expected {
                 out.duplicates += 1;
-            } else if t.seq == *next {
+            } else if t.seq == pos.next_expected {
                 out.accepted.push(i);
-                *next += 1;
+                pos.next_expected += 1;
             } else {
                 out.after_gap = (batch.transitions.len() - i) as u64;
                 break;
             }
         }
-        out.next_expected = *next;
+        out.position = *pos;
         out
     }
 }
@@ -144,8 +194,14 @@ mod tests {
     }
 
     fn batch(agent: &str, seqs: impl IntoIterator<Item = u64>) -> TransitionBatch {
+        batch_of(agent, 1, seqs)
+    }
+
+    fn batch_of(agent: &str, stream: u64, seqs: impl IntoIterator<Item = u64>) -> TransitionBatch {
         TransitionBatch {
             agent_id: agent.into(),
+            stream,
+            oldest_kept: 0,
             obs_dim: 2,
             act_dim: 2,
             transitions: seqs.into_iter().map(|s| tr(s, 2)).collect(),
@@ -160,22 +216,64 @@ mod tests {
     fn contiguous_batches_duplicates_and_gaps() {
         let mut t = AckTable::default();
         let a = t.admit(&batch("a0", 0..4));
-        assert_eq!((a.accepted, a.duplicates, a.after_gap, a.next_expected), (vec![0, 1, 2, 3], 0, 0, 4));
+        assert_eq!(
+            (a.accepted.clone(), a.duplicates, a.after_gap, a.next_expected()),
+            (vec![0, 1, 2, 3], 0, 0, 4)
+        );
         // Resent overlap: the old part is ignored, the new part stored.
         let a = t.admit(&batch("a0", 2..6));
-        assert_eq!((a.accepted, a.duplicates, a.after_gap, a.next_expected), (vec![2, 3], 2, 0, 6));
+        assert_eq!((a.accepted.clone(), a.duplicates, a.after_gap, a.next_expected()), (vec![2, 3], 2, 0, 6));
         // Exact duplicate.
         let a = t.admit(&batch("a0", 4..6));
-        assert_eq!((a.accepted.len(), a.duplicates, a.next_expected), (0, 2, 6));
+        assert_eq!((a.accepted.len(), a.duplicates, a.next_expected()), (0, 2, 6));
         // Gap: 6..8 lost, 8..10 dropped until resent.
         let a = t.admit(&batch("a0", 8..10));
-        assert_eq!((a.accepted.len(), a.after_gap, a.next_expected), (0, 2, 6));
+        assert_eq!((a.accepted.len(), a.after_gap, a.next_expected()), (0, 2, 6));
         let a = t.admit(&batch("a0", 6..10));
-        assert_eq!((a.accepted.len(), a.next_expected), (4, 10));
-        // Agents are independent; a new agent starts where its first batch starts.
-        let a = t.admit(&batch("a1", 100..102));
-        assert_eq!((a.accepted.len(), a.next_expected), (2, 102));
-        assert_eq!(t.next_expected.get("a0"), Some(&10));
+        assert_eq!((a.accepted.len(), a.next_expected()), (4, 10));
+        // Agents are independent; a new agent starts at the oldest it still keeps.
+        let mut b = batch("a1", 100..102);
+        b.oldest_kept = 100;
+        let a = t.admit(&b);
+        assert_eq!((a.accepted.len(), a.next_expected()), (2, 102));
+        // One whose first batch to arrive overtook older ones is asked for those first.
+        let mut b = batch("a2", 40..48);
+        b.oldest_kept = 0;
+        let a = t.admit(&b);
+        assert_eq!((a.accepted.len(), a.after_gap, a.next_expected()), (0, 8, 0));
+        assert_eq!(t.next_expected("a0"), Some(10));
+        assert_eq!(a.restarted_from, None);
+    }
+
+    #[test]
+    fn a_restarted_agent_is_a_new_stream_and_its_old_stream_is_stale() {
+        let mut t = AckTable::default();
+        assert_eq!(t.admit(&batch_of("a0", 5, 0..40)).next_expected(), 40);
+        // The process restarts (a later stream) and counts from 0 again: stored, not duplicates.
+        let a = t.admit(&batch_of("a0", 9, 0..8));
+        assert_eq!((a.accepted.len(), a.duplicates, a.restarted_from), (8, 0, Some(5)));
+        assert_eq!(a.position, StreamPosition { stream: 9, next_expected: 8 });
+        // A late batch of the old process: stale, the position does not move.
+        let a = t.admit(&batch_of("a0", 5, 40..48));
+        assert_eq!((a.accepted.len(), a.stale, a.position.stream, a.next_expected()), (0, 8, 9, 8));
+        // The new stream goes on where it was.
+        assert_eq!(t.admit(&batch_of("a0", 9, 8..10)).next_expected(), 10);
+    }
+
+    #[test]
+    fn a_gap_the_agent_cannot_fill_is_skipped_and_counted_lost() {
+        let mut t = AckTable::default();
+        t.admit(&batch_of("a0", 1, 0..10));
+        // 10..30 were dropped by the agent's full resend buffer; it keeps 30.. only.
+        let mut b = batch_of("a0", 1, 30..34);
+        b.oldest_kept = 30;
+        let a = t.admit(&b);
+        assert_eq!((a.lost, a.accepted.len(), a.after_gap, a.next_expected()), (20, 4, 0, 34));
+        // A gap the agent can still fill is not lost: 34..36 missing, 36.. kept from 34.
+        let mut b = batch_of("a0", 1, 36..38);
+        b.oldest_kept = 34;
+        let a = t.admit(&b);
+        assert_eq!((a.lost, a.after_gap, a.next_expected()), (0, 2, 34));
     }
 
     #[test]

@@ -53,14 +53,20 @@
 //!
 //! # Acknowledgements
 //!
-//! Per agent the learner keeps `next_expected` ([`ingest::AckTable`]): transitions with
+//! Per agent the learner follows one *stream* (`TransitionBatch::stream`, the agent process's
+//! start time) and keeps its `next_expected` ([`ingest::AckTable`]): transitions with
 //! `seq < next_expected` are duplicates and ignored; `seq == next_expected` is stored; a transition
 //! after a gap (`seq > next_expected`) and the rest of its batch are dropped. After each batch the
-//! learner puts `TransitionAck { agent_id, next_expected }`: every `seq < next_expected` is stored,
-//! the agent drops those from its resend buffer and resends from `next_expected`. An agent's first
-//! batch sets its starting point. The table is saved with each checkpoint
-//! (`ckpt-<seq>.service.json`, next to `ckpt-<seq>.kgrl`), so a resumed learner still ignores
-//! what it had stored.
+//! learner puts `TransitionAck { agent_id, stream, next_expected, durable_through }`: every
+//! `seq < next_expected` is stored, and every `seq < durable_through` is in the newest checkpoint.
+//! The agent resends from `next_expected` and keeps everything from `durable_through` on, so a
+//! learner killed outright and started again with `--resume` asks again (its `next_expected` goes
+//! back to the checkpoint's) and loses nothing. An agent's first batch sets its starting point,
+//! and so does the first batch of a later stream (a restarted agent, counting from 0 again); a
+//! batch of an earlier stream is stale (ignored, counted). A gap below a batch's `oldest_kept` is
+//! what the agent could not keep: skipped and counted as lost. The table is saved with each
+//! checkpoint (`ckpt-<seq>.service.json`, next to `ckpt-<seq>.kgrl`), and each periodic
+//! checkpoint's policy is published, so a resumed learner serves a policy the agents have seen.
 //!
 //! # Human in the loop
 //!

@@ -104,7 +104,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             updates = ready.updates,
             env_steps = ready.env_steps,
             policy_version = ready.policy_version,
-            agents = ready.state.acks.next_expected.len(),
+            agents = ready.state.acks.agents.len(),
             "resumed"
         ),
         None => tracing::info!(dir = %checkpoint_dir.display(), "fresh learner"),

@@ -18,7 +18,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use zenoh::bytes::ZBytes;
 
 use super::config::ServiceConfig;
-use super::ingest::{to_buffer, AckTable};
+use super::ingest::{to_buffer, AckTable, StreamPosition};
 use super::manual_reward::{Applied, ManualRewardLedger};
 use super::weights::policy_weights;
 use crate::checkpoint::{write_atomic, CheckpointManager};
@@ -73,6 +73,10 @@ pub struct Snapshot {
     pub ent_coef_loss: f64,
     pub duplicates: u64,
     pub after_gap: u64,
+    /// Transitions of an agent's earlier stream, ignored (a restarted agent's old process).
+    pub stale: u64,
+    /// Transitions skipped because the agent no longer kept them.
+    pub lost: u64,
     pub agents: usize,
 }
 
@@ -84,11 +88,37 @@ pub struct ServiceState {
     pub queue_full: u64,
     pub duplicates: u64,
     pub after_gap: u64,
+    #[serde(default)]
+    pub stale: u64,
+    #[serde(default)]
+    pub lost: u64,
 }
 
 /// The sidecar of checkpoint `ckpt`.
 pub fn sidecar_of(ckpt: &Path) -> PathBuf {
     ckpt.with_extension("service.json")
+}
+
+/// The newest policy version this learner ever published, kept in its checkpoint folder
+/// (`<dir>/published-version`, rewritten at every publish): a learner killed after its last
+/// checkpoint and resumed from it numbers its policies on from there, so that a version never
+/// names two different policies.
+pub fn published_version_path(checkpoint_dir: &Path) -> PathBuf {
+    checkpoint_dir.join("published-version")
+}
+
+/// The version [`published_version_path`] holds (`None`: no file; an error names a damaged one).
+pub fn read_published_version(checkpoint_dir: &Path) -> anyhow::Result<Option<u64>> {
+    let path = published_version_path(checkpoint_dir);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => text
+            .trim()
+            .parse()
+            .map(Some)
+            .with_context(|| format!("{}: not a policy version: {:?}", path.display(), text.trim())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
 }
 
 /// How the training thread started.
@@ -184,6 +214,9 @@ struct Trainer {
     last_ckpt_updates: u64,
     last_snapshot: Instant,
     ack_seq: u64,
+    /// The ack table as of the newest checkpoint: what survives a crash of this process
+    /// (`TransitionAck::durable_through`).
+    durable: BTreeMap<String, StreamPosition>,
     /// Per agent: every transition `< trained_through` has had its owed gradient steps
     /// (reported in each ack; lockstep agents wait on it at episode boundaries).
     trained_through: BTreeMap<String, u64>,
@@ -225,11 +258,23 @@ impl Trainer {
             }
             shared.rejected.store(state.rejected, Ordering::Relaxed);
             shared.queue_full.store(state.queue_full, Ordering::Relaxed);
+            if let Some(v) = read_published_version(&args.checkpoint_dir)? {
+                if v > learner.counters.policy_version {
+                    tracing::info!(
+                        checkpoint_version = learner.counters.policy_version,
+                        published = v,
+                        "policies were published after this checkpoint; versions go on after them"
+                    );
+                    learner.counters.policy_version = v;
+                }
+            }
             restored_from = Some(path);
         }
         let updates = learner.counters.updates;
         // A resumed learner owes nothing (no catch-up burst): all it had stored counts as trained.
-        let trained_through = state.acks.next_expected.clone();
+        let trained_through =
+            state.acks.agents.iter().map(|(agent, p)| (agent.clone(), p.next_expected)).collect();
+        let durable = state.acks.agents.clone();
         Ok(Trainer {
             cfg: args.cfg,
             learner,
@@ -248,6 +293,7 @@ impl Trainer {
             last_ckpt_updates: updates,
             last_snapshot: Instant::now(),
             ack_seq: 0,
+            durable,
             trained_through,
             episode_end_pending: false,
             manual_rewards: ManualRewardLedger::default(),
@@ -321,8 +367,16 @@ impl Trainer {
                 }
                 let every = self.cfg.checkpoint.every_updates;
                 if every > 0 && self.learner.counters.updates - self.last_ckpt_updates >= every {
-                    if let Err(e) = self.save() {
-                        tracing::error!(error = %format!("{e:#}"), "periodic checkpoint failed; training continues");
+                    match self.save() {
+                        // The checkpoint's own policy goes out too: what a learner resumed from
+                        // this checkpoint serves is then a policy the agents have seen.
+                        Ok(_) if self.last_publish.is_none_or(|(_, u)| u < self.learner.counters.updates) => {
+                            self.publish()
+                        }
+                        Ok(_) => {}
+                        Err(e) => {
+                            tracing::error!(error = %format!("{e:#}"), "periodic checkpoint failed; training continues")
+                        }
                     }
                 }
             } else if self.publish_due() {
@@ -368,13 +422,41 @@ impl Trainer {
 
     /// Store the new transitions of one screened batch and acknowledge.
     fn handle(&mut self, batch: &TransitionBatch) {
-        let known = self.state.acks.next_expected.contains_key(&batch.agent_id);
+        let known = self.state.acks.agents.contains_key(&batch.agent_id);
         let adm = self.state.acks.admit(batch);
+        let first_seq = adm.next_expected() - adm.accepted.len() as u64;
+        if adm.stale > 0 {
+            self.state.stale += adm.stale;
+            tracing::warn!(
+                agent = %batch.agent_id,
+                stream = batch.stream,
+                following = adm.position.stream,
+                n = adm.stale,
+                "transitions of an earlier run of this agent ignored"
+            );
+            return;
+        }
         if !known {
+            tracing::info!(agent = %batch.agent_id, stream = batch.stream, first_seq, "new agent");
+        }
+        if adm.lost > 0 {
+            self.state.lost += adm.lost;
+            tracing::warn!(
+                agent = %batch.agent_id,
+                lost = adm.lost,
+                resumed_at = batch.oldest_kept,
+                "transitions the agent could no longer resend (its resend buffer overflowed) skipped"
+            );
+        }
+        if let Some(old) = adm.restarted_from {
+            // Training owes nothing for the new stream yet; the old stream's data stays stored.
+            self.trained_through.insert(batch.agent_id.clone(), first_seq);
             tracing::info!(
                 agent = %batch.agent_id,
-                first_seq = adm.next_expected - adm.accepted.len() as u64,
-                "new agent"
+                stream = batch.stream,
+                previous_stream = old,
+                first_seq,
+                "agent restarted: following its new stream"
             );
         }
         for &i in &adm.accepted {
@@ -394,7 +476,6 @@ impl Trainer {
                 applied.iter().for_each(log_manual_reward);
             }
         }
-        let first_seq = adm.next_expected - adm.accepted.len() as u64;
         self.trained_through.entry(batch.agent_id.clone()).or_insert(first_seq);
         self.state.duplicates += adm.duplicates;
         self.state.after_gap += adm.after_gap;
@@ -404,7 +485,7 @@ impl Trainer {
         if adm.after_gap > 0 {
             tracing::warn!(
                 agent = %batch.agent_id,
-                next_expected = adm.next_expected,
+                next_expected = adm.next_expected(),
                 dropped = adm.after_gap,
                 "gap in sequence numbers; transitions after it dropped until resent"
             );
@@ -423,7 +504,7 @@ impl Trainer {
         }
         self.episode_end_pending = false;
         for agent in self.agents_behind() {
-            let next = self.state.acks.next_expected[&agent];
+            let next = self.state.acks.agents[&agent].next_expected;
             self.trained_through.insert(agent.clone(), next);
             self.send_progress(&agent);
         }
@@ -433,24 +514,41 @@ impl Trainer {
     fn agents_behind(&self) -> Vec<String> {
         self.trained_through
             .iter()
-            .filter(|(agent, &t)| self.state.acks.next_expected.get(*agent).is_some_and(|&n| n > t))
+            .filter(|(agent, &t)| self.state.acks.next_expected(agent).is_some_and(|n| n > t))
             .map(|(agent, _)| agent.clone())
             .collect()
     }
 
     /// `TransitionAck` (receipt of a batch) on the agent's ack key.
     fn send_ack(&mut self, agent_id: &str) {
-        let next_expected = self.state.acks.next_expected.get(agent_id).copied().unwrap_or(0);
+        let pos = self.state.acks.agents.get(agent_id).copied().unwrap_or_default();
         let body = Body::TransitionAck(kgrl_protocol::TransitionAck {
             agent_id: agent_id.to_owned(),
-            next_expected,
+            stream: pos.stream,
+            next_expected: pos.next_expected,
+            durable_through: self.durable_through(agent_id, pos),
         });
         self.send_on_ack_key(agent_id, body);
     }
 
+    /// What of `agent_id`'s stream at `pos` the newest checkpoint holds. Without periodic
+    /// checkpoints (`every_updates = 0`) nothing stored would outlive a crash anyway, so all of it
+    /// counts (the agent keeps nothing it need not).
+    fn durable_through(&self, agent_id: &str, pos: StreamPosition) -> u64 {
+        if self.cfg.checkpoint.every_updates == 0 {
+            return pos.next_expected;
+        }
+        match self.durable.get(agent_id) {
+            Some(d) if d.stream == pos.stream => d.next_expected.min(pos.next_expected),
+            _ => 0,
+        }
+    }
+
     fn send_progress(&mut self, agent_id: &str) {
+        let stream = self.state.acks.agents.get(agent_id).map_or(0, |p| p.stream);
         let body = Body::TrainingProgress(kgrl_protocol::TrainingProgress {
             agent_id: agent_id.to_owned(),
+            stream,
             trained_through: self.trained_through.get(agent_id).copied().unwrap_or(0),
             policy_version: self.learner.counters.policy_version,
         });
@@ -490,6 +588,10 @@ impl Trainer {
             Ok(encode(&env)?)
         });
         self.last_publish = Some((Instant::now(), updates));
+        let mark = published_version_path(&self.ckpt.dir);
+        if let Err(e) = write_atomic(&mark, actor.version.to_string().as_bytes()) {
+            tracing::warn!(path = %mark.display(), error = %e, "could not record the published policy version");
+        }
         match result {
             Ok(bytes) => {
                 tracing::debug!(version = actor.version, updates, "policy weights published");
@@ -512,6 +614,7 @@ impl Trainer {
         write_atomic(&side, &serde_json::to_vec_pretty(&self.state)?)
             .with_context(|| format!("writing {}", side.display()))?;
         self.last_ckpt_updates = self.learner.counters.updates;
+        self.durable = self.state.acks.agents.clone();
         let kept = self.ckpt.list()?;
         for entry in std::fs::read_dir(&self.ckpt.dir)?.flatten() {
             let p = entry.path();
@@ -542,7 +645,9 @@ impl Trainer {
             owed: l.scheduler.owed(),
             duplicates: self.state.duplicates,
             after_gap: self.state.after_gap,
-            agents: self.state.acks.next_expected.len(),
+            stale: self.state.stale,
+            lost: self.state.lost,
+            agents: self.state.acks.agents.len(),
             ..Snapshot::default()
         };
         if let Some(stats) = &self.last_stats {
@@ -570,6 +675,8 @@ mod tests {
     fn batch(agent: &str, seqs: std::ops::Range<u64>) -> TransitionBatch {
         TransitionBatch {
             agent_id: agent.into(),
+            stream: 1,
+            oldest_kept: 0,
             obs_dim: 2,
             act_dim: 2,
             transitions: seqs
@@ -681,7 +788,7 @@ mod tests {
         let v_before = r.finished.policy_version;
         let side = sidecar_of(&r.finished.final_checkpoint);
         let state: ServiceState = serde_json::from_slice(&std::fs::read(&side).unwrap()).unwrap();
-        assert_eq!(state.acks.next_expected.get("a0"), Some(&48));
+        assert_eq!(state.acks.next_expected("a0"), Some(48));
         assert_eq!(state.duplicates, 8);
 
         // Resume: counters, acks and version continue; no burst; old data is a duplicate.
@@ -695,8 +802,51 @@ mod tests {
         assert!(r2.versions.iter().all(|&v| v > v_before), "{:?} after {v_before}", r2.versions);
         // The restored policy is served at once (v5), then once more after 8 updates (v6).
         assert_eq!(r2.finished.policy_version, v_before + 2);
-        // keep_last = 1: one checkpoint and its sidecar.
+        // keep_last = 1: one checkpoint and its sidecar, and the newest version published.
         let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
-        assert_eq!(names.len(), 2, "{names:?}");
+        assert_eq!(names.len(), 3, "{names:?}");
+        assert_eq!(read_published_version(dir.path()).unwrap(), Some(v_before + 2));
+    }
+
+    #[test]
+    fn versions_published_after_the_checkpoint_are_not_reused_after_a_crash() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = ServiceConfig {
+            tqc: TqcConfig {
+                learning_starts: 16,
+                batch_size: 8,
+                buffer_size: 500,
+                net_arch: vec![16, 16],
+                threads: Some(1),
+                device: DeviceChoice::Cpu,
+                ..TqcConfig::thesis_sim()
+            },
+            publish: PublishSettings { every_updates: 8, every_seconds: 0.0 },
+            checkpoint: CheckpointSettings { dir: dir.path().to_path_buf(), every_updates: 0, keep_last: 1 },
+            ..ServiceConfig::default()
+        };
+        let r = run(&cfg, false, vec![batch("a0", 0..48)], 32);
+        assert_eq!(r.finished.policy_version, 4);
+        // As if versions 5..=9 went out after that checkpoint before the process was killed.
+        write_atomic(&published_version_path(dir.path()), b"9").unwrap();
+        let r2 = run(&cfg, true, vec![], 0);
+        assert_eq!(r2.versions.first(), Some(&10), "{:?}", r2.versions);
+        std::fs::write(published_version_path(dir.path()), "nine").unwrap();
+        let e = Trainer::new(
+            TrainerArgs {
+                cfg: cfg.clone(),
+                checkpoint_dir: dir.path().to_path_buf(),
+                resume: true,
+                max_updates: None,
+                exit_after: None,
+            },
+            Arc::new(Shared::default()),
+            mpsc::unbounded_channel().0,
+            watch::channel(None).0,
+            watch::channel(Snapshot::default()).0,
+        )
+        .err()
+        .expect("a damaged version file is refused");
+        assert!(format!("{e:#}").contains("published-version: not a policy version"), "{e:#}");
     }
 }
