@@ -1,6 +1,8 @@
 //! Helpers shared by the workspace-level end-to-end tests in `tests/tests/`: the built binaries,
 //! child processes that cannot outlive a failing test, and polling with a deadline.
 
+pub mod netns;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
