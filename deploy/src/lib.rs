@@ -11,8 +11,10 @@
 //! * [`log_tool`] — `kgrl log`: list, summary, filter and replay of those logs;
 //! * [`plots`] — the study's PNG figures (plotters);
 //! * [`stats`] — moving averages and confidence bands;
-//! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`).
+//! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`);
+//! * [`fleet_bench`] — `kgrl bench fleet`: N agents feeding one learner.
 
+pub mod fleet_bench;
 pub mod insertion_study;
 pub mod log_tool;
 pub mod mcap_log;

@@ -7,6 +7,7 @@
 //! kgrl plot DIR [--methods …] [--seeds N]
 //! kgrl operator [--agent ID] [connection flags]      # start/stop/e-stop/pause from the keyboard
 //! kgrl log list|summary|filter|replay FILE …         # the MCAP logs of runs (run.mcap, --mcap)
+//! kgrl bench fleet [--agents 1,2,4,8] [--out results/bench/fleet.json]   # N agents → one learner
 //! ```
 
 use std::path::PathBuf;
@@ -49,6 +50,11 @@ enum Cmd {
         #[command(subcommand)]
         which: LogCmd,
     },
+    /// Benchmarks of the running system.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
     /// Re-derive summary.json and the figures of a study folder from its CSV files.
     Plot {
         dir: PathBuf,
@@ -61,6 +67,42 @@ enum Cmd {
         /// Seeds 0..N looked for.
         #[arg(long, default_value_t = 10)]
         seeds: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// N sim2d agents (separate processes, free-running) feeding one learner on loopback:
+    /// transitions stored per second, the learner's updates per second, and the delivery latency
+    /// of its weight pushes to every agent (p50 / p99), per fleet size.
+    Fleet {
+        /// Fleet sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+        agents: Vec<usize>,
+        /// Seconds from the first gradient step to the start of the measurement window.
+        #[arg(long, default_value_t = 10.0)]
+        warmup_s: f64,
+        /// Length of the measurement window, seconds.
+        #[arg(long, default_value_t = 20.0)]
+        window_s: f64,
+        /// The learner publishes its weights every this many seconds.
+        #[arg(long, default_value_t = 0.1)]
+        publish_every_s: f64,
+        /// Transitions per batch the agents send.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// libtorch threads of the learner.
+        #[arg(long, default_value_t = 1)]
+        learner_threads: usize,
+        /// The figures (JSON).
+        #[arg(long, default_value = "results/bench/fleet.json")]
+        out: PathBuf,
+        /// Logs, MCAP files and checkpoints of the runs (default: a folder under /tmp).
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        /// Folder of the `learner` and `robot-agent` executables (default: next to `kgrl`).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
     },
 }
 
@@ -540,6 +582,64 @@ fn main() -> anyhow::Result<()> {
             eprintln!("operator: {sent} command(s) sent");
         }
         Cmd::Log { which } => log(which)?,
+        Cmd::Bench {
+            which:
+                BenchCmd::Fleet {
+                    agents,
+                    warmup_s,
+                    window_s,
+                    publish_every_s,
+                    batch,
+                    learner_threads,
+                    out,
+                    work_dir,
+                    bin_dir,
+                },
+        } => {
+            use kgrl_deploy::fleet_bench::{run_fleet_bench, FleetBenchSpec};
+            let seconds = |v: f64, flag: &str| {
+                anyhow::ensure!(v.is_finite() && v >= 0.0, "{flag} must be a number of seconds ≥ 0, not {v}");
+                Ok(std::time::Duration::from_secs_f64(v))
+            };
+            anyhow::ensure!(batch >= 1, "--batch must be at least 1");
+            let work_dir = match work_dir {
+                Some(d) => d,
+                None => std::env::temp_dir().join(format!("kgrl-fleet-bench-{}", std::process::id())),
+            };
+            let spec = FleetBenchSpec {
+                agents,
+                warmup: seconds(warmup_s, "--warmup-s")?,
+                window: seconds(window_s, "--window-s")?,
+                publish_every_s,
+                batch,
+                learner_threads: learner_threads.max(1),
+                work_dir: work_dir.clone(),
+                command: command_line(),
+            };
+            let bins = Binaries::locate(bin_dir.as_deref())?;
+            let report = run_fleet_bench(&spec, &bins)?;
+            if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+            }
+            std::fs::write(&out, serde_json::to_vec_pretty(&report)?)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{:>6} {:>14} {:>10} {:>10} {:>12} {:>12}",
+                "agents", "transitions/s", "sent/s", "updates/s", "push p50 ms", "push p99 ms"
+            );
+            for p in &report.points {
+                println!(
+                    "{:>6} {:>14.0} {:>10.0} {:>10.1} {:>12.2} {:>12.2}",
+                    p.agents,
+                    p.transitions_per_s,
+                    p.transitions_sent_per_s,
+                    p.updates_per_s,
+                    p.weight_push_p50_ms,
+                    p.weight_push_p99_ms
+                );
+            }
+            println!("figures in {} (runs' logs in {})", out.display(), work_dir.display());
+        }
         Cmd::Plot { dir, methods, seeds } => {
             let seeds: Vec<u64> = (0..seeds).collect();
             let mut s = summarize(&dir, &methods, &seeds).context("summarising")?;

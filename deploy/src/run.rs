@@ -146,13 +146,13 @@ struct Recorded {
 
 /// A child process in its own process group (Ctrl-C in the terminal reaches only the launcher,
 /// which then stops the children in order).
-struct Proc {
+pub(crate) struct Proc {
     name: String,
     child: Child,
 }
 
 impl Proc {
-    fn spawn(name: &str, program: &Path, args: &[String], log: &Path) -> anyhow::Result<Self> {
+    pub(crate) fn spawn(name: &str, program: &Path, args: &[String], log: &Path) -> anyhow::Result<Self> {
         use std::os::unix::process::CommandExt;
         let file = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
         let child = Command::new(program)
@@ -175,12 +175,12 @@ impl Proc {
         }
     }
 
-    fn exited(&mut self) -> anyhow::Result<Option<std::process::ExitStatus>> {
+    pub(crate) fn exited(&mut self) -> anyhow::Result<Option<std::process::ExitStatus>> {
         Ok(self.child.try_wait()?)
     }
 
     /// SIGTERM, then wait up to `grace`, then SIGKILL.
-    fn stop(&mut self, grace: Duration) -> anyhow::Result<std::process::ExitStatus> {
+    pub(crate) fn stop(&mut self, grace: Duration) -> anyhow::Result<std::process::ExitStatus> {
         if let Some(st) = self.child.try_wait()? {
             return Ok(st);
         }

@@ -7,7 +7,7 @@
 //! ```toml
 //! metrics_every_seconds = 1.0   # LearnerMetrics period
 //! queue_capacity = 1024         # transition batches waiting for the training thread
-//! updates_per_loop = 8          # gradient steps between two looks at the queue
+//! updates_per_loop = 8          # gradient steps per loop (the queue is drained after each)
 //! sender_id = "learner"         # header sender of every message the service publishes
 //!
 //! [env]                         # what the agents send
@@ -122,7 +122,8 @@ pub struct ServiceConfig {
     /// Batches that may wait for the training thread; a batch arriving at a full queue is
     /// dropped unacknowledged (the agent resends it).
     pub queue_capacity: usize,
-    /// Gradient steps the training thread runs before it looks at the queue again.
+    /// Gradient steps the training thread runs per loop, between two looks at operator commands,
+    /// publishing and checkpointing (the queue is drained after every step).
     pub updates_per_loop: u64,
     /// `Header::sender` of the service's messages.
     pub sender_id: String,

@@ -40,8 +40,9 @@
 //! * **The training thread** ([`trainer`]) owns the `Learner` (tch tensors stay on one thread). Each
 //!   loop it drains the queue, stores new transitions, acks, then runs at most `updates_per_loop`
 //!   of the gradient steps the update-to-data schedule owes (thesis: 8 per 8 transitions;
-//!   `train_freq` / `gradient_steps` / `learning_starts` of `[tqc]`). If it falls behind, the debt
-//!   carries over and the ratio is kept; ingestion is never held up by training. It exports weights
+//!   `train_freq` / `gradient_steps` / `learning_starts` of `[tqc]`), draining the queue again
+//!   after each step. If it falls behind, the debt carries over and the ratio is kept; ingestion
+//!   waits for at most one gradient step. It exports weights
 //!   after the first gradient steps and then every `[publish] every_updates` updates or
 //!   `every_seconds` seconds (whichever first), and checkpoints every `[checkpoint] every_updates`.
 //! * **Lockstep.** Whenever the schedule owes nothing for what is stored, training has *caught

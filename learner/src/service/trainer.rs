@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -236,6 +236,7 @@ impl Trainer {
     ) -> anyhow::Result<Self> {
         let spec = args.cfg.env.spec()?;
         let mut learner = Learner::new(args.cfg.tqc.clone(), spec).context("building the learner")?;
+        tracing::info!(device = ?learner.tqc.device, "learner built");
         let ckpt = CheckpointManager::new(&args.checkpoint_dir, args.cfg.checkpoint.keep_last)?;
         let mut state = ServiceState::default();
         let mut restored_from = None;
@@ -323,17 +324,7 @@ impl Trainer {
             if let Some(reason) = self.own_stop_reason() {
                 break Some(reason);
             }
-            let mut got = false;
-            loop {
-                match inbox.try_recv() {
-                    Ok(batch) => {
-                        self.handle(&batch);
-                        got = true;
-                    }
-                    Err(TryRecvError::Empty) => break,
-                    Err(TryRecvError::Disconnected) => break,
-                }
-            }
+            let mut got = self.drain(inbox);
             let manual =
                 std::mem::take(&mut *self.shared.manual_rewards.lock().unwrap_or_else(|p| p.into_inner()));
             for (target, episode, reward) in manual {
@@ -354,9 +345,20 @@ impl Trainer {
             if let Some(max) = self.max_updates {
                 chunk = chunk.min(max.saturating_sub(self.learner.counters.updates));
             }
-            let (n, stats) = self.learner.train_owed(Some(chunk));
-            if let Some(s) = stats {
-                self.last_stats = Some(s);
+            // One gradient step at a time, storing what arrived after each: a slow step (CPU,
+            // large networks) must not leave the queue to overflow, which would make the agents
+            // resend (and the learner drop everything after the first lost batch).
+            let mut n = 0;
+            while n < chunk {
+                let (k, stats) = self.learner.train_owed(Some(1));
+                if let Some(s) = stats {
+                    self.last_stats = Some(s);
+                }
+                if k == 0 {
+                    break;
+                }
+                n += k;
+                got |= self.drain(inbox);
             }
             if self.learner.scheduler.owed() == 0 && !self.agents_behind().is_empty() {
                 self.caught_up();
@@ -404,6 +406,16 @@ impl Trainer {
             updates: c.updates,
             policy_version: c.policy_version,
         })
+    }
+
+    /// Stores every batch waiting in the queue; whether there was any.
+    fn drain(&mut self, inbox: &Receiver<TransitionBatch>) -> bool {
+        let mut got = false;
+        while let Ok(batch) = inbox.try_recv() {
+            self.handle(&batch);
+            got = true;
+        }
+        got
     }
 
     fn own_stop_reason(&self) -> Option<String> {

@@ -1,0 +1,332 @@
+//! `kgrl bench fleet`: N robot agents (sim2d, separate processes) feeding one learner on this
+//! machine, for N = 1, 2, 4, 8 by default.
+//!
+//! Per N: the real `learner` listens on loopback; N real `robot-agent run --free-running`
+//! processes (no lockstep: each steps its simulation as fast as it can and streams everything)
+//! connect to it, each logging what it hears to its own MCAP file (`--mcap`). After a warm-up the
+//! bench reads the learner's `LearnerMetrics` at the start and end of a window:
+//!
+//! * `transitions_per_s` — transitions the learner *stored* (screened, deduplicated, acked) per
+//!   second over the window;
+//! * `updates_per_s` — its gradient steps per second (TQC at the thesis's settings, 256 × 256
+//!   networks, on whatever device the learner picks);
+//! * `weight_push_p50_ms` / `weight_push_p99_ms` — over every `PolicyWeights` message every agent
+//!   received in the window: the agent's receive time (its recorder's Zenoh callback) minus the
+//!   message's header stamp (set when the learner's training thread encoded it). One clock: the
+//!   processes share the machine. The learner publishes every `--publish-every-s`.
+//!
+//! The figures go to `--out` (default `results/bench/fleet.json`) with the machine and the
+//! command line.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, ensure, Context};
+use kgrl_protocol::{decode, decode_body, Body, Envelope, LearnerMetrics};
+use serde::Serialize;
+use zenoh::Wait;
+
+use crate::log_tool::LogFile;
+use crate::mcap_log::part_path;
+use crate::run::{Binaries, Proc};
+use crate::session::{free_loopback_port, ConnectArgs};
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct FleetBenchSpec {
+    /// Fleet sizes, in order.
+    pub agents: Vec<usize>,
+    pub warmup: Duration,
+    pub window: Duration,
+    /// Seconds between two weight publications of the learner.
+    pub publish_every_s: f64,
+    /// Transitions per batch the agents send (`robot-agent run --batch`).
+    pub batch: usize,
+    /// libtorch threads of the learner.
+    pub learner_threads: usize,
+    /// Scratch folder: logs, MCAP files, checkpoints (kept for inspection).
+    pub work_dir: PathBuf,
+    pub command: String,
+}
+
+/// The figures of one fleet size.
+#[derive(Debug, Clone, Serialize)]
+pub struct FleetPoint {
+    pub agents: usize,
+    pub transitions_per_s: f64,
+    /// Transitions the agents put in the window (from their own logs, resends included): with
+    /// `transitions_per_s` it tells whether the learner or the agents set the pace.
+    pub transitions_sent_per_s: f64,
+    pub updates_per_s: f64,
+    pub weight_push_p50_ms: f64,
+    pub weight_push_p99_ms: f64,
+    /// Weight messages received in the window, summed over the agents.
+    pub weight_pushes: usize,
+    /// Size of one encoded `PolicyWeights` message.
+    pub weight_push_bytes: usize,
+    pub window_s: f64,
+    /// The learner's counters at the start and end of the window.
+    pub transitions_stored: [u64; 2],
+    pub updates: [u64; 2],
+}
+
+/// `results/bench/fleet.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct FleetReport {
+    pub command: String,
+    pub machine: String,
+    pub learner_device: String,
+    pub publish_every_s: f64,
+    pub agent_batch: usize,
+    pub points: Vec<FleetPoint>,
+}
+
+/// Runs every fleet size in `spec.agents` and returns the figures.
+pub fn run_fleet_bench(spec: &FleetBenchSpec, bins: &Binaries) -> anyhow::Result<FleetReport> {
+    ensure!(!spec.agents.is_empty(), "--agents: no fleet size given");
+    ensure!(spec.agents.iter().all(|&n| n >= 1), "--agents: a fleet has at least one agent");
+    ensure!(
+        spec.publish_every_s.is_finite() && spec.publish_every_s > 0.0,
+        "--publish-every-s must be a positive number of seconds, not {}",
+        spec.publish_every_s
+    );
+    ensure!(!spec.window.is_zero(), "--window-s must be positive");
+    let mut points = Vec::new();
+    let mut device = String::new();
+    for &n in &spec.agents {
+        let dir = spec.work_dir.join(format!("agents-{n}"));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let (p, dev) = one_fleet(spec, bins, n, &dir)?;
+        tracing::info!(
+            agents = n,
+            transitions_per_s = format!("{:.0}", p.transitions_per_s),
+            updates_per_s = format!("{:.1}", p.updates_per_s),
+            p50_ms = format!("{:.2}", p.weight_push_p50_ms),
+            p99_ms = format!("{:.2}", p.weight_push_p99_ms),
+            "fleet measured"
+        );
+        points.push(p);
+        device = dev;
+    }
+    Ok(FleetReport {
+        command: spec.command.clone(),
+        machine: machine(),
+        learner_device: device,
+        publish_every_s: spec.publish_every_s,
+        agent_batch: spec.batch,
+        points,
+    })
+}
+
+/// `"<cores> cores, <model>"` from /proc.
+fn machine() -> String {
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.to_string()))
+        .and_then(|l| l.split_once(':').map(|(_, m)| m.trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    format!("{cpus} cores, {model}")
+}
+
+fn one_fleet(
+    spec: &FleetBenchSpec,
+    bins: &Binaries,
+    n: usize,
+    dir: &Path,
+) -> anyhow::Result<(FleetPoint, String)> {
+    let settings = dir.join("learner.toml");
+    std::fs::write(
+        &settings,
+        format!(
+            "metrics_every_seconds = 0.25\n\
+             [tqc]\npreset = \"thesis-sim\"\nlearning_starts = 1000\n\
+             [publish]\nevery_updates = 0\nevery_seconds = {}\n\
+             [checkpoint]\ndir = {:?}\nevery_updates = 0\nkeep_last = 1\n",
+            spec.publish_every_s,
+            dir.join("ckpt").display().to_string()
+        ),
+    )?;
+    let port = free_loopback_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let prefix = format!("fleet{n}");
+    let mut learner_net = ConnectArgs::listening(&endpoint);
+    learner_net.prefix = prefix.clone();
+    let mut args = learner_net.to_args();
+    args.extend(["--no-progress".into(), "--settings".into(), settings.display().to_string()]);
+    args.extend(["--threads".into(), spec.learner_threads.to_string()]);
+    let mut learner = Proc::spawn("learner", &bins.learner, &args, &dir.join("learner.log"))?;
+
+    // The bench's own session: the learner's metrics.
+    let mut own = ConnectArgs::connecting(&endpoint);
+    own.prefix = prefix.clone();
+    let keys = own.key_space()?;
+    let session =
+        zenoh::open(own.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+    let latest: Arc<Mutex<Option<(Instant, LearnerMetrics)>>> = Arc::default();
+    let l = latest.clone();
+    let _metrics = session
+        .declare_subscriber(keys.learner_metrics())
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::LearnerMetrics(m), .. }) =
+                decode_body(&s.payload().to_bytes(), "LearnerMetrics")
+            {
+                *l.lock().unwrap() = Some((Instant::now(), m));
+            }
+        })
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+    wait_for("the learner's first metrics", Duration::from_secs(120), &mut learner, || {
+        latest.lock().unwrap().is_some()
+    })?;
+
+    let mut agents = Vec::new();
+    for i in 0..n {
+        let id = format!("a{i}");
+        let mut net = ConnectArgs::connecting(&endpoint);
+        net.prefix = prefix.clone();
+        net.mcap = Some(dir.join(format!("{id}.mcap")));
+        let mut args: Vec<String> = ["run", "--adapter", "sim2d", "--method", "eu-kgrl", "--free-running"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        args.extend(["--agent-id".into(), id.clone(), "--seed".into(), i.to_string()]);
+        args.extend(["--episodes".into(), "1000000".into(), "--batch".into(), spec.batch.to_string()]);
+        args.extend(["--state-every".into(), "0".into(), "--ack-grace-s".into(), "0".into()]);
+        args.extend(net.to_args());
+        agents.push(Proc::spawn(&id, &bins.agent, &args, &dir.join(format!("{id}.log")))?);
+    }
+    // Warm-up: every agent connected and training under way.
+    let t_start = Instant::now();
+    wait_for("all agents' transitions to arrive", Duration::from_secs(120), &mut learner, || {
+        latest.lock().unwrap().as_ref().is_some_and(|(_, m)| m.updates > 0)
+    })?;
+    std::thread::sleep(spec.warmup.saturating_sub(t_start.elapsed()));
+    let (t0, m0) = latest.lock().unwrap().clone().context("metrics")?;
+    let w0 = kgrl_protocol::now_ns();
+    std::thread::sleep(spec.window);
+    let (t1, m1) = latest.lock().unwrap().clone().context("metrics")?;
+    let w1 = kgrl_protocol::now_ns();
+    for a in agents.iter_mut() {
+        if let Some(st) = a.exited()? {
+            bail!("an agent stopped during the window ({st}); see {}", dir.display());
+        }
+    }
+    for mut a in agents {
+        a.stop(Duration::from_secs(20))?;
+    }
+    learner.stop(Duration::from_secs(60))?;
+
+    let dt = (t1 - t0).as_secs_f64();
+    ensure!(dt > 0.0, "no metrics during the window");
+    let mut latencies = Vec::new();
+    let (mut bytes, mut sent) = (0, 0);
+    for i in 0..n {
+        let seen = agent_log(&dir.join(format!("a{i}.mcap")), w0, w1)?;
+        latencies.extend(seen.weight_latencies_ms);
+        bytes = bytes.max(seen.weight_bytes);
+        sent += seen.transitions_sent;
+    }
+    ensure!(!latencies.is_empty(), "no weights reached the agents during the window");
+    latencies.sort_by(f64::total_cmp);
+    let device = std::fs::read_to_string(dir.join("learner.log"))
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.contains("device=")).map(|l| l.to_string()))
+        .and_then(|l| {
+            l.split("device=").nth(1).map(|d| d.split_whitespace().next().unwrap_or("").to_string())
+        })
+        .unwrap_or_default();
+    Ok((
+        FleetPoint {
+            agents: n,
+            transitions_per_s: (m1.transitions - m0.transitions) as f64 / dt,
+            transitions_sent_per_s: sent as f64 / ((w1 - w0) as f64 * 1e-9),
+            updates_per_s: (m1.updates - m0.updates) as f64 / dt,
+            weight_push_p50_ms: percentile(&latencies, 0.50),
+            weight_push_p99_ms: percentile(&latencies, 0.99),
+            weight_pushes: latencies.len(),
+            weight_push_bytes: bytes,
+            window_s: dt,
+            transitions_stored: [m0.transitions, m1.transitions],
+            updates: [m0.updates, m1.updates],
+        },
+        device,
+    ))
+}
+
+/// Polls `ready` until it holds; fails if `learner` exits first or after `limit`.
+fn wait_for(
+    what: &str,
+    limit: Duration,
+    learner: &mut Proc,
+    mut ready: impl FnMut() -> bool,
+) -> anyhow::Result<()> {
+    let deadline = Instant::now() + limit;
+    while !ready() {
+        if let Some(st) = learner.exited()? {
+            bail!("the learner exited ({st}) while waiting for {what}");
+        }
+        ensure!(Instant::now() < deadline, "timed out after {limit:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
+}
+
+/// What one agent's MCAP log holds for the window.
+struct AgentWindow {
+    /// Delivery latency of each `PolicyWeights` received, ms.
+    weight_latencies_ms: Vec<f64>,
+    /// The largest encoded `PolicyWeights`.
+    weight_bytes: usize,
+    /// Transitions in the batches it put.
+    transitions_sent: u64,
+}
+
+/// Reads an agent's MCAP log (finished, or the `.part` of a killed agent) for the messages
+/// received between `from_ns` and `to_ns`.
+fn agent_log(mcap: &Path, from_ns: u64, to_ns: u64) -> anyhow::Result<AgentWindow> {
+    let file = LogFile::open(mcap)
+        .or_else(|_| LogFile::open(&part_path(mcap)))
+        .with_context(|| format!("reading the agent log {}", mcap.display()))?;
+    let mut w = AgentWindow { weight_latencies_ms: Vec::new(), weight_bytes: 0, transitions_sent: 0 };
+    let mut kinds: BTreeMap<&'static str, usize> = BTreeMap::new();
+    file.scan(|m| {
+        let Ok(env) = decode(m.data) else { return };
+        *kinds.entry(env.body.kind()).or_default() += 1;
+        if !(from_ns..=to_ns).contains(&m.log_time) {
+            return;
+        }
+        match &env.body {
+            Body::PolicyWeights(_) => {
+                w.weight_latencies_ms.push(m.log_time.saturating_sub(env.header.stamp_ns) as f64 * 1e-6);
+                w.weight_bytes = w.weight_bytes.max(m.data.len());
+            }
+            Body::TransitionBatch(b) => w.transitions_sent += b.transitions.len() as u64,
+            _ => {}
+        }
+    });
+    tracing::debug!(log = %mcap.display(), ?kinds, "agent log read");
+    Ok(w)
+}
+
+/// The `q` quantile of sorted `xs` (nearest rank).
+fn percentile(xs: &[f64], q: f64) -> f64 {
+    let rank = ((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len());
+    xs[rank - 1]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::percentile;
+
+    #[test]
+    fn nearest_rank_percentiles() {
+        let xs: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(&xs, 0.5), 50.0);
+        assert_eq!(percentile(&xs, 0.99), 99.0);
+        assert_eq!(percentile(&[3.0], 0.99), 3.0);
+        assert_eq!(percentile(&[1.0, 2.0], 0.5), 1.0);
+    }
+}
