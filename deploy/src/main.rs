@@ -176,6 +176,10 @@ struct ReplayArgs {
     /// Zenoh mode: `peer` (default), `client` or `router`.
     #[arg(long, value_name = "MODE")]
     mode: Option<String>,
+    /// TLS and user/password flags, as for every binary (`--tls-certs`, `--identity`,
+    /// `--password-file`, `--users-file`): replay into a secured fleet.
+    #[command(flatten)]
+    security: kgrl_deploy::SecurityArgs,
 }
 
 #[derive(Subcommand)]
@@ -466,6 +470,7 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
                 connect: a.connect,
                 listen: a.listen,
                 mode: a.mode,
+                security: a.security,
                 ..Default::default()
             };
             let session =

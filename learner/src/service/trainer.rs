@@ -761,10 +761,9 @@ mod tests {
         Run { acks, progress, versions, finished, ready }
     }
 
-    #[test]
-    fn trains_acks_publishes_checkpoints_and_resumes() {
-        let dir = tempfile::tempdir().unwrap();
-        let cfg = ServiceConfig {
+    /// Tiny networks, a publish every 8 updates, checkpoints in `dir` only on shutdown.
+    fn small_config(dir: &Path) -> ServiceConfig {
+        ServiceConfig {
             tqc: TqcConfig {
                 learning_starts: 16,
                 batch_size: 8,
@@ -775,9 +774,15 @@ mod tests {
                 ..TqcConfig::thesis_sim()
             },
             publish: PublishSettings { every_updates: 8, every_seconds: 0.0 },
-            checkpoint: CheckpointSettings { dir: dir.path().to_path_buf(), every_updates: 0, keep_last: 1 },
+            checkpoint: CheckpointSettings { dir: dir.to_path_buf(), every_updates: 0, keep_last: 1 },
             ..ServiceConfig::default()
-        };
+        }
+    }
+
+    #[test]
+    fn trains_acks_publishes_checkpoints_and_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = small_config(dir.path());
         // 48 new transitions (one duplicate batch): entitled = 8·(48/8 − 16/8) = 32 updates.
         let batches = vec![batch("a0", 0..16), batch("a0", 8..16), batch("a0", 16..48)];
         let r = run(&cfg, false, batches, 32);
@@ -823,20 +828,7 @@ mod tests {
     #[test]
     fn versions_published_after_the_checkpoint_are_not_reused_after_a_crash() {
         let dir = tempfile::tempdir().unwrap();
-        let cfg = ServiceConfig {
-            tqc: TqcConfig {
-                learning_starts: 16,
-                batch_size: 8,
-                buffer_size: 500,
-                net_arch: vec![16, 16],
-                threads: Some(1),
-                device: DeviceChoice::Cpu,
-                ..TqcConfig::thesis_sim()
-            },
-            publish: PublishSettings { every_updates: 8, every_seconds: 0.0 },
-            checkpoint: CheckpointSettings { dir: dir.path().to_path_buf(), every_updates: 0, keep_last: 1 },
-            ..ServiceConfig::default()
-        };
+        let cfg = small_config(dir.path());
         let r = run(&cfg, false, vec![batch("a0", 0..48)], 32);
         assert_eq!(r.finished.policy_version, 4);
         // As if versions 5..=9 went out after that checkpoint before the process was killed.
