@@ -1145,6 +1145,7 @@ mod tests {
             unacked_transitions: 0,
             dropped_transitions: 0,
             rejected_weights: 0,
+            rejected_messages: 0,
             fault: None,
         });
         encode(&Envelope::new(Header::new(agent, seq), body)).unwrap()

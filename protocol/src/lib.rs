@@ -51,5 +51,5 @@ pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, Enc
 /// first sequence number), [`TransitionBatch::oldest_kept`] (a gap the agent can no longer
 /// fill is skipped and counted as lost), [`TransitionAck::stream`] / [`TransitionAck::durable_through`] (what
 /// the learner's newest checkpoint holds: the agent keeps the rest for resending after a learner
-/// crash) and [`TrainingProgress::stream`].
+/// crash), [`TrainingProgress::stream`] and [`AgentStatus::rejected_messages`].
 pub const PROTOCOL_VERSION: u16 = 6;

@@ -531,8 +531,12 @@ pub struct AgentStatus {
     pub unacked_transitions: u64,
     /// Transitions dropped because the resend buffer was full.
     pub dropped_transitions: u64,
-    /// Weight messages rejected (bad shape, version, non-finite).
+    /// Weights the control loop refused to load (their shape does not fit this agent).
     pub rejected_weights: u64,
+    /// Messages the agent received on its weights, ack and command keys and refused before use
+    /// (undecodable, another protocol version, the wrong kind, non-finite values, inconsistent
+    /// shapes), each logged with its reason.
+    pub rejected_messages: u64,
     /// The adapter fault that stopped the agent (with [`Phase::Fault`]): a stale robot state, a
     /// collision, a controller's protective stop. Cleared by the operator's `Start`.
     pub fault: Option<String>,

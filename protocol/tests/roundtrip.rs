@@ -220,6 +220,7 @@ fn agent_status() -> impl Strategy<Value = AgentStatus> {
             unacked_transitions: n % 11,
             dropped_transitions: 0,
             rejected_weights: 1,
+            rejected_messages: n % 5,
             fault: (phase == Phase::Fault).then(|| "robot state is stale".to_string()),
         })
 }

@@ -557,6 +557,7 @@ impl StatusClock {
             unacked_transitions: link.unacked(),
             dropped_transitions: link.dropped.load(Ordering::Relaxed),
             rejected_weights: c.rejected_weights.load(Ordering::Relaxed),
+            rejected_messages: link.bad_messages.load(Ordering::Relaxed),
             fault,
         }
     }

@@ -1,0 +1,259 @@
+//! Hostile input on every topic the learner and a robot agent listen to, while they train: the
+//! real `learner` and a real `robot-agent run` over loopback Zenoh, and this test with a session
+//! to each, putting garbage, truncated messages, another protocol version,
+//! the wrong message kind, non-finite values, inconsistent shapes and out-of-range actions on
+//! transitions, weights, acks and commands. Every one is refused with a named reason (their logs)
+//! and counted (`LearnerMetrics.rejected`, `AgentStatus.rejected_messages`), exactly once each;
+//! both processes keep running: the learner trains on, the agent finishes its episodes, both exit
+//! 0.
+
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use kgrl_protocol::{
+    decode, encode, encode_unvalidated, Activation, AgentStatus, Body, Envelope, Header, LearnerMetrics,
+    PolicyArchitecture, PolicyWeights, RewardTerms, Transition, TransitionAck, TransitionBatch,
+    PROTOCOL_VERSION,
+};
+use kgrl_tests::{bin, small_learner_settings, wait_until, Proc};
+use zenoh::Wait;
+
+fn batch(agent: &str, obs_dim: usize) -> TransitionBatch {
+    TransitionBatch {
+        agent_id: agent.into(),
+        stream: 1,
+        oldest_kept: 0,
+        obs_dim: obs_dim as u32,
+        act_dim: 2,
+        transitions: (0..4)
+            .map(|s| Transition {
+                seq: s,
+                episode_id: 0,
+                step: 1 + s as u32,
+                obs: vec![0.1; obs_dim],
+                action: vec![0.2, -0.2],
+                reward: -0.1,
+                terms: RewardTerms { action: -0.1, ..Default::default() },
+                next_obs: vec![0.1; obs_dim],
+                terminated: false,
+                truncated: false,
+            })
+            .collect(),
+    }
+}
+
+fn wire(body: Body) -> Vec<u8> {
+    encode(&Envelope::new(Header::new("mallory", 1), body)).unwrap()
+}
+
+fn raw(body: Body) -> Vec<u8> {
+    encode_unvalidated(&Envelope::new(Header::new("mallory", 1), body)).unwrap()
+}
+
+#[test]
+fn every_bad_message_is_refused_and_counted_and_both_processes_train_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let port = || kgrl_deploy::session::free_loopback_port().unwrap();
+    let (learner_ep, agent_ep) = (format!("tcp/127.0.0.1:{}", port()), format!("tcp/127.0.0.1:{}", port()));
+
+    // The learner and the agent listen (the agent also connects to the learner); this test opens
+    // one session to each, so that each hears exactly what is put at it.
+    let open = |endpoint: &str| {
+        let mut c = kgrl_deploy::ConnectArgs::connecting(endpoint);
+        c.prefix = "hostile".into();
+        (c.key_space().unwrap(), zenoh::open(c.zenoh_config().unwrap()).wait().unwrap())
+    };
+    let (keys, session) = open(&learner_ep);
+    let (_, at_agent) = open(&agent_ep);
+    let metrics: Arc<Mutex<Option<LearnerMetrics>>> = Arc::default();
+    let status: Arc<Mutex<Option<AgentStatus>>> = Arc::default();
+    let (m, s) = (metrics.clone(), status.clone());
+    let _subs = (
+        session
+            .declare_subscriber(keys.learner_metrics())
+            .callback(move |x| {
+                if let Ok(Envelope { body: Body::LearnerMetrics(v), .. }) = decode(&x.payload().to_bytes()) {
+                    *m.lock().unwrap() = Some(v);
+                }
+            })
+            .wait()
+            .unwrap(),
+        at_agent
+            .declare_subscriber(keys.agent_status("a0").unwrap())
+            .callback(move |x| {
+                if let Ok(Envelope { body: Body::AgentStatus(v), .. }) = decode(&x.payload().to_bytes()) {
+                    *s.lock().unwrap() = Some(v);
+                }
+            })
+            .wait()
+            .unwrap(),
+    );
+
+    let learner_log = tmp.path().join("learner.log");
+    let log = std::fs::File::create(&learner_log).unwrap();
+    let mut learner = Proc::spawn(
+        Command::new(bin("learner"))
+            .args(["--no-progress", "--threads", "1", "--seed", "0", "--prefix", "hostile"])
+            .args(["--listen", &learner_ep])
+            .arg("--settings")
+            .arg(small_learner_settings(tmp.path()))
+            .arg("--checkpoint-dir")
+            .arg(tmp.path().join("ckpt"))
+            .stdout(log.try_clone().unwrap())
+            .stderr(log),
+    );
+    let agent_log = tmp.path().join("agent.log");
+    let log = std::fs::File::create(&agent_log).unwrap();
+    let mut agent = Proc::spawn(
+        Command::new(bin("robot-agent"))
+            // Paced (about 0.7 s an episode), so that it is still running when the attack comes.
+            .args([
+                "run",
+                "--adapter",
+                "sim2d",
+                "--method",
+                "eu-kgrl",
+                "--agent-id",
+                "a0",
+                "--episodes",
+                "24",
+            ])
+            .args(["--rate-hz", "500"])
+            .args(["--state-every", "0", "--status-every-s", "0.1", "--prefix", "hostile"])
+            .args(["--listen", &agent_ep, "--connect", &learner_ep])
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log),
+    );
+    let read = |p: &std::path::Path| std::fs::read_to_string(p).unwrap_or_default();
+    wait_until("training under way and the agent's status", Duration::from_secs(300), || {
+        metrics.lock().unwrap().as_ref().is_some_and(|m| m.updates > 0) && status.lock().unwrap().is_some()
+    });
+    let updates_before = metrics.lock().unwrap().as_ref().unwrap().updates;
+
+    // ---- at the learner: its transitions key, then commands -----------------------------------
+    let tkey = keys.agent_transitions("a0").unwrap();
+    let valid = wire(Body::TransitionBatch(batch("a0", 2)));
+    let mut version = Envelope::new(Header::new("mallory", 1), Body::TransitionBatch(batch("a0", 2)));
+    version.header.version = PROTOCOL_VERSION + 1;
+    let mut nan = batch("a0", 2);
+    nan.transitions[2].obs[1] = f32::NAN;
+    let mut far = batch("a0", 2);
+    far.transitions[1].action[0] = 1.5;
+    let mut shapes = batch("a0", 2);
+    shapes.transitions[3].next_obs.pop();
+    let to_learner: Vec<(&str, Vec<u8>)> = vec![
+        ("garbage", b"\x01\x02not a message".to_vec()),
+        ("truncated", valid[..valid.len() / 2].to_vec()),
+        ("another protocol version", encode_unvalidated(&version).unwrap()),
+        ("non-finite observation", raw(Body::TransitionBatch(nan))),
+        ("inconsistent shapes", raw(Body::TransitionBatch(shapes))),
+        ("wrong dimensions", wire(Body::TransitionBatch(batch("a0", 3)))),
+        ("another agent's batch on a0's key", wire(Body::TransitionBatch(batch("a1", 2)))),
+        ("action outside [-1, 1]", wire(Body::TransitionBatch(far))),
+        (
+            "the wrong kind",
+            wire(Body::TransitionAck(TransitionAck {
+                agent_id: "a0".into(),
+                stream: 1,
+                next_expected: 0,
+                durable_through: 0,
+            })),
+        ),
+    ];
+    for (_, bytes) in &to_learner {
+        session.put(&tkey, bytes.clone()).wait().unwrap();
+    }
+    // Both processes listen to commands.
+    for key in [keys.command_all(), keys.agent_command("a0").unwrap()] {
+        session.put(&key, b"\x00\xffnot a command".to_vec()).wait().unwrap();
+        at_agent.put(&key, b"\x00\xffnot a command".to_vec()).wait().unwrap();
+    }
+
+    // ---- at the agent: weights and its ack key -------------------------------------------------
+    let arch = PolicyArchitecture {
+        obs_dim: 2,
+        act_dim: 2,
+        hidden: vec![32, 32],
+        activation: Activation::Relu,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+    };
+    let mut nan_weights = PolicyWeights::from_fn(999, 1, arch.clone(), |_, i| i as f32 * 1e-3);
+    nan_weights.tensors[0].data[3] = f32::NAN;
+    let mut short = PolicyWeights::from_fn(998, 1, arch, |_, _| 0.01);
+    short.tensors[1].data.pop();
+    let to_agent: Vec<(&str, Vec<u8>)> = vec![
+        ("garbage weights", b"\x07\x07\x07".to_vec()),
+        ("non-finite weights", raw(Body::PolicyWeights(nan_weights))),
+        ("a tensor of the wrong size", raw(Body::PolicyWeights(short))),
+        ("the wrong kind on the weights key", wire(Body::TransitionBatch(batch("a0", 2)))),
+    ];
+    for (_, bytes) in &to_agent {
+        at_agent.put(keys.learner_policy(), bytes.clone()).wait().unwrap();
+    }
+    at_agent.put(keys.agent_ack("a0").unwrap(), b"\x03garbage ack".to_vec()).wait().unwrap();
+
+    // Counted, once each: 9 batches + 2 commands at the learner; 4 weights + 1 ack + 2 commands at
+    // the agent.
+    let want_learner = to_learner.len() as u64 + 2;
+    let want_agent = to_agent.len() as u64 + 1 + 2;
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        let l = metrics.lock().unwrap().as_ref().map_or(0, |m| m.rejected);
+        let a = status.lock().unwrap().as_ref().map_or(0, |s| s.rejected_messages);
+        if l >= want_learner && a >= want_agent {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "counted {l} of {want_learner} at the learner, {a} of {want_agent} at the agent\n\
+             ---- learner\n{}\n---- agent\n{}",
+            read(&learner_log),
+            read(&agent_log)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    // Both go on: the agent finishes its episodes, the learner trains on and stops cleanly.
+    let st = agent.wait_exit(Duration::from_secs(600));
+    assert!(st.success(), "agent exited with {st}\n{}", read(&agent_log));
+    let m = metrics.lock().unwrap().clone().unwrap();
+    assert!(m.updates > updates_before, "no training after the attack: {m:?}");
+    assert!(learner.is_running(), "the learner stopped\n{}", read(&learner_log));
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(60));
+    assert!(st.success(), "learner exited with {st}\n{}", read(&learner_log));
+    let s = status.lock().unwrap().clone().unwrap();
+    assert_eq!(m.rejected, want_learner, "learner's count");
+    assert_eq!(s.rejected_messages, want_agent, "agent's count");
+    assert_eq!(s.rejected_weights, 0, "nothing bad reached the control loop");
+    assert_eq!(s.dropped_transitions, 0);
+
+    // Named: each reason in the logs.
+    let (ll, al) = (read(&learner_log), read(&agent_log));
+    for reason in [
+        "malformed message",
+        "protocol version mismatch",
+        "non-finite value",
+        "dimensions obs 3",
+        "arrived on the key of agent `a0`",
+        "outside the policy range",
+        "expected a TransitionBatch message, got TransitionAck",
+        "command rejected",
+    ] {
+        assert!(ll.contains(reason), "learner log lacks {reason:?}\n{ll}");
+    }
+    assert_eq!(ll.matches("transition batch rejected").count(), to_learner.len(), "{ll}");
+    for reason in [
+        "rejected policy weights: protocol version mismatch",
+        "rejected policy weights: invalid message",
+        "expected a PolicyWeights message, got TransitionBatch",
+        "rejected ack",
+        "rejected command",
+    ] {
+        assert!(al.contains(reason), "agent log lacks {reason:?}\n{al}");
+    }
+    assert_eq!(al.matches("rejected policy weights").count(), to_agent.len(), "{al}");
+}
