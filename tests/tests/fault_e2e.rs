@@ -35,6 +35,12 @@ use rand::SeedableRng;
 
 /// Episodes each agent runs (the kill / cut happens part-way).
 const EPISODES: u32 = 24;
+/// The thesis schedule's `train_freq` (8 gradient steps every 8 transitions).
+const TRAIN_FREQ: u64 = 8;
+/// Agents step at 500 Hz (about 0.7 s an episode): an agent that starts before its learner's
+/// token is visible runs without waiting for it, and unpaced it could finish every episode before
+/// the fault is injected.
+const PACED: &[&str] = &["--rate-hz", "500"];
 /// Episodes of the agent whose cable is pulled.
 const CUT_EPISODES: u32 = 40;
 /// The learner checkpoints every this many updates (its policy is published with each).
@@ -292,7 +298,7 @@ fn final_position(f: &Fleet, agent: &str) -> (u64, u64) {
 fn learner_killed_mid_training_resumes_without_losing_a_transition() {
     let f = Fleet::new(&["a0"]);
     let mut learner = f.learner(1, false);
-    let mut agent = f.agent("a0", 1, EPISODES, &[]);
+    let mut agent = f.agent("a0", 1, EPISODES, PACED);
     let agent_log = f.path("a0-1.mcap");
 
     // Wait for a periodic checkpoint and transitions past it: something to lose.
@@ -352,7 +358,10 @@ fn learner_killed_mid_training_resumes_without_losing_a_transition() {
     let down: Vec<&EpisodeSummary> =
         a.episodes.iter().filter(|(t, _)| *t > killed_at && *t < resumed_at).map(|(_, e)| e).collect();
     assert!(down.len() >= 3);
-    assert!(down.iter().all(|e| e.policy_version == last_version), "episodes while down: {down:?}");
+    // The first may have started before the last weights arrived; every later one began with the
+    // learner gone and used the last weights.
+    assert!(down[0].policy_version <= last_version, "{:?}", down[0]);
+    assert!(down[1..].iter().all(|e| e.policy_version == last_version), "episodes while down: {down:?}");
 
     // The resumed policy is the checkpoint's: the first one the resumed learner put has the same
     // outputs as the policy of the same update count that the agent received before the kill.
@@ -370,12 +379,13 @@ fn learner_killed_mid_training_resumes_without_losing_a_transition() {
     assert!(resumed_policy.version > last_version, "versions go on after the resume");
 
     // No catch-up burst: from the checkpoint's updates on, no more than one gradient step per
-    // new transition (thesis schedule: 8 per 8).
+    // new transition (thesis schedule: 8 steps per 8 transitions, so up to 8 ahead of any count
+    // that is not a multiple of 8).
     let (u0, t0) = (resumed_policy.updates, ckpt_at_kill);
     assert!(m[0].updates >= u0 && m[0].transitions >= t0, "first metrics {:?}", m[0]);
     for x in &m {
         assert!(
-            x.updates <= u0 + (x.transitions - t0),
+            x.updates <= u0 + (x.transitions - t0) + TRAIN_FREQ,
             "burst after resume: {} updates for {} transitions (checkpoint: {u0} / {t0})",
             x.updates,
             x.transitions,
@@ -480,8 +490,8 @@ fn an_agent_cut_off_longer_than_its_staleness_limit_falls_back_then_resends_and_
 fn a_restarted_agent_is_taken_back_while_the_learner_trains_on() {
     let f = Fleet::new(&["a0", "a1"]);
     let mut learner = f.learner(1, false);
-    let mut a0 = f.agent("a0", 1, EPISODES, &[]);
-    let a1 = f.agent("a1", 1, EPISODES, &[]);
+    let mut a0 = f.agent("a0", 1, EPISODES, PACED);
+    let a1 = f.agent("a1", 1, EPISODES, PACED);
     f.wait("a1 three episodes in", Duration::from_secs(400), || {
         AgentLog::read(&f.path("a1-1.mcap")).episodes.len() >= 3
     });
@@ -493,7 +503,7 @@ fn a_restarted_agent_is_taken_back_while_the_learner_trains_on() {
         AgentLog::read(&f.path("a0-1.mcap")).weights.iter().filter(|(t, _)| *t > killed_at).count() >= 3
     });
     let started = Instant::now();
-    let mut a1 = f.agent("a1", 2, 5, &["--lockstep-timeout-s", "120"]);
+    let mut a1 = f.agent("a1", 2, 5, &["--lockstep-timeout-s", "120", "--rate-hz", "500"]);
     let st = a1.wait_exit(Duration::from_secs(400));
     assert!(st.success(), "restarted a1 exited with {st}\n{}", f.log("a1-2.log"));
     let a1_took = started.elapsed();
