@@ -86,9 +86,6 @@ pub struct LinkCounters {
     pub durable: AtomicU64,
     /// The learner's `next_expected` went back: resend from it at once.
     pub rewound: AtomicBool,
-    /// Transitions kept for resending (at most `resend_capacity`), and the most ever kept.
-    pub kept: AtomicU64,
-    pub kept_max: AtomicU64,
     pub next_seq: AtomicU64,
     pub weights_received: AtomicU64,
     pub bad_messages: AtomicU64,
@@ -758,8 +755,6 @@ fn run(
         while kept.front().is_some_and(|t| t.seq < durable) {
             kept.pop_front();
         }
-        counters.kept.store(kept.len() as u64, Ordering::Relaxed);
-        counters.kept_max.fetch_max(kept.len() as u64, Ordering::Relaxed);
         let acked = counters.acked.load(Ordering::Relaxed);
         let rewound = counters.rewound.swap(false, Ordering::Relaxed);
         // Published but not acknowledged (`pending` is not published yet).
@@ -774,7 +769,8 @@ fn run(
                 let batch = TransitionBatch {
                     agent_id: cfg.agent_id.clone(),
                     stream: cfg.stream,
-                    oldest_kept: kept.front().map_or(chunk[0].seq, |t| t.seq.min(chunk[0].seq)),
+                    // `chunk` is taken from `kept`, so its front is the oldest kept.
+                    oldest_kept: kept.front().map_or(chunk[0].seq, |t| t.seq),
                     obs_dim: dims.0,
                     act_dim: dims.1,
                     transitions: chunk.to_vec(),
