@@ -12,7 +12,8 @@
 //! * [`plots`] — the study's PNG figures (plotters);
 //! * [`stats`] — moving averages and confidence bands;
 //! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`);
-//! * [`fleet_bench`] — `kgrl bench fleet`: N agents feeding one learner.
+//! * [`fleet_bench`] — `kgrl bench fleet`: N agents feeding one learner;
+//! * [`ros2`] — `kgrl ros2-bridge`: poses as ROS 2 topics for a ROS 2 Jazzy system on rmw_zenoh.
 
 pub mod fleet_bench;
 pub mod insertion_study;
@@ -21,6 +22,7 @@ pub mod mcap_log;
 pub mod operator;
 pub mod plots;
 pub mod record;
+pub mod ros2;
 pub mod run;
 pub mod session;
 pub mod signals;

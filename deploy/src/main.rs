@@ -8,6 +8,7 @@
 //! kgrl operator [--agent ID] [connection flags]      # start/stop/e-stop/pause from the keyboard
 //! kgrl log list|summary|filter|replay FILE …         # the MCAP logs of runs (run.mcap, --mcap)
 //! kgrl bench fleet [--agents 1,2,4,8] [--out results/bench/fleet.json]   # N agents → one learner
+//! kgrl ros2-bridge [--ros-connect tcp/127.0.0.1:7447] [--domain-id 0] [connection flags]  # poses → ROS 2 topics
 //! ```
 
 use std::path::PathBuf;
@@ -55,6 +56,11 @@ enum Cmd {
         #[command(subcommand)]
         which: BenchCmd,
     },
+    /// ROS 2 interop: publish the vision poses (`PoseWithCovarianceStamped`) and the agents'
+    /// commanded poses (`PoseStamped`) as ROS 2 topics on an rmw_zenoh network (ROS 2 Jazzy).
+    /// The connection flags join the fleet; the `--ros-*` flags join the ROS 2 side.
+    #[command(name = "ros2-bridge")]
+    Ros2Bridge(Ros2BridgeArgs),
     /// Re-derive summary.json and the figures of a study folder from its CSV files.
     Plot {
         dir: PathBuf,
@@ -68,6 +74,34 @@ enum Cmd {
         #[arg(long, default_value_t = 10)]
         seeds: u64,
     },
+}
+
+#[derive(Args)]
+struct Ros2BridgeArgs {
+    /// The ROS 2 side: endpoint(s) of its Zenoh router (`rmw_zenohd` listens on
+    /// tcp/127.0.0.1:7447 by default), joined as a client (repeatable).
+    #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
+    ros_connect: Vec<String>,
+    /// The ROS 2 side: a Zenoh JSON5 config file instead (e.g. one with TLS to the router).
+    #[arg(long, value_name = "FILE", conflicts_with = "ros_connect")]
+    ros_config: Option<PathBuf>,
+    /// ROS domain id (`ROS_DOMAIN_ID`).
+    #[arg(long, default_value_t = 0)]
+    domain_id: u32,
+    /// Namespace of the bridge node and its topics (default: `/<prefix>`).
+    #[arg(long)]
+    ros_namespace: Option<String>,
+    /// Name of the bridge node.
+    #[arg(long, default_value = "kgrl_bridge")]
+    node_name: String,
+    /// `header.frame_id` of the commanded poses.
+    #[arg(long, default_value = "world")]
+    agent_frame_id: String,
+    /// Keep-last depth the publishers announce.
+    #[arg(long, default_value_t = 10)]
+    depth: u32,
+    #[command(flatten)]
+    net: kgrl_deploy::ConnectArgs,
 }
 
 #[derive(Subcommand)]
@@ -587,6 +621,7 @@ fn main() -> anyhow::Result<()> {
             eprintln!("operator: {sent} command(s) sent");
         }
         Cmd::Log { which } => log(which)?,
+        Cmd::Ros2Bridge(a) => ros2_bridge(a)?,
         Cmd::Bench {
             which:
                 BenchCmd::Fleet {
@@ -660,4 +695,50 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+fn ros2_bridge(a: Ros2BridgeArgs) -> anyhow::Result<()> {
+    use kgrl_deploy::ros2::{BridgeOptions, RosNode};
+    let keys = a.net.key_space()?;
+    let options = BridgeOptions {
+        domain_id: a.domain_id,
+        namespace: a.ros_namespace.unwrap_or_else(|| BridgeOptions::namespace_of(&keys)),
+        node_name: a.node_name,
+        agent_frame_id: a.agent_frame_id,
+        qos: kgrl_deploy::ros2::rmw_zenoh::PublisherQos { depth: a.depth, ..Default::default() },
+    };
+    options.check().context("ros2-bridge")?;
+    anyhow::ensure!(a.depth > 0, "--depth must be at least 1");
+    let ros_side = match a.ros_config {
+        Some(file) => kgrl_deploy::ConnectArgs { config: Some(file), ..Default::default() },
+        None => kgrl_deploy::ConnectArgs {
+            connect: a.ros_connect,
+            mode: Some("client".into()),
+            ..Default::default()
+        },
+    };
+    let ros_config = ros_side.zenoh_config().context("the ROS 2 side (--ros-connect / --ros-config)")?;
+    let fleet_config = a.net.zenoh_config().context("the fleet side")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    kgrl_deploy::signals::stop_on_signals(stop.clone(), || tracing::info!("ros2-bridge: stopping"))?;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(async move {
+        let fleet =
+            zenoh::open(fleet_config).await.map_err(|e| anyhow::anyhow!("opening the fleet session: {e}"))?;
+        let ros =
+            zenoh::open(ros_config).await.map_err(|e| anyhow::anyhow!("opening the ROS 2 session: {e}"))?;
+        let mcap = a.net.start_mcap(&fleet, "ros2-bridge")?;
+        let node = RosNode::declare(ros.clone(), options).await?;
+        let stats = kgrl_deploy::ros2::run(&fleet, &keys, node, stop).await?;
+        if let Some(m) = mcap {
+            m.finish()?;
+        }
+        ros.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        fleet.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        eprintln!(
+            "ros2-bridge: {} forwarded, {} refused, {} topic(s)",
+            stats.forwarded, stats.rejected, stats.topics
+        );
+        anyhow::Ok(())
+    })
 }

@@ -1,0 +1,410 @@
+//! The two ROS 2 messages the bridge publishes, in the CDR encoding ROS 2 puts on the wire
+//! (OMG CDR, little endian, plain — not XCDR2 — with the 4-byte encapsulation header
+//! `00 01 00 00`; what `rosidl_typesupport_fastrtps` and rmw_zenoh produce).
+//!
+//! CDR rules used here: a primitive of size `n` starts at an offset (counted from the end of the
+//! encapsulation header) that is a multiple of `n`, the padding bytes are zero; a string is a
+//! `uint32` length that counts the terminating NUL, the UTF-8 bytes, then the NUL; a fixed-size
+//! array (`float64[36]`) is its elements with no length.
+//!
+//! ```text
+//! geometry_msgs/msg/PoseStamped               geometry_msgs/msg/PoseWithCovarianceStamped
+//!   std_msgs/Header header                      std_msgs/Header header
+//!     builtin_interfaces/Time stamp               (same)
+//!       int32 sec; uint32 nanosec               geometry_msgs/PoseWithCovariance pose
+//!     string frame_id                             geometry_msgs/Pose pose
+//!   geometry_msgs/Pose pose                       float64[36] covariance
+//!     Point position      (float64 x y z)
+//!     Quaternion orientation (float64 x y z w)
+//! ```
+
+use thiserror::Error;
+
+/// The encapsulation header of little-endian plain CDR (`CDR_LE`).
+pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
+
+/// Why a message could not be encoded or decoded.
+#[derive(Debug, Error, PartialEq)]
+pub enum CdrError {
+    #[error("the message ends at byte {at} but {needed} more bytes are needed")]
+    Truncated { at: usize, needed: usize },
+    #[error("encapsulation header {0:02x?} is not little-endian plain CDR (00 01 00 00)")]
+    Encapsulation([u8; 4]),
+    #[error("frame_id is not UTF-8 or lacks its terminating NUL")]
+    BadString,
+    #[error("{trailing} bytes after the end of the message")]
+    Trailing { trailing: usize },
+    #[error("{field} is not finite")]
+    NotFinite { field: &'static str },
+    #[error("frame_id contains a NUL byte")]
+    NulInString,
+}
+
+/// `builtin_interfaces/msg/Time`: seconds and nanoseconds since the UNIX epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Time {
+    pub sec: i32,
+    /// `0..1_000_000_000`.
+    pub nanosec: u32,
+}
+
+impl Time {
+    /// The time `ns` nanoseconds after the UNIX epoch; `None` past 2038-01-19 (`int32` seconds).
+    pub fn from_unix_ns(ns: u64) -> Option<Self> {
+        let sec = i32::try_from(ns / 1_000_000_000).ok()?;
+        Some(Self { sec, nanosec: (ns % 1_000_000_000) as u32 })
+    }
+}
+
+/// `std_msgs/msg/Header`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RosHeader {
+    pub stamp: Time,
+    pub frame_id: String,
+}
+
+/// `geometry_msgs/msg/Pose`: position (m) and unit quaternion `[x, y, z, w]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RosPose {
+    pub position: [f64; 3],
+    pub orientation: [f64; 4],
+}
+
+/// `geometry_msgs/msg/PoseStamped`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseStamped {
+    pub header: RosHeader,
+    pub pose: RosPose,
+}
+
+/// `geometry_msgs/msg/PoseWithCovarianceStamped`; the covariance is 6×6 row-major in the order
+/// `x, y, z, rot-x, rot-y, rot-z` (m², m·rad, rad²).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseWithCovarianceStamped {
+    pub header: RosHeader,
+    pub pose: RosPose,
+    pub covariance: [f64; 36],
+}
+
+/// Appends CDR primitives to a buffer, aligning each to its size.
+struct CdrWriter {
+    buf: Vec<u8>,
+}
+
+impl CdrWriter {
+    fn new() -> Self {
+        let mut buf = Vec::with_capacity(512);
+        buf.extend_from_slice(&CDR_LE_HEADER);
+        Self { buf }
+    }
+
+    fn align(&mut self, n: usize) {
+        let offset = self.buf.len() - CDR_LE_HEADER.len();
+        let pad = (n - offset % n) % n;
+        self.buf.resize(self.buf.len() + pad, 0);
+    }
+
+    fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn i32(&mut self, v: i32) {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn f64(&mut self, v: f64) {
+        self.align(8);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.buf.extend_from_slice(s.as_bytes());
+        self.buf.push(0);
+    }
+
+    fn header(&mut self, h: &RosHeader) {
+        self.i32(h.stamp.sec);
+        self.u32(h.stamp.nanosec);
+        self.string(&h.frame_id);
+    }
+
+    fn pose(&mut self, p: &RosPose) {
+        for v in p.position.iter().chain(&p.orientation) {
+            self.f64(*v);
+        }
+    }
+}
+
+/// Reads CDR primitives back (the inverse of [`CdrWriter`]), for tests and tools.
+struct CdrReader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> CdrReader<'a> {
+    fn new(bytes: &'a [u8]) -> Result<Self, CdrError> {
+        let header: [u8; 4] = bytes
+            .get(..4)
+            .ok_or(CdrError::Truncated { at: bytes.len(), needed: 4 - bytes.len() })?
+            .try_into()
+            .expect("4 bytes");
+        if header != CDR_LE_HEADER {
+            return Err(CdrError::Encapsulation(header));
+        }
+        Ok(Self { bytes, at: 4 })
+    }
+
+    fn take(&mut self, n: usize) -> Result<&'a [u8], CdrError> {
+        let pad = (n - (self.at - 4) % n) % n;
+        let start = self.at + pad;
+        let end = start + n;
+        if end > self.bytes.len() {
+            return Err(CdrError::Truncated { at: self.bytes.len(), needed: end - self.bytes.len() });
+        }
+        self.at = end;
+        Ok(&self.bytes[start..end])
+    }
+
+    fn u32(&mut self) -> Result<u32, CdrError> {
+        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+    }
+
+    fn i32(&mut self) -> Result<i32, CdrError> {
+        Ok(i32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+    }
+
+    fn f64(&mut self) -> Result<f64, CdrError> {
+        Ok(f64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
+    }
+
+    fn string(&mut self) -> Result<String, CdrError> {
+        let len = self.u32()? as usize;
+        if len == 0 || self.at + len > self.bytes.len() {
+            return Err(if len == 0 {
+                CdrError::BadString
+            } else {
+                CdrError::Truncated { at: self.bytes.len(), needed: self.at + len - self.bytes.len() }
+            });
+        }
+        let raw = &self.bytes[self.at..self.at + len];
+        self.at += len;
+        let (nul, text) = raw.split_last().expect("len ≥ 1");
+        if *nul != 0 {
+            return Err(CdrError::BadString);
+        }
+        String::from_utf8(text.to_vec()).map_err(|_| CdrError::BadString)
+    }
+
+    fn header(&mut self) -> Result<RosHeader, CdrError> {
+        let sec = self.i32()?;
+        let nanosec = self.u32()?;
+        Ok(RosHeader { stamp: Time { sec, nanosec }, frame_id: self.string()? })
+    }
+
+    fn pose(&mut self) -> Result<RosPose, CdrError> {
+        let mut v = [0.0; 7];
+        for x in v.iter_mut() {
+            *x = self.f64()?;
+        }
+        Ok(RosPose { position: [v[0], v[1], v[2]], orientation: [v[3], v[4], v[5], v[6]] })
+    }
+
+    fn finish(self) -> Result<(), CdrError> {
+        match self.bytes.len() - self.at {
+            0 => Ok(()),
+            trailing => Err(CdrError::Trailing { trailing }),
+        }
+    }
+}
+
+fn check(header: &RosHeader, values: &[f64], field: &'static str) -> Result<(), CdrError> {
+    if header.frame_id.contains('\0') {
+        return Err(CdrError::NulInString);
+    }
+    if values.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(CdrError::NotFinite { field })
+    }
+}
+
+impl PoseStamped {
+    /// The CDR bytes, encapsulation header included. Fails on non-finite numbers or a NUL in
+    /// `frame_id`.
+    pub fn to_cdr(&self) -> Result<Vec<u8>, CdrError> {
+        let p = &self.pose;
+        check(&self.header, &[p.position.as_slice(), &p.orientation].concat(), "pose")?;
+        let mut w = CdrWriter::new();
+        w.header(&self.header);
+        w.pose(&self.pose);
+        Ok(w.buf)
+    }
+
+    /// Decodes [`PoseStamped::to_cdr`]'s output (or any ROS 2 publisher's).
+    pub fn from_cdr(bytes: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(bytes)?;
+        let msg = Self { header: r.header()?, pose: r.pose()? };
+        r.finish()?;
+        Ok(msg)
+    }
+}
+
+impl PoseWithCovarianceStamped {
+    /// The CDR bytes, encapsulation header included. Fails on non-finite numbers or a NUL in
+    /// `frame_id`.
+    pub fn to_cdr(&self) -> Result<Vec<u8>, CdrError> {
+        let p = &self.pose;
+        check(&self.header, &[p.position.as_slice(), &p.orientation].concat(), "pose")?;
+        check(&self.header, &self.covariance, "covariance")?;
+        let mut w = CdrWriter::new();
+        w.header(&self.header);
+        w.pose(&self.pose);
+        for v in &self.covariance {
+            w.f64(*v);
+        }
+        Ok(w.buf)
+    }
+
+    /// Decodes [`PoseWithCovarianceStamped::to_cdr`]'s output (or any ROS 2 publisher's).
+    pub fn from_cdr(bytes: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(bytes)?;
+        let header = r.header()?;
+        let pose = r.pose()?;
+        let mut covariance = [0.0; 36];
+        for c in covariance.iter_mut() {
+            *c = r.f64()?;
+        }
+        r.finish()?;
+        Ok(Self { header, pose, covariance })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unhex(s: &str) -> Vec<u8> {
+        (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+    }
+
+    fn pose() -> RosPose {
+        RosPose { position: [0.5, -0.25, 1.0], orientation: [0.0, 0.0, 0.0, 1.0] }
+    }
+
+    // The byte vectors below were produced by an independent implementation, the `rosbags`
+    // Python package (0.11.9, its ROS 2 Jazzy type store), not by this code:
+    //
+    //   from rosbags.typesys import Stores, get_typestore
+    //   ts = get_typestore(Stores.ROS2_JAZZY); T = ts.types
+    //   h = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](
+    //           sec=1765636800, nanosec=123456789), frame_id='map')
+    //   pose = T['geometry_msgs/msg/Pose'](position=T['geometry_msgs/msg/Point'](x=0.5, y=-0.25, z=1.0),
+    //           orientation=T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0))
+    //   ts.serialize_cdr(T['geometry_msgs/msg/PoseStamped'](header=h, pose=pose),
+    //                    'geometry_msgs/msg/PoseStamped').hex()
+    const POSE_STAMPED_HEX: &str = "00010000c07a3d6915cd5b07040000006d617000000000000000e03f000000000000d0bf\
+        000000000000f03f000000000000000000000000000000000000000000000000000000000000f03f";
+
+    //   cov = numpy.zeros(36); cov[[0, 7, 14, 21, 28, 35]] = [1e-4, 4e-4, 9e-4, 0.01, 0.04, 0.09]
+    //   cov[1] = cov[6] = 2e-5
+    //   ts.serialize_cdr(T['geometry_msgs/msg/PoseWithCovarianceStamped'](
+    //       header=T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=7, nanosec=8),
+    //                                       frame_id='camera_optical'),
+    //       pose=T['geometry_msgs/msg/PoseWithCovariance'](pose=pose, covariance=cov)),
+    //       'geometry_msgs/msg/PoseWithCovarianceStamped').hex()
+    const POSE_WITH_COVARIANCE_STAMPED_HEX: &str = "0001000007000000080000000f00000063616d6572615f6f70746963616c000000000000000000000000e03f00000000\
+        0000d0bf000000000000f03f000000000000000000000000000000000000000000000000000000000000f03f2d431ceb\
+        e2361a3ff168e388b5f8f43e0000000000000000000000000000000000000000000000000000000000000000f168e388\
+        b5f8f43e2d431cebe2363a3f000000000000000000000000000000000000000000000000000000000000000000000000\
+        00000000000000000000000092cb7f48bf7d4d3f00000000000000000000000000000000000000000000000000000000\
+        00000000000000000000000000000000000000007b14ae47e17a843f0000000000000000000000000000000000000000\
+        000000000000000000000000000000000000000000000000000000007b14ae47e17aa43f000000000000000000000000\
+        0000000000000000000000000000000000000000000000000000000000000000000000000ad7a3703d0ab73f";
+
+    fn covariance() -> [f64; 36] {
+        let mut c = [0.0; 36];
+        for (i, v) in [1e-4, 4e-4, 9e-4, 0.01, 0.04, 0.09].into_iter().enumerate() {
+            c[i * 7] = v;
+        }
+        c[1] = 2e-5;
+        c[6] = 2e-5;
+        c
+    }
+
+    #[test]
+    fn pose_stamped_matches_the_reference_bytes_and_decodes_back() {
+        let msg = PoseStamped {
+            header: RosHeader {
+                stamp: Time::from_unix_ns(1_765_636_800_123_456_789).unwrap(),
+                frame_id: "map".into(),
+            },
+            pose: pose(),
+        };
+        let bytes = msg.to_cdr().unwrap();
+        assert_eq!(bytes, unhex(POSE_STAMPED_HEX));
+        assert_eq!(bytes.len(), 76);
+        assert_eq!(PoseStamped::from_cdr(&bytes).unwrap(), msg);
+    }
+
+    #[test]
+    fn pose_with_covariance_stamped_matches_the_reference_bytes_and_decodes_back() {
+        let msg = PoseWithCovarianceStamped {
+            header: RosHeader { stamp: Time { sec: 7, nanosec: 8 }, frame_id: "camera_optical".into() },
+            pose: pose(),
+            covariance: covariance(),
+        };
+        let bytes = msg.to_cdr().unwrap();
+        // "camera_optical" + NUL ends at data offset 27: five zero bytes align the first float64.
+        assert_eq!(bytes, unhex(POSE_WITH_COVARIANCE_STAMPED_HEX));
+        assert_eq!(bytes.len(), 380);
+        assert_eq!(PoseWithCovarianceStamped::from_cdr(&bytes).unwrap(), msg);
+    }
+
+    #[test]
+    fn an_empty_frame_id_is_a_one_byte_string_and_needs_no_padding() {
+        let msg = PoseStamped {
+            header: RosHeader { stamp: Time { sec: 0, nanosec: 0 }, frame_id: String::new() },
+            pose: pose(),
+        };
+        let bytes = msg.to_cdr().unwrap();
+        // sec, nanosec, len = 1, NUL, then 3 bytes of padding to the float64 at offset 16.
+        assert_eq!(&bytes[4..20], &[0, 0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(bytes.len(), 4 + 16 + 56);
+        assert_eq!(PoseStamped::from_cdr(&bytes).unwrap(), msg);
+    }
+
+    #[test]
+    fn bad_messages_are_refused_with_the_reason() {
+        let good = PoseStamped {
+            header: RosHeader { stamp: Time { sec: 1, nanosec: 2 }, frame_id: "map".into() },
+            pose: pose(),
+        };
+        let mut nan = good.clone();
+        nan.pose.position[1] = f64::NAN;
+        assert_eq!(nan.to_cdr(), Err(CdrError::NotFinite { field: "pose" }));
+        let mut nul = good.clone();
+        nul.header.frame_id = "ma\0p".into();
+        assert_eq!(nul.to_cdr(), Err(CdrError::NulInString));
+
+        let bytes = good.to_cdr().unwrap();
+        assert!(matches!(PoseStamped::from_cdr(&bytes[..40]), Err(CdrError::Truncated { .. })));
+        let mut big_endian = bytes.clone();
+        big_endian[1] = 0x00;
+        assert_eq!(PoseStamped::from_cdr(&big_endian), Err(CdrError::Encapsulation([0, 0, 0, 0])));
+        let mut longer = bytes.clone();
+        longer.extend_from_slice(&[0; 3]);
+        assert_eq!(PoseStamped::from_cdr(&longer), Err(CdrError::Trailing { trailing: 3 }));
+        let mut no_nul = bytes;
+        no_nul[16 + 3] = b'x';
+        assert_eq!(PoseStamped::from_cdr(&no_nul), Err(CdrError::BadString));
+    }
+
+    #[test]
+    fn stamps_split_into_seconds_and_nanoseconds_and_2038_is_refused() {
+        assert_eq!(Time::from_unix_ns(1_500_000_001), Some(Time { sec: 1, nanosec: 500_000_001 }));
+        assert_eq!(Time::from_unix_ns((i32::MAX as u64 + 1) * 1_000_000_000), None);
+    }
+}
