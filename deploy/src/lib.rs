@@ -3,6 +3,7 @@
 //! The launcher of the EU-KGRL system and what every process shares to join it:
 //!
 //! * [`session`] — the Zenoh session flags and configuration of every binary;
+//! * [`acl`] — `kgrl config router`: the learner host's router config and access control for a fleet;
 //! * [`run`] — one training run: learner + agents as OS processes over loopback Zenoh;
 //! * [`study`] — the experiment runner (methods × seeds, `--jobs`), `summary.json`;
 //! * [`insertion_study`] — the connector-insertion studies (R1, the estimate-error sweep);
@@ -15,6 +16,7 @@
 //! * [`fleet_bench`] — `kgrl bench fleet`: N agents feeding one learner;
 //! * [`ros2`] — `kgrl ros2-bridge`: poses as ROS 2 topics for a ROS 2 Jazzy system on rmw_zenoh.
 
+pub mod acl;
 pub mod fleet_bench;
 pub mod insertion_study;
 pub mod log_tool;

@@ -8,6 +8,7 @@
 //! kgrl operator [--agent ID] [connection flags]      # start/stop/e-stop/pause from the keyboard
 //! kgrl log list|summary|filter|replay FILE …         # the MCAP logs of runs (run.mcap, --mcap)
 //! kgrl bench fleet [--agents 1,2,4,8] [--out results/bench/fleet.json]   # N agents → one learner
+//! kgrl config router [--prefix kgrl] --agents a0,a1 [--robot a0=r0] [--out router.json5]  # access control
 //! kgrl ros2-bridge [--ros-connect tcp/127.0.0.1:7447] [--domain-id 0] [connection flags]  # poses → ROS 2 topics
 //! ```
 
@@ -56,6 +57,11 @@ enum Cmd {
         #[command(subcommand)]
         which: BenchCmd,
     },
+    /// Generated deployment files.
+    Config {
+        #[command(subcommand)]
+        which: ConfigCmd,
+    },
     /// ROS 2 interop: publish the vision poses (`PoseWithCovarianceStamped`) and the agents'
     /// commanded poses (`PoseStamped`) as ROS 2 topics on an rmw_zenoh network (ROS 2 Jazzy).
     /// The connection flags join the fleet; the `--ros-*` flags join the ROS 2 side.
@@ -73,6 +79,28 @@ enum Cmd {
         /// Seeds 0..N looked for.
         #[arg(long, default_value_t = 10)]
         seeds: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigCmd {
+    /// The learner host's Zenoh router config (JSON5): TLS, passwords, and access control for
+    /// one fleet — its prefix, its agents and the robot controller each agent drives.
+    /// `deploy/zenoh/router.json5` is `--agents a0,a1,a2,a3`.
+    Router {
+        /// Key-expression prefix of the fleet.
+        #[arg(long, default_value = kgrl_protocol::KeySpace::DEFAULT_PREFIX)]
+        prefix: String,
+        /// Agent ids (identities `agent-<id>`).
+        #[arg(long, value_delimiter = ',', required = true)]
+        agents: Vec<String>,
+        /// `AGENT=ROBOT`: the agent drives robot controller ROBOT (`--adapter external
+        /// --robot-id ROBOT`; the controller's identity is `robot-<ROBOT>`). Repeatable.
+        #[arg(long = "robot", value_name = "AGENT=ROBOT")]
+        robots: Vec<String>,
+        /// Write here (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -622,6 +650,19 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Log { which } => log(which)?,
         Cmd::Ros2Bridge(a) => ros2_bridge(a)?,
+        Cmd::Config { which: ConfigCmd::Router { prefix, agents, robots, out } } => {
+            use kgrl_deploy::acl::FleetAcl;
+            let robots = robots.iter().map(|r| FleetAcl::parse_robot(r)).collect::<Result<Vec<_>, _>>()?;
+            let fleet = FleetAcl { keys: kgrl_protocol::KeySpace::new(&prefix)?, agents, robots };
+            let text = fleet.router_json5()?;
+            match out {
+                Some(path) => {
+                    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+                    eprintln!("wrote {} ({})", path.display(), fleet.command_line());
+                }
+                None => print!("{text}"),
+            }
+        }
         Cmd::Bench {
             which:
                 BenchCmd::Fleet {

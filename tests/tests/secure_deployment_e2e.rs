@@ -240,3 +240,76 @@ fn bad_security_flags_are_named() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--identity"), "clap names the missing flag");
 }
+
+/// A fleet the committed file does not describe: `kgrl config router` for the prefix `lab/b`,
+/// agents a0 and a1, a0 driving robot controller r0. On a router with that config, each role
+/// reaches exactly its keys: a0 and r0 talk over `robot/r0/{target,state}`, a1 can neither drive
+/// r0 nor hear it, r0 cannot put as an agent, and rules for the old prefix `kgrl` are gone.
+#[test]
+fn a_generated_fleet_lets_each_agent_drive_only_its_own_robot() {
+    let tmp = tempfile::tempdir().unwrap();
+    let certs = tmp.path().join("certs");
+    make_certs(&certs, &["learner", "viz", "agent-a0", "agent-a1", "robot-r0"]);
+    let config = tmp.path().join("router.json5");
+    let out = Command::new(bin("kgrl"))
+        .args(["config", "router", "--prefix", "lab/b", "--agents", "a0,a1", "--robot", "a0=r0", "--out"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    // The router: the generated file with the learner host's identity (this test's own session:
+    // the access control is the Zenoh router's, whichever process opens it).
+    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let router_args = ConnectArgs {
+        config: Some(config),
+        listen: vec![endpoint.clone()],
+        security: SecurityArgs {
+            tls_certs: Some(certs.clone()),
+            identity: Some("learner".into()),
+            password_file: None,
+            users_file: Some(certs.join("users.txt")),
+        },
+        ..Default::default()
+    };
+    let _router = zenoh::open(router_args.zenoh_config().unwrap()).wait().unwrap();
+    wait_for_port(port, Duration::from_secs(20));
+
+    let viz = client(&certs, "viz", &endpoint);
+    let (everything, _all) = record(&viz, "lab/b/**");
+    let (old_prefix, _old) = record(&viz, "kgrl/**");
+    let a0 = client(&certs, "agent-a0", &endpoint);
+    let a1 = client(&certs, "agent-a1", &endpoint);
+    let r0 = client(&certs, "robot-r0", &endpoint);
+    let (r0_targets, _rt) = record(&r0, "lab/b/robot/r0/target");
+    let (a0_state, _a0s) = record(&a0, "lab/b/robot/r0/state");
+    let (a1_state, _a1s) = record(&a1, "lab/b/robot/r0/state");
+
+    // Subscriptions propagate to the router asynchronously: repeat the control put until heard.
+    wait_until("r0's state at a0 and viz", Duration::from_secs(20), || {
+        r0.put("lab/b/robot/r0/state", b"r0 state".to_vec()).wait().unwrap();
+        !has_payload(&a0_state, b"r0 state").is_empty() && !has_payload(&everything, b"r0 state").is_empty()
+    });
+    a1.put("lab/b/robot/r0/target", b"a1 drives r0".to_vec()).wait().unwrap();
+    wait_until("a0's target at r0", Duration::from_secs(20), || {
+        a0.put("lab/b/robot/r0/target", b"a0 drives r0".to_vec()).wait().unwrap();
+        !has_payload(&r0_targets, b"a0 drives r0").is_empty()
+    });
+    r0.put("lab/b/agent/a0/transitions", b"r0 as a0".to_vec()).wait().unwrap();
+    r0.put("lab/b/robot/r1/state", b"r0 as r1".to_vec()).wait().unwrap();
+    a0.put("kgrl/agent/a0/transitions", b"a0 on the old prefix".to_vec()).wait().unwrap();
+    a0.put("lab/b/agent/a0/transitions", b"a0 control".to_vec()).wait().unwrap();
+    r0.put("lab/b/robot/r0/state", b"r0 control".to_vec()).wait().unwrap();
+    wait_until("the controls at viz", Duration::from_secs(20), || {
+        !has_payload(&everything, b"a0 control").is_empty()
+            && !has_payload(&everything, b"r0 control").is_empty()
+    });
+
+    assert!(r0_targets.lock().unwrap().iter().all(|(_, p)| p == b"a0 drives r0"), "a1 drove r0");
+    assert!(a1_state.lock().unwrap().is_empty(), "a1 heard r0's state");
+    for fake in [&b"r0 as a0"[..], b"r0 as r1"] {
+        assert_eq!(has_payload(&everything, fake), Vec::<String>::new(), "{}", String::from_utf8_lossy(fake));
+    }
+    assert!(old_prefix.lock().unwrap().is_empty(), "a put on the old prefix got through");
+}
