@@ -113,7 +113,7 @@ pub struct RunSpec {
     /// More `robot-agent run` arguments, the same for every agent (e.g. `--offsets-mm 2`).
     #[serde(default)]
     pub agent_args: Vec<String>,
-    /// Run a vision host with this `vision.toml` (`vision --config`, its synthetic cameras
+    /// Run a vision host with this `vision.toml` (`vision --settings`, its synthetic cameras
     /// seeded with the run's seed); the agents connect to it.
     #[serde(default)]
     pub vision_config: Option<PathBuf>,
@@ -342,7 +342,7 @@ pub fn run_training(
             "this run needs the `vision` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
         let args = vec![
-            "--config".to_string(),
+            "--settings".to_string(),
             config.display().to_string(),
             "--synthetic-seed".into(),
             spec.seed.to_string(),

@@ -1,4 +1,4 @@
-//! The vision host over real processes: `vision --config vision.toml` with a synthetic camera
+//! The vision host over real processes: `vision --settings vision.toml` with a synthetic camera
 //! (ground truth known) and a camera whose frames are bad, a test session subscribing and
 //! querying, and a `robot-agent run --target-object board` consuming the published estimates.
 //!
@@ -86,7 +86,7 @@ id = "board"
     let test_ep = format!("tcp/127.0.0.1:{test_port}");
     let mut vision = Proc(
         Command::new(bin("vision"))
-            .arg("--config")
+            .arg("--settings")
             .arg(dir.path().join("vision.toml"))
             .args(["--listen", &vision_ep, "--prefix", "vt"])
             .stdout(Stdio::null())
@@ -253,4 +253,17 @@ id = "board"
     vision.terminate();
     let status = vision.wait_exit(Duration::from_secs(20));
     assert!(status.success(), "vision exited with {status}");
+}
+
+/// The connection flags are every binary's: `--config` is the Zenoh JSON5 file, the vision
+/// settings are `--settings`; the old spelling gets an error that says so.
+#[test]
+fn vision_settings_passed_as_config_are_named() {
+    let out = Command::new(bin("vision")).args(["--config", "deploy/configs/vision.toml"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("pass it with --settings"), "{err}");
+    let out = Command::new(bin("vision")).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("give --settings vision.toml"));
 }

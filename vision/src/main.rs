@@ -1,7 +1,7 @@
 //! `vision`: the vision host.
 //!
 //! ```text
-//! vision --config vision.toml [--connect E] [--listen E] [--mode M] [--prefix P] [--zenoh-config F]
+//! vision --settings vision.toml [--config zenoh.json5] [--connect E] [--listen E] [--mode M] [--prefix P]
 //! vision analyze [--out results/vision-analysis] [--frames 50] [--positions 10] [--offset-mm X,Y,Z] [--offset-deg R,P,Y]
 //! vision bench [--frames 300] [--out results/bench/vision.json]
 //! vision fit-bias --pairs pairs.csv --out bias.toml
@@ -21,12 +21,12 @@ use zenoh::Wait;
 #[derive(Parser)]
 #[command(name = "vision", version, about = "Target pose with covariance from camera frames")]
 struct Cli {
-    /// The vision service's configuration (`vision.toml`): cameras, objects, network.
+    /// The vision service's settings (`vision.toml`): cameras, objects, network.
+    #[arg(long, value_name = "FILE")]
+    settings: Option<PathBuf>,
+    /// A Zenoh JSON5 config file (the other connection flags override it), as in every binary.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// A Zenoh JSON5 config file (the other connection flags override it).
-    #[arg(long, value_name = "FILE")]
-    zenoh_config: Option<PathBuf>,
     /// Zenoh endpoints to connect to, e.g. `tcp/10.0.0.2:7447`.
     #[arg(long)]
     connect: Vec<String>,
@@ -163,10 +163,16 @@ fn fit_bias(pairs: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()
 }
 
 fn serve(cli: &Cli) -> anyhow::Result<()> {
+    if let Some(c) = cli.config.as_ref().filter(|c| c.extension().is_some_and(|e| e == "toml")) {
+        anyhow::bail!(
+            "--config takes the Zenoh JSON5 config (as in every binary); {} looks like the vision settings: pass it with --settings",
+            c.display()
+        );
+    }
     let path = cli
-        .config
+        .settings
         .as_ref()
-        .context("give --config vision.toml (or a subcommand: analyze, bench, fit-bias)")?;
+        .context("give --settings vision.toml (or a subcommand: analyze, bench, fit-bias)")?;
     let mut config = VisionConfig::load(path)?;
     if let Some(seed) = cli.synthetic_seed {
         for (i, cam) in config.cameras.iter_mut().enumerate() {
@@ -177,7 +183,7 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
     }
     let net = &config.network;
     let args = kgrl_deploy::ConnectArgs {
-        config: cli.zenoh_config.clone().or(net.zenoh_config.clone()),
+        config: cli.config.clone().or(net.zenoh_config.clone()),
         connect: if cli.connect.is_empty() { net.connect.clone() } else { cli.connect.clone() },
         listen: if cli.listen.is_empty() { net.listen.clone() } else { cli.listen.clone() },
         mode: cli.mode.clone().or(net.mode.clone()),
