@@ -533,9 +533,10 @@ pub struct AgentStatus {
     pub dropped_transitions: u64,
     /// Weights the control loop refused to load (their shape does not fit this agent).
     pub rejected_weights: u64,
-    /// Messages the agent received on its weights, ack and command keys and refused before use
-    /// (undecodable, another protocol version, the wrong kind, non-finite values, inconsistent
-    /// shapes), each logged with its reason.
+    /// Messages the agent received on its weights, ack, command and target-estimate keys and
+    /// refused before use (undecodable, another protocol version, the wrong kind, non-finite
+    /// values, inconsistent shapes, a covariance that is not symmetric PSD), each logged with its
+    /// reason.
     pub rejected_messages: u64,
     /// The adapter fault that stopped the agent (with [`Phase::Fault`]): a stale robot state, a
     /// collision, a controller's protective stop. Cleared by the operator's `Start`.

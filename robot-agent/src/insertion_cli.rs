@@ -325,7 +325,8 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let mailbox = WeightMailbox::default();
     // Re-simulation (`robot-agent resim`) rebuilds the 2-D simulation's primitive only: no run
     // configuration for it.
-    let link_cfg = crate::link_config(args, &keys, status_every, summary);
+    let mut link_cfg = crate::link_config(args, &keys, status_every, summary);
+    link_cfg.also_rejected = estimates.as_ref().map(TargetEstimates::rejected);
     tracing::info!(
         "insertion: {:?}, t_s = {}, C_mod = {}, {} Hz agent / {} Hz controller",
         args.method,

@@ -71,6 +71,9 @@ pub struct LinkConfig {
     /// Put once at start on `<prefix>/agent/<id>/config` (what a re-simulation needs; see
     /// [`crate::resim`]).
     pub run_config: Option<AgentRunConfig>,
+    /// Refusals counted by the agent's other subscriptions (its target estimates,
+    /// [`crate::target::TargetEstimates::rejected`]), added to `AgentStatus::rejected_messages`.
+    pub also_rejected: Option<Arc<AtomicU64>>,
 }
 
 /// Counters of the link, shared with the agent's status.
@@ -554,7 +557,8 @@ impl StatusClock {
             unacked_transitions: link.unacked(),
             dropped_transitions: link.dropped.load(Ordering::Relaxed),
             rejected_weights: c.rejected_weights.load(Ordering::Relaxed),
-            rejected_messages: link.bad_messages.load(Ordering::Relaxed),
+            rejected_messages: link.bad_messages.load(Ordering::Relaxed)
+                + cfg.also_rejected.as_ref().map_or(0, |r| r.load(Ordering::Relaxed)),
             fault,
         }
     }

@@ -594,7 +594,8 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let summary = primitive_summary(&args.agent_id, args.method, &params, &primitive, rules.horizon)?;
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();
-    let link_cfg = link_config(&args, &keys, status_every, summary);
+    let mut link_cfg = link_config(&args, &keys, status_every, summary);
+    link_cfg.also_rejected = estimates.as_ref().map(TargetEstimates::rejected);
     // What a re-simulation of this run needs (`robot-agent resim`), put once by the link.
     let adapter_name = clap::ValueEnum::to_possible_value(&args.adapter)
         .map(|v| v.get_name().to_owned())
@@ -699,6 +700,7 @@ fn link_config(
         primitive: Some(summary),
         start_running: !args.wait_for_start,
         run_config: None,
+        also_rejected: None,
     }
 }
 

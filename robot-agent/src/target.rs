@@ -10,6 +10,7 @@
 //! covariance `Σ_E` (method.md §11.2: "collected once before training"); every episode's estimate
 //! sets the target frame `g̃`.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -23,6 +24,9 @@ type Latest = Arc<Mutex<Option<(PoseWithCovariance, Instant)>>>;
 pub struct TargetEstimates {
     latest: Latest,
     key: String,
+    /// Messages on the key refused before use (undecodable, another version or kind, non-finite,
+    /// not a unit quaternion, a covariance that is not symmetric PSD).
+    rejected: Arc<AtomicU64>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
 }
 
@@ -39,7 +43,8 @@ impl TargetEstimates {
             None => keys.vision_target_any_camera(object)?,
         };
         let latest: Latest = Arc::default();
-        let l = latest.clone();
+        let rejected = Arc::new(AtomicU64::new(0));
+        let (l, r) = (latest.clone(), rejected.clone());
         let subscriber = session
             .declare_subscriber(&key)
             .callback(move |s| match decode_body(&s.payload().to_bytes(), "PoseWithCovariance") {
@@ -48,16 +53,32 @@ impl TargetEstimates {
                         *slot = Some((p, Instant::now()));
                     }
                 }
-                Ok(_) => {}
-                Err(e) => tracing::warn!("rejected target estimate: {e}"),
+                Ok(other) => {
+                    let n = r.fetch_add(1, Ordering::Relaxed) + 1;
+                    tracing::warn!(
+                        rejected = n,
+                        "rejected target estimate: a {} on the key",
+                        other.body.kind()
+                    );
+                }
+                Err(e) => {
+                    let n = r.fetch_add(1, Ordering::Relaxed) + 1;
+                    tracing::warn!(rejected = n, "rejected target estimate: {e}");
+                }
             })
             .wait()
             .map_err(anyhow::Error::msg)?;
-        Ok(Self { latest, key, _subscriber: subscriber })
+        Ok(Self { latest, key, rejected, _subscriber: subscriber })
     }
 
     pub fn key(&self) -> &str {
         &self.key
+    }
+
+    /// The count of refused messages (shared: the agent's status adds it to
+    /// `rejected_messages`).
+    pub fn rejected(&self) -> Arc<AtomicU64> {
+        self.rejected.clone()
     }
 
     /// The latest estimate if it arrived less than `max_age` ago.
