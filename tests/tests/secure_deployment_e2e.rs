@@ -43,6 +43,22 @@ fn client_args(certs: &Path, identity: &str, endpoint: &str) -> ConnectArgs {
     }
 }
 
+/// The learner host's flags: the router `config`, listening on `endpoint`, TLS with mutual
+/// authentication as `learner`, the fleet's password dictionary.
+fn router_args(certs: &Path, config: PathBuf, endpoint: &str) -> ConnectArgs {
+    ConnectArgs {
+        config: Some(config),
+        listen: vec![endpoint.to_string()],
+        security: SecurityArgs {
+            tls_certs: Some(certs.to_path_buf()),
+            identity: Some("learner".into()),
+            password_file: None,
+            users_file: Some(certs.join("users.txt")),
+        },
+        ..Default::default()
+    }
+}
+
 /// A client session that must reach the router.
 fn client(certs: &Path, identity: &str, endpoint: &str) -> zenoh::Session {
     let s = zenoh::open(client_args(certs, identity, endpoint).zenoh_config().unwrap()).wait().unwrap();
@@ -99,17 +115,7 @@ fn access_control_admits_each_role_to_its_own_keys_only() {
     let endpoint = format!("tls/127.0.0.1:{port}");
 
     // The learner host: router, TLS with mutual authentication, passwords, access control.
-    let router = ConnectArgs {
-        config: Some(repo_root().join("deploy/zenoh/router.json5")),
-        listen: vec![endpoint.clone()],
-        security: SecurityArgs {
-            tls_certs: Some(certs.clone()),
-            identity: Some("learner".into()),
-            password_file: None,
-            users_file: Some(certs.join("users.txt")),
-        },
-        ..Default::default()
-    };
+    let router = router_args(&certs, repo_root().join("deploy/zenoh/router.json5"), &endpoint);
     let mut learner = Proc::spawn(
         Command::new(bin("learner"))
             .args(router.to_args())
@@ -262,18 +268,7 @@ fn a_generated_fleet_lets_each_agent_drive_only_its_own_robot() {
     // the access control is the Zenoh router's, whichever process opens it).
     let port = kgrl_deploy::session::free_loopback_port().unwrap();
     let endpoint = format!("tls/127.0.0.1:{port}");
-    let router_args = ConnectArgs {
-        config: Some(config),
-        listen: vec![endpoint.clone()],
-        security: SecurityArgs {
-            tls_certs: Some(certs.clone()),
-            identity: Some("learner".into()),
-            password_file: None,
-            users_file: Some(certs.join("users.txt")),
-        },
-        ..Default::default()
-    };
-    let _router = zenoh::open(router_args.zenoh_config().unwrap()).wait().unwrap();
+    let _router = zenoh::open(router_args(&certs, config, &endpoint).zenoh_config().unwrap()).wait().unwrap();
     wait_for_port(port, Duration::from_secs(20));
 
     let viz = client(&certs, "viz", &endpoint);
