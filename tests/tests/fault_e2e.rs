@@ -13,6 +13,10 @@
 //!    learner's last ack and goes on with new weights.
 //! 3. An agent is killed and started again: the learner trains on from the other agent meanwhile
 //!    and takes the restarted one as a new stream (no hang, no learner restart).
+//! 4. The camera host (the vision process, a client with the `vision` identity, on its own host)
+//!    is cut off while an agent trains on its estimates: the agent holds before its next episode
+//!    (`WaitingForTarget`), runs none without a fresh estimate, and trains on once the camera is
+//!    back, every episode on an estimate of the true target.
 //!
 //! What the processes did is read back from their own MCAP logs (`--mcap`; an agent's holds what
 //! it put and what it heard) and the learner's checkpoints. Needs root (namespaces), `ip`,
@@ -60,7 +64,7 @@ impl Fleet {
         // The committed kernel settings of fleet hosts (a dead link noticed in seconds).
         net.apply_sysctl_file(&repo_root().join("deploy/sysctl/90-kgrl.conf")).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        let mut ids = vec!["learner".to_string()];
+        let mut ids = vec!["learner".to_string(), "vision".to_string()];
         ids.extend(agents.iter().map(|a| format!("agent-{a}")));
         let status = Command::new(repo_root().join("deploy/security/make-certs.sh"))
             .arg(dir.path().join("certs"))
@@ -539,4 +543,96 @@ fn a_restarted_agent_is_taken_back_while_the_learner_trains_on() {
         first.numbered()
     );
     eprintln!("restarted a1 ran 5 episodes in {a1_took:?}");
+}
+
+/// Where the synthetic camera of test 4 puts the target (robot frame, m) and its yaw.
+const CAMERA_TRUTH: [f64; 3] = [0.47, 0.10, 0.0];
+
+#[test]
+fn a_cut_off_camera_host_holds_the_agent_until_fresh_estimates_return() {
+    use kgrl_vision::analysis::{analysis_camera, analysis_robot_from_camera};
+    use kgrl_vision::calibration::{save_opencv, CameraCalibration};
+    const EPISODES: u32 = 30;
+    let f = Fleet::new(&["a0", "camera"]);
+    let calib = CameraCalibration {
+        camera: analysis_camera(),
+        robot_from_camera: Some(analysis_robot_from_camera()),
+        name: Some("cam0".into()),
+    };
+    save_opencv(&f.path("cam.yaml"), &calib).unwrap();
+    std::fs::write(
+        f.path("vision.toml"),
+        format!(
+            "[[camera]]\nid = \"cam0\"\ncalibration = \"cam.yaml\"\nrate_hz = 25.0\n\
+             source = {{ kind = \"synthetic\", model = \"pi_board\", position = [{}, {}, {}], rpy_deg = [0, 0, 20], seed = 3 }}\n\
+             [[camera.object]]\nid = \"board\"\n",
+            CAMERA_TRUTH[0], CAMERA_TRUTH[1], CAMERA_TRUTH[2]
+        ),
+    )
+    .unwrap();
+    let mut learner = f.learner(1, false);
+    let log = std::fs::File::create(f.path("camera-1.log")).unwrap();
+    let mut vision = Proc::spawn(
+        f.net
+            .command("camera", &bin("vision"))
+            .arg("--settings")
+            .arg(f.path("vision.toml"))
+            .arg("--config")
+            .arg(repo_root().join("deploy/zenoh/client.json5"))
+            .args(["--connect", &Fleet::endpoint(), "--identity", "vision"])
+            .arg("--tls-certs")
+            .arg(f.certs())
+            .arg("--password-file")
+            .arg(f.certs().join("vision.password"))
+            .stdout(log.try_clone().unwrap())
+            .stderr(log),
+    );
+    let target = ["--target-object", "board", "--target-camera", "cam0", "--target-max-age-s", "0.5"];
+    let mut agent = f.agent("a0", 1, EPISODES, &[PACED, &target[..]].concat());
+    let agent_log = f.path("a0-1.mcap");
+    f.wait("three episodes on the camera's estimates", Duration::from_secs(300), || {
+        AgentLog::read(&agent_log).episodes.len() >= 3
+    });
+    f.net.cut("camera").unwrap();
+    let cut_at = now_ns();
+    f.wait("the agent waiting for a target", Duration::from_secs(60), || {
+        AgentLog::read(&agent_log)
+            .statuses
+            .iter()
+            .any(|(t, s)| *t > cut_at && s.phase == kgrl_protocol::Phase::WaitingForTarget)
+    });
+    // Held for a while: longer than an episode and the estimate's age limit, shorter than the
+    // Zenoh lease (the camera's link survives the cut).
+    std::thread::sleep(Duration::from_secs(4));
+    let held_until = now_ns();
+    assert!(agent.is_running(), "the agent finished while the camera was cut off: more EPISODES");
+    f.net.restore("camera").unwrap();
+    let st = agent.wait_exit(Duration::from_secs(600));
+    assert!(st.success(), "agent exited with {st}\n{}", f.log("a0-1.log"));
+    vision.terminate();
+    assert!(vision.wait_exit(Duration::from_secs(30)).success(), "{}", f.log("camera-1.log"));
+    learner.terminate();
+    assert!(learner.wait_exit(Duration::from_secs(60)).success(), "{}", f.log("learner-1.log"));
+
+    let a = AgentLog::read(&agent_log);
+    assert_eq!(a.episodes.len() as u32, EPISODES);
+    // No episode ran through the cut: the one under way at the cut may end (about 0.7 s at 500
+    // Hz, started on an estimate at most 0.5 s old), then none until the camera is back.
+    let grace = cut_at + 2_000_000_000;
+    let during: Vec<u64> =
+        a.episodes.iter().filter(|(t, _)| *t > grace && *t < held_until).map(|(_, e)| e.episode_id).collect();
+    assert!(during.is_empty(), "episodes {during:?} ended while the camera was cut off");
+    assert!(a.episodes.iter().any(|(t, _)| *t > held_until), "no episode after the camera came back");
+    // Every episode on an estimate of the true target, from the camera.
+    for (_, e) in &a.episodes {
+        let g = &e.target_estimate;
+        assert!(
+            g.len() == 2 && (g[0] - CAMERA_TRUTH[0]).abs() < 1e-3 && (g[1] - CAMERA_TRUTH[1]).abs() < 1e-3,
+            "episode {} used the target {g:?}",
+            e.episode_id
+        );
+    }
+    // And the learner trained on all of them.
+    let (_, next) = final_position(&f, "a0");
+    assert_eq!(next, a.total());
 }
