@@ -157,15 +157,18 @@ fn main() -> anyhow::Result<()> {
     let drain_until = Instant::now() + Duration::from_secs(2);
     while Instant::now() < drain_until {
         let Ok(bytes) = rx.recv_timeout(Duration::from_millis(300)) else { break };
-        if let Ok(env) = decode(&bytes) {
-            if let Err(e) = logger.on_message(&env.body) {
-                tracing::warn!("logging a {} failed: {e:#}", env.body.kind());
+        match decode(&bytes) {
+            Ok(env) => {
+                if let Err(e) = logger.on_message(&env.body) {
+                    tracing::warn!("logging a {} failed: {e:#}", env.body.kind());
+                }
             }
+            Err(_) => bad += 1,
         }
     }
     let l = logger.logged.clone();
     tracing::info!(
-        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s)",
+        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s); refused {bad} message(s)",
         l.primitives,
         l.episodes,
         l.states,
