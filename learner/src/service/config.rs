@@ -6,7 +6,7 @@
 //!
 //! ```toml
 //! metrics_every_seconds = 1.0   # LearnerMetrics period
-//! queue_capacity = 1024         # transition batches waiting for the training thread
+//! queue_capacity = 8192         # transition batches waiting for the training thread
 //! updates_per_loop = 8          # gradient steps per loop (the queue is drained after each)
 //! sender_id = "learner"         # header sender of every message the service publishes
 //!
@@ -120,7 +120,10 @@ pub struct ServiceConfig {
     /// Period of `LearnerMetrics` (and of the progress line), seconds.
     pub metrics_every_seconds: f64,
     /// Batches that may wait for the training thread; a batch arriving at a full queue is
-    /// dropped unacknowledged (the agent resends it).
+    /// dropped unacknowledged (the agent resends it, and every batch after it with it:
+    /// go-back-N). Deep enough for 8 agents on 2 cores, where one gradient step can take 0.6 s
+    /// (BENCHMARKS.md, "Fleet"). A batch of 64 sim2d transitions is roughly 16 kB in memory
+    /// (an estimate from the field sizes), so a full queue holds about 130 MB.
     pub queue_capacity: usize,
     /// Gradient steps the training thread runs per loop, between two looks at operator commands,
     /// publishing and checkpointing (the queue is drained after every step).
@@ -137,7 +140,7 @@ impl Default for ServiceConfig {
             publish: PublishSettings::default(),
             checkpoint: CheckpointSettings::default(),
             metrics_every_seconds: 1.0,
-            queue_capacity: 1024,
+            queue_capacity: 8192,
             updates_per_loop: 8,
             sender_id: "learner".into(),
         }
