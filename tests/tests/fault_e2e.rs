@@ -37,6 +37,9 @@ use kgrl_tests::netns::{TestNet, ROUTER_ADDR};
 use kgrl_tests::{bin, repo_root, Proc};
 use rand::SeedableRng;
 
+#[path = "common/synthetic_camera.rs"]
+mod synthetic_camera;
+
 /// Episodes each agent runs (the kill / cut happens part-way).
 const EPISODES: u32 = 24;
 /// The thesis schedule's `train_freq` (8 gradient steps every 8 transitions).
@@ -550,26 +553,10 @@ const CAMERA_TRUTH: [f64; 3] = [0.47, 0.10, 0.0];
 
 #[test]
 fn a_cut_off_camera_host_holds_the_agent_until_fresh_estimates_return() {
-    use kgrl_vision::analysis::{analysis_camera, analysis_robot_from_camera};
-    use kgrl_vision::calibration::{save_opencv, CameraCalibration};
     const EPISODES: u32 = 30;
     let f = Fleet::new(&["a0", "camera"]);
-    let calib = CameraCalibration {
-        camera: analysis_camera(),
-        robot_from_camera: Some(analysis_robot_from_camera()),
-        name: Some("cam0".into()),
-    };
-    save_opencv(&f.path("cam.yaml"), &calib).unwrap();
-    std::fs::write(
-        f.path("vision.toml"),
-        format!(
-            "[[camera]]\nid = \"cam0\"\ncalibration = \"cam.yaml\"\nrate_hz = 25.0\n\
-             source = {{ kind = \"synthetic\", model = \"pi_board\", position = [{}, {}, {}], rpy_deg = [0, 0, 20], seed = 3 }}\n\
-             [[camera.object]]\nid = \"board\"\n",
-            CAMERA_TRUTH[0], CAMERA_TRUTH[1], CAMERA_TRUTH[2]
-        ),
-    )
-    .unwrap();
+    let cam0 = synthetic_camera::cam0_seeing_the_board(f.dir.path(), 25.0, CAMERA_TRUTH, 20.0);
+    std::fs::write(f.path("vision.toml"), cam0).unwrap();
     let mut learner = f.learner(1, false);
     let log = std::fs::File::create(f.path("camera-1.log")).unwrap();
     let mut vision = Proc::spawn(

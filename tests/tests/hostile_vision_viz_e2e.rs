@@ -17,9 +17,10 @@ use kgrl_protocol::{
     Envelope, EstimateRequest, Header, Phase, PoseWithCovariance, PROTOCOL_VERSION,
 };
 use kgrl_tests::{bin, wait_for_port, wait_until, Proc};
-use kgrl_vision::analysis::{analysis_camera, analysis_robot_from_camera};
-use kgrl_vision::calibration::{save_opencv, CameraCalibration};
 use zenoh::Wait;
+
+#[path = "common/synthetic_camera.rs"]
+mod synthetic_camera;
 
 fn raw(body: Body) -> Vec<u8> {
     encode_unvalidated(&Envelope::new(Header::new("mallory", 1), body)).unwrap()
@@ -45,19 +46,8 @@ fn estimate() -> PoseWithCovariance {
 #[test]
 fn vision_and_viz_refuse_bad_input_name_it_and_keep_running() {
     let dir = tempfile::tempdir().unwrap();
-    let calib = CameraCalibration {
-        camera: analysis_camera(),
-        robot_from_camera: Some(analysis_robot_from_camera()),
-        name: Some("cam0".into()),
-    };
-    save_opencv(&dir.path().join("cam.yaml"), &calib).unwrap();
-    std::fs::write(
-        dir.path().join("vision.toml"),
-        "[[camera]]\nid = \"cam0\"\ncalibration = \"cam.yaml\"\nrate_hz = 20.0\n\
-         source = { kind = \"synthetic\", model = \"pi_board\", position = [0.47, 0.1, 0.0], rpy_deg = [0, 0, 20], seed = 3 }\n\
-         [[camera.object]]\nid = \"board\"\n",
-    )
-    .unwrap();
+    let cam0 = synthetic_camera::cam0_seeing_the_board(dir.path(), 20.0, [0.47, 0.1, 0.0], 20.0);
+    std::fs::write(dir.path().join("vision.toml"), cam0).unwrap();
     let port = || kgrl_deploy::session::free_loopback_port().unwrap();
     let (vision_port, viz_port) = (port(), port());
     let (vision_ep, viz_ep) = (format!("tcp/127.0.0.1:{vision_port}"), format!("tcp/127.0.0.1:{viz_port}"));

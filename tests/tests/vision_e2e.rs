@@ -17,11 +17,13 @@ use kgrl_protocol::{
     VisionStatus,
 };
 use kgrl_tests::{bin, wait_until, Proc};
-use kgrl_vision::analysis::{analysis_camera, analysis_robot_from_camera};
-use kgrl_vision::calibration::{save_opencv, CameraCalibration};
+use kgrl_vision::analysis::analysis_robot_from_camera;
 use nalgebra::{Matrix3, Vector3};
 use opencv::core::{Mat, Scalar, CV_8UC3};
 use zenoh::Wait;
+
+#[path = "common/synthetic_camera.rs"]
+mod synthetic_camera;
 
 /// A uniform frame of the calibrated size (no object: "no plate") and one of the wrong size.
 fn write_bad_frames(dir: &std::path::Path) {
@@ -49,25 +51,12 @@ fn position_block(p: &PoseWithCovariance) -> Matrix3<f64> {
 #[test]
 fn vision_service_publishes_answers_and_feeds_an_agent() {
     let dir = tempfile::tempdir().unwrap();
-    let calib = CameraCalibration {
-        camera: analysis_camera(),
-        robot_from_camera: Some(analysis_robot_from_camera()),
-        name: Some("cam0".into()),
-    };
-    save_opencv(&dir.path().join("cam.yaml"), &calib).unwrap();
+    let cam0 = synthetic_camera::cam0_seeing_the_board(dir.path(), 25.0, TRUTH, YAW_DEG);
     let bad = dir.path().join("bad");
     std::fs::create_dir(&bad).unwrap();
     write_bad_frames(&bad);
     let config = format!(
-        r#"
-[[camera]]
-id = "cam0"
-calibration = "cam.yaml"
-rate_hz = 25.0
-source = {{ kind = "synthetic", model = "pi_board", position = [{}, {}, {}], rpy_deg = [0, 0, {YAW_DEG}], seed = 3 }}
-[[camera.object]]
-id = "board"
-
+        r#"{cam0}
 [[camera]]
 id = "cam1"
 calibration = "cam.yaml"
@@ -75,8 +64,7 @@ rate_hz = 20.0
 source = {{ kind = "images", path = "bad", looping = true }}
 [[camera.object]]
 id = "board"
-"#,
-        TRUTH[0], TRUTH[1], TRUTH[2]
+"#
     );
     std::fs::write(dir.path().join("vision.toml"), config).unwrap();
 
