@@ -53,14 +53,7 @@ impl TargetEstimates {
                         *slot = Some((p, Instant::now()));
                     }
                 }
-                Ok(other) => {
-                    let n = r.fetch_add(1, Ordering::Relaxed) + 1;
-                    tracing::warn!(
-                        rejected = n,
-                        "rejected target estimate: a {} on the key",
-                        other.body.kind()
-                    );
-                }
+                Ok(_) => unreachable!("decode_body checked the kind"),
                 Err(e) => {
                     let n = r.fetch_add(1, Ordering::Relaxed) + 1;
                     tracing::warn!(rejected = n, "rejected target estimate: {e}");

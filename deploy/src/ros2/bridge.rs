@@ -30,7 +30,7 @@ use zenoh::pubsub::Publisher;
 use zenoh::Session;
 
 use super::cdr::{CdrError, PoseStamped, PoseWithCovarianceStamped, RosHeader, RosPose, Time};
-use super::rmw_zenoh::{self, NodeIdentity, PublisherQos, RosNameError, RosType};
+use super::rmw_zenoh::{self, NodeIdentity, PublisherQos, RmwZenohError, RosType};
 
 /// How the bridge appears on the ROS 2 side.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,7 +53,7 @@ impl BridgeOptions {
     }
 
     /// Checks the names against the ROS 2 naming rules.
-    pub fn check(&self) -> Result<(), RosNameError> {
+    pub fn check(&self) -> Result<(), RmwZenohError> {
         rmw_zenoh::check_name("namespace", &self.namespace)?;
         rmw_zenoh::check_node_name(&self.node_name)
     }
@@ -87,7 +87,7 @@ pub enum BridgeError {
     #[error("CDR: {0}")]
     Cdr(#[from] CdrError),
     #[error("ROS name: {0}")]
-    Name(#[from] RosNameError),
+    Name(#[from] RmwZenohError),
     #[error("zenoh: {0}")]
     Zenoh(String),
 }

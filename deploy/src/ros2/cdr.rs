@@ -220,11 +220,15 @@ impl<'a> CdrReader<'a> {
     }
 }
 
-fn check(header: &RosHeader, values: &[f64], field: &'static str) -> Result<(), CdrError> {
+fn check<'a>(
+    header: &RosHeader,
+    values: impl IntoIterator<Item = &'a f64>,
+    field: &'static str,
+) -> Result<(), CdrError> {
     if header.frame_id.contains('\0') {
         return Err(CdrError::NulInString);
     }
-    if values.iter().all(|v| v.is_finite()) {
+    if values.into_iter().all(|v| v.is_finite()) {
         Ok(())
     } else {
         Err(CdrError::NotFinite { field })
@@ -236,7 +240,7 @@ impl PoseStamped {
     /// `frame_id`.
     pub fn to_cdr(&self) -> Result<Vec<u8>, CdrError> {
         let p = &self.pose;
-        check(&self.header, &[p.position.as_slice(), &p.orientation].concat(), "pose")?;
+        check(&self.header, p.position.iter().chain(&p.orientation), "pose")?;
         let mut w = CdrWriter::new();
         w.header(&self.header);
         w.pose(&self.pose);
@@ -257,7 +261,7 @@ impl PoseWithCovarianceStamped {
     /// `frame_id`.
     pub fn to_cdr(&self) -> Result<Vec<u8>, CdrError> {
         let p = &self.pose;
-        check(&self.header, &[p.position.as_slice(), &p.orientation].concat(), "pose")?;
+        check(&self.header, p.position.iter().chain(&p.orientation), "pose")?;
         check(&self.header, &self.covariance, "covariance")?;
         let mut w = CdrWriter::new();
         w.header(&self.header);

@@ -49,9 +49,10 @@ pub const POSE_WITH_COVARIANCE_STAMPED: RosType = RosType {
 /// Length of [`attachment`]'s output.
 pub const ATTACHMENT_LEN: usize = 33;
 
-/// A ROS name that the ROS 2 naming rules (REP 144 / `rcl_validate_topic_name`) refuse.
+/// A ROS name that the ROS 2 naming rules (REP 144 / `rcl_validate_topic_name`) refuse, or an
+/// attachment that is not rmw_zenoh's.
 #[derive(Debug, Error, PartialEq)]
-pub enum RosNameError {
+pub enum RmwZenohError {
     #[error("ROS {what} `{name}` must start with `/` (fully qualified)")]
     NotAbsolute { what: &'static str, name: String },
     #[error(
@@ -74,9 +75,9 @@ fn valid_token(t: &str) -> bool {
 
 /// Checks a fully qualified topic name (`/a/b_c`), or a namespace when `what` is `namespace`
 /// (`/` alone allowed).
-pub fn check_name(what: &'static str, name: &str) -> Result<(), RosNameError> {
+pub fn check_name(what: &'static str, name: &str) -> Result<(), RmwZenohError> {
     let Some(rest) = name.strip_prefix('/') else {
-        return Err(RosNameError::NotAbsolute { what, name: name.to_string() });
+        return Err(RmwZenohError::NotAbsolute { what, name: name.to_string() });
     };
     if what == "namespace" && rest.is_empty() {
         return Ok(());
@@ -84,16 +85,16 @@ pub fn check_name(what: &'static str, name: &str) -> Result<(), RosNameError> {
     if rest.split('/').all(valid_token) {
         Ok(())
     } else {
-        Err(RosNameError::BadToken { what, name: name.to_string() })
+        Err(RmwZenohError::BadToken { what, name: name.to_string() })
     }
 }
 
 /// Checks a node name (`kgrl_bridge`).
-pub fn check_node_name(name: &str) -> Result<(), RosNameError> {
+pub fn check_node_name(name: &str) -> Result<(), RmwZenohError> {
     if valid_token(name) {
         Ok(())
     } else {
-        Err(RosNameError::BadNodeName(name.to_string()))
+        Err(RmwZenohError::BadNodeName(name.to_string()))
     }
 }
 
@@ -213,12 +214,12 @@ pub fn attachment(sequence_number: i64, source_timestamp_ns: i64, gid: &[u8; 16]
 }
 
 /// Reads an attachment back: `(sequence_number, source_timestamp_ns, gid)`.
-pub fn parse_attachment(bytes: &[u8]) -> Result<(i64, i64, [u8; 16]), RosNameError> {
+pub fn parse_attachment(bytes: &[u8]) -> Result<(i64, i64, [u8; 16]), RmwZenohError> {
     if bytes.len() != ATTACHMENT_LEN {
-        return Err(RosNameError::AttachmentLength(bytes.len()));
+        return Err(RmwZenohError::AttachmentLength(bytes.len()));
     }
     if bytes[16] != 16 {
-        return Err(RosNameError::AttachmentGidPrefix(bytes[16]));
+        return Err(RmwZenohError::AttachmentGidPrefix(bytes[16]));
     }
     let seq = i64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
     let stamp = i64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
@@ -307,10 +308,10 @@ mod tests {
         expected.extend(1..=16u8);
         assert_eq!(a.to_vec(), expected);
         assert_eq!(parse_attachment(&a).unwrap(), (5, 1_765_636_800_123_456_789, gid));
-        assert_eq!(parse_attachment(&a[..32]), Err(RosNameError::AttachmentLength(32)));
+        assert_eq!(parse_attachment(&a[..32]), Err(RmwZenohError::AttachmentLength(32)));
         let mut bad = a;
         bad[16] = 0x11;
-        assert_eq!(parse_attachment(&bad), Err(RosNameError::AttachmentGidPrefix(0x11)));
+        assert_eq!(parse_attachment(&bad), Err(RmwZenohError::AttachmentGidPrefix(0x11)));
     }
 
     #[test]
@@ -332,9 +333,9 @@ mod tests {
     fn ros_names_are_checked_and_our_ids_made_into_tokens() {
         assert_eq!(check_name("topic", "/kgrl/agent/a0/commanded_pose"), Ok(()));
         assert_eq!(check_name("namespace", "/"), Ok(()));
-        assert!(matches!(check_name("topic", "kgrl/x"), Err(RosNameError::NotAbsolute { .. })));
+        assert!(matches!(check_name("topic", "kgrl/x"), Err(RmwZenohError::NotAbsolute { .. })));
         for bad in ["/", "/a//b", "/a/", "/0a", "/a-b"] {
-            assert!(matches!(check_name("topic", bad), Err(RosNameError::BadToken { .. })), "{bad}");
+            assert!(matches!(check_name("topic", bad), Err(RmwZenohError::BadToken { .. })), "{bad}");
         }
         assert_eq!(check_node_name("kgrl_bridge"), Ok(()));
         assert!(check_node_name("9lives").is_err());
