@@ -107,6 +107,11 @@ pub struct LoopCounters {
     pub null_space_fallback: AtomicBool,
 }
 
+/// `Rate::AsFastAsPossible` with a full queue: yields before the loop starts sleeping.
+const QUEUE_FULL_YIELDS: u32 = 16;
+/// `Rate::AsFastAsPossible` with a full queue: one wait once yielding did not free a slot.
+const QUEUE_FULL_SLEEP: Duration = Duration::from_micros(200);
+
 /// Timing of the loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rate {
@@ -334,6 +339,7 @@ impl<T: Task> ControlLoop<T> {
     }
 
     fn push(&self, mut record: StepRecord) {
+        let mut waits = 0u32;
         loop {
             match self.queue.push(record) {
                 Ok(()) => return,
@@ -343,8 +349,16 @@ impl<T: Task> ControlLoop<T> {
                         return;
                     }
                     Rate::AsFastAsPossible => {
+                        // The network side is behind: yield a few times, then sleep, so that a
+                        // waiting simulator does not spin a core the network side (and, on a
+                        // small machine, the learner) needs to catch up.
                         record = back;
-                        std::thread::yield_now();
+                        if waits < QUEUE_FULL_YIELDS {
+                            std::thread::yield_now();
+                        } else {
+                            std::thread::sleep(QUEUE_FULL_SLEEP);
+                        }
+                        waits += 1;
                     }
                 },
             }

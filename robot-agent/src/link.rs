@@ -687,7 +687,17 @@ fn run(
     loop_counters: Arc<LoopCounters>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<()> {
-    let tkey = cfg.keys.agent_transitions(&cfg.agent_id)?;
+    // Transitions are a reliable stream (acked, resent): their puts wait for room in Zenoh's
+    // transmit queue rather than drop (`CongestionControl::Drop`, Zenoh's default, drops after
+    // 1 ms, and every drop costs a resend of all that follows it). This thread is not the
+    // control thread: while it waits, steps queue up behind it (bounded; a fixed-rate control
+    // loop counts what does not fit as `dropped`). A link that stays blocked is closed by Zenoh
+    // after its `wait_before_close` (5 s by default), and the resend buffer takes over.
+    let transitions = session
+        .declare_publisher(cfg.keys.agent_transitions(&cfg.agent_id)?)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(anyhow::Error::msg)?;
     let ekey = cfg.keys.agent_episodes(&cfg.agent_id)?;
     let skey = cfg.keys.agent_state(&cfg.agent_id)?;
     let status_key = cfg.keys.agent_status(&cfg.agent_id)?;
@@ -747,8 +757,8 @@ fn run(
                 kept.push_back(t.clone());
             }
             let batch = TransitionBatch { oldest_kept: oldest_kept(&kept, &batch), ..batch };
-            session
-                .put(&tkey, encode(&envelope(Body::TransitionBatch(batch.clone())))?)
+            transitions
+                .put(encode(&envelope(Body::TransitionBatch(batch.clone())))?)
                 .wait()
                 .map_err(anyhow::Error::msg)?;
             counters.published.fetch_add(batch.transitions.len() as u64, Ordering::Relaxed);
@@ -779,8 +789,8 @@ fn run(
                     act_dim: dims.1,
                     transitions: chunk.to_vec(),
                 };
-                session
-                    .put(&tkey, encode(&envelope(Body::TransitionBatch(batch)))?)
+                transitions
+                    .put(encode(&envelope(Body::TransitionBatch(batch)))?)
                     .wait()
                     .map_err(anyhow::Error::msg)?;
                 counters.resent.fetch_add(chunk.len() as u64, Ordering::Relaxed);
