@@ -99,10 +99,14 @@ pub fn sidecar_of(ckpt: &Path) -> PathBuf {
     ckpt.with_extension("service.json")
 }
 
-/// The newest policy version this learner ever published, kept in its checkpoint folder
-/// (`<dir>/published-version`, rewritten at every publish): a learner killed after its last
-/// checkpoint and resumed from it numbers its policies on from there, so that a version never
-/// names two different policies.
+/// A bound on the policy versions this learner ever published, kept in its checkpoint folder
+/// (`<dir>/published-version`): no version above it has left the process. A learner killed
+/// after its last checkpoint and resumed from it numbers its policies on from there, so that a
+/// version never names two different policies. The bound is written (durably) ahead of the
+/// versions it covers, [`VERSIONS_RESERVED`] at a time, so that a weight push waits for a disk
+/// sync only once per that many publications; after a crash the versions jump by up to that.
+pub const VERSIONS_RESERVED: u64 = 64;
+
 pub fn published_version_path(checkpoint_dir: &Path) -> PathBuf {
     checkpoint_dir.join("published-version")
 }
@@ -211,6 +215,8 @@ struct Trainer {
     started: Instant,
     last_stats: Option<UpdateStats>,
     last_publish: Option<(Instant, u64)>,
+    /// Versions up to this one may be published without writing `published-version` again.
+    versions_reserved: u64,
     last_ckpt_updates: u64,
     last_snapshot: Instant,
     ack_seq: u64,
@@ -291,6 +297,7 @@ impl Trainer {
             started: Instant::now(),
             last_stats: None,
             last_publish: None,
+            versions_reserved: 0,
             last_ckpt_updates: updates,
             last_snapshot: Instant::now(),
             ack_seq: 0,
@@ -600,9 +607,15 @@ impl Trainer {
             Ok(encode(&env)?)
         });
         self.last_publish = Some((Instant::now(), updates));
-        let mark = published_version_path(&self.ckpt.dir);
-        if let Err(e) = write_atomic(&mark, actor.version.to_string().as_bytes()) {
-            tracing::warn!(path = %mark.display(), error = %e, "could not record the published policy version");
+        if actor.version > self.versions_reserved {
+            let reserve = actor.version + VERSIONS_RESERVED - 1;
+            let mark = published_version_path(&self.ckpt.dir);
+            match write_atomic(&mark, reserve.to_string().as_bytes()) {
+                Ok(()) => self.versions_reserved = reserve,
+                Err(e) => {
+                    tracing::warn!(path = %mark.display(), error = %e, "could not record the published policy version")
+                }
+            }
         }
         match result {
             Ok(bytes) => {
@@ -625,6 +638,15 @@ impl Trainer {
         let side = sidecar_of(&path);
         write_atomic(&side, &serde_json::to_vec_pretty(&self.state)?)
             .with_context(|| format!("writing {}", side.display()))?;
+        // Tighten the bound on published versions to the newest one handed out: a clean stop
+        // (or a crash right after this checkpoint) resumes without a jump in versions.
+        let newest = self.learner.counters.policy_version;
+        if self.versions_reserved > newest || self.versions_reserved == 0 {
+            let mark = published_version_path(&self.ckpt.dir);
+            write_atomic(&mark, newest.to_string().as_bytes())
+                .with_context(|| format!("writing {}", mark.display()))?;
+            self.versions_reserved = newest;
+        }
         self.last_ckpt_updates = self.learner.counters.updates;
         self.durable = self.state.acks.agents.clone();
         let kept = self.ckpt.list()?;
@@ -822,7 +844,41 @@ mod tests {
         // keep_last = 1: one checkpoint and its sidecar, and the newest version published.
         let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
         assert_eq!(names.len(), 3, "{names:?}");
+        // The final checkpoint tightened the bound written ahead of the publications.
         assert_eq!(read_published_version(dir.path()).unwrap(), Some(v_before + 2));
+    }
+
+    #[test]
+    fn the_version_bound_is_written_ahead_of_the_versions_it_covers() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = small_config(dir.path());
+        let (out_tx, _out_rx) = mpsc::unbounded_channel();
+        let (weights, _weights_rx) = watch::channel(None);
+        let (snapshot, _snapshot_rx) = watch::channel(Snapshot::default());
+        let args = TrainerArgs {
+            cfg: cfg.clone(),
+            checkpoint_dir: dir.path().to_path_buf(),
+            resume: false,
+            max_updates: None,
+            exit_after: None,
+        };
+        let mut t = Trainer::new(args, Arc::new(Shared::default()), out_tx, weights, snapshot).unwrap();
+        // The file is replaced (a new inode) whenever it is written.
+        let inode = || std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(published_version_path(dir.path())).unwrap());
+        t.publish();
+        // Version 1 went out: the bound covers it and the next VERSIONS_RESERVED − 1 ahead.
+        assert_eq!(read_published_version(dir.path()).unwrap(), Some(VERSIONS_RESERVED));
+        let before = inode();
+        for _ in 1..VERSIONS_RESERVED {
+            t.publish();
+        }
+        assert_eq!(t.learner.counters.policy_version, VERSIONS_RESERVED);
+        assert_eq!(inode(), before, "no rewrite while the versions are covered");
+        t.publish();
+        assert_eq!(read_published_version(dir.path()).unwrap(), Some(2 * VERSIONS_RESERVED));
+        // A checkpoint tightens it to the newest version handed out.
+        t.save().unwrap();
+        assert_eq!(read_published_version(dir.path()).unwrap(), Some(VERSIONS_RESERVED + 1));
     }
 
     #[test]
