@@ -363,6 +363,12 @@ fn header(prefix: &str, command_line: &str, agents: &str) -> String {
   }},
   transport: {{
     link: {{
+      tx: {{
+        // Batches each link may queue per priority (Zenoh's default 2, at most 16). A policy push
+        // (about 270 kB) is 5 batches; with room for all of them a push to many agents does not
+        // wait on each link's writer in turn (BENCHMARKS.md, "Fleet").
+        queue: {{ size: {{ data: 16 }} }},
+      }},
       tls: {{
         // Filled in by `--tls-certs DIR --identity learner`: DIR/ca.pem, DIR/learner.pem,
         // DIR/learner-key.pem. Or write the paths here.

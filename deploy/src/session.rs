@@ -180,6 +180,8 @@ impl ConnectArgs {
                 insert(&mut c, "scouting/gossip/enabled", "false")?;
                 insert(&mut c, "listen/endpoints", "[]")?;
                 insert(&mut c, "connect/endpoints", "[]")?;
+                // Room for a whole policy push (5 batches) per link; as in deploy/zenoh/*.json5.
+                insert(&mut c, "transport/link/tx/queue/size/data", "16")?;
                 c
             }
         };
@@ -337,5 +339,22 @@ mod tests {
         let json = format!("{c}");
         assert!(json.contains("\"peer\""), "{json}");
         assert!(json.contains("tcp/127.0.0.1:7447"), "{json}");
+    }
+
+    /// The default config and every committed one give each link room for a whole policy push.
+    #[test]
+    fn every_config_queues_a_whole_policy_push_per_link() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("zenoh");
+        let mut configs = vec![("default".to_string(), ConnectArgs::default().zenoh_config().unwrap())];
+        for name in ["router.json5", "client.json5", "peer.json5"] {
+            let a = ConnectArgs { config: Some(root.join(name)), ..Default::default() };
+            configs.push((name.to_string(), a.zenoh_config().unwrap_or_else(|e| panic!("{name}: {e}"))));
+        }
+        for (name, c) in configs {
+            let size = c.get_json("transport/link/tx/queue/size/data").unwrap();
+            assert_eq!(size, "16", "{name}");
+            // The other priorities keep Zenoh's default.
+            assert_eq!(c.get_json("transport/link/tx/queue/size/control").unwrap(), "2", "{name}");
+        }
     }
 }
