@@ -15,6 +15,17 @@
 //!   message's header stamp (set when the learner's training thread encoded it). One clock: the
 //!   processes share the machine. The learner publishes every `--publish-every-s`.
 //!
+//! Each fleet size runs in up to three modes (`--modes`), each its own learner and agents:
+//!
+//! * `saturated` — the agents free-running, the learner training: everything flat out at once
+//!   (on a small machine the agents' simulations, the learner's ingestion and its gradient steps
+//!   share the same cores). These are the `points` of the report.
+//! * `ingest` — the agents free-running, the learner never training (`learning_starts` out of
+//!   reach): the capacity of the learner's ingestion path (Zenoh, screening, deduplication,
+//!   storing, acks). No weights are published, so no push latency.
+//! * `paced` — every agent at a fixed control rate (`--paced-rate-hz`, a real robot's loop), the
+//!   learner training and publishing: the weight push as a deployed fleet sees it.
+//!
 //! The figures go to `--out` (default `results/bench/fleet.json`) with the machine and the
 //! command line.
 
@@ -46,22 +57,49 @@ pub struct FleetBenchSpec {
     pub batch: usize,
     /// libtorch threads of the learner.
     pub learner_threads: usize,
+    /// The modes measured per fleet size, in order.
+    pub modes: Vec<FleetMode>,
+    /// Control rate of every agent in [`FleetMode::Paced`], Hz.
+    pub paced_rate_hz: f64,
     /// Scratch folder: logs, MCAP files, checkpoints (kept for inspection).
     pub work_dir: PathBuf,
     pub command: String,
 }
 
-/// The figures of one fleet size.
+/// How the agents and the learner run in one measurement (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum FleetMode {
+    Saturated,
+    Ingest,
+    Paced,
+}
+
+impl FleetMode {
+    fn name(self) -> &'static str {
+        match self {
+            FleetMode::Saturated => "saturated",
+            FleetMode::Ingest => "ingest",
+            FleetMode::Paced => "paced",
+        }
+    }
+}
+
+/// The figures of one fleet size in one mode.
 #[derive(Debug, Clone, Serialize)]
 pub struct FleetPoint {
     pub agents: usize,
+    pub mode: FleetMode,
+    /// The agents' fixed control rate (`paced`); `None`: as fast as they can.
+    pub agent_rate_hz: Option<f64>,
     pub transitions_per_s: f64,
     /// Transitions the agents put in the window (from their own logs, resends included): with
     /// `transitions_per_s` it tells whether the learner or the agents set the pace.
     pub transitions_sent_per_s: f64,
     pub updates_per_s: f64,
-    pub weight_push_p50_ms: f64,
-    pub weight_push_p99_ms: f64,
+    /// `None` where nothing was published (`ingest`).
+    pub weight_push_p50_ms: Option<f64>,
+    pub weight_push_p99_ms: Option<f64>,
     /// Weight messages received in the window, summed over the agents.
     pub weight_pushes: usize,
     /// Size of one encoded `PolicyWeights` message.
@@ -70,6 +108,10 @@ pub struct FleetPoint {
     /// The learner's counters at the start and end of the window.
     pub transitions_stored: [u64; 2],
     pub updates: [u64; 2],
+    /// From the learner's log at the end: transitions dropped after a gap (they are resent),
+    /// and batches its queue had no room for.
+    pub after_gap: u64,
+    pub queue_full: u64,
 }
 
 /// `results/bench/fleet.json`.
@@ -80,7 +122,12 @@ pub struct FleetReport {
     pub learner_device: String,
     pub publish_every_s: f64,
     pub agent_batch: usize,
+    /// `saturated`, one per fleet size (the headline figures).
     pub points: Vec<FleetPoint>,
+    /// `ingest`, one per fleet size.
+    pub ingest_points: Vec<FleetPoint>,
+    /// `paced`, one per fleet size.
+    pub paced_points: Vec<FleetPoint>,
 }
 
 /// Runs every fleet size in `spec.agents` and returns the figures.
@@ -93,31 +140,46 @@ pub fn run_fleet_bench(spec: &FleetBenchSpec, bins: &Binaries) -> anyhow::Result
         spec.publish_every_s
     );
     ensure!(!spec.window.is_zero(), "--window-s must be positive");
-    let mut points = Vec::new();
-    let mut device = String::new();
-    for &n in &spec.agents {
-        let dir = spec.work_dir.join(format!("agents-{n}"));
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let (p, dev) = one_fleet(spec, bins, n, &dir)?;
-        tracing::info!(
-            agents = n,
-            transitions_per_s = format!("{:.0}", p.transitions_per_s),
-            updates_per_s = format!("{:.1}", p.updates_per_s),
-            p50_ms = format!("{:.2}", p.weight_push_p50_ms),
-            p99_ms = format!("{:.2}", p.weight_push_p99_ms),
-            "fleet measured"
-        );
-        points.push(p);
-        device = dev;
-    }
-    Ok(FleetReport {
+    ensure!(!spec.modes.is_empty(), "--modes: no mode given");
+    ensure!(
+        spec.paced_rate_hz.is_finite() && spec.paced_rate_hz > 0.0,
+        "--paced-rate-hz must be a positive rate, not {}",
+        spec.paced_rate_hz
+    );
+    let mut report = FleetReport {
         command: spec.command.clone(),
         machine: machine(),
-        learner_device: device,
+        learner_device: String::new(),
         publish_every_s: spec.publish_every_s,
         agent_batch: spec.batch,
-        points,
-    })
+        points: vec![],
+        ingest_points: vec![],
+        paced_points: vec![],
+    };
+    for &n in &spec.agents {
+        for &mode in &spec.modes {
+            let dir = spec.work_dir.join(format!("agents-{n}-{}", mode.name()));
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let (p, dev) = one_fleet(spec, bins, n, mode, &dir)?;
+            let ms = |x: Option<f64>| x.map_or("-".into(), |v| format!("{v:.2}"));
+            tracing::info!(
+                agents = n,
+                mode = mode.name(),
+                transitions_per_s = format!("{:.0}", p.transitions_per_s),
+                updates_per_s = format!("{:.1}", p.updates_per_s),
+                p50_ms = ms(p.weight_push_p50_ms),
+                p99_ms = ms(p.weight_push_p99_ms),
+                "fleet measured"
+            );
+            report.learner_device = dev;
+            match mode {
+                FleetMode::Saturated => report.points.push(p),
+                FleetMode::Ingest => report.ingest_points.push(p),
+                FleetMode::Paced => report.paced_points.push(p),
+            }
+        }
+    }
+    Ok(report)
 }
 
 /// `"<cores> cores, <model>"` from /proc.
@@ -135,14 +197,17 @@ fn one_fleet(
     spec: &FleetBenchSpec,
     bins: &Binaries,
     n: usize,
+    mode: FleetMode,
     dir: &Path,
 ) -> anyhow::Result<(FleetPoint, String)> {
     let settings = dir.join("learner.toml");
+    // `ingest`: the learner never reaches its first gradient step.
+    let learning_starts = if mode == FleetMode::Ingest { u64::MAX / 2 } else { 1000 };
     std::fs::write(
         &settings,
         format!(
             "metrics_every_seconds = 0.25\n\
-             [tqc]\npreset = \"thesis-sim\"\nlearning_starts = 1000\n\
+             [tqc]\npreset = \"thesis-sim\"\nlearning_starts = {learning_starts}\n\
              [publish]\nevery_updates = 0\nevery_seconds = {}\n\
              [checkpoint]\ndir = {:?}\nevery_updates = 0\nkeep_last = 1\n",
             spec.publish_every_s,
@@ -195,13 +260,19 @@ fn one_fleet(
         args.extend(["--agent-id".into(), id.clone(), "--seed".into(), i.to_string()]);
         args.extend(["--episodes".into(), "1000000".into(), "--batch".into(), spec.batch.to_string()]);
         args.extend(["--state-every".into(), "0".into(), "--ack-grace-s".into(), "0".into()]);
+        if mode == FleetMode::Paced {
+            args.extend(["--rate-hz".into(), spec.paced_rate_hz.to_string()]);
+        }
         args.extend(net.to_args());
         agents.push(Proc::spawn(&id, &bins.agent, &args, &dir.join(format!("{id}.log")))?);
     }
-    // Warm-up: every agent connected and training under way.
+    // Warm-up: every agent connected and training under way (`ingest`: transitions arriving).
     let t_start = Instant::now();
     wait_for("all agents' transitions to arrive", Duration::from_secs(120), &mut learner, || {
-        latest.lock().unwrap().as_ref().is_some_and(|(_, m)| m.updates > 0)
+        latest.lock().unwrap().as_ref().is_some_and(|(_, m)| match mode {
+            FleetMode::Ingest => m.transitions > 0,
+            _ => m.updates > 0,
+        })
     })?;
     std::thread::sleep(spec.warmup.saturating_sub(t_start.elapsed()));
     let (t0, m0) = latest.lock().unwrap().clone().context("metrics")?;
@@ -229,10 +300,14 @@ fn one_fleet(
         bytes = bytes.max(seen.weight_bytes);
         sent += seen.transitions_sent;
     }
-    ensure!(!latencies.is_empty(), "no weights reached the agents during the window");
+    ensure!(
+        mode == FleetMode::Ingest || !latencies.is_empty(),
+        "no weights reached the agents during the window"
+    );
     latencies.sort_by(f64::total_cmp);
-    let device = std::fs::read_to_string(dir.join("learner.log"))
-        .ok()
+    let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
+    let (after_gap, queue_full) = last_loss_counters(&log);
+    let device = Some(&log)
         .and_then(|t| t.lines().find(|l| l.contains("device=")).map(|l| l.to_string()))
         .and_then(|l| {
             l.split("device=").nth(1).map(|d| d.split_whitespace().next().unwrap_or("").to_string())
@@ -241,16 +316,20 @@ fn one_fleet(
     Ok((
         FleetPoint {
             agents: n,
+            mode,
+            agent_rate_hz: (mode == FleetMode::Paced).then_some(spec.paced_rate_hz),
             transitions_per_s: (m1.transitions - m0.transitions) as f64 / dt,
             transitions_sent_per_s: sent as f64 / ((w1 - w0) as f64 * 1e-9),
             updates_per_s: (m1.updates - m0.updates) as f64 / dt,
-            weight_push_p50_ms: percentile(&latencies, 0.50),
-            weight_push_p99_ms: percentile(&latencies, 0.99),
+            weight_push_p50_ms: (!latencies.is_empty()).then(|| percentile(&latencies, 0.50)),
+            weight_push_p99_ms: (!latencies.is_empty()).then(|| percentile(&latencies, 0.99)),
             weight_pushes: latencies.len(),
             weight_push_bytes: bytes,
             window_s: dt,
             transitions_stored: [m0.transitions, m1.transitions],
             updates: [m0.updates, m1.updates],
+            after_gap,
+            queue_full,
         },
         device,
     ))
@@ -311,6 +390,17 @@ fn agent_log(mcap: &Path, from_ns: u64, to_ns: u64) -> anyhow::Result<AgentWindo
     Ok(w)
 }
 
+/// The `gap N full M` counters of the learner's last progress line (0 if there is none).
+fn last_loss_counters(log: &str) -> (u64, u64) {
+    let Some(line) = log.lines().rev().find(|l| l.contains(" gap ") && l.contains(" full ")) else {
+        return (0, 0);
+    };
+    let after = |word: &str| {
+        line.split(word).nth(1).and_then(|r| r.split_whitespace().next()).and_then(|v| v.parse().ok())
+    };
+    (after(" gap ").unwrap_or(0), after(" full ").unwrap_or(0))
+}
+
 /// The `q` quantile of sorted `xs` (nearest rank).
 fn percentile(xs: &[f64], q: f64) -> f64 {
     let rank = ((q * xs.len() as f64).ceil() as usize).clamp(1, xs.len());
@@ -319,7 +409,14 @@ fn percentile(xs: &[f64], q: f64) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use super::percentile;
+    use super::{last_loss_counters, percentile};
+
+    #[test]
+    fn loss_counters_come_from_the_last_progress_line() {
+        let log = "x | rejected 0 dup 0 gap 7 full 0\ny | rejected 0 dup 5 gap 720 full 3917\nshutting down\n";
+        assert_eq!(last_loss_counters(log), (720, 3917));
+        assert_eq!(last_loss_counters("no progress here"), (0, 0));
+    }
 
     #[test]
     fn nearest_rank_percentiles() {

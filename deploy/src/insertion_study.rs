@@ -26,7 +26,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context};
+use anyhow::{bail, ensure, Context};
 use kgrl_protocol::Method;
 use serde::{Deserialize, Serialize};
 
@@ -466,10 +466,113 @@ pub fn summarize_insertion(
     Ok(summary)
 }
 
+/// The insertion study a folder holds, from its `summary.json` (`study`: `insertion-r1`,
+/// `insertion-r2` or `insertion-sweep`); a sweep's errors come from its `err-<e>mm` run folders.
+/// `None`: not an insertion study (no summary, or another kind of study).
+pub fn study_in(out: &Path) -> anyhow::Result<Option<InsertionStudyKind>> {
+    let Ok(bytes) = std::fs::read(out.join("summary.json")) else { return Ok(None) };
+    let v: serde_json::Value = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}/summary.json is not JSON", out.display()))?;
+    Ok(match v.get("study").and_then(|s| s.as_str()) {
+        Some("insertion-r1") => Some(InsertionStudyKind::R1 { offsets_mm: vec![] }),
+        Some("insertion-r2") => Some(InsertionStudyKind::R2 { estimate_frames: 0, vision_config: None }),
+        Some("insertion-sweep") => {
+            let mut errors_mm: Vec<f64> = Vec::new();
+            for method in std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))? {
+                let method = method?.path();
+                let Ok(runs) = std::fs::read_dir(&method) else { continue };
+                for run in runs.flatten() {
+                    let name = run.file_name().to_string_lossy().into_owned();
+                    let e = name.strip_prefix("err-").and_then(|r| r.strip_suffix("mm"));
+                    if let Some(e) = e.and_then(|e| e.parse::<f64>().ok()) {
+                        if !errors_mm.contains(&e) {
+                            errors_mm.push(e);
+                        }
+                    }
+                }
+            }
+            errors_mm.sort_by(f64::total_cmp);
+            ensure!(!errors_mm.is_empty(), "{}: an insertion sweep without err-<e>mm run folders", out.display());
+            Some(InsertionStudyKind::Sweep { errors_mm })
+        }
+        Some(other) if other.starts_with("insertion") => {
+            bail!("{}/summary.json: unknown insertion study `{other}`", out.display())
+        }
+        _ => None,
+    })
+}
+
+/// `kgrl plot` of an insertion study folder: its summary and figures re-derived from the runs'
+/// CSV files, keeping what only the real run knew (wall clock, jobs, command, machine).
+pub fn replot_insertion(
+    out: &Path,
+    kind: &InsertionStudyKind,
+    methods: &[Method],
+    seeds: &[u64],
+) -> anyhow::Result<InsertionSummary> {
+    let old: Option<InsertionSummary> =
+        std::fs::read(out.join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    let mut s = summarize_insertion(out, kind, methods, seeds)?;
+    if let Some(old) = old {
+        (s.wall_clock_s, s.jobs, s.command, s.machine) = (old.wall_clock_s, old.jobs, old.command, old.machine);
+    }
+    std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
+    Ok(s)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::record::{EpisodeCsv, EpisodeRow};
+
+    #[test]
+    fn a_sweep_folder_is_replotted_with_the_errors_its_runs_have() {
+        let dir = tempfile::tempdir().unwrap();
+        for (e, seed) in [(0.0, 0u64), (1.5, 0), (0.0, 1), (1.5, 1)] {
+            let run = run_folder(dir.path(), Method::EuKgrl, Some(&error_label(e)), seed);
+            std::fs::create_dir_all(&run).unwrap();
+            let mut csv = EpisodeCsv::create(&run.join("episodes.csv")).unwrap();
+            for ep in 0..12u64 {
+                let off = if ep % 2 == 0 { e } else { -e };
+                csv.append(&row(ep, off, e < 1.0 || ep >= 6, -2.0)).unwrap();
+            }
+        }
+        let recorded = r#"{"study":"insertion-sweep","methods":{},"wall_clock_s":1234.5,"jobs":2,"command":"kgrl experiment insertion --study sweep","machine":"m"}"#;
+        std::fs::write(dir.path().join("summary.json"), recorded).unwrap();
+        let kind = study_in(dir.path()).unwrap().unwrap();
+        assert_eq!(kind, InsertionStudyKind::Sweep { errors_mm: vec![0.0, 1.5] });
+        let s = match replot_insertion(dir.path(), &kind, &[Method::Kgrl, Method::EuKgrl], &[0, 1, 2]) {
+            Ok(s) => s,
+            Err(e) if format!("{e:#}").contains("font") => return,
+            Err(e) => panic!("{e:#}"),
+        };
+        let by_error = &s.by_error["eu-kgrl"];
+        assert_eq!(by_error["err-0mm"].final10_success_mean, 1.0);
+        // Episodes 2..12 are the last 10: 6..12 succeed, 2..6 do not.
+        assert!((by_error["err-1.5mm"].final10_success_mean - 0.6).abs() < 1e-12);
+        assert!(!s.methods.contains_key("kgrl"), "no KGRL runs in the folder");
+        let written: InsertionSummary =
+            serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap()).unwrap();
+        assert_eq!((written.wall_clock_s, written.jobs), (1234.5, 2));
+        assert_eq!(written.command, "kgrl experiment insertion --study sweep");
+        assert!(dir.path().join("success_vs_error.png").is_file());
+    }
+
+    #[test]
+    fn folders_that_are_not_insertion_studies_are_told_apart() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(study_in(dir.path()).unwrap(), None);
+        std::fs::write(dir.path().join("summary.json"), r#"{"methods":{}}"#).unwrap();
+        assert_eq!(study_in(dir.path()).unwrap(), None, "a 2-D study's summary");
+        std::fs::write(dir.path().join("summary.json"), r#"{"study":"insertion-r1"}"#).unwrap();
+        assert!(matches!(study_in(dir.path()).unwrap(), Some(InsertionStudyKind::R1 { .. })));
+        std::fs::write(dir.path().join("summary.json"), r#"{"study":"insertion-r9"}"#).unwrap();
+        assert!(study_in(dir.path()).unwrap_err().to_string().contains("unknown insertion study `insertion-r9`"));
+        std::fs::write(dir.path().join("summary.json"), r#"{"study":"insertion-sweep"}"#).unwrap();
+        assert!(study_in(dir.path()).unwrap_err().to_string().contains("without err-<e>mm run folders"));
+        std::fs::write(dir.path().join("summary.json"), "not json").unwrap();
+        assert!(study_in(dir.path()).unwrap_err().to_string().contains("is not JSON"));
+    }
 
     fn row(e: u64, offset_mm: f64, success: bool, force: f64) -> EpisodeRow {
         EpisodeRow {

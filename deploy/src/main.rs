@@ -67,7 +67,8 @@ enum Cmd {
     /// The connection flags join the fleet; the `--ros-*` flags join the ROS 2 side.
     #[command(name = "ros2-bridge")]
     Ros2Bridge(Ros2BridgeArgs),
-    /// Re-derive summary.json and the figures of a study folder from its CSV files.
+    /// Re-derive summary.json and the figures of a study folder (the 2-D study, or an insertion
+    /// study: R1, R2, sweep) from its CSV files.
     Plot {
         dir: PathBuf,
         #[arg(
@@ -134,9 +135,11 @@ struct Ros2BridgeArgs {
 
 #[derive(Subcommand)]
 enum BenchCmd {
-    /// N sim2d agents (separate processes, free-running) feeding one learner on loopback:
-    /// transitions stored per second, the learner's updates per second, and the delivery latency
-    /// of its weight pushes to every agent (p50 / p99), per fleet size.
+    /// N sim2d agents (separate processes) feeding one learner on loopback: transitions stored
+    /// per second, the learner's updates per second, and the delivery latency of its weight
+    /// pushes to every agent (p50 / p99), per fleet size and mode: `saturated` (agents
+    /// free-running, learner training), `ingest` (agents free-running, learner not training:
+    /// the ingestion path alone) and `paced` (agents at `--paced-rate-hz`, learner training).
     Fleet {
         /// Fleet sizes.
         #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
@@ -156,6 +159,12 @@ enum BenchCmd {
         /// libtorch threads of the learner.
         #[arg(long, default_value_t = 1)]
         learner_threads: usize,
+        /// The modes measured for each fleet size.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "saturated,ingest,paced")]
+        modes: Vec<kgrl_deploy::fleet_bench::FleetMode>,
+        /// Every agent's control rate in the `paced` mode, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        paced_rate_hz: f64,
         /// The figures (JSON).
         #[arg(long, default_value = "results/bench/fleet.json")]
         out: PathBuf,
@@ -377,6 +386,10 @@ struct StudyArgs {
     /// Log every run's messages to `<run>/run.mcap` (see `kgrl log`).
     #[arg(long)]
     mcap: bool,
+    /// Continue a study in `--out`: keep the runs already complete there (same spec) and run the
+    /// rest; an incomplete run starts again, its old folder moved to `seed-<s>.partial-<time>`.
+    #[arg(long)]
+    resume: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -416,10 +429,12 @@ fn print_summary(s: &Summary) {
     }
 }
 
-/// What a study records besides the CSV files.
-struct Records {
+/// What a study records besides the CSV files, and whether it continues one in its folder.
+struct StudyOptions {
     rerun: bool,
     mcap: bool,
+    /// `--resume`: keep the complete runs already there.
+    resume: bool,
 }
 
 /// Runs methods × seeds (a single run for `kgrl run`) and prints the summary.
@@ -430,7 +445,7 @@ fn study(
     episodes: u64,
     jobs: usize,
     out: PathBuf,
-    records: Records,
+    options: StudyOptions,
 ) -> anyhow::Result<()> {
     let bins = Binaries::locate(c.bin_dir.as_deref())?;
     if c.adapter == "insertion" {
@@ -438,6 +453,7 @@ fn study(
         // `--agent-args=--offsets-mm=…` says otherwise).
         use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
         anyhow::ensure!(c.demos.is_empty(), "--demos: the insertion uses its committed demonstrations");
+        anyhow::ensure!(!options.resume, "--resume: not available for --adapter insertion");
         let offsets = c
             .agent_args
             .iter()
@@ -456,7 +472,7 @@ fn study(
             learner_settings: c.learner_settings,
             learner_threads: c.learner_threads.max(1),
             command: command_line(),
-            mcap_log: records.mcap,
+            mcap_log: options.mcap,
         };
         let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
         println!("{}", serde_json::to_string_pretty(&s.methods)?);
@@ -473,11 +489,12 @@ fn study(
         learner_settings: c.learner_settings,
         learner_threads: c.learner_threads.max(1),
         command: command_line(),
-        rerun_recording: records.rerun,
-        mcap_log: records.mcap,
+        rerun_recording: options.rerun,
+        mcap_log: options.mcap,
         demos: c.demos.iter().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())).collect(),
         adapter: c.adapter,
         agent_args: c.agent_args,
+        resume: options.resume,
     };
     let s = run_study(&spec, &bins, stop_on_signal()?)?;
     print_summary(&s);
@@ -559,8 +576,8 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Run(a) => {
             anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-            let records = Records { rerun: !a.no_recording, mcap: !a.no_mcap };
-            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, records)?;
+            let options = StudyOptions { rerun: !a.no_recording, mcap: !a.no_mcap, resume: false };
+            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, options)?;
         }
         Cmd::Experiment { which: Experiment::Insertion(a) } => {
             use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
@@ -619,8 +636,8 @@ fn main() -> anyhow::Result<()> {
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
             anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
             let seeds = (a.first_seed..a.first_seed + a.seeds).collect();
-            let records = Records { rerun: a.recording, mcap: a.mcap };
-            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out, records)?;
+            let options = StudyOptions { rerun: a.recording, mcap: a.mcap, resume: a.resume };
+            study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out, options)?;
         }
         Cmd::Operator { agent, net } => {
             use zenoh::Wait;
@@ -672,6 +689,8 @@ fn main() -> anyhow::Result<()> {
                     publish_every_s,
                     batch,
                     learner_threads,
+                    modes,
+                    paced_rate_hz,
                     out,
                     work_dir,
                     bin_dir,
@@ -694,6 +713,8 @@ fn main() -> anyhow::Result<()> {
                 publish_every_s,
                 batch,
                 learner_threads: learner_threads.max(1),
+                modes,
+                paced_rate_hz,
                 work_dir: work_dir.clone(),
                 command: command_line(),
             };
@@ -705,31 +726,38 @@ fn main() -> anyhow::Result<()> {
             std::fs::write(&out, serde_json::to_vec_pretty(&report)?)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!(
-                "{:>6} {:>14} {:>10} {:>10} {:>12} {:>12}",
-                "agents", "transitions/s", "sent/s", "updates/s", "push p50 ms", "push p99 ms"
+                "{:>6} {:>10} {:>14} {:>10} {:>10} {:>12} {:>12} {:>10}",
+                "agents", "mode", "transitions/s", "sent/s", "updates/s", "push p50 ms", "push p99 ms", "after gap"
             );
-            for p in &report.points {
+            let ms = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
+            for p in report.points.iter().chain(&report.ingest_points).chain(&report.paced_points) {
                 println!(
-                    "{:>6} {:>14.0} {:>10.0} {:>10.1} {:>12.2} {:>12.2}",
+                    "{:>6} {:>10} {:>14.0} {:>10.0} {:>10.1} {:>12} {:>12} {:>10}",
                     p.agents,
+                    serde_json::to_value(p.mode)?.as_str().unwrap_or("?"),
                     p.transitions_per_s,
                     p.transitions_sent_per_s,
                     p.updates_per_s,
-                    p.weight_push_p50_ms,
-                    p.weight_push_p99_ms
+                    ms(p.weight_push_p50_ms),
+                    ms(p.weight_push_p99_ms),
+                    p.after_gap
                 );
             }
             println!("figures in {} (runs' logs in {})", out.display(), work_dir.display());
         }
         Cmd::Plot { dir, methods, seeds } => {
             let seeds: Vec<u64> = (0..seeds).collect();
+            if let Some(kind) = kgrl_deploy::insertion_study::study_in(&dir)? {
+                let s = kgrl_deploy::insertion_study::replot_insertion(&dir, &kind, &methods, &seeds)?;
+                println!("{}", serde_json::to_string_pretty(&s.methods)?);
+                println!("summary and figures rewritten in {}", dir.display());
+                return Ok(());
+            }
             let mut s = summarize(&dir, &methods, &seeds).context("summarising")?;
             // Keep the figures a real run recorded (wall clock, command) when re-plotting.
-            if let Ok(old) = std::fs::read(dir.join("summary.json")) {
-                if let Ok(old) = serde_json::from_slice::<Summary>(&old) {
-                    (s.wall_clock_s, s.command, s.jobs, s.machine) =
-                        (old.wall_clock_s, old.command, old.jobs, old.machine);
-                }
+            if let Some(old) = Summary::read(&dir) {
+                (s.wall_clock_s, s.invocations, s.command, s.jobs, s.machine) =
+                    (old.wall_clock_s, old.invocations, old.command, old.jobs, old.machine);
             }
             std::fs::write(dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
             print_summary(&s);

@@ -54,6 +54,10 @@ pub struct StudySpec {
     pub adapter: String,
     /// More `robot-agent run` arguments for every agent.
     pub agent_args: Vec<String>,
+    /// Keep the runs already complete in `out` (a `run.json` of the same spec, not interrupted,
+    /// with every episode) and run only the others; an incomplete run folder is moved aside to
+    /// `seed-<s>.partial-<unix time>` first. The study's wall clock adds up over the invocations.
+    pub resume: bool,
 }
 
 /// The run folder of (method, seed).
@@ -71,7 +75,7 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
         std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
     }
     let started = Instant::now();
-    let runs: Vec<RunSpec> = spec
+    let mut runs: Vec<RunSpec> = spec
         .methods
         .iter()
         .flat_map(|&m| spec.seeds.iter().map(move |&s| (m, s)))
@@ -94,13 +98,86 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             vision_config: None,
         })
         .collect();
+    let mut earlier_wall_clock_s = 0.0;
+    let mut invocations = 1;
+    if spec.resume {
+        runs = keep_incomplete_runs(runs)?;
+        if let Some(previous) = Summary::read(&spec.out) {
+            earlier_wall_clock_s = previous.wall_clock_s;
+            invocations += previous.invocations;
+        }
+    }
     let failures = execute_runs(runs, bins, &stop, spec.jobs);
     let mut summary = summarize(&spec.out, &spec.methods, &spec.seeds)?;
-    summary.wall_clock_s = started.elapsed().as_secs_f64();
+    summary.wall_clock_s = earlier_wall_clock_s + started.elapsed().as_secs_f64();
+    summary.invocations = invocations;
     summary.command = spec.command.clone();
     summary.jobs = spec.jobs;
     finish_study(&spec.out, &summary, &failures, &stop)?;
     Ok(summary)
+}
+
+/// `--resume`: the runs of `runs` that still have to run. A run folder whose `run.json` records
+/// the same run, complete, is kept; one without a complete `run.json` is moved aside
+/// (nothing is deleted); one that records a different run (other episodes, agents, adapter,
+/// settings) is an error that names it, so two studies never mix in one folder.
+pub fn keep_incomplete_runs(runs: Vec<RunSpec>) -> anyhow::Result<Vec<RunSpec>> {
+    let mut todo = Vec::new();
+    for run in runs {
+        let dir = &run.out_dir;
+        if !dir.exists() {
+            todo.push(run);
+            continue;
+        }
+        match RunJson::read(dir) {
+            Some(done) if !done.interrupted => {
+                let (a, b) = (&done.spec, &run);
+                let same = a.method == b.method
+                    && a.seed == b.seed
+                    && a.episodes == b.episodes
+                    && a.agents == b.agents
+                    && a.adapter == b.adapter
+                    && a.learner_settings == b.learner_settings
+                    && a.demos == b.demos
+                    && a.agent_args == b.agent_args;
+                if !same {
+                    bail!(
+                        "--resume: {} holds a different run ({} episodes × {} agent(s), adapter {}, \
+                         settings {:?}); this study asks for {} × {} ({}, {:?}): use another --out",
+                        dir.display(),
+                        a.episodes,
+                        a.agents,
+                        a.adapter,
+                        a.learner_settings,
+                        b.episodes,
+                        b.agents,
+                        b.adapter,
+                        b.learner_settings
+                    );
+                }
+                let want = (b.episodes * b.agents as u64) as usize;
+                if done.episodes_recorded >= want {
+                    tracing::info!(dir = %dir.display(), "--resume: run already complete; kept");
+                    continue;
+                }
+                set_aside(dir)?;
+            }
+            _ => set_aside(dir)?,
+        }
+        todo.push(run);
+    }
+    Ok(todo)
+}
+
+/// Moves an incomplete run folder to `<dir>.partial-<unix seconds>`.
+fn set_aside(dir: &Path) -> anyhow::Result<()> {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let name = format!("{}.partial-{secs}", dir.file_name().and_then(|n| n.to_str()).unwrap_or("run"));
+    let aside = dir.with_file_name(name);
+    std::fs::rename(dir, &aside)
+        .with_context(|| format!("--resume: moving incomplete {} aside", dir.display()))?;
+    tracing::warn!(from = %dir.display(), to = %aside.display(), "--resume: incomplete run moved aside; it runs again");
+    Ok(())
 }
 
 /// Writes a study's `summary.json` into `out`, then turns failed runs or an early stop into the
@@ -223,8 +300,22 @@ pub struct Summary {
     /// The whole study's wall clock, s (0 when re-derived by `kgrl plot`).
     pub wall_clock_s: f64,
     pub jobs: usize,
+    /// How many `kgrl experiment` invocations ran this study (more than 1 with `--resume`).
+    #[serde(default = "one")]
+    pub invocations: u32,
     pub command: String,
     pub machine: String,
+}
+
+fn one() -> u32 {
+    1
+}
+
+impl Summary {
+    /// The `summary.json` in study folder `out`, if there is a readable one.
+    pub fn read(out: &Path) -> Option<Self> {
+        std::fs::read(out.join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok())
+    }
 }
 
 /// This machine in one line, for recorded results: `"<cores> cores, <CPU model>"`.
@@ -250,6 +341,7 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
         methods: Default::default(),
         wall_clock_s: 0.0,
         jobs: 0,
+        invocations: 1,
         command: String::new(),
         machine: machine(),
     };
@@ -362,4 +454,84 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
         )?;
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(out: &Path, method: Method, seed: u64, episodes: u64) -> RunSpec {
+        RunSpec {
+            method,
+            seed,
+            episodes,
+            agents: 1,
+            out_dir: run_dir(out, method, seed),
+            prefix: format!("kgrl/{method}/s{seed}"),
+            learner_settings: None,
+            learner_threads: 1,
+            trajectory_episodes: 5,
+            learner_start_timeout: Duration::from_secs(120),
+            rerun_scene: None,
+            mcap_log: false,
+            demos: vec![],
+            adapter: "sim2d".into(),
+            agent_args: vec![],
+            vision_config: None,
+        }
+    }
+
+    fn write_run_json(run: &RunSpec, episodes_recorded: usize, interrupted: bool) {
+        std::fs::create_dir_all(&run.out_dir).unwrap();
+        let j = RunJson {
+            spec: run.clone(),
+            episodes_recorded,
+            wall_clock_s: 12.0,
+            interrupted,
+            learner_updates: Some(100),
+            t_s: Some(60),
+        };
+        std::fs::write(run.out_dir.join("run.json"), serde_json::to_vec(&j).unwrap()).unwrap();
+        std::fs::write(run.out_dir.join("episodes.csv"), "recorded").unwrap();
+    }
+
+    #[test]
+    fn resume_keeps_complete_runs_and_sets_incomplete_ones_aside() {
+        let out = tempfile::tempdir().unwrap();
+        let (m, e) = (Method::EuKgrl, 4);
+        let runs: Vec<RunSpec> = (0..5).map(|s| spec(out.path(), m, s, e)).collect();
+        write_run_json(&runs[0], 4, false); // complete: kept
+        write_run_json(&runs[1], 4, true); // stopped on a signal: runs again
+        write_run_json(&runs[2], 2, false); // fewer episodes than asked: runs again
+        std::fs::create_dir_all(&runs[3].out_dir).unwrap(); // no run.json: runs again
+        // runs[4] has no folder at all: runs.
+        let todo = keep_incomplete_runs(runs).unwrap();
+        assert_eq!(todo.iter().map(|r| r.seed).collect::<Vec<_>>(), [1, 2, 3, 4]);
+        let method_dir = out.path().join(m.to_string());
+        assert!(method_dir.join("seed-0/run.json").is_file(), "the complete run stays where it was");
+        for s in 1..4 {
+            assert!(!method_dir.join(format!("seed-{s}")).exists(), "seed {s} was not moved aside");
+        }
+        let mut aside: Vec<String> = std::fs::read_dir(&method_dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .filter(|n| n.contains(".partial-"))
+            .collect();
+        aside.sort();
+        assert_eq!(aside.len(), 3, "{aside:?}");
+        assert!(aside[0].starts_with("seed-1.partial-") && aside[2].starts_with("seed-3.partial-"));
+        // What was recorded survives in the folder set aside.
+        let kept = method_dir.join(&aside[0]).join("episodes.csv");
+        assert_eq!(std::fs::read_to_string(kept).unwrap(), "recorded");
+    }
+
+    #[test]
+    fn resume_refuses_a_folder_that_holds_another_study() {
+        let out = tempfile::tempdir().unwrap();
+        let old = spec(out.path(), Method::Kgrl, 0, 30);
+        write_run_json(&old, 30, false);
+        let err = keep_incomplete_runs(vec![spec(out.path(), Method::Kgrl, 0, 250)]).unwrap_err().to_string();
+        assert!(err.contains("holds a different run") && err.contains("30 episodes") && err.contains("250"), "{err}");
+        assert!(old.out_dir.join("run.json").is_file(), "nothing was moved");
+    }
 }
