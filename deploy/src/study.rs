@@ -75,10 +75,12 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
         std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
     }
     let started = Instant::now();
+    // Seed by seed, every method of a seed before the next seed: a study stopped early (see
+    // `resume`) compares the methods on the same seeds.
     let mut runs: Vec<RunSpec> = spec
-        .methods
+        .seeds
         .iter()
-        .flat_map(|&m| spec.seeds.iter().map(move |&s| (m, s)))
+        .flat_map(|&s| spec.methods.iter().map(move |&m| (m, s)))
         .map(|(method, seed)| RunSpec {
             method,
             seed,
