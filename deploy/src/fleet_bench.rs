@@ -413,7 +413,8 @@ mod tests {
 
     #[test]
     fn loss_counters_come_from_the_last_progress_line() {
-        let log = "x | rejected 0 dup 0 gap 7 full 0\ny | rejected 0 dup 5 gap 720 full 3917\nshutting down\n";
+        let log =
+            "x | rejected 0 dup 0 gap 7 full 0\ny | rejected 0 dup 5 gap 720 full 3917\nshutting down\n";
         assert_eq!(last_loss_counters(log), (720, 3917));
         assert_eq!(last_loss_counters("no progress here"), (0, 0));
     }

@@ -492,7 +492,11 @@ pub fn study_in(out: &Path) -> anyhow::Result<Option<InsertionStudyKind>> {
                 }
             }
             errors_mm.sort_by(f64::total_cmp);
-            ensure!(!errors_mm.is_empty(), "{}: an insertion sweep without err-<e>mm run folders", out.display());
+            ensure!(
+                !errors_mm.is_empty(),
+                "{}: an insertion sweep without err-<e>mm run folders",
+                out.display()
+            );
             Some(InsertionStudyKind::Sweep { errors_mm })
         }
         Some(other) if other.starts_with("insertion") => {
@@ -514,7 +518,8 @@ pub fn replot_insertion(
         std::fs::read(out.join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
     let mut s = summarize_insertion(out, kind, methods, seeds)?;
     if let Some(old) = old {
-        (s.wall_clock_s, s.jobs, s.command, s.machine) = (old.wall_clock_s, old.jobs, old.command, old.machine);
+        (s.wall_clock_s, s.jobs, s.command, s.machine) =
+            (old.wall_clock_s, old.jobs, old.command, old.machine);
     }
     std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
     Ok(s)
@@ -567,7 +572,10 @@ mod tests {
         std::fs::write(dir.path().join("summary.json"), r#"{"study":"insertion-r1"}"#).unwrap();
         assert!(matches!(study_in(dir.path()).unwrap(), Some(InsertionStudyKind::R1 { .. })));
         std::fs::write(dir.path().join("summary.json"), r#"{"study":"insertion-r9"}"#).unwrap();
-        assert!(study_in(dir.path()).unwrap_err().to_string().contains("unknown insertion study `insertion-r9`"));
+        assert!(study_in(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("unknown insertion study `insertion-r9`"));
         std::fs::write(dir.path().join("summary.json"), r#"{"study":"insertion-sweep"}"#).unwrap();
         assert!(study_in(dir.path()).unwrap_err().to_string().contains("without err-<e>mm run folders"));
         std::fs::write(dir.path().join("summary.json"), "not json").unwrap();

@@ -1152,14 +1152,7 @@ mod tests {
     }
 
     fn weights(version: u64) -> Vec<u8> {
-        let arch = PolicyArchitecture {
-            obs_dim: 2,
-            act_dim: 2,
-            hidden: vec![3],
-            activation: Activation::Relu,
-            action_low: vec![-1.0; 2],
-            action_high: vec![1.0; 2],
-        };
+        let arch = PolicyArchitecture::unit_range(2, 2, &[3], Activation::Relu);
         let w = PolicyWeights::from_fn(version, 8 * version, arch, |_, i| i as f32 * 0.1);
         encode(&Envelope::new(Header::new("learner", version), Body::PolicyWeights(w))).unwrap()
     }

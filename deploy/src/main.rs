@@ -727,7 +727,14 @@ fn main() -> anyhow::Result<()> {
                 .with_context(|| format!("writing {}", out.display()))?;
             println!(
                 "{:>6} {:>10} {:>14} {:>10} {:>10} {:>12} {:>12} {:>10}",
-                "agents", "mode", "transitions/s", "sent/s", "updates/s", "push p50 ms", "push p99 ms", "after gap"
+                "agents",
+                "mode",
+                "transitions/s",
+                "sent/s",
+                "updates/s",
+                "push p50 ms",
+                "push p99 ms",
+                "after gap"
             );
             let ms = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
             for p in report.points.iter().chain(&report.ingest_points).chain(&report.paced_points) {

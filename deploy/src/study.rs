@@ -506,7 +506,7 @@ mod tests {
         write_run_json(&runs[1], 4, true); // stopped on a signal: runs again
         write_run_json(&runs[2], 2, false); // fewer episodes than asked: runs again
         std::fs::create_dir_all(&runs[3].out_dir).unwrap(); // no run.json: runs again
-        // runs[4] has no folder at all: runs.
+                                                            // runs[4] has no folder at all: runs.
         let todo = keep_incomplete_runs(runs).unwrap();
         assert_eq!(todo.iter().map(|r| r.seed).collect::<Vec<_>>(), [1, 2, 3, 4]);
         let method_dir = out.path().join(m.to_string());
@@ -533,7 +533,10 @@ mod tests {
         let old = spec(out.path(), Method::Kgrl, 0, 30);
         write_run_json(&old, 30, false);
         let err = keep_incomplete_runs(vec![spec(out.path(), Method::Kgrl, 0, 250)]).unwrap_err().to_string();
-        assert!(err.contains("holds a different run") && err.contains("30 episodes") && err.contains("250"), "{err}");
+        assert!(
+            err.contains("holds a different run") && err.contains("30 episodes") && err.contains("250"),
+            "{err}"
+        );
         assert!(old.out_dir.join("run.json").is_file(), "nothing was moved");
     }
 }

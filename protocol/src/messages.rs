@@ -309,6 +309,19 @@ pub struct PolicyArchitecture {
 }
 
 impl PolicyArchitecture {
+    /// An MLP actor with `hidden` layers of `activation` and the action range `[−1, 1]` per
+    /// dimension (the null-space action ζ).
+    pub fn unit_range(obs_dim: u32, act_dim: u32, hidden: &[u32], activation: Activation) -> Self {
+        Self {
+            obs_dim,
+            act_dim,
+            hidden: hidden.to_vec(),
+            activation,
+            action_low: vec![-1.0; act_dim as usize],
+            action_high: vec![1.0; act_dim as usize],
+        }
+    }
+
     /// The tensors (name, shape) an actor of this architecture must carry, in order:
     /// `trunk.{i}.weight` `[out, in]`, `trunk.{i}.bias` `[out]` per hidden layer, then
     /// `mean.weight`, `mean.bias`, `log_std.weight`, `log_std.bias`.

@@ -209,14 +209,7 @@ mod tests {
 
     /// A 2-3-2 actor with hand-set weights.
     pub(crate) fn weights(version: u64) -> PolicyWeights {
-        let arch = PolicyArchitecture {
-            obs_dim: 2,
-            act_dim: 2,
-            hidden: vec![3],
-            activation: Activation::Relu,
-            action_low: vec![-1.0; 2],
-            action_high: vec![1.0; 2],
-        };
+        let arch = PolicyArchitecture::unit_range(2, 2, &[3], Activation::Relu);
         let data = [
             vec![1.0, 0.0, 0.0, 1.0, 1.0, -1.0], // trunk.0.weight [3, 2]
             vec![0.0, 0.0, 0.5],                 // trunk.0.bias

@@ -19,14 +19,7 @@ mod counting_alloc;
 use counting_alloc::{ALLOCS, COUNTING};
 
 fn actor(version: u64) -> PolicyWeights {
-    let arch = PolicyArchitecture {
-        obs_dim: 2,
-        act_dim: 2,
-        hidden: vec![256, 256],
-        activation: Activation::Relu,
-        action_low: vec![-1.0; 2],
-        action_high: vec![1.0; 2],
-    };
+    let arch = PolicyArchitecture::unit_range(2, 2, &[256, 256], Activation::Relu);
     PolicyWeights::from_fn(version, 0, arch, |_, i| ((i * 7919) % 101) as f32 / 1000.0 - 0.05)
 }
 

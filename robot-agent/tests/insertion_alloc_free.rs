@@ -12,7 +12,9 @@ use kgrl_protocol::{Activation, PolicyArchitecture, PolicyWeights};
 use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
 use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
 use kgrl_robot_agent::insertion::task::{thesis_target, R1_OFFSETS_MM};
-use kgrl_robot_agent::insertion::{EstimateSchedule, InsertionParams, InsertionRules, InsertionSim, InsertionTask};
+use kgrl_robot_agent::insertion::{
+    EstimateSchedule, InsertionParams, InsertionRules, InsertionSim, InsertionTask,
+};
 use kgrl_robot_agent::policy::ActMode;
 use kgrl_robot_agent::primitives::Method;
 
@@ -23,14 +25,7 @@ use counting_alloc::{ALLOCS, COUNTING};
 /// A 19-D observation, 6-D action actor with small deterministic weights (the policy's output
 /// stays well inside the squashing range, so the plug is steered, not thrown about).
 fn actor(version: u64) -> PolicyWeights {
-    let arch = PolicyArchitecture {
-        obs_dim: 19,
-        act_dim: 6,
-        hidden: vec![256, 256],
-        activation: Activation::Relu,
-        action_low: vec![-1.0; 6],
-        action_high: vec![1.0; 6],
-    };
+    let arch = PolicyArchitecture::unit_range(19, 6, &[256, 256], Activation::Relu);
     PolicyWeights::from_fn(version, 0, arch, |_, i| ((i * 7919) % 101) as f32 / 5000.0 - 0.01)
 }
 
@@ -40,11 +35,17 @@ fn insertion_episodes_allocate_nothing_per_step() {
     let primitive = build(Method::EuKgrl, &params, params.reference().unwrap()).unwrap();
     let sim = InsertionSim::new(InsertionParams::default(), 3).unwrap();
     let cycle = R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect();
-    let task = InsertionTask::new(sim, InsertionRules::default(), thesis_target(), EstimateSchedule::Cycle(cycle))
-        .unwrap();
+    let task =
+        InsertionTask::new(sim, InsertionRules::default(), thesis_target(), EstimateSchedule::Cycle(cycle))
+            .unwrap();
     let queue = Arc::new(ArrayQueue::new(8192));
     let mailbox = WeightMailbox::default();
-    let cfg = LoopConfig { mode: ActMode::Stochastic, rate: Rate::AsFastAsPossible, weight_staleness: None, seed: 4 };
+    let cfg = LoopConfig {
+        mode: ActMode::Stochastic,
+        rate: Rate::AsFastAsPossible,
+        weight_staleness: None,
+        seed: 4,
+    };
     let mut lp = ControlLoop::new(task, primitive, cfg, queue.clone(), mailbox.clone());
     mailbox.post(actor(1));
     assert_eq!(lp.swap_weights(), Some(Ok(1)));

@@ -13,14 +13,7 @@ use kgrl_protocol::*;
 use zenoh::Wait;
 
 fn weights(version: u64) -> PolicyWeights {
-    let arch = PolicyArchitecture {
-        obs_dim: 2,
-        act_dim: 2,
-        hidden: vec![8],
-        activation: Activation::Relu,
-        action_low: vec![-1.0; 2],
-        action_high: vec![1.0; 2],
-    };
+    let arch = PolicyArchitecture::unit_range(2, 2, &[8], Activation::Relu);
     PolicyWeights::from_fn(version, 8 * version, arch, |_, i| (i % 5) as f32 * 0.01)
 }
 

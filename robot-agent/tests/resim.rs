@@ -26,14 +26,7 @@ const EPISODES: u64 = 5;
 const FALLBACK_EPISODE: u64 = 3;
 
 fn actor(version: u64) -> PolicyWeights {
-    let arch = PolicyArchitecture {
-        obs_dim: 2,
-        act_dim: 2,
-        hidden: vec![16, 16],
-        activation: Activation::Tanh,
-        action_low: vec![-1.0; 2],
-        action_high: vec![1.0; 2],
-    };
+    let arch = PolicyArchitecture::unit_range(2, 2, &[16, 16], Activation::Tanh);
     PolicyWeights::from_fn(version, 10 * version, arch, |t, i| {
         (((t * 31 + i * 7919 + version as usize * 104_729) % 1009) as f32 / 1009.0 - 0.5) * 1.5
     })

@@ -235,14 +235,7 @@ fn stale_weights_fall_back_to_the_null_space_action_between_episodes() {
         seed: 5,
     };
     let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), mailbox.clone());
-    let arch = PolicyArchitecture {
-        obs_dim: 2,
-        act_dim: 2,
-        hidden: vec![16, 16],
-        activation: Activation::Relu,
-        action_low: vec![-1.0; 2],
-        action_high: vec![1.0; 2],
-    };
+    let arch = PolicyArchitecture::unit_range(2, 2, &[16, 16], Activation::Relu);
     // A policy whose mean is far from zero (tensor 5 = mean.bias), so its episodes visibly leave
     // the null trajectory.
     mailbox.post(PolicyWeights::from_fn(

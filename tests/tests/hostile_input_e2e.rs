@@ -172,14 +172,7 @@ fn every_bad_message_is_refused_and_counted_and_both_processes_train_on() {
     }
 
     // ---- at the agent: weights and its ack key -------------------------------------------------
-    let arch = PolicyArchitecture {
-        obs_dim: 2,
-        act_dim: 2,
-        hidden: vec![32, 32],
-        activation: Activation::Relu,
-        action_low: vec![-1.0; 2],
-        action_high: vec![1.0; 2],
-    };
+    let arch = PolicyArchitecture::unit_range(2, 2, &[32, 32], Activation::Relu);
     let mut nan_weights = PolicyWeights::from_fn(999, 1, arch.clone(), |_, i| i as f32 * 1e-3);
     nan_weights.tensors[0].data[3] = f32::NAN;
     let mut short = PolicyWeights::from_fn(998, 1, arch, |_, _| 0.01);

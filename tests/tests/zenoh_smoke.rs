@@ -7,14 +7,7 @@ use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
 use kgrl_protocol::*;
 
 fn weights(version: u64) -> Envelope {
-    let arch = PolicyArchitecture {
-        obs_dim: 2,
-        act_dim: 2,
-        hidden: vec![3],
-        activation: Activation::Relu,
-        action_low: vec![-1.0; 2],
-        action_high: vec![1.0; 2],
-    };
+    let arch = PolicyArchitecture::unit_range(2, 2, &[3], Activation::Relu);
     let w = PolicyWeights::from_fn(version, 8 * version, arch, |_, i| i as f32 * 0.1);
     Envelope::new(Header::new("learner", version), Body::PolicyWeights(w))
 }

@@ -864,7 +864,11 @@ mod tests {
         };
         let mut t = Trainer::new(args, Arc::new(Shared::default()), out_tx, weights, snapshot).unwrap();
         // The file is replaced (a new inode) whenever it is written.
-        let inode = || std::os::unix::fs::MetadataExt::ino(&std::fs::metadata(published_version_path(dir.path())).unwrap());
+        let inode = || {
+            std::os::unix::fs::MetadataExt::ino(
+                &std::fs::metadata(published_version_path(dir.path())).unwrap(),
+            )
+        };
         t.publish();
         // Version 1 went out: the bound covers it and the next VERSIONS_RESERVED − 1 ahead.
         assert_eq!(read_published_version(dir.path()).unwrap(), Some(VERSIONS_RESERVED));
