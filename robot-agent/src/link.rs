@@ -687,17 +687,24 @@ fn run(
     loop_counters: Arc<LoopCounters>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<()> {
+    let tkey = cfg.keys.agent_transitions(&cfg.agent_id)?;
     // Transitions are a reliable stream (acked, resent): their puts wait for room in Zenoh's
     // transmit queue rather than drop (`CongestionControl::Drop`, Zenoh's default, drops after
     // 1 ms, and every drop costs a resend of all that follows it). This thread is not the
     // control thread: while it waits, steps queue up behind it (bounded; a fixed-rate control
     // loop counts what does not fit as `dropped`). A link that stays blocked is closed by Zenoh
     // after its `wait_before_close` (5 s by default), and the resend buffer takes over.
-    let transitions = session
-        .declare_publisher(cfg.keys.agent_transitions(&cfg.agent_id)?)
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(anyhow::Error::msg)?;
+    // `Session::put`, not a declared publisher: with agents as clients of the TLS router with
+    // access control (tests/tests/fault_e2e.rs), a declared publisher's puts never reached the
+    // learner while `Session::put`'s did (a client publisher sends only to subscribers its
+    // router has declared to it; which rule withheld that declaration was not traced).
+    let put_transitions = |bytes: Vec<u8>| {
+        session
+            .put(&tkey, bytes)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(anyhow::Error::msg)
+    };
     let ekey = cfg.keys.agent_episodes(&cfg.agent_id)?;
     let skey = cfg.keys.agent_state(&cfg.agent_id)?;
     let status_key = cfg.keys.agent_status(&cfg.agent_id)?;
@@ -757,10 +764,7 @@ fn run(
                 kept.push_back(t.clone());
             }
             let batch = TransitionBatch { oldest_kept: oldest_kept(&kept, &batch), ..batch };
-            transitions
-                .put(encode(&envelope(Body::TransitionBatch(batch.clone())))?)
-                .wait()
-                .map_err(anyhow::Error::msg)?;
+            put_transitions(encode(&envelope(Body::TransitionBatch(batch.clone())))?)?;
             counters.published.fetch_add(batch.transitions.len() as u64, Ordering::Relaxed);
         }
         // Forget what the learner has checkpointed; resend from its `next_expected` when acks
@@ -789,10 +793,7 @@ fn run(
                     act_dim: dims.1,
                     transitions: chunk.to_vec(),
                 };
-                transitions
-                    .put(encode(&envelope(Body::TransitionBatch(batch)))?)
-                    .wait()
-                    .map_err(anyhow::Error::msg)?;
+                put_transitions(encode(&envelope(Body::TransitionBatch(batch)))?)?;
                 counters.resent.fetch_add(chunk.len() as u64, Ordering::Relaxed);
             }
             last_progress = (Instant::now(), acked);
