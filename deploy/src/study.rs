@@ -335,8 +335,9 @@ pub fn machine() -> String {
 }
 
 /// Reads every run of `methods × seeds` under `out`, writes the figures, returns the summary
-/// (also the on-disk `summary.json` when called by `kgrl plot`). Missing runs are skipped with a
-/// warning; a study without any run is an error.
+/// (also the on-disk `summary.json` when called by `kgrl plot`). Missing runs, and runs whose
+/// `run.json` says they were interrupted, are skipped with a warning; a study without any run is
+/// an error.
 pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Result<Summary> {
     let mut rows_by_method: StudyRows = Vec::new();
     let mut summary = Summary {
@@ -371,6 +372,10 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
             let csv = dir.join("episodes.csv");
             if !csv.is_file() {
                 tracing::warn!("no {}; skipped", csv.display());
+                continue;
+            }
+            if RunJson::read(&dir).is_some_and(|j| j.interrupted) {
+                tracing::warn!(dir = %dir.display(), "interrupted run (stopped before its last episode); skipped");
                 continue;
             }
             let rows: Vec<EpisodeRow> =
@@ -525,6 +530,48 @@ mod tests {
         // What was recorded survives in the folder set aside.
         let kept = method_dir.join(&aside[0]).join("episodes.csv");
         assert_eq!(std::fs::read_to_string(kept).unwrap(), "recorded");
+    }
+
+    #[test]
+    fn the_summary_leaves_interrupted_runs_out() {
+        let out = tempfile::tempdir().unwrap();
+        let committed =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/sim-study-reduced/scene.json");
+        std::fs::copy(committed, out.path().join("scene.json")).unwrap();
+        for (seed, interrupted) in [(0, false), (1, true)] {
+            let run = spec(out.path(), Method::Kgrl, seed, 3);
+            write_run_json(&run, 3, interrupted);
+            let mut csv = crate::record::EpisodeCsv::create(&run.out_dir.join("episodes.csv")).unwrap();
+            for e in 0..3 {
+                csv.append(&crate::record::EpisodeRow {
+                    episode: e,
+                    agent_id: "a0".into(),
+                    episode_return: 10.0,
+                    success: true,
+                    action_cost: -0.1,
+                    obstacle_cost: 0.0,
+                    terminal_reward: 200.0,
+                    length: 300,
+                    truncated: false,
+                    goal_x: 0.4,
+                    goal_y: 0.8,
+                    policy_version: e,
+                    restricted_zone_entries: 0,
+                    force_cost: 0.0,
+                    estimate_x: 0.4,
+                    estimate_y: 0.8,
+                    estimate_z: 0.0,
+                    goal_z: 0.0,
+                })
+                .unwrap();
+            }
+        }
+        match summarize(out.path(), &[Method::Kgrl], &[0, 1]) {
+            Ok(s) => assert_eq!(s.methods["kgrl"].seed_list, vec![0], "the interrupted seed 1 is left out"),
+            // Plots need a font; which runs are summarised is what this test is about.
+            Err(e) if format!("{e:#}").contains("font") => {}
+            Err(e) => panic!("{e:#}"),
+        }
     }
 
     #[test]
