@@ -641,7 +641,7 @@ impl Trainer {
         // Tighten the bound on published versions to the newest one handed out: a clean stop
         // (or a crash right after this checkpoint) resumes without a jump in versions.
         let newest = self.learner.counters.policy_version;
-        if self.versions_reserved > newest || self.versions_reserved == 0 {
+        if self.versions_reserved != newest {
             let mark = published_version_path(&self.ckpt.dir);
             write_atomic(&mark, newest.to_string().as_bytes())
                 .with_context(|| format!("writing {}", mark.display()))?;
