@@ -76,7 +76,8 @@ pub enum FleetMode {
 }
 
 impl FleetMode {
-    fn name(self) -> &'static str {
+    /// The name `--modes` and `fleet.json` use.
+    pub fn name(self) -> &'static str {
         match self {
             FleetMode::Saturated => "saturated",
             FleetMode::Ingest => "ingest",

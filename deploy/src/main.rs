@@ -741,7 +741,7 @@ fn main() -> anyhow::Result<()> {
                 println!(
                     "{:>6} {:>10} {:>14.0} {:>10.0} {:>10.1} {:>12} {:>12} {:>10}",
                     p.agents,
-                    serde_json::to_value(p.mode)?.as_str().unwrap_or("?"),
+                    p.mode.name(),
                     p.transitions_per_s,
                     p.transitions_sent_per_s,
                     p.updates_per_s,
