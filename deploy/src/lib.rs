@@ -28,6 +28,7 @@ pub mod ros2;
 pub mod run;
 pub mod session;
 pub mod signals;
+pub mod stack_bench;
 pub mod stats;
 pub mod study;
 

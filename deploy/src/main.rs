@@ -175,6 +175,40 @@ enum BenchCmd {
         #[arg(long)]
         bin_dir: Option<PathBuf>,
     },
+    /// One (method, seed) training run done by this system (`kgrl run`: learner and agent
+    /// processes over Zenoh) and then by the thesis's kind of Python stack (sb3-contrib TQC plus
+    /// a NumPy primitive step, `deploy/benches/sb3_sim2d.py`), one after the other on this
+    /// machine: both wall clocks and their ratio. Run it from the repository root.
+    Stack {
+        /// kgrl | eu-kgrl
+        #[arg(long, default_value = "eu-kgrl")]
+        method: Method,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 250)]
+        episodes: u64,
+        /// libtorch threads of this system's learner.
+        #[arg(long, default_value_t = 1)]
+        learner_threads: usize,
+        /// PyTorch threads of the Python stack (default: every core, PyTorch's own default).
+        #[arg(long)]
+        python_threads: Option<usize>,
+        /// The Python with torch and sb3-contrib (sb3-contrib and gymnasium are pip-installed
+        /// into it when missing).
+        #[arg(long, default_value = ".venv/bin/python")]
+        python: PathBuf,
+        /// The Python side alone (checks the peer; no ratio).
+        #[arg(long)]
+        python_only: bool,
+        /// The figures (JSON).
+        #[arg(long, default_value = "results/bench/stack.json")]
+        out: PathBuf,
+        /// Both runs' folders and the case file (default: a folder under /tmp).
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -751,6 +785,71 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             println!("figures in {} (runs' logs in {})", out.display(), work_dir.display());
+        }
+        Cmd::Bench {
+            which:
+                BenchCmd::Stack {
+                    method,
+                    seed,
+                    episodes,
+                    learner_threads,
+                    python_threads,
+                    python,
+                    python_only,
+                    out,
+                    work_dir,
+                    bin_dir,
+                },
+        } => {
+            use kgrl_deploy::stack_bench::{run_stack_bench, StackBenchSpec};
+            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            let work_dir = match work_dir {
+                Some(d) => d,
+                None => std::env::temp_dir().join(format!("kgrl-stack-bench-{}", std::process::id())),
+            };
+            let spec = StackBenchSpec {
+                method,
+                seed,
+                episodes,
+                learner_threads: learner_threads.max(1),
+                python_threads: python_threads.unwrap_or(cores).max(1),
+                python,
+                peer_script: PathBuf::from("deploy/benches/sb3_sim2d.py"),
+                work_dir: work_dir.clone(),
+                python_only,
+                command: command_line(),
+            };
+            let bins = Binaries::locate(bin_dir.as_deref())?;
+            let report = run_stack_bench(&spec, &bins, stop_on_signal()?)?;
+            if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+            }
+            std::fs::write(&out, serde_json::to_vec_pretty(&report)?)
+                .with_context(|| format!("writing {}", out.display()))?;
+            let side = |name: &str, s: &kgrl_deploy::stack_bench::StackSide| {
+                println!(
+                    "{name:<8} {:>10.1} s  {:>4} episodes  {:>7} transitions  {:>7} gradient steps  success {:.2} (last 50: {:.2})  {} thread(s)",
+                    s.wall_clock_s,
+                    s.episodes,
+                    s.transitions,
+                    s.gradient_steps.map_or("-".into(), |g| g.to_string()),
+                    s.success_mean,
+                    s.final50_success,
+                    s.threads
+                );
+            };
+            if let Some(r) = &report.rust {
+                side("kgrl", r);
+            }
+            side("python", &report.python);
+            if let Some(r) = report.ratio {
+                println!("ratio (Python / kgrl wall clock): {r:.2}");
+            }
+            if let Some(r) = report.ratio_per_gradient_step {
+                println!("ratio per gradient step: {r:.2}");
+            }
+            println!("figures in {} (runs in {})", out.display(), work_dir.display());
         }
         Cmd::Plot { dir, methods, seeds } => {
             let seeds: Vec<u64> = (0..seeds).collect();

@@ -303,7 +303,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             EstimateSchedule::Cycle(R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect())
         }
     };
-    let method = crate::primitive_method(args.method);
+    let method = kgrl_robot_agent::resim::primitive_method(args.method);
     let primitive = build(method, &params, params.reference()?)
         .context("building the insertion primitive (is Σ_E positive definite?)")?;
     let rules = InsertionRules::default();

@@ -361,6 +361,25 @@ enum Sim2dCommand {
     /// Print the scene as JSON (walls, obstacle, restricted zone, μ_g, Σ_g, success radius) plus
     /// the primitive's EU-KGRL switch index `t_s`, for plots.
     Geometry,
+    /// Write one (method, seed) run as a case file for the Python peer of `kgrl bench stack`
+    /// (`deploy/benches/sb3_sim2d.py`): the primitive's reference, covariances and constraints,
+    /// the start, the seeded goals, the scene and rules, and Rust outputs to check against.
+    Case {
+        /// kgrl | eu-kgrl
+        #[arg(long, default_value = "eu-kgrl")]
+        method: kgrl_protocol::Method,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Goals to write (one per episode).
+        #[arg(long, default_value_t = 250)]
+        episodes: usize,
+        /// Fidelity samples (primitive outputs for random ζ the peer must reproduce).
+        #[arg(long, default_value_t = 200)]
+        check_steps: usize,
+        /// Output JSON file.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -586,7 +605,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         params.sigma_e = Some(sigma_e);
     }
     let geometry = Sim2dGeometry::default();
-    let method = primitive_method(args.method);
+    let method = kgrl_robot_agent::resim::primitive_method(args.method);
     let primitive = build(method, &params, &geometry, reference(&params)?).context(
         "building the primitive (with a live Σ_E: is the estimate's x-y covariance positive definite?)",
     )?;
@@ -701,18 +720,6 @@ fn link_config(
         start_running: !args.wait_for_start,
         run_config: None,
         also_rejected: None,
-    }
-}
-
-/// The primitive's variant of a protocol method.
-fn primitive_method(m: kgrl_protocol::Method) -> kgrl_robot_agent::primitives::Method {
-    use kgrl_robot_agent::primitives::Method as PMethod;
-    match m {
-        kgrl_protocol::Method::Kgrl => PMethod::Kgrl,
-        kgrl_protocol::Method::EuKgrl => PMethod::EuKgrl,
-        kgrl_protocol::Method::EuKgrlCorrected => PMethod::EuKgrlCorrected,
-        kgrl_protocol::Method::Residual => PMethod::Residual,
-        kgrl_protocol::Method::ResidualConstrained => PMethod::ResidualConstrained,
     }
 }
 
@@ -1036,6 +1043,18 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&v)?);
         }
         Command::Insertion { command } => insertion_cli::insertion(command)?,
+        Command::Sim2d { command: Sim2dCommand::Case { method, seed, episodes, check_steps, out } } => {
+            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            let case = kgrl_robot_agent::sim2d::peer_case::peer_case(
+                kgrl_robot_agent::resim::primitive_method(method),
+                seed,
+                episodes,
+                check_steps,
+            )?;
+            std::fs::write(&out, serde_json::to_vec(&case)?)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("{}", out.display());
+        }
         Command::Sim2d { command: Sim2dCommand::Demos { out } } => {
             let paths = kgrl_robot_agent::sim2d::demos::write_demos(&out)
                 .with_context(|| format!("writing demonstrations to {}", out.display()))?;

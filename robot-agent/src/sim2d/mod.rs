@@ -3,6 +3,7 @@
 
 pub mod demos;
 pub mod geometry;
+pub mod peer_case;
 pub mod sim;
 
 pub use geometry::{RestrictedZone, Sim2dGeometry, Wall};
