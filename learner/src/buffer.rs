@@ -137,8 +137,32 @@ impl ReplayBuffer {
 
     /// `batch_size` slots drawn uniformly with replacement.
     pub fn sample(&self, rng: &mut ChaCha8Rng, batch_size: usize) -> Batch {
-        assert!(!self.is_empty(), "sampling from an empty replay buffer");
-        let idx: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..self.len)).collect();
+        self.sample_excluding_newest(rng, batch_size, 0)
+    }
+
+    /// `batch_size` slots drawn uniformly with replacement from all but the `newest` most
+    /// recently pushed transitions (those a schedule has not reached yet). The same draws as
+    /// [`ReplayBuffer::sample`] when `newest` is 0.
+    pub fn sample_excluding_newest(&self, rng: &mut ChaCha8Rng, batch_size: usize, newest: usize) -> Batch {
+        assert!(
+            self.len > newest,
+            "sampling from {} of {} stored transitions",
+            self.len.saturating_sub(newest),
+            self.len
+        );
+        let n = self.len - newest;
+        // Slots in age order start at 0 until the ring is full, then at `pos` (the oldest).
+        let oldest = if self.len < self.capacity { 0 } else { self.pos };
+        let idx: Vec<usize> = (0..batch_size)
+            .map(|_| {
+                let j = rng.random_range(0..n);
+                if newest == 0 {
+                    j
+                } else {
+                    (oldest + j) % self.capacity
+                }
+            })
+            .collect();
         self.gather(&idx)
     }
 }

@@ -98,13 +98,17 @@ impl Learner {
         }
     }
 
-    /// One gradient step on a freshly sampled minibatch.
+    /// One gradient step on a minibatch sampled from the whole buffer.
     pub fn train_step(&mut self) -> UpdateStats {
-        let batch = self.buffer.sample(&mut self.rng, self.cfg.batch_size).to_device(
-            self.spec.obs_dim,
-            self.spec.act_dim,
-            self.tqc.device,
-        );
+        self.train_step_excluding_newest(0)
+    }
+
+    /// One gradient step on a minibatch sampled from all but the `newest` transitions.
+    fn train_step_excluding_newest(&mut self, newest: usize) -> UpdateStats {
+        let batch = self
+            .buffer
+            .sample_excluding_newest(&mut self.rng, self.cfg.batch_size, newest)
+            .to_device(self.spec.obs_dim, self.spec.act_dim, self.tqc.device);
         let noise = self.tqc.sample_noise(&mut self.rng, self.cfg.batch_size);
         let stats = self.tqc.update(&batch, &noise);
         self.counters.updates += 1;
@@ -113,12 +117,17 @@ impl Learner {
     }
 
     /// Run the gradient steps the scheduler says are owed (at most `max`); returns how many ran
-    /// and the stats of the last one.
+    /// and the stats of the last one. Each step samples only the transitions sb3 had collected
+    /// when it ran that step ([`UpdateScheduler::visible_for_next_step`]): transitions that
+    /// arrived in the same batch but belong to later rollouts are left out, so a one-agent run is
+    /// the same whatever the network's timing.
     pub fn train_owed(&mut self, max: Option<u64>) -> (u64, Option<UpdateStats>) {
         let n = self.scheduler.owed().min(max.unwrap_or(u64::MAX));
         let mut last = None;
         for _ in 0..n {
-            last = Some(self.train_step());
+            let ahead = self.scheduler.ingested.saturating_sub(self.scheduler.visible_for_next_step());
+            let newest = usize::try_from(ahead).unwrap_or(usize::MAX).min(self.buffer.len.saturating_sub(1));
+            last = Some(self.train_step_excluding_newest(newest));
         }
         (n, last)
     }

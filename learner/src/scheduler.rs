@@ -64,6 +64,20 @@ impl UpdateScheduler {
         self.ingested < self.learning_starts
     }
 
+    /// Transitions sb3 had collected when it ran the next gradient step (the `done + forgiven`-th,
+    /// 0-based): the end of the rollout that earned it, at most `ingested`. An agent-fed service
+    /// ingests in batches, so the buffer may already hold transitions of later rollouts; the
+    /// step must not sample them (it would see data sb3 had not collected yet, and what it saw
+    /// would depend on network timing).
+    pub fn visible_for_next_step(&self) -> u64 {
+        let per = self.per_rollout();
+        if per == 0 {
+            return self.ingested;
+        }
+        let rollout = self.learning_starts / self.train_freq + 1 + (self.done + self.forgiven) / per;
+        (rollout * self.train_freq).min(self.ingested)
+    }
+
     pub fn on_ingest(&mut self, n: u64) {
         self.ingested += n;
     }

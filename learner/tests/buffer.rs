@@ -72,3 +72,22 @@ fn seeded_uniform_sampling() {
         assert!((s1.actions[k] * 1000.0 - s1.rewards[k]).abs() < 1e-3);
     }
 }
+
+#[test]
+fn sampling_can_leave_out_the_newest_transitions() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    // Not yet full: 7 stored, the newest 3 left out → transitions 0..=3 only.
+    let mut b = ReplayBuffer::new(10, 2, 1);
+    (0..7).for_each(|i| b.push(&tr(i, false, false)));
+    let s = b.sample_excluding_newest(&mut rng, 500, 3);
+    assert!(s.rewards.iter().all(|&r| r < 40.0), "{:?}", s.rewards);
+    assert!(s.rewards.contains(&0.0) && s.rewards.contains(&30.0), "every allowed slot is drawn");
+    // Wrapped: slots hold 5..=14, the newest 4 left out → transitions 5..=10 only.
+    (7..15).for_each(|i| b.push(&tr(i, false, false)));
+    let s = b.sample_excluding_newest(&mut rng, 500, 4);
+    assert!(s.rewards.iter().all(|&r| (50.0..=100.0).contains(&r)), "{:?}", s.rewards);
+    assert!(s.rewards.contains(&50.0) && s.rewards.contains(&100.0));
+    // Leaving out none draws exactly what `sample` draws.
+    let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(5), ChaCha8Rng::seed_from_u64(5));
+    assert_eq!(b.sample(&mut r1, 64), b.sample_excluding_newest(&mut r2, 64, 0));
+}

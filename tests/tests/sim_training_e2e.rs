@@ -1,6 +1,6 @@
 //! The main job end to end: `kgrl run` starts a real learner and a real robot agent as separate
 //! processes over a real Zenoh session on loopback, trains a few episodes, and writes the run's
-//! CSV, summary and figures. A second run with the same seed must sample the same goals.
+//! CSV, summary and figures. A second run with the same seed must run the same episodes.
 //!
 //! Needs the workspace binaries (`kgrl`, `learner`, `robot-agent`) in the target folder, which
 //! `cargo test --workspace` builds.
@@ -99,13 +99,18 @@ fn a_short_training_flows_through_the_real_processes() {
         assert!(text.contains(entity), "{entity} missing from the recording");
     }
 
-    // Same seed, same goals (a fresh learner and agent); another seed, other goals.
+    // Same seed, same goals (a fresh learner and agent) and, one agent in lockstep, the same
+    // episodes: every gradient step samples only what sb3 had collected when it ran, so network
+    // timing changes nothing (returns, lengths and policy versions are equal to the last bit).
     let again = tmp.path().join("again");
     kgrl_run(&again, &settings, 3, 2);
     let rows2 = csv(&again.join("eu-kgrl").join("seed-3").join("episodes.csv"));
+    assert_eq!(rows2.len(), 2);
     for (a, b) in rows.iter().zip(&rows2) {
         assert_eq!((&a[9], &a[10]), (&b[9], &b[10]), "goal of episode {}", a[0]);
+        assert_eq!(a, b, "episode {} of the same seed differs", a[0]);
     }
+    assert!(rows2[1][11].parse::<u64>().unwrap() > 0, "the second episode ran on trained weights");
     let other = tmp.path().join("other");
     kgrl_run(&other, &settings, 4, 1);
     let rows3 = csv(&other.join("eu-kgrl").join("seed-4").join("episodes.csv"));
