@@ -180,13 +180,9 @@ enum BenchCmd {
     /// a NumPy primitive step, `deploy/benches/sb3_sim2d.py`), one after the other on this
     /// machine: both wall clocks and their ratio. Run it from the repository root.
     Stack {
-        /// kgrl | eu-kgrl
-        #[arg(long, default_value = "eu-kgrl")]
-        method: Method,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 250)]
-        episodes: u64,
+        /// `--method` is kgrl or eu-kgrl (the methods with a NumPy peer).
+        #[command(flatten)]
+        run: OneRun,
         /// libtorch threads of this system's learner.
         #[arg(long, default_value_t = 1)]
         learner_threads: usize,
@@ -377,14 +373,21 @@ struct Common {
     agent_args: Vec<String>,
 }
 
+/// One (method, seed) training run.
 #[derive(Args)]
-struct RunArgs {
+struct OneRun {
     #[arg(long, default_value = "eu-kgrl")]
     method: Method,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long, default_value_t = 250)]
     episodes: u64,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    #[command(flatten)]
+    run: OneRun,
     /// Output folder (a one-run study: <out>/<method>/seed-<seed>/…, summary.json, figures).
     #[arg(long, default_value = "runs/main")]
     out: PathBuf,
@@ -609,9 +612,10 @@ fn main() -> anyhow::Result<()> {
     kgrl_deploy::signals::init_logging("info,zenoh=error");
     match Cli::parse().command {
         Cmd::Run(a) => {
-            anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
+            let OneRun { method, seed, episodes } = a.run;
+            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             let options = StudyOptions { rerun: !a.no_recording, mcap: !a.no_mcap, resume: false };
-            study(a.common, vec![a.method], vec![a.seed], a.episodes, 1, a.out, options)?;
+            study(a.common, vec![method], vec![seed], episodes, 1, a.out, options)?;
         }
         Cmd::Experiment { which: Experiment::Insertion(a) } => {
             use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
@@ -789,9 +793,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Bench {
             which:
                 BenchCmd::Stack {
-                    method,
-                    seed,
-                    episodes,
+                    run: OneRun { method, seed, episodes },
                     learner_threads,
                     python_threads,
                     python,
