@@ -141,8 +141,7 @@ impl ReplayBuffer {
     }
 
     /// `batch_size` slots drawn uniformly with replacement from all but the `newest` most
-    /// recently pushed transitions (those a schedule has not reached yet). The same draws as
-    /// [`ReplayBuffer::sample`] when `newest` is 0.
+    /// recently pushed transitions (those a schedule has not reached yet).
     pub fn sample_excluding_newest(&self, rng: &mut ChaCha8Rng, batch_size: usize, newest: usize) -> Batch {
         assert!(
             self.len > newest,
@@ -153,16 +152,8 @@ impl ReplayBuffer {
         let n = self.len - newest;
         // Slots in age order start at 0 until the ring is full, then at `pos` (the oldest).
         let oldest = if self.len < self.capacity { 0 } else { self.pos };
-        let idx: Vec<usize> = (0..batch_size)
-            .map(|_| {
-                let j = rng.random_range(0..n);
-                if newest == 0 {
-                    j
-                } else {
-                    (oldest + j) % self.capacity
-                }
-            })
-            .collect();
+        let idx: Vec<usize> =
+            (0..batch_size).map(|_| (oldest + rng.random_range(0..n)) % self.capacity).collect();
         self.gather(&idx)
     }
 }

@@ -87,7 +87,7 @@ fn sampling_can_leave_out_the_newest_transitions() {
     let s = b.sample_excluding_newest(&mut rng, 500, 4);
     assert!(s.rewards.iter().all(|&r| (50.0..=100.0).contains(&r)), "{:?}", s.rewards);
     assert!(s.rewards.contains(&50.0) && s.rewards.contains(&100.0));
-    // Leaving out none draws exactly what `sample` draws.
-    let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(5), ChaCha8Rng::seed_from_u64(5));
-    assert_eq!(b.sample(&mut r1, 64), b.sample_excluding_newest(&mut r2, 64, 0));
+    // Leaving out none draws from every slot of the full ring.
+    let s = b.sample_excluding_newest(&mut rng, 500, 0);
+    assert!(s.rewards.contains(&50.0) && s.rewards.contains(&140.0), "{:?}", s.rewards);
 }

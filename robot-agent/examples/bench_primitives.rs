@@ -79,13 +79,8 @@ fn main() -> anyhow::Result<()> {
                 .iter()
                 .map(|m| (0..o).map(|i| (0..o).map(|j| m[(i, j)]).collect()).collect())
                 .collect();
-            let cons: Vec<Vec<(Vec<f64>, f64)>> = (1..=N)
-                .map(|i| {
-                    (cfg.constraints.offset(i)..cfg.constraints.offset(i + 1))
-                        .map(|k| (cfg.constraints.g_row(k).to_vec(), cfg.constraints.c(k)))
-                        .collect()
-                })
-                .collect();
+            let cons: Vec<Vec<(Vec<f64>, f64)>> =
+                (1..=N).map(|i| cfg.constraints.rows(i).map(|(g, c)| (g.to_vec(), c)).collect()).collect();
             let case = json!({
                 "s": r.s, "mu": (0..N).map(|i| r.mu.row(i).iter().copied().collect::<Vec<f64>>()).collect::<Vec<_>>(),
                 "sigma_lc": sig_lc, "lambda": cfg.lambda, "beta": cfg.beta, "h": h,

@@ -18,8 +18,8 @@
 //! * publishes every `state_every`-th step as an [`AgentState`] on `<prefix>/agent/<id>/state`
 //!   (for viewers and the experiment runner's exploration plots);
 //! * publishes an [`AgentStatus`] every `status_every` (and once more, with the final counters,
-//!   when it stops) on `<prefix>/agent/<id>/status`, with the learner link state taken from the learner's Zenoh liveliness token (`<prefix>/learner/alive`),
-//!   not from TCP;
+//!   when it stops) on `<prefix>/agent/<id>/status`, with the learner link state taken from the
+//!   learner's Zenoh liveliness token (`<prefix>/learner/alive`), not from TCP;
 //! * puts the agent's [`AgentRunConfig`] once at start on `<prefix>/agent/<id>/config` (what a
 //!   re-simulation of the run needs, [`crate::resim`]);
 //! * answers queries on `<prefix>/agent/<id>/primitive` with the agent's [`PrimitiveSummary`]
@@ -814,28 +814,22 @@ fn run(
                     .map_err(anyhow::Error::msg)?;
             }
         }
-        if status_clock.due(cfg.status_every) {
+        // The last round also puts a status, with the final counters, so that a run shorter
+        // than `status_every` still reports (and a watcher sees the counts the agent stopped with).
+        let last_round = stopping && steps.is_empty() && pending.is_empty();
+        if !cfg.status_every.is_zero() && (last_round || status_clock.due(cfg.status_every)) {
             let status = status_clock.status(&cfg, &counters, &loop_counters);
             session
                 .put(&status_key, encode(&envelope(Body::AgentStatus(status)))?)
                 .wait()
                 .map_err(anyhow::Error::msg)?;
         }
-        if stopping && steps.is_empty() && pending.is_empty() {
+        if last_round {
             break;
         }
         if steps.is_empty() {
             std::thread::sleep(Duration::from_millis(1));
         }
-    }
-    // A last status with the final counters, so that a run shorter than `status_every` still
-    // reports (and a watcher sees the counts the agent stopped with).
-    if !cfg.status_every.is_zero() {
-        let status = status_clock.status(&cfg, &counters, &loop_counters);
-        session
-            .put(&status_key, encode(&envelope(Body::AgentStatus(status)))?)
-            .wait()
-            .map_err(anyhow::Error::msg)?;
     }
     session.close().wait().map_err(anyhow::Error::msg)?;
     Ok(())

@@ -120,6 +120,11 @@ impl ConstraintSet {
         self.c[k]
     }
 
+    /// The constraints `(gᵀ, c)` of 1-based index `n` (`gᵀ` of length `O`).
+    pub fn rows(&self, n: usize) -> impl Iterator<Item = (&[f64], f64)> + '_ {
+        (self.offset(n)..self.offset(n + 1)).map(|k| (self.g_row(k), self.c(k)))
+    }
+
     /// `max_f (c_{n,f} − g_{n,f}ᵀ η)` at 1-based index `n` (≤ 0 when met), `None` without
     /// constraints at `n`. `eta`: length `O`.
     pub fn violation(&self, n: usize, eta: &[f64]) -> Option<f64> {

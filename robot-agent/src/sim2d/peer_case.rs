@@ -59,13 +59,8 @@ pub fn peer_case(
         (0..m.nrows()).map(|i| m.row(i).iter().copied().collect()).collect()
     };
     let sigma_lc: Vec<Vec<Vec<f64>>> = primitive.sigma_lc().iter().map(rows).collect();
-    let constraints: Vec<Vec<(Vec<f64>, f64)>> = (1..=n_ref)
-        .map(|i| {
-            (cfg.constraints.offset(i)..cfg.constraints.offset(i + 1))
-                .map(|k| (cfg.constraints.g_row(k).to_vec(), cfg.constraints.c(k)))
-                .collect()
-        })
-        .collect();
+    let constraints: Vec<Vec<(Vec<f64>, f64)>> =
+        (1..=n_ref).map(|i| cfg.constraints.rows(i).map(|(g, c)| (g.to_vec(), c)).collect()).collect();
     let start: Vec<f64> = primitive.null_trajectory().row(0).iter().copied().collect();
     let mut sampler = GoalSampler::new(geometry.mu_g, geometry.sigma_g, seed);
     let goals: Vec<[f64; 2]> = (0..episodes).map(|_| sampler.sample()).collect();
