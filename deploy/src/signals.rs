@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 /// Sets `stop` on the first SIGINT or SIGTERM (a thread with its own single-threaded tokio
 /// runtime waits for them). `on_signal` runs once, just before, e.g. to log what stopping means.
+/// A second SIGINT or SIGTERM ends the process at once (exit status 130), for a stop that hangs.
 pub fn stop_on_signals(
     stop: Arc<AtomicBool>,
     on_signal: impl FnOnce() + Send + 'static,
@@ -22,6 +23,9 @@ pub fn stop_on_signals(
             tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
             on_signal();
             stop.store(true, Ordering::Relaxed);
+            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+            tracing::warn!("second SIGINT / SIGTERM: exiting now, without a clean stop");
+            std::process::exit(130);
         })
     })?;
     Ok(())

@@ -154,6 +154,9 @@ pub struct ControlLoop<T: Task> {
     /// Emergency stop, checked before every step (set from the operator's `EStop`): the episode
     /// ends at once and nothing more is commanded.
     pub estop: Arc<AtomicBool>,
+    /// Checked before every step like `estop` (set on SIGINT / SIGTERM): the episode ends at once,
+    /// truncated, but is not counted as e-stopped.
+    pub interrupt: Arc<AtomicBool>,
 }
 
 impl<T: Task> ControlLoop<T> {
@@ -190,6 +193,7 @@ impl<T: Task> ControlLoop<T> {
             start,
             executed: Vec::with_capacity(horizon + 1),
             estop: Arc::new(AtomicBool::new(false)),
+            interrupt: Arc::new(AtomicBool::new(false)),
         }
     }
 
@@ -269,6 +273,10 @@ impl<T: Task> ControlLoop<T> {
         for n in 1..=horizon {
             if self.estop.load(Ordering::Relaxed) {
                 rec.estopped = true;
+                rec.truncated = true;
+                break;
+            }
+            if self.interrupt.load(Ordering::Relaxed) {
                 rec.truncated = true;
                 break;
             }

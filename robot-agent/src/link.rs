@@ -118,6 +118,10 @@ pub struct OperatorFlags {
     pub stop: AtomicBool,
     /// Emergency stop: the control loop ends the episode at once and commands nothing more.
     pub estop: Arc<AtomicBool>,
+    /// SIGINT / SIGTERM: the control loop ends the episode at once (truncated, like an e-stop but
+    /// not counted as one) and the agent stops as on `Stop` (it sends what is queued, waits for
+    /// the learner's acks and finishes its log).
+    pub interrupt: Arc<AtomicBool>,
     /// `PauseTraining`: the learner does not train, so the agent does not wait for it.
     pub training_paused: AtomicBool,
     pub commands: AtomicU64,
@@ -140,6 +144,7 @@ impl OperatorFlags {
             running: AtomicBool::new(running),
             stop: AtomicBool::new(false),
             estop: Arc::new(AtomicBool::new(false)),
+            interrupt: Arc::new(AtomicBool::new(false)),
             training_paused: AtomicBool::new(false),
             commands: AtomicU64::new(0),
             fault: Mutex::new(None),
@@ -224,13 +229,25 @@ pub enum LearnerSync {
     Paused,
     /// The deadline passed first.
     TimedOut,
+    /// The agent is stopping (the operator's `Stop`, SIGINT / SIGTERM): no next episode to wait for.
+    Stopping,
+}
+
+/// How [`AgentLink::shutdown`] tells the link thread to end.
+#[derive(Debug, Default)]
+struct LinkShutdown {
+    /// Send partial batches at once (set before the wait for the last acks).
+    drain: AtomicBool,
+    /// Send what is left, put the last status and leave.
+    stop: AtomicBool,
 }
 
 /// A running link thread.
 pub struct AgentLink {
     pub counters: Arc<LinkCounters>,
     pub episodes: Arc<ArrayQueue<EpisodeRecord>>,
-    stop: Arc<AtomicBool>,
+    shutdown: Arc<LinkShutdown>,
+    loop_counters: Arc<LoopCounters>,
     handle: Option<JoinHandle<anyhow::Result<()>>>,
 }
 
@@ -248,7 +265,7 @@ impl AgentLink {
             ..LinkCounters::default()
         });
         let episodes = Arc::new(ArrayQueue::new(1024));
-        let stop = Arc::new(AtomicBool::new(false));
+        let shutdown = Arc::new(LinkShutdown::default());
 
         // Weights: subscriber into the mailbox, and one query for whatever is latest.
         let (mb, c) = (mailbox.clone(), counters.clone());
@@ -418,12 +435,12 @@ impl AgentLink {
             });
         }
 
-        let (st, ep, cn) = (stop.clone(), episodes.clone(), counters.clone());
+        let (sd, ep, cn, lc) = (shutdown.clone(), episodes.clone(), counters.clone(), loop_counters.clone());
         let handle = std::thread::Builder::new().name("agent-link".into()).spawn(move || {
             let _keep = (weights_sub, ack_sub, alive_sub, own_token, primitive_queryable, command_subs);
-            run(session, cfg, steps, ep, cn, loop_counters, st)
+            run(session, cfg, steps, ep, cn, lc, sd)
         })?;
-        Ok(Self { counters, episodes, stop, handle: Some(handle) })
+        Ok(Self { counters, episodes, shutdown, loop_counters, handle: Some(handle) })
     }
 
     /// Lockstep with the learner, called between episodes once `sent` transitions have been
@@ -443,6 +460,9 @@ impl AgentLink {
             if !c.learner_alive.load(Ordering::Relaxed) {
                 return LearnerSync::NoLearner;
             }
+            if c.operator.stop.load(Ordering::Relaxed) {
+                return LearnerSync::Stopping;
+            }
             if c.operator.training_paused.load(Ordering::Relaxed) || c.operator.estop.load(Ordering::Relaxed)
             {
                 return LearnerSync::Paused;
@@ -459,14 +479,19 @@ impl AgentLink {
         }
     }
 
-    /// Flushes what is queued, waits up to `grace` for the learner to acknowledge everything,
-    /// closes the session.
+    /// Sends what is queued (a partial batch too: an episode cut by a signal ends without a
+    /// terminal step), waits up to `grace` for the learner to acknowledge everything (not at all
+    /// while no learner's liveliness token is visible: no ack can come), closes the session.
     pub fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
         let deadline = Instant::now() + grace;
-        while self.counters.unacked() > 0 && Instant::now() < deadline {
+        self.shutdown.drain.store(true, Ordering::Relaxed);
+        let (c, lc) = (&self.counters, &self.loop_counters);
+        let produced = || lc.steps.load(Ordering::Relaxed).saturating_sub(lc.dropped.load(Ordering::Relaxed));
+        let outstanding = || c.next_seq.load(Ordering::Relaxed) < produced() || c.unacked() > 0;
+        while outstanding() && c.learner_alive.load(Ordering::Relaxed) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(20));
         }
-        self.stop.store(true, Ordering::Relaxed);
+        self.shutdown.stop.store(true, Ordering::Relaxed);
         match self.handle.take() {
             Some(h) => h.join().map_err(|_| anyhow::anyhow!("link thread panicked"))?,
             None => Ok(()),
@@ -685,7 +710,7 @@ fn run(
     episodes: Arc<ArrayQueue<EpisodeRecord>>,
     counters: Arc<LinkCounters>,
     loop_counters: Arc<LoopCounters>,
-    stop: Arc<AtomicBool>,
+    shutdown: Arc<LinkShutdown>,
 ) -> anyhow::Result<()> {
     let tkey = cfg.keys.agent_transitions(&cfg.agent_id)?;
     // Transitions are a reliable stream (acked, resent): their puts wait for room in Zenoh's
@@ -721,8 +746,8 @@ fn run(
     let mut dims = (0u32, 0u32);
     let mut corrections = Corrections::default();
     loop {
-        let stopping = stop.load(Ordering::Relaxed);
-        let mut flush = false;
+        let stopping = shutdown.stop.load(Ordering::Relaxed);
+        let mut flush = shutdown.drain.load(Ordering::Relaxed);
         while let Some(r) = steps.pop() {
             if cfg.state_every > 0
                 && (r.step % cfg.state_every == 0 || r.step == 1 || r.terminated || r.truncated)

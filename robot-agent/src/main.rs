@@ -795,6 +795,14 @@ fn drive<T: kgrl_robot_agent::task::Task>(
 
     let operator = link.counters.operator.clone();
     control.estop = operator.estop.clone();
+    control.interrupt = operator.interrupt.clone();
+    // SIGINT / SIGTERM: cut the episode short, then stop as on the operator's `Stop`: what is
+    // queued is sent, acknowledged (up to `--ack-grace-s`) and the MCAP log finished.
+    let on_signal = operator.clone();
+    kgrl_deploy::signals::stop_on_signals(operator.interrupt.clone(), move || {
+        tracing::info!("SIGINT / SIGTERM: ending the episode, sending what is queued, then stopping");
+        on_signal.stop.store(true, Ordering::Relaxed);
+    })?;
     let (mut successes, mut sent, mut sync_timeouts, mut done) = (0u64, 0u64, 0u64, 0u64);
     let mut e = 0u64;
     let mut last_estimate_stamp = None;
@@ -807,13 +815,19 @@ fn drive<T: kgrl_robot_agent::task::Task>(
             }
         }
         if operator.stop.load(Ordering::Relaxed) {
-            tracing::info!("stopping on the operator's request after {done} episodes");
+            let why = if operator.interrupt.load(Ordering::Relaxed) {
+                "a signal"
+            } else {
+                "the operator's request"
+            };
+            tracing::info!("stopping on {why} after {done} episodes");
             break;
         }
         if !args.free_running {
             let in_use = control.policy.version();
             match link.wait_for_learner(sent, mailbox, in_use, lockstep_timeout) {
                 LearnerSync::InStep { .. } | LearnerSync::NoLearner | LearnerSync::Paused => {}
+                LearnerSync::Stopping => continue,
                 LearnerSync::TimedOut => {
                     sync_timeouts += 1;
                     tracing::warn!(
@@ -997,8 +1011,9 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     let keys = a.net.key_space()?;
     let session = zenoh::open(a.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
     let _mcap = a.net.start_mcap(&session, &cfg.robot_id)?;
-    // Runs until killed (SIGINT / SIGTERM): a simulated robot has nothing to save.
-    let stop = AtomicBool::new(false);
+    // Runs until SIGINT / SIGTERM, then closes the session and finishes `--mcap`'s log.
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    kgrl_deploy::signals::stop_on_signals(stop.clone(), || tracing::info!("point mass: stopping"))?;
     tracing::info!(
         "point mass `{}` ({} D) at {} Hz: m = {} kg, K = {} N/m, D = {} N·s/m",
         cfg.robot_id,
