@@ -113,6 +113,10 @@ pub struct FleetPoint {
     /// and batches its queue had no room for.
     pub after_gap: u64,
     pub queue_full: u64,
+    /// Samples the agents' own MCAP recorders had no queue room for (whole run, summed; from
+    /// each finished log's `kgrl.recorder` metadata): `transitions_sent_per_s` undercounts by at
+    /// most the transition batches among them. `None` where a log was not finished.
+    pub agent_log_dropped: Option<u64>,
 }
 
 /// `results/bench/fleet.json`.
@@ -294,12 +298,13 @@ fn one_fleet(
     let dt = (t1 - t0).as_secs_f64();
     ensure!(dt > 0.0, "no metrics during the window");
     let mut latencies = Vec::new();
-    let (mut bytes, mut sent) = (0, 0);
+    let (mut bytes, mut sent, mut dropped) = (0, 0, Some(0));
     for i in 0..n {
         let seen = agent_log(&dir.join(format!("a{i}.mcap")), w0, w1)?;
         latencies.extend(seen.weight_latencies_ms);
         bytes = bytes.max(seen.weight_bytes);
         sent += seen.transitions_sent;
+        dropped = dropped.zip(seen.dropped).map(|(a, b)| a + b);
     }
     ensure!(
         mode == FleetMode::Ingest || !latencies.is_empty(),
@@ -331,6 +336,7 @@ fn one_fleet(
             updates: [m0.updates, m1.updates],
             after_gap,
             queue_full,
+            agent_log_dropped: dropped,
         },
         device,
     ))
@@ -362,6 +368,8 @@ struct AgentWindow {
     weight_bytes: usize,
     /// Transitions in the batches it put.
     transitions_sent: u64,
+    /// The recorder's `dropped` count (`None`: the log was not finished).
+    dropped: Option<u64>,
 }
 
 /// Reads an agent's MCAP log (finished, or the `.part` of a killed agent) for the messages
@@ -370,9 +378,10 @@ fn agent_log(mcap: &Path, from_ns: u64, to_ns: u64) -> anyhow::Result<AgentWindo
     let file = LogFile::open(mcap)
         .or_else(|_| LogFile::open(&part_path(mcap)))
         .with_context(|| format!("reading the agent log {}", mcap.display()))?;
-    let mut w = AgentWindow { weight_latencies_ms: Vec::new(), weight_bytes: 0, transitions_sent: 0 };
+    let mut w =
+        AgentWindow { weight_latencies_ms: Vec::new(), weight_bytes: 0, transitions_sent: 0, dropped: None };
     let mut kinds: BTreeMap<&'static str, usize> = BTreeMap::new();
-    file.scan(|m| {
+    let end = file.scan(|m| {
         let Ok(env) = decode(m.data) else { return };
         *kinds.entry(env.body.kind()).or_default() += 1;
         if !(from_ns..=to_ns).contains(&m.log_time) {
@@ -387,7 +396,13 @@ fn agent_log(mcap: &Path, from_ns: u64, to_ns: u64) -> anyhow::Result<AgentWindo
             _ => {}
         }
     });
-    tracing::debug!(log = %mcap.display(), ?kinds, "agent log read");
+    w.dropped = end
+        .metadata
+        .iter()
+        .find(|m| m.name == crate::mcap_log::RECORDER_METADATA)
+        .and_then(|m| m.metadata.get("dropped"))
+        .and_then(|d| d.parse().ok());
+    tracing::debug!(log = %mcap.display(), ?kinds, dropped = ?w.dropped, "agent log read");
     Ok(w)
 }
 

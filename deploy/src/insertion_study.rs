@@ -75,6 +75,29 @@ pub struct InsertionStudySpec {
     pub learner_threads: usize,
     pub command: String,
     pub mcap_log: bool,
+    /// Record every run for the Rerun viewer (`<run>/recording.rrd`, the port drawn from
+    /// [`INSERTION_SCENE_FILE`]).
+    pub rerun_recording: bool,
+}
+
+/// Where a study keeps `robot-agent insertion geometry`'s JSON (`viz --insertion-scene`).
+pub const INSERTION_SCENE_FILE: &str = "insertion-scene.json";
+
+/// `robot-agent insertion geometry`'s JSON text (checked to parse).
+pub fn insertion_scene_from_agent(agent: &Path) -> anyhow::Result<Vec<u8>> {
+    let out = std::process::Command::new(agent)
+        .args(["insertion", "geometry"])
+        .output()
+        .with_context(|| format!("running {} insertion geometry", agent.display()))?;
+    anyhow::ensure!(
+        out.status.success(),
+        "{} insertion geometry failed: {}",
+        agent.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice::<serde_json::Value>(&out.stdout)
+        .context("parsing the JSON printed by `robot-agent insertion geometry`")?;
+    Ok(out.stdout)
 }
 
 /// The label of an error setting (`err-1.5mm`).
@@ -173,6 +196,15 @@ pub fn run_insertion_study(
         Some(p) => std::path::absolute(p).unwrap_or_else(|_| p.clone()),
         None => write("learner-insertion.toml", LEARNER_SETTINGS)?,
     };
+    let rerun_scene = match spec.rerun_recording {
+        true => {
+            let p = std::path::absolute(spec.out.join(INSERTION_SCENE_FILE))?;
+            std::fs::write(&p, insertion_scene_from_agent(&bins.agent)?)
+                .with_context(|| format!("writing {}", p.display()))?;
+            Some(p)
+        }
+        false => None,
+    };
     let started = Instant::now();
     let base = |method: Method, seed: u64, label: Option<&str>| {
         let tag = label.map(|l| format!("/{}", l.replace('.', "p"))).unwrap_or_default();
@@ -187,7 +219,7 @@ pub fn run_insertion_study(
             learner_threads: spec.learner_threads,
             trajectory_episodes: 5,
             learner_start_timeout: Duration::from_secs(120),
-            rerun_scene: None,
+            rerun_scene: rerun_scene.clone(),
             mcap_log: spec.mcap_log,
             demos: vec![],
             adapter: "insertion".into(),

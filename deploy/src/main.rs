@@ -335,6 +335,10 @@ struct InsertionArgs {
     /// Log every run's messages to `<run>/run.mcap`.
     #[arg(long)]
     mcap: bool,
+    /// Record every run for the Rerun viewer (`<run>/recording.rrd`: the port, the plug's path,
+    /// the wrench).
+    #[arg(long)]
+    recording: bool,
     /// The learner's settings (default: the committed deploy/configs/learner-insertion.toml,
     /// copied into the study folder).
     #[arg(long)]
@@ -510,6 +514,7 @@ fn study(
             learner_threads: c.learner_threads.max(1),
             command: command_line(),
             mcap_log: options.mcap,
+            rerun_recording: options.rerun,
         };
         let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
         println!("{}", serde_json::to_string_pretty(&s.methods)?);
@@ -648,6 +653,7 @@ fn main() -> anyhow::Result<()> {
                 learner_threads: a.learner_threads.max(1),
                 command: command_line(),
                 mcap_log: a.mcap,
+                rerun_recording: a.recording,
             };
             let bins = Binaries::locate(a.bin_dir.as_deref())?;
             let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
@@ -764,7 +770,7 @@ fn main() -> anyhow::Result<()> {
             std::fs::write(&out, serde_json::to_vec_pretty(&report)?)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!(
-                "{:>6} {:>10} {:>14} {:>10} {:>10} {:>12} {:>12} {:>10}",
+                "{:>6} {:>10} {:>14} {:>10} {:>10} {:>12} {:>12} {:>10} {:>12}",
                 "agents",
                 "mode",
                 "transitions/s",
@@ -772,12 +778,13 @@ fn main() -> anyhow::Result<()> {
                 "updates/s",
                 "push p50 ms",
                 "push p99 ms",
-                "after gap"
+                "after gap",
+                "log dropped"
             );
             let ms = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
             for p in report.points.iter().chain(&report.ingest_points).chain(&report.paced_points) {
                 println!(
-                    "{:>6} {:>10} {:>14.0} {:>10.0} {:>10.1} {:>12} {:>12} {:>10}",
+                    "{:>6} {:>10} {:>14.0} {:>10.0} {:>10.1} {:>12} {:>12} {:>10} {:>12}",
                     p.agents,
                     p.mode.name(),
                     p.transitions_per_s,
@@ -785,7 +792,8 @@ fn main() -> anyhow::Result<()> {
                     p.updates_per_s,
                     ms(p.weight_push_p50_ms),
                     ms(p.weight_push_p99_ms),
-                    p.after_gap
+                    p.after_gap,
+                    p.agent_log_dropped.map_or("-".to_string(), |d| d.to_string())
                 );
             }
             println!("figures in {} (runs' logs in {})", out.display(), work_dir.display());

@@ -95,8 +95,9 @@ pub struct RunSpec {
     pub trajectory_episodes: u64,
     /// Longest wait for the learner to come up (libtorch start-up).
     pub learner_start_timeout: Duration,
-    /// Record the run for the Rerun viewer (`viz --save <out_dir>/recording.rrd`) with this
-    /// sim2d scene file.
+    /// Record the run for the Rerun viewer (`viz --save <out_dir>/recording.rrd`) with this scene
+    /// file: `robot-agent sim2d geometry`'s (`viz --sim2d-scene`) or, with the insertion adapter,
+    /// `robot-agent insertion geometry`'s (`viz --insertion-scene`).
     #[serde(default)]
     pub rerun_scene: Option<PathBuf>,
     /// Log every message under the run's prefix to `<out_dir>/run.mcap` (the launcher's own
@@ -326,7 +327,7 @@ pub fn run_training(
         let args = vec![
             "--save".to_string(),
             out.join("recording.rrd").display().to_string(),
-            "--sim2d-scene".into(),
+            if spec.adapter == "insertion" { "--insertion-scene" } else { "--sim2d-scene" }.into(),
             scene.display().to_string(),
         ];
         let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, out)?;

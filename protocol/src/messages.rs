@@ -507,7 +507,8 @@ pub struct AgentState {
     pub pose: Vec<f64>,
     /// Commanded pose (primitive output), same layout as `pose`.
     pub commanded_pose: Vec<f64>,
-    /// Wrench `[fx fy fz tx ty tz]` (N, N·m) where the adapter measures one.
+    /// Wrench `[fx fy fz tx ty tz]` (N, N·m) at the tool where the adapter measures one,
+    /// expressed in the frame of `pose` (the insertion: the estimated target frame).
     pub wrench: Option<[f64; 6]>,
     /// The null-space action applied this step.
     pub zeta: Vec<f64>,

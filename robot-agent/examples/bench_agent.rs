@@ -120,6 +120,7 @@ fn record(obs: &[f32], next: &[f32], action: &[f32]) -> StepRecord {
         truncated: false,
         pose: [0.0; 6],
         commanded: [0.0; 6],
+        wrench: None,
     };
     r.obs[..obs.len()].copy_from_slice(obs);
     r.next_obs[..next.len()].copy_from_slice(next);

@@ -38,6 +38,8 @@ pub struct StepRecord {
     pub pose: [f64; 6],
     /// Commanded pose (the primitive's output) of the step, same layout.
     pub commanded: [f64; 6],
+    /// The wrench after the step, in the frame of `pose` (see [`crate::task::TaskStep::wrench`]).
+    pub wrench: Option<[f64; 6]>,
 }
 
 /// Summary of a finished episode (fixed size; the network side turns it into a message).
@@ -330,6 +332,7 @@ impl<T: Task> ControlLoop<T> {
                 truncated: s.truncated,
                 pose: s.pose,
                 commanded: [0.0; 6],
+                wrench: s.wrench,
             };
             record.action[..ad].copy_from_slice(&self.action[..ad]);
             record.commanded[..ad].copy_from_slice(&self.p_cmd[..ad]);

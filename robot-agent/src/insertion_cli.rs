@@ -16,6 +16,10 @@ use kgrl_robot_agent::task::Task;
 
 #[derive(Subcommand)]
 pub enum InsertionCommand {
+    /// Print the port, the plug and the task's limits as JSON (what `viz --insertion-scene`
+    /// draws), in the port (target) frame, m: the pocket runs along +z from its bottom (the
+    /// seated tip, the origin) to the face at `seat_depth`.
+    Geometry,
     /// Write the five seeded demonstrations (`demo_1.csv … demo_5.csv`, columns
     /// t,x,y,z,a_z,a_y,a_x in the target frame).
     Demos {
@@ -49,6 +53,7 @@ pub enum InsertionCommand {
 
 pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
     match command {
+        InsertionCommand::Geometry => println!("{}", serde_json::to_string_pretty(&scene_json())?),
         InsertionCommand::Demos { out } => {
             let paths = kgrl_robot_agent::insertion::demos::write_demos(&out)
                 .with_context(|| format!("writing demonstrations to {}", out.display()))?;
@@ -138,6 +143,29 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// The JSON of `robot-agent insertion geometry`: the default simulator's geometry and limits.
+fn scene_json() -> serde_json::Value {
+    let p = InsertionParams::default();
+    let rules = InsertionRules::default();
+    let g = p.geometry;
+    let q = p.port.rotation.coords;
+    serde_json::json!({
+        "plug_half_x": g.plug_half_x,
+        "plug_half_y": g.plug_half_y,
+        "plug_length": g.plug_length,
+        "clearance": g.clearance,
+        "chamfer": g.chamfer,
+        "seat_depth": g.seat_depth,
+        "block_half": g.block_half,
+        "collision_force_n": p.collision_force_n,
+        "success_depth": rules.success_depth,
+        "success_lateral": rules.success_lateral,
+        // The port frame's orientation in the world (x, y, z, w): episode summaries report the
+        // estimate and the truth as world positions.
+        "port_rotation_xyzw": [q.x, q.y, q.z, q.w],
+    })
 }
 
 /// Σ_E of the insertion from `--sigma-e`: 6 numbers (a diagonal) or 36 (row-major 6×6), world

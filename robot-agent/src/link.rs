@@ -525,7 +525,7 @@ pub fn agent_state(agent_id: &str, r: &StepRecord) -> AgentState {
         step: r.step,
         pose: r.pose[..o].to_vec(),
         commanded_pose: r.commanded[..o].to_vec(),
-        wrench: None,
+        wrench: r.wrench,
         zeta: r.action[..o].iter().map(|&a| a as f64).collect(),
         phase: Phase::Running,
     }

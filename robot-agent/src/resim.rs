@@ -546,6 +546,7 @@ impl Task for LoggedTask {
             truncated: t.truncated || (last && !t.terminated),
             in_zone: false,
             pose: self.poses.get(k).copied().flatten().unwrap_or([0.0; 6]),
+            wrench: None,
         })
     }
 

@@ -65,6 +65,9 @@ pub struct TaskStep {
     pub in_zone: bool,
     /// Executed pose (first `output_dim` entries).
     pub pose: [f64; 6],
+    /// The wrench measured after the step, `[fx fy fz tx ty tz]` (N, N·m) at the tool, expressed
+    /// in the frame of `pose` (insertion: the estimated target frame); `None` without a sensor.
+    pub wrench: Option<[f64; 6]>,
 }
 
 /// Per-episode facts the summary reports.
@@ -210,6 +213,7 @@ impl Task for Sim2dTask {
             truncated: s.truncated,
             in_zone: s.in_zone,
             pose: [s.p[0], s.p[1], 0.0, 0.0, 0.0, 0.0],
+            wrench: None,
         })
     }
 

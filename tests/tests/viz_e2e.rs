@@ -119,6 +119,70 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     assert_drawn_in_browser(&[rrd.as_os_str().to_str().unwrap()], &dir.path().join("viewer.png"));
 }
 
+/// The insertion over viz: `viz --insertion-scene` (from `robot-agent insertion geometry`) draws
+/// the port, every episode's true port relative to the estimate, and the measured wrench as
+/// arrows from the agent's `AgentState`s.
+#[test]
+fn an_insertion_run_is_recorded_with_the_port_and_the_wrench() {
+    const EPISODES: u64 = 2;
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, rrd) = (dir.path().join("port.json"), dir.path().join("insertion.rrd"));
+    let geometry = Command::new(bin("robot-agent")).args(["insertion", "geometry"]).output().unwrap();
+    assert!(geometry.status.success());
+    let json: serde_json::Value = serde_json::from_slice(&geometry.stdout).unwrap();
+    assert_eq!(json["seat_depth"], 0.012, "{json}");
+    std::fs::write(&scene, &geometry.stdout).unwrap();
+    let viz_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{viz_port}");
+    let mut viz = Proc(
+        Command::new(bin("viz"))
+            .arg("--save")
+            .arg(&rrd)
+            .arg("--insertion-scene")
+            .arg(&scene)
+            .args(["--listen", &endpoint, "--prefix", "vi"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    wait_for_port(viz_port, Duration::from_secs(30));
+    // Estimates 0 and +2 mm off (the second episode jams on the rim: a wrench to draw).
+    let mut agent = Proc(
+        Command::new(bin("robot-agent"))
+            .args(["run", "--adapter", "insertion", "--method", "kgrl", "--episodes", &EPISODES.to_string()])
+            .args(["--offsets-mm", "0,2", "--free-running", "--agent-id", "a1", "--state-every", "1"])
+            .args(["--ack-grace-s", "0", "--connect", &endpoint, "--prefix", "vi"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(agent.wait_exit(Duration::from_secs(120)).success());
+    viz.terminate();
+    let st = viz.wait_exit(Duration::from_secs(30));
+    assert!(st.success(), "viz exited with {st}");
+
+    let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
+    assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));
+    let rows = rows_per_entity(&String::from_utf8_lossy(&print.stdout));
+    for e in [
+        "/world/scene/port/pocket",
+        "/world/scene/port/face",
+        "/world/agents/a1/demos",
+        "/world/agents/a1/null_trajectory",
+        "/world/agents/a1/episode/before_ts",
+    ] {
+        assert!(rows.contains_key(e), "missing {e} in {:?}", rows.keys().collect::<Vec<_>>());
+    }
+    // One true port and one truth offset per episode; an arrow pair per state.
+    assert_eq!(rows.get("/world/scene/port/true"), Some(&EPISODES), "{rows:?}");
+    assert_eq!(rows.get("/world/target/true_goals"), Some(&EPISODES), "{rows:?}");
+    let arrows = rows.get("/world/agents/a1/wrench/force").copied().unwrap_or(0);
+    assert!(arrows > 2 * 100, "{arrows} force arrows for {EPISODES} episodes of states");
+    assert_eq!(rows.get("/world/agents/a1/wrench/torque"), Some(&arrows));
+}
+
 /// Headless Chromium runs one at a time here (two at once on two cores starve each other).
 static BROWSER: std::sync::Mutex<()> = std::sync::Mutex::new(());
 

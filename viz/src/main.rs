@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! viz [--save FILE.rrd] [--spawn | --viewer URL | --serve [--grpc-port P] [--web-port W]]
-//!     [--sim2d-scene FILE.json] [--exit-after-s S] [zenoh connection flags]
+//!     [--sim2d-scene FILE.json | --insertion-scene FILE.json] [--exit-after-s S] [zenoh connection flags]
 //! ```
 
 use std::path::PathBuf;
@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Parser;
 use kgrl_protocol::{decode, Body};
-use kgrl_viz::scene::{blueprint, SceneLogger, Sim2dScene};
+use kgrl_viz::scene::{blueprint, InsertionScene, SceneLogger, Sim2dScene};
 use kgrl_viz::sink::{check_viewer_version, open, Live, Output};
 use zenoh::Wait;
 
@@ -42,6 +42,11 @@ struct Cli {
     /// restricted zone, μ_g and Σ_g are drawn.
     #[arg(long, value_name = "FILE")]
     sim2d_scene: Option<PathBuf>,
+    /// The insertion's port (`robot-agent insertion geometry > port.json`): the pocket is drawn
+    /// in the port frame the agents' poses use, each episode's true port relative to the
+    /// estimate, and the measured wrench as arrows.
+    #[arg(long, value_name = "FILE", conflicts_with = "sim2d_scene")]
+    insertion_scene: Option<PathBuf>,
     /// Stop after this many seconds (otherwise at SIGINT / SIGTERM).
     #[arg(long)]
     exit_after_s: Option<f64>,
@@ -74,6 +79,15 @@ fn main() -> anyhow::Result<()> {
         ),
         None => None,
     };
+    let insertion = match &cli.insertion_scene {
+        Some(p) => Some(
+            InsertionScene::from_json(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("in {}", p.display()))?,
+        ),
+        None => None,
+    };
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
     let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
@@ -90,6 +104,9 @@ fn main() -> anyhow::Result<()> {
     let mut logger = SceneLogger::new(rec);
     if let Some(s) = &scene {
         logger.log_sim2d_scene(s)?;
+    }
+    if let Some(s) = &insertion {
+        logger.log_insertion_scene(s)?;
     }
 
     let keys = cli.net.key_space()?;

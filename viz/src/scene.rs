@@ -7,8 +7,11 @@
 //! |---|---|---|
 //! | `world/scene/walls`, `world/scene/zone_boundary` | `LineStrips3D` (static) | `--sim2d-scene` |
 //! | `world/scene/obstacle` | `Ellipsoids3D` (cost radius, static) | `--sim2d-scene` |
+//! | `world/scene/port/pocket`, `world/scene/port/face` | `LineStrips3D` (static): the pocket's edges (bottom, chamfer start, face opening) and the block's face, in the port frame | `--insertion-scene` |
+//! | `world/scene/port/true` | `LineStrips3D` per episode: the true port's opening in the estimated frame (the estimate's error) | `--insertion-scene` + `EpisodeSummary` |
+//! | `world/agents/<id>/wrench/force`, `…/wrench/torque` | `Arrows3D` at the measured pose: force × 1 mm/N, torque × 0.1 m/(N·m) | `AgentState.wrench` |
 //! | `world/target/estimate`, `world/target/cov_1sigma`, `world/target/cov_2sigma` | `Points3D`, `Ellipsoids3D` | `PoseWithCovariance`, else the scene's `μ_g, Σ_g` |
-//! | `world/target/true_goals` | `Points3D` (the last 1000) | `EpisodeSummary.true_target` |
+//! | `world/target/true_goals` | `Points3D` (the last 1000; with `--insertion-scene` the truth's offset from the estimate, in the port frame) | `EpisodeSummary.true_target` |
 //! | `world/agents/<id>/demos` | `LineStrips3D`, one strip per demonstration | `PrimitiveSummary` |
 //! | `world/agents/<id>/gmm_2sigma/<k>` | `Ellipsoids3D`, component `k`'s positional block | `PrimitiveSummary` |
 //! | `world/agents/<id>/reference/mean`, `…/reference/band_2sigma` | `LineStrips3D`, `Ellipsoids3D` every 10th step | `PrimitiveSummary` |
@@ -43,6 +46,92 @@ pub const BOUND_STRIDE: usize = 25;
 pub const TRUE_GOALS_KEPT: usize = 1000;
 /// The growing trajectory is re-logged every this many states.
 const LIVE_STRIDE: usize = 5;
+/// Force arrows: metres per newton (40 N, the insertion's collision limit, is 4 cm).
+pub const FORCE_SCALE_M_PER_N: f32 = 1e-3;
+/// Torque arrows: metres per newton-metre.
+pub const TORQUE_SCALE_M_PER_NM: f32 = 0.1;
+
+/// The insertion's port and plug, as `robot-agent insertion geometry` prints it (port frame, m:
+/// the pocket runs along +z from its bottom, the seated tip at the origin, to the face at
+/// `seat_depth`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct InsertionScene {
+    pub plug_half_x: f64,
+    pub plug_half_y: f64,
+    pub plug_length: f64,
+    pub clearance: f64,
+    pub chamfer: f64,
+    pub seat_depth: f64,
+    pub block_half: f64,
+    pub collision_force_n: f64,
+    pub success_depth: f64,
+    pub success_lateral: f64,
+    /// The port frame's orientation in the world, `[x, y, z, w]`.
+    pub port_rotation_xyzw: [f64; 4],
+}
+
+impl InsertionScene {
+    /// Parses the JSON of `robot-agent insertion geometry`; the error names the problem.
+    pub fn from_json(text: &str) -> anyhow::Result<Self> {
+        let s: Self = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("insertion scene JSON: {e}"))?;
+        let lengths = [
+            ("plug_half_x", s.plug_half_x),
+            ("plug_half_y", s.plug_half_y),
+            ("plug_length", s.plug_length),
+            ("seat_depth", s.seat_depth),
+            ("block_half", s.block_half),
+        ];
+        for (name, v) in lengths {
+            anyhow::ensure!(
+                v.is_finite() && v > 0.0,
+                "insertion scene JSON: {name} must be positive, got {v}"
+            );
+        }
+        for (name, v) in [("clearance", s.clearance), ("chamfer", s.chamfer)] {
+            anyhow::ensure!(v.is_finite() && v >= 0.0, "insertion scene JSON: {name} must be ≥ 0, got {v}");
+        }
+        anyhow::ensure!(
+            s.chamfer < s.seat_depth,
+            "insertion scene JSON: the chamfer ({}) must be shallower than the pocket ({})",
+            s.chamfer,
+            s.seat_depth
+        );
+        let q = s.port_rotation_xyzw;
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        anyhow::ensure!(
+            q.iter().all(|v| v.is_finite()) && (norm - 1.0).abs() < 1e-6,
+            "insertion scene JSON: port_rotation_xyzw must be a unit quaternion, got {q:?} (norm {norm})"
+        );
+        Ok(s)
+    }
+
+    /// The pocket's half-widths `(w_x, w_y)` at height `z` (the simulator's `PortGeometry`).
+    fn half_widths(&self, z: f64) -> (f64, f64) {
+        let widen = (z - (self.seat_depth - self.chamfer)).clamp(0.0, self.chamfer);
+        (self.plug_half_x + 0.5 * self.clearance + widen, self.plug_half_y + 0.5 * self.clearance + widen)
+    }
+
+    /// `v` (world) in the port frame: `Rᵀ v`.
+    pub fn world_to_port(&self, v: [f64; 3]) -> [f64; 3] {
+        let [x, y, z, w] = self.port_rotation_xyzw;
+        // Rotating by the conjugate quaternion: v' = v + 2 q_v × (q_v × v − w v) with q_v negated.
+        let (qx, qy, qz) = (-x, -y, -z);
+        let t = [2.0 * (qy * v[2] - qz * v[1]), 2.0 * (qz * v[0] - qx * v[2]), 2.0 * (qx * v[1] - qy * v[0])];
+        [
+            v[0] + w * t[0] + (qy * t[2] - qz * t[1]),
+            v[1] + w * t[1] + (qz * t[0] - qx * t[2]),
+            v[2] + w * t[2] + (qx * t[1] - qy * t[0]),
+        ]
+    }
+}
+
+/// A closed rectangle `|x| = hx, |y| = hy` in the plane `z`, shifted by `o`.
+fn rectangle(hx: f64, hy: f64, z: f64, o: [f64; 3]) -> Vec<[f32; 3]> {
+    [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0)]
+        .iter()
+        .map(|(sx, sy)| p3(&[o[0] + sx * hx, o[1] + sy * hy, o[2] + z]))
+        .collect()
+}
 
 /// The 2-D simulation's scene, as `robot-agent sim2d geometry` prints it.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -145,6 +234,7 @@ pub struct SceneLogger {
     agents: BTreeMap<String, AgentView>,
     true_goals: Vec<[f32; 3]>,
     have_estimate: bool,
+    insertion: Option<InsertionScene>,
     pub logged: Logged,
 }
 
@@ -160,6 +250,7 @@ impl SceneLogger {
             agents: BTreeMap::new(),
             true_goals: Vec::new(),
             have_estimate: false,
+            insertion: None,
             logged: Logged::default(),
         }
     }
@@ -209,6 +300,45 @@ impl SceneLogger {
         )?;
         let cov = [s.sigma_g[0], s.sigma_g[1], 0.0, s.sigma_g[2], s.sigma_g[3], 0.0, 0.0, 0.0, 0.0];
         self.log_target([s.mu_g[0], s.mu_g[1], 0.0], &cov, true)
+    }
+
+    /// Logs the insertion's port in its own frame (the frame of the agents' insertion poses).
+    /// Each episode then adds the true port's opening where it was relative to the estimate.
+    pub fn log_insertion_scene(&mut self, s: &InsertionScene) -> anyhow::Result<()> {
+        let gray = rerun::Color::from_rgb(120, 120, 120);
+        let o = [0.0; 3];
+        let (z_chamfer, z_face) = (s.seat_depth - s.chamfer, s.seat_depth);
+        let (bx, by) = s.half_widths(0.0);
+        let (fx, fy) = s.half_widths(z_face);
+        let mut strips =
+            vec![rectangle(bx, by, 0.0, o), rectangle(bx, by, z_chamfer, o), rectangle(fx, fy, z_face, o)];
+        // The four corners' edges: bottom → chamfer start → face.
+        for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            strips.push(vec![
+                p3(&[sx * bx, sy * by, 0.0]),
+                p3(&[sx * bx, sy * by, z_chamfer]),
+                p3(&[sx * fx, sy * fy, z_face]),
+            ]);
+        }
+        self.rec.log_static(
+            "world/scene/port/pocket",
+            &rerun::LineStrips3D::new(strips).with_colors([gray]).with_radii([0.0001]).with_labels([
+                format!(
+                    "pocket: clearance {:.2} mm, chamfer {:.1} mm, depth {:.0} mm",
+                    s.clearance * 1e3,
+                    s.chamfer * 1e3,
+                    s.seat_depth * 1e3
+                ),
+            ]),
+        )?;
+        self.rec.log_static(
+            "world/scene/port/face",
+            &rerun::LineStrips3D::new([rectangle(s.block_half, s.block_half, z_face, o)])
+                .with_colors([gray])
+                .with_radii([0.0002]),
+        )?;
+        self.insertion = Some(s.clone());
+        Ok(())
     }
 
     fn log_target(&mut self, position: [f64; 3], cov: &[f64; 9], as_static: bool) -> anyhow::Result<()> {
@@ -342,6 +472,25 @@ impl SceneLogger {
             }
             _ => view.before.push(p),
         }
+        if let (Some(w), true) = (s.wrench, s.pose.len() >= 3) {
+            let f = [w[0] as f32, w[1] as f32, w[2] as f32].map(|v| v * FORCE_SCALE_M_PER_N);
+            let t = [w[3] as f32, w[4] as f32, w[5] as f32].map(|v| v * TORQUE_SCALE_M_PER_NM);
+            let magnitude = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+            self.rec.set_time_sequence("episode", s.episode_id as i64);
+            self.rec.log(
+                format!("world/agents/{}/wrench/force", s.agent_id),
+                &rerun::Arrows3D::from_vectors([f])
+                    .with_origins([p])
+                    .with_colors([rerun::Color::from_rgb(220, 30, 30)])
+                    .with_labels([format!("{magnitude:.1} N")]),
+            )?;
+            self.rec.log(
+                format!("world/agents/{}/wrench/torque", s.agent_id),
+                &rerun::Arrows3D::from_vectors([t])
+                    .with_origins([p])
+                    .with_colors([rerun::Color::from_rgb(30, 160, 220)]),
+            )?;
+        }
         view.since_logged += 1;
         self.logged.states += 1;
         if view.since_logged >= LIVE_STRIDE {
@@ -419,7 +568,33 @@ impl SceneLogger {
             if self.true_goals.len() >= TRUE_GOALS_KEPT {
                 self.true_goals.remove(0);
             }
-            self.true_goals.push(p3(t));
+            match (&self.insertion, e.target_estimate.len() >= 3 && t.len() >= 3) {
+                // The insertion draws in the estimated port frame: the truth's offset from the
+                // estimate there, and the true port's opening around it.
+                (Some(scene), true) => {
+                    let d = [
+                        t[0] - e.target_estimate[0],
+                        t[1] - e.target_estimate[1],
+                        t[2] - e.target_estimate[2],
+                    ];
+                    let offset = scene.world_to_port(d);
+                    self.true_goals.push(p3(&offset));
+                    let (fx, fy) = scene.half_widths(scene.seat_depth);
+                    self.rec.log(
+                        "world/scene/port/true",
+                        &rerun::LineStrips3D::new([rectangle(fx, fy, scene.seat_depth, offset)])
+                            .with_colors([rerun::Color::from_rgb(20, 160, 60)])
+                            .with_labels([format!(
+                                "true port, episode {}: {:+.2} / {:+.2} / {:+.2} mm",
+                                e.episode_id,
+                                offset[0] * 1e3,
+                                offset[1] * 1e3,
+                                offset[2] * 1e3
+                            )]),
+                    )?;
+                }
+                _ => self.true_goals.push(p3(t)),
+            }
             self.rec.log(
                 "world/target/true_goals",
                 &rerun::Points3D::new(self.true_goals.clone())
@@ -487,4 +662,52 @@ pub fn blueprint() -> rerun::blueprint::Blueprint {
         ])
         .into(),
     ]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::InsertionScene;
+
+    fn scene_json(q: [f64; 4], chamfer: f64) -> String {
+        format!(
+            r#"{{"plug_half_x": 0.004, "plug_half_y": 0.00585, "plug_length": 0.02, "clearance": 0.0003,
+                "chamfer": {chamfer}, "seat_depth": 0.012, "block_half": 0.03, "collision_force_n": 40.0,
+                "success_depth": 0.0005, "success_lateral": 0.001, "port_rotation_xyzw": {q:?}}}"#
+        )
+    }
+
+    #[test]
+    fn world_offsets_are_rotated_into_the_port_frame() {
+        // The port turned +90° about the world z: its x is the world y, its y the world −x.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let s = InsertionScene::from_json(&scene_json([0.0, 0.0, h, h], 0.0012)).unwrap();
+        let close = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert!(close(s.world_to_port([0.0, 1.0, 0.0]), [1.0, 0.0, 0.0]));
+        assert!(close(s.world_to_port([1.0, 0.0, 0.0]), [0.0, -1.0, 0.0]));
+        assert!(close(s.world_to_port([0.0, 0.0, 2.0]), [0.0, 0.0, 2.0]));
+        // The identity leaves every offset alone.
+        let id = InsertionScene::from_json(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012)).unwrap();
+        assert!(close(id.world_to_port([0.3, -0.2, 0.1]), [0.3, -0.2, 0.1]));
+    }
+
+    #[test]
+    fn the_pocket_widens_by_the_chamfer_at_the_face() {
+        let s = InsertionScene::from_json(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012)).unwrap();
+        let (bx, by) = s.half_widths(0.0);
+        let (fx, fy) = s.half_widths(0.012);
+        assert!((bx - 0.00415).abs() < 1e-12 && (by - 0.006).abs() < 1e-12, "{bx} {by}");
+        assert!((fx - bx - 0.0012).abs() < 1e-12 && (fy - by - 0.0012).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_insertion_scenes_are_named() {
+        let err = |text: &str| InsertionScene::from_json(text).unwrap_err().to_string();
+        assert!(err(&scene_json([0.0, 0.0, 0.5, 0.5], 0.0012)).contains("unit quaternion"));
+        assert!(err(&scene_json([0.0, 0.0, 0.0, 1.0], 0.02)).contains("chamfer"));
+        assert!(err(&scene_json([0.0, 0.0, 0.0, 1.0], -1.0)).contains("chamfer must be ≥ 0"));
+        assert!(
+            err(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012).replace("0.012", "-0.012")).contains("seat_depth")
+        );
+        assert!(err("{}").contains("insertion scene JSON"));
+    }
 }

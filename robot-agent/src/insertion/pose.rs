@@ -14,9 +14,28 @@ pub fn isometry(p: &[f64]) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::from_rotation_matrix(&r))
 }
 
-/// The isometry as `[x y z a_z a_y a_x]`, angles in `(−π, π]`.
+/// The isometry as `[x y z a_z a_y a_x]`, angles in `(−π, π]` (pitch `a_y` in `[−π/2, π/2]`).
+///
+/// Our own Z-Y-X decomposition, not nalgebra's `euler_angles`: at a pitch of exactly −π/2
+/// (`R₂₀ = 1`, which the thesis's target orientation is) nalgebra 0.35 returns the roll with the
+/// wrong sign, so `isometry(pose6(r))` came back up to 180° off whenever rounding put a rotation
+/// exactly there. Here the pitch is `atan2(−R₂₀, √(R₀₀² + R₁₀²))` (accurate near ±π/2, where an
+/// `asin` loses half the digits); at the lock (`cos a_y` below 1e−12) yaw and roll are no longer
+/// separate, so the yaw is set to 0 and the roll carries their combination, which rebuilds the
+/// same rotation.
 pub fn pose6(iso: &Isometry3<f64>) -> [f64; 6] {
-    let (roll, pitch, yaw) = iso.rotation.euler_angles();
+    let m = iso.rotation.to_rotation_matrix().into_inner();
+    let cos_pitch = m[(0, 0)].hypot(m[(1, 0)]);
+    let pitch = (-m[(2, 0)]).atan2(cos_pitch);
+    let (yaw, roll) = if cos_pitch > 1e-12 {
+        (m[(1, 0)].atan2(m[(0, 0)]), m[(2, 1)].atan2(m[(2, 2)]))
+    } else if pitch > 0.0 {
+        // R = R_y(π/2) R_x(a_x): first row (0, sin a_x, cos a_x).
+        (0.0, m[(0, 1)].atan2(m[(0, 2)]))
+    } else {
+        // R = R_y(−π/2) R_x(a_x): first row (0, −sin a_x, −cos a_x).
+        (0.0, (-m[(0, 1)]).atan2(-m[(0, 2)]))
+    };
     let t = iso.translation.vector;
     [t.x, t.y, t.z, yaw, pitch, roll]
 }
@@ -100,6 +119,43 @@ mod tests {
             assert!((p[3] - (k as f64 - 20.0).to_radians()).abs() < 1e-9, "{k}: {}", p[3]);
         }
         assert!(local[20].iter().all(|v| v.abs() < 1e-12), "the last pose is the target frame's origin");
+    }
+
+    /// `isometry(pose6(r))` rebuilds `r` everywhere, the gimbal lock (pitch ±π/2) and its
+    /// neighbourhood included: the thesis's target orientation is exactly there.
+    #[test]
+    fn poses_round_trip_at_and_near_the_gimbal_lock() {
+        let target = crate::insertion::task::thesis_target();
+        let mut worst: f64 = 0.0;
+        for &small in &[0.0, 1e-15, 1e-12, 1e-9, 1e-6, 1e-3] {
+            for axis in [Vector3::x_axis(), Vector3::y_axis(), Vector3::z_axis()] {
+                for sign in [-1.0, 1.0] {
+                    let turn = UnitQuaternion::from_axis_angle(&axis, sign * small);
+                    for base in [target.rotation, target.rotation.inverse(), UnitQuaternion::identity()] {
+                        let r = base * turn;
+                        let iso = Isometry3::from_parts(Translation3::new(0.1, 0.2, 0.3), r);
+                        let p = pose6(&iso);
+                        assert!(p.iter().all(|v| v.is_finite()));
+                        let back = isometry(&p);
+                        worst = worst.max(back.rotation.angle_to(&r));
+                        assert!((back.translation.vector - iso.translation.vector).norm() < 1e-15);
+                    }
+                }
+            }
+        }
+        assert!(worst < 1e-9, "worst round-trip error {worst:e} rad");
+        // Exactly at the lock, both signs of the pitch, with a roll folded in.
+        for pitch in [std::f64::consts::FRAC_PI_2, -std::f64::consts::FRAC_PI_2] {
+            for roll in [-2.0, -0.3, 0.0, 0.7, 3.0] {
+                let r = Rotation3::from_euler_angles(roll, pitch, 0.0);
+                let p = pose6(&Isometry3::from_parts(
+                    Translation3::identity(),
+                    UnitQuaternion::from_rotation_matrix(&r),
+                ));
+                let back = Rotation3::from_euler_angles(p[5], p[4], p[3]);
+                assert!((back.matrix() - r.matrix()).norm() < 1e-12, "pitch {pitch}, roll {roll}: {p:?}");
+            }
+        }
     }
 
     #[test]

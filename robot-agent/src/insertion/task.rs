@@ -186,6 +186,15 @@ impl<A: HardwareAdapter> InsertionTask<A> {
     fn pose_in_estimate(&self) -> [f64; 6] {
         pose6(&(self.estimate.inverse() * isometry(&self.state.pose)))
     }
+
+    /// The sensor's wrench (tool frame) rotated into the estimated target frame, the frame of
+    /// [`Self::pose_in_estimate`]; still about the tip.
+    fn wrench_in_estimate(&self) -> [f64; 6] {
+        let r = (self.estimate.inverse() * isometry(&self.state.pose)).rotation;
+        let w = &self.state.wrench;
+        let (f, t) = (r * Vector3::new(w[0], w[1], w[2]), r * Vector3::new(w[3], w[4], w[5]));
+        [f.x, f.y, f.z, t.x, t.y, t.z]
+    }
 }
 
 impl<A: HardwareAdapter> Task for InsertionTask<A> {
@@ -280,6 +289,7 @@ impl<A: HardwareAdapter> Task for InsertionTask<A> {
             truncated: !terminated && self.step >= self.rules.horizon,
             in_zone: false,
             pose: self.pose_in_estimate(),
+            wrench: Some(self.wrench_in_estimate()),
         })
     }
 
@@ -371,6 +381,30 @@ mod tests {
             }
         }
         assert!(!last.success && last.terminated && last.terms.terminal == -50.0, "{last:?}");
+    }
+
+    #[test]
+    fn the_reported_wrench_is_the_sensors_in_the_estimated_frame() {
+        // 3 mm off along the port's y: pressed onto the rim, the port pushes back along +z.
+        let mut t = task(vec![[0.003, 0.0, 0.0]]);
+        t.begin_episode(0, &[0.0, 0.0, 0.014, 0.0, 0.0, 0.0]).unwrap();
+        let mut pressed = None;
+        for k in 0..30 {
+            let z = 0.014 - 0.0002 * k as f64; // down to 8 mm: 4 mm into the rim
+            t.command(&[0.0, 0.0, z, 0.0, 0.0, 0.0]).unwrap();
+            let s = t.outcome().unwrap();
+            let w = s.wrench.expect("the insertion measures a wrench");
+            // A rotation: the same force and torque magnitudes as the sensor's reading.
+            let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            assert!((norm(&w[..3]) - norm(&t.state.wrench[..3])).abs() < 1e-9);
+            assert!((norm(&w[3..]) - norm(&t.state.wrench[3..])).abs() < 1e-9);
+            if norm(&w[..3]) > 2.0 {
+                pressed = Some(w);
+            }
+            assert!(!s.terminated, "step {k}: {s:?}");
+        }
+        let w = pressed.expect("the plug never pressed on the rim");
+        assert!(w[2] > 2.0 && w[2] > 3.0 * w[0].hypot(w[1]), "a mainly axial push out of the port: {w:?}");
     }
 
     #[test]

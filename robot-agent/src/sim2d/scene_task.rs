@@ -117,6 +117,7 @@ impl<A: HardwareAdapter> Task for Sim2dSceneTask<A> {
             truncated: !success && self.n >= self.rules.horizon,
             in_zone: self.geometry.zone.contains(self.n, self.p, 1e-6),
             pose: [self.p[0], self.p[1], 0.0, 0.0, 0.0, 0.0],
+            wrench: None,
         })
     }
 
