@@ -9,7 +9,8 @@
 //! issues. Rules, default deny:
 //!
 //! * agent `<id>`: puts its own transitions, episodes, state, status, primitive and run config,
-//!   declares its liveliness token and answers queries for its primitive; hears its acks and
+//!   declares its liveliness token and answers queries for its primitive and its past episode
+//!   summaries; hears its acks and
 //!   commands, the weights, fleet-wide commands and the target poses; asks for the weights and for
 //!   estimates; sees the learner's liveliness. With a robot: puts that robot's targets and hears
 //!   its state;
@@ -127,7 +128,7 @@ impl FleetAcl {
                 &format!("agent-{a}-serves"),
                 &["declare_queryable", "reply"],
                 "ingress",
-                &[k("primitive")],
+                &[k("primitive"), k("episodes")],
             );
             out.push_str("      // its acknowledgements and the operator's commands for it\n");
             rule(

@@ -17,6 +17,14 @@
 //! [`RunSpec::mcap_log`], `run.mcap`: every message under the run's prefix as the launcher
 //! received it ([`crate::mcap_log`]). Stopping (Ctrl-C, or the caller's stop flag): the agents get
 //! SIGTERM, then the learner, which saves its final checkpoint; nothing already recorded is lost.
+//!
+//! Episode summaries are put once. When the launcher sees a hole in an agent's episode ids (a
+//! later episode arrives, or the agent's status counts more episodes than arrived), it asks the
+//! agent for the missing ones (`<prefix>/agent/<id>/episodes?from=N`, answered from the agent's
+//! last 4096) and records them as they come back; `episodes.csv` is then rewritten in episode
+//! order at the end. A link that was down while an agent's very last episodes went out can still
+//! leave a hole (the agent is gone by then); `run.json`'s `episodes_recorded` says so, and
+//! `--resume` repeats such a run.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -26,7 +34,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use indicatif::ProgressBar;
-use kgrl_protocol::{decode, decode_body, Body, Envelope, Method};
+use kgrl_protocol::{decode, decode_body, Body, Envelope, EpisodeSummary, Method};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
@@ -143,6 +151,113 @@ struct Recorded {
     trajectories: Trajectories,
     learner_updates: Option<u64>,
     bad_messages: u64,
+    /// (agent, episode) of every summary recorded.
+    seen: std::collections::BTreeSet<(String, u64)>,
+    /// Summaries recovered by query (they arrived out of order).
+    recovered: u64,
+    /// Each agent's `episodes_done` in its previous status.
+    status_done: std::collections::BTreeMap<String, u64>,
+}
+
+impl Recorded {
+    /// The smallest episode id of `agent` not recorded yet.
+    fn first_missing(&self, agent: &str) -> u64 {
+        let mut n = 0;
+        for (_, id) in self.seen.range((agent.to_string(), 0)..=(agent.to_string(), u64::MAX)) {
+            if *id != n {
+                break;
+            }
+            n += 1;
+        }
+        n
+    }
+
+    /// Episodes of `agent` recorded.
+    fn count(&self, agent: &str) -> u64 {
+        self.seen.range((agent.to_string(), 0)..=(agent.to_string(), u64::MAX)).count() as u64
+    }
+
+    /// Records summary `e` (a re-published, corrected one too, unless `recovered`: a recovery
+    /// reply for an episode already here is dropped). Returns the first missing episode of its
+    /// agent when this one reveals a hole.
+    fn take(&mut self, e: &EpisodeSummary, csv: &Mutex<EpisodeCsv>, recovered: bool) -> Option<u64> {
+        let key = (e.agent_id.clone(), e.episode_id);
+        let new = self.seen.insert(key);
+        if recovered && !new {
+            return None;
+        }
+        self.recovered += recovered as u64;
+        let row = EpisodeRow::from_summary(e);
+        if let Err(err) = csv.lock().unwrap().append(&row) {
+            self.csv_error.get_or_insert(format!("{err:#}"));
+        }
+        self.rows.push(row);
+        let missing = self.first_missing(&e.agent_id);
+        (missing < e.episode_id).then_some(missing)
+    }
+}
+
+/// Asks the agents for the episode summaries the launcher missed (see the module docs): one
+/// request `(agent, first missing episode)` at a time, replies recorded into `recorded`. Ends once
+/// `stop` is set and no request waits (or every sender of `requests` is gone).
+fn recover_summaries(
+    session: zenoh::Session,
+    keys: kgrl_protocol::KeySpace,
+    requests: std::sync::mpsc::Receiver<(String, u64)>,
+    recorded: Arc<Mutex<Recorded>>,
+    csv: Arc<Mutex<EpisodeCsv>>,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    use std::sync::mpsc::RecvTimeoutError;
+    std::thread::Builder::new().name("summary-recovery".into()).spawn(move || {
+        let mut asked: std::collections::BTreeMap<String, (u64, Instant)> = Default::default();
+        loop {
+            let (agent, from) = match requests.recv_timeout(Duration::from_millis(100)) {
+                Ok(request) => request,
+                Err(RecvTimeoutError::Timeout) if !stop.load(Ordering::Relaxed) => continue,
+                Err(_) => break,
+            };
+            // One query per hole: the same request again within 2 s is the same hole.
+            if asked.get(&agent).is_some_and(|(f, t)| *f == from && t.elapsed() < Duration::from_secs(2)) {
+                continue;
+            }
+            asked.insert(agent.clone(), (from, Instant::now()));
+            let Ok(key) = keys.agent_episodes(&agent) else { continue };
+            tracing::info!(agent, from, "episode summaries missing; asking the agent for them");
+            // Every reply comes on the agent's one key: no consolidation (it would keep only the
+            // newest).
+            let Ok(replies) = session
+                .get(format!("{key}?from={from}"))
+                .consolidation(zenoh::query::ConsolidationMode::None)
+                .timeout(Duration::from_secs(2))
+                .wait()
+            else {
+                continue;
+            };
+            let mut got = 0;
+            while let Ok(reply) = replies.recv() {
+                let Ok(sample) = reply.result() else { continue };
+                if let Ok(Envelope { body: Body::EpisodeSummary(e), .. }) =
+                    decode_body(&sample.payload().to_bytes(), "EpisodeSummary")
+                {
+                    if e.agent_id == agent {
+                        let mut r = recorded.lock().unwrap();
+                        let before = r.recovered;
+                        let _ = r.take(&e, &csv, true);
+                        got += r.recovered - before;
+                    }
+                }
+            }
+            if got > 0 {
+                tracing::warn!(
+                    agent,
+                    from,
+                    recovered = got,
+                    "lost episode summaries recovered from the agent"
+                );
+            }
+        }
+    })
 }
 
 /// A child process in its own process group (Ctrl-C in the terminal reaches only the launcher,
@@ -263,18 +378,26 @@ pub fn run_training(
         Arc::new(Mutex::new(Recorded { trajectories: Trajectories::new(keep), ..Default::default() }));
     let csv = Arc::new(Mutex::new(EpisodeCsv::create(&out.join("episodes.csv"))?));
 
-    let (rec, csv2, pb) = (recorded.clone(), csv.clone(), progress.clone());
+    let (gaps, gap_requests) = std::sync::mpsc::channel::<(String, u64)>();
+    let recovery_stop = Arc::new(AtomicBool::new(false));
+    let recovery = recover_summaries(
+        session.clone(),
+        keys.clone(),
+        gap_requests,
+        recorded.clone(),
+        csv.clone(),
+        recovery_stop.clone(),
+    )?;
+    let (rec, csv2, pb, holes) = (recorded.clone(), csv.clone(), progress.clone(), gaps.clone());
     let _episodes = session
         .declare_subscriber(keys.all_agents("episodes"))
         .callback(move |s| {
             let mut r = rec.lock().unwrap();
             match decode_body(&s.payload().to_bytes(), "EpisodeSummary") {
                 Ok(Envelope { body: Body::EpisodeSummary(e), .. }) => {
-                    let row = EpisodeRow::from_summary(&e);
-                    if let Err(err) = csv2.lock().unwrap().append(&row) {
-                        r.csv_error.get_or_insert(format!("{err:#}"));
+                    if let Some(from) = r.take(&e, &csv2, false) {
+                        let _ = holes.send((e.agent_id.clone(), from));
                     }
-                    r.rows.push(row);
                     let n = r.rows.len();
                     let recent = &r.rows[n.saturating_sub(10)..];
                     let rate = recent.iter().filter(|x| x.success).count() as f64 / recent.len() as f64;
@@ -282,6 +405,23 @@ pub fn run_training(
                     pb.set_message(format!("success(MA10) {rate:.2}  policy v{}", e.policy_version));
                 }
                 _ => r.bad_messages += 1,
+            }
+        })
+        .wait()
+        .map_err(anyhow::Error::msg)?;
+    // An agent's status counts its episodes: if the count of its previous status (a status
+    // period ago: every summary of those went out long since) is more than arrived, the last ones
+    // were lost, and no later episode may come to show it.
+    let (rec, holes) = (recorded.clone(), gaps.clone());
+    let _statuses = session
+        .declare_subscriber(keys.all_agents("status"))
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::AgentStatus(st), .. }) = decode(&s.payload().to_bytes()) {
+                let mut r = rec.lock().unwrap();
+                let before = r.status_done.insert(st.agent_id.clone(), st.episodes_done).unwrap_or(0);
+                if before > r.count(&st.agent_id) {
+                    let _ = holes.send((st.agent_id.clone(), r.first_missing(&st.agent_id)));
+                }
             }
         })
         .wait()
@@ -496,6 +636,12 @@ pub fn run_training(
             Err(e) => failures.push(format!("the MCAP log failed: {e}")),
         }
     }
+    // The recovery thread answers what is asked so far, then ends.
+    drop((_episodes, _statuses, gaps));
+    recovery_stop.store(true, Ordering::Relaxed);
+    if recovery.join().is_err() {
+        failures.push("the summary recovery thread panicked".into());
+    }
     let _ = session.close().wait();
 
     let r = recorded.lock().unwrap();
@@ -505,6 +651,19 @@ pub fn run_training(
     }
     let mut rows = r.rows.clone();
     rows.sort_by(|a, b| (a.agent_id.as_str(), a.episode).cmp(&(b.agent_id.as_str(), b.episode)));
+    if r.recovered > 0 {
+        // Recovered summaries were appended when they came back: put the file in episode order.
+        let mut ordered = rows.clone();
+        ordered.sort_by(|a, b| (a.episode, a.agent_id.as_str()).cmp(&(b.episode, b.agent_id.as_str())));
+        let mut csv = EpisodeCsv::create(&out.join("episodes.csv"))?;
+        for row in &ordered {
+            csv.append(row)?;
+        }
+        tracing::warn!(
+            recovered = r.recovered,
+            "episodes.csv rewritten in episode order (recovered summaries)"
+        );
+    }
     let result = RunResult {
         spec: spec.clone(),
         rows,
@@ -572,4 +731,115 @@ fn fetch_null_trajectory(
         }
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kgrl_protocol::SuccessSource;
+
+    fn summary(agent: &str, episode_id: u64) -> EpisodeSummary {
+        EpisodeSummary {
+            agent_id: agent.into(),
+            episode_id,
+            method: Method::EuKgrl,
+            episode_return: -1.0,
+            success: false,
+            success_source: SuccessSource::Automatic,
+            action_cost: -0.5,
+            obstacle_cost: 0.0,
+            force_cost: 0.0,
+            terminal_reward: 0.0,
+            length: 400,
+            truncated: true,
+            target_estimate: vec![0.5, 0.1],
+            true_target: None,
+            policy_version: 0,
+            restricted_zone_entries: 0,
+            null_space_fallback: false,
+            rng_word_pos: 0,
+        }
+    }
+
+    #[test]
+    fn a_hole_in_the_episode_ids_is_found_and_filled_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = Mutex::new(EpisodeCsv::create(&dir.path().join("episodes.csv")).unwrap());
+        let mut r = Recorded::default();
+        assert_eq!(r.take(&summary("a0", 0), &csv, false), None);
+        assert_eq!(r.take(&summary("a0", 1), &csv, false), None);
+        // Episodes 2 and 3 lost: 4 reveals the hole from 2.
+        assert_eq!(r.take(&summary("a0", 4), &csv, false), Some(2));
+        assert_eq!(r.take(&summary("a1", 0), &csv, false), None, "agents are apart");
+        assert_eq!((r.first_missing("a0"), r.count("a0")), (2, 3));
+        // The agent answers 2, 3 and 4 again: 4 is not recorded twice.
+        for e in [2, 3, 4] {
+            assert_eq!(r.take(&summary("a0", e), &csv, true), None);
+        }
+        assert_eq!((r.first_missing("a0"), r.count("a0"), r.recovered), (5, 5, 2));
+        assert_eq!(r.rows.len(), 6);
+        // A corrected summary re-published live is recorded again (as before).
+        assert_eq!(r.take(&summary("a0", 1), &csv, false), None);
+        assert_eq!(r.rows.len(), 7);
+        drop(csv);
+        let rows = crate::record::read_episodes(&dir.path().join("episodes.csv")).unwrap();
+        assert_eq!(rows.len(), 7);
+    }
+
+    /// The recovery thread against a real `robot-agent run`: asked for an agent's episodes from
+    /// 0, it records every summary the agent kept, as recovered, each once.
+    #[test]
+    fn the_recovery_thread_fetches_the_summaries_from_a_real_agent() {
+        // target/<profile>/deps/<this test> → target/<profile>/robot-agent
+        let exe = std::env::current_exe().unwrap();
+        let agent_exe = exe.parent().and_then(Path::parent).unwrap().join("robot-agent");
+        assert!(agent_exe.is_file(), "{} not built (cargo test --workspace builds it)", agent_exe.display());
+        let dir = tempfile::tempdir().unwrap();
+        let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+        let mut net = ConnectArgs::listening(&endpoint);
+        net.prefix = "recov".into();
+        let keys = net.key_space().unwrap();
+        let session = zenoh::open(net.zenoh_config().unwrap()).wait().unwrap();
+        let mut agent = Proc::spawn(
+            "a0",
+            &agent_exe,
+            &["run", "--episodes", "100000", "--agent-id", "a0", "--rate-hz", "4000", "--state-every", "0"]
+                .iter()
+                .map(|s| s.to_string())
+                .chain(["--ack-grace-s", "0", "--prefix", "recov", "--connect", &endpoint].map(String::from))
+                .chain(["--status-every-s", "0"].map(String::from))
+                .collect::<Vec<_>>(),
+            &dir.path().join("a0.log"),
+        )
+        .unwrap();
+        // The agent's summaries go out unheard (nobody subscribes to them here): ask for them
+        // from the first missing one until at least three are in.
+        let recorded = Arc::new(Mutex::new(Recorded::default()));
+        let csv = Arc::new(Mutex::new(EpisodeCsv::create(&dir.path().join("episodes.csv")).unwrap()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let thread =
+            recover_summaries(session.clone(), keys, rx, recorded.clone(), csv.clone(), stop.clone())
+                .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while recorded.lock().unwrap().count("a0") < 3 {
+            assert!(
+                Instant::now() < deadline,
+                "nothing recovered; see {}",
+                dir.path().join("a0.log").display()
+            );
+            let from = recorded.lock().unwrap().first_missing("a0");
+            tx.send(("a0".to_string(), from)).unwrap();
+            std::thread::sleep(Duration::from_millis(300));
+        }
+        stop.store(true, Ordering::Relaxed);
+        drop(tx);
+        thread.join().unwrap();
+        let _ = agent.stop(Duration::from_secs(20));
+        let r = recorded.lock().unwrap();
+        let n = r.count("a0");
+        assert_eq!(r.first_missing("a0"), n, "the recovered episodes are 0..{n}, without a hole");
+        assert_eq!(r.recovered, n, "each recorded once, as recovered");
+        assert_eq!(r.rows.len() as u64, n);
+    }
 }

@@ -11,7 +11,9 @@
 //! * numbers its transitions within its *stream*, the process's start time: a restarted agent is
 //!   a new stream the learner follows from its first batch, and acks of another stream are not
 //!   this process's;
-//! * publishes [`EpisodeSummary`]s on `<prefix>/agent/<id>/episodes`;
+//! * publishes [`EpisodeSummary`]s on `<prefix>/agent/<id>/episodes`, and answers queries on
+//!   that key (`?from=N`) with the last 4096 it put, for a subscriber that missed some
+//!   ([`SummaryHistory`]);
 //! * receives [`PolicyWeights`] (subscriber on `<prefix>/learner/policy`, plus one query at start
 //!   for a late joiner and one whenever the learner's liveliness token comes back) into the
 //!   latest-only [`WeightMailbox`];
@@ -233,20 +235,56 @@ pub enum LearnerSync {
     Stopping,
 }
 
-/// How [`AgentLink::shutdown`] tells the link thread to end.
+/// What the link thread shares with [`AgentLink`] and the Zenoh callbacks.
 #[derive(Debug, Default)]
-struct LinkShutdown {
-    /// Send partial batches at once (set before the wait for the last acks).
+struct LinkShared {
+    /// Send partial batches at once (set by [`AgentLink::shutdown`] before the wait for acks).
     drain: AtomicBool,
     /// Send what is left, put the last status and leave.
     stop: AtomicBool,
+    /// The episode summaries put, for recovery queries.
+    summaries: Mutex<SummaryHistory>,
+}
+
+/// The last [`SummaryHistory::KEPT`] episode summaries as put (encoded envelopes; a corrected one
+/// replaces its episode's earlier version). A summary is put once; a subscriber that was cut off
+/// meanwhile (a link down, a launcher starved of CPU) gets the ones it missed back with a query on
+/// `<prefix>/agent/<id>/episodes?from=N`: one reply per kept summary of episode `N` or later, in
+/// episode order, all on that one key (so the query must not consolidate:
+/// `ConsolidationMode::None`).
+#[derive(Debug, Default)]
+pub struct SummaryHistory {
+    kept: VecDeque<(u64, Vec<u8>)>,
+}
+
+impl SummaryHistory {
+    pub const KEPT: usize = 4096;
+
+    /// Keeps the encoded summary of episode `id` (replacing an earlier version of it).
+    pub fn keep(&mut self, id: u64, bytes: Vec<u8>) {
+        if let Some(e) = self.kept.iter_mut().rev().find(|e| e.0 == id) {
+            e.1 = bytes;
+            return;
+        }
+        if self.kept.len() >= Self::KEPT {
+            self.kept.pop_front();
+        }
+        self.kept.push_back((id, bytes));
+    }
+
+    /// The kept summaries of episode `from` on, by episode.
+    pub fn since(&self, from: u64) -> Vec<Vec<u8>> {
+        let mut out: Vec<&(u64, Vec<u8>)> = self.kept.iter().filter(|e| e.0 >= from).collect();
+        out.sort_by_key(|e| e.0);
+        out.into_iter().map(|e| e.1.clone()).collect()
+    }
 }
 
 /// A running link thread.
 pub struct AgentLink {
     pub counters: Arc<LinkCounters>,
     pub episodes: Arc<ArrayQueue<EpisodeRecord>>,
-    shutdown: Arc<LinkShutdown>,
+    shared: Arc<LinkShared>,
     loop_counters: Arc<LoopCounters>,
     handle: Option<JoinHandle<anyhow::Result<()>>>,
 }
@@ -265,7 +303,7 @@ impl AgentLink {
             ..LinkCounters::default()
         });
         let episodes = Arc::new(ArrayQueue::new(1024));
-        let shutdown = Arc::new(LinkShutdown::default());
+        let shared = Arc::new(LinkShared::default());
 
         // Weights: subscriber into the mailbox, and one query for whatever is latest.
         let (mb, c) = (mailbox.clone(), counters.clone());
@@ -435,12 +473,37 @@ impl AgentLink {
             });
         }
 
-        let (sd, ep, cn, lc) = (shutdown.clone(), episodes.clone(), counters.clone(), loop_counters.clone());
+        // Recovery queries for episode summaries (see `SummaryHistory`).
+        let (episodes_key, sh) = (cfg.keys.agent_episodes(&cfg.agent_id)?, shared.clone());
+        let reply_key = episodes_key.clone();
+        let episodes_queryable = session
+            .declare_queryable(&episodes_key)
+            .callback(move |q| {
+                let from = q.parameters().get("from").and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+                let replies = sh.summaries.lock().map(|h| h.since(from)).unwrap_or_default();
+                for bytes in replies {
+                    if let Err(e) = q.reply(&reply_key, bytes).wait() {
+                        tracing::warn!("episode summary reply failed: {e}");
+                        break;
+                    }
+                }
+            })
+            .wait()
+            .map_err(anyhow::Error::msg)?;
+        let (sd, ep, cn, lc) = (shared.clone(), episodes.clone(), counters.clone(), loop_counters.clone());
         let handle = std::thread::Builder::new().name("agent-link".into()).spawn(move || {
-            let _keep = (weights_sub, ack_sub, alive_sub, own_token, primitive_queryable, command_subs);
+            let _keep = (
+                weights_sub,
+                ack_sub,
+                alive_sub,
+                own_token,
+                primitive_queryable,
+                episodes_queryable,
+                command_subs,
+            );
             run(session, cfg, steps, ep, cn, lc, sd)
         })?;
-        Ok(Self { counters, episodes, shutdown, loop_counters, handle: Some(handle) })
+        Ok(Self { counters, episodes, shared, loop_counters, handle: Some(handle) })
     }
 
     /// Lockstep with the learner, called between episodes once `sent` transitions have been
@@ -484,14 +547,14 @@ impl AgentLink {
     /// while no learner's liveliness token is visible: no ack can come), closes the session.
     pub fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
         let deadline = Instant::now() + grace;
-        self.shutdown.drain.store(true, Ordering::Relaxed);
+        self.shared.drain.store(true, Ordering::Relaxed);
         let (c, lc) = (&self.counters, &self.loop_counters);
         let produced = || lc.steps.load(Ordering::Relaxed).saturating_sub(lc.dropped.load(Ordering::Relaxed));
         let outstanding = || c.next_seq.load(Ordering::Relaxed) < produced() || c.unacked() > 0;
         while outstanding() && c.learner_alive.load(Ordering::Relaxed) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(20));
         }
-        self.shutdown.stop.store(true, Ordering::Relaxed);
+        self.shared.stop.store(true, Ordering::Relaxed);
         match self.handle.take() {
             Some(h) => h.join().map_err(|_| anyhow::anyhow!("link thread panicked"))?,
             None => Ok(()),
@@ -710,7 +773,7 @@ fn run(
     episodes: Arc<ArrayQueue<EpisodeRecord>>,
     counters: Arc<LinkCounters>,
     loop_counters: Arc<LoopCounters>,
-    shutdown: Arc<LinkShutdown>,
+    shared: Arc<LinkShared>,
 ) -> anyhow::Result<()> {
     let tkey = cfg.keys.agent_transitions(&cfg.agent_id)?;
     // Transitions are a reliable stream (acked, resent): their puts wait for room in Zenoh's
@@ -746,8 +809,8 @@ fn run(
     let mut dims = (0u32, 0u32);
     let mut corrections = Corrections::default();
     loop {
-        let stopping = shutdown.stop.load(Ordering::Relaxed);
-        let mut flush = shutdown.drain.load(Ordering::Relaxed);
+        let stopping = shared.stop.load(Ordering::Relaxed);
+        let mut flush = shared.drain.load(Ordering::Relaxed);
         while let Some(r) = steps.pop() {
             if cfg.state_every > 0
                 && (r.step % cfg.state_every == 0 || r.step == 1 || r.terminated || r.truncated)
@@ -823,20 +886,22 @@ fn run(
             }
             last_progress = (Instant::now(), acked);
         }
+        let mut put_summary = |s: EpisodeSummary| -> anyhow::Result<()> {
+            let id = s.episode_id;
+            let bytes = encode(&envelope(Body::EpisodeSummary(s)))?;
+            if let Ok(mut h) = shared.summaries.lock() {
+                h.keep(id, bytes.clone());
+            }
+            session.put(&ekey, bytes).wait().map_err(anyhow::Error::msg)
+        };
         while let Some(e) = episodes.pop() {
             let mut s = summary(&cfg, &e);
             corrections.on_episode(&mut s);
-            session
-                .put(&ekey, encode(&envelope(Body::EpisodeSummary(s)))?)
-                .wait()
-                .map_err(anyhow::Error::msg)?;
+            put_summary(s)?;
         }
         while let Some(kind) = counters.operator.corrections.pop() {
             if let Some(s) = corrections.apply(kind) {
-                session
-                    .put(&ekey, encode(&envelope(Body::EpisodeSummary(s)))?)
-                    .wait()
-                    .map_err(anyhow::Error::msg)?;
+                put_summary(s)?;
             }
         }
         // The last round also puts a status, with the final counters, so that a run shorter

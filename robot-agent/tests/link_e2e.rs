@@ -135,3 +135,56 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
     assert!(eps[first_v1..].iter().all(|e| e.policy_version == 1));
     assert!(eps.iter().all(|e| e.method == Method::Kgrl && e.true_target.is_some()));
 }
+
+/// A subscriber that missed episode summaries gets them back from the agent: a query on
+/// `<prefix>/agent/<id>/episodes?from=N` answers every kept summary from episode N on, in order,
+/// byte for byte what was put.
+#[test]
+fn the_agent_answers_queries_for_the_summaries_it_put() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+    let keys = KeySpace::new("histtest").unwrap();
+    let watcher = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let put: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
+    let p = put.clone();
+    let _esub = watcher
+        .declare_subscriber(keys.agent_episodes("a3").unwrap())
+        .callback(move |s| p.lock().unwrap().push(s.payload().to_bytes().into_owned()))
+        .wait()
+        .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_robot-agent"))
+        .args(["run", "--episodes", "100000", "--agent-id", "a3", "--rate-hz", "4000"])
+        .args(["--state-every", "0", "--ack-grace-s", "0", "--prefix", "histtest", "--connect", &endpoint])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while put.lock().unwrap().len() < 6 {
+        assert!(Instant::now() < deadline, "no episode summaries");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let key = keys.agent_episodes("a3").unwrap();
+    // Every reply comes on the same key: no consolidation, or only the newest would be kept.
+    let replies = watcher
+        .get(format!("{key}?from=2"))
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .unwrap();
+    let mut answered = Vec::new();
+    while let Ok(r) = replies.recv() {
+        answered.push(r.result().expect("a reply, not an error").payload().to_bytes().into_owned());
+    }
+    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+    assert!(child.wait().unwrap().success());
+    let id = |b: &[u8]| match decode(b).unwrap().body {
+        Body::EpisodeSummary(e) => e.episode_id,
+        other => panic!("not a summary: {}", other.kind()),
+    };
+    let ids: Vec<u64> = answered.iter().map(|b| id(b)).collect();
+    assert!(ids.len() >= 4, "answered {ids:?}");
+    assert_eq!(ids, (2..2 + ids.len() as u64).collect::<Vec<_>>(), "from episode 2, in order, no hole");
+    let put = put.lock().unwrap();
+    for b in &answered {
+        assert!(put.contains(b), "episode {} answered differently from what was put", id(b));
+    }
+}
