@@ -32,21 +32,27 @@ fn rows_per_entity(text: &str) -> BTreeMap<String, u64> {
     rows
 }
 
-#[test]
-fn a_short_run_is_recorded_with_every_documented_entity() {
-    const EPISODES: u64 = 3;
-    let dir = tempfile::tempdir().unwrap();
-    let (scene, rrd) = (dir.path().join("scene.json"), dir.path().join("run.rrd"));
-    let geometry = Command::new(bin("robot-agent")).args(["sim2d", "geometry"]).output().unwrap();
-    assert!(geometry.status.success());
-    std::fs::write(&scene, &geometry.stdout).unwrap();
+/// Records one agent run with `viz --save rrd <scene_flag> <scene>` (the scene JSON from
+/// `robot-agent <geometry>`, returned parsed), the agent started with `agent_args` on the same
+/// prefix; viz is stopped once the agent is done.
+fn record_run(
+    dir: &std::path::Path,
+    geometry: &[&str],
+    scene_flag: &str,
+    rrd: &std::path::Path,
+    agent_args: &[&str],
+) -> serde_json::Value {
+    let scene = dir.join("scene.json");
+    let out = Command::new(bin("robot-agent")).args(geometry).output().unwrap();
+    assert!(out.status.success(), "robot-agent {geometry:?}: {}", String::from_utf8_lossy(&out.stderr));
+    std::fs::write(&scene, &out.stdout).unwrap();
     let viz_port = kgrl_deploy::session::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{viz_port}");
     let mut viz = Proc(
         Command::new(bin("viz"))
             .arg("--save")
-            .arg(&rrd)
-            .arg("--sim2d-scene")
+            .arg(rrd)
+            .arg(scene_flag)
             .arg(&scene)
             .args(["--listen", &endpoint, "--prefix", "vz"])
             .stdout(Stdio::null())
@@ -57,20 +63,37 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     wait_for_port(viz_port, Duration::from_secs(30));
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
-            .args(["run", "--episodes", &EPISODES.to_string(), "--free-running", "--agent-id", "a1"])
-            .args(["--rate-hz", "2000", "--status-every-s", "0.2", "--ack-grace-s", "0"])
+            .args(agent_args)
             .args(["--connect", &endpoint, "--prefix", "vz"])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .unwrap(),
     );
-    assert!(agent.wait_exit(Duration::from_secs(60)).success());
+    assert!(agent.wait_exit(Duration::from_secs(120)).success());
     // SIGTERM right away: viz takes in what has arrived until its input is quiet, then flushes.
     viz.terminate();
     let st = viz.wait_exit(Duration::from_secs(30));
     assert!(st.success(), "viz exited with {st}");
+    serde_json::from_slice(&out.stdout).unwrap()
+}
 
+#[test]
+fn a_short_run_is_recorded_with_every_documented_entity() {
+    const EPISODES: u64 = 3;
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("run.rrd");
+    let episodes = EPISODES.to_string();
+    record_run(
+        dir.path(),
+        &["sim2d", "geometry"],
+        "--sim2d-scene",
+        &rrd,
+        &["run", "--episodes", &episodes, "--free-running", "--agent-id", "a1", "--rate-hz", "2000"]
+            .into_iter()
+            .chain(["--status-every-s", "0.2", "--ack-grace-s", "0"])
+            .collect::<Vec<_>>(),
+    );
     let verify = Command::new(rerun_cli()).args(["rrd", "verify"]).arg(&rrd).output().unwrap();
     assert!(verify.status.success(), "rrd verify: {}", String::from_utf8_lossy(&verify.stderr));
     let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
@@ -126,42 +149,30 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
 fn an_insertion_run_is_recorded_with_the_port_and_the_wrench() {
     const EPISODES: u64 = 2;
     let dir = tempfile::tempdir().unwrap();
-    let (scene, rrd) = (dir.path().join("port.json"), dir.path().join("insertion.rrd"));
-    let geometry = Command::new(bin("robot-agent")).args(["insertion", "geometry"]).output().unwrap();
-    assert!(geometry.status.success());
-    let json: serde_json::Value = serde_json::from_slice(&geometry.stdout).unwrap();
-    assert_eq!(json["seat_depth"], 0.012, "{json}");
-    std::fs::write(&scene, &geometry.stdout).unwrap();
-    let viz_port = kgrl_deploy::session::free_loopback_port().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{viz_port}");
-    let mut viz = Proc(
-        Command::new(bin("viz"))
-            .arg("--save")
-            .arg(&rrd)
-            .arg("--insertion-scene")
-            .arg(&scene)
-            .args(["--listen", &endpoint, "--prefix", "vi"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    wait_for_port(viz_port, Duration::from_secs(30));
+    let rrd = dir.path().join("insertion.rrd");
+    let episodes = EPISODES.to_string();
     // Estimates 0 and +2 mm off (the second episode jams on the rim: a wrench to draw).
-    let mut agent = Proc(
-        Command::new(bin("robot-agent"))
-            .args(["run", "--adapter", "insertion", "--method", "kgrl", "--episodes", &EPISODES.to_string()])
-            .args(["--offsets-mm", "0,2", "--free-running", "--agent-id", "a1", "--state-every", "1"])
-            .args(["--ack-grace-s", "0", "--connect", &endpoint, "--prefix", "vi"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
+    let json = record_run(
+        dir.path(),
+        &["insertion", "geometry"],
+        "--insertion-scene",
+        &rrd,
+        &[
+            "run",
+            "--adapter",
+            "insertion",
+            "--method",
+            "kgrl",
+            "--episodes",
+            &episodes,
+            "--offsets-mm",
+            "0,2",
+        ]
+        .into_iter()
+        .chain(["--free-running", "--agent-id", "a1", "--state-every", "1", "--ack-grace-s", "0"])
+        .collect::<Vec<_>>(),
     );
-    assert!(agent.wait_exit(Duration::from_secs(120)).success());
-    viz.terminate();
-    let st = viz.wait_exit(Duration::from_secs(30));
-    assert!(st.success(), "viz exited with {st}");
+    assert_eq!(json["seat_depth"], 0.012, "{json}");
 
     let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
     assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));

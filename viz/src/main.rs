@@ -57,6 +57,18 @@ struct Cli {
     net: kgrl_deploy::ConnectArgs,
 }
 
+/// Reads and parses a scene file given by a flag; the error names the file.
+fn read_scene<T>(
+    path: Option<&std::path::Path>,
+    parse: impl Fn(&str) -> anyhow::Result<T>,
+) -> anyhow::Result<Option<T>> {
+    path.map(|p| {
+        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        parse(&text).with_context(|| format!("in {}", p.display()))
+    })
+    .transpose()
+}
+
 fn main() -> anyhow::Result<()> {
     kgrl_deploy::signals::init_logging("info,zenoh=warn");
     let cli = Cli::parse();
@@ -70,24 +82,8 @@ fn main() -> anyhow::Result<()> {
         let v = check_viewer_version(&cli.rerun)?;
         tracing::info!("Rerun viewer {v} matches the SDK");
     }
-    let scene = match &cli.sim2d_scene {
-        Some(p) => Some(
-            Sim2dScene::from_json(
-                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| format!("in {}", p.display()))?,
-        ),
-        None => None,
-    };
-    let insertion = match &cli.insertion_scene {
-        Some(p) => Some(
-            InsertionScene::from_json(
-                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| format!("in {}", p.display()))?,
-        ),
-        None => None,
-    };
+    let scene = read_scene(cli.sim2d_scene.as_deref(), Sim2dScene::from_json)?;
+    let insertion = read_scene(cli.insertion_scene.as_deref(), InsertionScene::from_json)?;
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
     let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
