@@ -151,6 +151,7 @@ fn scene_json() -> serde_json::Value {
     let rules = InsertionRules::default();
     let g = p.geometry;
     let q = p.port.rotation.coords;
+    let (bottom, face) = (g.pocket_half_widths(0.0), g.pocket_half_widths(g.seat_depth));
     serde_json::json!({
         "plug_half_x": g.plug_half_x,
         "plug_half_y": g.plug_half_y,
@@ -159,6 +160,9 @@ fn scene_json() -> serde_json::Value {
         "chamfer": g.chamfer,
         "seat_depth": g.seat_depth,
         "block_half": g.block_half,
+        // The pocket's half-widths (x, y) at its bottom (also up to the chamfer) and at the face.
+        "pocket_half_bottom": [bottom.0, bottom.1],
+        "pocket_half_face": [face.0, face.1],
         "collision_force_n": p.collision_force_n,
         "success_depth": rules.success_depth,
         "success_lateral": rules.success_lateral,

@@ -173,6 +173,9 @@ fn an_insertion_run_is_recorded_with_the_port_and_the_wrench() {
         .collect::<Vec<_>>(),
     );
     assert_eq!(json["seat_depth"], 0.012, "{json}");
+    // The pocket drawn is the simulator's: 4 mm + half the 0.3 mm clearance, + the 1.2 mm chamfer.
+    assert_eq!(json["pocket_half_bottom"][0].as_f64().map(|v| (v * 1e5).round()), Some(415.0), "{json}");
+    assert_eq!(json["pocket_half_face"][0].as_f64().map(|v| (v * 1e5).round()), Some(535.0), "{json}");
 
     let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
     assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));

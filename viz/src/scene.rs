@@ -63,6 +63,9 @@ pub struct InsertionScene {
     pub chamfer: f64,
     pub seat_depth: f64,
     pub block_half: f64,
+    /// The pocket's half-widths `(x, y)` at its bottom (and up to the chamfer) and at the face.
+    pub pocket_half_bottom: [f64; 2],
+    pub pocket_half_face: [f64; 2],
     pub collision_force_n: f64,
     pub success_depth: f64,
     pub success_lateral: f64,
@@ -81,7 +84,13 @@ impl InsertionScene {
             ("seat_depth", s.seat_depth),
             ("block_half", s.block_half),
         ];
-        for (name, v) in lengths {
+        let widths = [
+            ("pocket_half_bottom", s.pocket_half_bottom[0]),
+            ("pocket_half_bottom", s.pocket_half_bottom[1]),
+            ("pocket_half_face", s.pocket_half_face[0]),
+            ("pocket_half_face", s.pocket_half_face[1]),
+        ];
+        for (name, v) in lengths.into_iter().chain(widths) {
             anyhow::ensure!(
                 v.is_finite() && v > 0.0,
                 "insertion scene JSON: {name} must be positive, got {v}"
@@ -103,12 +112,6 @@ impl InsertionScene {
             "insertion scene JSON: port_rotation_xyzw must be a unit quaternion, got {q:?} (norm {norm})"
         );
         Ok(s)
-    }
-
-    /// The pocket's half-widths `(w_x, w_y)` at height `z` (the simulator's `PortGeometry`).
-    fn half_widths(&self, z: f64) -> (f64, f64) {
-        let widen = (z - (self.seat_depth - self.chamfer)).clamp(0.0, self.chamfer);
-        (self.plug_half_x + 0.5 * self.clearance + widen, self.plug_half_y + 0.5 * self.clearance + widen)
     }
 
     /// `v` (world) in the port frame: `Rᵀ v`.
@@ -308,8 +311,8 @@ impl SceneLogger {
         let gray = rerun::Color::from_rgb(120, 120, 120);
         let o = [0.0; 3];
         let (z_chamfer, z_face) = (s.seat_depth - s.chamfer, s.seat_depth);
-        let (bx, by) = s.half_widths(0.0);
-        let (fx, fy) = s.half_widths(z_face);
+        let [bx, by] = s.pocket_half_bottom;
+        let [fx, fy] = s.pocket_half_face;
         let mut strips =
             vec![rectangle(bx, by, 0.0, o), rectangle(bx, by, z_chamfer, o), rectangle(fx, fy, z_face, o)];
         // The four corners' edges: bottom → chamfer start → face.
@@ -579,7 +582,7 @@ impl SceneLogger {
                     ];
                     let offset = scene.world_to_port(d);
                     self.true_goals.push(p3(&offset));
-                    let (fx, fy) = scene.half_widths(scene.seat_depth);
+                    let [fx, fy] = scene.pocket_half_face;
                     self.rec.log(
                         "world/scene/port/true",
                         &rerun::LineStrips3D::new([rectangle(fx, fy, scene.seat_depth, offset)])
@@ -671,7 +674,9 @@ mod tests {
     fn scene_json(q: [f64; 4], chamfer: f64) -> String {
         format!(
             r#"{{"plug_half_x": 0.004, "plug_half_y": 0.00585, "plug_length": 0.02, "clearance": 0.0003,
-                "chamfer": {chamfer}, "seat_depth": 0.012, "block_half": 0.03, "collision_force_n": 40.0,
+                "chamfer": {chamfer}, "seat_depth": 0.012, "block_half": 0.03,
+                "pocket_half_bottom": [0.00415, 0.006], "pocket_half_face": [0.00535, 0.0072],
+                "collision_force_n": 40.0,
                 "success_depth": 0.0005, "success_lateral": 0.001, "port_rotation_xyzw": {q:?}}}"#
         )
     }
@@ -691,15 +696,6 @@ mod tests {
     }
 
     #[test]
-    fn the_pocket_widens_by_the_chamfer_at_the_face() {
-        let s = InsertionScene::from_json(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012)).unwrap();
-        let (bx, by) = s.half_widths(0.0);
-        let (fx, fy) = s.half_widths(0.012);
-        assert!((bx - 0.00415).abs() < 1e-12 && (by - 0.006).abs() < 1e-12, "{bx} {by}");
-        assert!((fx - bx - 0.0012).abs() < 1e-12 && (fy - by - 0.0012).abs() < 1e-12);
-    }
-
-    #[test]
     fn bad_insertion_scenes_are_named() {
         let err = |text: &str| InsertionScene::from_json(text).unwrap_err().to_string();
         assert!(err(&scene_json([0.0, 0.0, 0.5, 0.5], 0.0012)).contains("unit quaternion"));
@@ -708,6 +704,9 @@ mod tests {
         assert!(
             err(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012).replace("0.012", "-0.012")).contains("seat_depth")
         );
+        let narrow =
+            scene_json([0.0, 0.0, 0.0, 1.0], 0.0012).replace("[0.00415, 0.006]", "[0.00415, -0.006]");
+        assert!(err(&narrow).contains("pocket_half_bottom"));
         assert!(err("{}").contains("insertion scene JSON"));
     }
 }
