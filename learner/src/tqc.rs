@@ -102,8 +102,77 @@ pub fn quantile_huber_loss(current: &Tensor, target: &Tensor) -> Tensor {
 /// autograd graph is built over the `[B, C, Q, K]` pairwise tensor (the largest tensor of the
 /// update). With `δ = y_j − Z_{c,i}`, `c = clamp(δ, −1, 1)` and `w = |τ_i − 1[δ < 0]|`:
 /// `H(δ) = c·(δ − c/2)` and `∂ℒ/∂Z_{c,i} = −Σ_j w·c / N`, `N = B·C·Q·K`.
-/// Returns `(loss, grad)`, both detached.
+///
+/// `current: [B, C, Q]`, `target: [B, K]`, both f32. Returns `(loss [], grad [B, C, Q])`, both
+/// detached, on `current`'s device. On the CPU this is one pass over the pairs in plain Rust
+/// ([`quantile_huber_loss_and_grad_host`]): the tensor form below materialises the `[B, C, Q, K]`
+/// pairs about ten times over, which was an eighth of a CPU update. Elsewhere it is the tensor
+/// form ([`quantile_huber_loss_and_grad_tensor`]).
 pub fn quantile_huber_loss_and_grad(current: &Tensor, target: &Tensor) -> (Tensor, Tensor) {
+    let on_host = current.device() == Device::Cpu && target.device() == Device::Cpu;
+    if on_host && current.kind() == Kind::Float && target.kind() == Kind::Float {
+        let size = current.size();
+        let (b, c, q) = (size[0] as usize, size[1] as usize, size[2] as usize);
+        let k = target.size()[1] as usize;
+        let cur = Vec::<f32>::try_from(current.detach().contiguous().view([-1]))
+            .expect("quantile Huber: current quantiles are f32");
+        let tgt = Vec::<f32>::try_from(target.detach().contiguous().view([-1]))
+            .expect("quantile Huber: target atoms are f32");
+        let (loss, grad) = quantile_huber_loss_and_grad_host(&cur, &tgt, b, c, q, k);
+        let loss = Tensor::from_slice(&[loss as f32]).view([]);
+        return (loss, Tensor::from_slice(&grad).view([b as i64, c as i64, q as i64]));
+    }
+    quantile_huber_loss_and_grad_tensor(current, target)
+}
+
+/// [`quantile_huber_loss_and_grad`] on host slices: `current` is `[B, C, Q]` and `target` is
+/// `[B, K]`, both row-major. Returns the loss and `∂ℒ/∂current` (`[B, C, Q]`, row-major).
+///
+/// Per sample, the `C·Q` quantiles are the inner loop (independent accumulators, so it
+/// vectorises) and the `K` target atoms the outer one; each quantile's sum over its `K` atoms is
+/// accumulated in f32 (as the tensor form does), the loss over everything in f64.
+pub fn quantile_huber_loss_and_grad_host(
+    current: &[f32],
+    target: &[f32],
+    b: usize,
+    c: usize,
+    q: usize,
+    k: usize,
+) -> (f64, Vec<f32>) {
+    let rows = c * q;
+    assert_eq!(current.len(), b * rows, "quantile Huber: current is not [B, C, Q]");
+    assert_eq!(target.len(), b * k, "quantile Huber: target is not [B, K]");
+    // τ_i = (i + 0.5) / Q in f32, as `(arange(Q) + 0.5) / Q`; the weight of a negative δ is 1 − τ.
+    let tau: Vec<f32> = (0..rows).map(|r| ((r % q) as f32 + 0.5) / q as f32).collect();
+    let one_minus_tau: Vec<f32> = tau.iter().map(|t| 1.0 - t).collect();
+    let mut grad = vec![0.0f32; b * rows];
+    let mut loss_rows = vec![0.0f32; rows];
+    let mut loss = 0.0f64;
+    let n = (b * rows * k) as f64;
+    for (s, (z, g)) in current.chunks_exact(rows).zip(grad.chunks_exact_mut(rows)).enumerate() {
+        loss_rows.fill(0.0);
+        for &y in &target[s * k..(s + 1) * k] {
+            for ((((&z, g), l), &t), &u) in
+                z.iter().zip(g.iter_mut()).zip(loss_rows.iter_mut()).zip(&tau).zip(&one_minus_tau)
+            {
+                let delta = y - z;
+                let clipped = delta.max(-1.0).min(1.0);
+                let weight = if delta < 0.0 { u } else { t };
+                let weighted = weight * clipped;
+                *g += weighted;
+                *l += weighted * (delta - clipped * 0.5);
+            }
+        }
+        loss += loss_rows.iter().map(|&l| l as f64).sum::<f64>();
+    }
+    for g in &mut grad {
+        *g = (-(*g as f64) / n) as f32;
+    }
+    (loss / n, grad)
+}
+
+/// The tensor form of [`quantile_huber_loss_and_grad`] (any device).
+pub fn quantile_huber_loss_and_grad_tensor(current: &Tensor, target: &Tensor) -> (Tensor, Tensor) {
     no_grad(|| {
         let size = current.size();
         let n_quantiles = size[2];

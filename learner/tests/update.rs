@@ -8,7 +8,9 @@ use kgrl_learner::actor::LOG_STD_MAX;
 use kgrl_learner::buffer::Batch;
 use kgrl_learner::config::{DeviceChoice, TqcConfig};
 use kgrl_learner::device;
-use kgrl_learner::tqc::{quantile_huber_loss, quantile_huber_loss_and_grad, Tqc};
+use kgrl_learner::tqc::{
+    quantile_huber_loss, quantile_huber_loss_and_grad, quantile_huber_loss_and_grad_tensor, Tqc,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
@@ -248,11 +250,40 @@ fn closed_form_loss_gradient_equals_autograd() {
     let y = Tensor::from_slice(&tgt).view([b, k]);
     let loss = quantile_huber_loss(&z, &y);
     let grad = Tensor::run_backward(&[&loss], &[&z], false, false).remove(0);
-    let (loss2, grad2) = quantile_huber_loss_and_grad(&z.detach(), &y);
-    assert!((loss.double_value(&[]) - loss2.double_value(&[])).abs() < 1e-6);
-    let (g1, g2) = (host(&grad), host(&grad2));
+    let g1 = host(&grad);
     assert!(g1.iter().any(|&g| g != 0.0));
-    for (a, b) in g1.iter().zip(&g2) {
-        assert!((a - b).abs() < 1e-8, "{a} vs {b}");
+    // Both closed forms: the host loop the CPU uses and the tensor form other devices use.
+    for (form, (loss2, grad2)) in [
+        ("host", quantile_huber_loss_and_grad(&z.detach(), &y)),
+        ("tensor", quantile_huber_loss_and_grad_tensor(&z.detach(), &y)),
+    ] {
+        assert!((loss.double_value(&[]) - loss2.double_value(&[])).abs() < 1e-6, "{form}");
+        assert_eq!(grad2.size(), [b, c, q], "{form}");
+        for (a, b) in g1.iter().zip(&host(&grad2)) {
+            assert!((a - b).abs() < 1e-8, "{form}: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn host_and_tensor_loss_forms_agree_at_the_thesis_size() {
+    // B = 256, 2 critics × 25 quantiles, 2 × (25 − 2) kept target atoms; values spread so that
+    // both Huber branches and both signs of δ occur.
+    let (b, c, q, k) = (256i64, 2i64, 25i64, 46i64);
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    let cur: Vec<f32> = (0..b * c * q).map(|_| rng.random_range(-4.0..4.0)).collect();
+    let tgt: Vec<f32> = (0..b * k).map(|_| rng.random_range(-4.0..4.0)).collect();
+    let z = Tensor::from_slice(&cur).view([b, c, q]);
+    let y = Tensor::from_slice(&tgt).view([b, k]);
+    let (l_host, g_host) = quantile_huber_loss_and_grad(&z, &y);
+    let (l_tensor, g_tensor) = quantile_huber_loss_and_grad_tensor(&z, &y);
+    let (l_host, l_tensor) = (l_host.double_value(&[]), l_tensor.double_value(&[]));
+    assert!(l_host > 0.1, "{l_host}");
+    assert!((l_host - l_tensor).abs() <= 1e-6 * l_tensor, "{l_host} vs {l_tensor}");
+    let (g_host, g_tensor) = (host(&g_host), host(&g_tensor));
+    let scale = g_tensor.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    assert!(scale > 0.0);
+    for (a, b) in g_host.iter().zip(&g_tensor) {
+        assert!((a - b).abs() <= 1e-5 * scale, "{a} vs {b}");
     }
 }
