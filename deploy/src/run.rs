@@ -142,6 +142,8 @@ pub struct RunResult {
     pub interrupted: bool,
     pub learner_updates: Option<u64>,
     pub t_s: Option<u32>,
+    /// Episode summaries the launcher missed and got back from the agents by query.
+    pub episodes_recovered: u64,
 }
 
 #[derive(Default)]
@@ -671,6 +673,7 @@ pub fn run_training(
         interrupted,
         learner_updates: r.learner_updates,
         t_s: null_written,
+        episodes_recovered: r.recovered,
     };
     std::fs::write(out.join("run.json"), serde_json::to_vec_pretty(&RunJson::from(&result))?)?;
     if !failures.is_empty() {
@@ -688,6 +691,11 @@ pub struct RunJson {
     pub interrupted: bool,
     pub learner_updates: Option<u64>,
     pub t_s: Option<u32>,
+    /// Episode summaries the launcher missed (a link down, the launcher starved of CPU) and got
+    /// back from the agents by query; `episodes.csv` holds them in order. 0 in runs written before
+    /// this field existed.
+    #[serde(default)]
+    pub episodes_recovered: u64,
 }
 
 impl RunJson {
@@ -706,6 +714,7 @@ impl From<&RunResult> for RunJson {
             interrupted: r.interrupted,
             learner_updates: r.learner_updates,
             t_s: r.t_s,
+            episodes_recovered: r.episodes_recovered,
         }
     }
 }

@@ -497,6 +497,7 @@ mod tests {
             interrupted,
             learner_updates: Some(100),
             t_s: Some(60),
+            episodes_recovered: 0,
         };
         std::fs::write(run.out_dir.join("run.json"), serde_json::to_vec(&j).unwrap()).unwrap();
         std::fs::write(run.out_dir.join("episodes.csv"), "recorded").unwrap();
