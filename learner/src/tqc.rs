@@ -156,7 +156,7 @@ pub fn quantile_huber_loss_and_grad_host(
                 z.iter().zip(g.iter_mut()).zip(loss_rows.iter_mut()).zip(&tau).zip(&one_minus_tau)
             {
                 let delta = y - z;
-                let clipped = delta.max(-1.0).min(1.0);
+                let clipped = delta.clamp(-1.0, 1.0);
                 let weight = if delta < 0.0 { u } else { t };
                 let weighted = weight * clipped;
                 *g += weighted;
