@@ -103,8 +103,10 @@ pub fn sidecar_of(ckpt: &Path) -> PathBuf {
 /// (`<dir>/published-version`): no version above it has left the process. A learner killed
 /// after its last checkpoint and resumed from it numbers its policies on from there, so that a
 /// version never names two different policies. The bound is written (durably) ahead of the
-/// versions it covers, [`VERSIONS_RESERVED`] at a time, so that a weight push waits for a disk
-/// sync only once per that many publications; after a crash the versions jump by up to that.
+/// versions it covers, [`VERSIONS_RESERVED`] at a time: the next block right after the last
+/// version of the current one went out, so that the next publication finds its version covered
+/// and no weight push waits for a disk sync (only the very first, or one after a failed write).
+/// After a crash the versions jump by up to [`VERSIONS_RESERVED`].
 pub const VERSIONS_RESERVED: u64 = 64;
 
 pub fn published_version_path(checkpoint_dir: &Path) -> PathBuf {
@@ -608,14 +610,8 @@ impl Trainer {
         });
         self.last_publish = Some((Instant::now(), updates));
         if actor.version > self.versions_reserved {
-            let reserve = actor.version + VERSIONS_RESERVED - 1;
-            let mark = published_version_path(&self.ckpt.dir);
-            match write_atomic(&mark, reserve.to_string().as_bytes()) {
-                Ok(()) => self.versions_reserved = reserve,
-                Err(e) => {
-                    tracing::warn!(path = %mark.display(), error = %e, "could not record the published policy version")
-                }
-            }
+            // Not covered yet (the first publication, or an earlier write failed): wait for it.
+            self.reserve_versions_from(actor.version);
         }
         match result {
             Ok(bytes) => {
@@ -627,6 +623,24 @@ impl Trainer {
                 }));
             }
             Err(e) => tracing::error!(error = %format!("{e:#}"), "policy weights not published"),
+        }
+        if actor.version == self.versions_reserved {
+            // The last covered version is out: reserve the next block now, after the push was
+            // handed over and before the next publication needs it.
+            self.reserve_versions_from(actor.version + 1);
+        }
+    }
+
+    /// Writes (durably) the bound `first + VERSIONS_RESERVED − 1` on the published versions.
+    /// A failed write is logged; the bound stays where it was, so the next publication tries again.
+    fn reserve_versions_from(&mut self, first: u64) {
+        let reserve = first + VERSIONS_RESERVED - 1;
+        let mark = published_version_path(&self.ckpt.dir);
+        match write_atomic(&mark, reserve.to_string().as_bytes()) {
+            Ok(()) => self.versions_reserved = reserve,
+            Err(e) => {
+                tracing::warn!(path = %mark.display(), error = %e, "could not record the published policy version")
+            }
         }
     }
 
@@ -873,13 +887,19 @@ mod tests {
         // Version 1 went out: the bound covers it and the next VERSIONS_RESERVED − 1 ahead.
         assert_eq!(read_published_version(dir.path()).unwrap(), Some(VERSIONS_RESERVED));
         let before = inode();
-        for _ in 1..VERSIONS_RESERVED {
+        for _ in 2..VERSIONS_RESERVED {
             t.publish();
         }
-        assert_eq!(t.learner.counters.policy_version, VERSIONS_RESERVED);
+        assert_eq!(t.learner.counters.policy_version, VERSIONS_RESERVED - 1);
         assert_eq!(inode(), before, "no rewrite while the versions are covered");
+        // The block's last version goes out, and right after it the next block is reserved, so
+        // that version VERSIONS_RESERVED + 1 is covered before it exists.
         t.publish();
+        assert_eq!(t.learner.counters.policy_version, VERSIONS_RESERVED);
         assert_eq!(read_published_version(dir.path()).unwrap(), Some(2 * VERSIONS_RESERVED));
+        let before = inode();
+        t.publish();
+        assert_eq!(inode(), before, "version VERSIONS_RESERVED + 1 was covered already");
         // A checkpoint tightens it to the newest version handed out.
         t.save().unwrap();
         assert_eq!(read_published_version(dir.path()).unwrap(), Some(VERSIONS_RESERVED + 1));
