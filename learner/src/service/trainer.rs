@@ -105,8 +105,9 @@ pub fn sidecar_of(ckpt: &Path) -> PathBuf {
 /// version never names two different policies. The bound is written (durably) ahead of the
 /// versions it covers, [`VERSIONS_RESERVED`] at a time: the next block right after the last
 /// version of the current one went out, so that the next publication finds its version covered
-/// and no weight push waits for a disk sync (only the very first, or one after a failed write).
-/// After a crash the versions jump by up to [`VERSIONS_RESERVED`].
+/// and no weight push waits for a disk sync (only the very first, the first after a checkpoint,
+/// which tightens the bound to the newest version, or one after a failed write). After a crash
+/// the versions jump by up to [`VERSIONS_RESERVED`].
 pub const VERSIONS_RESERVED: u64 = 64;
 
 pub fn published_version_path(checkpoint_dir: &Path) -> PathBuf {
@@ -610,7 +611,8 @@ impl Trainer {
         });
         self.last_publish = Some((Instant::now(), updates));
         if actor.version > self.versions_reserved {
-            // Not covered yet (the first publication, or an earlier write failed): wait for it.
+            // Not covered yet (the first publication, the first after a checkpoint, or an
+            // earlier write failed): wait for it.
             self.reserve_versions_from(actor.version);
         }
         match result {
