@@ -8,6 +8,7 @@
 //! logged actions and commanded poses bit for bit (`robot-agent resim`).
 
 pub mod control;
+pub mod episode_history;
 pub mod external;
 pub mod insertion;
 pub mod link;

@@ -12,8 +12,8 @@
 //!   a new stream the learner follows from its first batch, and acks of another stream are not
 //!   this process's;
 //! * publishes [`EpisodeSummary`]s on `<prefix>/agent/<id>/episodes`, and answers queries on
-//!   that key (`?from=N`) with the last 4096 it put, for a subscriber that missed some
-//!   ([`SummaryHistory`]);
+//!   that key (`?from=N`) with the last 4096 it put, for a subscriber that missed some, and
+//!   applies the operator's labels and manual rewards to them ([`EpisodeHistory`]);
 //! * receives [`PolicyWeights`] (subscriber on `<prefix>/learner/policy`, plus one query at start
 //!   for a late joiner and one whenever the learner's liveliness token comes back) into the
 //!   latest-only [`WeightMailbox`];
@@ -47,6 +47,7 @@ use kgrl_protocol::{
 use zenoh::Wait;
 
 use crate::control::{EpisodeRecord, LoopCounters, StepRecord, WeightMailbox};
+use crate::episode_history::EpisodeHistory;
 
 /// Settings of the link.
 #[derive(Debug, Clone)]
@@ -242,42 +243,8 @@ struct LinkShared {
     drain: AtomicBool,
     /// Send what is left, put the last status and leave.
     stop: AtomicBool,
-    /// The episode summaries put, for recovery queries.
-    summaries: Mutex<SummaryHistory>,
-}
-
-/// The last [`SummaryHistory::KEPT`] episode summaries as put (encoded envelopes; a corrected one
-/// replaces its episode's earlier version). A summary is put once; a subscriber that was cut off
-/// meanwhile (a link down, a launcher starved of CPU) gets the ones it missed back with a query on
-/// `<prefix>/agent/<id>/episodes?from=N`: one reply per kept summary of episode `N` or later, in
-/// episode order, all on that one key (so the query must not consolidate:
-/// `ConsolidationMode::None`).
-#[derive(Debug, Default)]
-pub struct SummaryHistory {
-    kept: VecDeque<(u64, Vec<u8>)>,
-}
-
-impl SummaryHistory {
-    pub const KEPT: usize = 4096;
-
-    /// Keeps the encoded summary of episode `id` (replacing an earlier version of it).
-    pub fn keep(&mut self, id: u64, bytes: Vec<u8>) {
-        if let Some(e) = self.kept.iter_mut().rev().find(|e| e.0 == id) {
-            e.1 = bytes;
-            return;
-        }
-        if self.kept.len() >= Self::KEPT {
-            self.kept.pop_front();
-        }
-        self.kept.push_back((id, bytes));
-    }
-
-    /// The kept summaries of episode `from` on, by episode.
-    pub fn since(&self, from: u64) -> Vec<Vec<u8>> {
-        let mut out: Vec<&(u64, Vec<u8>)> = self.kept.iter().filter(|e| e.0 >= from).collect();
-        out.sort_by_key(|e| e.0);
-        out.into_iter().map(|e| e.1.clone()).collect()
-    }
+    /// The episode summaries put: for recovery queries and the operator's corrections.
+    history: Mutex<EpisodeHistory>,
 }
 
 /// A running link thread.
@@ -473,15 +440,23 @@ impl AgentLink {
             });
         }
 
-        // Recovery queries for episode summaries (see `SummaryHistory`).
+        // Recovery queries for episode summaries (see `EpisodeHistory`): one reply per kept
+        // summary, all on the episodes key, so the querier must not consolidate.
         let (episodes_key, sh) = (cfg.keys.agent_episodes(&cfg.agent_id)?, shared.clone());
         let reply_key = episodes_key.clone();
         let episodes_queryable = session
             .declare_queryable(&episodes_key)
             .callback(move |q| {
                 let from = q.parameters().get("from").and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
-                let replies = sh.summaries.lock().map(|h| h.since(from)).unwrap_or_default();
-                for bytes in replies {
+                let replies = sh.history.lock().unwrap_or_else(|p| p.into_inner()).since(from);
+                for envelope in replies {
+                    let bytes = match encode(&envelope) {
+                        Ok(b) => b,
+                        Err(e) => {
+                            tracing::warn!("episode summary reply not encoded: {e}");
+                            break;
+                        }
+                    };
                     if let Err(e) = q.reply(&reply_key, bytes).wait() {
                         tracing::warn!("episode summary reply failed: {e}");
                         break;
@@ -681,84 +656,6 @@ pub fn episode_summary(agent_id: &str, method: Method, r: &EpisodeRecord) -> Epi
     }
 }
 
-/// The operator's labels and manual rewards applied to episode summaries (thesis §4.3).
-///
-/// A `Label` sets the episode's `success` (with `success_source = Operator`); a `ManualReward` is
-/// added to its `episode_return` (the learner adds the same reward to the episode's final
-/// transition). A command for a published episode re-publishes its corrected summary at once; one
-/// for an episode still running is applied when it ends; one for an episode older than the last
-/// [`Corrections::KEPT`] is refused (logged).
-#[derive(Debug, Default)]
-pub struct Corrections {
-    recent: VecDeque<EpisodeSummary>,
-    waiting: Vec<CommandKind>,
-}
-
-impl Corrections {
-    /// Summaries kept for late corrections.
-    pub const KEPT: usize = 4096;
-
-    fn episode_of(kind: &CommandKind) -> Option<u64> {
-        match kind {
-            CommandKind::Label { episode_id, .. } | CommandKind::ManualReward { episode_id, .. } => {
-                Some(*episode_id)
-            }
-            _ => None,
-        }
-    }
-
-    fn correct(s: &mut EpisodeSummary, kind: &CommandKind) {
-        match kind {
-            CommandKind::Label { success, .. } => {
-                s.success = *success;
-                s.success_source = SuccessSource::Operator;
-                tracing::info!(episode = s.episode_id, success, "operator: episode labelled");
-            }
-            CommandKind::ManualReward { reward, .. } => {
-                s.episode_return += reward;
-                tracing::info!(episode = s.episode_id, reward, "operator: manual reward");
-            }
-            _ => {}
-        }
-    }
-
-    /// A summary about to be published: applies what waits for it and keeps it.
-    pub fn on_episode(&mut self, s: &mut EpisodeSummary) {
-        let id = s.episode_id;
-        self.waiting.retain(|k| {
-            let mine = Self::episode_of(k) == Some(id);
-            if mine {
-                Self::correct(s, k);
-            }
-            !mine
-        });
-        if self.recent.len() >= Self::KEPT {
-            self.recent.pop_front();
-        }
-        self.recent.push_back(s.clone());
-    }
-
-    /// One command: the corrected summary to re-publish, if its episode was published already.
-    pub fn apply(&mut self, kind: CommandKind) -> Option<EpisodeSummary> {
-        let id = Self::episode_of(&kind)?;
-        if let Some(s) = self.recent.iter_mut().find(|s| s.episode_id == id) {
-            Self::correct(s, &kind);
-            return Some(s.clone());
-        }
-        match self.recent.back() {
-            Some(last) if id <= last.episode_id => {
-                tracing::warn!(episode = id, "operator: episode too old to correct (or never run); ignored");
-            }
-            _ => {
-                if self.waiting.len() < Self::KEPT {
-                    self.waiting.push(kind);
-                }
-            }
-        }
-        None
-    }
-}
-
 /// The oldest sequence number still kept for resending as `batch` goes out (its own first one
 /// when nothing older is kept).
 fn oldest_kept(kept: &VecDeque<Transition>, batch: &TransitionBatch) -> u64 {
@@ -807,7 +704,6 @@ fn run(
     let mut kept: VecDeque<Transition> = VecDeque::new();
     let mut last_progress = (Instant::now(), 0u64);
     let mut dims = (0u32, 0u32);
-    let mut corrections = Corrections::default();
     loop {
         let stopping = shared.stop.load(Ordering::Relaxed);
         let mut flush = shared.drain.load(Ordering::Relaxed);
@@ -886,21 +782,23 @@ fn run(
             }
             last_progress = (Instant::now(), acked);
         }
+        // The store is locked for each change only, never across a put (the recovery queryable
+        // reads it from Zenoh's threads). A poisoned lock (a panic there) keeps its contents.
+        let history = || shared.history.lock().unwrap_or_else(|p| p.into_inner());
         let mut put_summary = |s: EpisodeSummary| -> anyhow::Result<()> {
-            let id = s.episode_id;
-            let bytes = encode(&envelope(Body::EpisodeSummary(s)))?;
-            if let Ok(mut h) = shared.summaries.lock() {
-                h.keep(id, bytes.clone());
-            }
+            let put = envelope(Body::EpisodeSummary(s));
+            let bytes = encode(&put)?;
+            history().keep(put);
             session.put(&ekey, bytes).wait().map_err(anyhow::Error::msg)
         };
         while let Some(e) = episodes.pop() {
             let mut s = summary(&cfg, &e);
-            corrections.on_episode(&mut s);
+            history().on_episode(&mut s);
             put_summary(s)?;
         }
         while let Some(kind) = counters.operator.corrections.pop() {
-            if let Some(s) = corrections.apply(kind) {
+            let corrected = history().apply(kind);
+            if let Some(s) = corrected {
                 put_summary(s)?;
             }
         }
