@@ -43,6 +43,12 @@ fn is_png(path: &Path) -> bool {
 fn a_short_training_flows_through_the_real_processes() {
     let tmp = tempfile::tempdir().unwrap();
     let settings = kgrl_tests::small_learner_settings(tmp.path());
+    // Publications by update count only: the default `every_seconds` trigger adds versions
+    // whenever the wall clock says so, and the repeated run below compares policy versions (a
+    // loaded machine published one more in one of two otherwise identical runs).
+    let mut text = std::fs::read_to_string(&settings).unwrap();
+    text.push_str("[publish]\nevery_updates = 256\nevery_seconds = 0.0\n");
+    std::fs::write(&settings, text).unwrap();
     let out = tmp.path().join("run");
     kgrl_run(&out, &settings, 3, 4);
 
@@ -101,7 +107,8 @@ fn a_short_training_flows_through_the_real_processes() {
 
     // Same seed, same goals (a fresh learner and agent) and, one agent in lockstep, the same
     // episodes: every gradient step samples only what sb3 had collected when it ran, so network
-    // timing changes nothing (returns, lengths and policy versions are equal to the last bit).
+    // timing changes nothing (returns, lengths and policy versions are equal to the last bit;
+    // versions because publications here follow the update count, not the clock).
     let again = tmp.path().join("again");
     kgrl_run(&again, &settings, 3, 2);
     let rows2 = csv(&again.join("eu-kgrl").join("seed-3").join("episodes.csv"));
