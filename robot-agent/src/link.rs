@@ -30,7 +30,11 @@
 //!
 //! The ack key also carries the learner's [`kgrl_protocol::TrainingProgress`] (`trained_through`,
 //! `policy_version`); [`AgentLink::wait_for_learner`] uses it to keep an agent in lockstep with
-//! the learner at episode boundaries.
+//! the learner at episode boundaries. A push the agent never received (a link that dropped it,
+//! a shared-memory chunk invalidated in transit) does not stall that wait: once training has
+//! caught up and the announced version is still missing after [`WEIGHT_REFETCH_AFTER`], the
+//! agent asks the learner's policy queryable for its latest weights (again every
+//! [`WEIGHT_REFETCH_AFTER`], counted in [`LinkCounters::weights_refetched`]).
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -94,6 +98,9 @@ pub struct LinkCounters {
     pub rewound: AtomicBool,
     pub next_seq: AtomicU64,
     pub weights_received: AtomicU64,
+    /// Queries for the learner's latest weights sent because a lockstep wait found training
+    /// caught up but the announced policy version missing ([`AgentLink::wait_for_learner`]).
+    pub weights_refetched: AtomicU64,
     pub bad_messages: AtomicU64,
     /// From `TrainingProgress`: every transition below this has had its gradient steps.
     pub trained_through: AtomicU64,
@@ -247,13 +254,37 @@ struct LinkShared {
     history: Mutex<EpisodeHistory>,
 }
 
+/// How long a lockstep wait tolerates training caught up but the announced policy version
+/// missing before it asks the learner's policy queryable for the latest weights.
+pub const WEIGHT_REFETCH_AFTER: Duration = Duration::from_secs(1);
+
+/// Handles every encoded `PolicyWeights` message, whether pushed or answered to a query.
+type WeightsHandler = Arc<dyn Fn(&[u8]) + Send + Sync>;
+
 /// A running link thread.
 pub struct AgentLink {
     pub counters: Arc<LinkCounters>,
     pub episodes: Arc<ArrayQueue<EpisodeRecord>>,
     shared: Arc<LinkShared>,
     loop_counters: Arc<LoopCounters>,
+    /// Queries `<prefix>/learner/policy` for the latest weights (on a thread of its own).
+    fetch_weights: Box<dyn Fn() + Send + Sync>,
     handle: Option<JoinHandle<anyhow::Result<()>>>,
+}
+
+/// Asks the learner's policy queryable for its latest weights on a thread of its own and hands
+/// every reply to `on_weights` (duplicates are harmless: the mailbox keeps the newest version).
+fn query_latest_weights(session: &zenoh::Session, key: String, on_weights: WeightsHandler) {
+    let session = session.clone();
+    std::thread::spawn(move || {
+        if let Ok(replies) = session.get(key).timeout(Duration::from_secs(2)).wait() {
+            while let Ok(r) = replies.recv() {
+                if let Ok(s) = r.result() {
+                    on_weights(&s.payload().to_bytes());
+                }
+            }
+        }
+    });
 }
 
 impl AgentLink {
@@ -285,7 +316,7 @@ impl AgentLink {
                 tracing::warn!("rejected policy weights: {e}");
             }
         };
-        let on_weights = Arc::new(on_weights);
+        let on_weights: WeightsHandler = Arc::new(on_weights);
         let ow = on_weights.clone();
         let weights_sub = session
             .declare_subscriber(cfg.keys.learner_policy())
@@ -365,16 +396,7 @@ impl AgentLink {
                 let seen_before = c.learner_seen.swap(true, Ordering::Relaxed);
                 tracing::info!("learner link {}", if alive { "up" } else { "down" });
                 if alive && !was && seen_before {
-                    let (ow, session, key) = (ow.clone(), requery.clone(), policy_key.clone());
-                    std::thread::spawn(move || {
-                        if let Ok(replies) = session.get(key).timeout(Duration::from_secs(2)).wait() {
-                            while let Ok(r) = replies.recv() {
-                                if let Ok(s) = r.result() {
-                                    ow(&s.payload().to_bytes());
-                                }
-                            }
-                        }
-                    });
+                    query_latest_weights(&requery, policy_key.clone(), ow.clone());
                 }
             })
             .wait()
@@ -429,16 +451,11 @@ impl AgentLink {
         if let Some(bytes) = primitive_bytes {
             session.put(&primitive_key, bytes).wait().map_err(anyhow::Error::msg)?;
         }
-        if let Ok(replies) = session.get(cfg.keys.learner_policy()).timeout(Duration::from_secs(2)).wait() {
-            let ow = on_weights.clone();
-            std::thread::spawn(move || {
-                while let Ok(r) = replies.recv() {
-                    if let Ok(s) = r.result() {
-                        ow(&s.payload().to_bytes());
-                    }
-                }
-            });
-        }
+        query_latest_weights(&session, cfg.keys.learner_policy(), on_weights.clone());
+        let fetch_weights: Box<dyn Fn() + Send + Sync> = {
+            let (session, key) = (session.clone(), cfg.keys.learner_policy());
+            Box::new(move || query_latest_weights(&session, key.clone(), on_weights.clone()))
+        };
 
         // Recovery queries for episode summaries (see `EpisodeHistory`): one reply per kept
         // summary, all on the episodes key, so the querier must not consolidate.
@@ -478,7 +495,7 @@ impl AgentLink {
             );
             run(session, cfg, steps, ep, cn, lc, sd)
         })?;
-        Ok(Self { counters, episodes, shared, loop_counters, handle: Some(handle) })
+        Ok(Self { counters, episodes, shared, loop_counters, fetch_weights, handle: Some(handle) })
     }
 
     /// Lockstep with the learner, called between episodes once `sent` transitions have been
@@ -493,6 +510,7 @@ impl AgentLink {
         timeout: Duration,
     ) -> LearnerSync {
         let deadline = Instant::now() + timeout;
+        let mut missing_since: Option<Instant> = None;
         loop {
             let c = &self.counters;
             if !c.learner_alive.load(Ordering::Relaxed) {
@@ -507,8 +525,25 @@ impl AgentLink {
             }
             let version = c.ack_policy_version.load(Ordering::Relaxed);
             let have = mailbox.waiting_version().unwrap_or(0).max(in_use);
-            if c.trained_through.load(Ordering::Relaxed) >= sent && have >= version {
+            let caught_up = c.trained_through.load(Ordering::Relaxed) >= sent;
+            if caught_up && have >= version {
                 return LearnerSync::InStep { policy_version: version };
+            }
+            if caught_up {
+                // Trained, but the announced weights never came: ask for them.
+                let since = *missing_since.get_or_insert_with(Instant::now);
+                if since.elapsed() >= WEIGHT_REFETCH_AFTER {
+                    tracing::warn!(
+                        version,
+                        have,
+                        "lockstep: training caught up, policy never arrived; querying the learner"
+                    );
+                    c.weights_refetched.fetch_add(1, Ordering::Relaxed);
+                    (self.fetch_weights)();
+                    missing_since = Some(Instant::now());
+                }
+            } else {
+                missing_since = None;
             }
             if Instant::now() >= deadline {
                 return LearnerSync::TimedOut;

@@ -5,6 +5,7 @@
 
 use std::collections::BTreeSet;
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -187,4 +188,102 @@ fn the_agent_answers_queries_for_the_summaries_it_put() {
     for b in &answered {
         assert!(put.contains(b), "episode {} answered differently from what was put", id(b));
     }
+}
+
+/// A lockstep agent whose learner announced a policy version it never received (the push was
+/// lost) does not wait out `--lockstep-timeout-s`: once training has caught up it queries the
+/// learner's policy queryable and goes on with the weights that query returns.
+#[test]
+fn a_lockstep_agent_fetches_weights_whose_push_it_missed() {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+    let keys = KeySpace::new("refetchtest").unwrap();
+    let learner = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let _alive = learner.liveliness().declare_token(keys.learner_alive()).wait().unwrap();
+
+    let received: Arc<Mutex<BTreeSet<u64>>> = Arc::default();
+    let stream: Arc<Mutex<Option<u64>>> = Arc::default();
+    let (r, st) = (received.clone(), stream.clone());
+    let _tsub = learner
+        .declare_subscriber(keys.all_agents("transitions"))
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::TransitionBatch(b), .. }) = decode(&s.payload().to_bytes()) {
+                r.lock().unwrap().extend(b.transitions.iter().map(|t| t.seq));
+                *st.lock().unwrap() = Some(b.stream);
+            }
+        })
+        .wait()
+        .unwrap();
+    let episodes: Arc<Mutex<Vec<EpisodeSummary>>> = Arc::default();
+    let e = episodes.clone();
+    let _esub = learner
+        .declare_subscriber(keys.all_agents("episodes"))
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::EpisodeSummary(x), .. }) = decode(&s.payload().to_bytes()) {
+                e.lock().unwrap().push(x);
+            }
+        })
+        .wait()
+        .unwrap();
+    // The policy queryable answers only once the first episode is over, so the agent's query at
+    // start-up comes back empty and version 1 reaches it by a later query or not at all.
+    let queries = Arc::new(AtomicU64::new(0));
+    let (q_count, eps_seen, key) = (queries.clone(), episodes.clone(), keys.learner_policy());
+    let _policy = learner
+        .declare_queryable(keys.learner_policy())
+        .callback(move |q| {
+            q_count.fetch_add(1, Ordering::Relaxed);
+            if !eps_seen.lock().unwrap().is_empty() {
+                let msg = Envelope::new(Header::new("learner", 1), Body::PolicyWeights(weights(1)));
+                q.reply(&key, encode(&msg).unwrap()).wait().unwrap();
+            }
+        })
+        .wait()
+        .unwrap();
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_robot-agent"))
+        .args(["run", "--method", "kgrl", "--episodes", "4", "--seed", "4", "--agent-id", "a5"])
+        .args([
+            "--rate-hz",
+            "4000",
+            "--state-every",
+            "0",
+            "--ack-grace-s",
+            "10",
+            "--lockstep-timeout-s",
+            "120",
+        ])
+        .args(["--prefix", "refetchtest", "--connect", &endpoint])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Acknowledge and report training caught up with everything received, at version 1 (never
+    // pushed), until the agent exits.
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let status = loop {
+        if let Some(stream) = *stream.lock().unwrap() {
+            let seen = received.lock().unwrap().clone();
+            let next = (0..).find(|s| !seen.contains(s)).unwrap();
+            let ack =
+                TransitionAck { agent_id: "a5".into(), stream, next_expected: next, durable_through: next };
+            let progress =
+                TrainingProgress { agent_id: "a5".into(), stream, trained_through: next, policy_version: 1 };
+            for body in [Body::TransitionAck(ack), Body::TrainingProgress(progress)] {
+                let msg = encode(&Envelope::new(Header::new("learner", 2), body)).unwrap();
+                learner.put(keys.agent_ack("a5").unwrap(), msg).wait().unwrap();
+            }
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the agent did not finish: it waited for policy 1 and never fetched it");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "agent exited with {status}");
+    let eps = episodes.lock().unwrap().clone();
+    let versions: Vec<u64> = eps.iter().map(|e| e.policy_version).collect();
+    assert_eq!(versions, vec![0, 1, 1, 1], "episode 0 before any weights, the rest on the fetched version 1");
+    assert!(queries.load(Ordering::Relaxed) >= 2, "the start-up query and at least one refetch");
 }
