@@ -61,6 +61,9 @@ pub struct FleetBenchSpec {
     pub modes: Vec<FleetMode>,
     /// Control rate of every agent in [`FleetMode::Paced`], Hz.
     pub paced_rate_hz: f64,
+    /// Policy pushes through shared memory (the default; `--no-shared-memory` on every process
+    /// otherwise).
+    pub shared_memory: bool,
     /// Scratch folder: logs, MCAP files, checkpoints (kept for inspection).
     pub work_dir: PathBuf,
     pub command: String,
@@ -127,6 +130,8 @@ pub struct FleetReport {
     pub learner_device: String,
     pub publish_every_s: f64,
     pub agent_batch: usize,
+    /// Whether the processes were allowed shared memory (policy pushes as descriptors).
+    pub shared_memory: bool,
     /// `saturated`, one per fleet size (the headline figures).
     pub points: Vec<FleetPoint>,
     /// `ingest`, one per fleet size.
@@ -157,6 +162,7 @@ pub fn run_fleet_bench(spec: &FleetBenchSpec, bins: &Binaries) -> anyhow::Result
         learner_device: String::new(),
         publish_every_s: spec.publish_every_s,
         agent_batch: spec.batch,
+        shared_memory: spec.shared_memory,
         points: vec![],
         ingest_points: vec![],
         paced_points: vec![],
@@ -224,6 +230,7 @@ fn one_fleet(
     let prefix = format!("fleet{n}");
     let mut learner_net = ConnectArgs::listening(&endpoint);
     learner_net.prefix = prefix.clone();
+    learner_net.no_shared_memory = !spec.shared_memory;
     let mut args = learner_net.to_args();
     args.extend(["--no-progress".into(), "--settings".into(), settings.display().to_string()]);
     args.extend(["--threads".into(), spec.learner_threads.to_string()]);
@@ -232,6 +239,7 @@ fn one_fleet(
     // The bench's own session: the learner's metrics.
     let mut own = ConnectArgs::connecting(&endpoint);
     own.prefix = prefix.clone();
+    own.no_shared_memory = !spec.shared_memory;
     let keys = own.key_space()?;
     let session =
         zenoh::open(own.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
@@ -257,6 +265,7 @@ fn one_fleet(
         let id = format!("a{i}");
         let mut net = ConnectArgs::connecting(&endpoint);
         net.prefix = prefix.clone();
+        net.no_shared_memory = !spec.shared_memory;
         net.mcap = Some(dir.join(format!("{id}.mcap")));
         let mut args: Vec<String> = ["run", "--adapter", "sim2d", "--method", "eu-kgrl", "--free-running"]
             .iter()

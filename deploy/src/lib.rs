@@ -3,6 +3,7 @@
 //! The launcher of the EU-KGRL system and what every process shares to join it:
 //!
 //! * [`session`] — the Zenoh session flags and configuration of every binary;
+//! * [`shared_memory`] — the learner's policy pushes through shared memory to same-host agents;
 //! * [`acl`] — `kgrl config router`: the learner host's router config and access control for a fleet;
 //! * [`run`] — one training run: learner + agents as OS processes over loopback Zenoh;
 //! * [`study`] — the experiment runner (methods × seeds, `--jobs`), `summary.json`;
@@ -27,6 +28,7 @@ pub mod record;
 pub mod ros2;
 pub mod run;
 pub mod session;
+pub mod shared_memory;
 pub mod signals;
 pub mod stack_bench;
 pub mod stats;

@@ -165,6 +165,9 @@ enum BenchCmd {
         /// Every agent's control rate in the `paced` mode, Hz.
         #[arg(long, default_value_t = 1000.0)]
         paced_rate_hz: f64,
+        /// Every process with `--no-shared-memory`: policy pushes as bytes through loopback TCP.
+        #[arg(long)]
+        no_shared_memory: bool,
         /// The figures (JSON).
         #[arg(long, default_value = "results/bench/fleet.json")]
         out: PathBuf,
@@ -735,6 +738,7 @@ fn main() -> anyhow::Result<()> {
                     learner_threads,
                     modes,
                     paced_rate_hz,
+                    no_shared_memory,
                     out,
                     work_dir,
                     bin_dir,
@@ -759,6 +763,7 @@ fn main() -> anyhow::Result<()> {
                 learner_threads: learner_threads.max(1),
                 modes,
                 paced_rate_hz,
+                shared_memory: !no_shared_memory,
                 work_dir: work_dir.clone(),
                 command: command_line(),
             };

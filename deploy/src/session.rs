@@ -5,6 +5,13 @@
 //! Default (no flags): peer mode, multicast and gossip scouting off, no endpoints. The launcher
 //! gives the first process a `--listen tcp/127.0.0.1:<port>` and the others `--connect` to it:
 //! peer-to-peer on loopback, no router needed.
+//!
+//! Zenoh is built with its `shared-memory` feature and every config here enables shared memory
+//! but not Zenoh's implicit copying of large messages into it: the learner puts its policy
+//! pushes from a pool of its own ([`crate::shared_memory`]), so agents on the same host receive
+//! a descriptor instead of 270 kB through loopback TCP each. `--no-shared-memory` turns it off,
+//! and so does a process that may not lock enough memory (with a warning); a peer on another
+//! host gets the bytes either way.
 
 use clap::Args;
 use thiserror::Error;
@@ -36,6 +43,13 @@ pub struct ConnectArgs {
     /// `FILE.part`, renamed on exit; read it with `kgrl log`).
     #[arg(long, value_name = "FILE")]
     pub mcap: Option<std::path::PathBuf>,
+    /// Never exchange payloads through shared memory with peers on the same host (Zenoh's
+    /// `transport/shared_memory/enabled = false`, over a config file's setting too). By default
+    /// a large message to a same-host peer (a policy push, a transition batch) travels as a
+    /// descriptor of a POSIX shared-memory chunk (`/dev/shm`, owner-only), not as bytes through
+    /// the socket; links to other hosts are unaffected either way.
+    #[arg(long)]
+    pub no_shared_memory: bool,
     #[command(flatten)]
     pub security: SecurityArgs,
 }
@@ -49,6 +63,7 @@ impl Default for ConnectArgs {
             mode: None,
             prefix: KeySpace::DEFAULT_PREFIX.to_string(),
             mcap: None,
+            no_shared_memory: false,
             security: SecurityArgs::default(),
         }
     }
@@ -136,6 +151,9 @@ impl ConnectArgs {
         if let Some(p) = &self.mcap {
             out.extend(["--mcap".to_string(), p.display().to_string()]);
         }
+        if self.no_shared_memory {
+            out.push("--no-shared-memory".to_string());
+        }
         for (flag, v) in [
             ("--tls-certs", self.security.tls_certs.as_ref().map(|p| p.display().to_string())),
             ("--identity", self.security.identity.clone()),
@@ -182,6 +200,9 @@ impl ConnectArgs {
                 insert(&mut c, "connect/endpoints", "[]")?;
                 // Room for a whole policy push (5 batches) per link; as in deploy/zenoh/*.json5.
                 insert(&mut c, "transport/link/tx/queue/size/data", "16")?;
+                // Shared memory only where the application allocates it (the learner's pushes,
+                // `crate::shared_memory`); as in deploy/zenoh/*.json5.
+                insert(&mut c, "transport/shared_memory/transport_optimization/enabled", "false")?;
                 c
             }
         };
@@ -200,6 +221,17 @@ impl ConnectArgs {
             }
             let list = serde_json::to_string(endpoints).expect("strings serialise");
             insert(&mut config, key, &list)?;
+        }
+        if self.no_shared_memory {
+            insert(&mut config, "transport/shared_memory/enabled", "false")?;
+        } else if crate::shared_memory::enabled_in(&config) {
+            if let Err(why) = crate::shared_memory::memlock_allows_shared_memory() {
+                tracing::warn!(
+                    "shared memory off: {why} (raise it with `ulimit -l` or systemd's LimitMEMLOCK=, \
+                     or pass --no-shared-memory to silence this)"
+                );
+                insert(&mut config, "transport/shared_memory/enabled", "false")?;
+            }
         }
         self.security.apply(&mut config)?;
         Ok(config)
@@ -312,6 +344,7 @@ mod tests {
             mode: Some("client".into()),
             prefix: "lab/x".into(),
             mcap: Some("/tmp/x.mcap".into()),
+            no_shared_memory: true,
             ..Default::default()
         };
         let mut argv = vec!["bin".to_string()];
@@ -355,6 +388,26 @@ mod tests {
             assert_eq!(size, "16", "{name}");
             // The other priorities keep Zenoh's default.
             assert_eq!(c.get_json("transport/link/tx/queue/size/control").unwrap(), "2", "{name}");
+            // Same-host peers may receive the learner's pushes through shared memory; nothing
+            // is copied into shared memory implicitly (every receiver would map every sender's
+            // pool).
+            assert_eq!(c.get_json("transport/shared_memory/enabled").unwrap(), "true", "{name}");
+            assert_eq!(
+                c.get_json("transport/shared_memory/transport_optimization/enabled").unwrap(),
+                "false",
+                "{name}"
+            );
+        }
+    }
+
+    /// `--no-shared-memory` switches shared memory off, over a config file's setting too.
+    #[test]
+    fn no_shared_memory_overrides_the_file() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("zenoh");
+        for config in [None, Some(root.join("peer.json5"))] {
+            let a = ConnectArgs { config, no_shared_memory: true, ..Default::default() };
+            let c = a.zenoh_config().unwrap();
+            assert_eq!(c.get_json("transport/shared_memory/enabled").unwrap(), "false");
         }
     }
 }

@@ -81,3 +81,50 @@ async fn two_peers_exchange_messages_by_pub_sub_and_query() -> anyhow::Result<()
     b.close().await.map_err(anyhow::Error::msg)?;
     Ok(())
 }
+
+/// A 300 kB policy push put from the learner's kind of shared-memory pool reaches a same-host
+/// peer over a real TCP link as a shared-memory buffer, byte for byte; a peer that runs with
+/// `--no-shared-memory` gets the same bytes through the socket.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_push_from_the_pool_arrives_in_shared_memory_unless_the_peer_opts_out() -> anyhow::Result<()> {
+    use kgrl_deploy::shared_memory::{memlock_allows_shared_memory, SharedMemoryPool, POLICY_POOL_BYTES};
+    if let Err(why) = memlock_allows_shared_memory() {
+        eprintln!("skipped: {why}");
+        return Ok(());
+    }
+    let keys = KeySpace::new("shmsmoke")?;
+    let arch = PolicyArchitecture::unit_range(4, 2, &[256, 256], Activation::Relu);
+    let w = PolicyWeights::from_fn(7, 56, arch, |_, i| (i % 97) as f32 * 0.01);
+    let bytes = encode(&Envelope::new(Header::new("learner", 7), Body::PolicyWeights(w)))?;
+    assert!(bytes.len() > 250_000, "a push of the thesis's size, {} bytes", bytes.len());
+
+    for peer_opts_out in [false, true] {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port()?);
+        let learner_config = ConnectArgs::listening(&endpoint).zenoh_config()?;
+        let pool = SharedMemoryPool::for_config(&learner_config, POLICY_POOL_BYTES);
+        assert!(pool.is_active());
+        let learner = zenoh::open(learner_config).await.map_err(anyhow::Error::msg)?;
+        let agent_args =
+            ConnectArgs { no_shared_memory: peer_opts_out, ..ConnectArgs::connecting(&endpoint) };
+        let agent = agent_args.open().await?;
+        let sub = agent.declare_subscriber(keys.learner_policy()).await.map_err(anyhow::Error::msg)?;
+        let sample = tokio::time::timeout(Duration::from_secs(20), async {
+            loop {
+                learner.put(keys.learner_policy(), pool.payload(&bytes)).await.map_err(anyhow::Error::msg)?;
+                if let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(200), sub.recv_async()).await {
+                    return anyhow::Ok(s);
+                }
+            }
+        })
+        .await??;
+        assert_eq!(sample.payload().to_bytes().as_ref(), bytes.as_slice(), "opted out: {peer_opts_out}");
+        assert_eq!(
+            sample.payload().as_shm().is_some(),
+            !peer_opts_out,
+            "in shared memory exactly when both ends allow it (peer opted out: {peer_opts_out})"
+        );
+        agent.close().await.map_err(anyhow::Error::msg)?;
+        learner.close().await.map_err(anyhow::Error::msg)?;
+    }
+    Ok(())
+}

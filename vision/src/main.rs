@@ -43,6 +43,10 @@ struct Cli {
     /// MCAP file (`kgrl log list|summary|replay`).
     #[arg(long, value_name = "FILE")]
     mcap: Option<PathBuf>,
+    /// Never exchange payloads through shared memory with same-host peers (see the crate docs
+    /// of `kgrl_deploy::session`).
+    #[arg(long)]
+    no_shared_memory: bool,
     #[command(flatten)]
     security: kgrl_deploy::SecurityArgs,
     /// Seed of every synthetic camera's noise, lighting and pose jitter (camera `i` gets
@@ -193,6 +197,7 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
             .or(net.prefix.clone())
             .unwrap_or_else(|| kgrl_protocol::KeySpace::DEFAULT_PREFIX.into()),
         mcap: cli.mcap.clone(),
+        no_shared_memory: cli.no_shared_memory,
         security: cli.security.clone(),
     };
     let keys = args.key_space()?;

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use kgrl_deploy::shared_memory::{SharedMemoryPool, POLICY_POOL_BYTES};
 use kgrl_deploy::ConnectArgs;
 use kgrl_protocol::{encode, Body, Envelope, Header, KeySpace, LearnerMetrics};
 use tokio::sync::{mpsc, oneshot, watch};
@@ -110,6 +111,14 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
         None => tracing::info!(dir = %checkpoint_dir.display(), "fresh learner"),
     }
 
+    // Policy pushes go from a shared-memory pool where the session may use shared memory
+    // (same-host agents get a descriptor, others the bytes; kgrl_deploy::shared_memory).
+    let push_pool = Arc::new(SharedMemoryPool::for_config(&zenoh_config, POLICY_POOL_BYTES));
+    tracing::info!(
+        shared_memory = push_pool.is_active(),
+        pool_bytes = if push_pool.is_active() { POLICY_POOL_BYTES } else { 0 },
+        "policy pushes"
+    );
     // Zenoh. If the session cannot open, the training thread is stopped before the error returns
     // (the runtime would otherwise wait for it forever).
     let session = match zenoh::open(zenoh_config).await {
@@ -222,6 +231,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
         let keys = keys.clone();
         let policy_key = policy_key.clone();
         let mut weights = weights_rx.clone();
+        let pool = push_pool.clone();
         tokio::spawn(async move {
             let (mut acks_open, mut weights_open) = (true, true);
             while acks_open || weights_open {
@@ -243,7 +253,8 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                         }
                         let latest = weights.borrow_and_update().clone();
                         if let Some(p) = latest {
-                            match session.put(&policy_key, p.payload).await {
+                            let payload = pool.payload(&p.payload.to_bytes());
+                            match session.put(&policy_key, payload).await {
                                 Ok(()) => tracing::debug!(version = p.version, updates = p.updates, "weights put"),
                                 Err(e) => tracing::warn!(error = %e, "weights not sent"),
                             }
@@ -333,6 +344,8 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     }
     progress.finish();
     let _ = publisher.await;
+    let (in_shared_memory, as_bytes) = push_pool.counts();
+    tracing::info!(in_shared_memory, as_bytes, "policy pushes put");
     queryable.undeclare().await.map_err(anyhow::Error::msg)?;
     token.undeclare().await.map_err(anyhow::Error::msg)?;
     if let Some(m) = mcap {
