@@ -18,39 +18,74 @@ fn weights(version: u64) -> PolicyWeights {
     PolicyWeights::from_fn(version, 8 * version, arch, |_, i| (i % 5) as f32 * 0.01)
 }
 
+/// A real Zenoh session standing in for the learner: it listens on a fresh loopback port and
+/// collects every transition sequence number (resends included), the agent's stream and its
+/// episode summaries.
+struct StandInLearner {
+    endpoint: String,
+    keys: KeySpace,
+    session: zenoh::Session,
+    received: Arc<Mutex<Vec<u64>>>,
+    stream: Arc<Mutex<Option<u64>>>,
+    episodes: Arc<Mutex<Vec<EpisodeSummary>>>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl StandInLearner {
+    fn listen(prefix: &str) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+        let keys = KeySpace::new(prefix).unwrap();
+        let session = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+        let received: Arc<Mutex<Vec<u64>>> = Arc::default();
+        let stream: Arc<Mutex<Option<u64>>> = Arc::default();
+        let (r, st) = (received.clone(), stream.clone());
+        let transitions = session
+            .declare_subscriber(keys.all_agents("transitions"))
+            .callback(move |s| {
+                if let Ok(Envelope { body: Body::TransitionBatch(b), .. }) = decode(&s.payload().to_bytes()) {
+                    r.lock().unwrap().extend(b.transitions.iter().map(|t| t.seq));
+                    let mut st = st.lock().unwrap();
+                    assert!(st.is_none_or(|s| s == b.stream), "one agent process, one stream");
+                    *st = Some(b.stream);
+                }
+            })
+            .wait()
+            .unwrap();
+        let episodes: Arc<Mutex<Vec<EpisodeSummary>>> = Arc::default();
+        let e = episodes.clone();
+        let summaries = session
+            .declare_subscriber(keys.all_agents("episodes"))
+            .callback(move |s| {
+                if let Ok(Envelope { body: Body::EpisodeSummary(x), .. }) = decode(&s.payload().to_bytes()) {
+                    e.lock().unwrap().push(x);
+                }
+            })
+            .wait()
+            .unwrap();
+        Self {
+            endpoint,
+            keys,
+            session,
+            received,
+            stream,
+            episodes,
+            _subscribers: vec![transitions, summaries],
+        }
+    }
+
+    /// The first sequence number not received yet.
+    fn next_expected(&self) -> u64 {
+        let seen: BTreeSet<u64> = self.received.lock().unwrap().iter().copied().collect();
+        (0..).find(|s| !seen.contains(s)).unwrap()
+    }
+}
+
 #[test]
 fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
-    let keys = KeySpace::new("linktest").unwrap();
     // The stand-in learner listens; the agent connects.
-    let learner = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
-
-    let received: Arc<Mutex<Vec<u64>>> = Arc::default();
-    let stream: Arc<Mutex<Option<u64>>> = Arc::default();
-    let (r, st) = (received.clone(), stream.clone());
-    let _tsub = learner
-        .declare_subscriber(keys.all_agents("transitions"))
-        .callback(move |s| {
-            if let Ok(Envelope { body: Body::TransitionBatch(b), .. }) = decode(&s.payload().to_bytes()) {
-                r.lock().unwrap().extend(b.transitions.iter().map(|t| t.seq));
-                let mut st = st.lock().unwrap();
-                assert!(st.is_none_or(|s| s == b.stream), "one agent process, one stream");
-                *st = Some(b.stream);
-            }
-        })
-        .wait()
-        .unwrap();
-    let episodes: Arc<Mutex<Vec<EpisodeSummary>>> = Arc::default();
-    let e = episodes.clone();
-    let _esub = learner
-        .declare_subscriber(keys.all_agents("episodes"))
-        .callback(move |s| {
-            if let Ok(Envelope { body: Body::EpisodeSummary(x), .. }) = decode(&s.payload().to_bytes()) {
-                e.lock().unwrap().push(x);
-            }
-        })
-        .wait()
-        .unwrap();
+    let stand_in = StandInLearner::listen("linktest");
+    let (endpoint, keys, learner) = (&stand_in.endpoint, &stand_in.keys, &stand_in.session);
+    let (received, stream, episodes) = (&stand_in.received, &stand_in.stream, &stand_in.episodes);
 
     let mut child = Command::new(env!("CARGO_BIN_EXE_robot-agent"))
         .args([
@@ -66,7 +101,7 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
             "--rate-hz",
             "2000",
         ])
-        .args(["--ack-grace-s", "30", "--prefix", "linktest", "--connect", &endpoint])
+        .args(["--ack-grace-s", "30", "--prefix", "linktest", "--connect", endpoint])
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
@@ -97,8 +132,7 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
     // Now acknowledge everything received so far, repeatedly, until the agent exits.
     let deadline = Instant::now() + Duration::from_secs(60);
     let status = loop {
-        let seen: BTreeSet<u64> = received.lock().unwrap().iter().copied().collect();
-        let next = (0..).find(|s| !seen.contains(s)).unwrap();
+        let next = stand_in.next_expected();
         let ack = Envelope::new(
             Header::new("learner", 2),
             Body::TransitionAck(TransitionAck {
@@ -195,35 +229,9 @@ fn the_agent_answers_queries_for_the_summaries_it_put() {
 /// learner's policy queryable and goes on with the weights that query returns.
 #[test]
 fn a_lockstep_agent_fetches_weights_whose_push_it_missed() {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
-    let keys = KeySpace::new("refetchtest").unwrap();
-    let learner = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let stand_in = StandInLearner::listen("refetchtest");
+    let (keys, learner, episodes) = (&stand_in.keys, &stand_in.session, &stand_in.episodes);
     let _alive = learner.liveliness().declare_token(keys.learner_alive()).wait().unwrap();
-
-    let received: Arc<Mutex<BTreeSet<u64>>> = Arc::default();
-    let stream: Arc<Mutex<Option<u64>>> = Arc::default();
-    let (r, st) = (received.clone(), stream.clone());
-    let _tsub = learner
-        .declare_subscriber(keys.all_agents("transitions"))
-        .callback(move |s| {
-            if let Ok(Envelope { body: Body::TransitionBatch(b), .. }) = decode(&s.payload().to_bytes()) {
-                r.lock().unwrap().extend(b.transitions.iter().map(|t| t.seq));
-                *st.lock().unwrap() = Some(b.stream);
-            }
-        })
-        .wait()
-        .unwrap();
-    let episodes: Arc<Mutex<Vec<EpisodeSummary>>> = Arc::default();
-    let e = episodes.clone();
-    let _esub = learner
-        .declare_subscriber(keys.all_agents("episodes"))
-        .callback(move |s| {
-            if let Ok(Envelope { body: Body::EpisodeSummary(x), .. }) = decode(&s.payload().to_bytes()) {
-                e.lock().unwrap().push(x);
-            }
-        })
-        .wait()
-        .unwrap();
     // The policy queryable answers only once the first episode is over, so the agent's query at
     // start-up comes back empty and version 1 reaches it by a later query or not at all.
     let queries = Arc::new(AtomicU64::new(0));
@@ -252,7 +260,7 @@ fn a_lockstep_agent_fetches_weights_whose_push_it_missed() {
             "--lockstep-timeout-s",
             "120",
         ])
-        .args(["--prefix", "refetchtest", "--connect", &endpoint])
+        .args(["--prefix", "refetchtest", "--connect", &stand_in.endpoint])
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
@@ -260,9 +268,8 @@ fn a_lockstep_agent_fetches_weights_whose_push_it_missed() {
     // pushed), until the agent exits.
     let deadline = Instant::now() + Duration::from_secs(90);
     let status = loop {
-        if let Some(stream) = *stream.lock().unwrap() {
-            let seen = received.lock().unwrap().clone();
-            let next = (0..).find(|s| !seen.contains(s)).unwrap();
+        if let Some(stream) = *stand_in.stream.lock().unwrap() {
+            let next = stand_in.next_expected();
             let ack =
                 TransitionAck { agent_id: "a5".into(), stream, next_expected: next, durable_through: next };
             let progress =
