@@ -10,7 +10,7 @@
 //! | `world/scene/port/pocket`, `world/scene/port/face` | `LineStrips3D` (static): the pocket's edges (bottom, chamfer start, face opening) and the block's face, in the port frame | `--insertion-scene` |
 //! | `world/scene/port/true` | `LineStrips3D` per episode: the true port's opening in the estimated frame (the estimate's error) | `--insertion-scene` + `EpisodeSummary` |
 //! | `world/agents/<id>/wrench/force`, `…/wrench/torque` | `Arrows3D` at the measured pose: force × 1 mm/N, torque × 0.1 m/(N·m) | `AgentState.wrench` |
-//! | `world/target/estimate`, `world/target/cov_1sigma`, `world/target/cov_2sigma` | `Points3D`, `Ellipsoids3D` | `PoseWithCovariance`, else the scene's `μ_g, Σ_g` |
+//! | `world/target/estimate`, `world/target/cov_1sigma`, `world/target/cov_2sigma` | `Points3D`, `Ellipsoids3D` (with `--insertion-scene`: in the port frame, relative to the estimate the newest episode ran with, or before one ends, to the first estimate) | `PoseWithCovariance`, else the scene's `μ_g, Σ_g` |
 //! | `world/target/true_goals` | `Points3D` (the last 1000; with `--insertion-scene` the truth's offset from the estimate, in the port frame) | `EpisodeSummary.true_target` |
 //! | `world/agents/<id>/demos` | `LineStrips3D`, one strip per demonstration | `PrimitiveSummary` |
 //! | `world/agents/<id>/gmm_2sigma/<k>` | `Ellipsoids3D`, component `k`'s positional block | `PrimitiveSummary` |
@@ -112,6 +112,39 @@ impl InsertionScene {
             "insertion scene JSON: port_rotation_xyzw must be a unit quaternion, got {q:?} (norm {norm})"
         );
         Ok(s)
+    }
+
+    /// A world covariance (3×3, row-major, m²) in the port frame: `Rᵀ Σ R`.
+    pub fn covariance_to_port(&self, cov: &[f64; 9]) -> [f64; 9] {
+        // Row k of R is `Rᵀ e_k`, the world axis k in port coordinates.
+        let r: [[f64; 3]; 3] = std::array::from_fn(|k| {
+            let mut e = [0.0; 3];
+            e[k] = 1.0;
+            self.world_to_port(e)
+        });
+        let mut out = [0.0; 9];
+        for i in 0..3 {
+            for j in 0..3 {
+                out[i * 3 + j] = (0..3)
+                    .flat_map(|a| (0..3).map(move |b| (a, b)))
+                    .map(|(a, b)| r[a][i] * cov[a * 3 + b] * r[b][j])
+                    .sum();
+            }
+        }
+        out
+    }
+
+    /// A vision estimate (world position, m, and its 3×3 position covariance, m²) in the port
+    /// frame the insertion's poses use, whose origin is the world point `origin` (the estimate an
+    /// episode was run with): `(Rᵀ (p − origin), Rᵀ Σ R)`.
+    pub fn estimate_in_port_frame(
+        &self,
+        position: [f64; 3],
+        cov: &[f64; 9],
+        origin: [f64; 3],
+    ) -> ([f64; 3], [f64; 9]) {
+        let d = [position[0] - origin[0], position[1] - origin[1], position[2] - origin[2]];
+        (self.world_to_port(d), self.covariance_to_port(cov))
     }
 
     /// `v` (world) in the port frame: `Rᵀ v`.
@@ -238,6 +271,9 @@ pub struct SceneLogger {
     true_goals: Vec<[f32; 3]>,
     have_estimate: bool,
     insertion: Option<InsertionScene>,
+    /// With an insertion scene: the world point the port frame's origin stands for (the target
+    /// estimate of the newest episode, or until one ends, the first vision estimate).
+    port_origin: Option<[f64; 3]>,
     pub logged: Logged,
 }
 
@@ -254,6 +290,7 @@ impl SceneLogger {
             true_goals: Vec::new(),
             have_estimate: false,
             insertion: None,
+            port_origin: None,
             logged: Logged::default(),
         }
     }
@@ -581,6 +618,8 @@ impl SceneLogger {
                         t[2] - e.target_estimate[2],
                     ];
                     let offset = scene.world_to_port(d);
+                    self.port_origin =
+                        Some([e.target_estimate[0], e.target_estimate[1], e.target_estimate[2]]);
                     self.true_goals.push(p3(&offset));
                     let [fx, fy] = scene.pocket_half_face;
                     self.rec.log(
@@ -646,7 +685,17 @@ impl SceneLogger {
             tracing::info!("target estimates from camera `{}` replace the scene's μ_g, Σ_g", p.camera_id);
             self.have_estimate = true;
         }
-        self.log_target(p.position, &cov, false)?;
+        match &self.insertion {
+            // The insertion's scene is drawn in the port frame: so is the estimate, relative to
+            // the estimate the newest episode ran with (raw, before any bias correction the
+            // agent applies, so an estimator's bias shows as an offset from the origin).
+            Some(scene) => {
+                let origin = *self.port_origin.get_or_insert(p.position);
+                let (position, cov) = scene.estimate_in_port_frame(p.position, &cov, origin);
+                self.log_target(position, &cov, false)?;
+            }
+            None => self.log_target(p.position, &cov, false)?,
+        }
         self.logged.estimates += 1;
         Ok(())
     }
@@ -693,6 +742,30 @@ mod tests {
         // The identity leaves every offset alone.
         let id = InsertionScene::from_json(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012)).unwrap();
         assert!(close(id.world_to_port([0.3, -0.2, 0.1]), [0.3, -0.2, 0.1]));
+    }
+
+    #[test]
+    fn estimates_and_their_covariances_are_rotated_into_the_port_frame() {
+        // The port turned +90° about the world z: its x is the world y, its y the world −x.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let s = InsertionScene::from_json(&scene_json([0.0, 0.0, h, h], 0.0012)).unwrap();
+        let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        // σ² = 1, 4, 9 along the world x, y, z, and a world x–z correlation of 0.5.
+        let world = [1.0, 0.0, 0.5, 0.0, 4.0, 0.0, 0.5, 0.0, 9.0];
+        let (p, c) = s.estimate_in_port_frame([1.2, 2.001, 3.0], &world, [1.2, 2.0, 3.0]);
+        assert!(close(&p, &[0.001, 0.0, 0.0]), "{p:?}");
+        // Port x (world y): 4; port y (world −x): 1; port z: 9; port y–z: −0.5.
+        assert!(close(&c, &[4.0, 0.0, 0.0, 0.0, 1.0, -0.5, 0.0, -0.5, 9.0]), "{c:?}");
+        // Still symmetric, with the trace and determinant of the world covariance.
+        let det = |m: &[f64; 9]| {
+            m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6])
+                + m[2] * (m[3] * m[7] - m[4] * m[6])
+        };
+        assert!((det(&c) - det(&world)).abs() < 1e-12 && (c[0] + c[4] + c[8] - 14.0).abs() < 1e-12);
+        // The identity rotation only shifts the position.
+        let id = InsertionScene::from_json(&scene_json([0.0, 0.0, 0.0, 1.0], 0.0012)).unwrap();
+        let (p, c) = id.estimate_in_port_frame([0.5, 0.5, 0.5], &world, [0.4, 0.6, 0.5]);
+        assert!(close(&p, &[0.1, -0.1, 0.0]) && close(&c, &world), "{p:?} {c:?}");
     }
 
     #[test]
