@@ -325,17 +325,20 @@ impl Drop for Proc {
     }
 }
 
-/// Starts `exe args` listening on a free loopback port under `prefix`, logging to
-/// `out/<name>.log`; returns the process and the endpoint the others connect to.
+/// Starts `exe args` listening on a free loopback port under `prefix` (and connecting to
+/// `connect`), logging to `out/<name>.log`; returns the process and the endpoint the others
+/// connect to.
 fn spawn_listener(
     name: &str,
     exe: &Path,
     mut args: Vec<String>,
     prefix: &str,
+    connect: &[String],
     out: &Path,
 ) -> anyhow::Result<(Proc, String)> {
     let ep = endpoint(free_loopback_port()?);
     let mut net = ConnectArgs::listening(&ep);
+    net.connect = connect.to_vec();
     net.prefix = prefix.to_string();
     args.extend(net.to_args());
     Ok((Proc::spawn(name, exe, &args, &out.join(format!("{name}.log")))?, ep))
@@ -472,12 +475,14 @@ pub fn run_training(
             if spec.adapter == "insertion" { "--insertion-scene" } else { "--sim2d-scene" }.into(),
             scene.display().to_string(),
         ];
-        let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, out)?;
+        let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, &[], out)?;
         viz = Some(p);
         extra_connect.push(ep);
     }
 
-    // The vision host: it listens, the agents connect to it.
+    // The vision host: it listens, the agents connect to it; it connects to the launcher and the
+    // viz process itself (peers do not forward), so that the MCAP log and the recording have its
+    // per-frame estimates.
     let mut vision = None;
     let mut vision_connect = Vec::new();
     if let Some(config) = &spec.vision_config {
@@ -490,7 +495,8 @@ pub fn run_training(
             "--synthetic-seed".into(),
             spec.seed.to_string(),
         ];
-        let (p, ep) = spawn_listener("vision", exe, args, &spec.prefix, out)?;
+        let connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
+        let (p, ep) = spawn_listener("vision", exe, args, &spec.prefix, &connect, out)?;
         vision = Some(p);
         vision_connect.push(ep);
     }

@@ -168,7 +168,7 @@ fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
     let tmp = tempfile::tempdir().unwrap();
     let settings = small_settings(tmp.path());
     let out = tmp.path().join("r2");
-    run_study(&out, &settings, &["--study", "r2", "--episodes", "4"]);
+    run_study(&out, &settings, &["--study", "r2", "--episodes", "4", "--recording"]);
 
     let eu = csv(&out.join("eu-kgrl/seed-0/episodes.csv"));
     let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));
@@ -205,6 +205,45 @@ fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
         summary["methods"]["eu-kgrl"]["estimate_mpe_mm_per_seed"],
         "the same estimates"
     );
+
+    // The recording has the vision host's per-frame estimates (vision connects to viz), drawn in
+    // the port frame: within millimetres of the origin, not at the port's world position
+    // (0.44, 0.85, 0.38) m.
+    let estimates = recorded_positions(&out.join("eu-kgrl/seed-0/recording.rrd"), "/world/target/estimate");
+    // Σ_g's 50 frames at 2 Hz alone take 25 s: dozens of frames.
+    assert!(estimates.len() >= 20, "{} estimates recorded", estimates.len());
+    for p in &estimates {
+        let r = p.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(r < 5e-3, "an estimate {:.2} mm from the port frame's origin: {p:?}", r * 1e3);
+    }
+    assert!(estimates.iter().any(|p| p.iter().any(|v| *v != 0.0)), "every estimate at the origin");
+    assert!(
+        recorded_positions(&out.join("kgrl/seed-0/recording.rrd"), "/world/target/estimate").is_empty(),
+        "KGRL's run has no vision host"
+    );
+}
+
+/// The `Points3D` positions (one per row) logged to `entity` in `rrd`, from the installed
+/// viewer's `rerun rrd print -vvv` tables (rows `│ │ row_… ┆ … ┆ [[x, y, z]] ┆ …`).
+fn recorded_positions(rrd: &Path, entity: &str) -> Vec<[f64; 3]> {
+    let out = Command::new(kgrl_tests::repo_root().join(".venv/bin/rerun"))
+        .args(["rrd", "print", "-vvv"])
+        .arg(rrd)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "rrd print {}: {}", rrd.display(), String::from_utf8_lossy(&out.stderr));
+    let mut current = String::new();
+    let mut positions = Vec::new();
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        if line.starts_with("Chunk(") {
+            current = line.split(" - ").nth(1).unwrap_or("").trim().to_string();
+        } else if current == entity && line.trim_start_matches(['│', ' ']).starts_with("row_") {
+            let inner = line.split("[[").nth(1).and_then(|r| r.split("]]").next()).expect(line);
+            let v: Vec<f64> = inner.split(',').map(|x| x.trim().parse().expect(line)).collect();
+            positions.push([v[0], v[1], v[2]]);
+        }
+    }
+    positions
 }
 
 #[test]

@@ -381,10 +381,21 @@ impl SceneLogger {
         Ok(())
     }
 
+    /// Radius of the target's points (m): the 2-D scene is metres wide, the insertion's pocket
+    /// millimetres.
+    fn target_radius(&self) -> f32 {
+        if self.insertion.is_some() {
+            2e-4
+        } else {
+            0.006
+        }
+    }
+
     fn log_target(&mut self, position: [f64; 3], cov: &[f64; 9], as_static: bool) -> anyhow::Result<()> {
         let c = [p3(&position)];
-        let point =
-            rerun::Points3D::new(c).with_radii([0.006]).with_colors([rerun::Color::from_rgb(20, 160, 60)]);
+        let point = rerun::Points3D::new(c)
+            .with_radii([self.target_radius()])
+            .with_colors([rerun::Color::from_rgb(20, 160, 60)]);
         let one = ellipsoids(c.to_vec(), &[*cov], 1.0, rerun::Color::from_rgb(20, 160, 60));
         let two = ellipsoids(c.to_vec(), &[*cov], 2.0, rerun::Color::from_rgb(120, 200, 120));
         if as_static {
@@ -640,7 +651,7 @@ impl SceneLogger {
             self.rec.log(
                 "world/target/true_goals",
                 &rerun::Points3D::new(self.true_goals.clone())
-                    .with_radii([0.003])
+                    .with_radii([self.target_radius() / 2.0])
                     .with_colors([rerun::Color::from_rgb(20, 120, 40)]),
             )?;
         }
