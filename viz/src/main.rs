@@ -87,7 +87,7 @@ fn main() -> anyhow::Result<()> {
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
     let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
-    let (rec, mut server) = open("kgrl", &out, Some(blueprint()))?;
+    let (rec, mut server) = open("kgrl", &out, Some(blueprint(insertion.is_some())))?;
     if let Some(p) = &cli.save {
         tracing::info!("recording to {}; open it with `rerun {}`", p.display(), p.display());
     }

@@ -713,11 +713,25 @@ impl SceneLogger {
 }
 
 /// The default layout: the scene in 3-D on the left; episode curves, learner and agent health on
-/// the right.
-pub fn blueprint() -> rerun::blueprint::Blueprint {
+/// the right. With `insertion`, the scene's column has a second 3-D view under the first: a
+/// close-up of the pocket (without the block face) with the estimates and their ellipsoids and the true ports (only those
+/// entities, so that the view's camera fits the millimetres around the port, not the
+/// demonstrations' centimetres).
+pub fn blueprint(insertion: bool) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TimeSeriesView, Vertical};
+    let scene = Spatial3DView::new("scene").with_origin("/world");
+    let left = if insertion {
+        let port = Spatial3DView::new("port: estimates, true ports").with_origin("/world").with_contents([
+            "+ /world/scene/port/pocket",
+            "+ /world/scene/port/true",
+            "+ /world/target/**",
+        ]);
+        Vertical::new([scene.into(), port.into()]).into()
+    } else {
+        scene.into()
+    };
     Blueprint::new(Horizontal::new([
-        Spatial3DView::new("scene").with_origin("/world").into(),
+        left,
         Vertical::new([
             TimeSeriesView::new("episodes").with_origin("/curves").into(),
             TimeSeriesView::new("learner").with_origin("/learner").into(),
