@@ -363,6 +363,16 @@ fn header(prefix: &str, command_line: &str, agents: &str) -> String {
     gossip: {{ enabled: false }},
   }},
   transport: {{
+    // Same-host peers that both enable shared memory receive the learner's policy pushes as
+    // descriptors of chunks in its POSIX shared-memory pool (/dev/shm, owner-only, 4 MiB) instead
+    // of 270 kB through the socket each; links to other hosts get the bytes. Zenoh's implicit
+    // copying of every large message into a pool of the sender (`transport_optimization`) stays
+    // off: every receiver would map and lock every sender's pool. `--no-shared-memory` on any
+    // binary sets `enabled: false`; so does a process whose `ulimit -l` is below 8 MiB.
+    shared_memory: {{
+      enabled: true,
+      transport_optimization: {{ enabled: false }},
+    }},
     link: {{
       tx: {{
         // Batches each link may queue per priority (Zenoh's default 2, at most 16). A policy push
