@@ -714,9 +714,9 @@ impl SceneLogger {
 
 /// The default layout: the scene in 3-D on the left; episode curves, learner and agent health on
 /// the right. With `insertion`, the scene's column has a second 3-D view under the first: a
-/// close-up of the pocket (without the block face) with the estimates and their ellipsoids and the true ports (only those
-/// entities, so that the view's camera fits the millimetres around the port, not the
-/// demonstrations' centimetres).
+/// close-up of the pocket (without the block face), the estimates with their ellipsoids and the
+/// true ports; only those entities, so that the view's camera fits the millimetres around the
+/// pocket, not the demonstrations' centimetres.
 pub fn blueprint(insertion: bool) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TimeSeriesView, Vertical};
     let scene = Spatial3DView::new("scene").with_origin("/world");
