@@ -45,9 +45,10 @@ pub struct ConnectArgs {
     pub mcap: Option<std::path::PathBuf>,
     /// Never exchange payloads through shared memory with peers on the same host (Zenoh's
     /// `transport/shared_memory/enabled = false`, over a config file's setting too). By default
-    /// a large message to a same-host peer (a policy push, a transition batch) travels as a
-    /// descriptor of a POSIX shared-memory chunk (`/dev/shm`, owner-only), not as bytes through
-    /// the socket; links to other hosts are unaffected either way.
+    /// the learner's policy pushes to a same-host peer travel as descriptors of chunks in its
+    /// POSIX shared-memory pool (`/dev/shm`, owner-only), not as bytes through the socket; every
+    /// other message (transition batches included) goes through the socket, and links to other
+    /// hosts are unaffected either way.
     #[arg(long)]
     pub no_shared_memory: bool,
     #[command(flatten)]

@@ -103,22 +103,23 @@ impl SharedMemoryPool {
         self.provider.is_some()
     }
 
-    /// `bytes` in a chunk of the pool, or as plain bytes where there is no pool or no room.
-    pub fn payload(&self, bytes: &[u8]) -> ZBytes {
+    /// `payload` copied into a chunk of the pool, or `payload` itself (not copied) where there
+    /// is no pool or no room.
+    pub fn payload(&self, payload: ZBytes) -> ZBytes {
         if let Some(provider) = &self.provider {
-            match provider.alloc(bytes.len()).with_policy::<Defragment<GarbageCollect>>().wait() {
+            match provider.alloc(payload.len()).with_policy::<Defragment<GarbageCollect>>().wait() {
                 Ok(mut chunk) => {
-                    chunk.copy_from_slice(bytes);
+                    chunk.copy_from_slice(&payload.to_bytes());
                     self.in_shared_memory.fetch_add(1, Ordering::Relaxed);
                     return ZBytes::from(chunk);
                 }
                 Err(e) => {
-                    tracing::debug!(error = ?e, len = bytes.len(), "shared-memory pool full; put as bytes")
+                    tracing::debug!(error = ?e, len = payload.len(), "shared-memory pool full; put as bytes")
                 }
             }
         }
         self.as_bytes.fetch_add(1, Ordering::Relaxed);
-        ZBytes::from(bytes.to_vec())
+        payload
     }
 
     /// Payloads made so far: (in shared memory, as plain bytes).
@@ -142,10 +143,10 @@ mod tests {
         let pool = SharedMemoryPool::for_config(&config, 1 << 20);
         assert!(pool.is_active());
         let message: Vec<u8> = (0..300_000u32).map(|i| (i % 251) as u8).collect();
-        let first = pool.payload(&message[..200_000]);
+        let first = pool.payload(ZBytes::from(message[..200_000].to_vec()));
         assert_eq!(first.to_bytes().as_ref(), &message[..200_000]);
         // 1 MiB holds five of these; the rest are still held (`kept`), so they go as bytes.
-        let kept: Vec<ZBytes> = (0..8).map(|_| pool.payload(&message)).collect();
+        let kept: Vec<ZBytes> = (0..8).map(|_| pool.payload(ZBytes::from(message.clone()))).collect();
         assert!(kept.iter().all(|p| p.to_bytes().as_ref() == message.as_slice()));
         let (shm, bytes) = pool.counts();
         assert_eq!(shm + bytes, 9);
@@ -153,7 +154,7 @@ mod tests {
         // Released chunks are reused.
         drop(kept);
         drop(first);
-        let again = pool.payload(&message);
+        let again = pool.payload(ZBytes::from(message.clone()));
         assert_eq!(pool.counts().0, shm + 1, "a chunk after the others were released");
         assert_eq!(again.to_bytes().as_ref(), message.as_slice());
     }
@@ -165,7 +166,7 @@ mod tests {
         assert!(!enabled_in(&config));
         let pool = SharedMemoryPool::for_config(&config, 1 << 20);
         assert!(!pool.is_active());
-        assert_eq!(pool.payload(b"abc").to_bytes().as_ref(), b"abc");
+        assert_eq!(pool.payload(ZBytes::from(b"abc".to_vec())).to_bytes().as_ref(), b"abc");
         assert_eq!(pool.counts(), (0, 1));
     }
 }

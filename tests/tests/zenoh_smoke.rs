@@ -110,7 +110,10 @@ async fn a_push_from_the_pool_arrives_in_shared_memory_unless_the_peer_opts_out(
         let sub = agent.declare_subscriber(keys.learner_policy()).await.map_err(anyhow::Error::msg)?;
         let sample = tokio::time::timeout(Duration::from_secs(20), async {
             loop {
-                learner.put(keys.learner_policy(), pool.payload(&bytes)).await.map_err(anyhow::Error::msg)?;
+                learner
+                    .put(keys.learner_policy(), pool.payload(zenoh::bytes::ZBytes::from(bytes.clone())))
+                    .await
+                    .map_err(anyhow::Error::msg)?;
                 if let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(200), sub.recv_async()).await {
                     return anyhow::Ok(s);
                 }

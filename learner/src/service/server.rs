@@ -253,7 +253,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                         }
                         let latest = weights.borrow_and_update().clone();
                         if let Some(p) = latest {
-                            let payload = pool.payload(&p.payload.to_bytes());
+                            let payload = pool.payload(p.payload);
                             match session.put(&policy_key, payload).await {
                                 Ok(()) => tracing::debug!(version = p.version, updates = p.updates, "weights put"),
                                 Err(e) => tracing::warn!(error = %e, "weights not sent"),
