@@ -397,15 +397,25 @@ impl PolicyWeights {
     }
 
     /// CRC-32 (IEEE) over the tensors' names, shapes and little-endian data.
+    ///
+    /// The data go to the hasher through a 4 KiB buffer: the CRC of a byte stream does not depend
+    /// on how it is cut, and crc32fast's carry-less-multiply path only runs on long slices (fed
+    /// one 4-byte float at a time it took 266 µs for the 2-D actor's 67 k floats; see the
+    /// `policy_weights` bench).
     pub fn compute_checksum(&self) -> u32 {
+        const FLOATS_PER_CHUNK: usize = 1024;
         let mut h = crc32fast::Hasher::new();
+        let mut buf = [0u8; 4 * FLOATS_PER_CHUNK];
         for t in &self.tensors {
             h.update(t.name.as_bytes());
             for d in &t.shape {
                 h.update(&d.to_le_bytes());
             }
-            for x in &t.data {
-                h.update(&x.to_le_bytes());
+            for chunk in t.data.chunks(FLOATS_PER_CHUNK) {
+                for (b, x) in buf.chunks_exact_mut(4).zip(chunk) {
+                    b.copy_from_slice(&x.to_le_bytes());
+                }
+                h.update(&buf[..4 * chunk.len()]);
             }
         }
         h.finalize()

@@ -780,3 +780,39 @@ fn bad_agent_run_configs_are_rejected() {
     c.weight_staleness_s = Some(-1.0);
     assert!(decode_bad(Body::AgentRunConfig(c)).to_string().contains("weight_staleness_s"));
 }
+
+fn tensor(name: &str, shape: &[u32], data: Vec<f32>) -> NamedTensor {
+    NamedTensor { name: name.into(), shape: shape.to_vec(), data }
+}
+
+fn weights_of(tensors: Vec<NamedTensor>) -> PolicyWeights {
+    let arch = PolicyArchitecture::unit_range(1, 1, &[1], Activation::Relu);
+    PolicyWeights { version: 1, updates: 0, architecture: arch, tensors, checksum: 0 }
+}
+
+#[test]
+fn the_policy_checksum_is_the_crc32_of_names_shapes_and_little_endian_data() {
+    // Reference from Python: zlib.crc32(b"a" + pack("<I", 3) + pack("<3f", 1, -2.5, 0.125)
+    //                                   + b"bb" + pack("<2I", 1, 2) + pack("<2f", 3, 4))
+    let w =
+        weights_of(vec![tensor("a", &[3], vec![1.0, -2.5, 0.125]), tensor("bb", &[1, 2], vec![3.0, 4.0])]);
+    assert_eq!(w.compute_checksum(), 0xb4ea_a165);
+}
+
+#[test]
+fn the_policy_checksum_does_not_depend_on_where_the_data_is_cut() {
+    // Tensors longer than, equal to and shorter than the hasher's 1024-float chunks.
+    let mut stream = Vec::new();
+    let mut tensors = Vec::new();
+    for (k, n) in [2500usize, 1024, 1, 0, 3073].into_iter().enumerate() {
+        let name = format!("t{k}");
+        let data: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37 + k as f32).sin()).collect();
+        stream.extend_from_slice(name.as_bytes());
+        stream.extend_from_slice(&(n as u32).to_le_bytes());
+        for x in &data {
+            stream.extend_from_slice(&x.to_le_bytes());
+        }
+        tensors.push(tensor(&name, &[n as u32], data));
+    }
+    assert_eq!(weights_of(tensors).compute_checksum(), crc32fast::hash(&stream));
+}
