@@ -46,13 +46,35 @@ struct Layer {
 }
 
 impl Layer {
-    /// `y = W x + b`.
+    /// `y = W x + b`. Shapes: `x` has `fan_in` entries, `y` one per row of `W`.
     fn forward(&self, x: &[f32], y: &mut [f32]) {
         for (o, yo) in y.iter_mut().enumerate() {
             let row = &self.w[o * self.fan_in..(o + 1) * self.fan_in];
-            *yo = self.b[o] + row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
+            *yo = self.b[o] + dot(row, x);
         }
     }
+}
+
+/// Independent partial sums [`dot`] keeps (four SSE registers' worth).
+const DOT_LANES: usize = 16;
+
+/// `Σ aᵢ bᵢ` over the common length, in [`DOT_LANES`] independent partial sums that the compiler
+/// keeps in SIMD registers. One running `f32` sum is a chain of dependent adds that cannot be
+/// vectorised (float addition is not associative): for the 2×256 actor it made the forward pass
+/// most of a control step. The result differs from the sequential sum by rounding only.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let (a_chunks, a_tail) = a.as_chunks::<DOT_LANES>();
+    let (b_chunks, b_tail) = b.as_chunks::<DOT_LANES>();
+    let mut acc = [0.0f32; DOT_LANES];
+    for (x, y) in a_chunks.iter().zip(b_chunks) {
+        for l in 0..DOT_LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f32 = a_tail.iter().zip(b_tail).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
 }
 
 /// A loaded actor (or none yet: random actions).
@@ -206,6 +228,24 @@ mod tests {
     use super::*;
     use kgrl_protocol::{NamedTensor, PolicyArchitecture};
     use rand::SeedableRng;
+
+    #[test]
+    fn dot_matches_a_double_precision_sum_at_every_length() {
+        // Lengths below, at and across the lane count, and the actor's 256.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [0usize, 1, 5, 15, 16, 17, 31, 32, 33, 100, 256, 1000] {
+            let a: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let b: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let exact: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
+            let scale: f64 = a.iter().zip(&b).map(|(x, y)| (*x as f64 * *y as f64).abs()).sum();
+            let got = dot(&a, &b) as f64;
+            assert!((got - exact).abs() <= 1e-6 * scale.max(1.0), "n = {n}: {got} vs {exact}");
+        }
+        // Exact on integers, and only the common length counts.
+        assert_eq!(dot(&[1.0, 2.0, 3.0], &[4.0, 5.0, 6.0, 100.0]), 32.0);
+        let ones = vec![1.0f32; 37];
+        assert_eq!(dot(&ones, &ones), 37.0);
+    }
 
     /// A 2-3-2 actor with hand-set weights.
     pub(crate) fn weights(version: u64) -> PolicyWeights {
