@@ -79,6 +79,9 @@ def main():
     p.add_argument("--case", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--threads", type=int, default=2)
+    # Off by default, as sb3 users run it; on, PyTorch flushes denormal floats to zero like the
+    # Rust learner does (learner/src/float_env.rs), to see what that setting alone is worth.
+    p.add_argument("--flush-denormal", action="store_true")
     a = p.parse_args()
     t_start = time.perf_counter()
     ensure_installed()
@@ -93,6 +96,8 @@ def main():
     import numpy_step
 
     th.set_num_threads(a.threads)
+    if a.flush_denormal and not th.set_flush_denormal(True):
+        sys.exit("torch.set_flush_denormal is not supported on this CPU")
     case = json.load(open(a.case))
     geo, rules = case["geometry"], case["rules"]
     walls = [(w["a"], w["b"]) for w in geo["walls"]]
@@ -192,6 +197,19 @@ def main():
     )
     t_end = time.perf_counter()
 
+    # Adam's first moments at the end: how many are denormal (nonzero, below the smallest normal
+    # float) or exactly zero, per optimiser (compare the Rust learner's checkpoint).
+    tiny = th.finfo(th.float32).tiny
+    moments = {}
+    for name, opt in (("actor", model.actor.optimizer), ("critic", model.critic.optimizer)):
+        n = denormal = zero = 0
+        for state in opt.state.values():
+            m = state["exp_avg"]
+            n += m.numel()
+            denormal += int(((m != 0) & (m.abs() < tiny)).sum())
+            zero += int((m == 0).sum())
+        moments[name] = {"n": n, "denormal": denormal, "zero": zero}
+
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "episodes.csv"), "w", newline="") as f:
         w = csv.writer(f)
@@ -211,6 +229,7 @@ def main():
                 "final50_success": float(np.mean(succ[-50:])) if succ else None,
                 "restricted_zone_entries": int(sum(r[9] for r in env.rows)),
                 "primitive_max_abs_diff": diff,
+                "adam_first_moments": moments,
                 "threads": th.get_num_threads(),
                 "torch": th.__version__,
                 "sb3_contrib": sb3_contrib.__version__,

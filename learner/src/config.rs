@@ -175,6 +175,12 @@ pub struct TqcConfig {
     pub device: DeviceChoice,
     /// Intra-op threads for libtorch; `None` = number of available cores.
     pub threads: Option<usize>,
+    /// Flush denormal floats to zero on the training thread (PyTorch's
+    /// `torch.set_flush_denormal(True)`; [`crate::float_env`]). Adam's moments of parameters
+    /// with zero gradients otherwise decay into the denormal range, where CPU float operations
+    /// are an order of magnitude slower. Off only for bit-level comparisons with a peer that
+    /// keeps denormals.
+    pub flush_denormals: bool,
 }
 
 impl Default for TqcConfig {
@@ -200,6 +206,7 @@ impl Default for TqcConfig {
             seed: 0,
             device: DeviceChoice::Auto,
             threads: None,
+            flush_denormals: true,
         }
     }
 }

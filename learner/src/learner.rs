@@ -4,10 +4,10 @@
 
 use crate::buffer::{ReplayBuffer, Transition};
 use crate::config::TqcConfig;
-use crate::device;
 use crate::export::{export_actor, ExportedActor};
 use crate::scheduler::UpdateScheduler;
 use crate::tqc::{Tqc, UpdateStats};
+use crate::{device, float_env};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -71,6 +71,10 @@ impl Learner {
         let dev = device::select(cfg.device)?;
         if cfg.threads.is_some() {
             device::set_threads(cfg.threads);
+        }
+        // On the thread that trains (and so on libtorch's workers, which it creates).
+        if cfg.flush_denormals && !float_env::flush_denormals() {
+            tracing::warn!("flush_denormals: not supported on this target, denormals are kept");
         }
         // Separate streams of the same seed: one for parameter init, one for training.
         let mut init_rng = ChaCha8Rng::seed_from_u64(cfg.seed);

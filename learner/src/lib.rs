@@ -3,6 +3,7 @@
 //! Read top to bottom:
 //! - [`config`] — hyper-parameters (sb3 defaults, thesis presets, `ent_coef` parsing)
 //! - [`device`] — CPU / CUDA choice and thread count
+//! - [`float_env`] — denormal floats flushed to zero on the training thread
 //! - [`init`] — PyTorch's default Linear init from a seeded stream
 //! - [`actor`] — squashed-Gaussian policy
 //! - [`critic`] — `n_critics` quantile critics, fused into one batched network
@@ -23,6 +24,7 @@ pub mod config;
 pub mod critic;
 pub mod device;
 pub mod export;
+pub mod float_env;
 pub mod init;
 pub mod learner;
 pub mod pendulum;
