@@ -225,7 +225,10 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
         "learner service up"
     );
 
-    // Publisher: acks (every one) and weights (latest only).
+    // Publisher: acks (every one) and weights (latest only). Weights first: a push is at most one
+    // per publish interval, so it cannot starve the acks, while agents that flood the learner
+    // keep the ack queue full (behind them a push waited up to 1.2 s in the saturated 8-agent fleet
+    // bench; BENCHMARKS.md, "Fleet").
     let publisher = {
         let session = session.clone();
         let keys = keys.clone();
@@ -237,15 +240,6 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             while acks_open || weights_open {
                 tokio::select! {
                     biased;
-                    msg = out_rx.recv(), if acks_open => match msg {
-                        Some(Outbound::Ack { agent_id, payload }) => {
-                            let Ok(key) = keys.agent_ack(&agent_id) else { continue };
-                            if let Err(e) = session.put(key, payload).await {
-                                tracing::warn!(agent = %agent_id, error = %e, "ack not sent");
-                            }
-                        }
-                        None => acks_open = false,
-                    },
                     changed = weights.changed(), if weights_open => {
                         if changed.is_err() {
                             weights_open = false;
@@ -260,6 +254,15 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                             }
                         }
                     }
+                    msg = out_rx.recv(), if acks_open => match msg {
+                        Some(Outbound::Ack { agent_id, payload }) => {
+                            let Ok(key) = keys.agent_ack(&agent_id) else { continue };
+                            if let Err(e) = session.put(key, payload).await {
+                                tracing::warn!(agent = %agent_id, error = %e, "ack not sent");
+                            }
+                        }
+                        None => acks_open = false,
+                    },
                 }
             }
         })
