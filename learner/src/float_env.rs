@@ -6,13 +6,18 @@
 //! a microcode assist on every operation: on this project's 2-core Xeon guest, `lerp_` (Adam's
 //! first-moment update) over 213 k floats took 1.01 ms with denormal values against 57 µs with
 //! normal ones (PyTorch 2.13, one thread). A fleet run's training thread spent 13 % of its time in
-//! that one kernel (BENCHMARKS.md, "Learner: denormals").
+//! that one kernel (BENCHMARKS.md, "Learner: denormal floats").
 //!
 //! PyTorch's answer is `torch.set_flush_denormal(True)`; its C++ side
 //! (`at::globalContext().setFlushDenormal`) is not in tch's bindings, so [`flush_denormals`] sets
 //! the same two bits of the SSE control register itself: FTZ (results that would be denormal are
 //! zero) and DAZ (denormal inputs are read as zero). Values of 10⁻³⁸ and below then count as zero:
 //! no effect a training run can see, and none at all on the GPU (CUDA has its own settings).
+//!
+//! Rust code on that thread computes under the same setting. Rust's documentation of
+//! `_mm_setcsr` warns that the compiler assumes the default floating-point environment, for
+//! instance when it folds constants. The only effect here is on values the learner never relies
+//! on: its own float code (the host quantile-Huber loop, the schedules) works far above 10⁻³⁸.
 //!
 //! The register is per thread. A thread created afterwards starts with its creator's setting (the
 //! kernel copies the SSE state on `clone`), which is how libtorch's intra-op worker threads, created
