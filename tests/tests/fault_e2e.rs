@@ -259,6 +259,18 @@ impl AgentLog {
     }
 }
 
+/// One past the highest sequence number of `agent`'s `stream` in the learner's log (run 1).
+fn heard_by_learner(f: &Fleet, agent: &str, stream: u64) -> u64 {
+    AgentLog::read(&f.path("learner-1.mcap"))
+        .batches
+        .iter()
+        .filter(|(_, b)| b.agent_id == agent && b.stream == stream)
+        .filter_map(|(_, b)| b.transitions.last())
+        .map(|t| t.seq + 1)
+        .max()
+        .unwrap_or(0)
+}
+
 fn learner_metrics(path: &Path) -> Vec<LearnerMetrics> {
     messages(path)
         .into_iter()
@@ -533,14 +545,19 @@ fn a_restarted_agent_is_taken_back_while_the_learner_trains_on() {
     assert_eq!(final_position(&f, "a1"), (second.stream(), second.total()));
     assert_eq!(final_position(&f, "a0"), (a0_log.stream(), a0_log.total()));
     assert!(f.log("learner-1.log").contains("agent restarted"), "{}", f.log("learner-1.log"));
-    // Everything of a0 and of a1's second run, and what a1's first run got acknowledged.
+    // Everything of a0 and of a1's second run, and of a1's first run at least what got
+    // acknowledged and at most what was sent. SIGKILL loses the tail of a1's own log (its
+    // recorder writes behind the link), so what a1 sent before it died is taken from the
+    // learner's log, which heard the same puts and was closed cleanly.
     let acked_first = first.acks.iter().map(|(_, k)| k.next_expected).max().unwrap();
+    let sent_first = first.numbered().max(heard_by_learner(&f, "a1", first.stream()));
     let m = learner_metrics(&f.path("learner-1.mcap"));
     let stored = m.last().unwrap().transitions;
     let want = a0_log.total() + second.total();
     assert!(
-        stored >= want + acked_first && stored <= want + first.numbered(),
-        "stored {stored}: a0 {} + a1 second run {} + a1 first run {acked_first}..={}",
+        stored >= want + acked_first && stored <= want + sent_first,
+        "stored {stored}: a0 {} + a1 second run {} + a1 first run {acked_first}..={sent_first} \
+         (its own log: {})",
         a0_log.total(),
         second.total(),
         first.numbered()
