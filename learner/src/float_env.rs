@@ -42,19 +42,21 @@ fn read_mxcsr() -> u32 {
     csr
 }
 
+#[cfg(target_arch = "x86_64")]
+fn write_mxcsr(csr: u32) {
+    // SAFETY: `ldmxcsr` loads this thread's SSE control/status register from `csr`. Callers pass
+    // the current value with only FTZ and DAZ changed (both supported by every x86-64 core); the
+    // only effect is on denormal operands and results of later SSE/AVX float operations.
+    unsafe {
+        std::arch::asm!("ldmxcsr [{p}]", p = in(reg) &csr as *const u32, options(nostack, preserves_flags, readonly));
+    }
+}
+
 /// Flushes denormal floats to zero on the calling thread and on every thread it creates from now
 /// on. Returns whether the setting is in force (`false` on targets other than x86-64).
 pub fn flush_denormals() -> bool {
     #[cfg(target_arch = "x86_64")]
-    {
-        let csr = read_mxcsr() | MXCSR_FTZ | MXCSR_DAZ;
-        // SAFETY: `ldmxcsr` loads this thread's SSE control/status register from `csr`, which is
-        // the current value with FTZ and DAZ set (both supported by every x86-64 core); the only
-        // effect is that denormal operands and results of later SSE/AVX float operations are zero.
-        unsafe {
-            std::arch::asm!("ldmxcsr [{p}]", p = in(reg) &csr as *const u32, options(nostack, preserves_flags, readonly));
-        }
-    }
+    write_mxcsr(read_mxcsr() | MXCSR_FTZ | MXCSR_DAZ);
     denormals_flushed()
 }
 
@@ -80,11 +82,19 @@ mod tests {
     /// A denormal `f32` (below `f32::MIN_POSITIVE`).
     const DENORMAL: f32 = 1e-39;
 
+    /// Clears FTZ and DAZ on this thread. A test thread starts with its creator's setting, which
+    /// is flushed where the harness runs tests on its own thread (`--test-threads 1`) after a test
+    /// there built a `Learner`.
+    fn keep_denormals() {
+        write_mxcsr(read_mxcsr() & !(MXCSR_FTZ | MXCSR_DAZ));
+        assert!(!denormals_flushed());
+    }
+
     #[test]
     fn denormals_survive_by_default_and_are_zero_once_flushed() {
-        // On a thread of its own: the test harness's other threads keep the default.
+        // On a thread of its own, so that no other test runs under this test's setting.
         std::thread::spawn(|| {
-            assert!(!denormals_flushed());
+            keep_denormals();
             const { assert!(DENORMAL > 0.0 && DENORMAL < f32::MIN_POSITIVE) };
             assert_eq!(black_box(DENORMAL) * black_box(1.0f32), DENORMAL);
             assert!(flush_denormals() && denormals_flushed());
@@ -121,6 +131,7 @@ mod tests {
         .unwrap();
         // And without the flush the same update keeps a denormal.
         std::thread::spawn(|| {
+            keep_denormals();
             let m = Tensor::from_slice(&[DENORMAL; 64]);
             let _ = m.shallow_clone().lerp_(&Tensor::zeros([64], (tch::Kind::Float, tch::Device::Cpu)), 0.1);
             assert!(m.abs().max().double_value(&[]) > 0.0);
