@@ -9,6 +9,7 @@
 
 pub mod control;
 pub mod episode_history;
+pub mod event_count;
 pub mod external;
 pub mod insertion;
 pub mod link;

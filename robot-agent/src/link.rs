@@ -38,8 +38,8 @@
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::thread::{JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
 use crossbeam_queue::ArrayQueue;
@@ -52,6 +52,7 @@ use zenoh::Wait;
 
 use crate::control::{EpisodeRecord, LoopCounters, StepRecord, WeightMailbox};
 use crate::episode_history::EpisodeHistory;
+use crate::event_count::EventCount;
 
 /// Settings of the link.
 #[derive(Debug, Clone)]
@@ -108,6 +109,10 @@ pub struct LinkCounters {
     pub ack_policy_version: AtomicU64,
     /// The learner's liveliness token is visible.
     pub learner_alive: AtomicBool,
+    /// Bumped whenever something [`AgentLink::wait_for_learner`] looks at changes (training
+    /// progress, weights posted, the learner's token, an operator command), so that the wait
+    /// sleeps instead of polling.
+    pub learner_events: EventCount,
     /// The token has been seen at least once (a later appearance is a learner coming back).
     pub learner_seen: AtomicBool,
     pub states_published: AtomicU64,
@@ -252,7 +257,34 @@ struct LinkShared {
     stop: AtomicBool,
     /// The episode summaries put: for recovery queries and the operator's corrections.
     history: Mutex<EpisodeHistory>,
+    /// The link thread, for [`LinkShared::wake`].
+    thread: OnceLock<Thread>,
+    /// Set by [`LinkShared::wake`]: the link thread polls again for [`LINK_LINGER`].
+    nudged: AtomicBool,
 }
+
+impl LinkShared {
+    /// Work for the link thread is coming or waiting (an episode starts, a summary is queued,
+    /// a resend or a stop is asked for): out of its idle wait now, and poll again.
+    fn wake(&self) {
+        self.nudged.store(true, Ordering::Release);
+        if let Some(t) = self.thread.get() {
+            t.unpark();
+        }
+    }
+}
+
+/// The link thread polls its step queue this often while steps come in (and for
+/// [`LINK_LINGER`] after the last one or after a [`LinkShared::wake`]).
+const LINK_POLL: Duration = Duration::from_millis(1);
+/// How long the link thread goes on polling after the last step before it parks.
+const LINK_LINGER: Duration = Duration::from_millis(50);
+/// The longest idle wait of a parked link thread: what it does on a clock (status, resends
+/// after `resend_after`) runs at least this often.
+const LINK_IDLE_WAIT: Duration = Duration::from_millis(20);
+/// The longest sleep of a lockstep wait between two checks, for what does not notify
+/// [`LinkCounters::learner_events`] (a signal setting the operator's stop flag).
+const LOCKSTEP_RECHECK: Duration = Duration::from_millis(50);
 
 /// How long a lockstep wait tolerates training caught up but the announced policy version
 /// missing before it asks the learner's policy queryable for the latest weights.
@@ -309,6 +341,7 @@ impl AgentLink {
             Ok(Envelope { body: Body::PolicyWeights(w), .. }) => {
                 c.weights_received.fetch_add(1, Ordering::Relaxed);
                 mb.post(w);
+                c.learner_events.notify();
             }
             Ok(_) => {}
             Err(e) => {
@@ -323,7 +356,7 @@ impl AgentLink {
             .callback(move |s| ow(&s.payload().to_bytes()))
             .wait()
             .map_err(anyhow::Error::msg)?;
-        let c = counters.clone();
+        let (c, sh) = (counters.clone(), shared.clone());
         let (agent, stream) = (cfg.agent_id.clone(), cfg.stream);
         let ack_sub = session
             .declare_subscriber(cfg.keys.agent_ack(&cfg.agent_id)?)
@@ -341,6 +374,7 @@ impl AgentLink {
                             "the learner went back (restarted from a checkpoint): resending"
                         );
                         c.rewound.store(true, Ordering::Relaxed);
+                        sh.wake();
                     }
                     c.durable.fetch_max(a.durable_through, Ordering::Relaxed);
                 }
@@ -349,6 +383,7 @@ impl AgentLink {
                 {
                     c.ack_policy_version.fetch_max(p.policy_version, Ordering::Relaxed);
                     c.trained_through.fetch_max(p.trained_through, Ordering::Relaxed);
+                    c.learner_events.notify();
                 }
                 Ok(_) => {}
                 Err(e) => {
@@ -361,14 +396,20 @@ impl AgentLink {
         // Operator commands: for this agent, or for all.
         let mut command_subs = Vec::new();
         for key in [cfg.keys.agent_command(&cfg.agent_id)?, cfg.keys.command_all()] {
-            let (c, me) = (counters.clone(), cfg.agent_id.clone());
+            let (c, sh, me) = (counters.clone(), shared.clone(), cfg.agent_id.clone());
+            let apply = move |kind: &CommandKind| {
+                c.operator.apply(kind);
+                c.learner_events.notify();
+                sh.wake();
+            };
+            let c = counters.clone();
             command_subs.push(
                 session
                     .declare_subscriber(&key)
                     .callback(move |s| match decode_body(&s.payload().to_bytes(), "Command") {
                         Ok(Envelope { body: Body::Command(cmd), .. }) => match &cmd.target {
-                            CommandTarget::All => c.operator.apply(&cmd.kind),
-                            CommandTarget::Agent(id) if *id == me => c.operator.apply(&cmd.kind),
+                            CommandTarget::All => apply(&cmd.kind),
+                            CommandTarget::Agent(id) if *id == me => apply(&cmd.kind),
                             CommandTarget::Agent(_) => {}
                         },
                         Ok(_) => {}
@@ -394,6 +435,7 @@ impl AgentLink {
                 let alive = s.kind() == zenoh::sample::SampleKind::Put;
                 let was = c.learner_alive.swap(alive, Ordering::Relaxed);
                 let seen_before = c.learner_seen.swap(true, Ordering::Relaxed);
+                c.learner_events.notify();
                 tracing::info!("learner link {}", if alive { "up" } else { "down" });
                 if alive && !was && seen_before {
                     query_latest_weights(&requery, policy_key.clone(), ow.clone());
@@ -495,6 +537,7 @@ impl AgentLink {
             );
             run(session, cfg, steps, ep, cn, lc, sd)
         })?;
+        let _ = shared.thread.set(handle.thread().clone());
         Ok(Self { counters, episodes, shared, loop_counters, fetch_weights, handle: Some(handle) })
     }
 
@@ -511,8 +554,9 @@ impl AgentLink {
     ) -> LearnerSync {
         let deadline = Instant::now() + timeout;
         let mut missing_since: Option<Instant> = None;
+        let c = &self.counters;
         loop {
-            let c = &self.counters;
+            let seen = c.learner_events.current();
             if !c.learner_alive.load(Ordering::Relaxed) {
                 return LearnerSync::NoLearner;
             }
@@ -545,11 +589,19 @@ impl AgentLink {
             } else {
                 missing_since = None;
             }
-            if Instant::now() >= deadline {
+            let now = Instant::now();
+            if now >= deadline {
                 return LearnerSync::TimedOut;
             }
-            std::thread::sleep(Duration::from_micros(200));
+            c.learner_events.wait_past(seen, (deadline - now).min(LOCKSTEP_RECHECK));
         }
+    }
+
+    /// Work for the link thread is coming: an episode is about to start or its summary is
+    /// queued. The link thread polls its queues every [`LINK_POLL`] while steps come in and
+    /// parks when idle (a lockstep wait), so call this before an episode's first step.
+    pub fn wake(&self) {
+        self.shared.wake();
     }
 
     /// Sends what is queued (a partial batch too: an episode cut by a signal ends without a
@@ -558,6 +610,7 @@ impl AgentLink {
     pub fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
         let deadline = Instant::now() + grace;
         self.shared.drain.store(true, Ordering::Relaxed);
+        self.shared.wake();
         let (c, lc) = (&self.counters, &self.loop_counters);
         let produced = || lc.steps.load(Ordering::Relaxed).saturating_sub(lc.dropped.load(Ordering::Relaxed));
         let outstanding = || c.next_seq.load(Ordering::Relaxed) < produced() || c.unacked() > 0;
@@ -565,6 +618,7 @@ impl AgentLink {
             std::thread::sleep(Duration::from_millis(20));
         }
         self.shared.stop.store(true, Ordering::Relaxed);
+        self.shared.wake();
         match self.handle.take() {
             Some(h) => h.join().map_err(|_| anyhow::anyhow!("link thread panicked"))?,
             None => Ok(()),
@@ -739,9 +793,14 @@ fn run(
     let mut kept: VecDeque<Transition> = VecDeque::new();
     let mut last_progress = (Instant::now(), 0u64);
     let mut dims = (0u32, 0u32);
+    // The last step taken from the queue (or wake-up): the thread polls for LINK_LINGER after it.
+    let mut last_activity = Instant::now();
     loop {
         let stopping = shared.stop.load(Ordering::Relaxed);
         let mut flush = shared.drain.load(Ordering::Relaxed);
+        if shared.nudged.swap(false, Ordering::Acquire) || !steps.is_empty() {
+            last_activity = Instant::now();
+        }
         while let Some(r) = steps.pop() {
             if cfg.state_every > 0
                 && (r.step % cfg.state_every == 0 || r.step == 1 || r.terminated || r.truncated)
@@ -851,7 +910,13 @@ fn run(
             break;
         }
         if steps.is_empty() {
-            std::thread::sleep(Duration::from_millis(1));
+            // Poll while steps come in; park when idle (a lockstep wait takes most of a run on
+            // a machine the learner shares), woken by `LinkShared::wake` or the clock.
+            if last_activity.elapsed() < LINK_LINGER {
+                std::thread::sleep(LINK_POLL);
+            } else {
+                std::thread::park_timeout(LINK_IDLE_WAIT);
+            }
         }
     }
     session.close().wait().map_err(anyhow::Error::msg)?;

@@ -857,6 +857,7 @@ fn drive<T: kgrl_robot_agent::task::Task>(
             None => {}
         }
         let before = control.counters.steps.load(Ordering::Relaxed);
+        link.wake();
         let rec = match control.run_episode(e) {
             Ok(rec) => rec,
             Err(fault) => {
@@ -876,6 +877,7 @@ fn drive<T: kgrl_robot_agent::task::Task>(
         while link.episodes.push(rec).is_err() {
             std::thread::sleep(Duration::from_millis(1));
         }
+        link.wake();
         if done % 10 == 0 || done == args.episodes {
             tracing::info!(
                 "{}: episode {}/{} return {:.1} success rate so far {:.2} policy v{}",
