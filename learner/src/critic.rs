@@ -10,7 +10,7 @@
 
 use crate::init;
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, no_grad, Device, Tensor};
+use tch::{nn, no_grad, Device, Kind, Tensor};
 
 /// One layer of all critics: `weight [C, out, in]`, `bias [C, 1, out]`.
 pub struct StackedLinear {
@@ -121,13 +121,40 @@ impl Critics {
     }
 
     /// Polyak averaging `θ' ← (1 − τ)θ' + τθ` of `self` (target) towards `online`,
-    /// as sb3's `polyak_update` (`mul_(1 − τ)` then `add_(θ, alpha = τ)`).
+    /// as sb3's `polyak_update` (`mul_(1 − τ)` then `add_(θ, alpha = τ)`): `θ'·(1 − τ) + θ·τ` in
+    /// f32, in that order. On the CPU one pass per tensor in plain Rust (the same arithmetic as
+    /// the three libtorch kernels per tensor it replaces, see [`crate::adam`]).
     pub fn polyak_towards(&self, online: &Critics, tau: f64) {
         no_grad(|| {
             for (t, p) in self.params().iter_mut().zip(online.params()) {
-                let _ = t.g_mul_scalar_(1.0 - tau);
-                let _ = t.g_add_(&(p * tau));
+                assert_eq!(t.size(), p.size(), "Polyak: target and online shapes differ");
+                let host =
+                    |x: &Tensor| x.device() == Device::Cpu && x.kind() == Kind::Float && x.is_contiguous();
+                if host(t) && host(&p) {
+                    let n = t.numel();
+                    // SAFETY: two distinct contiguous f32 CPU tensors of n elements (the target
+                    // critics are copies, never views of the online ones), owned by the training
+                    // thread, neither saved by autograd (the target critics do not require grad).
+                    let (t, p) = unsafe {
+                        (
+                            std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n),
+                            std::slice::from_raw_parts(p.data_ptr() as *const f32, n),
+                        )
+                    };
+                    polyak_host(t, p, (1.0 - tau) as f32, tau as f32);
+                } else {
+                    let _ = t.g_mul_scalar_(1.0 - tau);
+                    let _ = t.g_add_(&(p * tau));
+                }
             }
         });
+    }
+}
+
+/// `t ← t·keep + p·tau`, element by element (panics if the lengths differ).
+pub fn polyak_host(t: &mut [f32], p: &[f32], keep: f32, tau: f32) {
+    assert_eq!(t.len(), p.len(), "Polyak: target and online lengths differ");
+    for (t, &p) in t.iter_mut().zip(p) {
+        *t = *t * keep + p * tau;
     }
 }
