@@ -52,4 +52,8 @@ pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, Enc
 /// fill is skipped and counted as lost), [`TransitionAck::stream`] / [`TransitionAck::durable_through`] (what
 /// the learner's newest checkpoint holds: the agent keeps the rest for resending after a learner
 /// crash), [`TrainingProgress::stream`] and [`AgentStatus::rejected_messages`].
-pub const PROTOCOL_VERSION: u16 = 6;
+///
+/// Version 7: [`NamedTensor::data`] is one byte string of little-endian f32s (a byte-count
+/// prefix, then the same bytes as before), so that a policy push is encoded and decoded by
+/// copying instead of value by value.
+pub const PROTOCOL_VERSION: u16 = 7;

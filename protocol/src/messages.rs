@@ -346,7 +346,61 @@ impl PolicyArchitecture {
 pub struct NamedTensor {
     pub name: String,
     pub shape: Vec<u32>,
+    /// In binary formats (postcard, the wire) one byte string of the values as little-endian
+    /// f32s, so that encoding and decoding a policy push are copies, not a walk over every value
+    /// (protocol version 7); in human-readable ones (JSON) a list of numbers.
+    #[serde(with = "f32_data")]
     pub data: Vec<f32>,
+}
+
+/// Serde for [`NamedTensor::data`]: a byte string of little-endian f32s where the format is
+/// binary, a sequence of numbers where it is human-readable.
+mod f32_data {
+    use serde::de::{self, Deserializer, Visitor};
+    use serde::{Deserialize, Serialize, Serializer};
+    use std::fmt;
+
+    pub fn serialize<S: Serializer>(data: &[f32], s: S) -> Result<S::Ok, S::Error> {
+        if s.is_human_readable() {
+            return data.serialize(s);
+        }
+        if cfg!(target_endian = "little") {
+            // SAFETY: an f32 is 4 bytes without padding, so the values' memory is
+            // `4 · len` initialised bytes, laid out as little-endian floats on this target.
+            let bytes = unsafe {
+                std::slice::from_raw_parts(data.as_ptr().cast::<u8>(), std::mem::size_of_val(data))
+            };
+            s.serialize_bytes(bytes)
+        } else {
+            let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+            s.serialize_bytes(&bytes)
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        if d.is_human_readable() {
+            Vec::<f32>::deserialize(d)
+        } else {
+            d.deserialize_bytes(LittleEndianF32s)
+        }
+    }
+
+    struct LittleEndianF32s;
+
+    impl<'de> Visitor<'de> for LittleEndianF32s {
+        type Value = Vec<f32>;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("a byte string of little-endian f32 values (a multiple of 4 bytes)")
+        }
+
+        fn visit_bytes<E: de::Error>(self, bytes: &[u8]) -> Result<Vec<f32>, E> {
+            if bytes.len() % 4 != 0 {
+                return Err(E::invalid_length(bytes.len(), &self));
+            }
+            Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        }
+    }
 }
 
 /// Policy weights as plain f32 tensors the agent evaluates without libtorch.

@@ -816,3 +816,29 @@ fn the_policy_checksum_does_not_depend_on_where_the_data_is_cut() {
     }
     assert_eq!(weights_of(tensors).compute_checksum(), crc32fast::hash(&stream));
 }
+
+#[test]
+fn tensor_data_goes_on_the_wire_as_one_byte_string_of_little_endian_f32s() {
+    let t = NamedTensor { name: "w".into(), shape: vec![3], data: vec![1.0, -2.5, 0.125] };
+    let bytes = postcard::to_allocvec(&t).unwrap();
+    let mut want = vec![1, b'w', 1, 3, 12];
+    for x in [1.0f32, -2.5, 0.125] {
+        want.extend_from_slice(&x.to_le_bytes());
+    }
+    assert_eq!(bytes, want, "name, shape, then a 12-byte string of the three floats");
+    assert_eq!(postcard::from_bytes::<NamedTensor>(&bytes).unwrap(), t);
+    // Human-readable formats keep a list of numbers.
+    let json = serde_json::to_value(&t).unwrap();
+    assert_eq!(json["data"], serde_json::json!([1.0, -2.5, 0.125]));
+    assert_eq!(serde_json::from_value::<NamedTensor>(json).unwrap(), t);
+}
+
+#[test]
+fn tensor_data_that_is_not_a_whole_number_of_floats_is_malformed() {
+    // A 5-byte data string: one float and a stray byte.
+    let bytes = [1, b'w', 1, 1, 5, 0, 0, 128, 63, 7];
+    assert!(postcard::from_bytes::<NamedTensor>(&bytes).is_err());
+    // The same tensor with the byte dropped decodes.
+    let whole = [1, b'w', 1, 1, 4, 0, 0, 128, 63];
+    assert_eq!(postcard::from_bytes::<NamedTensor>(&whole).unwrap().data, vec![1.0]);
+}
