@@ -178,7 +178,9 @@ fn every_bad_message_is_refused_and_counted_and_both_processes_train_on() {
     let mut short = PolicyWeights::from_fn(998, 1, arch, |_, _| 0.01);
     short.tensors[1].data.pop();
     let to_agent: Vec<(&str, Vec<u8>)> = vec![
-        ("garbage weights", b"\x07\x07\x07".to_vec()),
+        ("garbage weights", b"\xff\xff\xff\x07".to_vec()),
+        // Leads with the next version's varint (one byte below 128), whatever this build speaks.
+        ("weights of another protocol version", vec![u8::try_from(PROTOCOL_VERSION + 1).unwrap(), 7, 7]),
         ("non-finite weights", raw(Body::PolicyWeights(nan_weights))),
         ("a tensor of the wrong size", raw(Body::PolicyWeights(short))),
         ("the wrong kind on the weights key", wire(Body::TransitionBatch(batch("a0", 2)))),
@@ -188,7 +190,7 @@ fn every_bad_message_is_refused_and_counted_and_both_processes_train_on() {
     }
     at_agent.put(keys.agent_ack("a0").unwrap(), b"\x03garbage ack".to_vec()).wait().unwrap();
 
-    // Counted, once each: 9 batches + 2 commands at the learner; 4 weights + 1 ack + 2 commands at
+    // Counted, once each: 9 batches + 2 commands at the learner; 5 weights + 1 ack + 2 commands at
     // the agent.
     let want_learner = to_learner.len() as u64 + 2;
     let want_agent = to_agent.len() as u64 + 1 + 2;
