@@ -46,8 +46,14 @@ impl Adam {
     }
 
     /// One Adam step on `params` (updated in place) with gradients `grads`, one per parameter
-    /// and of its shape.
+    /// and of its shape. On the host pass where a tensor allows it, libtorch's kernels otherwise.
     pub fn step(&mut self, params: &[Tensor], grads: &[Tensor]) {
+        self.step_with(params, grads, true)
+    }
+
+    /// [`Adam::step`], with the host pass allowed or not (`host = false`: libtorch's kernels
+    /// for every tensor, what the tests compare the host pass with).
+    fn step_with(&mut self, params: &[Tensor], grads: &[Tensor], host: bool) {
         assert_eq!(params.len(), self.exp_avg.len(), "Adam: parameter count changed");
         assert_eq!(params.len(), grads.len(), "Adam: one gradient per parameter");
         self.step += 1;
@@ -56,14 +62,23 @@ impl Adam {
         let bias_correction2 = 1.0 - self.beta2.powf(t);
         let step_size = self.lr / bias_correction1;
         let bias_correction2_sqrt = bias_correction2.sqrt();
+        let c = HostCoefficients {
+            one_minus_beta1: (1.0 - self.beta1) as f32,
+            beta2: self.beta2 as f32,
+            one_minus_beta2: (1.0 - self.beta2) as f32,
+            bias_correction2_sqrt: bias_correction2_sqrt as f32,
+            eps: self.eps as f32,
+            neg_step_size: -step_size as f32,
+        };
         no_grad(|| {
             for (((p, g), m), v) in
                 params.iter().zip(grads).zip(self.exp_avg.iter_mut()).zip(self.exp_avg_sq.iter_mut())
             {
                 assert_eq!(p.size(), g.size(), "Adam: gradient shape differs from its parameter's");
-                if on_host(p)
-                    && on_host(m)
-                    && on_host(v)
+                if host
+                    && is_host_f32(p)
+                    && is_host_f32(m)
+                    && is_host_f32(v)
                     && g.device() == Device::Cpu
                     && g.kind() == Kind::Float
                 {
@@ -82,14 +97,6 @@ impl Adam {
                             std::slice::from_raw_parts(g.data_ptr() as *const f32, n),
                         )
                     };
-                    let c = HostCoefficients {
-                        one_minus_beta1: (1.0 - self.beta1) as f32,
-                        beta2: self.beta2 as f32,
-                        one_minus_beta2: (1.0 - self.beta2) as f32,
-                        bias_correction2_sqrt: bias_correction2_sqrt as f32,
-                        eps: self.eps as f32,
-                        neg_step_size: -step_size as f32,
-                    };
                     adam_update_host(p, m, v, g, &c);
                 } else {
                     let _ = m.lerp_(g, 1.0 - self.beta1);
@@ -103,8 +110,8 @@ impl Adam {
     }
 }
 
-/// A tensor the host pass may write: CPU, f32, contiguous.
-fn on_host(t: &Tensor) -> bool {
+/// A tensor a host pass may read and write as a slice: CPU, f32, contiguous.
+pub(crate) fn is_host_f32(t: &Tensor) -> bool {
     t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous()
 }
 
@@ -171,24 +178,6 @@ mod tests {
         Tensor::from_slice(&v).view(shape)
     }
 
-    /// The tensor path, forced: the same step through libtorch's kernels.
-    fn tensor_step(adam: &mut Adam, params: &[Tensor], grads: &[Tensor]) {
-        adam.step += 1;
-        let t = adam.step as f64;
-        let step_size = adam.lr / (1.0 - adam.beta1.powf(t));
-        let bc2_sqrt = (1.0 - adam.beta2.powf(t)).sqrt();
-        no_grad(|| {
-            for (((p, g), m), v) in params.iter().zip(grads).zip(&mut adam.exp_avg).zip(&mut adam.exp_avg_sq)
-            {
-                let _ = m.lerp_(g, 1.0 - adam.beta1);
-                let _ = v.g_mul_scalar_(adam.beta2);
-                let _ = v.addcmul_(&(g * (1.0 - adam.beta2)), g);
-                let denom = v.sqrt() / bc2_sqrt + adam.eps;
-                let _ = p.shallow_clone().addcdiv_(&(&*m * -step_size), &denom);
-            }
-        });
-    }
-
     fn max_rel_diff(a: &Tensor, b: &Tensor) -> f64 {
         let d = (a - b).abs().max().double_value(&[]);
         d / b.abs().max().double_value(&[]).max(1e-30)
@@ -219,7 +208,7 @@ mod tests {
                 .collect();
             assert_eq!(grads[0].is_contiguous(), step % 2 == 1, "every other gradient is a transposed view");
             host.step(&host_params, &grads);
-            tensor_step(&mut reference, &ref_params, &grads);
+            reference.step_with(&ref_params, &grads, false);
         }
         assert_eq!(host.step, 50);
         for (i, (h, r)) in host_params.iter().zip(&ref_params).enumerate() {

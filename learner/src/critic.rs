@@ -8,9 +8,10 @@
 //!
 //! Output layout is sb3's: `Z(s, a)` of shape `[B, C, Q]`.
 
+use crate::adam::is_host_f32;
 use crate::init;
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, no_grad, Device, Kind, Tensor};
+use tch::{nn, no_grad, Device, Tensor};
 
 /// One layer of all critics: `weight [C, out, in]`, `bias [C, 1, out]`.
 pub struct StackedLinear {
@@ -128,9 +129,7 @@ impl Critics {
         no_grad(|| {
             for (t, p) in self.params().iter_mut().zip(online.params()) {
                 assert_eq!(t.size(), p.size(), "Polyak: target and online shapes differ");
-                let host =
-                    |x: &Tensor| x.device() == Device::Cpu && x.kind() == Kind::Float && x.is_contiguous();
-                if host(t) && host(&p) {
+                if is_host_f32(t) && is_host_f32(&p) {
                     let n = t.numel();
                     // SAFETY: two distinct contiguous f32 CPU tensors of n elements (the target
                     // critics are copies, never views of the online ones), owned by the training

@@ -4,7 +4,8 @@
 //! count to move past that value, so a change made between its check and its sleep still wakes
 //! it (no lost wake-up), and it sleeps instead of polling. Polling is not free on a small
 //! machine: an agent that woke every 200 µs during its lockstep wait took 15–20 % of the
-//! learner's gradient steps on the same two cores (BENCHMARKS.md, "Waking up costs the learner").
+//! learner's gradient steps on the same two cores (BENCHMARKS.md, "Session 17: waking up costs
+//! the learner").
 
 use std::sync::{Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -72,13 +73,17 @@ mod tests {
     fn a_waiter_wakes_on_notify_from_another_thread() {
         let ev = Arc::new(EventCount::default());
         let seen = ev.current();
+        // The notifier goes once the waiter has taken its count and is about to wait. Whether the
+        // notify lands before or during the wait, the wait must end on it, not on the timeout.
+        let about_to_wait = Arc::new(std::sync::Barrier::new(2));
         let notifier = {
-            let ev = ev.clone();
+            let (ev, about_to_wait) = (ev.clone(), about_to_wait.clone());
             std::thread::spawn(move || {
-                std::thread::sleep(Duration::from_millis(20));
+                about_to_wait.wait();
                 ev.notify();
             })
         };
+        about_to_wait.wait();
         let t0 = Instant::now();
         let now = ev.wait_past(seen, Duration::from_secs(30));
         notifier.join().unwrap();
