@@ -38,9 +38,10 @@
 //!   and logged with its key and reason; a batch that finds the queue full is dropped *without*
 //!   an ack, so the agent resends it.
 //! * **The training thread** ([`trainer`]) owns the `Learner` (tch tensors stay on one thread). Each
-//!   loop it drains the queue, stores new transitions, acks, then runs at most `updates_per_loop`
-//!   of the gradient steps the update-to-data schedule owes (thesis: 8 per 8 transitions;
-//!   `train_freq` / `gradient_steps` / `learning_starts` of `[tqc]`), draining the queue again
+//!   loop it drains the queue (at most one queue's worth, so that agents sending faster than it
+//!   stores cannot keep it from training), stores new transitions, acks, then runs at most
+//!   `updates_per_loop` of the gradient steps the update-to-data schedule owes (thesis: 8 per 8
+//!   transitions; `train_freq` / `gradient_steps` / `learning_starts` of `[tqc]`), draining the queue again
 //!   after each step. If it falls behind, the debt carries over and the ratio is kept; ingestion
 //!   waits for at most one gradient step. It exports weights
 //!   after the first gradient steps and then every `[publish] every_updates` updates or

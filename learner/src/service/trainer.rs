@@ -403,9 +403,8 @@ impl Trainer {
             }
         };
         // Drain what was already accepted by the callbacks (their acks go out), then save.
-        while let Ok(batch) = inbox.try_recv() {
-            self.handle(&batch);
-        }
+        // (One queue's worth: agents still flooding cannot hold the shutdown.)
+        self.drain(inbox);
         let path = self.save().context("final checkpoint")?;
         self.update_snapshot(true);
         let c = self.learner.counters;
@@ -418,14 +417,13 @@ impl Trainer {
         })
     }
 
-    /// Stores every batch waiting in the queue; whether there was any.
+    /// Stores the batches waiting in the queue, at most one queue's worth (`queue_capacity`):
+    /// agents that send faster than this thread stores must not keep it here for ever, with no
+    /// gradient step, publication or snapshot (eight free-running agents on two cores did, in
+    /// the fleet bench's saturated mode). Whether there was any.
     fn drain(&mut self, inbox: &Receiver<TransitionBatch>) -> bool {
-        let mut got = false;
-        while let Ok(batch) = inbox.try_recv() {
-            self.handle(&batch);
-            got = true;
-        }
-        got
+        let most = self.cfg.queue_capacity.max(1);
+        drain_at_most(inbox, most, |batch| self.handle(&batch)) > 0
     }
 
     fn own_stop_reason(&self) -> Option<String> {
@@ -714,6 +712,20 @@ impl Trainer {
     }
 }
 
+/// Hands at most `most` of the items already waiting in `inbox` to `handle` (no waiting); how
+/// many it handed over.
+fn drain_at_most<T>(inbox: &Receiver<T>, most: usize, mut handle: impl FnMut(T)) -> usize {
+    let mut n = 0;
+    while n < most {
+        match inbox.try_recv() {
+            Ok(item) => handle(item),
+            Err(_) => break,
+        }
+        n += 1;
+    }
+    n
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -815,6 +827,18 @@ mod tests {
             checkpoint: CheckpointSettings { dir: dir.to_path_buf(), every_updates: 0, keep_last: 1 },
             ..ServiceConfig::default()
         }
+    }
+
+    #[test]
+    fn a_drain_takes_at_most_one_queue_s_worth() {
+        let (tx, inbox) = sync_channel(16);
+        (0..10).for_each(|i| tx.send(i).unwrap());
+        let mut got = Vec::new();
+        assert_eq!(drain_at_most(&inbox, 4, |i| got.push(i)), 4);
+        assert_eq!(got, [0, 1, 2, 3], "the oldest first");
+        assert_eq!(drain_at_most(&inbox, 100, |i| got.push(i)), 6, "then what is left");
+        assert_eq!(got, (0..10).collect::<Vec<_>>());
+        assert_eq!(drain_at_most(&inbox, 4, |i| got.push(i)), 0, "an empty queue: none, no waiting");
     }
 
     #[test]
