@@ -159,6 +159,32 @@ pub struct ControlLoop<T: Task> {
     /// Checked before every step like `estop` (set on SIGINT / SIGTERM): the episode ends at once,
     /// truncated, but is not counted as e-stopped.
     pub interrupt: Arc<AtomicBool>,
+    /// Wakes the queue's consumer when it has work ([`ControlLoop::set_queue_waker`]).
+    waker: Option<QueueWaker>,
+}
+
+/// Wakes the thread that drains the step queue (the link thread) once there is work for it: a
+/// full batch queued, or an episode's last step. Without one the consumer polls. Per step this
+/// is one comparison and, when due, one [`Thread::unpark`](std::thread::Thread::unpark) (an
+/// atomic swap, and a futex wake when the thread is parked; no allocation).
+#[derive(Debug, Clone)]
+pub struct QueueWaker {
+    thread: std::thread::Thread,
+    batch: usize,
+}
+
+impl QueueWaker {
+    /// Wakes `thread` when at least `batch` records are queued (at least 1) or an episode ends.
+    pub fn new(thread: std::thread::Thread, batch: usize) -> Self {
+        Self { thread, batch: batch.max(1) }
+    }
+
+    #[inline]
+    fn after_push(&self, queued: usize, episode_end: bool) {
+        if episode_end || queued >= self.batch {
+            self.thread.unpark();
+        }
+    }
 }
 
 impl<T: Task> ControlLoop<T> {
@@ -196,7 +222,14 @@ impl<T: Task> ControlLoop<T> {
             executed: Vec::with_capacity(horizon + 1),
             estop: Arc::new(AtomicBool::new(false)),
             interrupt: Arc::new(AtomicBool::new(false)),
+            waker: None,
         }
+    }
+
+    /// From now on, wake `waker`'s thread after a push that completes a batch or ends an
+    /// episode (the link thread then sleeps between batches instead of polling).
+    pub fn set_queue_waker(&mut self, waker: QueueWaker) {
+        self.waker = Some(waker);
     }
 
     /// Takes new weights if any wait (called between episodes only). Rejected weights are counted
@@ -350,10 +383,16 @@ impl<T: Task> ControlLoop<T> {
     }
 
     fn push(&self, mut record: StepRecord) {
+        let episode_end = record.terminated || record.truncated;
         let mut waits = 0u32;
         loop {
             match self.queue.push(record) {
-                Ok(()) => return,
+                Ok(()) => {
+                    if let Some(w) = &self.waker {
+                        w.after_push(self.queue.len(), episode_end);
+                    }
+                    return;
+                }
                 Err(back) => match self.config.rate {
                     Rate::Fixed(_) => {
                         self.counters.dropped.fetch_add(1, Ordering::Relaxed);

@@ -367,7 +367,8 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         sim_params.agent_hz,
         sim_params.control_hz
     );
-    let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+    let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
     let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+    control.set_queue_waker(link.queue_waker());
     crate::drive(args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
 }

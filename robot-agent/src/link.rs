@@ -28,6 +28,11 @@
 //!   (demonstrations, reference, null trajectory, exploration bound), and puts it once at start;
 //! * declares the agent's own liveliness token `<prefix>/agent/<id>/alive`.
 //!
+//! The thread sleeps between batches: the control loop wakes it when a batch is queued or an
+//! episode ends ([`AgentLink::queue_waker`] → [`QueueWaker`]), and its clocked work runs at
+//! least every [`LINK_STEP_WAIT`] while steps come ([`LINK_IDLE_WAIT`] when idle). Without a
+//! waker it polls the queue every [`LINK_POLL`].
+//!
 //! The ack key also carries the learner's [`kgrl_protocol::TrainingProgress`] (`trained_through`,
 //! `policy_version`); [`AgentLink::wait_for_learner`] uses it to keep an agent in lockstep with
 //! the learner at episode boundaries. A push the agent never received (a link that dropped it,
@@ -50,7 +55,7 @@ use kgrl_protocol::{
 };
 use zenoh::Wait;
 
-use crate::control::{EpisodeRecord, LoopCounters, StepRecord, WeightMailbox};
+use crate::control::{EpisodeRecord, LoopCounters, QueueWaker, StepRecord, WeightMailbox};
 use crate::episode_history::EpisodeHistory;
 use crate::event_count::EventCount;
 
@@ -261,6 +266,10 @@ struct LinkShared {
     thread: OnceLock<Thread>,
     /// Set by [`LinkShared::wake`]: the link thread polls again for [`LINK_LINGER`].
     nudged: AtomicBool,
+    /// A [`QueueWaker`] was handed to the control loop ([`AgentLink::queue_waker`]): while steps
+    /// come the link thread sleeps until a batch is full or an episode ends (at most
+    /// [`LINK_STEP_WAIT`]) instead of polling every [`LINK_POLL`].
+    loop_wakes: AtomicBool,
 }
 
 impl LinkShared {
@@ -274,9 +283,13 @@ impl LinkShared {
     }
 }
 
-/// The link thread polls its step queue this often while steps come in (and for
-/// [`LINK_LINGER`] after the last one or after a [`LinkShared::wake`]).
+/// Without a [`QueueWaker`], the link thread polls its step queue this often while steps come
+/// in (and for [`LINK_LINGER`] after the last one or after a [`LinkShared::wake`]).
 const LINK_POLL: Duration = Duration::from_millis(1);
+/// While steps come and the control loop wakes the link thread ([`AgentLink::queue_waker`]):
+/// its longest sleep between two batches, so that a partial batch's `AgentState`s (viewers) and
+/// the clocked work go out at least this often.
+const LINK_STEP_WAIT: Duration = Duration::from_millis(10);
 /// How long the link thread goes on polling after the last step before it parks.
 const LINK_LINGER: Duration = Duration::from_millis(50);
 /// The longest idle wait of a parked link thread: what it does on a clock (status, resends
@@ -301,6 +314,8 @@ pub struct AgentLink {
     loop_counters: Arc<LoopCounters>,
     /// Queries `<prefix>/learner/policy` for the latest weights (on a thread of its own).
     fetch_weights: Box<dyn Fn() + Send + Sync>,
+    /// Transitions per batch (`LinkConfig::batch_size`), for [`AgentLink::queue_waker`].
+    batch_size: usize,
     handle: Option<JoinHandle<anyhow::Result<()>>>,
 }
 
@@ -334,6 +349,7 @@ impl AgentLink {
         });
         let episodes = Arc::new(ArrayQueue::new(1024));
         let shared = Arc::new(LinkShared::default());
+        let batch_size = cfg.batch_size;
 
         // Weights: subscriber into the mailbox, and one query for whatever is latest.
         let (mb, c) = (mailbox.clone(), counters.clone());
@@ -538,7 +554,15 @@ impl AgentLink {
             run(session, cfg, steps, ep, cn, lc, sd)
         })?;
         let _ = shared.thread.set(handle.thread().clone());
-        Ok(Self { counters, episodes, shared, loop_counters, fetch_weights, handle: Some(handle) })
+        Ok(Self {
+            counters,
+            episodes,
+            shared,
+            loop_counters,
+            fetch_weights,
+            batch_size,
+            handle: Some(handle),
+        })
     }
 
     /// Lockstep with the learner, called between episodes once `sent` transitions have been
@@ -597,9 +621,19 @@ impl AgentLink {
         }
     }
 
+    /// For [`ControlLoop::set_queue_waker`](crate::control::ControlLoop::set_queue_waker): the
+    /// control loop wakes this link's thread when a batch of steps is queued or an episode
+    /// ends, and the thread sleeps in between (no 1 ms polling while an episode runs).
+    pub fn queue_waker(&self) -> QueueWaker {
+        self.shared.loop_wakes.store(true, Ordering::Relaxed);
+        let thread = self.shared.thread.get().expect("the link thread is set at spawn").clone();
+        QueueWaker::new(thread, self.batch_size)
+    }
+
     /// Work for the link thread is coming: an episode is about to start or its summary is
-    /// queued. The link thread polls its queues every [`LINK_POLL`] while steps come in and
-    /// parks when idle (a lockstep wait), so call this before an episode's first step.
+    /// queued. The link thread sleeps between batches (or polls every [`LINK_POLL`] without a
+    /// [`QueueWaker`]) and parks when idle (a lockstep wait), so call this before an episode's
+    /// first step.
     pub fn wake(&self) {
         self.shared.wake();
     }
@@ -912,10 +946,12 @@ fn run(
         if steps.is_empty() {
             // Poll while steps come in; park when idle (a lockstep wait takes most of a run on
             // a machine the learner shares), woken by `LinkShared::wake` or the clock.
-            if last_activity.elapsed() < LINK_LINGER {
-                std::thread::sleep(LINK_POLL);
-            } else {
+            if last_activity.elapsed() >= LINK_LINGER {
                 std::thread::park_timeout(LINK_IDLE_WAIT);
+            } else if shared.loop_wakes.load(Ordering::Relaxed) {
+                std::thread::park_timeout(LINK_STEP_WAIT);
+            } else {
+                std::thread::sleep(LINK_POLL);
             }
         }
     }

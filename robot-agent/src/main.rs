@@ -635,9 +635,10 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     match args.adapter {
         Adapter::Sim2d => {
             let task = Sim2dTask::new(geometry, rules, args.seed);
-            let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
             let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+            control.set_queue_waker(link.queue_waker());
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
         Adapter::External => {
@@ -646,9 +647,10 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             ext.reset_timeout = seconds(args.reset_timeout_s, "--reset-timeout-s")?;
             let robot = ExternalRobot::connect(&session, &keys, ext)?;
             let task = Sim2dSceneTask::new(robot, geometry, rules, args.seed).map_err(anyhow::Error::msg)?;
-            let control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
             let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+            control.set_queue_waker(link.queue_waker());
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
         Adapter::Insertion => unreachable!("handled by insertion_cli::run"),

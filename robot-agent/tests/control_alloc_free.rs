@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crossbeam_queue::ArrayQueue;
 use kgrl_protocol::{Activation, PolicyArchitecture, PolicyWeights};
-use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
+use kgrl_robot_agent::control::{ControlLoop, LoopConfig, QueueWaker, Rate, WeightMailbox};
 use kgrl_robot_agent::policy::ActMode;
 use kgrl_robot_agent::primitives::Method;
 use kgrl_robot_agent::sim2d::setup::{build, reference, Sim2dPrimitiveParams};
@@ -38,6 +38,8 @@ fn whole_episodes_allocate_nothing_per_step() {
         seed: 2,
     };
     let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), mailbox.clone());
+    // Waking the queue's consumer (here this thread) allocates nothing either.
+    lp.set_queue_waker(QueueWaker::new(std::thread::current(), 64));
     mailbox.post(actor(1));
     assert_eq!(lp.swap_weights(), Some(Ok(1)));
     // Warm-up episode (first-touch of lazily grown buffers, if any).
