@@ -482,11 +482,13 @@ impl McapRecorder {
                     if s.kind() != zenoh::sample::SampleKind::Put {
                         return;
                     }
+                    // Stamped first: the receive time, not the time after copying the payload.
+                    let log_time = now_ns();
                     counters.received.fetch_add(1, Ordering::Relaxed);
                     let job = Job::Sample {
                         key: s.key_expr().as_str().to_string(),
                         payload: s.payload().to_bytes().into_owned(),
-                        log_time: now_ns(),
+                        log_time,
                     };
                     if let Err(TrySendError::Full(_)) = tx.try_send(job) {
                         let n = counters.dropped.fetch_add(1, Ordering::Relaxed) + 1;
