@@ -26,6 +26,10 @@
 //! * `paced` — every agent at a fixed control rate (`--paced-rate-hz`, a real robot's loop), the
 //!   learner training and publishing: the weight push as a deployed fleet sees it.
 //!
+//! Before each point the bench writes the machine's dirty pages to disk (`sync`): the agents'
+//! MCAP logs of a flooding mode run to gigabytes, and their writeback would otherwise land in
+//! the next point's window.
+//!
 //! The figures go to `--out` (default `results/bench/fleet.json`) with the machine and the
 //! command line.
 
@@ -171,6 +175,9 @@ pub fn run_fleet_bench(spec: &FleetBenchSpec, bins: &Binaries) -> anyhow::Result
         for &mode in &spec.modes {
             let dir = spec.work_dir.join(format!("agents-{n}-{}", mode.name()));
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            // The previous point's logs (gigabytes after a flooding mode) go to disk now, not
+            // during this point's window, where the writeback would take the agents' cores.
+            flush_to_disk();
             let (p, dev) = one_fleet(spec, bins, n, mode, &dir)?;
             let ms = |x: Option<f64>| x.map_or("-".into(), |v| format!("{v:.2}"));
             tracing::info!(
@@ -191,6 +198,15 @@ pub fn run_fleet_bench(spec: &FleetBenchSpec, bins: &Binaries) -> anyhow::Result
         }
     }
     Ok(report)
+}
+
+/// Writes every dirty page of the machine to disk and waits for it (`sync(2)`).
+fn flush_to_disk() {
+    #[cfg(unix)]
+    // SAFETY: `sync` takes no arguments and cannot fail.
+    unsafe {
+        libc::sync()
+    };
 }
 
 /// `"<cores> cores, <model>"` from /proc.
