@@ -227,8 +227,10 @@ impl<T: Task> ControlLoop<T> {
     }
 
     /// From now on, wake `waker`'s thread after a push that completes a batch or ends an
-    /// episode (the link thread then sleeps between batches instead of polling).
-    pub fn set_queue_waker(&mut self, waker: QueueWaker) {
+    /// episode (the link thread then sleeps between batches instead of polling). A batch larger
+    /// than the queue counts as full at the queue's capacity.
+    pub fn set_queue_waker(&mut self, mut waker: QueueWaker) {
+        waker.batch = waker.batch.min(self.queue.capacity());
         self.waker = Some(waker);
     }
 

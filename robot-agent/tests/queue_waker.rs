@@ -19,6 +19,17 @@ const BATCH: usize = 16;
 
 #[test]
 fn a_parked_consumer_is_woken_at_every_full_batch_and_at_the_episode_end() {
+    woken_consumer_drains_everything(BATCH);
+}
+
+#[test]
+fn a_batch_larger_than_the_queue_wakes_the_consumer_when_the_queue_is_full() {
+    woken_consumer_drains_everything(1000 * BATCH);
+}
+
+/// Three episodes through a queue of two batches of `BATCH`, the consumer woken for batches of
+/// `waker_batch`.
+fn woken_consumer_drains_everything(waker_batch: usize) {
     let queue = Arc::new(ArrayQueue::<StepRecord>::new(2 * BATCH));
     let (drained, episode_ends, stop) =
         (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)), Arc::new(AtomicBool::new(false)));
@@ -50,7 +61,7 @@ fn a_parked_consumer_is_woken_at_every_full_batch_and_at_the_episode_end() {
         seed: 1,
     };
     let mut lp = ControlLoop::new(task, prim, cfg, queue.clone(), WeightMailbox::default());
-    lp.set_queue_waker(QueueWaker::new(consumer.thread().clone(), BATCH));
+    lp.set_queue_waker(QueueWaker::new(consumer.thread().clone(), waker_batch));
     let (done_tx, done_rx) = mpsc::channel();
     std::thread::spawn(move || {
         let steps: u64 = (0..3).map(|e| lp.run_episode(e).unwrap().length as u64).sum();
