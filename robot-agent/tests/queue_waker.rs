@@ -3,9 +3,9 @@
 //! queue holds two batches only, so the episodes finish, and every step is drained, only if
 //! the loop wakes it.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crossbeam_queue::ArrayQueue;
 use kgrl_robot_agent::control::{ControlLoop, LoopConfig, QueueWaker, Rate, StepRecord, WeightMailbox};
@@ -31,21 +31,24 @@ fn a_batch_larger_than_the_queue_wakes_the_consumer_when_the_queue_is_full() {
 /// `waker_batch`.
 fn woken_consumer_drains_everything(waker_batch: usize) {
     let queue = Arc::new(ArrayQueue::<StepRecord>::new(2 * BATCH));
-    let (drained, episode_ends, stop) =
-        (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)), Arc::new(AtomicBool::new(false)));
+    let stop = Arc::new(AtomicBool::new(false));
+    // The consumer reports the count drained through each episode's last step.
+    let (ends_tx, ends_rx) = mpsc::channel::<u64>();
     let consumer = {
-        let (queue, drained, episode_ends, stop) =
-            (queue.clone(), drained.clone(), episode_ends.clone(), stop.clone());
-        std::thread::spawn(move || loop {
-            std::thread::park();
-            while let Some(r) = queue.pop() {
-                drained.fetch_add(1, Ordering::SeqCst);
-                if r.terminated || r.truncated {
-                    episode_ends.fetch_add(1, Ordering::SeqCst);
+        let (queue, stop) = (queue.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let mut drained = 0u64;
+            loop {
+                std::thread::park();
+                while let Some(r) = queue.pop() {
+                    drained += 1;
+                    if r.terminated || r.truncated {
+                        let _ = ends_tx.send(drained);
+                    }
                 }
-            }
-            if stop.load(Ordering::SeqCst) {
-                break;
+                if stop.load(Ordering::SeqCst) {
+                    break;
+                }
             }
         })
     };
@@ -74,14 +77,17 @@ fn woken_consumer_drains_everything(waker_batch: usize) {
         .expect("three episodes finish (the consumer was woken at full batches)");
     assert!(steps > 3 * BATCH as u64, "the episodes ran {steps} steps");
     assert_eq!(dropped, 0, "as fast as possible, nothing is dropped");
-    // The last (partial) batch of each episode is drained because its end woke the consumer.
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while drained.load(Ordering::SeqCst) < steps {
-        assert!(Instant::now() < deadline, "drained {} of {steps} steps", drained.load(Ordering::SeqCst));
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    assert_eq!(drained.load(Ordering::SeqCst), steps);
-    assert_eq!(episode_ends.load(Ordering::SeqCst), 3);
+    // The last (partial) batch of each episode is drained because its end woke the consumer:
+    // it reaches the third episode's last step with every step drained.
+    let through: Vec<u64> = (0..3)
+        .map(|k| {
+            ends_rx
+                .recv_timeout(Duration::from_secs(30))
+                .unwrap_or_else(|_| panic!("episode {k}'s end was drained (the consumer was woken)"))
+        })
+        .collect();
+    assert_eq!(through[2], steps, "every step drained by the third episode's end: {through:?}");
+    assert!(through.windows(2).all(|w| w[0] < w[1]), "{through:?}");
     stop.store(true, Ordering::SeqCst);
     consumer.thread().unpark();
     consumer.join().unwrap();
