@@ -243,6 +243,11 @@ impl AgentLog {
         self.batches.iter().filter_map(|(_, b)| b.transitions.last()).map(|t| t.seq + 1).max().unwrap_or(0)
     }
 
+    /// The highest `next_expected` of the acks it heard (0 before the first).
+    fn last_ack(&self) -> u64 {
+        self.acks.iter().map(|(_, a)| a.next_expected).max().unwrap_or(0)
+    }
+
     /// The transitions of all its episodes (each counted once, by episode length).
     fn total(&self) -> u64 {
         let mut by_episode = BTreeMap::new();
@@ -301,9 +306,34 @@ fn now_ns() -> u64 {
     kgrl_protocol::now_ns()
 }
 
-fn sigkill(p: &Proc) {
-    let st = Command::new("kill").args(["-KILL", &p.0.id().to_string()]).status().unwrap();
-    assert!(st.success());
+/// Sends `SIG<name>` to `p`.
+fn signal(p: &Proc, name: &str) {
+    let st = Command::new("kill").arg(format!("-{name}")).arg(p.0.id().to_string()).status().unwrap();
+    assert!(st.success(), "kill -{name} {}", p.0.id());
+}
+
+/// Blocks until every thread of `p` is stopped (state `T` in `/proc/<pid>/task/*/stat`).
+fn wait_stopped(p: &Proc) {
+    let tasks = PathBuf::from(format!("/proc/{}/task", p.0.id()));
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let states: Vec<String> = std::fs::read_dir(&tasks)
+            .unwrap()
+            .flatten()
+            .filter_map(|t| std::fs::read_to_string(t.path().join("stat")).ok())
+            .filter_map(|stat| stat.rsplit_once(") ").map(|(_, rest)| rest[..1].to_string()))
+            .collect();
+        if !states.is_empty() && states.iter().all(|s| s == "T" || s == "t") {
+            return;
+        }
+        assert!(Instant::now() < deadline, "process {} did not stop: {states:?}", p.0.id());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// The next expected sequence number of `agent`'s stream in a checkpoint's sidecar.
+fn sidecar_next_expected(side: &serde_json::Value, agent: &str) -> u64 {
+    side["acks"]["agents"][agent]["next_expected"].as_u64().unwrap_or(0)
 }
 
 /// The final learner state after a clean stop: the sidecar's view of `agent`.
@@ -320,18 +350,30 @@ fn learner_killed_mid_training_resumes_without_losing_a_transition() {
     let mut agent = f.agent("a0", 1, EPISODES, PACED);
     let agent_log = f.path("a0-1.mcap");
 
-    // Wait for a periodic checkpoint and transitions past it: something to lose.
-    let mut at_ckpt = 0;
-    f.wait("a checkpoint, and 150 transitions past it", Duration::from_secs(400), || {
-        at_ckpt =
-            f.newest_sidecar().and_then(|s| s["acks"]["agents"]["a0"]["next_expected"].as_u64()).unwrap_or(0);
-        at_ckpt > 0 && AgentLog::read(&agent_log).numbered() > at_ckpt + 150
-    });
+    // Something to lose: a periodic checkpoint, and 150 transitions past it that the learner has
+    // stored and acked (the agent heard the ack), so that the resumed learner must ask from behind
+    // the agent's ack. Transitions the agent merely numbered are not enough: a learner that lags
+    // (two cores, the other tests' processes) may have acked nothing past its checkpoint, and then
+    // nothing is rewound. The learner is frozen (SIGSTOP) before it is killed and the check
+    // repeated on the frozen state, so that a checkpoint written between the check and the kill
+    // cannot cover the acks.
+    let ckpt_at_kill = loop {
+        f.wait("a checkpoint, and 150 transitions acked past it", Duration::from_secs(400), || {
+            let at_ckpt = f.newest_sidecar().map_or(0, |s| sidecar_next_expected(&s, "a0"));
+            at_ckpt > 0 && AgentLog::read(&agent_log).last_ack() > at_ckpt + 150
+        });
+        signal(&learner, "STOP");
+        wait_stopped(&learner);
+        let ckpt = sidecar_next_expected(&f.newest_sidecar().unwrap(), "a0");
+        if AgentLog::read(&agent_log).last_ack() > ckpt + 150 {
+            break ckpt;
+        }
+        signal(&learner, "CONT");
+    };
     assert!(agent.is_running(), "the agent finished before the kill: more EPISODES\n{}", f.log("a0-1.log"));
-    sigkill(&learner);
+    signal(&learner, "KILL");
     let killed_at = now_ns();
     learner.wait_exit(Duration::from_secs(10));
-    let ckpt_at_kill = f.newest_sidecar().unwrap()["acks"]["agents"]["a0"]["next_expected"].as_u64().unwrap();
 
     // The agent goes on without its learner, on the weights it has.
     f.wait("three episodes with the learner down", Duration::from_secs(120), || {
@@ -514,7 +556,7 @@ fn a_restarted_agent_is_taken_back_while_the_learner_trains_on() {
     f.wait("a1 three episodes in", Duration::from_secs(400), || {
         AgentLog::read(&f.path("a1-1.mcap")).episodes.len() >= 3
     });
-    sigkill(&a1);
+    signal(&a1, "KILL");
     let killed_at = now_ns();
     drop(a1);
     // The learner trains on from a0 alone: a0 hears new weights.
