@@ -312,23 +312,17 @@ fn signal(p: &Proc, name: &str) {
     assert!(st.success(), "kill -{name} {}", p.0.id());
 }
 
-/// Blocks until every thread of `p` is stopped (state `T` in `/proc/<pid>/task/*/stat`).
+/// Blocks until `p`, sent SIGSTOP, has stopped: the kernel reports a stop to the parent (this
+/// test) only once every thread of the process has stopped.
 fn wait_stopped(p: &Proc) {
-    let tasks = PathBuf::from(format!("/proc/{}/task", p.0.id()));
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let states: Vec<String> = std::fs::read_dir(&tasks)
-            .unwrap()
-            .flatten()
-            .filter_map(|t| std::fs::read_to_string(t.path().join("stat")).ok())
-            .filter_map(|stat| stat.rsplit_once(") ").map(|(_, rest)| rest[..1].to_string()))
-            .collect();
-        if !states.is_empty() && states.iter().all(|s| s == "T" || s == "t") {
-            return;
-        }
-        assert!(Instant::now() < deadline, "process {} did not stop: {states:?}", p.0.id());
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let pid = p.0.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: waits on a child of this process; `WUNTRACED` reports its stop and does not reap it.
+    let r = unsafe { libc::waitpid(pid, &mut status, libc::WUNTRACED) };
+    assert!(
+        r == pid && libc::WIFSTOPPED(status),
+        "process {pid} did not stop (waitpid: {r}, status {status:#x})"
+    );
 }
 
 /// The next expected sequence number of `agent`'s stream in a checkpoint's sidecar.
