@@ -298,6 +298,14 @@ pub struct InsertionMethodSummary {
     pub estimate_mpe_mm_per_seed: Vec<f64>,
     #[serde(default)]
     pub estimate_maxpe_mm_per_seed: Vec<f64>,
+    /// Per seed: the same errors in the true port's frame ([`estimate_error_in_port_mm`]): the
+    /// largest across the insertion axis (port `x`–`y`, what the chamfer has to catch), mm …
+    #[serde(default)]
+    pub estimate_lateral_max_mm_per_seed: Vec<f64>,
+    /// … and the extremes along it, `[most inward, most outward]` (port `z`, mm; outward, i.e.
+    /// positive, is the side where the null trajectory stops short of the seat).
+    #[serde(default)]
+    pub estimate_axial_range_mm_per_seed: Vec<[f64; 2]>,
     /// Episodes ended by a collision (terminal reward −50), over seeds.
     pub collisions: u64,
     pub learner_updates_per_seed: Vec<Option<u64>>,
@@ -330,6 +338,16 @@ fn offset_key(mm: f64) -> String {
     }
 }
 
+/// The estimate's error (estimate − truth, mm) in the frame of the thesis's port, `[x, y, z]`,
+/// `z` the insertion axis pointing out of the port. The port's rotation is fixed (method.md
+/// §14.2: rows `(0,1,0), (0,0,1), (1,0,0)`, port → world), and every insertion study's estimates
+/// keep it, so world → port is its transpose: port `x` = world `z`, `y` = world `x` (R1's
+/// offsets), `z` = world `y`. NaN where the row has no estimate.
+pub fn estimate_error_in_port_mm(r: &EpisodeRow) -> [f64; 3] {
+    let world = [r.estimate_x - r.goal_x, r.estimate_y - r.goal_y, r.estimate_z - r.goal_z];
+    [world[2] * 1e3, world[0] * 1e3, world[1] * 1e3]
+}
+
 /// The summary of the runs found in `folders` (one per seed); `by_offset`: success per estimate
 /// offset (R1, sweep; R2's estimates are not on a grid).
 fn summarize_runs(
@@ -351,6 +369,8 @@ fn summarize_runs(
         first_episode_success_ge_0_9: vec![],
         estimate_mpe_mm_per_seed: vec![],
         estimate_maxpe_mm_per_seed: vec![],
+        estimate_lateral_max_mm_per_seed: vec![],
+        estimate_axial_range_mm_per_seed: vec![],
         collisions: 0,
         learner_updates_per_seed: vec![],
         wall_clock_s: 0.0,
@@ -389,6 +409,14 @@ fn summarize_runs(
         let errors: Vec<f64> = rows.iter().map(|r| r.estimate_error_mm()).filter(|e| e.is_finite()).collect();
         ms.estimate_mpe_mm_per_seed.push(mean(&errors));
         ms.estimate_maxpe_mm_per_seed.push(errors.iter().copied().fold(f64::NAN, f64::max));
+        let in_port: Vec<[f64; 3]> =
+            rows.iter().map(estimate_error_in_port_mm).filter(|e| e.iter().all(|v| v.is_finite())).collect();
+        ms.estimate_lateral_max_mm_per_seed
+            .push(in_port.iter().map(|e| e[0].hypot(e[1])).fold(f64::NAN, f64::max));
+        ms.estimate_axial_range_mm_per_seed.push([
+            in_port.iter().map(|e| e[2]).fold(f64::NAN, f64::min),
+            in_port.iter().map(|e| e[2]).fold(f64::NAN, f64::max),
+        ]);
         for (i, r) in rows.iter().enumerate().filter(|_| per_offset) {
             let k = offset_key(r.estimate_error_x_mm());
             let e = by_offset.entry(k.clone()).or_default();
@@ -669,6 +697,37 @@ mod tests {
         assert_eq!((k.force_cost_first10_mean, k.force_cost_last10_mean), (-10.0, -4.0));
         assert_eq!(k.first_episode_success_ge_0_9, vec![None, None]);
         assert!(dir.path().join("learning_curves.png").is_file());
+    }
+
+    #[test]
+    fn estimate_errors_are_split_across_and_along_the_insertion_axis() {
+        let mut r = row(0, 0.0, true, 0.0);
+        // 1 mm along the world x (R1's offset) is across the port (its y), 2 mm along the world y
+        // is along the insertion axis, outward, 3 mm along the world z is the port's x.
+        (r.estimate_x, r.estimate_y, r.estimate_z) = (r.goal_x + 1e-3, r.goal_y + 2e-3, r.goal_z - 3e-3);
+        let e = estimate_error_in_port_mm(&r);
+        for (got, want) in e.iter().zip([-3.0, 1.0, 2.0]) {
+            assert!((got - want).abs() < 1e-9, "{e:?}");
+        }
+        assert!((e.iter().map(|v| v * v).sum::<f64>().sqrt() - r.estimate_error_mm()).abs() < 1e-9);
+        r.estimate_x = f64::NAN;
+        assert!(estimate_error_in_port_mm(&r)[1].is_nan());
+
+        // Per seed: the largest lateral error and the axial extremes.
+        let dir = tempfile::tempdir().unwrap();
+        let run = run_folder(dir.path(), Method::EuKgrl, None, 0);
+        std::fs::create_dir_all(&run).unwrap();
+        let mut csv = EpisodeCsv::create(&run.join("episodes.csv")).unwrap();
+        for (e, (dx, dy, dz)) in [(0.6, 0.0, 0.8), (0.0, -1.5, 0.0), (0.0, 1.2, -0.3)].into_iter().enumerate()
+        {
+            let mut r = row(e as u64, dx, true, -1.0);
+            (r.estimate_y, r.estimate_z) = (r.goal_y + dy * 1e-3, r.goal_z + dz * 1e-3);
+            csv.append(&r).unwrap();
+        }
+        let (ms, _) = summarize_runs(&[(0, run)], false).unwrap().unwrap();
+        assert!((ms.estimate_lateral_max_mm_per_seed[0] - 1.0).abs() < 1e-9, "{ms:?}");
+        let [inward, outward] = ms.estimate_axial_range_mm_per_seed[0];
+        assert!((inward + 1.5).abs() < 1e-9 && (outward - 1.2).abs() < 1e-9, "{ms:?}");
     }
 
     #[test]

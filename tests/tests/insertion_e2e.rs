@@ -198,6 +198,19 @@ fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
         let mpe = s["estimate_mpe_mm_per_seed"][0].as_f64().unwrap();
         let maxpe = s["estimate_maxpe_mm_per_seed"][0].as_f64().unwrap();
         assert!(mpe > 0.0 && maxpe >= mpe && maxpe < 5.0, "{m}: MPE {mpe}, MaxPE {maxpe}");
+        // The same errors in the port's frame: across and along the insertion axis.
+        let lateral = s["estimate_lateral_max_mm_per_seed"][0].as_f64().unwrap();
+        let axial: Vec<f64> = s["estimate_axial_range_mm_per_seed"][0]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(lateral > 0.0 && lateral <= maxpe + 1e-9, "{m}: lateral {lateral}, MaxPE {maxpe}");
+        assert!(
+            axial[0] <= axial[1] && axial.iter().all(|a| a.abs() <= maxpe + 1e-9),
+            "{m}: axial {axial:?}"
+        );
         assert!(s["success_by_offset_mm"].as_object().unwrap().is_empty(), "no offset grid in R2");
     }
     assert_eq!(
@@ -310,4 +323,41 @@ fn bad_r2_inputs_are_named() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("for the insertion"), "{err}");
+}
+
+/// The study summary's port-frame split of the estimate errors uses the agent's own target
+/// rotation: for any world offset, `estimate_error_in_port_mm` equals `Rᵀ d` with `R` the
+/// rotation of `thesis_target()`.
+#[test]
+fn the_summarys_port_frame_is_the_agents_target_frame() {
+    use kgrl_robot_agent::insertion::task::thesis_target;
+    let target = thesis_target();
+    for d in [[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-3], [0.3e-3, -1.7e-3, 0.9e-3]] {
+        let t = target.translation.vector;
+        let row = kgrl_deploy::record::EpisodeRow {
+            episode: 0,
+            agent_id: "a0".into(),
+            episode_return: 0.0,
+            success: true,
+            action_cost: 0.0,
+            obstacle_cost: 0.0,
+            terminal_reward: 60.0,
+            length: 1,
+            truncated: false,
+            goal_x: t.x,
+            goal_y: t.y,
+            policy_version: 0,
+            restricted_zone_entries: 0,
+            force_cost: 0.0,
+            estimate_x: t.x + d[0],
+            estimate_y: t.y + d[1],
+            estimate_z: t.z + d[2],
+            goal_z: t.z,
+        };
+        let got = kgrl_deploy::insertion_study::estimate_error_in_port_mm(&row);
+        let want = target.rotation.inverse() * nalgebra::Vector3::from(d) * 1e3;
+        for i in 0..3 {
+            assert!((got[i] - want[i]).abs() < 1e-9, "world {d:?}: {got:?} vs {want:?}");
+        }
+    }
 }
