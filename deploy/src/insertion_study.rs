@@ -574,12 +574,10 @@ pub fn replot_insertion(
     methods: &[Method],
     seeds: &[u64],
 ) -> anyhow::Result<InsertionSummary> {
-    let old: Option<InsertionSummary> =
-        std::fs::read(out.join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    let old = crate::study::RecordedStudy::read(out);
     let mut s = summarize_insertion(out, kind, methods, seeds)?;
     if let Some(old) = old {
-        (s.wall_clock_s, s.jobs, s.command, s.machine) =
-            (old.wall_clock_s, old.jobs, old.command, old.machine);
+        old.keep_in(&mut s.wall_clock_s, &mut s.jobs, &mut s.command, &mut s.machine);
     }
     std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
     Ok(s)
@@ -602,7 +600,8 @@ mod tests {
                 csv.append(&row(ep, off, e < 1.0 || ep >= 6, -2.0)).unwrap();
             }
         }
-        let recorded = r#"{"study":"insertion-sweep","methods":{},"wall_clock_s":1234.5,"jobs":2,"command":"kgrl experiment insertion --study sweep","machine":"m"}"#;
+        // A NaN figure is written as null: the recorded fields must survive it.
+        let recorded = r#"{"study":"insertion-sweep","methods":{"kgrl":{"final10_success_mean":null}},"wall_clock_s":1234.5,"jobs":2,"command":"kgrl experiment insertion --study sweep","machine":"m"}"#;
         std::fs::write(dir.path().join("summary.json"), recorded).unwrap();
         let kind = study_in(dir.path()).unwrap().unwrap();
         assert_eq!(kind, InsertionStudyKind::Sweep { errors_mm: vec![0.0, 1.5] });
@@ -620,6 +619,7 @@ mod tests {
             serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap()).unwrap();
         assert_eq!((written.wall_clock_s, written.jobs), (1234.5, 2));
         assert_eq!(written.command, "kgrl experiment insertion --study sweep");
+        assert_eq!(written.machine, "m");
         assert!(dir.path().join("success_vs_error.png").is_file());
     }
 

@@ -876,9 +876,11 @@ fn main() -> anyhow::Result<()> {
             }
             let mut s = summarize(&dir, &methods, &seeds).context("summarising")?;
             // Keep the figures a real run recorded (wall clock, command) when re-plotting.
-            if let Some(old) = Summary::read(&dir) {
-                (s.wall_clock_s, s.invocations, s.command, s.jobs, s.machine) =
-                    (old.wall_clock_s, old.invocations, old.command, old.jobs, old.machine);
+            if let Some(old) = kgrl_deploy::study::RecordedStudy::read(&dir) {
+                if let Some(n) = old.invocations {
+                    s.invocations = n;
+                }
+                old.keep_in(&mut s.wall_clock_s, &mut s.jobs, &mut s.command, &mut s.machine);
             }
             std::fs::write(dir.join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
             print_summary(&s);

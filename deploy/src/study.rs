@@ -104,9 +104,9 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
     let mut invocations = 1;
     if spec.resume {
         runs = keep_incomplete_runs(runs)?;
-        if let Some(previous) = Summary::read(&spec.out) {
-            earlier_wall_clock_s = previous.wall_clock_s;
-            invocations += previous.invocations;
+        if let Some(previous) = RecordedStudy::read(&spec.out) {
+            earlier_wall_clock_s = previous.wall_clock_s.unwrap_or(0.0);
+            invocations += previous.invocations.unwrap_or(1);
         }
     }
     let failures = execute_runs(runs, bins, &stop, spec.jobs);
@@ -313,10 +313,57 @@ fn one() -> u32 {
     1
 }
 
-impl Summary {
-    /// The `summary.json` in study folder `out`, if there is a readable one.
+/// What only the real runs of a study knew, as its `summary.json` recorded it: kept when the
+/// summary is re-derived (`kgrl plot`) or the study resumed (`--resume`). `None` where the file
+/// does not have the field.
+///
+/// Read as plain JSON, field by field: a figure that was NaN is `null` in the file and would not
+/// parse back into the typed summary, and that must not lose these.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RecordedStudy {
+    pub wall_clock_s: Option<f64>,
+    pub jobs: Option<usize>,
+    pub invocations: Option<u32>,
+    pub command: Option<String>,
+    pub machine: Option<String>,
+}
+
+impl RecordedStudy {
+    /// From `summary.json` in study folder `out`; `None` without a readable JSON file there.
     pub fn read(out: &Path) -> Option<Self> {
-        std::fs::read(out.join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok())
+        let bytes = std::fs::read(out.join("summary.json")).ok()?;
+        let v: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+        let text = |k: &str| v.get(k).and_then(|x| x.as_str()).map(str::to_owned);
+        Some(Self {
+            wall_clock_s: v.get("wall_clock_s").and_then(|x| x.as_f64()),
+            jobs: v.get("jobs").and_then(|x| x.as_u64()).map(|n| n as usize),
+            invocations: v.get("invocations").and_then(|x| x.as_u64()).map(|n| n as u32),
+            command: text("command"),
+            machine: text("machine"),
+        })
+    }
+
+    /// Puts the recorded fields into `(wall_clock_s, jobs, command, machine)`, leaving those the
+    /// file did not have.
+    pub fn keep_in(
+        self,
+        wall_clock_s: &mut f64,
+        jobs: &mut usize,
+        command: &mut String,
+        machine: &mut String,
+    ) {
+        if let Some(v) = self.wall_clock_s {
+            *wall_clock_s = v;
+        }
+        if let Some(v) = self.jobs {
+            *jobs = v;
+        }
+        if let Some(v) = self.command {
+            *command = v;
+        }
+        if let Some(v) = self.machine {
+            *machine = v;
+        }
     }
 }
 
@@ -466,6 +513,36 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn what_a_run_recorded_survives_a_null_figure_and_missing_fields() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(RecordedStudy::read(dir.path()), None, "no summary.json");
+        // A NaN mean is written as null: the typed summary no longer parses, the record does.
+        let nan = serde_json::to_string(&serde_json::json!({ "final50_success_mean": f64::NAN })).unwrap();
+        assert!(nan.contains("null"), "{nan}");
+        std::fs::write(
+            dir.path().join("summary.json"),
+            format!(r#"{{"methods":{{"kgrl":{nan}}},"wall_clock_s":812.5,"jobs":2,"invocations":3,"command":"kgrl experiment sim","machine":"m"}}"#),
+        )
+        .unwrap();
+        assert!(serde_json::from_slice::<Summary>(&std::fs::read(dir.path().join("summary.json")).unwrap())
+            .is_err());
+        let r = RecordedStudy::read(dir.path()).unwrap();
+        assert_eq!(r.wall_clock_s, Some(812.5));
+        assert_eq!((r.jobs, r.invocations), (Some(2), Some(3)));
+        let (mut wall, mut jobs, mut command, mut machine) = (0.0, 1, "new".to_string(), "here".to_string());
+        r.keep_in(&mut wall, &mut jobs, &mut command, &mut machine);
+        assert_eq!((wall, jobs, command.as_str(), machine.as_str()), (812.5, 2, "kgrl experiment sim", "m"));
+
+        // Fields the file lacks leave what the caller has.
+        std::fs::write(dir.path().join("summary.json"), r#"{"wall_clock_s":5.0}"#).unwrap();
+        let (mut wall, mut jobs, mut command, mut machine) = (0.0, 1, "new".to_string(), "here".to_string());
+        RecordedStudy::read(dir.path()).unwrap().keep_in(&mut wall, &mut jobs, &mut command, &mut machine);
+        assert_eq!((wall, jobs, command.as_str(), machine.as_str()), (5.0, 1, "new", "here"));
+        std::fs::write(dir.path().join("summary.json"), "not json").unwrap();
+        assert_eq!(RecordedStudy::read(dir.path()), None);
+    }
 
     fn spec(out: &Path, method: Method, seed: u64, episodes: u64) -> RunSpec {
         RunSpec {
