@@ -78,6 +78,26 @@ pub struct InsertionStudySpec {
     /// Record every run for the Rerun viewer (`<run>/recording.rrd`, the port drawn from
     /// [`INSERTION_SCENE_FILE`]).
     pub rerun_recording: bool,
+    /// `robot-agent run` flags every run's agent gets before its own (the primitive's
+    /// hyperparameters: [`primitive_agent_args`]).
+    pub agent_args: Vec<String>,
+}
+
+/// The agent flags for the insertion primitive's λ, β and GMM covariance floor (`None`: the
+/// agent's default); a value that is not a positive finite number is an error naming its flag.
+pub fn primitive_agent_args(
+    lambda: Option<f64>,
+    beta: Option<f64>,
+    reg_covar: Option<f64>,
+) -> anyhow::Result<Vec<String>> {
+    let mut args = Vec::new();
+    for (flag, v) in [("--lambda", lambda), ("--beta", beta), ("--reg-covar", reg_covar)] {
+        if let Some(v) = v {
+            ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, got {v}");
+            args.push(format!("{flag}={v:e}"));
+        }
+    }
+    Ok(args)
 }
 
 /// Where a study keeps `robot-agent insertion geometry`'s JSON (`viz --insertion-scene`).
@@ -135,14 +155,14 @@ fn r2_runs(
     for &m in &live {
         for &seed in &spec.seeds {
             let mut r = base(m, seed, None);
-            r.agent_args = vec![
+            r.agent_args.extend([
                 "--target-object".into(),
                 R2_OBJECT.into(),
                 "--target-camera".into(),
                 R2_CAMERA.into(),
                 format!("--estimate-frames={estimate_frames}"),
                 "--align-estimates".into(),
-            ];
+            ]);
             r.vision_config = Some(vision_config.to_path_buf());
             first.push(r);
         }
@@ -155,7 +175,7 @@ fn r2_runs(
         for &seed in &spec.seeds {
             let mut r = base(Method::Kgrl, seed, None);
             let logged = run_folder(&spec.out, source, None, seed).join("episodes.csv");
-            r.agent_args = vec![format!("--estimates-from={}", std::path::absolute(&logged)?.display())];
+            r.agent_args.push(format!("--estimates-from={}", std::path::absolute(&logged)?.display()));
             second.push(r);
         }
     }
@@ -223,7 +243,7 @@ pub fn run_insertion_study(
             mcap_log: spec.mcap_log,
             demos: vec![],
             adapter: "insertion".into(),
-            agent_args: vec![],
+            agent_args: spec.agent_args.clone(),
             vision_config: None,
         }
     };
@@ -251,7 +271,7 @@ pub fn run_insertion_study(
                 for (label, offsets) in settings(kind) {
                     for &seed in &spec.seeds {
                         let mut r = base(method, seed, label.as_deref());
-                        r.agent_args = vec![offsets.clone()];
+                        r.agent_args.push(offsets.clone());
                         runs.push(r);
                     }
                 }

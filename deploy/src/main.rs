@@ -348,6 +348,16 @@ struct InsertionArgs {
     learner_settings: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     learner_threads: usize,
+    /// The insertion primitive's KMP regulariser λ for every run (`robot-agent run --lambda`;
+    /// default 0.1). Check a choice with `robot-agent insertion bound` first.
+    #[arg(long)]
+    lambda: Option<f64>,
+    /// The primitive's null-space gain β for every run (default 1).
+    #[arg(long)]
+    beta: Option<f64>,
+    /// The primitive's GMM covariance floor for every run, m² (default 1e-5).
+    #[arg(long)]
+    reg_covar: Option<f64>,
     #[arg(long)]
     bin_dir: Option<PathBuf>,
 }
@@ -518,6 +528,7 @@ fn study(
             command: command_line(),
             mcap_log: options.mcap,
             rerun_recording: options.rerun,
+            agent_args: vec![],
         };
         let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
         println!("{}", serde_json::to_string_pretty(&s.methods)?);
@@ -657,6 +668,11 @@ fn main() -> anyhow::Result<()> {
                 command: command_line(),
                 mcap_log: a.mcap,
                 rerun_recording: a.recording,
+                agent_args: kgrl_deploy::insertion_study::primitive_agent_args(
+                    a.lambda,
+                    a.beta,
+                    a.reg_covar,
+                )?,
             };
             let bins = Binaries::locate(a.bin_dir.as_deref())?;
             let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;

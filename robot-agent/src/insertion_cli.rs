@@ -14,6 +14,45 @@ use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
 use kgrl_robot_agent::primitives::Method;
 use kgrl_robot_agent::task::Task;
 
+/// The insertion primitive's hyperparameters the thesis does not state (method.md §14.1: choose
+/// them so the reported behaviour can appear, and check the bound before training); unset
+/// flags keep the defaults of [`InsertionPrimitiveParams`].
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct PrimitiveOverrides {
+    /// `insertion`: the KMP regulariser λ (default 0.1).
+    #[arg(long)]
+    pub lambda: Option<f64>,
+    /// `insertion`: the null-space gain β (default 1).
+    #[arg(long)]
+    pub beta: Option<f64>,
+    /// `insertion`: the GMM's covariance floor `reg_covar`, m² (default 1e-5).
+    #[arg(long)]
+    pub reg_covar: Option<f64>,
+}
+
+impl PrimitiveOverrides {
+    /// Whether any flag is given.
+    pub fn any(&self) -> bool {
+        self.lambda.is_some() || self.beta.is_some() || self.reg_covar.is_some()
+    }
+
+    /// Puts the given values into `params`; a value that is not a positive finite number is an
+    /// error that names its flag.
+    pub fn apply(&self, params: &mut InsertionPrimitiveParams) -> anyhow::Result<()> {
+        for (flag, v, slot) in [
+            ("--lambda", self.lambda, &mut params.lambda),
+            ("--beta", self.beta, &mut params.beta),
+            ("--reg-covar", self.reg_covar, &mut params.gmm_reg_covar),
+        ] {
+            if let Some(v) = v {
+                anyhow::ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, got {v}");
+                *slot = v;
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Subcommand)]
 pub enum InsertionCommand {
     /// Print the port, the plug and the task's limits as JSON (what `viz --insertion-scene`
@@ -34,9 +73,8 @@ pub enum InsertionCommand {
         /// default: the thesis's R1 Σ̃_g.
         #[arg(long, value_delimiter = ',')]
         sigma_e: Option<Vec<f64>>,
-        /// The KMP regulariser λ (default: the insertion's 0.1).
-        #[arg(long)]
-        lambda: Option<f64>,
+        #[command(flatten)]
+        primitive: PrimitiveOverrides,
     },
     /// Play the null trajectory (ζ ≡ 0) through the simulator for each R1 estimate offset and
     /// print success, steps and force cost: what KGRL without learning does.
@@ -48,6 +86,8 @@ pub enum InsertionCommand {
         /// or z (the port's x).
         #[arg(long, default_value = "x", value_parser = ["x", "y", "z"])]
         axis: String,
+        #[command(flatten)]
+        primitive: PrimitiveOverrides,
     },
 }
 
@@ -61,12 +101,9 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 println!("{}", p.display());
             }
         }
-        InsertionCommand::Bound { sigma_e, lambda } => {
+        InsertionCommand::Bound { sigma_e, primitive } => {
             let mut params = InsertionPrimitiveParams::default();
-            if let Some(l) = lambda {
-                anyhow::ensure!(l.is_finite() && l > 0.0, "--lambda must be a positive number, got {l}");
-                params.lambda = l;
-            }
+            primitive.apply(&mut params)?;
             if let Some(v) = &sigma_e {
                 let world = check_sigma_e6(v)?;
                 params.sigma_e =
@@ -92,13 +129,14 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 );
             }
         }
-        InsertionCommand::Check { offsets_mm, axis } => {
+        InsertionCommand::Check { offsets_mm, axis, primitive } => {
             let i = match axis.as_str() {
                 "x" => 0,
                 "y" => 1,
                 _ => 2,
             };
-            let params = InsertionPrimitiveParams::default();
+            let mut params = InsertionPrimitiveParams::default();
+            primitive.apply(&mut params)?;
             let mut prim = build(Method::Kgrl, &params, params.reference()?)?;
             let null = prim.null_trajectory();
             let start: Vec<f64> = null.row(0).iter().copied().collect();
@@ -254,6 +292,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let sim_params = InsertionParams::default();
     let cfg = crate::loop_config(args, args.rate_hz)?;
     let mut params = InsertionPrimitiveParams::default();
+    args.primitive.apply(&mut params)?;
     if let Some(t_s) = args.t_s {
         anyhow::ensure!(t_s <= 400, "--t-s {t_s}: must be at most the reference length 400");
         params.t_s = t_s;
@@ -360,10 +399,13 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let mut link_cfg = crate::link_config(args, &keys, status_every, summary);
     link_cfg.also_rejected = estimates.as_ref().map(TargetEstimates::rejected);
     tracing::info!(
-        "insertion: {:?}, t_s = {}, C_mod = {}, {} Hz agent / {} Hz controller",
+        "insertion: {:?}, t_s = {}, C_mod = {}, λ = {}, β = {}, GMM reg_covar = {:e}, {} Hz agent / {} Hz controller",
         args.method,
         params.t_s,
         params.c_mod,
+        params.lambda,
+        params.beta,
+        params.gmm_reg_covar,
         sim_params.agent_hz,
         sim_params.control_hz
     );

@@ -470,6 +470,8 @@ struct RunArgs {
     /// EU-KGRL covariance modifier C_mod (thesis: 40).
     #[arg(long)]
     c_mod: Option<f64>,
+    #[command(flatten)]
+    primitive: insertion_cli::PrimitiveOverrides,
     /// kgrl | eu-kgrl | eu-kgrl-corrected | residual | residual-constrained
     #[arg(long, default_value = "eu-kgrl")]
     method: kgrl_protocol::Method,
@@ -540,6 +542,10 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     if args.adapter == Adapter::Insertion {
         return insertion_cli::run(&args);
     }
+    anyhow::ensure!(
+        !args.primitive.any(),
+        "--lambda, --beta and --reg-covar are for the insertion's primitive (--adapter insertion)"
+    );
     anyhow::ensure!(
         !args.align_estimates && args.estimates_from.is_none(),
         "--align-estimates and --estimates-from are for the insertion (--adapter insertion)"

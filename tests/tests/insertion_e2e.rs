@@ -361,3 +361,70 @@ fn the_summarys_port_frame_is_the_agents_target_frame() {
         }
     }
 }
+
+/// The last row (step 400) of `robot-agent insertion bound ARGS`: KGRL's diagonal (µm) and
+/// EU-KGRL's (mm), port x, y, z.
+fn bound_at_400(args: &[&str]) -> (Vec<f64>, Vec<f64>) {
+    let out = Command::new(bin("robot-agent")).args(["insertion", "bound"]).args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let row: Vec<f64> = text
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some("400"))
+        .unwrap_or_else(|| panic!("no step 400 in {text}"))
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    (row[4..7].to_vec(), row[7..10].to_vec())
+}
+
+/// Near the target the reference's variance is the GMM's floor: lowering `--reg-covar` shrinks
+/// KGRL's bound there in proportion, and leaves EU-KGRL's (Σ_E replaces the covariance after
+/// t_s) as it was. `--lambda`, `--beta` and `--reg-covar` reach every run of a study, and bad
+/// values are named.
+#[test]
+fn the_primitives_hyperparameters_are_flags_and_reach_every_run() {
+    let (kgrl, eu) = bound_at_400(&[]);
+    let (kgrl_low, eu_low) = bound_at_400(&["--reg-covar", "1e-7"]);
+    for i in 0..2 {
+        let ratio = kgrl[i] / kgrl_low[i];
+        assert!(ratio > 50.0 && ratio < 200.0, "across the port: {kgrl:?} µm vs {kgrl_low:?} µm");
+    }
+    assert_eq!(eu, eu_low, "EU-KGRL after t_s does not see the GMM's floor");
+
+    for (args, named) in [
+        (vec!["insertion", "bound", "--reg-covar", "0"], "--reg-covar must be a positive number"),
+        (vec!["insertion", "check", "--beta=-1"], "--beta must be a positive number"),
+        (vec!["run", "--adapter", "insertion", "--lambda", "NaN", "--episodes", "1"], "--lambda must be"),
+        (
+            vec!["run", "--adapter", "sim2d", "--lambda", "10", "--episodes", "1"],
+            "are for the insertion's primitive",
+        ),
+    ] {
+        let out = Command::new(bin("robot-agent")).args(&args).output().unwrap();
+        assert!(!out.status.success(), "{args:?} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(named), "{args:?}: {err}");
+    }
+    let out = Command::new(bin("kgrl"))
+        .args(["experiment", "insertion", "--reg-covar=-1e-5", "--seeds", "1", "--episodes", "1"])
+        .arg("--out")
+        .arg(tempfile::tempdir().unwrap().path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--reg-covar must be a positive number"), "{err}");
+
+    // One KGRL episode of R1 with other values: its agent says it built the primitive with them.
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = small_settings(tmp.path());
+    let out = tmp.path().join("r1");
+    run_study(
+        &out,
+        &settings,
+        &["--study", "r1", "--methods", "kgrl", "--episodes", "1", "--lambda", "0.2", "--reg-covar", "2e-5"],
+    );
+    let log = std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap();
+    assert!(log.contains("λ = 0.2, β = 1, GMM reg_covar = 2e-5"), "{log}");
+}

@@ -50,6 +50,10 @@ pub struct InsertionPrimitiveParams {
     /// Thesis: 7.
     pub gmm_components: usize,
     pub gmm_seed: u64,
+    /// The GMM's covariance floor, added to every diagonal entry (m², rad², and the time's; the
+    /// primitives' default 1e−5). Near the target it, not the demonstrations' spread, is the
+    /// reference's variance.
+    pub gmm_reg_covar: f64,
     /// EU-KGRL switch index (thesis: 200).
     pub t_s: usize,
     /// EU-KGRL covariance modifier (thesis: 40).
@@ -72,6 +76,7 @@ impl Default for InsertionPrimitiveParams {
             h: 0,
             gmm_components: 7,
             gmm_seed: 0,
+            gmm_reg_covar: GmmFitConfig::default().reg_covar,
             t_s: 200,
             c_mod: 40.0,
             sigma_e: covariance_in_target(&thesis_target(), &thesis_sigma_world()),
@@ -94,8 +99,12 @@ impl InsertionPrimitiveParams {
 
     /// The GMM of the demonstrations.
     pub fn fit(&self, demos: &DemoSet) -> Result<Gmm> {
-        let cfg =
-            GmmFitConfig { n_components: self.gmm_components, seed: self.gmm_seed, ..Default::default() };
+        let cfg = GmmFitConfig {
+            n_components: self.gmm_components,
+            seed: self.gmm_seed,
+            reg_covar: self.gmm_reg_covar,
+            ..Default::default()
+        };
         Ok(fit_gmm(&demos.data_matrix(), &cfg)?.gmm)
     }
 
