@@ -33,7 +33,7 @@ struct RunResult {
 
 fn run(seed: u64, steps: u64, threshold: f64) -> anyhow::Result<RunResult> {
     let cfg = TqcConfig { learning_rate: 1e-3, seed, ..TqcConfig::default() };
-    let spec = EnvSpec { obs_dim: 3, act_dim: 1, action_low: vec![-2.0], action_high: vec![2.0] };
+    let spec = EnvSpec { action_low: vec![-2.0], action_high: vec![2.0], ..EnvSpec::unit_box(3, 1) };
     let mut learner = Learner::new(cfg, spec)?;
     let mut env = Pendulum::new(seed.wrapping_add(10_000));
     let mut act_rng = ChaCha8Rng::seed_from_u64(seed);

@@ -2,9 +2,11 @@
 //! `handle_timeout_termination = True`).
 //!
 //! Each slot holds `(obs, action ∈ [−1, 1]^A, reward, next_obs, terminated, truncated)`.
-//! Termination and truncation are kept apart: the TQC target uses `done = terminated` only, so a
-//! time-limit truncation bootstraps from `next_obs` (which must be the true final observation, not
-//! the reset one). Sampling is uniform with replacement over the filled slots, as sb3's
+//! Termination and truncation are kept apart: by default the TQC target uses `done = terminated`
+//! only, so a time-limit truncation bootstraps from `next_obs` (which must be the true final
+//! observation, not the reset one); with [`ReplayBuffer::truncation_ends_episode`]
+//! (`[env] time_limit = "terminal"`) it uses `done = terminated or truncated`. Both flags are
+//! stored as received, so the choice is made when sampling. Sampling is uniform with replacement over the filled slots, as sb3's
 //! `np.random.randint(0, size, batch_size)`, from the caller's seeded RNG.
 
 use rand::Rng;
@@ -38,6 +40,9 @@ pub struct ReplayBuffer {
     /// 0.0 / 1.0 flags, stored as f32 so the whole buffer is one kind of storage.
     pub terminated: Vec<f32>,
     pub truncated: Vec<f32>,
+    /// Whether a truncation ends the episode for the target (`done = 1`) instead of
+    /// bootstrapping (`done = 0`, the default).
+    pub truncation_ends_episode: bool,
 }
 
 /// A sampled minibatch on the host, row-major.
@@ -48,7 +53,8 @@ pub struct Batch {
     pub actions: Vec<f32>,
     pub rewards: Vec<f32>,
     pub next_obs: Vec<f32>,
-    /// `terminated` as 0/1: what multiplies the bootstrap term.
+    /// `terminated` (or, with `truncation_ends_episode`, `terminated or truncated`) as 0/1: what
+    /// removes the bootstrap term.
     pub dones: Vec<f32>,
 }
 
@@ -76,6 +82,7 @@ impl ReplayBuffer {
             rewards: vec![0.0; capacity],
             terminated: vec![0.0; capacity],
             truncated: vec![0.0; capacity],
+            truncation_ends_episode: false,
         }
     }
 
@@ -130,7 +137,8 @@ impl ReplayBuffer {
             b.next_obs.extend_from_slice(&self.next_obs[i * o..(i + 1) * o]);
             b.actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
             b.rewards.push(self.rewards[i]);
-            b.dones.push(self.terminated[i]);
+            let truncated = if self.truncation_ends_episode { self.truncated[i] } else { 0.0 };
+            b.dones.push(self.terminated[i].max(truncated));
         }
         b
     }

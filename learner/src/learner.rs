@@ -13,6 +13,24 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{no_grad, Tensor};
 
+/// What a time-limit truncation (an episode cut at the horizon, neither success nor failure)
+/// means to the TQC target.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TimeLimit {
+    /// The target bootstraps from the final observation (`done = terminated`): sb3's
+    /// `handle_timeout_termination = True` (method.md §12), right when the horizon is not part of
+    /// the task and the observation does not show the time left.
+    #[default]
+    Bootstrap,
+    /// The horizon ends the task (`done = terminated or truncated`): nothing follows the last
+    /// step. A choice where the observation carries the time step and reaching the horizon is
+    /// the task's failure, as the insertion's could be read (method.md §14.2: the 19-D
+    /// observation starts with `t`; an episode that has not seated the plug by step 400 gets
+    /// `r_T = 0`); method.md §15.8 assumes `Bootstrap`.
+    Terminal,
+}
+
 /// Shapes and bounds of the environment the policy acts in.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvSpec {
@@ -21,12 +39,22 @@ pub struct EnvSpec {
     /// Box bounds: the env receives `low + ½(a + 1)(high − low)` for a policy action `a ∈ [−1, 1]`.
     pub action_low: Vec<f32>,
     pub action_high: Vec<f32>,
+    /// How the TQC target treats a truncation (checkpoints written before this field existed
+    /// read as `Bootstrap`, what they trained with).
+    #[serde(default)]
+    pub time_limit: TimeLimit,
 }
 
 impl EnvSpec {
-    /// An env whose actions are already in `[−1, 1]`.
+    /// An env whose actions are already in `[−1, 1]`; truncations bootstrap.
     pub fn unit_box(obs_dim: usize, act_dim: usize) -> Self {
-        EnvSpec { obs_dim, act_dim, action_low: vec![-1.0; act_dim], action_high: vec![1.0; act_dim] }
+        EnvSpec {
+            obs_dim,
+            act_dim,
+            action_low: vec![-1.0; act_dim],
+            action_high: vec![1.0; act_dim],
+            time_limit: TimeLimit::Bootstrap,
+        }
     }
 
     /// Map a policy action in `[−1, 1]` to the env's Box (sb3 `unscale_action`).
@@ -81,8 +109,10 @@ impl Learner {
         init_rng.set_stream(1);
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let tqc = Tqc::new(&cfg, spec.obs_dim, spec.act_dim, dev, &mut init_rng);
+        let mut buffer = ReplayBuffer::new(cfg.buffer_size, spec.obs_dim, spec.act_dim);
+        buffer.truncation_ends_episode = spec.time_limit == TimeLimit::Terminal;
         Ok(Learner {
-            buffer: ReplayBuffer::new(cfg.buffer_size, spec.obs_dim, spec.act_dim),
+            buffer,
             scheduler: UpdateScheduler::new(cfg.train_freq, cfg.gradient_steps, cfg.learning_starts),
             counters: Counters::default(),
             cfg,

@@ -36,6 +36,6 @@ pub use buffer::{Batch, ReplayBuffer, Transition};
 pub use checkpoint::CheckpointManager;
 pub use config::{DeviceChoice, EntCoef, TargetEntropy, TqcConfig};
 pub use export::ExportedActor;
-pub use learner::{Counters, EnvSpec, Learner};
+pub use learner::{Counters, EnvSpec, Learner, TimeLimit};
 pub use scheduler::UpdateScheduler;
 pub use tqc::{Tqc, UpdateNoise, UpdateStats};

@@ -46,6 +46,21 @@ fn truncation_bootstraps_termination_does_not() {
 }
 
 #[test]
+fn a_terminal_time_limit_ends_the_target_at_truncation_and_keeps_the_flags() {
+    let mut b = ReplayBuffer::new(8, 2, 1);
+    b.truncation_ends_episode = true;
+    b.push(&tr(0, true, false));
+    b.push(&tr(1, false, true));
+    b.push(&tr(2, false, false));
+    let batch = b.gather(&[0, 1, 2]);
+    assert_eq!(batch.dones, vec![1.0, 1.0, 0.0], "termination and truncation both stop bootstrapping");
+    // The stored flags are what was received: switching back restores sb3's handling.
+    assert!(b.get(1).truncated && !b.get(1).terminated);
+    b.truncation_ends_episode = false;
+    assert_eq!(b.gather(&[0, 1, 2]).dones, vec![1.0, 0.0, 0.0]);
+}
+
+#[test]
 fn seeded_uniform_sampling() {
     let mut b = ReplayBuffer::new(100, 2, 1);
     for i in 0..10 {

@@ -6,7 +6,7 @@ mod common;
 
 use common::{all_params, filled_learner, max_abs_diff, random_transition};
 use kgrl_learner::checkpoint::{self, CheckpointManager};
-use kgrl_learner::Learner;
+use kgrl_learner::{EnvSpec, Learner, TimeLimit};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::Tensor;
@@ -47,6 +47,25 @@ fn resume_equals_uninterrupted_training() {
     assert_eq!(straight.buffer.pos, resumed.buffer.pos);
     assert_eq!(checkpoint::RngState::of(&straight.rng), checkpoint::RngState::of(&resumed.rng));
     assert_eq!(straight.tqc.actor_optimizer.step, 2 * K as u64);
+}
+
+#[test]
+fn a_checkpoint_does_not_resume_under_another_time_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let mgr = CheckpointManager::new(dir.path(), 2).unwrap();
+    let mut l = filled_learner(41, OBS, ACT, 50);
+    train(&mut l, 1);
+    let path = mgr.save(&l).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let spec = EnvSpec { time_limit: TimeLimit::Terminal, ..EnvSpec::unit_box(OBS, ACT) };
+    let mut other = Learner::new(common::small_cfg(41), spec).unwrap();
+    let err = format!("{:#}", checkpoint::decode_into(&mut other, &bytes).unwrap_err());
+    assert!(err.contains("Terminal") && err.contains("Bootstrap"), "{err}");
+    assert!(mgr.restore_latest(&mut other).unwrap().is_none(), "no checkpoint of this spec");
+    // The same spec resumes, and a restored buffer keeps the learner's handling.
+    let mut same = filled_learner(42, OBS, ACT, 0);
+    assert!(mgr.restore_latest(&mut same).unwrap().is_some());
+    assert!(!same.buffer.truncation_ends_episode);
 }
 
 #[test]

@@ -15,6 +15,7 @@
 //! act_dim = 2
 //! action_low = [-1.0, -1.0]     # default: −1 per action dimension
 //! action_high = [1.0, 1.0]      # default: +1 per action dimension
+//! time_limit = "bootstrap"      # or "terminal": an episode cut at the horizon ends the target
 //!
 //! [tqc]                         # TqcConfig fields; missing ones come from the preset
 //! preset = "thesis-sim"         # "thesis-sim" (default), "thesis-robot" or "sb3"
@@ -36,7 +37,7 @@ use anyhow::{bail, ensure, Context};
 use serde::Deserialize;
 
 use crate::config::TqcConfig;
-use crate::learner::EnvSpec;
+use crate::learner::{EnvSpec, TimeLimit};
 
 /// `[env]`: the dimensions and action bounds of the agents' environment.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -48,11 +49,20 @@ pub struct EnvSettings {
     pub action_low: Option<Vec<f32>>,
     /// Box upper bounds (default +1 per dimension).
     pub action_high: Option<Vec<f32>>,
+    /// `"bootstrap"` (default, sb3's time-limit handling) or `"terminal"`: whether the TQC
+    /// target bootstraps past an episode cut at the horizon ([`TimeLimit`]).
+    pub time_limit: TimeLimit,
 }
 
 impl Default for EnvSettings {
     fn default() -> Self {
-        EnvSettings { obs_dim: 2, act_dim: 2, action_low: None, action_high: None }
+        EnvSettings {
+            obs_dim: 2,
+            act_dim: 2,
+            action_low: None,
+            action_high: None,
+            time_limit: TimeLimit::Bootstrap,
+        }
     }
 }
 
@@ -70,7 +80,13 @@ impl EnvSettings {
             low.iter().zip(&high).all(|(l, h)| l.is_finite() && h.is_finite() && l < h),
             "[env] every action_low must be finite and below its action_high"
         );
-        Ok(EnvSpec { obs_dim: self.obs_dim, act_dim: self.act_dim, action_low: low, action_high: high })
+        Ok(EnvSpec {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            action_low: low,
+            action_high: high,
+            time_limit: self.time_limit,
+        })
     }
 }
 
@@ -260,6 +276,47 @@ mod tests {
         let spec = c.env.spec().unwrap();
         assert_eq!((spec.obs_dim, spec.act_dim), (19, 6));
         assert_eq!(spec.action_low, vec![-1.0; 6]);
+        assert_eq!(spec.time_limit, TimeLimit::Bootstrap, "method.md §15.8: truncations bootstrap");
+    }
+
+    #[test]
+    fn the_committed_terminal_insertion_settings_differ_only_in_the_time_limit() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/");
+        let base = ServiceConfig::from_file(&Path::new(dir).join("learner-insertion.toml")).unwrap();
+        let mut terminal =
+            ServiceConfig::from_file(&Path::new(dir).join("learner-insertion-terminal.toml")).unwrap();
+        assert_eq!(terminal.env.spec().unwrap().time_limit, TimeLimit::Terminal);
+        terminal.env.time_limit = TimeLimit::Bootstrap;
+        assert_eq!(terminal, base);
+    }
+
+    #[test]
+    fn the_time_limit_is_bootstrap_unless_set_and_a_bad_value_is_named() {
+        assert_eq!(
+            ServiceConfig::from_toml("").unwrap().env.spec().unwrap().time_limit,
+            TimeLimit::Bootstrap
+        );
+        let t = ServiceConfig::from_toml(
+            "[env]
+time_limit = \"terminal\"\n",
+        )
+        .unwrap();
+        assert_eq!(t.env.spec().unwrap().time_limit, TimeLimit::Terminal);
+        let err = format!(
+            "{:#}",
+            ServiceConfig::from_toml(
+                "[env]
+time_limit = \"sometimes\"\n"
+            )
+            .unwrap_err()
+        );
+        assert!(err.contains("sometimes") && err.contains("bootstrap"), "{err}");
+        // A checkpoint header written before the field existed reads as what it trained with.
+        let old: EnvSpec = serde_json::from_str(
+            r#"{"obs_dim":2,"act_dim":2,"action_low":[-1.0,-1.0],"action_high":[1.0,1.0]}"#,
+        )
+        .unwrap();
+        assert_eq!(old, EnvSpec::unit_box(2, 2));
     }
 
     #[test]

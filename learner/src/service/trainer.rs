@@ -245,7 +245,7 @@ impl Trainer {
     ) -> anyhow::Result<Self> {
         let spec = args.cfg.env.spec()?;
         let mut learner = Learner::new(args.cfg.tqc.clone(), spec).context("building the learner")?;
-        tracing::info!(device = ?learner.tqc.device, "learner built");
+        tracing::info!(device = ?learner.tqc.device, time_limit = ?learner.spec.time_limit, "learner built");
         let ckpt = CheckpointManager::new(&args.checkpoint_dir, args.cfg.checkpoint.keep_last)?;
         let mut state = ServiceState::default();
         let mut restored_from = None;
