@@ -254,6 +254,97 @@ impl Trajectories {
     }
 }
 
+/// The header of `states.csv`: the insertion's 6-D steps of the kept episodes (pose and
+/// commanded pose `[x y z a_z a_y a_x]` in the estimated target frame, m and rad; the wrench at the
+/// centre of compliance in that frame, N and N·m; the null-space action ζ ∈ [−1, 1]⁶).
+pub const STATE_COLUMNS: &str = "episode,step,x,y,z,a_z,a_y,a_x,cmd_x,cmd_y,cmd_z,cmd_a_z,cmd_a_y,cmd_a_x,\
+fx,fy,fz,tx,ty,tz,zeta_x,zeta_y,zeta_z,zeta_a_z,zeta_a_y,zeta_a_x";
+
+/// One 6-D step of `states.csv`: pose, commanded pose, wrench, ζ (6 each).
+pub type StateRow = [[f64; 6]; 4];
+
+/// Every 6-D step (pose, commanded pose, wrench, ζ) of the episodes it was told to keep: what
+/// an insertion run did along the axis, in the angles and with its actions, which
+/// `trajectories.csv` (the first two coordinates) does not show. States of other shapes are
+/// left out; a missing wrench is written as zeros.
+#[derive(Debug, Default, Clone)]
+pub struct StateTrajectories {
+    pub keep: Vec<u64>,
+    /// episode → (step, row) in arrival order.
+    pub steps: BTreeMap<u64, Vec<(u32, StateRow)>>,
+}
+
+impl StateTrajectories {
+    pub fn new(keep: Vec<u64>) -> Self {
+        Self { keep, steps: BTreeMap::new() }
+    }
+
+    pub fn record(&mut self, s: &AgentState) {
+        if !self.keep.contains(&s.episode_id)
+            || s.pose.len() != 6
+            || s.commanded_pose.len() != 6
+            || s.zeta.len() != 6
+        {
+            return;
+        }
+        let six = |v: &[f64]| -> [f64; 6] { std::array::from_fn(|i| v[i]) };
+        let row = [six(&s.pose), six(&s.commanded_pose), s.wrench.unwrap_or([0.0; 6]), six(&s.zeta)];
+        self.steps.entry(s.episode_id).or_default().push((s.step, row));
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// Writes [`STATE_COLUMNS`] and one line per step, episodes and steps in order.
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        let mut out =
+            BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
+        writeln!(out, "{STATE_COLUMNS}")?;
+        for (e, steps) in &self.steps {
+            let mut steps = steps.clone();
+            steps.sort_by_key(|p| p.0);
+            for (step, row) in steps {
+                write!(out, "{e},{step}")?;
+                for v in row.iter().flatten() {
+                    write!(out, ",{v}")?;
+                }
+                writeln!(out)?;
+            }
+        }
+        out.flush()?;
+        Ok(())
+    }
+
+    /// Reads a file [`StateTrajectories::write`] wrote; a bad line is an error naming it.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let mut lines = text.lines();
+        let header = lines.next().unwrap_or_default();
+        if header.trim() != STATE_COLUMNS {
+            bail!("{}: header must be `{STATE_COLUMNS}`, found `{header}`", path.display());
+        }
+        let mut t = StateTrajectories::default();
+        for (i, line) in lines.enumerate() {
+            let f: Vec<f64> = line
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("{} line {}", path.display(), i + 2))?;
+            if f.len() != 26 {
+                bail!("{} line {}: expected 26 columns, found {}", path.display(), i + 2, f.len());
+            }
+            let e = f[0] as u64;
+            if !t.keep.contains(&e) {
+                t.keep.push(e);
+            }
+            let row: StateRow = std::array::from_fn(|k| std::array::from_fn(|j| f[2 + 6 * k + j]));
+            t.steps.entry(e).or_default().push((f[1] as u32, row));
+        }
+        Ok(t)
+    }
+}
+
 /// Writes `rows × 2` points as `step,x,y` (1-based steps).
 pub fn write_points(path: &Path, points: &[[f64; 2]]) -> anyhow::Result<()> {
     let mut out = BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
@@ -393,5 +484,42 @@ mod tests {
         let back = Trajectories::read(&path).unwrap();
         assert_eq!(back.points.len(), 1);
         assert_eq!(back.points[&1].iter().map(|p| p.0).collect::<Vec<_>>(), vec![1, 2]);
+    }
+
+    #[test]
+    fn six_d_states_round_trip_in_step_order_and_other_shapes_are_left_out() {
+        let mut t = StateTrajectories::new(vec![3]);
+        let state = |e: u64, step: u32, dims: usize, wrench: Option<[f64; 6]>| AgentState {
+            agent_id: "a0".into(),
+            episode_id: e,
+            step,
+            pose: (0..dims).map(|i| 0.001 * i as f64 + step as f64).collect(),
+            commanded_pose: (0..dims).map(|i| -0.5 * i as f64).collect(),
+            wrench,
+            zeta: (0..dims).map(|i| 0.1 * i as f64 - 0.25).collect(),
+            phase: kgrl_protocol::Phase::Running,
+        };
+        t.record(&state(3, 2, 6, Some([1.0, 2.0, 3.0, 0.1, 0.2, 0.3])));
+        t.record(&state(3, 1, 6, None));
+        t.record(&state(4, 1, 6, None)); // not kept
+        t.record(&state(3, 3, 2, None)); // 2-D: not a 6-D state
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("states.csv");
+        t.write(&path).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(text.lines().next().unwrap(), STATE_COLUMNS);
+        assert_eq!(STATE_COLUMNS.split(',').count(), 26);
+        let back = StateTrajectories::read(&path).unwrap();
+        assert_eq!(back.keep, vec![3]);
+        let steps = &back.steps[&3];
+        assert_eq!(steps.iter().map(|p| p.0).collect::<Vec<_>>(), vec![1, 2]);
+        assert_eq!(steps[0].1[2], [0.0; 6], "a missing wrench is zeros");
+        assert_eq!(steps[1].1[2], [1.0, 2.0, 3.0, 0.1, 0.2, 0.3]);
+        assert_eq!(steps[1].1[0][5], 0.001 * 5.0 + 2.0);
+        assert_eq!(steps[1].1[3], std::array::from_fn::<f64, 6, _>(|i| 0.1 * i as f64 - 0.25));
+        assert_eq!(steps[1].1[1][1], -0.5);
+        std::fs::write(&path, format!("{STATE_COLUMNS}\n3,1,0.5\n")).unwrap();
+        let err = format!("{:#}", StateTrajectories::read(&path).unwrap_err());
+        assert!(err.contains("line 2") && err.contains("26 columns"), "{err}");
     }
 }

@@ -13,7 +13,8 @@
 //! ```
 //!
 //! The run directory gets `episodes.csv`, `trajectories.csv`, `null_trajectory.csv`, `run.json`,
-//! the learner's checkpoints (`checkpoints/`), one log file per process and, with
+//! for 6-D runs (the insertion) `states.csv` (the kept episodes' pose, commanded pose, wrench and
+//! ζ per step, [`crate::record::StateTrajectories`]), the learner's checkpoints (`checkpoints/`), one log file per process and, with
 //! [`RunSpec::mcap_log`], `run.mcap`: every message under the run's prefix as the launcher
 //! received it ([`crate::mcap_log`]). Stopping (Ctrl-C, or the caller's stop flag): the agents get
 //! SIGTERM, then the learner, which saves its final checkpoint; nothing already recorded is lost.
@@ -39,7 +40,7 @@ use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
 use crate::mcap_log::{McapRecorder, RecorderOptions};
-use crate::record::{write_points, EpisodeCsv, EpisodeRow, Trajectories};
+use crate::record::{write_points, EpisodeCsv, EpisodeRow, StateTrajectories, Trajectories};
 use crate::session::{free_loopback_port, ConnectArgs};
 
 /// The run's MCAP log, in its folder.
@@ -151,6 +152,8 @@ struct Recorded {
     rows: Vec<EpisodeRow>,
     csv_error: Option<String>,
     trajectories: Trajectories,
+    /// The same kept episodes' 6-D steps (the insertion), for `states.csv`.
+    states: StateTrajectories,
     learner_updates: Option<u64>,
     bad_messages: u64,
     /// (agent, episode) of every summary recorded.
@@ -379,8 +382,11 @@ pub fn run_training(
     let keep: Vec<u64> = (0..spec.trajectory_episodes.min(spec.episodes))
         .chain(spec.episodes.saturating_sub(spec.trajectory_episodes)..spec.episodes)
         .collect();
-    let recorded =
-        Arc::new(Mutex::new(Recorded { trajectories: Trajectories::new(keep), ..Default::default() }));
+    let recorded = Arc::new(Mutex::new(Recorded {
+        trajectories: Trajectories::new(keep.clone()),
+        states: StateTrajectories::new(keep),
+        ..Default::default()
+    }));
     let csv = Arc::new(Mutex::new(EpisodeCsv::create(&out.join("episodes.csv"))?));
 
     let (gaps, gap_requests) = std::sync::mpsc::channel::<(String, u64)>();
@@ -436,7 +442,9 @@ pub fn run_training(
         .declare_subscriber(keys.all_agents("state"))
         .callback(move |s| {
             if let Ok(Envelope { body: Body::AgentState(st), .. }) = decode(&s.payload().to_bytes()) {
-                rec.lock().unwrap().trajectories.record(&st);
+                let mut r = rec.lock().unwrap();
+                r.trajectories.record(&st);
+                r.states.record(&st);
             }
         })
         .wait()
@@ -654,6 +662,9 @@ pub fn run_training(
 
     let r = recorded.lock().unwrap();
     r.trajectories.write(&out.join("trajectories.csv"))?;
+    if !r.states.is_empty() {
+        r.states.write(&out.join("states.csv"))?;
+    }
     if let Some(e) = &r.csv_error {
         bail!("writing episodes.csv failed: {e}");
     }
