@@ -1,10 +1,12 @@
 //! `robot-agent insertion …`: the insertion simulation's tools (demonstrations, the exploration
-//! bound, the null-trajectory check).
+//! bound, the check that plays the primitive through the simulator with null, exploring, fixed or
+//! recorded actions).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Subcommand;
+use rand::SeedableRng;
 
 use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
 use kgrl_robot_agent::insertion::task::{
@@ -53,6 +55,52 @@ impl PrimitiveOverrides {
     }
 }
 
+/// What `insertion check` plays as ζ ∈ [−1, 1]⁶ at step `n` (1-based).
+enum ActionSource {
+    /// ζ ≡ 0: the null trajectory.
+    Zero,
+    /// `zeta` from step `from` on, 0 before.
+    Fixed { zeta: [f64; 6], from: usize },
+    /// Uniform on [−1, 1] per step on the masked components from step `from` on (TQC before
+    /// `learning_starts`), 0 elsewhere.
+    Uniform { mask: [bool; 6], from: usize, rng: Box<rand_chacha::ChaCha8Rng> },
+    /// A recorded episode's ζ per step (`states.csv`); 0 at steps it lacks.
+    Replay(std::collections::BTreeMap<u32, [f64; 6]>),
+}
+
+impl ActionSource {
+    /// Episode `episode` of a `states.csv` a run wrote.
+    fn replay(path: &std::path::Path, episode: u64) -> anyhow::Result<Self> {
+        let states = kgrl_deploy::record::StateTrajectories::read(path)?;
+        let steps = states.steps.get(&episode).with_context(|| {
+            format!("{}: no episode {episode} (it has {:?})", path.display(), states.keep)
+        })?;
+        Ok(Self::Replay(steps.iter().map(|(n, row)| (*n, row[3])).collect()))
+    }
+
+    fn at(&mut self, n: usize) -> [f64; 6] {
+        use rand::Rng;
+        match self {
+            Self::Zero => [0.0; 6],
+            Self::Fixed { zeta, from } => {
+                if n >= *from {
+                    *zeta
+                } else {
+                    [0.0; 6]
+                }
+            }
+            Self::Uniform { mask, from, rng } => {
+                std::array::from_fn(
+                    |i| if n >= *from && mask[i] { rng.random_range(-1.0..=1.0) } else { 0.0 },
+                )
+            }
+            Self::Replay(steps) => steps.get(&(n as u32)).copied().unwrap_or([0.0; 6]),
+        }
+    }
+}
+
+// Parsed once at start: the size of its largest variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 pub enum InsertionCommand {
     /// Print the port, the plug and the task's limits as JSON (what `viz --insertion-scene`
@@ -77,7 +125,8 @@ pub enum InsertionCommand {
         primitive: PrimitiveOverrides,
     },
     /// Play the null trajectory (ζ ≡ 0) through the simulator for each R1 estimate offset and
-    /// print success, steps and force cost: what KGRL without learning does.
+    /// print success, steps and force cost: what KGRL without learning does. With
+    /// `--random-zeta`, play uniform actions instead: what exploration before learning does.
     Check {
         /// Estimate offsets along `--axis`, mm.
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_values_t = R1_OFFSETS_MM.to_vec())]
@@ -86,6 +135,48 @@ pub enum InsertionCommand {
         /// or z (the port's x).
         #[arg(long, default_value = "x", value_parser = ["x", "y", "z"])]
         axis: String,
+        /// The primitive to play: `kgrl`, or `eu-kgrl` (with the R1 Σ̃_g, or `--sigma-e`).
+        #[arg(long, default_value = "kgrl", value_parser = ["kgrl", "eu-kgrl"])]
+        method: String,
+        /// Σ_E for `--method eu-kgrl`, as for `run --sigma-e`.
+        #[arg(long, value_delimiter = ',')]
+        sigma_e: Option<Vec<f64>>,
+        /// Play actions instead of ζ ≡ 0: uniform on [−1, 1] per step (what TQC does before
+        /// `learning_starts`), seeded by `--seed`, on the ζ components `--zeta-mask` selects.
+        #[arg(long, conflicts_with = "zeta")]
+        random_zeta: bool,
+        /// Play this fixed action (6 numbers in [−1, 1]) from `--zeta-from` on, instead of ζ ≡ 0.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        zeta: Option<Vec<f64>>,
+        /// With `--random-zeta`: 6 flags (0/1), one per ζ component [x y z a_z a_y a_x] in the
+        /// target frame; a 0 keeps that component at 0.
+        #[arg(long, value_delimiter = ',', default_values_t = [1u8; 6].to_vec())]
+        zeta_mask: Vec<u8>,
+        /// With `--random-zeta` or `--zeta`: the first step whose action is not 0.
+        #[arg(long, default_value_t = 1)]
+        zeta_from: usize,
+        /// With `--random-zeta`: the seed of the actions; each offset is played `--repeats`
+        /// times with fresh actions.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// With `--random-zeta`: episodes per offset.
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+        /// One estimate error in the true port's frame, mm (x, y across the port, z along its
+        /// axis, outward positive), instead of `--offsets-mm` along `--axis`.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        estimate_error_mm: Option<Vec<f64>>,
+        /// Play the ζ a run recorded in this `states.csv` (the episode `--replay-episode`) step by
+        /// step instead of ζ ≡ 0: a recorded episode through the simulator again.
+        #[arg(long, conflicts_with_all = ["random_zeta", "zeta"])]
+        replay: Option<PathBuf>,
+        /// With `--replay`: the episode whose actions are played.
+        #[arg(long, requires = "replay")]
+        replay_episode: Option<u64>,
+        /// Print every step (tip pose in the true port frame, mm and mrad; the commanded position
+        /// and the wrench, N and N·m, in the estimated target frame; ζ) before each episode's line.
+        #[arg(long)]
+        trace: bool,
         #[command(flatten)]
         primitive: PrimitiveOverrides,
     },
@@ -112,11 +203,15 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
             let kgrl = build(Method::Kgrl, &params, params.reference()?)?;
             let eu = build(Method::EuKgrl, &params, params.reference()?)?;
             let null = eu.null_trajectory();
-            println!("step  null x,y,z (mm)            KGRL diag S (µm, x y z)   EU-KGRL diag S (mm, x y z)");
+            println!(
+                "step  null x,y,z (mm)            KGRL diag S (µm, x y z)   EU-KGRL diag S (mm, x y z)   \
+                 KGRL diag S (mrad, a_z a_y a_x)   EU-KGRL diag S (mrad, a_z a_y a_x)"
+            );
             for n in (25..=400).step_by(25) {
                 let (k, e) = (kgrl.exploration_bound(n).s, eu.exploration_bound(n).s);
                 println!(
-                    "{n:4}  {:7.2} {:7.2} {:7.2}   {:7.2} {:7.2} {:7.2}   {:7.3} {:7.3} {:7.3}",
+                    "{n:4}  {:7.2} {:7.2} {:7.2}   {:7.2} {:7.2} {:7.2}   {:7.3} {:7.3} {:7.3}   \
+                     {:7.3} {:7.3} {:7.3}   {:7.3} {:7.3} {:7.3}",
                     null[(n - 1, 0)] * 1e3,
                     null[(n - 1, 1)] * 1e3,
                     null[(n - 1, 2)] * 1e3,
@@ -126,21 +221,87 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                     e[(0, 0)] * 1e3,
                     e[(1, 1)] * 1e3,
                     e[(2, 2)] * 1e3,
+                    k[(3, 3)] * 1e3,
+                    k[(4, 4)] * 1e3,
+                    k[(5, 5)] * 1e3,
+                    e[(3, 3)] * 1e3,
+                    e[(4, 4)] * 1e3,
+                    e[(5, 5)] * 1e3,
                 );
             }
         }
-        InsertionCommand::Check { offsets_mm, axis, primitive } => {
+        InsertionCommand::Check {
+            offsets_mm,
+            axis,
+            method,
+            sigma_e,
+            random_zeta,
+            zeta: fixed_zeta,
+            zeta_mask,
+            zeta_from,
+            seed,
+            repeats,
+            estimate_error_mm,
+            replay,
+            replay_episode,
+            trace,
+            primitive,
+        } => {
             let i = match axis.as_str() {
                 "x" => 0,
                 "y" => 1,
                 _ => 2,
             };
+            anyhow::ensure!(
+                zeta_mask.len() == 6 && zeta_mask.iter().all(|&m| m <= 1),
+                "--zeta-mask needs 6 flags of 0 or 1, got {zeta_mask:?}"
+            );
+            anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+            if let Some(z) = &fixed_zeta {
+                anyhow::ensure!(
+                    z.len() == 6 && z.iter().all(|v| v.is_finite() && v.abs() <= 1.0),
+                    "--zeta needs 6 numbers in [-1, 1], got {z:?}"
+                );
+            }
+            anyhow::ensure!(
+                random_zeta || (repeats == 1 && zeta_mask == [1u8; 6]),
+                "--zeta-mask and --repeats need --random-zeta"
+            );
+            anyhow::ensure!(
+                random_zeta || fixed_zeta.is_some() || zeta_from == 1,
+                "--zeta-from needs --random-zeta or --zeta"
+            );
             let mut params = InsertionPrimitiveParams::default();
             primitive.apply(&mut params)?;
-            let mut prim = build(Method::Kgrl, &params, params.reference()?)?;
+            if let Some(v) = &sigma_e {
+                anyhow::ensure!(method == "eu-kgrl", "--sigma-e needs --method eu-kgrl");
+                params.sigma_e = kgrl_robot_agent::insertion::task::covariance_in_target(
+                    &thesis_target(),
+                    &check_sigma_e6(v)?,
+                );
+            }
+            let method = if method == "kgrl" { Method::Kgrl } else { Method::EuKgrl };
+            let mut prim = build(method, &params, params.reference()?)?;
             let null = prim.null_trajectory();
             let start: Vec<f64> = null.row(0).iter().copied().collect();
-            let offsets: Vec<[f64; 3]> = offsets_mm
+            let mut actions = match (&replay, &fixed_zeta) {
+                (Some(path), _) => {
+                    let e = replay_episode.context("--replay needs --replay-episode")?;
+                    ActionSource::replay(path, e)?
+                }
+                (None, Some(z)) => {
+                    ActionSource::Fixed { zeta: std::array::from_fn(|i| z[i]), from: zeta_from }
+                }
+                (None, None) if random_zeta => ActionSource::Uniform {
+                    mask: std::array::from_fn(|i| zeta_mask[i] == 1),
+                    from: zeta_from,
+                    rng: Box::new(rand_chacha::ChaCha8Rng::seed_from_u64(seed)),
+                },
+                (None, None) => ActionSource::Zero,
+            };
+            let offsets_mm: Vec<f64> =
+                offsets_mm.iter().flat_map(|&d| std::iter::repeat_n(d, repeats)).collect();
+            let mut offsets: Vec<[f64; 3]> = offsets_mm
                 .iter()
                 .map(|d| {
                     let mut o = [0.0; 3];
@@ -148,6 +309,16 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                     o
                 })
                 .collect();
+            let mut labels: Vec<String> = offsets_mm.iter().map(|d| format!("{d:9.2}")).collect();
+            if let Some(e) = &estimate_error_mm {
+                anyhow::ensure!(
+                    e.len() == 3 && e.iter().all(|v| v.is_finite() && v.abs() <= 20.0),
+                    "--estimate-error-mm needs 3 finite numbers within ±20 mm, got {e:?}"
+                );
+                // The port frame's x, y, z are the world's z, x, y (`thesis_target`).
+                offsets = vec![[e[1] * 1e-3, e[2] * 1e-3, e[0] * 1e-3]; repeats];
+                labels = vec![format!("{:.2}/{:.2}/{:.2}", e[0], e[1], e[2]); repeats];
+            }
             let sim = InsertionSim::new(InsertionParams::default(), 0).map_err(anyhow::Error::msg)?;
             let mut task = InsertionTask::new(
                 sim,
@@ -156,27 +327,44 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 EstimateSchedule::Cycle(offsets),
             )
             .map_err(anyhow::Error::msg)?;
-            println!("offset_mm  success  steps  force_cost  peak_force_n  final_depth_mm");
-            for (k, d) in offsets_mm.iter().enumerate() {
+            println!("offset_mm  success  steps  force_cost  peak_force_n  final_depth_mm  final_x_mm  final_y_mm  collision");
+            for (k, d) in labels.iter().enumerate() {
                 prim.reset();
                 task.begin_episode(k as u64, &start)?;
-                let (mut force, mut peak, mut steps, mut success) = (0.0, 0.0f64, 0, false);
+                let (mut force, mut peak, mut steps, mut success, mut collision) =
+                    (0.0, 0.0f64, 0, false, false);
                 let mut out = [0.0; 6];
                 for n in 1..=task.horizon() {
-                    prim.step(n, &[0.0; 6], &mut out)?;
-                    task.note_action(&[0.0; 6]);
+                    let zeta = actions.at(n);
+                    prim.step(n, &zeta, &mut out)?;
+                    task.note_action(&zeta.map(|z| z as f32));
                     task.command(&out)?;
                     let s = task.outcome()?;
+                    if trace {
+                        let (t, w) = (task.pose_in_truth(), s.wrench.unwrap_or([0.0; 6]));
+                        println!(
+                            "  step {n:3}  tip {:7.3} {:7.3} {:7.3} mm {:6.2} {:6.2} {:6.2} mrad  cmd {:7.3} {:7.3} {:7.3} mm  \
+                             f {:6.2} {:6.2} {:6.2} N  τ {:6.3} {:6.3} {:6.3} N·m  ζ {:5.2} {:5.2} {:5.2} {:5.2} {:5.2} {:5.2}",
+                            t[0] * 1e3, t[1] * 1e3, t[2] * 1e3, t[3] * 1e3, t[4] * 1e3, t[5] * 1e3,
+                            out[0] * 1e3, out[1] * 1e3, out[2] * 1e3,
+                            w[0], w[1], w[2], w[3], w[4], w[5],
+                            zeta[0], zeta[1], zeta[2], zeta[3], zeta[4], zeta[5],
+                        );
+                    }
                     force += s.terms.force as f64;
                     peak = peak.max(task.adapter().peak_force());
                     steps = n;
                     if s.terminated || s.truncated {
                         success = s.success;
+                        collision = s.terminated && !s.success;
                         break;
                     }
                 }
-                let depth = task.pose_in_truth()[2] * 1e3;
-                println!("{d:9.2}  {success:7}  {steps:5}  {force:10.2}  {peak:12.2}  {depth:14.3}");
+                let tip = task.pose_in_truth();
+                let (depth, x, y) = (tip[2] * 1e3, tip[0] * 1e3, tip[1] * 1e3);
+                println!(
+                    "{d:>9}  {success:7}  {steps:5}  {force:10.2}  {peak:12.2}  {depth:14.3}  {x:10.3}  {y:10.3}  {collision:9}"
+                );
             }
         }
     }
