@@ -95,6 +95,36 @@ fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
     };
     let (kx, ky) = deviation("kgrl");
     assert!(kx < 5e-5 && ky < 5e-5, "KGRL stays on its null trajectory: {kx} {ky} m");
+
+    // states.csv: the same kept steps in 6-D (pose, commanded pose, wrench, ζ), agreeing with
+    // trajectories.csv on the first two coordinates.
+    let run = out.join("kgrl/seed-0");
+    let header = std::fs::read_to_string(run.join("states.csv")).unwrap();
+    assert_eq!(header.lines().next().unwrap().split(',').count(), 26);
+    let states = csv(&run.join("states.csv"));
+    let traj = csv(&run.join("trajectories.csv"));
+    assert_eq!(states.len(), traj.len(), "one 6-D row per kept step");
+    for (s, t) in states.iter().zip(&traj) {
+        assert_eq!((s[0], s[1]), (t[0], t[1]));
+        assert_eq!([s[2], s[3], s[8], s[9]], [t[2], t[3], t[4], t[5]], "step {s:?}");
+        assert!(s[20..26].iter().all(|z| z.abs() <= 1.0), "ζ in [-1, 1]: {s:?}");
+    }
+    let jam: Vec<&Vec<f64>> = states.iter().filter(|s| s[0] == 3.0).collect();
+    assert_eq!(jam.len(), 400, "the +2 mm episode runs to the horizon");
+    let peak_axial = jam.iter().map(|s| s[16].abs()).fold(0.0, f64::max);
+    assert!(peak_axial > 2.0, "it jams on the rim with an axial force: {peak_axial} N");
+    assert!(jam[399][4] > 5e-3, "… short of the seat: tip at {} mm", jam[399][4] * 1e3);
+    // Its recorded actions replayed through the simulator with the same +2 mm error jam again
+    // (the true port's y is the world x).
+    let replay = Command::new(bin("robot-agent"))
+        .args(["insertion", "check", "--estimate-error-mm=0,2,0", "--replay-episode", "3", "--replay"])
+        .arg(run.join("states.csv"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&replay.stdout);
+    assert!(replay.status.success(), "{text} {}", String::from_utf8_lossy(&replay.stderr));
+    let line: Vec<&str> = text.lines().nth(1).unwrap().split_whitespace().collect();
+    assert_eq!((line[1], line[2]), ("false", "400"), "{text}");
     let (ex, ey) = deviation("eu-kgrl");
     assert!(ey > 1e-3, "EU-KGRL explores millimetres along the uncertain axis: {ey} m");
     assert!(ey < 0.0040 && ex < 0.0005, "within its exploration bound (3.6 / 0.36 mm): {ex} {ey}");
@@ -375,6 +405,11 @@ fn bound_at_400(args: &[&str]) -> (Vec<f64>, Vec<f64>) {
         .split_whitespace()
         .map(|v| v.parse().unwrap())
         .collect();
+    // step, null x y z, KGRL x y z, EU-KGRL x y z, KGRL a_z a_y a_x, EU-KGRL a_z a_y a_x.
+    assert_eq!(row.len(), 16, "{text}");
+    for i in 10..13 {
+        assert!(row[i + 3] > row[i] && row[i] >= 0.0, "EU-KGRL has more angular room at the target: {row:?}");
+    }
     (row[4..7].to_vec(), row[7..10].to_vec())
 }
 
@@ -427,4 +462,80 @@ fn the_primitives_hyperparameters_are_flags_and_reach_every_run() {
     );
     let log = std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap();
     assert!(log.contains("λ = 0.2, β = 1, GMM reg_covar = 2e-5"), "{log}");
+}
+
+/// `robot-agent insertion check` with its arguments; stdout's result lines (after the header),
+/// each split into its columns.
+fn check(args: &[&str]) -> Vec<Vec<String>> {
+    let out = Command::new(bin("robot-agent")).args(["insertion", "check"]).args(args).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{args:?}: {text} {}", String::from_utf8_lossy(&out.stderr));
+    text.lines()
+        .skip(1)
+        .filter(|l| !l.starts_with("  step"))
+        .map(|l| l.split_whitespace().map(String::from).collect())
+        .collect()
+}
+
+/// The check plays EU-KGRL's primitive with exploration, fixed and traced actions: with the
+/// re-chosen primitive (λ 1e4, β 150, GMM floor 1e-8) and R2-sized Σ_E, the null trajectory stops
+/// short of an estimate 1.5 mm outward along the axis, a fixed push along the axis after t_s
+/// seats it, a fixed pull does not, and uniform exploration stays inside the 40 N limit.
+#[test]
+fn the_check_plays_eu_kgrls_primitive_with_fixed_random_and_traced_actions() {
+    let base = [
+        "--method",
+        "eu-kgrl",
+        "--sigma-e",
+        "7.8e-8,5.1e-7,5.8e-8,1e-6,1e-6,1e-6",
+        "--lambda",
+        "1e4",
+        "--beta",
+        "150",
+        "--reg-covar",
+        "1e-8",
+        "--estimate-error-mm=0,0,1.5",
+    ];
+    let with = |extra: &[&str]| check(&[&base[..], extra].concat());
+    let null = with(&[]);
+    assert_eq!((null[0][1].as_str(), null[0][2].as_str()), ("false", "400"), "{null:?}");
+    let depth: f64 = null[0][5].parse().unwrap();
+    assert!(depth > 1.0, "short of the seat by about the error: {depth} mm");
+    let push = with(&["--zeta=0,0,-1,0,0,0", "--zeta-from", "200"]);
+    assert_eq!(push[0][1], "true", "pushing along the axis after t_s seats it: {push:?}");
+    let pull = with(&["--zeta=0,0,1,0,0,0", "--zeta-from", "200"]);
+    assert_eq!(pull[0][1], "false", "{pull:?}");
+    let pulled: f64 = pull[0][5].parse().unwrap();
+    assert!(pulled > depth + 2.0, "pulled back by the room along the axis (2.5 mm): {pulled} vs {depth}");
+    let random = with(&["--random-zeta", "--repeats", "5", "--seed", "3"]);
+    assert_eq!(random.len(), 5);
+    assert!(random.iter().all(|r| r[8] == "false"), "no collision under exploration: {random:?}");
+    // Only the masked component moves: ζ_z alone leaves the plug on the axis.
+    let axial_only = with(&["--random-zeta", "--zeta-mask", "0,0,1,0,0,0"]);
+    let (x, y): (f64, f64) = (axial_only[0][6].parse().unwrap(), axial_only[0][7].parse().unwrap());
+    assert!(x.abs() < 0.05 && y.abs() < 0.05, "ζ_z moves along the axis only: {x} {y} mm");
+    // --trace prints every step before the episode's line.
+    let out = Command::new(bin("robot-agent"))
+        .args(["insertion", "check"])
+        .args(base)
+        .arg("--trace")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(text.lines().filter(|l| l.starts_with("  step")).count(), 400, "{text}");
+
+    for (args, named) in [
+        (vec!["--zeta=1,2"], "--zeta needs 6 numbers in [-1, 1]"),
+        (vec!["--zeta-mask", "1,1,1,1,1,1", "--repeats", "2"], "need --random-zeta"),
+        (vec!["--zeta-from", "200"], "--zeta-from needs --random-zeta or --zeta"),
+        (vec!["--sigma-e", "1e-7,1e-7,1e-7,1e-6,1e-6,1e-6"], "--sigma-e needs --method eu-kgrl"),
+        (vec!["--estimate-error-mm=1,2"], "--estimate-error-mm needs 3 finite numbers"),
+        (vec!["--random-zeta", "--zeta-mask", "1,1,2,1,1,1"], "--zeta-mask needs 6 flags of 0 or 1"),
+        (vec!["--replay", "/nonexistent/states.csv", "--replay-episode", "0"], "/nonexistent/states.csv"),
+    ] {
+        let out = Command::new(bin("robot-agent")).args(["insertion", "check"]).args(&args).output().unwrap();
+        assert!(!out.status.success(), "{args:?} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(named), "{args:?}: {err}");
+    }
 }
