@@ -530,6 +530,9 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
                 }
             }
             params.sigma_e = covariance_in_target(&truth, &world);
+            // The whole matrix, so that `insertion check --sigma-e` can rebuild this primitive.
+            let all: Vec<String> = world.iter().map(|v| format!("{v:e}")).collect();
+            tracing::info!("Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}", all.join(","));
             tracing::info!(
                 "Σ_E position block from {}'s estimate of `{}` over {} frames: σ = ({:.3}, {:.3}, {:.3}) mm (world x, y, z)",
                 first.camera_id,

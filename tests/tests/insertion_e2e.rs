@@ -217,6 +217,27 @@ fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
     // The agent's own account: Σ_g and the correction from 50 frames.
     let log = std::fs::read_to_string(out.join("eu-kgrl/seed-0/agent-a0.log")).unwrap();
     assert!(log.contains("over 50 frames") && log.contains("bias correction"), "{log}");
+    // The whole Σ̃_g, in the form `--sigma-e` takes: symmetric, the angles' 1e-6 on the diagonal,
+    // and accepted by the check that replays an episode with it.
+    let marker = "for --sigma-e): ";
+    let line = log.lines().find(|l| l.contains(marker)).unwrap_or_else(|| panic!("{log}"));
+    let sigma: Vec<f64> =
+        line.split(marker).nth(1).unwrap().trim().split(',').map(|v| v.parse().unwrap()).collect();
+    assert_eq!(sigma.len(), 36, "{line}");
+    for i in 0..6 {
+        for j in 0..6 {
+            let (a, b) = (sigma[i * 6 + j], sigma[j * 6 + i]);
+            assert!((a - b).abs() <= 1e-9 * a.abs().max(b.abs()), "symmetric: {line}");
+        }
+    }
+    assert_eq!((sigma[21], sigma[28], sigma[35]), (1e-6, 1e-6, 1e-6), "{line}");
+    assert!(sigma[0] > 0.0 && sigma[0] < 1e-5, "a camera's variance, m²: {line}");
+    let joined = line.split(marker).nth(1).unwrap().trim().to_string();
+    let check = Command::new(bin("robot-agent"))
+        .args(["insertion", "check", "--method", "eu-kgrl", "--offsets-mm", "0", "--sigma-e", &joined])
+        .output()
+        .unwrap();
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
     assert!(out.join("eu-kgrl/seed-0/vision.log").is_file() && !out.join("kgrl/seed-0/vision.log").exists());
     // The summary with the estimates' errors (Table 6.17's MPE / MaxPE).
     let summary: serde_json::Value =
