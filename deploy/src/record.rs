@@ -236,14 +236,7 @@ impl Trajectories {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let mut t = Trajectories::default();
         for (i, line) in text.lines().enumerate().skip(1) {
-            let f: Vec<f64> = line
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("{} line {}", path.display(), i + 1))?;
-            if f.len() != 6 {
-                bail!("{} line {}: expected 6 columns, found {}", path.display(), i + 1, f.len());
-            }
+            let f = numbers(path, i + 1, line, 6)?;
             let e = f[0] as u64;
             if !t.keep.contains(&e) {
                 t.keep.push(e);
@@ -252,6 +245,20 @@ impl Trajectories {
         }
         Ok(t)
     }
+}
+
+/// Line `line_no` (1-based) of `path`: `columns` comma-separated numbers; anything else is an
+/// error naming the file and the line.
+fn numbers(path: &Path, line_no: usize, line: &str, columns: usize) -> anyhow::Result<Vec<f64>> {
+    let f: Vec<f64> = line
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{} line {line_no}", path.display()))?;
+    if f.len() != columns {
+        bail!("{} line {line_no}: expected {columns} columns, found {}", path.display(), f.len());
+    }
+    Ok(f)
 }
 
 /// The header of `states.csv`: the insertion's 6-D steps of the kept episodes (pose and
@@ -326,14 +333,7 @@ impl StateTrajectories {
         }
         let mut t = StateTrajectories::default();
         for (i, line) in lines.enumerate() {
-            let f: Vec<f64> = line
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("{} line {}", path.display(), i + 2))?;
-            if f.len() != 26 {
-                bail!("{} line {}: expected 26 columns, found {}", path.display(), i + 2, f.len());
-            }
+            let f = numbers(path, i + 2, line, 26)?;
             let e = f[0] as u64;
             if !t.keep.contains(&e) {
                 t.keep.push(e);

@@ -209,24 +209,20 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
             );
             for n in (25..=400).step_by(25) {
                 let (k, e) = (kgrl.exploration_bound(n).s, eu.exploration_bound(n).s);
+                // Diagonal entries `axes` of a bound, scaled, in `width.3` columns.
+                let cols =
+                    |s: &nalgebra::DMatrix<f64>, axes: std::ops::Range<usize>, scale: f64, w: usize| {
+                        axes.map(|i| format!("{:w$.3}", s[(i, i)] * scale)).collect::<Vec<_>>().join(" ")
+                    };
                 println!(
-                    "{n:4}  {:7.2} {:7.2} {:7.2}   {:7.2} {:7.2} {:7.2}   {:7.3} {:7.3} {:7.3}   \
-                     {:7.3} {:7.3} {:7.3}   {:7.3} {:7.3} {:7.3}",
+                    "{n:4}  {:7.2} {:7.2} {:7.2}   {}   {}   {}   {}",
                     null[(n - 1, 0)] * 1e3,
                     null[(n - 1, 1)] * 1e3,
                     null[(n - 1, 2)] * 1e3,
-                    k[(0, 0)] * 1e6,
-                    k[(1, 1)] * 1e6,
-                    k[(2, 2)] * 1e6,
-                    e[(0, 0)] * 1e3,
-                    e[(1, 1)] * 1e3,
-                    e[(2, 2)] * 1e3,
-                    k[(3, 3)] * 1e3,
-                    k[(4, 4)] * 1e3,
-                    k[(5, 5)] * 1e3,
-                    e[(3, 3)] * 1e3,
-                    e[(4, 4)] * 1e3,
-                    e[(5, 5)] * 1e3,
+                    cols(&k, 0..3, 1e6, 7),
+                    cols(&e, 0..3, 1e3, 7),
+                    cols(&k, 3..6, 1e3, 7),
+                    cols(&e, 3..6, 1e3, 7),
                 );
             }
         }
