@@ -267,8 +267,21 @@ fn numbers(path: &Path, line_no: usize, line: &str, columns: usize) -> anyhow::R
 pub const STATE_COLUMNS: &str = "episode,step,x,y,z,a_z,a_y,a_x,cmd_x,cmd_y,cmd_z,cmd_a_z,cmd_a_y,cmd_a_x,\
 fx,fy,fz,tx,ty,tz,zeta_x,zeta_y,zeta_z,zeta_a_z,zeta_a_y,zeta_a_x";
 
-/// One 6-D step of `states.csv`: pose, commanded pose, wrench, ζ (6 each).
-pub type StateRow = [[f64; 6]; 4];
+/// One 6-D step of `states.csv` (frames and units: [`STATE_COLUMNS`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StateRow {
+    pub pose: [f64; 6],
+    pub commanded: [f64; 6],
+    /// Zeros where the adapter measured none.
+    pub wrench: [f64; 6],
+    pub zeta: [f64; 6],
+}
+
+impl StateRow {
+    fn blocks(&self) -> [&[f64; 6]; 4] {
+        [&self.pose, &self.commanded, &self.wrench, &self.zeta]
+    }
+}
 
 /// Every 6-D step (pose, commanded pose, wrench, ζ) of the episodes it was told to keep: what
 /// an insertion run did along the axis, in the angles and with its actions, which
@@ -295,7 +308,12 @@ impl StateTrajectories {
             return;
         }
         let six = |v: &[f64]| -> [f64; 6] { std::array::from_fn(|i| v[i]) };
-        let row = [six(&s.pose), six(&s.commanded_pose), s.wrench.unwrap_or([0.0; 6]), six(&s.zeta)];
+        let row = StateRow {
+            pose: six(&s.pose),
+            commanded: six(&s.commanded_pose),
+            wrench: s.wrench.unwrap_or([0.0; 6]),
+            zeta: six(&s.zeta),
+        };
         self.steps.entry(s.episode_id).or_default().push((s.step, row));
     }
 
@@ -313,7 +331,7 @@ impl StateTrajectories {
             steps.sort_by_key(|p| p.0);
             for (step, row) in steps {
                 write!(out, "{e},{step}")?;
-                for v in row.iter().flatten() {
+                for v in row.blocks().into_iter().flatten() {
                     write!(out, ",{v}")?;
                 }
                 writeln!(out)?;
@@ -338,7 +356,8 @@ impl StateTrajectories {
             if !t.keep.contains(&e) {
                 t.keep.push(e);
             }
-            let row: StateRow = std::array::from_fn(|k| std::array::from_fn(|j| f[2 + 6 * k + j]));
+            let block = |k: usize| -> [f64; 6] { std::array::from_fn(|j| f[2 + 6 * k + j]) };
+            let row = StateRow { pose: block(0), commanded: block(1), wrench: block(2), zeta: block(3) };
             t.steps.entry(e).or_default().push((f[1] as u32, row));
         }
         Ok(t)
@@ -513,11 +532,11 @@ mod tests {
         assert_eq!(back.keep, vec![3]);
         let steps = &back.steps[&3];
         assert_eq!(steps.iter().map(|p| p.0).collect::<Vec<_>>(), vec![1, 2]);
-        assert_eq!(steps[0].1[2], [0.0; 6], "a missing wrench is zeros");
-        assert_eq!(steps[1].1[2], [1.0, 2.0, 3.0, 0.1, 0.2, 0.3]);
-        assert_eq!(steps[1].1[0][5], 0.001 * 5.0 + 2.0);
-        assert_eq!(steps[1].1[3], std::array::from_fn::<f64, 6, _>(|i| 0.1 * i as f64 - 0.25));
-        assert_eq!(steps[1].1[1][1], -0.5);
+        assert_eq!(steps[0].1.wrench, [0.0; 6], "a missing wrench is zeros");
+        assert_eq!(steps[1].1.wrench, [1.0, 2.0, 3.0, 0.1, 0.2, 0.3]);
+        assert_eq!(steps[1].1.pose[5], 0.001 * 5.0 + 2.0);
+        assert_eq!(steps[1].1.zeta, std::array::from_fn::<f64, 6, _>(|i| 0.1 * i as f64 - 0.25));
+        assert_eq!(steps[1].1.commanded[1], -0.5);
         std::fs::write(&path, format!("{STATE_COLUMNS}\n3,1,0.5\n")).unwrap();
         let err = format!("{:#}", StateTrajectories::read(&path).unwrap_err());
         assert!(err.contains("line 2") && err.contains("26 columns"), "{err}");

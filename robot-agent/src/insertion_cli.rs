@@ -75,7 +75,7 @@ impl ActionSource {
         let steps = states.steps.get(&episode).with_context(|| {
             format!("{}: no episode {episode} (it has {:?})", path.display(), states.keep)
         })?;
-        Ok(Self::Replay(steps.iter().map(|(n, row)| (*n, row[3])).collect()))
+        Ok(Self::Replay(steps.iter().map(|(n, row)| (*n, row.zeta)).collect()))
     }
 
     fn at(&mut self, n: usize) -> [f64; 6] {
@@ -164,7 +164,7 @@ pub enum InsertionCommand {
         repeats: usize,
         /// One estimate error in the true port's frame, mm (x, y across the port, z along its
         /// axis, outward positive), instead of `--offsets-mm` along `--axis`.
-        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, conflicts_with_all = ["offsets_mm", "axis"])]
         estimate_error_mm: Option<Vec<f64>>,
         /// Play the ζ a run recorded in this `states.csv` (the episode `--replay-episode`) step by
         /// step instead of ζ ≡ 0: a recorded episode through the simulator again.

@@ -551,6 +551,7 @@ fn the_check_plays_eu_kgrls_primitive_with_fixed_random_and_traced_actions() {
         (vec!["--zeta-from", "200"], "--zeta-from needs --random-zeta or --zeta"),
         (vec!["--sigma-e", "1e-7,1e-7,1e-7,1e-6,1e-6,1e-6"], "--sigma-e needs --method eu-kgrl"),
         (vec!["--estimate-error-mm=1,2"], "--estimate-error-mm needs 3 finite numbers"),
+        (vec!["--estimate-error-mm=0,0,1", "--offsets-mm", "1"], "cannot be used with"),
         (vec!["--random-zeta", "--zeta-mask", "1,1,2,1,1,1"], "--zeta-mask needs 6 flags of 0 or 1"),
         (vec!["--replay", "/nonexistent/states.csv", "--replay-episode", "0"], "/nonexistent/states.csv"),
     ] {
