@@ -78,24 +78,56 @@ pub struct InsertionStudySpec {
     /// Record every run for the Rerun viewer (`<run>/recording.rrd`, the port drawn from
     /// [`INSERTION_SCENE_FILE`]).
     pub rerun_recording: bool,
+    /// Every run's `trajectories.csv` and `states.csv` keep its first and last this many
+    /// episodes.
+    pub trajectory_episodes: u64,
     /// `robot-agent run` flags every run's agent gets before its own (the primitive's
-    /// hyperparameters: [`primitive_agent_args`]).
+    /// hyperparameters and the task's settings: [`insertion_agent_args`]).
     pub agent_args: Vec<String>,
 }
 
-/// The agent flags for the insertion primitive's λ, β and GMM covariance floor (`None`: the
-/// agent's default); a value that is not a positive finite number is an error naming its flag.
-pub fn primitive_agent_args(
-    lambda: Option<f64>,
-    beta: Option<f64>,
-    reg_covar: Option<f64>,
-) -> anyhow::Result<Vec<String>> {
+/// The insertion task's settings a study gives every run's agent (`None`: the agent's default).
+#[derive(Debug, Clone, Default)]
+pub struct InsertionAgentSettings {
+    /// The primitive's KMP regulariser λ, null-space gain β and GMM covariance floor (m²).
+    pub lambda: Option<f64>,
+    pub beta: Option<f64>,
+    pub reg_covar: Option<f64>,
+    /// The task's success depth (mm), observation scaling (`linear`, `coarse` or `log`) and
+    /// force-cost weight.
+    pub success_depth_mm: Option<f64>,
+    pub observation: Option<String>,
+    pub force_weight: Option<f64>,
+}
+
+/// The `robot-agent run` flags for `settings`; a number out of range (λ, β, the floor and the
+/// depth positive, the weight non-negative, all finite) or a scaling other than `linear`,
+/// `coarse` and `log` is an error naming its flag.
+pub fn insertion_agent_args(settings: &InsertionAgentSettings) -> anyhow::Result<Vec<String>> {
+    let InsertionAgentSettings { lambda, beta, reg_covar, success_depth_mm, observation, force_weight } =
+        settings.clone();
     let mut args = Vec::new();
-    for (flag, v) in [("--lambda", lambda), ("--beta", beta), ("--reg-covar", reg_covar)] {
+    for (flag, v) in [
+        ("--lambda", lambda),
+        ("--beta", beta),
+        ("--reg-covar", reg_covar),
+        ("--success-depth-mm", success_depth_mm),
+    ] {
         if let Some(v) = v {
             ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, got {v}");
             args.push(format!("{flag}={v:e}"));
         }
+    }
+    if let Some(w) = force_weight {
+        ensure!(w.is_finite() && w >= 0.0, "--force-weight must be a non-negative number, got {w}");
+        args.push(format!("--force-weight={w:e}"));
+    }
+    if let Some(o) = observation {
+        ensure!(
+            matches!(o.as_str(), "linear" | "coarse" | "log"),
+            "--observation must be linear, coarse or log, got {o:?}"
+        );
+        args.push(format!("--observation={o}"));
     }
     Ok(args)
 }
@@ -237,7 +269,7 @@ pub fn run_insertion_study(
             prefix: format!("kgrl/insertion/{method}{tag}/s{seed}"),
             learner_settings: Some(settings_file.clone()),
             learner_threads: spec.learner_threads,
-            trajectory_episodes: 5,
+            trajectory_episodes: spec.trajectory_episodes,
             learner_start_timeout: Duration::from_secs(120),
             rerun_scene: rerun_scene.clone(),
             mcap_log: spec.mcap_log,

@@ -358,6 +358,23 @@ struct InsertionArgs {
     /// The primitive's GMM covariance floor for every run, m² (default 1e-5).
     #[arg(long)]
     reg_covar: Option<f64>,
+    /// The task's success depth for every run, mm (`robot-agent run --success-depth-mm`;
+    /// default 0.5).
+    #[arg(long)]
+    success_depth_mm: Option<f64>,
+    /// The task's observation units of position and force for every run, `linear`, `coarse` or
+    /// `log` (`robot-agent run --observation`; default linear).
+    #[arg(long, value_parser = ["linear", "coarse", "log"])]
+    observation: Option<String>,
+    /// The force cost's weight for every run (`robot-agent run --force-weight`; default the
+    /// thesis's 0.01; another value studies the reward, not the thesis).
+    #[arg(long)]
+    force_weight: Option<f64>,
+    /// Every run's `trajectories.csv` and `states.csv` keep its first and last this many
+    /// episodes (every step of each; `--trajectory-episodes` at least half of `--episodes`
+    /// keeps them all).
+    #[arg(long, default_value_t = 5)]
+    trajectory_episodes: u64,
     #[arg(long)]
     bin_dir: Option<PathBuf>,
 }
@@ -528,6 +545,7 @@ fn study(
             command: command_line(),
             mcap_log: options.mcap,
             rerun_recording: options.rerun,
+            trajectory_episodes: 5,
             agent_args: vec![],
         };
         let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
@@ -668,10 +686,16 @@ fn main() -> anyhow::Result<()> {
                 command: command_line(),
                 mcap_log: a.mcap,
                 rerun_recording: a.recording,
-                agent_args: kgrl_deploy::insertion_study::primitive_agent_args(
-                    a.lambda,
-                    a.beta,
-                    a.reg_covar,
+                trajectory_episodes: a.trajectory_episodes,
+                agent_args: kgrl_deploy::insertion_study::insertion_agent_args(
+                    &kgrl_deploy::insertion_study::InsertionAgentSettings {
+                        lambda: a.lambda,
+                        beta: a.beta,
+                        reg_covar: a.reg_covar,
+                        success_depth_mm: a.success_depth_mm,
+                        observation: a.observation,
+                        force_weight: a.force_weight,
+                    },
                 )?,
             };
             let bins = Binaries::locate(a.bin_dir.as_deref())?;

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use clap::builder::TypedValueParser as _;
 use clap::Subcommand;
 use rand::SeedableRng;
 
@@ -12,7 +13,7 @@ use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
 use kgrl_robot_agent::insertion::task::{
     thesis_target, EstimateSchedule, InsertionRules, InsertionTask, R1_OFFSETS_MM,
 };
-use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
+use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim, ObservationScaling};
 use kgrl_robot_agent::primitives::Method;
 use kgrl_robot_agent::task::Task;
 
@@ -52,6 +53,52 @@ impl PrimitiveOverrides {
             }
         }
         Ok(())
+    }
+}
+
+/// The insertion task's settings the thesis does not give (method.md §15.9: the success
+/// threshold; §14.2: the observation's units) or that study its reward; unset flags keep
+/// [`InsertionRules::default`].
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct RuleOverrides {
+    /// `insertion`: success needs the plug's tip within this distance of the true seat along the
+    /// port's axis, mm (default 0.5).
+    #[arg(long)]
+    pub success_depth_mm: Option<f64>,
+    /// `insertion`: the observation's position and force units: `linear` (cm, 10 N), `coarse`
+    /// (10 cm, 10 N: the pose tells the phase, not the millimetre; README "R2, measured") or
+    /// `log` (`sign · ln(1 + |v| / v₀)` with 1 mm and 1 N).
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ObservationScaling::NAMES)
+        .map(|s| s.parse::<ObservationScaling>().expect("a listed name")))]
+    pub observation: Option<ObservationScaling>,
+    /// `insertion`: the force cost's weight `w` in `r_f = −w fᵀf` (default the thesis's 0.01;
+    /// another value studies the reward, not the thesis).
+    #[arg(long)]
+    pub force_weight: Option<f64>,
+}
+
+impl RuleOverrides {
+    /// The task's rules with the given values; a depth that is not a positive finite number up to
+    /// the seated depth, or a weight that is not a non-negative finite number, is an error that
+    /// names its flag.
+    pub fn rules(&self) -> anyhow::Result<InsertionRules> {
+        let mut rules = InsertionRules::default();
+        if let Some(mm) = self.success_depth_mm {
+            anyhow::ensure!(
+                mm.is_finite() && mm > 0.0 && mm <= 12.0,
+                "--success-depth-mm must be a positive number of at most the 12 mm seated depth, got {mm}"
+            );
+            rules.success_depth = mm * 1e-3;
+        }
+        if let Some(w) = self.force_weight {
+            anyhow::ensure!(
+                w.is_finite() && w >= 0.0,
+                "--force-weight must be a non-negative number, got {w}"
+            );
+            rules.force_weight = w;
+        }
+        rules.observation = self.observation.unwrap_or_default();
+        Ok(rules)
     }
 }
 
@@ -179,6 +226,8 @@ pub enum InsertionCommand {
         trace: bool,
         #[command(flatten)]
         primitive: PrimitiveOverrides,
+        #[command(flatten)]
+        rules: RuleOverrides,
     },
 }
 
@@ -242,6 +291,7 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
             replay_episode,
             trace,
             primitive,
+            rules,
         } => {
             let i = match axis.as_str() {
                 "x" => 0,
@@ -316,13 +366,9 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 labels = vec![format!("{:.2}/{:.2}/{:.2}", e[0], e[1], e[2]); repeats];
             }
             let sim = InsertionSim::new(InsertionParams::default(), 0).map_err(anyhow::Error::msg)?;
-            let mut task = InsertionTask::new(
-                sim,
-                InsertionRules::default(),
-                thesis_target(),
-                EstimateSchedule::Cycle(offsets),
-            )
-            .map_err(anyhow::Error::msg)?;
+            let mut task =
+                InsertionTask::new(sim, rules.rules()?, thesis_target(), EstimateSchedule::Cycle(offsets))
+                    .map_err(anyhow::Error::msg)?;
             println!("offset_mm  success  steps  force_cost  peak_force_n  final_depth_mm  final_x_mm  final_y_mm  collision");
             for (k, d) in labels.iter().enumerate() {
                 prim.reset();
@@ -564,7 +610,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let method = kgrl_robot_agent::resim::primitive_method(args.method);
     let primitive = build(method, &params, params.reference()?)
         .context("building the insertion primitive (is Σ_E positive definite?)")?;
-    let rules = InsertionRules::default();
+    let rules = args.rules.rules()?;
     let demos = params.demo_set();
     let gmm = params.fit(&demos)?;
     let summary = kgrl_robot_agent::summary::primitive_summary(
@@ -577,6 +623,8 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         params.t_s,
     )?;
     let sim = InsertionSim::new(sim_params, args.seed).map_err(anyhow::Error::msg)?;
+    let (success_depth_mm, observation, force_weight) =
+        (rules.success_depth * 1e3, rules.observation, rules.force_weight);
     let mut task = InsertionTask::new(sim, rules, truth, schedule).map_err(anyhow::Error::msg)?;
     task.set_estimate_correction(correction);
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
@@ -586,7 +634,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let mut link_cfg = crate::link_config(args, &keys, status_every, summary);
     link_cfg.also_rejected = estimates.as_ref().map(TargetEstimates::rejected);
     tracing::info!(
-        "insertion: {:?}, t_s = {}, C_mod = {}, λ = {}, β = {}, GMM reg_covar = {:e}, {} Hz agent / {} Hz controller",
+        "insertion: {:?}, t_s = {}, C_mod = {}, λ = {}, β = {}, GMM reg_covar = {:e}, {} Hz agent / {} Hz controller, success within {:.3} mm of the seat, {:?} observation, force weight {}",
         args.method,
         params.t_s,
         params.c_mod,
@@ -594,7 +642,10 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         params.beta,
         params.gmm_reg_covar,
         sim_params.agent_hz,
-        sim_params.control_hz
+        sim_params.control_hz,
+        success_depth_mm,
+        observation,
+        force_weight
     );
     let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
     let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;

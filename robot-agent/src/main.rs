@@ -474,6 +474,8 @@ struct RunArgs {
     c_mod: Option<f64>,
     #[command(flatten)]
     primitive: insertion_cli::PrimitiveOverrides,
+    #[command(flatten)]
+    rules: insertion_cli::RuleOverrides,
     /// kgrl | eu-kgrl | eu-kgrl-corrected | residual | residual-constrained
     #[arg(long, default_value = "eu-kgrl")]
     method: kgrl_protocol::Method,
@@ -547,6 +549,12 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         !args.primitive.any(),
         "--lambda, --beta and --reg-covar are for the insertion's primitive (--adapter insertion)"
+    );
+    anyhow::ensure!(
+        args.rules.success_depth_mm.is_none()
+            && args.rules.observation.is_none()
+            && args.rules.force_weight.is_none(),
+        "--success-depth-mm, --observation and --force-weight are for the insertion (--adapter insertion)"
     );
     anyhow::ensure!(
         !args.align_estimates && args.estimates_from.is_none(),

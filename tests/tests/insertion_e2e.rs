@@ -451,6 +451,14 @@ fn the_primitives_hyperparameters_are_flags_and_reach_every_run() {
     for (args, named) in [
         (vec!["insertion", "bound", "--reg-covar", "0"], "--reg-covar must be a positive number"),
         (vec!["insertion", "check", "--beta=-1"], "--beta must be a positive number"),
+        (
+            vec!["insertion", "check", "--success-depth-mm", "13"],
+            "--success-depth-mm must be a positive number",
+        ),
+        (
+            vec!["run", "--adapter", "sim2d", "--success-depth-mm", "0.2", "--episodes", "1"],
+            "--success-depth-mm, --observation and --force-weight are for the insertion",
+        ),
         (vec!["run", "--adapter", "insertion", "--lambda", "NaN", "--episodes", "1"], "--lambda must be"),
         (
             vec!["run", "--adapter", "sim2d", "--lambda", "10", "--episodes", "1"],
@@ -483,6 +491,75 @@ fn the_primitives_hyperparameters_are_flags_and_reach_every_run() {
     );
     let log = std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap();
     assert!(log.contains("λ = 0.2, β = 1, GMM reg_covar = 2e-5"), "{log}");
+}
+
+/// The task's settings the thesis leaves open are flags of the check, the agent and a study:
+/// with the re-chosen primitive the null trajectory ends a few tenths of a millimetre short of an
+/// estimate 0.4 mm outward, which seats within 0.5 mm and not within 0.3 mm; a study's agents
+/// say which depth, observation units and force weight they use; bad values are named.
+#[test]
+fn the_tasks_settings_are_flags_and_reach_every_run() {
+    let base = ["--lambda", "1e4", "--beta", "150", "--reg-covar", "1e-8", "--estimate-error-mm=0,0,0.4"];
+    let at = |mm: &str| check(&[&base[..], &["--success-depth-mm", mm]].concat());
+    let loose = at("0.5");
+    assert_eq!((loose[0][1].as_str(), loose[0][8].as_str()), ("true", "false"), "{loose:?}");
+    let tight = at("0.3");
+    assert_eq!((tight[0][1].as_str(), tight[0][2].as_str()), ("false", "400"), "{tight:?}");
+    let depth: f64 = tight[0][5].parse().unwrap();
+    assert!(depth > 0.3 && depth < 0.5, "the plug stops between the two depths: {depth} mm");
+
+    for (args, named) in [
+        (vec!["--success-depth-mm=0"], "--success-depth-mm must be a positive number"),
+        (vec!["--force-weight=-1"], "--force-weight must be a non-negative number"),
+        (vec!["--observation", "cm"], "invalid value 'cm' for '--observation"),
+    ] {
+        let out = Command::new(bin("kgrl"))
+            .args(["experiment", "insertion", "--seeds", "1", "--episodes", "1"])
+            .args(&args)
+            .arg("--out")
+            .arg(tempfile::tempdir().unwrap().path())
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(named), "{args:?}: {err}");
+    }
+    for (args, named) in [
+        (vec!["--force-weight=NaN"], "--force-weight must be a non-negative number"),
+        (vec!["--observation", "cm"], "invalid value 'cm' for '--observation"),
+    ] {
+        let out = Command::new(bin("robot-agent")).args(["insertion", "check"]).args(&args).output().unwrap();
+        assert!(!out.status.success(), "{args:?} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(named), "{args:?}: {err}");
+    }
+
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = small_settings(tmp.path());
+    let out = tmp.path().join("r1");
+    run_study(
+        &out,
+        &settings,
+        &[
+            "--study",
+            "r1",
+            "--methods",
+            "kgrl",
+            "--episodes",
+            "1",
+            "--success-depth-mm",
+            "0.2",
+            "--observation",
+            "coarse",
+            "--force-weight",
+            "0.02",
+        ],
+    );
+    let log = std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap();
+    assert!(
+        log.contains("success within 0.200 mm of the seat, Coarse observation, force weight 0.02"),
+        "{log}"
+    );
 }
 
 /// `robot-agent insertion check` with its arguments; stdout's result lines (after the header),

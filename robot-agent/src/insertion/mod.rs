@@ -24,4 +24,4 @@ pub mod task;
 
 pub use contact::{ContactParams, PlugContact, PortGeometry};
 pub use sim::{ImpedanceParams, InsertionParams, InsertionSim};
-pub use task::{EstimateSchedule, InsertionRules, InsertionTask};
+pub use task::{EstimateSchedule, InsertionRules, InsertionTask, ObservationScaling};

@@ -11,9 +11,9 @@
 //! | entries | what | unit |
 //! |---|---|---|
 //! | 0 | time step `t / horizon` | – |
-//! | 1..4 | tip position in `T̃` | cm |
+//! | 1..4 | tip position in `T̃` | cm (10 cm or log-scaled: [`ObservationScaling`]) |
 //! | 4..7 | Euler angles `a_z a_y a_x` in `T̃` | 0.1 rad |
-//! | 7..10 | measured force (tool frame) | 10 N |
+//! | 7..10 | measured force (tool frame) | 10 N (or log-scaled) |
 //! | 10..13 | measured torque (tool frame) | 0.1 N·m |
 //! | 13..19 | previous action `ζ̃_{t−1}` (`ζ̃_0 = 0`) | – |
 //!
@@ -71,6 +71,58 @@ pub fn covariance_in_target(target: &Isometry3<f64>, sigma: &[f64; 36]) -> [f64;
     out
 }
 
+/// How the observation scales the tip's position and the measured force (the thesis does not
+/// give units; the angles, torques, time and previous action are scaled the same either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ObservationScaling {
+    /// Position in cm, force in 10 N (the module table): one scale from the approach (10 cm) to
+    /// the seat, so a millimetre near the seat is 0.1.
+    #[default]
+    Linear,
+    /// `sign(v) · ln(1 + |v| / v₀)` per entry with `v₀` = 1 mm and 1 N: a millimetre is 0.69 and
+    /// 0.1 mm is 0.095 near the seat, while 10 cm is 4.6 far from it; 0.3 N of wall contact is
+    /// 0.26 and the 40 N collision limit 3.7.
+    Log,
+    /// Position in 10 cm (a millimetre is 0.01), force in 10 N: the pose tells the phase of the
+    /// motion, not where within a millimetre the plug is.
+    Coarse,
+}
+
+impl ObservationScaling {
+    /// The names `FromStr` takes (`robot-agent run --observation`).
+    pub const NAMES: [&'static str; 3] = ["linear", "coarse", "log"];
+
+    /// A position entry (m) in observation units.
+    fn position(self, v: f64) -> f64 {
+        match self {
+            Self::Linear => v * 100.0,
+            Self::Log => v.signum() * (v.abs() / 1e-3).ln_1p(),
+            Self::Coarse => v * 10.0,
+        }
+    }
+
+    /// A force entry (N) in observation units.
+    fn force(self, v: f64) -> f64 {
+        match self {
+            Self::Linear | Self::Coarse => v / 10.0,
+            Self::Log => v.signum() * v.abs().ln_1p(),
+        }
+    }
+}
+
+impl std::str::FromStr for ObservationScaling {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "linear" => Ok(Self::Linear),
+            "coarse" => Ok(Self::Coarse),
+            "log" => Ok(Self::Log),
+            other => Err(format!("observation scaling {other:?}: expected one of {:?}", Self::NAMES)),
+        }
+    }
+}
+
 /// The task's constants (thesis values as defaults).
 #[derive(Debug, Clone, PartialEq)]
 pub struct InsertionRules {
@@ -84,6 +136,8 @@ pub struct InsertionRules {
     pub success_depth: f64,
     /// … and `|x|, |y|` at most this (m).
     pub success_lateral: f64,
+    /// The observation's scaling of position and force.
+    pub observation: ObservationScaling,
 }
 
 impl Default for InsertionRules {
@@ -96,6 +150,7 @@ impl Default for InsertionRules {
             collision_reward: -50.0,
             success_depth: 0.5e-3,
             success_lateral: 1e-3,
+            observation: ObservationScaling::Linear,
         }
     }
 }
@@ -234,10 +289,11 @@ impl<A: HardwareAdapter> Task for InsertionTask<A> {
         let p = self.pose_in_estimate();
         let w = &self.state.wrench;
         obs[0] = (self.step as f64 / self.rules.horizon as f64) as f32;
+        let scale = self.rules.observation;
         for i in 0..3 {
-            obs[1 + i] = (p[i] * 100.0) as f32;
+            obs[1 + i] = scale.position(p[i]) as f32;
             obs[4 + i] = (p[3 + i] * 10.0) as f32;
-            obs[7 + i] = (w[i] / 10.0) as f32;
+            obs[7 + i] = scale.force(w[i]) as f32;
             obs[10 + i] = (w[3 + i] * 10.0) as f32;
         }
         obs[13..19].copy_from_slice(&self.prev_action);
@@ -353,6 +409,43 @@ mod tests {
         t.observe(&mut obs).unwrap();
         assert!((obs[0] - 1.0 / 400.0).abs() < 1e-7);
         assert_eq!(&obs[13..19], &[0.5, 0.0, 0.0, 0.0, 0.0, -0.5]);
+    }
+
+    #[test]
+    fn the_observation_scalings_resolve_the_seat_finely_log_or_coarsely_and_keep_the_rest() {
+        let log = ObservationScaling::Log;
+        assert!((log.position(1e-3) - 2f64.ln()).abs() < 1e-12);
+        assert!((log.position(-1e-3) + 2f64.ln()).abs() < 1e-12, "odd in the position");
+        assert_eq!(log.position(0.0), 0.0);
+        assert!((log.position(0.1) - 101f64.ln()).abs() < 1e-12, "10 cm away: {}", log.position(0.1));
+        assert!((log.force(-40.0) + 41f64.ln()).abs() < 1e-12);
+        // Monotone; near the seat steeper than the linear scaling (cm).
+        let mut last = f64::NEG_INFINITY;
+        for k in -200..=200 {
+            let v = k as f64 * 0.5e-3;
+            assert!(log.position(v) > last);
+            last = log.position(v);
+        }
+        let (lin, coarse) = (ObservationScaling::Linear, ObservationScaling::Coarse);
+        assert_eq!((lin.position(0.05), lin.force(20.0)), (5.0, 2.0));
+        assert_eq!((coarse.position(0.05), coarse.force(20.0)), (0.5, 2.0), "a tenth of linear, same force");
+        assert!(log.position(1e-4) > 9.0 * lin.position(1e-4));
+
+        // Through the task: the 5 cm of the test above are ln(51), the angles unchanged.
+        let mut t = task(vec![[0.002, 0.0, 0.0]]);
+        t.rules.observation = log;
+        let start = [0.0, 0.0, 0.05, 0.0, 0.0, 0.1];
+        t.begin_episode(0, &start).unwrap();
+        let mut obs = [0f32; 19];
+        t.observe(&mut obs).unwrap();
+        assert!((obs[3] as f64 - 51f64.ln()).abs() < 1e-4, "{obs:?}");
+        assert!((obs[6] - 1.0).abs() < 1e-4, "a_x = 0.1 rad stays 1.0: {obs:?}");
+
+        for name in ObservationScaling::NAMES {
+            assert!(name.parse::<ObservationScaling>().is_ok());
+        }
+        let err = "cm".parse::<ObservationScaling>().unwrap_err();
+        assert!(err.contains("\"cm\"") && err.contains("coarse"), "{err}");
     }
 
     #[test]
