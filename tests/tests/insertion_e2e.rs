@@ -53,6 +53,33 @@ fn run_r1(out: &Path, settings: &Path, methods: &str) {
     run_study(out, settings, &["--study", "r1", "--methods", methods, "--episodes", "5"]);
 }
 
+/// The binary `name` with `args` must fail and name `named` on stderr.
+fn fails_naming(name: &str, args: &[&str], named: &str) {
+    let out = Command::new(bin(name)).args(args).output().unwrap();
+    assert!(!out.status.success(), "{name} {args:?} was accepted");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(named), "{name} {args:?}: {err}");
+}
+
+/// `kgrl experiment insertion` (one seed, one episode, into a scratch folder) with `args` must
+/// fail and name `named`.
+fn study_fails_naming(args: &[&str], named: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let base = ["experiment", "insertion", "--seeds", "1", "--episodes", "1", "--out", out];
+    fails_naming("kgrl", &[&base[..], args].concat(), named);
+}
+
+/// The agent's log of one KGRL episode of R1 run as a study with `extra` flags.
+fn r1_agent_log(extra: &[&str]) -> String {
+    let tmp = tempfile::tempdir().unwrap();
+    let settings = small_settings(tmp.path());
+    let out = tmp.path().join("r1");
+    let base = ["--study", "r1", "--methods", "kgrl", "--episodes", "1"];
+    run_study(&out, &settings, &[&base[..], extra].concat());
+    std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap()
+}
+
 #[test]
 fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
     let tmp = tempfile::tempdir().unwrap();
@@ -148,45 +175,16 @@ fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
 
 #[test]
 fn bad_insertion_flags_are_named() {
-    let out = Command::new(bin("robot-agent"))
-        .args(["run", "--adapter", "insertion", "--sigma-e", "1e-3,1e-4", "--episodes", "1"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("6 numbers (a diagonal) or 36"), "{err}");
-    let out = Command::new(bin("robot-agent"))
-        .args([
-            "run",
-            "--adapter",
-            "insertion",
-            "--sigma-e",
-            "1e-3,1e-4,-1e-4,1e-6,1e-6,1e-6",
-            "--episodes",
-            "1",
-        ])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not positive definite"));
-    let out = Command::new(bin("robot-agent"))
-        .args(["run", "--adapter", "insertion", "--method", "residual", "--episodes", "1"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("kgrl, eu-kgrl or eu-kgrl-corrected"));
-    let out = Command::new(bin("kgrl"))
-        .args(["experiment", "insertion", "--offsets-mm", "0,25", "--seeds", "1", "--episodes", "1"])
-        .arg("--out")
-        .arg(tempfile::tempdir().unwrap().path())
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("±20 mm"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let run =
+        |extra: &[&'static str]| [&["run", "--adapter", "insertion", "--episodes", "1"][..], extra].concat();
+    fails_naming("robot-agent", &run(&["--sigma-e", "1e-3,1e-4"]), "6 numbers (a diagonal) or 36");
+    fails_naming(
+        "robot-agent",
+        &run(&["--sigma-e", "1e-3,1e-4,-1e-4,1e-6,1e-6,1e-6"]),
+        "not positive definite",
     );
+    fails_naming("robot-agent", &run(&["--method", "residual"]), "kgrl, eu-kgrl or eu-kgrl-corrected");
+    study_fails_naming(&["--offsets-mm", "0,25"], "±20 mm");
 }
 
 /// R2 through the real processes: a `vision` host renders the port's housing through the
@@ -465,31 +463,12 @@ fn the_primitives_hyperparameters_are_flags_and_reach_every_run() {
             "are for the insertion's primitive",
         ),
     ] {
-        let out = Command::new(bin("robot-agent")).args(&args).output().unwrap();
-        assert!(!out.status.success(), "{args:?} was accepted");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(named), "{args:?}: {err}");
+        fails_naming("robot-agent", &args, named);
     }
-    let out = Command::new(bin("kgrl"))
-        .args(["experiment", "insertion", "--reg-covar=-1e-5", "--seeds", "1", "--episodes", "1"])
-        .arg("--out")
-        .arg(tempfile::tempdir().unwrap().path())
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--reg-covar must be a positive number"), "{err}");
+    study_fails_naming(&["--reg-covar=-1e-5"], "--reg-covar must be a positive number");
 
     // One KGRL episode of R1 with other values: its agent says it built the primitive with them.
-    let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
-    let out = tmp.path().join("r1");
-    run_study(
-        &out,
-        &settings,
-        &["--study", "r1", "--methods", "kgrl", "--episodes", "1", "--lambda", "0.2", "--reg-covar", "2e-5"],
-    );
-    let log = std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap();
+    let log = r1_agent_log(&["--lambda", "0.2", "--reg-covar", "2e-5"]);
     assert!(log.contains("λ = 0.2, β = 1, GMM reg_covar = 2e-5"), "{log}");
 }
 
@@ -508,54 +487,23 @@ fn the_tasks_settings_are_flags_and_reach_every_run() {
     let depth: f64 = tight[0][5].parse().unwrap();
     assert!(depth > 0.3 && depth < 0.5, "the plug stops between the two depths: {depth} mm");
 
-    for (args, named) in [
-        (vec!["--success-depth-mm=0"], "--success-depth-mm must be a positive number"),
-        (vec!["--force-weight=-1"], "--force-weight must be a non-negative number"),
-        (vec!["--observation", "cm"], "invalid value 'cm' for '--observation"),
-    ] {
-        let out = Command::new(bin("kgrl"))
-            .args(["experiment", "insertion", "--seeds", "1", "--episodes", "1"])
-            .args(&args)
-            .arg("--out")
-            .arg(tempfile::tempdir().unwrap().path())
-            .output()
-            .unwrap();
-        assert!(!out.status.success(), "{args:?} was accepted");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(named), "{args:?}: {err}");
-    }
-    for (args, named) in [
-        (vec!["--force-weight=NaN"], "--force-weight must be a non-negative number"),
-        (vec!["--observation", "cm"], "invalid value 'cm' for '--observation"),
-    ] {
-        let out = Command::new(bin("robot-agent")).args(["insertion", "check"]).args(&args).output().unwrap();
-        assert!(!out.status.success(), "{args:?} was accepted");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(named), "{args:?}: {err}");
-    }
-
-    let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
-    let out = tmp.path().join("r1");
-    run_study(
-        &out,
-        &settings,
-        &[
-            "--study",
-            "r1",
-            "--methods",
-            "kgrl",
-            "--episodes",
-            "1",
-            "--success-depth-mm",
-            "0.2",
-            "--observation",
-            "coarse",
-            "--force-weight",
-            "0.02",
-        ],
+    study_fails_naming(&["--success-depth-mm=0"], "--success-depth-mm must be a positive number");
+    study_fails_naming(&["--force-weight=-1"], "--force-weight must be a non-negative number");
+    study_fails_naming(&["--observation", "cm"], "invalid value 'cm' for '--observation");
+    let check_args = |extra: &[&'static str]| [&["insertion", "check"][..], extra].concat();
+    fails_naming(
+        "robot-agent",
+        &check_args(&["--force-weight=NaN"]),
+        "--force-weight must be a non-negative number",
     );
-    let log = std::fs::read_to_string(out.join("kgrl/seed-0/agent-a0.log")).unwrap();
+    fails_naming(
+        "robot-agent",
+        &check_args(&["--observation", "cm"]),
+        "invalid value 'cm' for '--observation",
+    );
+
+    let log =
+        r1_agent_log(&["--success-depth-mm", "0.2", "--observation", "coarse", "--force-weight", "0.02"]);
     assert!(
         log.contains("success within 0.200 mm of the seat, Coarse observation, force weight 0.02"),
         "{log}"
