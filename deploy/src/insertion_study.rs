@@ -105,7 +105,7 @@ pub struct InsertionAgentSettings {
 /// `coarse` and `log` is an error naming its flag.
 pub fn insertion_agent_args(settings: &InsertionAgentSettings) -> anyhow::Result<Vec<String>> {
     let InsertionAgentSettings { lambda, beta, reg_covar, success_depth_mm, observation, force_weight } =
-        settings.clone();
+        settings;
     let mut args = Vec::new();
     for (flag, v) in [
         ("--lambda", lambda),
@@ -113,12 +113,12 @@ pub fn insertion_agent_args(settings: &InsertionAgentSettings) -> anyhow::Result
         ("--reg-covar", reg_covar),
         ("--success-depth-mm", success_depth_mm),
     ] {
-        if let Some(v) = v {
+        if let Some(v) = *v {
             ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, got {v}");
             args.push(format!("{flag}={v:e}"));
         }
     }
-    if let Some(w) = force_weight {
+    if let Some(w) = *force_weight {
         ensure!(w.is_finite() && w >= 0.0, "--force-weight must be a non-negative number, got {w}");
         args.push(format!("--force-weight={w:e}"));
     }

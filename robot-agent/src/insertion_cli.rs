@@ -97,7 +97,9 @@ impl RuleOverrides {
             );
             rules.force_weight = w;
         }
-        rules.observation = self.observation.unwrap_or_default();
+        if let Some(o) = self.observation {
+            rules.observation = o;
+        }
         Ok(rules)
     }
 }
