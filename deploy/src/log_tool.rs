@@ -1147,6 +1147,8 @@ mod tests {
             rejected_weights: 0,
             rejected_messages: 0,
             fault: None,
+            link_errors: 0,
+            last_link_error: None,
         });
         encode(&Envelope::new(Header::new(agent, seq), body)).unwrap()
     }
@@ -1171,6 +1173,7 @@ mod tests {
             update_to_data: 1.0,
             policy_version: 0,
             updates_per_s: 0.0,
+            fault: None,
         };
         encode(&Envelope::new(Header::new("learner", seq), Body::LearnerMetrics(m))).unwrap()
     }

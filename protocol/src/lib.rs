@@ -32,6 +32,7 @@
 //! ```
 
 pub mod keys;
+pub mod limits;
 pub mod messages;
 pub mod validate;
 mod wire;
@@ -39,7 +40,10 @@ mod wire;
 pub use keys::{KeyError, KeySpace};
 pub use messages::*;
 pub use validate::{check_covariance, Validate, ValidationError, COVARIANCE_TOLERANCE, QUATERNION_TOLERANCE};
-pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, EncodeError};
+pub use wire::{
+    decode, decode_body, encode, encode_unvalidated, peek, peek_prefix, DecodeError, EncodeError, Preamble,
+    PREAMBLE_BYTES,
+};
 
 /// The protocol version this build speaks. Bump on any change of a message's wire layout.
 ///
@@ -56,4 +60,9 @@ pub use wire::{decode, decode_body, encode, encode_unvalidated, DecodeError, Enc
 /// Version 7: [`NamedTensor::data`] is one byte string of little-endian f32s (a byte-count
 /// prefix, then the same bytes as before), so that a policy push is encoded and decoded by
 /// copying instead of value by value.
-pub const PROTOCOL_VERSION: u16 = 7;
+///
+/// Version 8: [`AgentStatus::link_errors`] / [`AgentStatus::last_link_error`] (errors of the
+/// agent's link thread, counted instead of ending it) and [`LearnerMetrics::fault`] (a training
+/// step that went non-finite and was refused). Decoding reads the kind and checks the size limit
+/// of each kind ([`limits`]) before it deserialises a body.
+pub const PROTOCOL_VERSION: u16 = 8;

@@ -68,6 +68,28 @@ pub enum Body {
 }
 
 impl Body {
+    /// Every kind's name ([`Body::kind`]) in the order of the enum's variants: the variant index
+    /// postcard writes on the wire, so that [`crate::decode_body`] can tell a message's kind
+    /// before it decodes the body.
+    pub const KINDS: [&'static str; 16] = [
+        "TransitionBatch",
+        "TransitionAck",
+        "TrainingProgress",
+        "EpisodeSummary",
+        "PolicyWeights",
+        "PoseWithCovariance",
+        "AgentState",
+        "AgentStatus",
+        "Command",
+        "LearnerMetrics",
+        "PrimitiveSummary",
+        "RobotStateReport",
+        "TargetPose",
+        "VisionStatus",
+        "EstimateRequest",
+        "AgentRunConfig",
+    ];
+
     /// The message's type name, e.g. for logs and MCAP schema names.
     pub fn kind(&self) -> &'static str {
         match self {
@@ -619,6 +641,11 @@ pub struct AgentStatus {
     /// The adapter fault that stopped the agent (with [`Phase::Fault`]): a stale robot state, a
     /// collision, a controller's protective stop. Cleared by the operator's `Start`.
     pub fault: Option<String>,
+    /// Errors of the agent's link thread (a message it refused to send, a put that failed): each
+    /// is counted, its message dropped, and the link goes on.
+    pub link_errors: u64,
+    /// The latest of those errors, named.
+    pub last_link_error: Option<String>,
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -681,6 +708,10 @@ pub struct LearnerMetrics {
     pub policy_version: u64,
     /// Gradient steps per second over the last reporting interval.
     pub updates_per_s: f64,
+    /// Training refused to go on: an update gave a non-finite loss or non-finite weights. The
+    /// update was not applied, the last good weights stay published, and training stopped; the
+    /// losses above are the last finite ones.
+    pub fault: Option<String>,
 }
 
 // ------------------------------------------------------------------------------------------------

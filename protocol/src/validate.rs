@@ -3,6 +3,10 @@
 
 use thiserror::Error;
 
+use crate::limits::{
+    MAX_ACT_DIM, MAX_BATCH_TRANSITIONS, MAX_COVARIANCE_DIM, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH,
+    MAX_ID_BYTES, MAX_OBS_DIM, MAX_TEXT_BYTES,
+};
 use crate::messages::*;
 
 /// Symmetry and PSD tolerance for covariances, relative to `max(1, max |Σ_ij|)`:
@@ -61,29 +65,78 @@ fn len(field: &str, found: usize, expected: usize) -> Result<(), ValidationError
 }
 
 fn non_empty_id(field: &str, s: &str) -> Result<(), ValidationError> {
+    if s.len() > MAX_ID_BYTES {
+        return Err(ValidationError::Invalid {
+            field: field.into(),
+            problem: format!("{} bytes; an id has at most {MAX_ID_BYTES}", s.len()),
+        });
+    }
     crate::keys::check_id(s)
         .map_err(|e| ValidationError::Invalid { field: field.into(), problem: e.to_string() })
 }
 
+/// `n` is at most `max` (a dimension limit of [`crate::limits`]).
+fn at_most(field: &str, n: usize, max: usize) -> Result<(), ValidationError> {
+    if n > max {
+        return Err(ValidationError::Invalid {
+            field: field.into(),
+            problem: format!("{n} is over the limit {max}"),
+        });
+    }
+    Ok(())
+}
+
+fn text(field: &str, s: &str) -> Result<(), ValidationError> {
+    if s.len() > MAX_TEXT_BYTES {
+        return Err(ValidationError::Invalid {
+            field: field.into(),
+            problem: format!("{} bytes of text; at most {MAX_TEXT_BYTES}", s.len()),
+        });
+    }
+    Ok(())
+}
+
 /// Checks that the row-major `n×n` matrix `c` is symmetric PSD within [`COVARIANCE_TOLERANCE`].
 /// Also usable on its own for covariances from configs (`Σ_E`, `Σ_g`).
+///
+/// Cheap checks first: `n` against [`MAX_COVARIANCE_DIM`], the length, finiteness. The
+/// eigenvalues are then computed on `c / max |c_ij|` (entries in `[−1, 1]`), so that no sum
+/// overflows whatever the magnitudes, and a non-finite eigenvalue is refused, never skipped.
 pub fn check_covariance(field: &str, c: &[f64], n: usize) -> Result<(), ValidationError> {
+    at_most(&format!("{field} (rows)"), n, MAX_COVARIANCE_DIM)?;
     len(field, c.len(), n * n)?;
     finite64(field, c)?;
-    let scale = c.iter().fold(1.0f64, |m, x| m.max(x.abs()));
+    let largest = c.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    let scale = largest.max(1.0);
     let tol = COVARIANCE_TOLERANCE * scale;
     let mut asym = 0.0f64;
     for i in 0..n {
         for j in 0..i {
-            asym = asym.max((c[i * n + j] - c[j * n + i]).abs());
+            // Halved before the difference: `c_ij − c_ji` of two entries near f64::MAX overflows.
+            asym = asym.max((0.5 * c[i * n + j] - 0.5 * c[j * n + i]).abs() * 2.0);
         }
     }
     if asym > tol {
         return Err(ValidationError::NotSymmetric { field: field.into(), asymmetry: asym, tolerance: tol });
     }
-    let min_eig = symmetric_eigenvalues(c, n).into_iter().fold(f64::INFINITY, f64::min);
-    if min_eig < -tol {
-        return Err(ValidationError::NotPsd { field: field.into(), min_eigenvalue: min_eig, tolerance: tol });
+    if largest == 0.0 {
+        return Ok(());
+    }
+    let unit: Vec<f64> = c.iter().map(|x| x / largest).collect();
+    let eig = symmetric_eigenvalues(&unit, n);
+    if eig.iter().any(|e| !e.is_finite()) {
+        return Err(ValidationError::Invalid {
+            field: field.into(),
+            problem: "the eigenvalues are not finite".into(),
+        });
+    }
+    let min_unit = eig.iter().copied().fold(f64::INFINITY, f64::min);
+    if min_unit < -tol / largest {
+        return Err(ValidationError::NotPsd {
+            field: field.into(),
+            min_eigenvalue: min_unit * largest,
+            tolerance: tol,
+        });
     }
     Ok(())
 }
@@ -161,6 +214,9 @@ impl Validate for Transition {
 impl Validate for TransitionBatch {
     fn validate(&self) -> Result<(), ValidationError> {
         non_empty_id("transition_batch.agent_id", &self.agent_id)?;
+        at_most("transition_batch.obs_dim", self.obs_dim as usize, MAX_OBS_DIM)?;
+        at_most("transition_batch.act_dim", self.act_dim as usize, MAX_ACT_DIM)?;
+        at_most("transition_batch.transitions", self.transitions.len(), MAX_BATCH_TRANSITIONS)?;
         if self.obs_dim == 0 || self.act_dim == 0 {
             return Err(ValidationError::Invalid {
                 field: "transition_batch.obs_dim/act_dim".into(),
@@ -250,6 +306,12 @@ impl Validate for EpisodeSummary {
 impl Validate for PolicyWeights {
     fn validate(&self) -> Result<(), ValidationError> {
         let a = &self.architecture;
+        at_most("policy_weights.architecture.obs_dim", a.obs_dim as usize, MAX_OBS_DIM)?;
+        at_most("policy_weights.architecture.act_dim", a.act_dim as usize, MAX_ACT_DIM)?;
+        at_most("policy_weights.architecture.hidden (layers)", a.hidden.len(), MAX_HIDDEN_LAYERS)?;
+        if let Some(&w) = a.hidden.iter().find(|&&w| w as usize > MAX_HIDDEN_WIDTH) {
+            at_most("policy_weights.architecture.hidden (width)", w as usize, MAX_HIDDEN_WIDTH)?;
+        }
         if a.obs_dim == 0 || a.act_dim == 0 || a.hidden.contains(&0) {
             return Err(ValidationError::Invalid {
                 field: "policy_weights.architecture".into(),
@@ -299,6 +361,7 @@ impl Validate for PoseWithCovariance {
         if self.frame_id.is_empty() {
             return Err(ValidationError::Empty { field: "pose.frame_id".into() });
         }
+        text("pose.frame_id", &self.frame_id)?;
         finite64("pose.position", &self.position)?;
         finite64("pose.orientation", &self.orientation)?;
         let norm = self.orientation.iter().map(|x| x * x).sum::<f64>().sqrt();
@@ -334,6 +397,7 @@ impl Validate for VisionStatus {
             if reason.is_empty() {
                 return Err(ValidationError::Empty { field: "vision_status.outcome.reason".into() });
             }
+            text("vision_status.outcome.reason", reason)?;
         }
         Ok(())
     }
@@ -387,6 +451,12 @@ impl Validate for AgentStatus {
         if let Some(a) = self.weight_age_s {
             finite64("agent_status.weight_age_s", &[a])?;
         }
+        if let Some(f) = &self.fault {
+            text("agent_status.fault", f)?;
+        }
+        if let Some(e) = &self.last_link_error {
+            text("agent_status.last_link_error", e)?;
+        }
         Ok(())
     }
 }
@@ -398,6 +468,13 @@ impl Validate for Command {
         }
         if let CommandKind::ManualReward { reward, .. } = self.kind {
             finite64("command.manual_reward", &[reward])?;
+            // Stored as an f32 reward: a larger magnitude would become infinite there.
+            if reward.abs() > f32::MAX as f64 {
+                return Err(ValidationError::Invalid {
+                    field: "command.manual_reward".into(),
+                    problem: format!("{reward:e} is not representable as a finite f32 reward"),
+                });
+            }
         }
         Ok(())
     }
@@ -416,7 +493,11 @@ impl Validate for LearnerMetrics {
                 self.update_to_data,
                 self.updates_per_s,
             ],
-        )
+        )?;
+        if let Some(f) = &self.fault {
+            text("learner_metrics.fault", f)?;
+        }
+        Ok(())
     }
 }
 
@@ -434,6 +515,7 @@ impl Validate for PrimitiveSummary {
         if o == 0 {
             return Err(ValidationError::Empty { field: "primitive_summary.output_dim".into() });
         }
+        at_most("primitive_summary.output_dim", o, MAX_ACT_DIM)?;
         for (i, d) in self.demos.iter().enumerate() {
             d.validate()?;
             len(&format!("primitive_summary.demos[{i}].cols"), d.cols as usize, 1 + o)?;

@@ -222,6 +222,8 @@ fn agent_status() -> impl Strategy<Value = AgentStatus> {
             rejected_weights: 1,
             rejected_messages: n % 5,
             fault: (phase == Phase::Fault).then(|| "robot state is stale".to_string()),
+            link_errors: n % 3,
+            last_link_error: (n % 3 > 0).then(|| "refusing to send an invalid message".to_string()),
         })
 }
 
@@ -298,6 +300,7 @@ fn learner_metrics() -> impl Strategy<Value = LearnerMetrics> {
         update_to_data: v[4].abs(),
         policy_version: n / 8,
         updates_per_s: v[5].abs(),
+        fault: (n % 4 == 0).then(|| "critic loss is NaN at update 7".to_string()),
     })
 }
 
@@ -841,4 +844,108 @@ fn tensor_data_that_is_not_a_whole_number_of_floats_is_malformed() {
     // The same tensor with the byte dropped decodes.
     let whole = [1, b'w', 1, 1, 4, 0, 0, 128, 63];
     assert_eq!(postcard::from_bytes::<NamedTensor>(&whole).unwrap().data, vec![1.0]);
+}
+
+/// The body kind's variant index on the wire is the position of its name in `Body::KINDS`, for
+/// every kind (what `peek` relies on to refuse a message before decoding its body).
+#[test]
+fn every_kind_is_read_from_the_first_bytes() {
+    use proptest::strategy::ValueTree;
+    let mut runner = proptest::test_runner::TestRunner::deterministic();
+    let mut seen = std::collections::BTreeSet::new();
+    for _ in 0..2000 {
+        let (h, b) = (header(), body()).new_tree(&mut runner).unwrap().current();
+        let msg = Envelope::new(h, b);
+        let bytes = encode(&msg).unwrap();
+        let p = peek(&bytes).unwrap();
+        let prefix = &bytes[..PREAMBLE_BYTES.min(bytes.len())];
+        assert_eq!(peek_prefix(prefix, bytes.len()).unwrap(), p, "the first bytes say as much");
+        assert_eq!(p.kind, msg.body.kind());
+        assert_eq!(p.header, msg.header);
+        seen.insert(p.kind);
+    }
+    assert_eq!(seen.len(), Body::KINDS.len(), "every kind generated: {seen:?}");
+}
+
+#[test]
+fn the_kind_and_the_size_are_checked_before_the_body_is_decoded() {
+    let cmd = Envelope::new(
+        Header::new("operator", 1),
+        Body::Command(Command { target: CommandTarget::All, kind: CommandKind::EStop }),
+    );
+    let mut bytes = encode(&cmd).unwrap();
+    // The wrong kind: refused from the first bytes, whatever follows (here, garbage).
+    let head = bytes.clone();
+    bytes.extend_from_slice(&[0xff; 64]);
+    assert_eq!(
+        decode_body(&bytes, "PolicyWeights").unwrap_err(),
+        DecodeError::UnexpectedKind { expected: "PolicyWeights", found: "Command" }
+    );
+    // Over the kind's limit: a "command" of 1 MiB is refused by its size alone.
+    let mut big = head.clone();
+    big.resize(1 << 20, 0);
+    let e = decode(&big).unwrap_err();
+    assert!(matches!(e, DecodeError::TooLarge { kind: "Command", limit: 4096, .. }), "{e}");
+    assert!(e.to_string().contains("over its limit"), "{e}");
+    // An unknown kind index.
+    let h = postcard::to_allocvec(&Header::new("x", 1)).unwrap();
+    let mut unknown = h.clone();
+    unknown.push(99);
+    assert!(decode(&unknown).unwrap_err().to_string().contains("unknown message kind 99"));
+    assert_eq!(decode_body(&head, "Command").unwrap(), cmd);
+}
+
+#[test]
+fn the_psd_check_survives_huge_and_tiny_entries() {
+    // Symmetric, eigenvalues ±1e200: the sums of an unscaled check overflow to inf.
+    let huge = [0.0, 1e200, 1e200, 0.0];
+    let e = check_covariance("c", &huge, 2).unwrap_err();
+    assert!(matches!(e, ValidationError::NotPsd { .. }), "{e}");
+    // PSD with entries near f64::MAX: accepted, no overflow.
+    let big = [1e308, 0.0, 0.0, 1e308];
+    check_covariance("c", &big, 2).unwrap();
+    let big_off = [1e308, 1e308, 1e308, 1e308];
+    check_covariance("c", &big_off, 2).unwrap();
+    let e = check_covariance("c", &[1e308, -1.7e308, -1.7e308, 1e308], 2).unwrap_err();
+    assert!(matches!(e, ValidationError::NotPsd { .. }), "{e}");
+    // Tiny and zero covariances are PSD.
+    check_covariance("c", &[1e-300, 0.0, 0.0, 1e-300], 2).unwrap();
+    check_covariance("c", &[0.0; 4], 2).unwrap();
+    // The size is bounded before any O(n³) work.
+    let n = limits::MAX_COVARIANCE_DIM + 1;
+    let e = check_covariance("c", &vec![0.0; n * n], n).unwrap_err();
+    assert!(e.to_string().contains("over the limit"), "{e}");
+}
+
+#[test]
+fn dimensions_over_their_limits_are_refused_by_name() {
+    let arch = PolicyArchitecture::unit_range(2, 2, &[limits::MAX_HIDDEN_WIDTH as u32 + 1], Activation::Relu);
+    let w = PolicyWeights { version: 1, updates: 0, architecture: arch, tensors: vec![], checksum: 0 };
+    let e = w.validate().unwrap_err();
+    assert!(e.to_string().contains("hidden (width)"), "{e}");
+    let arch = PolicyArchitecture::unit_range(2, 2, &[4; limits::MAX_HIDDEN_LAYERS + 1], Activation::Relu);
+    let w = PolicyWeights { version: 1, updates: 0, architecture: arch, tensors: vec![], checksum: 0 };
+    assert!(w.validate().unwrap_err().to_string().contains("hidden (layers)"));
+    let mut b = TransitionBatch {
+        agent_id: "a0".into(),
+        stream: 1,
+        oldest_kept: 0,
+        obs_dim: limits::MAX_OBS_DIM as u32 + 1,
+        act_dim: 2,
+        transitions: vec![],
+    };
+    assert!(b.validate().unwrap_err().to_string().contains("obs_dim"));
+    b.obs_dim = 2;
+    b.act_dim = limits::MAX_ACT_DIM as u32 + 1;
+    assert!(b.validate().unwrap_err().to_string().contains("act_dim"));
+    // A manual reward that would be infinite as the f32 it is stored as.
+    let c = Command {
+        target: CommandTarget::All,
+        kind: CommandKind::ManualReward { episode_id: 0, reward: 1e300 },
+    };
+    assert!(c.validate().unwrap_err().to_string().contains("finite f32"));
+    // Ids and texts have a length limit.
+    let long = "a".repeat(limits::MAX_ID_BYTES + 1);
+    let c = Command { target: CommandTarget::Agent(long), kind: CommandKind::Stop };
+    assert!(c.validate().unwrap_err().to_string().contains("at most 128"));
 }

@@ -1,0 +1,57 @@
+//! Documented limits on what a received message may be, checked *before* any costly work.
+//!
+//! [`crate::decode`] reads the version, the header and the body's kind first (a few bytes), then
+//! refuses a payload longer than its kind's [`max_message_bytes`] before deserialising it, and
+//! validation checks every dimension against the limits below before it walks any data (the
+//! O(n³) PSD check of a covariance runs only on a matrix of at most [`MAX_COVARIANCE_DIM`] rows).
+//! So a flood of oversized or malformed messages costs a receiver a length comparison each, and a
+//! small message behind a large one (an e-stop behind forged weights) is not held up by it.
+//!
+//! | kind | largest payload | why |
+//! |---|---|---|
+//! | `Command`, `TransitionAck`, `TrainingProgress`, `EstimateRequest`, `TargetPose` | 4 KiB | a few ids and numbers |
+//! | `PoseWithCovariance`, `RobotStateReport`, `AgentState`, `AgentStatus`, `VisionStatus`, `EpisodeSummary`, `LearnerMetrics`, `AgentRunConfig` | 64 KiB | ids, a 6×6 covariance, fault strings |
+//! | `TransitionBatch` | 16 MiB | [`MAX_BATCH_TRANSITIONS`] steps of [`MAX_OBS_DIM`] observations |
+//! | `PolicyWeights` | 64 MiB | the thesis's 2×256 actor is 0.3 MiB; the size limit, not the layer limits, bounds the largest actor |
+//! | `PrimitiveSummary` | 64 MiB | demonstrations, reference and per-step projectors |
+//!
+//! | dimension | limit |
+//! |---|---|
+//! | observation (`obs_dim`) | [`MAX_OBS_DIM`] |
+//! | action (`act_dim`), primitive output `O` | [`MAX_ACT_DIM`] |
+//! | hidden layers / width of an actor | [`MAX_HIDDEN_LAYERS`] / [`MAX_HIDDEN_WIDTH`] |
+//! | transitions in one batch | [`MAX_BATCH_TRANSITIONS`] |
+//! | a covariance's rows | [`MAX_COVARIANCE_DIM`] |
+//! | an id (agent, camera, object, sender) | [`MAX_ID_BYTES`] bytes |
+//! | a fault or reason string | [`MAX_TEXT_BYTES`] bytes |
+
+/// Largest observation dimension of a transition or an actor.
+pub const MAX_OBS_DIM: usize = 1024;
+/// Largest action dimension (the null-space action ζ; the primitive's output `O`).
+pub const MAX_ACT_DIM: usize = 64;
+/// Most hidden layers of an actor.
+pub const MAX_HIDDEN_LAYERS: usize = 8;
+/// Widest hidden layer of an actor.
+pub const MAX_HIDDEN_WIDTH: usize = 4096;
+/// Most transitions in one [`crate::TransitionBatch`].
+pub const MAX_BATCH_TRANSITIONS: usize = 65_536;
+/// Most rows of a covariance the protocol checks for PSD (Σ of a pose is 6×6; a GMM component of
+/// the primitive is `(1 + O)²`).
+pub const MAX_COVARIANCE_DIM: usize = 1 + MAX_ACT_DIM;
+/// Longest id (a Zenoh key chunk) in bytes.
+pub const MAX_ID_BYTES: usize = 128;
+/// Longest free-text field (a fault, a reason) in bytes.
+pub const MAX_TEXT_BYTES: usize = 4096;
+
+const KIB: usize = 1024;
+const MIB: usize = 1024 * KIB;
+
+/// The largest encoded message of `kind` (see [`crate::Body::kind`]) a receiver accepts, bytes.
+pub fn max_message_bytes(kind: &str) -> usize {
+    match kind {
+        "Command" | "TransitionAck" | "TrainingProgress" | "EstimateRequest" | "TargetPose" => 4 * KIB,
+        "TransitionBatch" => 16 * MIB,
+        "PolicyWeights" | "PrimitiveSummary" => 64 * MIB,
+        _ => 64 * KIB,
+    }
+}
