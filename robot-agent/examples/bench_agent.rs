@@ -180,7 +180,7 @@ fn main() -> anyhow::Result<()> {
                 return false;
             }
             pol.act(&obs, ActMode::Stochastic, &mut rng, &mut a);
-            pol.rescale(&a, &mut zeta);
+            pol.rescale(&mut a, &mut zeta);
             prim.step(n, &zeta, &mut cmd).unwrap();
             let st = task.apply(&cmd).unwrap();
             task.observe(&mut next).unwrap();
@@ -203,7 +203,7 @@ fn main() -> anyhow::Result<()> {
                 return false;
             }
             pol6.act(&obs, ActMode::Stochastic, &mut rng, &mut a);
-            pol6.rescale(&a, &mut zeta);
+            pol6.rescale(&mut a, &mut zeta);
             let mut c = [0f64; 6];
             prim6.step(n, &zeta, &mut c).unwrap();
             pm.cmd = c;

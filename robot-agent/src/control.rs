@@ -15,9 +15,9 @@ use kgrl_protocol::{PolicyWeights, RewardTerms};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::policy::{ActMode, PolicyError, PolicyMlp};
+use crate::policy::{ActMode, PolicyError, PolicyLimits, PolicyMlp};
 use crate::primitives::RecedingHorizon;
-use crate::task::{AdapterFault, EpisodeTargets, Task, MAX_ACT, MAX_OBS};
+use crate::task::{check_finite, AdapterFault, EpisodeTargets, Task, Workspace, MAX_ACT, MAX_OBS};
 
 /// One transition in fixed-size storage (no allocation on the control thread).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,6 +61,9 @@ pub struct EpisodeRecord {
     pub null_space_fallback: bool,
     /// The episode was ended by an emergency stop (it also counts as truncated).
     pub estopped: bool,
+    /// When the control loop saw the e-stop (ns since the epoch; 0: not e-stopped): it commanded
+    /// nothing from then on.
+    pub estop_seen_ns: u64,
     /// Position of the loop's RNG (`ChaCha8Rng::get_word_pos`) when the episode started.
     pub rng_word_pos: u128,
 }
@@ -107,6 +110,9 @@ pub struct LoopCounters {
     pub weights_received_ns: AtomicU64,
     /// The current episode runs with ζ = 0 because the policy is stale.
     pub null_space_fallback: AtomicBool,
+    /// Action entries the control thread had to clamp into `[−1, 1]` or zero (non-finite) before
+    /// the primitive saw them (0 for a policy that behaves; see [`PolicyMlp::rescale`]).
+    pub corrected_actions: AtomicU64,
 }
 
 /// `Rate::AsFastAsPossible` with a full queue: yields before the loop starts sleeping.
@@ -159,6 +165,14 @@ pub struct ControlLoop<T: Task> {
     /// Checked before every step like `estop` (set on SIGINT / SIGTERM): the episode ends at once,
     /// truncated, but is not counted as e-stopped.
     pub interrupt: Arc<AtomicBool>,
+    /// Checked before every step like `estop`: set when the agent's network link has ended (its
+    /// thread returned or panicked). The episode ends with [`AdapterFault::LinkLost`] and nothing
+    /// more is commanded: an agent that cannot be reached (no e-stop, no data out) does not go
+    /// on blind.
+    pub link_lost: Arc<AtomicBool>,
+    /// Every commanded pose must lie in this box (the task's [`Task::workspace_margin`] around
+    /// the null trajectory), or it is not commanded.
+    pub workspace: Workspace,
     /// Wakes the queue's consumer when it has work ([`ControlLoop::set_queue_waker`]).
     waker: Option<QueueWaker>,
 }
@@ -204,6 +218,7 @@ impl<T: Task> ControlLoop<T> {
         for (i, s) in start.iter_mut().enumerate().take(ad) {
             *s = null[(0, i)];
         }
+        let workspace = Workspace::around(null, &task.workspace_margin()[..ad]);
         Self {
             policy: PolicyMlp::untrained(od, ad),
             rng: ChaCha8Rng::seed_from_u64(config.seed),
@@ -222,8 +237,16 @@ impl<T: Task> ControlLoop<T> {
             executed: Vec::with_capacity(horizon + 1),
             estop: Arc::new(AtomicBool::new(false)),
             interrupt: Arc::new(AtomicBool::new(false)),
+            link_lost: Arc::new(AtomicBool::new(false)),
+            workspace,
             waker: None,
         }
+    }
+
+    /// Holds every weights message and every action to `limits` from now on (the weights in use
+    /// are forgotten: call before the first episode).
+    pub fn set_policy_limits(&mut self, limits: PolicyLimits) {
+        self.policy = PolicyMlp::with_limits(self.task.obs_dim(), self.primitive.o(), limits);
     }
 
     /// From now on, wake `waker`'s thread after a push that completes a batch or ends an
@@ -301,6 +324,7 @@ impl<T: Task> ControlLoop<T> {
             ..Default::default()
         };
         self.task.observe(&mut self.obs[..od])?;
+        check_finite("observation", &self.obs[..od])?;
         let horizon = self.task.horizon();
         let period = match self.config.rate {
             Rate::Fixed(hz) => Some(Duration::from_secs_f64(1.0 / hz)),
@@ -310,6 +334,7 @@ impl<T: Task> ControlLoop<T> {
         for n in 1..=horizon {
             if self.estop.load(Ordering::Relaxed) {
                 rec.estopped = true;
+                rec.estop_seen_ns = kgrl_protocol::now_ns();
                 rec.truncated = true;
                 break;
             }
@@ -317,16 +342,24 @@ impl<T: Task> ControlLoop<T> {
                 rec.truncated = true;
                 break;
             }
-            // Policy: ζ ∈ [−1, 1]^A (or 0 when the policy is stale).
+            if self.link_lost.load(Ordering::Relaxed) {
+                return Err(AdapterFault::LinkLost);
+            }
+            // Policy: ζ ∈ [−1, 1]^A (or 0 when the policy is stale), clamped here whatever the
+            // weights compute: the agent owns its bounds.
             if fallback {
                 self.action[..ad].fill(0.0);
             } else {
                 self.policy.act(&self.obs[..od], self.config.mode, &mut self.rng, &mut self.action[..ad]);
             }
-            self.policy.rescale(&self.action[..ad], &mut self.zeta[..ad]);
+            let corrected = self.policy.rescale(&mut self.action[..ad], &mut self.zeta[..ad]);
+            if corrected > 0 {
+                self.counters.corrected_actions.fetch_add(corrected as u64, Ordering::Relaxed);
+            }
             self.primitive
                 .step(n, &self.zeta[..ad], &mut self.p_cmd[..ad])
                 .map_err(|e| AdapterFault::Other(format!("primitive step {n}: {e}")))?;
+            self.workspace.check(&self.p_cmd[..ad])?;
             self.task.note_action(&self.action[..ad]);
             self.task.command(&self.p_cmd[..ad])?;
             // Fixed rate: the robot moves for one period before the step is judged.
@@ -342,6 +375,9 @@ impl<T: Task> ControlLoop<T> {
             }
             let s = self.task.outcome()?;
             self.task.observe(&mut self.next_obs[..od])?;
+            check_finite("observation", &self.next_obs[..od])?;
+            let terms = [s.terms.action, s.terms.obstacle, s.terms.force, s.terms.terminal];
+            check_finite("reward term", &terms)?;
             if self.executed.len() < self.executed.capacity() {
                 self.executed.push([s.pose[0], s.pose[1]]);
             }

@@ -523,6 +523,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let keys = args.net.key_space()?;
     let sim_params = InsertionParams::default();
     let cfg = crate::loop_config(args, args.rate_hz)?;
+    let limits = args.policy_limits.limits()?;
     let mut params = InsertionPrimitiveParams::default();
     args.primitive.apply(&mut params)?;
     if let Some(t_s) = args.t_s {
@@ -562,7 +563,9 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let mut correction = [0.0; 3];
     let estimates = match &args.target_object {
         Some(object) => {
-            let e = TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object)?;
+            let filter = crate::estimate_filter(args, "world")?;
+            let e =
+                TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
             let first = crate::external_covariance_source(args, &session, &keys, &e, target_max_age)?;
             let c = &first.covariance;
@@ -650,6 +653,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         force_weight
     );
     let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+    control.set_policy_limits(limits);
     let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
     control.set_queue_waker(link.queue_waker());
     crate::drive(args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)

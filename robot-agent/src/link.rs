@@ -87,6 +87,9 @@ pub struct LinkConfig {
     /// Refusals counted by the agent's other subscriptions (its target estimates,
     /// [`crate::target::TargetEstimates::rejected`]), added to `AgentStatus::rejected_messages`.
     pub also_rejected: Option<Arc<AtomicU64>>,
+    /// A `TrainingProgress` announcing a policy version further than this past the version in
+    /// use is refused (see [`crate::policy::PolicyLimits::max_version_jump`]).
+    pub max_version_jump: u64,
 }
 
 /// Counters of the link, shared with the agent's status.
@@ -108,6 +111,11 @@ pub struct LinkCounters {
     /// caught up but the announced policy version missing ([`AgentLink::wait_for_learner`]).
     pub weights_refetched: AtomicU64,
     pub bad_messages: AtomicU64,
+    /// Errors of the link thread (a message refused by `encode`, a put that failed): counted, the
+    /// message dropped, the thread goes on.
+    pub link_errors: AtomicU64,
+    /// The latest link error, named (for `AgentStatus::last_link_error`).
+    pub last_link_error: Mutex<Option<String>>,
     /// From `TrainingProgress`: every transition below this has had its gradient steps.
     pub trained_through: AtomicU64,
     /// From `TrainingProgress`: the newest policy version when training last caught up.
@@ -138,6 +146,9 @@ pub struct OperatorFlags {
     pub stop: AtomicBool,
     /// Emergency stop: the control loop ends the episode at once and commands nothing more.
     pub estop: Arc<AtomicBool>,
+    /// The send time (`Header::stamp_ns`) of the latest e-stop command: with the control loop's
+    /// [`EpisodeRecord::estop_seen_ns`] it gives the e-stop's latency, sender to control loop.
+    pub estop_sent_ns: AtomicU64,
     /// SIGINT / SIGTERM: the control loop ends the episode at once (truncated, like an e-stop but
     /// not counted as one) and the agent stops as on `Stop` (it sends what is queued, waits for
     /// the learner's acks and finishes its log).
@@ -164,6 +175,7 @@ impl OperatorFlags {
             running: AtomicBool::new(running),
             stop: AtomicBool::new(false),
             estop: Arc::new(AtomicBool::new(false)),
+            estop_sent_ns: AtomicU64::new(0),
             interrupt: Arc::new(AtomicBool::new(false)),
             training_paused: AtomicBool::new(false),
             commands: AtomicU64::new(0),
@@ -225,6 +237,24 @@ impl OperatorFlags {
 }
 
 impl LinkCounters {
+    /// Counts a link-thread error and keeps its text as the latest (cut to the protocol's text
+    /// limit at a character boundary).
+    pub fn note_link_error(&self, what: &str, e: &dyn std::fmt::Display) {
+        let n = self.link_errors.fetch_add(1, Ordering::Relaxed) + 1;
+        let mut text = format!("{what}: {e}");
+        if text.len() > kgrl_protocol::limits::MAX_TEXT_BYTES {
+            let mut cut = kgrl_protocol::limits::MAX_TEXT_BYTES;
+            while !text.is_char_boundary(cut) {
+                cut -= 1;
+            }
+            text.truncate(cut);
+        }
+        tracing::warn!(link_errors = n, "link: {text} (dropped; the link goes on)");
+        if let Ok(mut last) = self.last_link_error.lock() {
+            *last = Some(text);
+        }
+    }
+
     pub fn unacked(&self) -> u64 {
         self.next_seq.load(Ordering::Relaxed).saturating_sub(self.acked.load(Ordering::Relaxed))
     }
@@ -317,7 +347,27 @@ pub struct AgentLink {
     /// Transitions per batch (`LinkConfig::batch_size`), for [`AgentLink::queue_waker`].
     batch_size: usize,
     handle: Option<JoinHandle<anyhow::Result<()>>>,
+    /// Set when the link thread has ended, however (returned, panicked): the control loop stops
+    /// commanding ([`crate::control::ControlLoop::link_lost`]).
+    lost: Arc<AtomicBool>,
+    /// The subscribers, queryables and tokens. Owned here, not by the link thread: the e-stop
+    /// and the other commands keep arriving whatever becomes of the publishing side.
+    _subscriptions: Box<dyn std::any::Any + Send>,
 }
+
+/// Sets its flag when dropped: on the link thread's way out, by return or by panic.
+struct SetOnDrop(Arc<AtomicBool>);
+
+impl Drop for SetOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Weights payloads waiting for the weights thread (a push of the largest policy takes tens of
+/// milliseconds to validate: never on Zenoh's receive thread, where it would hold up the e-stop
+/// behind it). Over this many waiting, a push is dropped and counted.
+const WEIGHTS_QUEUE: usize = 4;
 
 /// Asks the learner's policy queryable for its latest weights on a thread of its own and hands
 /// every reply to `on_weights` (duplicates are harmless: the mailbox keeps the newest version).
@@ -366,20 +416,67 @@ impl AgentLink {
             }
         };
         let on_weights: WeightsHandler = Arc::new(on_weights);
+        // Zenoh's receive thread only hands the payload over (a reference count, no copy).
+        let (weights_tx, weights_rx) = std::sync::mpsc::sync_channel::<zenoh::bytes::ZBytes>(WEIGHTS_QUEUE);
         let ow = on_weights.clone();
+        std::thread::Builder::new().name("agent-weights".into()).spawn(move || {
+            while let Ok(payload) = weights_rx.recv() {
+                ow(&payload.to_bytes());
+            }
+        })?;
+        let c = counters.clone();
         let weights_sub = session
             .declare_subscriber(cfg.keys.learner_policy())
-            .callback(move |s| ow(&s.payload().to_bytes()))
+            .callback(move |s| {
+                // The version, kind and size from the first bytes, before anything is queued.
+                let payload = s.payload();
+                let mut prefix = [0u8; kgrl_protocol::PREAMBLE_BYTES];
+                let (mut n, mut reader) = (0, payload.reader());
+                while n < prefix.len() {
+                    match std::io::Read::read(&mut reader, &mut prefix[n..]) {
+                        Ok(0) | Err(_) => break,
+                        Ok(k) => n += k,
+                    }
+                }
+                let preamble = kgrl_protocol::peek_prefix(&prefix[..n], payload.len()).and_then(|p| {
+                    match p.kind {
+                        "PolicyWeights" => Ok(p),
+                        found => Err(kgrl_protocol::DecodeError::UnexpectedKind { expected: "PolicyWeights", found }),
+                    }
+                });
+                if let Err(e) = preamble {
+                    c.bad_messages.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("rejected policy weights: {e}");
+                    return;
+                }
+                if weights_tx.try_send(payload.clone()).is_err() {
+                    c.bad_messages.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        "rejected policy weights: {WEIGHTS_QUEUE} pushes already wait to be checked (a flood?)"
+                    );
+                }
+            })
             .wait()
             .map_err(anyhow::Error::msg)?;
-        let (c, sh) = (counters.clone(), shared.clone());
-        let (agent, stream) = (cfg.agent_id.clone(), cfg.stream);
+        let (c, sh, lc) = (counters.clone(), shared.clone(), loop_counters.clone());
+        let (agent, stream, max_jump) = (cfg.agent_id.clone(), cfg.stream, cfg.max_version_jump);
         let ack_sub = session
             .declare_subscriber(cfg.keys.agent_ack(&cfg.agent_id)?)
             .callback(move |s| match decode(&s.payload().to_bytes()) {
                 Ok(Envelope { body: Body::TransitionAck(a), .. })
                     if a.agent_id == agent && a.stream == stream =>
                 {
+                    // Nothing can be acknowledged that was never sent: a forged ack from the future
+                    // would empty the resend buffer.
+                    let sent = c.next_seq.load(Ordering::Relaxed);
+                    if a.next_expected > sent {
+                        c.bad_messages.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(
+                            "rejected ack: next_expected {} is past the {sent} transitions this agent has numbered",
+                            a.next_expected
+                        );
+                        return;
+                    }
                     // The latest ack rules (the learner's acks come in order): after a learner
                     // crash and `--resume` it asks again from its checkpoint.
                     let before = c.acked.swap(a.next_expected, Ordering::Relaxed);
@@ -397,6 +494,19 @@ impl AgentLink {
                 Ok(Envelope { body: Body::TrainingProgress(p), .. })
                     if p.agent_id == agent && p.stream == stream =>
                 {
+                    let sent = c.next_seq.load(Ordering::Relaxed);
+                    let in_use = lc.weight_version.load(Ordering::Relaxed);
+                    let known = in_use.max(c.ack_policy_version.load(Ordering::Relaxed));
+                    if p.trained_through > sent || p.policy_version > known.saturating_add(max_jump) {
+                        c.bad_messages.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(
+                            "rejected training progress: trained through {} of {sent} sent, policy version {} \
+                             (in use {in_use}, largest plausible step {max_jump})",
+                            p.trained_through,
+                            p.policy_version
+                        );
+                        return;
+                    }
                     c.ack_policy_version.fetch_max(p.policy_version, Ordering::Relaxed);
                     c.trained_through.fetch_max(p.trained_through, Ordering::Relaxed);
                     c.learner_events.notify();
@@ -413,7 +523,10 @@ impl AgentLink {
         let mut command_subs = Vec::new();
         for key in [cfg.keys.agent_command(&cfg.agent_id)?, cfg.keys.command_all()] {
             let (c, sh, me) = (counters.clone(), shared.clone(), cfg.agent_id.clone());
-            let apply = move |kind: &CommandKind| {
+            let apply = move |kind: &CommandKind, sent_ns: u64| {
+                if *kind == CommandKind::EStop {
+                    c.operator.estop_sent_ns.store(sent_ns, Ordering::Relaxed);
+                }
                 c.operator.apply(kind);
                 c.learner_events.notify();
                 sh.wake();
@@ -423,9 +536,9 @@ impl AgentLink {
                 session
                     .declare_subscriber(&key)
                     .callback(move |s| match decode_body(&s.payload().to_bytes(), "Command") {
-                        Ok(Envelope { body: Body::Command(cmd), .. }) => match &cmd.target {
-                            CommandTarget::All => apply(&cmd.kind),
-                            CommandTarget::Agent(id) if *id == me => apply(&cmd.kind),
+                        Ok(Envelope { header, body: Body::Command(cmd) }) => match &cmd.target {
+                            CommandTarget::All => apply(&cmd.kind, header.stamp_ns),
+                            CommandTarget::Agent(id) if *id == me => apply(&cmd.kind, header.stamp_ns),
                             CommandTarget::Agent(_) => {}
                         },
                         Ok(_) => {}
@@ -541,18 +654,25 @@ impl AgentLink {
             .wait()
             .map_err(anyhow::Error::msg)?;
         let (sd, ep, cn, lc) = (shared.clone(), episodes.clone(), counters.clone(), loop_counters.clone());
+        let lost = Arc::new(AtomicBool::new(false));
+        let on_exit = SetOnDrop(lost.clone());
         let handle = std::thread::Builder::new().name("agent-link".into()).spawn(move || {
-            let _keep = (
-                weights_sub,
-                ack_sub,
-                alive_sub,
-                own_token,
-                primitive_queryable,
-                episodes_queryable,
-                command_subs,
-            );
-            run(session, cfg, steps, ep, cn, lc, sd)
+            let _on_exit = on_exit;
+            let result = run(session, cfg, steps, ep, cn, lc, sd);
+            if let Err(e) = &result {
+                tracing::error!("the agent's link thread ended: {e:#}");
+            }
+            result
         })?;
+        let subscriptions = Box::new((
+            weights_sub,
+            ack_sub,
+            alive_sub,
+            own_token,
+            primitive_queryable,
+            episodes_queryable,
+            command_subs,
+        ));
         let _ = shared.thread.set(handle.thread().clone());
         Ok(Self {
             counters,
@@ -562,7 +682,15 @@ impl AgentLink {
             fetch_weights,
             batch_size,
             handle: Some(handle),
+            lost,
+            _subscriptions: subscriptions,
         })
+    }
+
+    /// Set once the link thread has ended, however: hand it to
+    /// [`crate::control::ControlLoop::link_lost`] so that the control loop stops commanding.
+    pub fn lost_flag(&self) -> Arc<AtomicBool> {
+        self.lost.clone()
     }
 
     /// Lockstep with the learner, called between episodes once `sent` transitions have been
@@ -746,6 +874,8 @@ impl StatusClock {
             rejected_messages: link.bad_messages.load(Ordering::Relaxed)
                 + cfg.also_rejected.as_ref().map_or(0, |r| r.load(Ordering::Relaxed)),
             fault,
+            link_errors: link.link_errors.load(Ordering::Relaxed),
+            last_link_error: link.last_link_error.lock().ok().and_then(|e| e.clone()),
         }
     }
 }
@@ -806,12 +936,24 @@ fn run(
     // access control (tests/tests/fault_e2e.rs), a declared publisher's puts never reached the
     // learner while `Session::put`'s did (a client publisher sends only to subscribers its
     // router has declared to it; which rule withheld that declaration was not traced).
+    //
+    // No error past this point ends the thread (its subscribers would not go with it, they are
+    // owned by `AgentLink`, but the agent would stop publishing): a message `encode` refuses or a
+    // put that fails is counted in `link_errors`, named in the status, and dropped.
     let put_transitions = |bytes: Vec<u8>| {
-        session
-            .put(&tkey, bytes)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .wait()
-            .map_err(anyhow::Error::msg)
+        if let Err(e) =
+            session.put(&tkey, bytes).congestion_control(zenoh::qos::CongestionControl::Block).wait()
+        {
+            counters.note_link_error("transitions not put", &e);
+        }
+    };
+    let put = |key: &str, what: &str, msg: Result<Vec<u8>, kgrl_protocol::EncodeError>| match msg {
+        Ok(bytes) => {
+            if let Err(e) = session.put(key, bytes).wait() {
+                counters.note_link_error(&format!("{what} not put"), &e);
+            }
+        }
+        Err(e) => counters.note_link_error(&format!("{what} not sent"), &e),
     };
     let ekey = cfg.keys.agent_episodes(&cfg.agent_id)?;
     let skey = cfg.keys.agent_state(&cfg.agent_id)?;
@@ -840,16 +982,21 @@ fn run(
                 && (r.step % cfg.state_every == 0 || r.step == 1 || r.terminated || r.truncated)
             {
                 let state = agent_state(&cfg.agent_id, &r);
-                session
-                    .put(&skey, encode(&envelope(Body::AgentState(state)))?)
-                    .wait()
-                    .map_err(anyhow::Error::msg)?;
+                put(&skey, "agent state", encode(&envelope(Body::AgentState(state))));
                 counters.states_published.fetch_add(1, Ordering::Relaxed);
             }
-            let seq = counters.next_seq.fetch_add(1, Ordering::Relaxed);
-            dims = (r.obs_dim as u32, r.act_dim as u32);
             flush |= r.terminated || r.truncated;
-            pending.push(to_transition(&r, seq));
+            // A transition the protocol would refuse (a non-finite value) is dropped here, before
+            // it takes a sequence number: the learner sees no gap, the batch is never refused.
+            let next = counters.next_seq.load(Ordering::Relaxed);
+            let transition = to_transition(&r, next);
+            if let Err(e) = kgrl_protocol::Validate::validate(&transition) {
+                counters.note_link_error("transition dropped", &e);
+                continue;
+            }
+            counters.next_seq.fetch_add(1, Ordering::Relaxed);
+            dims = (r.obs_dim as u32, r.act_dim as u32);
+            pending.push(transition);
             if pending.len() >= cfg.batch_size {
                 break;
             }
@@ -876,7 +1023,10 @@ fn run(
                 kept.push_back(t.clone());
             }
             let batch = TransitionBatch { oldest_kept: oldest_kept(&kept, &batch), ..batch };
-            put_transitions(encode(&envelope(Body::TransitionBatch(batch.clone())))?)?;
+            match encode(&envelope(Body::TransitionBatch(batch.clone()))) {
+                Ok(bytes) => put_transitions(bytes),
+                Err(e) => counters.note_link_error("transition batch not sent", &e),
+            }
             counters.published.fetch_add(batch.transitions.len() as u64, Ordering::Relaxed);
         }
         // Forget what the learner has checkpointed; resend from its `next_expected` when acks
@@ -905,7 +1055,10 @@ fn run(
                     act_dim: dims.1,
                     transitions: chunk.to_vec(),
                 };
-                put_transitions(encode(&envelope(Body::TransitionBatch(batch)))?)?;
+                match encode(&envelope(Body::TransitionBatch(batch))) {
+                    Ok(bytes) => put_transitions(bytes),
+                    Err(e) => counters.note_link_error("resent batch not sent", &e),
+                }
                 counters.resent.fetch_add(chunk.len() as u64, Ordering::Relaxed);
             }
             last_progress = (Instant::now(), acked);
@@ -913,21 +1066,25 @@ fn run(
         // The store is locked for each change only, never across a put (the recovery queryable
         // reads it from Zenoh's threads). A poisoned lock (a panic there) keeps its contents.
         let history = || shared.history.lock().unwrap_or_else(|p| p.into_inner());
-        let mut put_summary = |s: EpisodeSummary| -> anyhow::Result<()> {
-            let put = envelope(Body::EpisodeSummary(s));
-            let bytes = encode(&put)?;
-            history().keep(put);
-            session.put(&ekey, bytes).wait().map_err(anyhow::Error::msg)
+        let mut put_summary = |s: EpisodeSummary| {
+            let msg = envelope(Body::EpisodeSummary(s));
+            match encode(&msg) {
+                Ok(bytes) => {
+                    history().keep(msg);
+                    put(&ekey, "episode summary", Ok(bytes));
+                }
+                Err(e) => counters.note_link_error("episode summary not sent", &e),
+            }
         };
         while let Some(e) = episodes.pop() {
             let mut s = summary(&cfg, &e);
             history().on_episode(&mut s);
-            put_summary(s)?;
+            put_summary(s);
         }
         while let Some(kind) = counters.operator.corrections.pop() {
             let corrected = history().apply(kind);
             if let Some(s) = corrected {
-                put_summary(s)?;
+                put_summary(s);
             }
         }
         // The last round also puts a status, with the final counters, so that a run shorter
@@ -935,10 +1092,7 @@ fn run(
         let last_round = stopping && steps.is_empty() && pending.is_empty();
         if !cfg.status_every.is_zero() && (last_round || status_clock.due(cfg.status_every)) {
             let status = status_clock.status(&cfg, &counters, &loop_counters);
-            session
-                .put(&status_key, encode(&envelope(Body::AgentStatus(status)))?)
-                .wait()
-                .map_err(anyhow::Error::msg)?;
+            put(&status_key, "agent status", encode(&envelope(Body::AgentStatus(status))));
         }
         if last_round {
             break;

@@ -432,6 +432,15 @@ struct RunArgs {
     /// An estimate older than this (seconds since it arrived) is not fresh.
     #[arg(long, default_value_t = 1.0)]
     target_max_age_s: f64,
+    /// The frame the target estimates must be in (their `frame_id`); others are refused and
+    /// counted. Default: `world` for `insertion`, `robot_base` otherwise (the vision host's
+    /// default).
+    #[arg(long)]
+    target_frame: Option<String>,
+    /// Largest offset of the vision host's clock ahead of this host's, seconds: an estimate
+    /// stamped further in the future is refused (it would hold the agent's "newer frame" wait).
+    #[arg(long, default_value_t = 5.0)]
+    target_clock_skew_s: f64,
     /// With `--target-object`: Σ_E from the vision host's "estimate now" over this many new
     /// frames (their empirical covariance; the thesis's R2 takes 50) instead of the first
     /// estimate's own covariance.
@@ -491,6 +500,8 @@ struct RunArgs {
     /// Act deterministically (`tanh(mean)`) instead of sampling.
     #[arg(long)]
     eval: bool,
+    #[command(flatten)]
+    policy_limits: PolicyLimitArgs,
     /// Run the control loop at this fixed rate (Hz, deadline misses counted) instead of as fast
     /// as possible (`external` default: 100 Hz).
     #[arg(long)]
@@ -532,6 +543,48 @@ struct RunArgs {
     net: kgrl_deploy::ConnectArgs,
 }
 
+/// The agent's own bounds on its policy, whatever a weights message says.
+#[derive(clap::Args)]
+struct PolicyLimitArgs {
+    /// Largest |ζ_i| the control loop commands, in (0, 1]: every action is clamped to
+    /// [−B, B]^d on the control thread (1: the method's exploration bound S_r · unit ball).
+    #[arg(long, default_value_t = 1.0)]
+    zeta_max: f64,
+    /// The learner's actor's hidden widths (e.g. `256,256`): weights of another architecture
+    /// are refused by name. Default: any within the protocol's limits.
+    #[arg(long, value_delimiter = ',')]
+    policy_hidden: Option<Vec<u32>>,
+    /// Weights whose version is more than this past the version in use are refused (a forged
+    /// far-future version would lock out every later learner update).
+    #[arg(long, default_value_t = kgrl_robot_agent::policy::PolicyLimits::DEFAULT_MAX_VERSION_JUMP)]
+    max_version_jump: u64,
+}
+
+impl PolicyLimitArgs {
+    fn limits(&self) -> anyhow::Result<kgrl_robot_agent::policy::PolicyLimits> {
+        kgrl_robot_agent::policy::PolicyLimits::new(
+            self.zeta_max,
+            self.policy_hidden.clone(),
+            self.max_version_jump,
+        )
+        .map_err(|e| anyhow::anyhow!("--zeta-max / --policy-hidden / --max-version-jump: {e}"))
+    }
+}
+
+/// What the agent takes as its target estimates: the frame (`--target-frame`, default
+/// `default_frame`) and the clock skew.
+fn estimate_filter(
+    args: &RunArgs,
+    default_frame: &str,
+) -> anyhow::Result<kgrl_robot_agent::target::EstimateFilter> {
+    let frame_id = args.target_frame.clone().unwrap_or_else(|| default_frame.to_owned());
+    anyhow::ensure!(!frame_id.is_empty(), "--target-frame must not be empty");
+    Ok(kgrl_robot_agent::target::EstimateFilter {
+        frame_id,
+        max_clock_skew: seconds(args.target_clock_skew_s, "--target-clock-skew-s")?,
+    })
+}
+
 fn run(args: RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::control::{ControlLoop, WeightMailbox};
     use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
@@ -569,6 +622,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         (None, Adapter::Sim2d | Adapter::Insertion) => None,
     };
     let cfg = loop_config(&args, rate_hz)?;
+    let limits = args.policy_limits.limits()?;
     let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
     // `--mcap FILE`: everything under the prefix, finished when this function returns.
     let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
@@ -576,7 +630,9 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     // The target estimate: Σ_E comes from the first fresh one (method.md §11.2).
     let estimates = match &args.target_object {
         Some(object) => {
-            let e = TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object)?;
+            let filter = estimate_filter(&args, "robot_base")?;
+            let e =
+                TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
             Some(e)
         }
@@ -652,6 +708,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         Adapter::Sim2d => {
             let task = Sim2dTask::new(geometry, rules, args.seed);
             let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            control.set_policy_limits(limits.clone());
             let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
             control.set_queue_waker(link.queue_waker());
@@ -664,6 +721,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             let robot = ExternalRobot::connect(&session, &keys, ext)?;
             let task = Sim2dSceneTask::new(robot, geometry, rules, args.seed).map_err(anyhow::Error::msg)?;
             let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+            control.set_policy_limits(limits.clone());
             let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
             let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
             control.set_queue_waker(link.queue_waker());
@@ -738,6 +796,7 @@ fn link_config(
         start_running: !args.wait_for_start,
         run_config: None,
         also_rejected: None,
+        max_version_jump: args.policy_limits.max_version_jump,
     }
 }
 
@@ -814,6 +873,8 @@ fn drive<T: kgrl_robot_agent::task::Task>(
     let operator = link.counters.operator.clone();
     control.estop = operator.estop.clone();
     control.interrupt = operator.interrupt.clone();
+    control.link_lost = link.lost_flag();
+    let rejected_estimates = estimates.map(|e| e.rejected());
     // SIGINT / SIGTERM: cut the episode short, then stop as on the operator's `Stop`: what is
     // queued is sent, acknowledged (up to `--ack-grace-s`) and the MCAP log finished.
     let on_signal = operator.clone();
@@ -864,6 +925,13 @@ fn drive<T: kgrl_robot_agent::task::Task>(
             match fresh {
                 Some(p) => {
                     last_estimate_stamp = Some(p.stamp_ns);
+                    if let Err(why) = control.task.check_target_estimate(p.position) {
+                        if let Some(r) = &rejected_estimates {
+                            r.fetch_add(1, Ordering::Relaxed);
+                        }
+                        tracing::warn!("episode {e}: rejected target estimate: {why}; waiting for another");
+                        continue;
+                    }
                     control.task.set_target_estimate(p.position)
                 }
                 None => continue,
@@ -880,14 +948,26 @@ fn drive<T: kgrl_robot_agent::task::Task>(
             Ok(rec) => rec,
             Err(fault) => {
                 sent += control.counters.steps.load(Ordering::Relaxed) - before;
-                tracing::error!("episode {e}: {fault}; stopped commanding, waiting for the operator's Start");
                 operator.set_fault(format!("episode {e}: {fault}"));
+                if fault == kgrl_robot_agent::task::AdapterFault::LinkLost {
+                    tracing::error!("episode {e}: {fault}; the agent stops");
+                    // The link thread is gone: its error (if it returned one) is the exit status.
+                    link.shutdown(Duration::ZERO)?;
+                    anyhow::bail!("episode {e}: {fault}");
+                }
+                tracing::error!("episode {e}: {fault}; stopped commanding, waiting for the operator's Start");
                 e += 1;
                 continue;
             }
         };
         if rec.estopped {
-            tracing::warn!("episode {e} ended by the emergency stop after {} steps", rec.length);
+            // Same-host senders share the clock; across hosts this includes their clock offset.
+            let sent = operator.estop_sent_ns.load(Ordering::Relaxed);
+            let latency_ms = rec.estop_seen_ns.saturating_sub(sent) as f64 * 1e-6;
+            tracing::warn!(
+                "episode {e} ended by the emergency stop after {} steps, {latency_ms:.3} ms after it was sent",
+                rec.length
+            );
         }
         successes += rec.success as u64;
         sent += rec.length as u64;

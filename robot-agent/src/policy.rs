@@ -5,9 +5,12 @@
 //! * training: `a = tanh(mean + exp(clamp(log_std, −20, 2)) · ε)`, `ε ~ 𝒩(0, I)`;
 //! * before the first weights: `a ~ U[−1, 1]^A` (as SB3 acts before `learning_starts`).
 //!
-//! Actions are in `[−1, 1]^A` (what the learner stores); [`PolicyMlp::rescale`] maps them onto
-//! the architecture's `[action_low, action_high]` for the primitive. All buffers are allocated
-//! when weights are loaded; [`PolicyMlp::act`] does not allocate.
+//! Actions are in `[−1, 1]^A` (what the learner stores). The agent owns its bounds
+//! ([`PolicyLimits`]): weights whose action box is not the unit box, whose hidden widths are not
+//! the configured ones, or whose version jumps implausibly are refused by name, and
+//! [`PolicyMlp::rescale`] clamps the action to `[−zeta_max, zeta_max]^A` (a non-finite one to 0)
+//! before the primitive sees it, whatever the weights compute. All buffers are allocated when
+//! weights are loaded; [`PolicyMlp::act`] does not allocate.
 
 use kgrl_protocol::{Activation, PolicyWeights, Validate, ValidationError};
 use rand::Rng;
@@ -24,6 +27,71 @@ pub enum PolicyError {
     ActDim { expected: usize, found: usize },
     #[error("policy weights version {found} is not newer than the version in use ({current})")]
     StaleVersion { current: u64, found: u64 },
+    #[error(
+        "policy weights version {found} jumps more than {max} past the version in use ({current}): \
+         not a plausible learner update"
+    )]
+    VersionJump { current: u64, found: u64, max: u64 },
+    #[error(
+        "policy weights carry the action box [{low}, {high}] in dimension {index}; this agent's \
+         policy acts in [-1, 1] (the null-space action ζ) and takes no other box"
+    )]
+    ActionBox { index: usize, low: f32, high: f32 },
+    #[error("policy weights have hidden layers {found:?}, this agent is configured for {expected:?}")]
+    Hidden { expected: Vec<u32>, found: Vec<u32> },
+}
+
+/// What the agent accepts as its policy, whatever a weights message says: the agent owns its
+/// bounds. Weights are refused by name when they do not fit ([`PolicyMlp::load`]), and the
+/// action is clamped to `[−zeta_max, zeta_max]^A` on the control thread ([`PolicyMlp::rescale`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyLimits {
+    /// Largest |ζ_i| commanded, in `(0, 1]` (1: the method's exploration bound `S_r · unit ball`).
+    pub zeta_max: f64,
+    /// The actor's hidden widths, when configured (`None`: any within the protocol's limits).
+    pub hidden: Option<Vec<u32>>,
+    /// The largest step in version between the weights in use (0: none yet) and new ones. The
+    /// learner numbers its pushes 1, 2, …; a forged far-future version would otherwise lock out
+    /// every later real update.
+    pub max_version_jump: u64,
+}
+
+impl Default for PolicyLimits {
+    fn default() -> Self {
+        Self { zeta_max: 1.0, hidden: None, max_version_jump: Self::DEFAULT_MAX_VERSION_JUMP }
+    }
+}
+
+impl PolicyLimits {
+    /// 2²⁰ pushes: far more than a run makes between two weights the agent takes (it takes the
+    /// newest at every episode boundary), far less than a forged `u64::MAX`.
+    pub const DEFAULT_MAX_VERSION_JUMP: u64 = 1 << 20;
+
+    /// Checks `zeta_max ∈ (0, 1]`, that every configured hidden width is positive and that the
+    /// version jump is at least 1.
+    pub fn new(zeta_max: f64, hidden: Option<Vec<u32>>, max_version_jump: u64) -> Result<Self, LimitsError> {
+        if !(zeta_max > 0.0 && zeta_max <= 1.0) {
+            return Err(LimitsError::ZetaMax(zeta_max));
+        }
+        if let Some(h) = hidden.as_ref().filter(|h| h.is_empty() || h.contains(&0)) {
+            return Err(LimitsError::Hidden(h.clone()));
+        }
+        if max_version_jump == 0 {
+            return Err(LimitsError::VersionJump);
+        }
+        Ok(Self { zeta_max, hidden, max_version_jump })
+    }
+}
+
+/// Why [`PolicyLimits::new`] refused its settings.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LimitsError {
+    #[error("the ζ bound must be in (0, 1], got {0}")]
+    ZetaMax(f64),
+    #[error("hidden widths must be one or more positive numbers, got {0:?}")]
+    Hidden(Vec<u32>),
+    #[error("the largest version jump must be at least 1")]
+    VersionJump,
 }
 
 /// How the action is chosen.
@@ -87,8 +155,7 @@ pub struct PolicyMlp {
     mean: Option<Layer>,
     log_std: Option<Layer>,
     activation: Activation,
-    low: Vec<f64>,
-    high: Vec<f64>,
+    limits: PolicyLimits,
     /// Ping-pong activations, sized to the widest layer.
     buf_a: Vec<f32>,
     buf_b: Vec<f32>,
@@ -99,6 +166,11 @@ pub struct PolicyMlp {
 impl PolicyMlp {
     /// No weights yet: [`PolicyMlp::act`] returns uniform random actions.
     pub fn untrained(obs_dim: usize, act_dim: usize) -> Self {
+        Self::with_limits(obs_dim, act_dim, PolicyLimits::default())
+    }
+
+    /// No weights yet, and `limits` on every weights message and action from now on.
+    pub fn with_limits(obs_dim: usize, act_dim: usize, limits: PolicyLimits) -> Self {
         Self {
             obs_dim,
             act_dim,
@@ -107,8 +179,7 @@ impl PolicyMlp {
             mean: None,
             log_std: None,
             activation: Activation::Relu,
-            low: vec![-1.0; act_dim],
-            high: vec![1.0; act_dim],
+            limits,
             buf_a: vec![0.0; obs_dim],
             buf_b: vec![0.0; obs_dim],
             head_mean: vec![0.0; act_dim],
@@ -129,19 +200,46 @@ impl PolicyMlp {
         self.act_dim
     }
 
-    /// Checks `w` (validation incl. checksum, dims, newer version) and loads it. On error the
-    /// current weights stay.
+    /// The limits every weights message and action is held to.
+    pub fn limits(&self) -> &PolicyLimits {
+        &self.limits
+    }
+
+    /// Checks `w` (validation incl. checksum, dims, the agent's [`PolicyLimits`]: the unit action
+    /// box, the configured hidden widths, a newer and plausible version) and loads it. On error
+    /// the current weights stay.
     pub fn load(&mut self, w: &PolicyWeights) -> Result<(), PolicyError> {
-        w.validate()?;
         let a = &w.architecture;
+        // Cheap checks first: the shapes this agent takes, before validation walks the data.
         if a.obs_dim as usize != self.obs_dim {
             return Err(PolicyError::ObsDim { expected: self.obs_dim, found: a.obs_dim as usize });
         }
         if a.act_dim as usize != self.act_dim {
             return Err(PolicyError::ActDim { expected: self.act_dim, found: a.act_dim as usize });
         }
+        if let Some(expected) = &self.limits.hidden {
+            if &a.hidden != expected {
+                return Err(PolicyError::Hidden { expected: expected.clone(), found: a.hidden.clone() });
+            }
+        }
         if w.version <= self.version {
             return Err(PolicyError::StaleVersion { current: self.version, found: w.version });
+        }
+        if w.version - self.version > self.limits.max_version_jump {
+            return Err(PolicyError::VersionJump {
+                current: self.version,
+                found: w.version,
+                max: self.limits.max_version_jump,
+            });
+        }
+        w.validate()?;
+        let unit = |low: f32, high: f32| low == -1.0 && high == 1.0;
+        if let Some(index) = (0..self.act_dim).find(|&i| !unit(a.action_low[i], a.action_high[i])) {
+            return Err(PolicyError::ActionBox {
+                index,
+                low: a.action_low[index],
+                high: a.action_high[index],
+            });
         }
         // `validate` checked names and shapes against `expected_tensors`, in order.
         let layer = |i: usize| -> Layer {
@@ -153,8 +251,6 @@ impl PolicyMlp {
         self.mean = Some(layer(n_hidden));
         self.log_std = Some(layer(n_hidden + 1));
         self.activation = a.activation;
-        self.low = a.action_low.iter().map(|&x| x as f64).collect();
-        self.high = a.action_high.iter().map(|&x| x as f64).collect();
         let widest = a.hidden.iter().map(|&h| h as usize).chain([self.obs_dim]).max().unwrap_or(1);
         self.buf_a = vec![0.0; widest];
         self.buf_b = vec![0.0; widest];
@@ -162,9 +258,9 @@ impl PolicyMlp {
         Ok(())
     }
 
-    /// Forgets the weights (the agent then acts randomly again).
+    /// Forgets the weights (the agent then acts randomly again); the limits stay.
     pub fn clear(&mut self) {
-        *self = Self::untrained(self.obs_dim, self.act_dim);
+        *self = Self::with_limits(self.obs_dim, self.act_dim, self.limits.clone());
     }
 
     /// Writes the action in `[−1, 1]^A` for `obs` into `action`. No allocation.
@@ -215,11 +311,21 @@ impl PolicyMlp {
         }
     }
 
-    /// Maps `a ∈ [−1, 1]^A` onto `[low, high]` (`low + ½(a + 1)(high − low)`).
-    pub fn rescale(&self, a: &[f32], out: &mut [f64]) {
-        for i in 0..a.len() {
-            out[i] = self.low[i] + 0.5 * (a[i] as f64 + 1.0) * (self.high[i] - self.low[i]);
+    /// The null-space action ζ the primitive is given for the policy's action `a`:
+    /// `ζ_i = zeta_max · clamp(a_i, −1, 1)`, and 0 where `a_i` is not finite. Whatever the
+    /// weights compute, `‖ζ‖∞ ≤ zeta_max ≤ 1`. Returns how many entries had to be clamped or
+    /// zeroed (0 for a policy that behaves). Shapes: `a` and `out` have `act_dim` entries.
+    ///
+    /// `a` is corrected in place (what the learner stores is the action that acted).
+    pub fn rescale(&self, a: &mut [f32], out: &mut [f64]) -> usize {
+        let mut corrected = 0;
+        for (z, ai) in out.iter_mut().zip(a.iter_mut()) {
+            let bounded = if ai.is_finite() { ai.clamp(-1.0, 1.0) } else { 0.0 };
+            corrected += (bounded != *ai) as usize;
+            *ai = bounded;
+            *z = self.limits.zeta_max * bounded as f64;
         }
+        corrected
     }
 }
 

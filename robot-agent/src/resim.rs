@@ -550,6 +550,11 @@ impl Task for LoggedTask {
         })
     }
 
+    /// A replay commands what the logged run commanded: no limits of its own.
+    fn workspace_margin(&self) -> [f64; crate::task::MAX_ACT] {
+        [f64::INFINITY; crate::task::MAX_ACT]
+    }
+
     fn set_target_estimate(&mut self, _position: [f64; 3]) {}
 }
 

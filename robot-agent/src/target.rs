@@ -5,7 +5,12 @@
 //! and before each episode waits until an estimate younger than its freshness limit exists, from
 //! a newer frame than the previous episode's (status phase `WaitingForTarget` meanwhile).
 //! Freshness is measured from the estimate's *arrival* on the agent's own monotonic clock, so
-//! hosts need no synchronised clocks. The first estimate's positional covariance (or, with
+//! hosts need no finely synchronised clocks. What the subscriber refuses (counted in
+//! [`TargetEstimates::rejected`], each logged with its reason): an undecodable or invalid message,
+//! an estimate in another frame than the agent's ([`EstimateFilter::frame_id`]), one stamped
+//! further in the future than [`EstimateFilter::max_clock_skew`] (it would freeze the agent's
+//! "newer frame" wait), and one whose capture time is not newer than the newest one accepted (a
+//! replayed estimate does not count as fresh). The first estimate's positional covariance (or, with
 //! `--estimate-frames`, the empirical one of [`query_estimate`]) is the EU-KGRL external
 //! covariance `Σ_E` (method.md §11.2: "collected once before training"); every episode's estimate
 //! sets the target frame `g̃`.
@@ -20,6 +25,57 @@ use zenoh::Wait;
 /// Latest estimate and when it arrived.
 type Latest = Arc<Mutex<Option<(PoseWithCovariance, Instant)>>>;
 
+/// What the agent takes as an estimate of its target, beyond a valid message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimateFilter {
+    /// The frame the agent's target is expressed in (the vision host's `frame_id`).
+    pub frame_id: String,
+    /// How far ahead of this host's clock a capture time may be (the hosts' clock offset).
+    pub max_clock_skew: Duration,
+}
+
+/// Why an estimate that decoded and validated was still refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EstimateRefusal {
+    #[error("estimate in frame `{found}`; this agent's target is in `{expected}`")]
+    Frame { expected: String, found: String },
+    #[error("estimate stamped {ahead_s:.3} s in the future (more than the allowed clock skew {max_s:.3} s)")]
+    Future { ahead_s: f64, max_s: f64 },
+    #[error(
+        "estimate stamped {stamp_ns} ns is not newer than the newest accepted ({newest_ns} ns): a replay"
+    )]
+    Replayed { stamp_ns: u64, newest_ns: u64 },
+}
+
+impl EstimateFilter {
+    /// Checks `p` against the frame, the clock skew (`now_ns`: this host's clock) and the newest
+    /// capture time accepted so far.
+    pub fn check(
+        &self,
+        p: &PoseWithCovariance,
+        now_ns: u64,
+        newest_ns: Option<u64>,
+    ) -> Result<(), EstimateRefusal> {
+        if p.frame_id != self.frame_id {
+            return Err(EstimateRefusal::Frame {
+                expected: self.frame_id.clone(),
+                found: p.frame_id.clone(),
+            });
+        }
+        let skew = self.max_clock_skew.as_nanos().min(u64::MAX as u128) as u64;
+        if p.stamp_ns > now_ns.saturating_add(skew) {
+            return Err(EstimateRefusal::Future {
+                ahead_s: (p.stamp_ns - now_ns) as f64 * 1e-9,
+                max_s: self.max_clock_skew.as_secs_f64(),
+            });
+        }
+        if let Some(newest_ns) = newest_ns.filter(|&n| p.stamp_ns <= n) {
+            return Err(EstimateRefusal::Replayed { stamp_ns: p.stamp_ns, newest_ns });
+        }
+        Ok(())
+    }
+}
+
 /// A subscription to one object's estimates.
 pub struct TargetEstimates {
     latest: Latest,
@@ -31,12 +87,14 @@ pub struct TargetEstimates {
 }
 
 impl TargetEstimates {
-    /// Subscribes to `object`'s estimates from `camera` (`None`: any camera).
+    /// Subscribes to `object`'s estimates from `camera` (`None`: any camera), keeping those that
+    /// pass `filter`.
     pub fn subscribe(
         session: &zenoh::Session,
         keys: &KeySpace,
         camera: Option<&str>,
         object: &str,
+        filter: EstimateFilter,
     ) -> anyhow::Result<Self> {
         let key = match camera {
             Some(c) => keys.vision_target(c, object)?,
@@ -49,8 +107,14 @@ impl TargetEstimates {
             .declare_subscriber(&key)
             .callback(move |s| match decode_body(&s.payload().to_bytes(), "PoseWithCovariance") {
                 Ok(Envelope { body: Body::PoseWithCovariance(p), .. }) => {
-                    if let Ok(mut slot) = l.lock() {
-                        *slot = Some((p, Instant::now()));
+                    let Ok(mut slot) = l.lock() else { return };
+                    let newest = slot.as_ref().map(|(q, _)| q.stamp_ns);
+                    match filter.check(&p, kgrl_protocol::now_ns(), newest) {
+                        Ok(()) => *slot = Some((p, Instant::now())),
+                        Err(e) => {
+                            let n = r.fetch_add(1, Ordering::Relaxed) + 1;
+                            tracing::warn!(rejected = n, "rejected target estimate: {e}");
+                        }
                     }
                 }
                 Ok(_) => unreachable!("decode_body checked the kind"),

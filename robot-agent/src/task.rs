@@ -38,8 +38,70 @@ pub enum AdapterFault {
     Collision { force_n: f64 },
     #[error("robot state is stale ({age_s:.3} s old, limit {limit_s:.3} s)")]
     Stale { age_s: f64, limit_s: f64 },
+    #[error("non-finite {what} at index {index}: refusing to act on it")]
+    NonFinite { what: &'static str, index: usize },
+    #[error("commanded pose axis {axis} = {value} is outside the workspace [{low}, {high}]: not commanded")]
+    Workspace { axis: usize, value: f64, low: f64, high: f64 },
+    #[error("the agent's network link has ended: stopped commanding")]
+    LinkLost,
     #[error("adapter: {0}")]
     Other(String),
+}
+
+/// The box a commanded pose must lie in (the primitive's output space, first `O` entries; output
+/// units), checked by the control loop before every command: a pose outside it is not sent and
+/// the episode ends with [`AdapterFault::Workspace`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Workspace {
+    pub low: [f64; MAX_ACT],
+    pub high: [f64; MAX_ACT],
+}
+
+impl Workspace {
+    /// The bounding box of `path` (rows: steps, `O` columns) widened by `margin[i]` on axis `i`.
+    pub fn around(path: &nalgebra::DMatrix<f64>, margin: &[f64]) -> Self {
+        let mut w = Workspace { low: [f64::NEG_INFINITY; MAX_ACT], high: [f64::INFINITY; MAX_ACT] };
+        for i in 0..path.ncols().min(MAX_ACT) {
+            let col = path.column(i);
+            let m = margin.get(i).copied().unwrap_or(f64::INFINITY);
+            w.low[i] = col.min() - m;
+            w.high[i] = col.max() + m;
+        }
+        w
+    }
+
+    /// `Ok` when every entry of `p` lies in the box (a NaN lies nowhere).
+    pub fn check(&self, p: &[f64]) -> Result<(), AdapterFault> {
+        for (axis, &value) in p.iter().enumerate() {
+            let (low, high) = (self.low[axis], self.high[axis]);
+            if !(value >= low && value <= high) {
+                return Err(AdapterFault::Workspace { axis, value, low, high });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A target estimate outside the region the scenario is built for.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("target estimate axis {axis} = {value} m is outside [{low}, {high}] m: refused")]
+pub struct EstimateOutOfRange {
+    pub axis: usize,
+    pub value: f64,
+    pub low: f64,
+    pub high: f64,
+}
+
+/// The 2-D scenes' workspace margin: 1 m around the null trajectory's bounding box on both axes.
+/// The largest offset ζ = ±1 reaches in the scene is 0.60 m; an attack's ±20 box reached 11.9 m.
+pub const SIM2D_WORKSPACE_MARGIN_M: f64 = 1.0;
+
+/// The index of the first non-finite entry of `v`, as a fault naming `what`.
+pub fn check_finite(what: &'static str, v: &[f32]) -> Result<(), AdapterFault> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(AdapterFault::NonFinite { what, index }),
+        None => Ok(()),
+    }
 }
 
 /// The robot side: simulators now, real robots later.
@@ -104,6 +166,21 @@ pub trait Task: Send {
     fn apply(&mut self, p_cmd: &[f64]) -> Result<TaskStep, AdapterFault> {
         self.command(p_cmd)?;
         self.outcome()
+    }
+    /// How far (per output axis, output units) a commanded pose may lie outside the bounding box
+    /// of the primitive's null trajectory ([`Workspace::around`]): the scenario's workspace
+    /// limits, which no policy output and no weights message can move.
+    fn workspace_margin(&self) -> [f64; MAX_ACT];
+    /// Refuses a target estimate (m, world / robot-base frame) this scenario cannot act on, naming
+    /// why. Default: any finite estimate. A task whose commands are expressed in the estimated
+    /// frame (the insertion) holds it to the region its constraints are built for.
+    fn check_target_estimate(&self, position: [f64; 3]) -> Result<(), EstimateOutOfRange> {
+        match position.iter().position(|v| !v.is_finite()) {
+            Some(axis) => {
+                Err(EstimateOutOfRange { axis, value: position[axis], low: f64::MIN, high: f64::MAX })
+            }
+            None => Ok(()),
+        }
     }
     /// A new estimate of the target's position (m; `output_dim` entries used), e.g. from the
     /// vision host: the frame of the observation `p − g̃` and the episode's reported estimate from
@@ -215,6 +292,10 @@ impl Task for Sim2dTask {
             pose: [s.p[0], s.p[1], 0.0, 0.0, 0.0, 0.0],
             wrench: None,
         })
+    }
+
+    fn workspace_margin(&self) -> [f64; MAX_ACT] {
+        [SIM2D_WORKSPACE_MARGIN_M; MAX_ACT]
     }
 
     fn set_target_estimate(&mut self, position: [f64; 3]) {

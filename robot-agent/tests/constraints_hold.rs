@@ -165,3 +165,99 @@ fn window_points_hold_by_direct_formulas() {
     }
     window_points_direct(Method::Kgrl, 6);
 }
+
+mod any_weights {
+    //! The agent owns its bounds: for any weights message that passes validation (random
+    //! architecture within the protocol's limits, random values up to ±f32::MAX, any action box,
+    //! any version), what the policy makes of it is either refused by name or acts with
+    //! ‖ζ‖∞ ≤ zeta_max ≤ 1 — and every constraint holds for that ζ.
+
+    use super::*;
+    use kgrl_protocol::{Activation, PolicyArchitecture, PolicyWeights, Validate};
+    use kgrl_robot_agent::policy::{ActMode, PolicyError, PolicyLimits, PolicyMlp};
+    use proptest::prelude::*;
+
+    const O: usize = 2;
+    const OBS: usize = 3;
+
+    fn weights() -> impl Strategy<Value = PolicyWeights> {
+        let value = prop_oneof![
+            -2.0f32..2.0,
+            prop::sample::select(vec![f32::MAX, -f32::MAX, 1e30, -1e30, 0.0, 1e-30]),
+        ];
+        (
+            prop::collection::vec(1u32..24, 0..3),
+            any::<bool>(),
+            prop::collection::vec(value, 64),
+            prop_oneof![Just((-1.0f32, 1.0f32)), (-30.0f32..0.0, 0.01f32..30.0)],
+            prop_oneof![1u64..10, Just(1u64 << 40), Just(u64::MAX)],
+        )
+            .prop_map(|(hidden, relu, pool, (low, high), version)| {
+                let act = if relu { Activation::Relu } else { Activation::Tanh };
+                let mut arch = PolicyArchitecture::unit_range(OBS as u32, O as u32, &hidden, act);
+                arch.action_low = vec![low; O];
+                arch.action_high = vec![high; O];
+                PolicyWeights::from_fn(version, 0, arch, |t, i| pool[(7 * t + i) % pool.len()])
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        #[test]
+        fn any_valid_weights_act_inside_the_box_and_the_constraints(
+            w in weights(),
+            zeta_max in prop_oneof![Just(1.0f64), 0.05f64..1.0],
+            obs in prop::collection::vec(-1e3f32..1e3, OBS),
+            seed in any::<u64>(),
+        ) {
+            prop_assume!(w.validate().is_ok());
+            let limits = PolicyLimits::new(zeta_max, None, PolicyLimits::DEFAULT_MAX_VERSION_JUMP).unwrap();
+            let mut policy = PolicyMlp::with_limits(OBS, O, limits);
+            let unit_box = w.architecture.action_low.iter().all(|&l| l == -1.0)
+                && w.architecture.action_high.iter().all(|&h| h == 1.0);
+            match policy.load(&w) {
+                Err(PolicyError::ActionBox { .. }) => prop_assert!(!unit_box),
+                Err(PolicyError::VersionJump { .. }) => prop_assert!(w.version > PolicyLimits::DEFAULT_MAX_VERSION_JUMP),
+                Err(e) => prop_assert!(false, "refused for another reason: {e}"),
+                Ok(()) => {
+                    prop_assert!(unit_box && w.version <= PolicyLimits::DEFAULT_MAX_VERSION_JUMP);
+                    let n = 30;
+                    let mut cfg = config(reference(n, O, 5), 30.0, 10.0, 6);
+                    let constraints = box_halfplane(n, O, 0.22, true);
+                    cfg.constraints = constraints.clone();
+                    let mut rh = RecedingHorizon::new(cfg).unwrap();
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    let (mut a, mut zeta, mut out) = ([0f32; O], [0f64; O], [0f64; O]);
+                    for step in 1..=n {
+                        let mode = if step % 2 == 0 { ActMode::Stochastic } else { ActMode::Deterministic };
+                        policy.act(&obs, mode, &mut rng, &mut a);
+                        policy.rescale(&mut a, &mut zeta);
+                        prop_assert!(zeta.iter().all(|z| z.abs() <= zeta_max), "ζ = {zeta:?}");
+                        prop_assert!(a.iter().all(|x| x.abs() <= 1.0), "stored action {a:?}");
+                        let info = rh.step(step, &zeta, &mut out).unwrap();
+                        prop_assert!(info.max_violation.unwrap_or(0.0) <= TOL);
+                        if let Some(v) = constraints.violation(info.r, &out) {
+                            prop_assert!(v <= TOL, "step {step}: violation {v}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn configured_hidden_widths_are_enforced_by_name() {
+        let arch = PolicyArchitecture::unit_range(OBS as u32, O as u32, &[8, 8], Activation::Relu);
+        let w = PolicyWeights::from_fn(1, 0, arch, |_, _| 0.1);
+        let limits = PolicyLimits::new(1.0, Some(vec![256, 256]), 10).unwrap();
+        let mut policy = PolicyMlp::with_limits(OBS, O, limits);
+        let e = policy.load(&w).unwrap_err();
+        assert!(matches!(&e, PolicyError::Hidden { found, .. } if found == &vec![8, 8]), "{e}");
+        assert!(e.to_string().contains("[256, 256]"), "{e}");
+        assert!(PolicyLimits::new(0.0, None, 1).is_err());
+        assert!(PolicyLimits::new(1.5, None, 1).is_err());
+        assert!(PolicyLimits::new(f64::NAN, None, 1).is_err());
+        assert!(PolicyLimits::new(1.0, Some(vec![0]), 1).is_err());
+        assert!(PolicyLimits::new(1.0, None, 0).is_err());
+    }
+}

@@ -168,6 +168,10 @@ fn validation_errors_name_file_demo_and_row() {
     bytes.truncate(bytes.len() - 8);
     assert!(parse_npy(&bytes, p).unwrap_err().to_string().contains("truncated"));
     assert!(parse_npy(b"not numpy", p).is_err());
+    // A crafted shape whose product overflows: a named error, not a panic.
+    let crafted = npy_bytes(&[1 << 32, 1 << 32], &[], false);
+    let e = parse_npy(&crafted, p).unwrap_err();
+    assert!(e.to_string().contains("more values than memory"), "{e}");
     // Unknown extension.
     assert!(DemoSet::load(&[dir.path().join("x.txtx")]).is_err());
 }

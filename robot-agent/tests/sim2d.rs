@@ -304,3 +304,59 @@ fn the_primitive_summary_carries_s_r_consistent_with_its_singular_values() {
     );
     assert_eq!(kgrl_protocol::decode(&kgrl_protocol::encode(&env).unwrap()).unwrap(), env);
 }
+
+/// A control loop over the 2-D scene with random actions (no weights), as the agent runs it.
+fn sim2d_loop() -> (ControlLoop<Sim2dTask>, Arc<ArrayQueue<StepRecord>>) {
+    let g = Sim2dGeometry::default();
+    let p = Sim2dPrimitiveParams::default();
+    let prim = build(Method::EuKgrl, &p, &g, reference(&p).unwrap()).unwrap();
+    let task = Sim2dTask::new(g, Sim2dRules::default(), 3);
+    let queue = Arc::new(ArrayQueue::new(1024));
+    let cfg = LoopConfig {
+        mode: ActMode::Stochastic,
+        rate: Rate::AsFastAsPossible,
+        weight_staleness: None,
+        seed: 4,
+    };
+    (ControlLoop::new(task, prim, cfg, queue.clone(), WeightMailbox::default()), queue)
+}
+
+#[test]
+fn the_loop_stops_commanding_on_a_lost_link_a_non_finite_observation_or_a_pose_outside_the_workspace() {
+    use kgrl_robot_agent::task::{AdapterFault, Task};
+    use std::sync::atomic::Ordering;
+
+    // The default workspace holds every random episode (ζ anywhere in the unit box).
+    let (mut lp, queue) = sim2d_loop();
+    for e in 0..5 {
+        lp.run_episode(e).unwrap();
+        while queue.pop().is_some() {}
+    }
+    let null = lp.primitive.null_trajectory().clone();
+    let w = lp.workspace;
+    for i in 0..2 {
+        let (lo, hi) = (null.column(i).min(), null.column(i).max());
+        assert!((w.low[i] - (lo - 1.0)).abs() < 1e-12 && (w.high[i] - (hi + 1.0)).abs() < 1e-12, "{w:?}");
+    }
+
+    // The link is gone: nothing is commanded, nothing queued.
+    lp.link_lost.store(true, Ordering::Relaxed);
+    assert_eq!(lp.run_episode(5), Err(AdapterFault::LinkLost));
+    assert!(queue.is_empty());
+    lp.link_lost.store(false, Ordering::Relaxed);
+
+    // A commanded pose outside the workspace is not sent: the fault names the axis.
+    lp.workspace.high[1] = null[(0, 1)] + 1e-3;
+    match lp.run_episode(6) {
+        Err(AdapterFault::Workspace { axis: 1, value, high, .. }) => assert!(value > high),
+        other => panic!("{other:?}"),
+    }
+    let commanded_before: Vec<_> = std::iter::from_fn(|| queue.pop()).collect();
+    assert!(commanded_before.iter().all(|s| s.commanded[1] <= null[(0, 1)] + 1e-3));
+    lp.workspace = w;
+
+    // A finite estimate of 1e39 m makes an observation that is -inf as an f32: refused.
+    lp.task.set_target_estimate([1e39, 0.0, 0.0]);
+    assert_eq!(lp.run_episode(7), Err(AdapterFault::NonFinite { what: "observation", index: 0 }));
+    assert!(queue.is_empty(), "no step was taken on it");
+}

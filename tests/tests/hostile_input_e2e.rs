@@ -5,7 +5,7 @@
 //! transitions, weights, acks and commands. Every one is refused with a named reason (their logs)
 //! and counted (`LearnerMetrics.rejected`, `AgentStatus.rejected_messages`), exactly once each;
 //! both processes keep running: the learner trains on, the agent finishes its episodes, both exit
-//! 0.
+//! 0. A second test attacks an agent's own bounds and its e-stop (no learner).
 
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
@@ -251,4 +251,157 @@ fn every_bad_message_is_refused_and_counted_and_both_processes_train_on() {
         assert!(al.contains(reason), "agent log lacks {reason:?}\n{al}");
     }
     assert_eq!(al.matches("rejected policy weights").count(), to_agent.len(), "{al}");
+}
+
+/// Everything this test heard from agent `a0`.
+#[derive(Default)]
+struct Heard {
+    status: Option<AgentStatus>,
+    /// Every `AgentState` (ζ and the commanded pose of each step), in arrival order.
+    states: Vec<kgrl_protocol::AgentState>,
+    /// The agent's stream, from its transition batches (what a forger sniffs).
+    stream: Option<u64>,
+}
+
+/// The agent owns its bounds and its e-stop, with no learner around: weights with another
+/// action box, a far-future version, forged training progress and acks are refused by name and
+/// counted; weights that are valid but extreme act with ‖ζ‖∞ ≤ 1 and a commanded pose inside the
+/// workspace; an e-stop sent in the middle of a flood of large and malformed messages stops the
+/// control loop; the link reports no error; the agent exits 0 on `Stop`.
+#[test]
+fn the_agent_owns_its_bounds_and_its_e_stop_under_attack() {
+    use kgrl_protocol::{Command as Cmd, CommandKind, CommandTarget, Phase, TrainingProgress};
+    let tmp = tempfile::tempdir().unwrap();
+    let agent_ep = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let mut c = kgrl_deploy::ConnectArgs::connecting(&agent_ep);
+    c.prefix = "bounds".into();
+    let keys = c.key_space().unwrap();
+    let session = zenoh::open(c.zenoh_config().unwrap()).wait().unwrap();
+    let heard: Arc<Mutex<Heard>> = Arc::default();
+    let h = heard.clone();
+    let _sub = session
+        .declare_subscriber("bounds/agent/a0/**")
+        .callback(move |x| {
+            let Ok(Envelope { body, .. }) = decode(&x.payload().to_bytes()) else { return };
+            let mut h = h.lock().unwrap();
+            match body {
+                Body::AgentStatus(s) => h.status = Some(s),
+                Body::AgentState(s) => h.states.push(s),
+                Body::TransitionBatch(b) => h.stream = Some(b.stream),
+                _ => {}
+            }
+        })
+        .wait()
+        .unwrap();
+
+    let agent_log = tmp.path().join("agent.log");
+    let log = std::fs::File::create(&agent_log).unwrap();
+    let mut agent = Proc::spawn(
+        Command::new(bin("robot-agent"))
+            .args(["run", "--adapter", "sim2d", "--method", "eu-kgrl", "--agent-id", "a0"])
+            .args(["--episodes", "100000", "--rate-hz", "1000", "--state-every", "1"])
+            .args(["--status-every-s", "0.1", "--prefix", "bounds", "--listen", &agent_ep])
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log),
+    );
+    let read = || std::fs::read_to_string(&agent_log).unwrap_or_default();
+    let status = || heard.lock().unwrap().status.clone();
+    wait_until("the agent's status and stream", Duration::from_secs(120), || {
+        status().is_some() && heard.lock().unwrap().stream.is_some()
+    });
+    let logged = |what: &str| {
+        wait_until(&format!("the agent to log {what:?}\n{}", read()), Duration::from_secs(60), || {
+            read().contains(what)
+        })
+    };
+
+    // ---- weights: another action box, a far-future version, then valid but extreme weights --
+    let unit = PolicyArchitecture::unit_range(2, 2, &[16, 16], Activation::Relu);
+    let mut boxed = unit.clone();
+    boxed.action_low = vec![-20.0; 2];
+    boxed.action_high = vec![20.0; 2];
+    let put_weights =
+        |w: PolicyWeights| session.put(keys.learner_policy(), wire(Body::PolicyWeights(w))).wait().unwrap();
+    put_weights(PolicyWeights::from_fn(1, 1, boxed, |_, i| (i % 7) as f32 * 0.1));
+    logged("carry the action box [-20, 20]");
+    put_weights(PolicyWeights::from_fn(1 << 40, 1, unit.clone(), |_, _| 0.1));
+    logged("jumps more than");
+    // Finite weights whose products overflow: the actor's output is ±1 or NaN, never more.
+    put_weights(PolicyWeights::from_fn(1, 1, unit, |_, i| if i % 2 == 0 { 3e38 } else { -3e38 }));
+    wait_until("the extreme weights in use", Duration::from_secs(60), || {
+        status().is_some_and(|s| s.weight_version == 1)
+    });
+    let acting_from = heard.lock().unwrap().states.len();
+
+    // ---- forged training progress and ack for the agent's own stream --------------------------
+    let stream = heard.lock().unwrap().stream.unwrap();
+    let rejected_before = status().unwrap().rejected_messages;
+    let ack_key = keys.agent_ack("a0").unwrap();
+    let progress =
+        TrainingProgress { agent_id: "a0".into(), stream, trained_through: 0, policy_version: 1 << 40 };
+    session.put(&ack_key, wire(Body::TrainingProgress(progress))).wait().unwrap();
+    let ack =
+        TransitionAck { agent_id: "a0".into(), stream, next_expected: 1 << 40, durable_through: 1 << 40 };
+    session.put(&ack_key, wire(Body::TransitionAck(ack))).wait().unwrap();
+    wait_until("the forged progress and ack counted", Duration::from_secs(30), || {
+        status().is_some_and(|s| s.rejected_messages >= rejected_before + 2)
+    });
+    assert!(read().contains("rejected training progress"), "{}", read());
+    assert!(read().contains("rejected ack: next_expected 1099511627776 is past"), "{}", read());
+
+    // Two episodes with the extreme weights.
+    wait_until("states under the extreme weights", Duration::from_secs(60), || {
+        heard.lock().unwrap().states.len() > acting_from + 600
+    });
+
+    // ---- an e-stop in the middle of a flood of large and malformed messages --------------------
+    let flood = {
+        let session = session.clone();
+        let (wkey, ckey) = (keys.learner_policy(), keys.agent_command("a0").unwrap());
+        std::thread::spawn(move || {
+            let big = vec![0xa5u8; 4 << 20];
+            for i in 0..40 {
+                session.put(&wkey, big.clone()).wait().unwrap();
+                session.put(&ckey, vec![i as u8; 3000]).wait().unwrap();
+            }
+        })
+    };
+    std::thread::sleep(Duration::from_millis(100));
+    let estop = Cmd { target: CommandTarget::Agent("a0".into()), kind: CommandKind::EStop };
+    session.put(keys.agent_command("a0").unwrap(), wire(Body::Command(estop))).wait().unwrap();
+    wait_until("the e-stop through the flood", Duration::from_secs(30), || {
+        status().is_some_and(|s| s.phase == Phase::EStopped)
+    });
+    flood.join().unwrap();
+    // Nothing is commanded after the e-stop: no new step states once the last queued ones are out.
+    std::thread::sleep(Duration::from_millis(500));
+    let after_estop = heard.lock().unwrap().states.len();
+    std::thread::sleep(Duration::from_secs(1));
+    assert_eq!(heard.lock().unwrap().states.len(), after_estop, "steps were commanded after the e-stop");
+
+    // ---- what acted: ‖ζ‖∞ ≤ 1 and the commanded pose within the workspace --------------------
+    {
+        let h = heard.lock().unwrap();
+        let acted = &h.states[acting_from..];
+        assert!(acted.len() > 600);
+        let worst = acted.iter().flat_map(|s| s.zeta.iter()).fold(0.0f64, |m, z| m.max(z.abs()));
+        assert!(worst <= 1.0, "‖ζ‖∞ = {worst}");
+        // The 2-D scene's null trajectory spans x ∈ [0, 0.47], y ∈ [0.09, 0.70]; the workspace
+        // adds 1 m on each side.
+        for s in acted {
+            let (x, y) = (s.commanded_pose[0], s.commanded_pose[1]);
+            assert!((-1.01..=1.48).contains(&x) && (-0.92..=1.71).contains(&y), "commanded ({x}, {y})");
+        }
+    }
+
+    // ---- Stop: the agent exits 0; its link never erred ----------------------------------------
+    let stop = Cmd { target: CommandTarget::All, kind: CommandKind::Stop };
+    session.put(keys.command_all(), wire(Body::Command(stop))).wait().unwrap();
+    let st = agent.wait_exit(Duration::from_secs(60));
+    assert!(st.success(), "agent exited with {st}\n{}", read());
+    let s = status().unwrap();
+    assert_eq!(s.rejected_weights, 2, "the box and the version jump: {s:?}");
+    assert_eq!((s.link_errors, s.last_link_error.as_deref()), (0, None), "{s:?}");
+    assert!(s.rejected_messages >= rejected_before + 2 + 40, "the malformed commands counted: {s:?}");
 }

@@ -41,6 +41,8 @@ fn episodes_wait_for_fresh_estimates_and_take_sigma_e_from_them() {
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
             .args(["run", "--target-object", "goal", "--target-max-age-s", "0.3", "--episodes", "100000"])
+            // The estimates are in `world`, not the vision host's default `robot_base`.
+            .args(["--target-frame", "world"])
             .args(["--agent-id", "v1", "--free-running", "--state-every", "0", "--status-every-s", "0.1"])
             .args(["--ack-grace-s", "0", "--listen", &endpoint, "--prefix", "vis"])
             .stdout(Stdio::null())

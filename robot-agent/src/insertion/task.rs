@@ -25,7 +25,9 @@
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use super::pose::{isometry, pose6};
-use crate::task::{AdapterFault, EpisodeTargets, HardwareAdapter, RobotState, Task, TaskStep};
+use crate::task::{
+    AdapterFault, EpisodeTargets, EstimateOutOfRange, HardwareAdapter, RobotState, Task, TaskStep,
+};
 use kgrl_protocol::RewardTerms;
 
 /// The R1 true target of the thesis (eq. 6.12 with Δx = 0): translation `(0.4428, 0.8496,
@@ -349,10 +351,37 @@ impl<A: HardwareAdapter> Task for InsertionTask<A> {
         })
     }
 
+    /// Positions 5 cm and angles 0.5 rad around the null trajectory, in the estimated target
+    /// frame: the approach and the seat with room for every ζ in the unit box, nothing further.
+    fn workspace_margin(&self) -> [f64; crate::task::MAX_ACT] {
+        let mut m = [f64::INFINITY; crate::task::MAX_ACT];
+        m[..6].copy_from_slice(&[0.05, 0.05, 0.05, 0.5, 0.5, 0.5]);
+        m
+    }
+
+    /// A live estimate (after the bias correction) must lie within the ±20 mm constraint tube
+    /// around the nominal target, as the offline `--offsets-mm` / `--estimates-from` ones do: the
+    /// commands are expressed in the estimated frame.
+    fn check_target_estimate(&self, position: [f64; 3]) -> Result<(), EstimateOutOfRange> {
+        let t = self.truth.translation.vector;
+        for axis in 0..3 {
+            let (value, nominal) = (position[axis] + self.correction[axis], t[axis]);
+            let (low, high) = (nominal - ESTIMATE_TUBE_M, nominal + ESTIMATE_TUBE_M);
+            if !(value >= low && value <= high) {
+                return Err(EstimateOutOfRange { axis, value, low, high });
+            }
+        }
+        Ok(())
+    }
+
     fn set_target_estimate(&mut self, position: [f64; 3]) {
         self.live = Some(position);
     }
 }
+
+/// How far (per world axis, m) a target estimate may lie from the nominal target: the
+/// constraint tube the insertion's primitive is built for.
+pub const ESTIMATE_TUBE_M: f64 = 0.02;
 
 #[cfg(test)]
 mod tests {

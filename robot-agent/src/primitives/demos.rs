@@ -329,10 +329,15 @@ pub fn parse_npy(bytes: &[u8], file: &Path) -> Result<NpyArray> {
         .filter(|s| !s.is_empty())
         .map(|s| s.parse::<usize>().map_err(|_| bad("bad shape entry")))
         .collect::<Result<_>>()?;
-    let count: usize = shape.iter().product();
     let body = &bytes[hstart + hlen..];
-    if body.len() < count * width {
-        return Err(bad(&format!("data truncated: need {} bytes, have {}", count * width, body.len())));
+    // Overflow-free: a crafted shape whose product does not fit is a named error, not a panic.
+    let count = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+    let need = count.and_then(|c| c.checked_mul(width));
+    let (Some(count), Some(need)) = (count, need) else {
+        return Err(bad(&format!("shape {shape:?} holds more values than memory can address")));
+    };
+    if body.len() < need {
+        return Err(bad(&format!("data truncated: need {need} bytes, have {}", body.len())));
     }
     let raw: Vec<f64> = (0..count)
         .map(|i| {

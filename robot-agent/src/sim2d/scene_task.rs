@@ -121,6 +121,10 @@ impl<A: HardwareAdapter> Task for Sim2dSceneTask<A> {
         })
     }
 
+    fn workspace_margin(&self) -> [f64; crate::task::MAX_ACT] {
+        [crate::task::SIM2D_WORKSPACE_MARGIN_M; crate::task::MAX_ACT]
+    }
+
     fn set_target_estimate(&mut self, position: [f64; 3]) {
         self.estimate = [position[0], position[1]];
     }
