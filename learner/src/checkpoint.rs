@@ -10,8 +10,13 @@
 //! The JSON header holds the counters, scheduler, RNG position, Adam step counts, buffer ring
 //! position and a table `name → (shape, offset, len)` into the blob. The blob holds the actor,
 //! critics, target critics, log α, the three optimisers' moments and the filled part of the
-//! replay buffer. A write goes to `*.tmp`, is fsynced, renamed into place and the directory is
-//! fsynced; a torn or corrupted file fails the CRC (or parsing) and the previous one is used.
+//! replay buffer. The header also carries the caller's own state as JSON
+//! ([`CheckpointManager::save_with`]: the learner service's per-agent ack table and counters), so
+//! that the learner and what it acknowledged are one atomic unit: no checkpoint exists without
+//! the ack positions it goes with. A write goes to `*.tmp`, is fsynced, renamed into place and
+//! the directory is fsynced; a torn or corrupted file fails the CRC (or parsing) and the previous
+//! one is used. Every length and offset read from a file is checked with overflow-free
+//! arithmetic: a crafted file gives a named error, never a panic.
 
 use crate::adam::Adam;
 use crate::config::TqcConfig;
@@ -82,6 +87,18 @@ struct Header {
     buffer_pos: usize,
     buffer_len: usize,
     tensors: Vec<TensorEntry>,
+    /// The caller's state saved with the learner ([`CheckpointManager::save_with`]); absent in
+    /// checkpoints written before it existed.
+    #[serde(default)]
+    service: Option<serde_json::Value>,
+}
+
+/// A checkpoint restored by [`CheckpointManager::restore_latest_with`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Restored {
+    pub path: PathBuf,
+    /// The state saved with it ([`CheckpointManager::save_with`]), if any.
+    pub service: Option<serde_json::Value>,
 }
 
 fn host_f32(t: &Tensor) -> Vec<f32> {
@@ -120,6 +137,12 @@ fn named_state(l: &Learner) -> Vec<(String, Tensor)> {
 
 /// Serialise the learner into checkpoint bytes.
 pub fn encode(l: &Learner) -> Vec<u8> {
+    encode_with(l, None)
+}
+
+/// Serialise the learner and `service` (the caller's state, kept in the header) into checkpoint
+/// bytes.
+pub fn encode_with(l: &Learner, service: Option<&serde_json::Value>) -> Vec<u8> {
     let b = &l.buffer;
     let (o, a, n) = (b.obs_dim, b.act_dim, b.len);
     let mut blob: Vec<f32> = Vec::new();
@@ -155,6 +178,7 @@ pub fn encode(l: &Learner) -> Vec<u8> {
         buffer_pos: b.pos,
         buffer_len: b.len,
         tensors: entries,
+        service: service.cloned(),
     };
     let header = serde_json::to_vec(&header).expect("header serialises");
     let mut bytes = Vec::with_capacity(8 + 8 + header.len() + 4 * blob.len() + 4);
@@ -177,16 +201,21 @@ fn parse(bytes: &[u8]) -> anyhow::Result<(Header, Vec<f32>)> {
     let actual = crc32fast::hash(body);
     ensure!(stored == actual, "CRC mismatch (stored {stored:08x}, computed {actual:08x})");
     ensure!(&body[..8] == MAGIC, "bad magic");
-    let hlen = u64::from_le_bytes(body[8..16].try_into().unwrap()) as usize;
-    ensure!(16 + hlen <= body.len(), "header length out of range");
-    let header: Header = serde_json::from_slice(&body[16..16 + hlen]).context("header JSON")?;
+    let hlen = u64::from_le_bytes(body[8..16].try_into().unwrap());
+    let header_end = usize::try_from(hlen).ok().and_then(|h| h.checked_add(16)).filter(|&e| e <= body.len());
+    let Some(header_end) = header_end else {
+        bail!("header length {hlen} is past the end of the file ({} bytes)", bytes.len());
+    };
+    let header: Header = serde_json::from_slice(&body[16..header_end]).context("header JSON")?;
     ensure!(header.format == FORMAT, "unknown format {}", header.format);
-    let raw = &body[16 + hlen..];
+    let raw = &body[header_end..];
     ensure!(raw.len() % 4 == 0, "blob is not a whole number of f32");
     let blob: Vec<f32> = raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
     for e in &header.tensors {
-        ensure!(e.offset + e.len <= blob.len(), "tensor {} out of range", e.name);
-        ensure!(e.shape.iter().product::<usize>() == e.len, "tensor {} shape/len", e.name);
+        let end = e.offset.checked_add(e.len);
+        ensure!(end.is_some_and(|end| end <= blob.len()), "tensor {} out of range", e.name);
+        let n = e.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+        ensure!(n == Some(e.len), "tensor {}: shape {:?} does not hold {} values", e.name, e.shape, e.len);
     }
     Ok((header, blob))
 }
@@ -194,6 +223,11 @@ fn parse(bytes: &[u8]) -> anyhow::Result<(Header, Vec<f32>)> {
 /// Restore `l` from checkpoint bytes. Everything is validated before anything is changed, so an
 /// error leaves `l` untouched.
 pub fn decode_into(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<()> {
+    decode_with(l, bytes).map(|_| ())
+}
+
+/// [`decode_into`], returning the state saved with the learner ([`encode_with`]).
+pub fn decode_with(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<Option<serde_json::Value>> {
     let (h, blob) = parse(bytes)?;
     ensure!(h.spec == l.spec, "checkpoint env spec {:?} != learner {:?}", h.spec, l.spec);
     ensure!(
@@ -225,6 +259,7 @@ pub fn decode_into(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<()> {
     }
     let (o, a, n) = (l.buffer.obs_dim, l.buffer.act_dim, h.buffer_len);
     ensure!(n <= h.buffer_capacity && h.buffer_pos < h.buffer_capacity, "buffer ring state");
+    ensure!(n.checked_mul(o.max(a)).is_some(), "buffer length {n} overflows");
     let b_obs = get("buffer.obs", &[n, o])?;
     let b_next = get("buffer.next_obs", &[n, o])?;
     let b_act = get("buffer.actions", &[n, a])?;
@@ -258,7 +293,7 @@ pub fn decode_into(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<()> {
     l.counters = h.counters;
     l.scheduler = h.scheduler;
     l.rng = h.rng.restore();
-    Ok(())
+    Ok(h.service)
 }
 
 /// Write `bytes` to `path` atomically: temp file, fsync, rename, fsync the directory.
@@ -305,10 +340,17 @@ impl CheckpointManager {
 
     /// Save a new checkpoint and delete all but the newest `keep_last`.
     pub fn save(&self, l: &Learner) -> anyhow::Result<PathBuf> {
+        self.save_with(l, None)
+    }
+
+    /// [`CheckpointManager::save`] with `service` (the caller's state) inside the same file: both
+    /// are written, or neither, and older checkpoints are removed only once it is on disk.
+    pub fn save_with(&self, l: &Learner, service: Option<&serde_json::Value>) -> anyhow::Result<PathBuf> {
         let files = self.list()?;
         let seq = files.last().and_then(|p| Self::seq_of(p)).map_or(0, |s| s + 1);
         let path = self.dir.join(format!("ckpt-{seq:010}.kgrl"));
-        write_atomic(&path, &encode(l)).with_context(|| format!("writing {}", path.display()))?;
+        write_atomic(&path, &encode_with(l, service))
+            .with_context(|| format!("writing {}", path.display()))?;
         let files = self.list()?;
         if files.len() > self.keep_last {
             for old in &files[..files.len() - self.keep_last] {
@@ -323,14 +365,19 @@ impl CheckpointManager {
     /// for each bad one). Returns the file used, or `None` if there is none usable. On success
     /// the scheduler's outstanding debt is forgiven (no catch-up burst).
     pub fn restore_latest(&self, l: &mut Learner) -> anyhow::Result<Option<PathBuf>> {
+        Ok(self.restore_latest_with(l)?.map(|r| r.path))
+    }
+
+    /// [`CheckpointManager::restore_latest`], with the state saved in the checkpoint.
+    pub fn restore_latest_with(&self, l: &mut Learner) -> anyhow::Result<Option<Restored>> {
         for path in self.list()?.into_iter().rev() {
             let result =
-                fs::read(&path).map_err(anyhow::Error::from).and_then(|bytes| decode_into(l, &bytes));
+                fs::read(&path).map_err(anyhow::Error::from).and_then(|bytes| decode_with(l, &bytes));
             match result {
-                Ok(()) => {
+                Ok(service) => {
                     l.scheduler.on_resume();
                     tracing::info!(path = %path.display(), "checkpoint restored");
-                    return Ok(Some(path));
+                    return Ok(Some(Restored { path, service }));
                 }
                 Err(e) => tracing::warn!(
                     path = %path.display(),

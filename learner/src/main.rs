@@ -19,7 +19,9 @@ struct Cli {
     #[arg(long, visible_alias = "learner-config", value_name = "FILE")]
     settings: Option<PathBuf>,
     /// Restore the newest usable checkpoint of DIR (default: the settings' `[checkpoint] dir`)
-    /// and keep checkpointing there.
+    /// and keep checkpointing there. A folder without any checkpoint yet starts fresh (logged),
+    /// so a service unit can always pass `--resume`; one whose checkpoints are all unusable is an
+    /// error (nothing is thrown away silently).
     #[arg(long, value_name = "DIR", num_args = 0..=1)]
     resume: Option<Option<PathBuf>>,
     /// Stop after this many gradient steps in total (final checkpoint, exit 0).

@@ -184,3 +184,54 @@ fn no_catch_up_burst_after_resume() {
     assert_eq!(resumed.train_owed(None).0, 8);
     assert_eq!(resumed.counters.updates, 13);
 }
+
+/// `bytes` with a fresh CRC: a crafted file that passes the integrity check.
+fn with_crc(mut body: Vec<u8>) -> Vec<u8> {
+    let crc = crc32fast::hash(&body);
+    body.extend_from_slice(&crc.to_le_bytes());
+    body
+}
+
+#[test]
+fn crafted_checkpoints_give_named_errors_not_panics() {
+    let l = filled_learner(61, OBS, ACT, 20);
+    let good = checkpoint::encode(&l);
+    let body = &good[..good.len() - 4];
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ckpt-0000000000.kgrl");
+    let verify = |bytes: &[u8]| {
+        std::fs::write(&path, bytes).unwrap();
+        format!("{:#}", checkpoint::verify(&path).unwrap_err())
+    };
+    // A header length near 2⁶⁴: `16 + len` would overflow.
+    let mut huge = body.to_vec();
+    huge[8..16].copy_from_slice(&(u64::MAX - 3).to_le_bytes());
+    let e = verify(&with_crc(huge));
+    assert!(e.contains("header length"), "{e}");
+    // A tensor whose shape product overflows, and one whose offset + len does.
+    let hlen = u64::from_le_bytes(body[8..16].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&body[16..16 + hlen]).unwrap().to_string();
+    let craft = |from: &str, to: &str| {
+        let h = header.replacen(from, to, 1);
+        assert_ne!(h, header, "{from} not in the header");
+        let mut b = body[..8].to_vec();
+        b.extend_from_slice(&(h.len() as u64).to_le_bytes());
+        b.extend_from_slice(h.as_bytes());
+        b.extend_from_slice(&body[16 + hlen..]);
+        with_crc(b)
+    };
+    let first_shape = header.find("\"shape\":[").unwrap();
+    let close = first_shape + header[first_shape..].find(']').unwrap();
+    let shape = &header[first_shape..=close];
+    let e = verify(&craft(shape, "\"shape\":[4294967296,4294967296,4294967296]"));
+    assert!(e.contains("shape"), "{e}");
+    let e = verify(&craft("\"offset\":0", &format!("\"offset\":{}", usize::MAX)));
+    assert!(e.contains("out of range"), "{e}");
+    // The state saved with the learner comes back with it.
+    let mgr = CheckpointManager::new(dir.path().join("m"), 1).unwrap();
+    let state = serde_json::json!({ "acks": { "a0": 7 } });
+    mgr.save_with(&l, Some(&state)).unwrap();
+    let mut fresh = filled_learner(62, OBS, ACT, 0);
+    let restored = mgr.restore_latest_with(&mut fresh).unwrap().unwrap();
+    assert_eq!(restored.service, Some(state));
+}

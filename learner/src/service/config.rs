@@ -16,6 +16,9 @@
 //! action_low = [-1.0, -1.0]     # default: −1 per action dimension
 //! action_high = [1.0, 1.0]      # default: +1 per action dimension
 //! time_limit = "bootstrap"      # or "terminal": an episode cut at the horizon ends the target
+//! reward_limit = 1e6            # |reward| above this (per transition, and manual rewards) is refused
+//! observation_limit = 1e6       # |observation entry| above this is refused
+//! max_agents = 256              # agents the learner follows; a batch from one more is refused
 //!
 //! [tqc]                         # TqcConfig fields; missing ones come from the preset
 //! preset = "thesis-sim"         # "thesis-sim" (default), "thesis-robot" or "sb3"
@@ -52,6 +55,14 @@ pub struct EnvSettings {
     /// `"bootstrap"` (default, sb3's time-limit handling) or `"terminal"`: whether the TQC
     /// target bootstraps past an episode cut at the horizon ([`TimeLimit`]).
     pub time_limit: TimeLimit,
+    /// Largest |reward| of a transition (and of an operator's manual reward); a batch with a
+    /// larger one is refused by name. A finite reward of 1e30 would train the critic into NaN.
+    pub reward_limit: f32,
+    /// Largest |entry| of an observation; a batch with a larger one is refused by name.
+    pub observation_limit: f32,
+    /// Most agents the learner follows (its per-agent table is bounded); a batch from another
+    /// agent once this many are known is refused.
+    pub max_agents: usize,
 }
 
 impl Default for EnvSettings {
@@ -62,11 +73,28 @@ impl Default for EnvSettings {
             action_low: None,
             action_high: None,
             time_limit: TimeLimit::Bootstrap,
+            reward_limit: 1e6,
+            observation_limit: 1e6,
+            max_agents: 256,
         }
     }
 }
 
 impl EnvSettings {
+    /// What a received transition is held to beyond its shape ([`super::ingest::screen`]).
+    pub fn input_limits(&self) -> anyhow::Result<InputLimits> {
+        for (name, v) in [("reward_limit", self.reward_limit), ("observation_limit", self.observation_limit)]
+        {
+            ensure!(v.is_finite() && v > 0.0, "[env] {name} must be a positive finite number, got {v}");
+        }
+        ensure!(self.max_agents > 0, "[env] max_agents must be >= 1");
+        Ok(InputLimits {
+            reward: self.reward_limit,
+            observation: self.observation_limit,
+            max_agents: self.max_agents,
+        })
+    }
+
     pub fn spec(&self) -> anyhow::Result<EnvSpec> {
         ensure!(self.obs_dim > 0 && self.act_dim > 0, "[env] obs_dim and act_dim must be >= 1");
         let low = self.action_low.clone().unwrap_or_else(|| vec![-1.0; self.act_dim]);
@@ -80,6 +108,13 @@ impl EnvSettings {
             low.iter().zip(&high).all(|(l, h)| l.is_finite() && h.is_finite() && l < h),
             "[env] every action_low must be finite and below its action_high"
         );
+        // The weights carry the box, and a robot agent takes no other than the null-space
+        // action's (it owns its bounds): any other would make every agent refuse every push.
+        ensure!(
+            low.iter().all(|&l| l == -1.0) && high.iter().all(|&h| h == 1.0),
+            "[env] action_low/action_high must be -1/+1: robot agents act in [-1, 1] (the null-space \
+             action ζ, scaled by their own --zeta-max) and refuse weights with another box"
+        );
         Ok(EnvSpec {
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
@@ -87,6 +122,22 @@ impl EnvSettings {
             action_high: high,
             time_limit: self.time_limit,
         })
+    }
+}
+
+/// Range limits on received transitions and manual rewards (`[env] reward_limit`,
+/// `observation_limit`, `max_agents`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InputLimits {
+    pub reward: f32,
+    pub observation: f32,
+    pub max_agents: usize,
+}
+
+impl Default for InputLimits {
+    fn default() -> Self {
+        let d = EnvSettings::default();
+        InputLimits { reward: d.reward_limit, observation: d.observation_limit, max_agents: d.max_agents }
     }
 }
 
@@ -232,6 +283,7 @@ impl ServiceConfig {
 
     pub fn validate(&self) -> anyhow::Result<()> {
         self.env.spec()?;
+        self.env.input_limits()?;
         self.tqc.validate().map_err(|e| anyhow::anyhow!("[tqc] {e}"))?;
         ensure!(
             self.metrics_every_seconds.is_finite() && self.metrics_every_seconds > 0.0,
@@ -360,8 +412,14 @@ time_limit = \"sometimes\"\n"
             "unknown = 3\n",
             "[checkpoint]\nkeep_last = 0\n",
             "metrics_every_seconds = 0.0\n",
+            "[env]\nreward_limit = 0.0\n",
+            "[env]\nobservation_limit = inf\n",
+            "[env]\nmax_agents = 0\n",
         ] {
             assert!(ServiceConfig::from_toml(bad).is_err(), "{bad}");
         }
+        // Another action box: every agent would refuse every push.
+        let e = ServiceConfig::from_toml("[env]\naction_low = [-2.0, -2.0]\naction_high = [2.0, 2.0]\n");
+        assert!(format!("{:#}", e.unwrap_err()).contains("robot agents act in [-1, 1]"));
     }
 }

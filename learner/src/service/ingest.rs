@@ -18,6 +18,7 @@ use std::collections::BTreeMap;
 use kgrl_protocol::{decode_body, Body, DecodeError, TransitionBatch};
 use serde::{Deserialize, Serialize};
 
+use super::config::InputLimits;
 use crate::buffer::Transition;
 use crate::learner::EnvSpec;
 
@@ -36,19 +37,43 @@ pub enum Rejection {
     WrongDims { obs: u32, act: u32, want_obs: usize, want_act: usize },
     #[error("transition seq {seq}: action {value} outside the policy range [-1, 1]")]
     ActionRange { seq: u64, value: f32 },
+    #[error("transition seq {seq}: reward {value:e} outside [-{limit:e}, {limit:e}] ([env] reward_limit)")]
+    RewardRange { seq: u64, value: f32, limit: f32 },
+    #[error(
+        "transition seq {seq}: observation entry {value:e} outside [-{limit:e}, {limit:e}] ([env] observation_limit)"
+    )]
+    ObservationRange { seq: u64, value: f32, limit: f32 },
+    #[error("stream {stream} is a start time {ahead_s:.0} s in the future: not a running agent's")]
+    FutureStream { stream: u64, ahead_s: f64 },
+    #[error(
+        "sequence number {seq} in stream {stream}: more than one transition a microsecond since the \
+         stream started, not a running agent's"
+    )]
+    ImplausibleSeq { stream: u64, seq: u64 },
 }
+
+/// How far ahead of this host's clock an agent's stream (its start time) may be: the hosts'
+/// clock offset.
+pub const STREAM_CLOCK_SKEW_NS: u64 = 60_000_000_000;
 
 /// Slack on the `[−1, 1]` action range (a float32 `tanh` can round to exactly ±1).
 const ACTION_SLACK: f32 = 1e-5;
 
 /// Decode and check one payload that arrived on `<prefix>/agent/<agent_id>/transitions`:
-/// protocol version, wire format and validation (finite values, consistent shapes, increasing
-/// sequence numbers) by [`decode_body`], then the agent id and the configured dimensions.
+/// protocol version, kind, size and wire format, validation (finite values, consistent shapes,
+/// increasing sequence numbers) by [`decode_body`], then the agent id, the configured dimensions,
+/// the action, reward and observation ranges (`limits`), and that the stream and its sequence
+/// numbers are those of a running agent (`now_ns`: this host's clock): a stream is the agent's
+/// start time, so it lies in the past, and an agent numbers at most one transition a microsecond
+/// from then. A forged stream in the far future or a sequence number near 2⁶² would otherwise
+/// make the learner follow it and ignore the real agent.
 pub fn screen(
     agent_id: Option<&str>,
     key: &str,
     bytes: &[u8],
     spec: &EnvSpec,
+    limits: &InputLimits,
+    now_ns: u64,
 ) -> Result<TransitionBatch, Rejection> {
     let Some(in_key) = agent_id else {
         return Err(Rejection::BadKey { key: key.to_string() });
@@ -66,9 +91,29 @@ pub fn screen(
             want_act: spec.act_dim,
         });
     }
+    if batch.stream > now_ns.saturating_add(STREAM_CLOCK_SKEW_NS) {
+        return Err(Rejection::FutureStream {
+            stream: batch.stream,
+            ahead_s: (batch.stream - now_ns) as f64 * 1e-9,
+        });
+    }
+    let most_seq = now_ns.saturating_add(STREAM_CLOCK_SKEW_NS).saturating_sub(batch.stream) / 1_000;
     for t in &batch.transitions {
+        if t.seq > most_seq || batch.oldest_kept > most_seq {
+            return Err(Rejection::ImplausibleSeq {
+                stream: batch.stream,
+                seq: t.seq.max(batch.oldest_kept),
+            });
+        }
         if let Some(&value) = t.action.iter().find(|a| a.abs() > 1.0 + ACTION_SLACK) {
             return Err(Rejection::ActionRange { seq: t.seq, value });
+        }
+        if t.reward.abs() > limits.reward {
+            return Err(Rejection::RewardRange { seq: t.seq, value: t.reward, limit: limits.reward });
+        }
+        let obs = t.obs.iter().chain(&t.next_obs);
+        if let Some(&value) = obs.into_iter().find(|o| o.abs() > limits.observation) {
+            return Err(Rejection::ObservationRange { seq: t.seq, value, limit: limits.observation });
         }
     }
     Ok(batch)
@@ -279,6 +324,11 @@ mod tests {
     #[test]
     fn screening_names_the_reason() {
         let spec = EnvSpec::unit_box(2, 2);
+        let limits = InputLimits::default();
+        let now = kgrl_protocol::now_ns();
+        let screen = |agent: Option<&str>, key: &str, bytes: &[u8], spec: &EnvSpec| {
+            super::screen(agent, key, bytes, spec, &limits, now)
+        };
         let ok = screen(Some("a0"), "k", &wire(batch("a0", 0..2)), &spec).unwrap();
         assert_eq!(ok.transitions.len(), 2);
 
@@ -313,5 +363,29 @@ mod tests {
         far.transitions[0].action[1] = 1.5;
         let r = screen(Some("a0"), "k", &wire(far), &spec);
         assert!(matches!(r, Err(Rejection::ActionRange { seq: 0, .. })), "{r:?}");
+
+        // Finite but out of range: a reward of 1e30, an observation of 1e20.
+        let mut big = batch("a0", 0..2);
+        big.transitions[1].reward = 1e30;
+        big.transitions[1].terms.action = 1e30;
+        let r = screen(Some("a0"), "k", &wire(big), &spec);
+        assert!(matches!(r, Err(Rejection::RewardRange { seq: 1, .. })), "{r:?}");
+        assert!(r.unwrap_err().to_string().contains("reward_limit"));
+        let mut far_obs = batch("a0", 0..2);
+        far_obs.transitions[0].next_obs[1] = -1e20;
+        let r = screen(Some("a0"), "k", &wire(far_obs), &spec);
+        assert!(matches!(r, Err(Rejection::ObservationRange { seq: 0, .. })), "{r:?}");
+
+        // A stream that starts in an hour; a sequence number no agent reaches.
+        let future = batch_of("a0", now + 3_600_000_000_000, 0..2);
+        let r = screen(Some("a0"), "k", &wire(future), &spec);
+        assert!(matches!(r, Err(Rejection::FutureStream { .. })), "{r:?}");
+        let mut far_seq = batch_of("a0", now - 1_000_000_000, [1 << 62]);
+        far_seq.oldest_kept = 1 << 62;
+        let r = screen(Some("a0"), "k", &wire(far_seq), &spec);
+        assert!(matches!(r, Err(Rejection::ImplausibleSeq { seq, .. }) if seq == 1 << 62), "{r:?}");
+        // A stream of one second can have numbered a million transitions, not more.
+        let ok = batch_of("a0", now - 1_000_000_000, [999_999]);
+        assert!(screen(Some("a0"), "k", &wire(ok), &spec).is_ok());
     }
 }

@@ -67,6 +67,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     // The connection flags and their files are checked before anything starts.
     let zenoh_config = opts.net.zenoh_config()?;
     let spec = cfg.env.spec()?;
+    let limits = cfg.env.input_limits()?;
     let checkpoint_dir = opts.resume.clone().unwrap_or_else(|| cfg.checkpoint.dir.clone());
 
     // Channels between the Zenoh callbacks / async tasks and the training thread.
@@ -156,7 +157,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             .callback(move |sample| {
                 let key = sample.key_expr().as_str();
                 let agent = keys.agent_id_of(key);
-                match screen(agent, key, &sample.payload().to_bytes(), &spec) {
+                match screen(agent, key, &sample.payload().to_bytes(), &spec, &limits, kgrl_protocol::now_ns()) {
                     Ok(batch) => match inbox_tx.try_send(batch) {
                         Ok(()) => {}
                         Err(TrySendError::Full(b)) => {
@@ -197,6 +198,16 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                                         paused,
                                         "operator: training {}",
                                         if paused { "paused" } else { "resumed" }
+                                    );
+                                }
+                                CommandKind::ManualReward { episode_id, reward }
+                                    if reward.abs() > limits.reward as f64 =>
+                                {
+                                    shared.rejected.fetch_add(1, Ordering::Relaxed);
+                                    tracing::warn!(
+                                        episode_id,
+                                        "command rejected: manual reward {reward:e} outside ±{:e} ([env] reward_limit)",
+                                        limits.reward
                                     );
                                 }
                                 CommandKind::ManualReward { episode_id, reward } => {
@@ -302,6 +313,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             },
             policy_version: snap.policy_version,
             updates_per_s,
+            fault: snap.fault.clone(),
         };
         let env = Envelope::new(Header::new(cfg.sender_id.clone(), metrics_seq), Body::LearnerMetrics(m));
         metrics_seq += 1;

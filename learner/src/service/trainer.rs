@@ -78,9 +78,13 @@ pub struct Snapshot {
     /// Transitions skipped because the agent no longer kept them.
     pub lost: u64,
     pub agents: usize,
+    /// Training stopped: a gradient step went non-finite ([`LearnerMetrics::fault`](kgrl_protocol::LearnerMetrics::fault)).
+    pub fault: Option<String>,
 }
 
-/// Service state saved next to each checkpoint (`ckpt-<seq>.service.json`).
+/// Service state saved inside each checkpoint ([`CheckpointManager::save_with`]), with a readable
+/// copy next to it (`ckpt-<seq>.service.json`; read on restore only for checkpoints written
+/// before the state moved inside).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ServiceState {
     pub acks: AckTable,
@@ -233,6 +237,10 @@ struct Trainer {
     /// as soon as it catches up, so that the agent starts its next episode with them.
     episode_end_pending: bool,
     manual_rewards: ManualRewardLedger,
+    /// Set when a gradient step gave a non-finite loss: no more gradient steps, weights or
+    /// checkpoints from this process (the last good ones stay published and on disk); ingestion
+    /// and acks go on, and the metrics name the fault.
+    fault: Option<String>,
 }
 
 impl Trainer {
@@ -249,22 +257,39 @@ impl Trainer {
         let ckpt = CheckpointManager::new(&args.checkpoint_dir, args.cfg.checkpoint.keep_last)?;
         let mut state = ServiceState::default();
         let mut restored_from = None;
-        if args.resume {
+        if args.resume && ckpt.list()?.is_empty() {
+            tracing::info!(
+                dir = %args.checkpoint_dir.display(),
+                "--resume: no checkpoint in the folder yet: starting fresh"
+            );
+        } else if args.resume {
             // restore_latest forgives the scheduler's outstanding debt (on_resume): no burst.
-            let path = ckpt.restore_latest(&mut learner)?.with_context(|| {
-                format!("--resume: no usable checkpoint in {}", args.checkpoint_dir.display())
+            let restored = ckpt.restore_latest_with(&mut learner)?.with_context(|| {
+                format!(
+                    "--resume: no usable checkpoint in {} (every one is damaged or of another configuration)",
+                    args.checkpoint_dir.display()
+                )
             })?;
+            let path = restored.path;
             let side = sidecar_of(&path);
-            match std::fs::read(&side) {
-                Ok(bytes) => {
-                    state = serde_json::from_slice(&bytes)
-                        .with_context(|| format!("reading {}", side.display()))?
+            match restored.service {
+                // The service state travels inside the checkpoint (one atomic unit).
+                Some(v) => {
+                    state = serde_json::from_value(v)
+                        .with_context(|| format!("the service state inside {}", path.display()))?
                 }
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => tracing::warn!(
-                    path = %side.display(),
-                    "no service state next to the checkpoint: agents' sequence numbers start afresh"
-                ),
-                Err(e) => return Err(e).with_context(|| format!("reading {}", side.display())),
+                // Checkpoints written before it did have it beside them.
+                None => match std::fs::read(&side) {
+                    Ok(bytes) => {
+                        state = serde_json::from_slice(&bytes)
+                            .with_context(|| format!("reading {}", side.display()))?
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => tracing::warn!(
+                        path = %side.display(),
+                        "no service state in or next to the checkpoint: agents' sequence numbers start afresh"
+                    ),
+                    Err(e) => return Err(e).with_context(|| format!("reading {}", side.display())),
+                },
             }
             shared.rejected.store(state.rejected, Ordering::Relaxed);
             shared.queue_full.store(state.queue_full, Ordering::Relaxed);
@@ -308,6 +333,7 @@ impl Trainer {
             trained_through,
             episode_end_pending: false,
             manual_rewards: ManualRewardLedger::default(),
+            fault: None,
         })
     }
 
@@ -350,8 +376,8 @@ impl Trainer {
                 }
                 applied.iter().for_each(log_manual_reward);
             }
-            let mut chunk =
-                if self.shared.paused.load(Ordering::Relaxed) { 0 } else { self.cfg.updates_per_loop };
+            let halted = self.shared.paused.load(Ordering::Relaxed) || self.fault.is_some();
+            let mut chunk = if halted { 0 } else { self.cfg.updates_per_loop };
             if let Some(max) = self.max_updates {
                 chunk = chunk.min(max.saturating_sub(self.learner.counters.updates));
             }
@@ -362,6 +388,15 @@ impl Trainer {
             while n < chunk {
                 let (k, stats) = self.learner.train_owed(Some(1));
                 if let Some(s) = stats {
+                    if let Some(why) = non_finite_loss(&s) {
+                        let fault = format!("update {}: {why}", self.learner.counters.updates);
+                        tracing::error!(
+                            "{fault}: training stopped; the last good weights stay published and the \
+                             last checkpoint is the last good state (resume from it)"
+                        );
+                        self.fault = Some(fault);
+                        break;
+                    }
                     self.last_stats = Some(s);
                 }
                 if k == 0 {
@@ -370,7 +405,10 @@ impl Trainer {
                 n += k;
                 got |= self.drain(inbox);
             }
-            if self.learner.scheduler.owed() == 0 && !self.agents_behind().is_empty() {
+            if self.fault.is_some() {
+                // Nothing trained leaves the process any more; acks and metrics go on.
+                n = 0;
+            } else if self.learner.scheduler.owed() == 0 && !self.agents_behind().is_empty() {
                 self.caught_up();
             }
             if n > 0 {
@@ -391,7 +429,7 @@ impl Trainer {
                         }
                     }
                 }
-            } else if self.publish_due() {
+            } else if self.fault.is_none() && self.publish_due() {
                 self.publish();
             }
             self.update_snapshot(false);
@@ -405,6 +443,9 @@ impl Trainer {
         // Drain what was already accepted by the callbacks (their acks go out), then save.
         // (One queue's worth: agents still flooding cannot hold the shutdown.)
         self.drain(inbox);
+        if let Some(fault) = &self.fault {
+            anyhow::bail!("{fault}: no final checkpoint of a non-finite state (the newest one on disk is the last good one)");
+        }
         let path = self.save().context("final checkpoint")?;
         self.update_snapshot(true);
         let c = self.learner.counters;
@@ -443,6 +484,15 @@ impl Trainer {
     /// Store the new transitions of one screened batch and acknowledge.
     fn handle(&mut self, batch: &TransitionBatch) {
         let known = self.state.acks.agents.contains_key(&batch.agent_id);
+        let max_agents = self.cfg.env.max_agents;
+        if !known && self.state.acks.agents.len() >= max_agents {
+            self.shared.rejected.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                agent = %batch.agent_id,
+                "transition batch rejected: {max_agents} agents are known already ([env] max_agents)"
+            );
+            return;
+        }
         let adm = self.state.acks.admit(batch);
         let first_seq = adm.next_expected() - adm.accepted.len() as u64;
         if adm.stale > 0 {
@@ -644,11 +694,16 @@ impl Trainer {
         }
     }
 
-    /// Checkpoint + service sidecar; sidecars of rotated-out checkpoints are removed.
+    /// Checkpoint with the service state inside, plus its readable copy (`.service.json`);
+    /// copies of rotated-out checkpoints are removed.
     fn save(&mut self) -> anyhow::Result<PathBuf> {
         self.state.rejected = self.shared.rejected.load(Ordering::Relaxed);
         self.state.queue_full = self.shared.queue_full.load(Ordering::Relaxed);
-        let path = self.ckpt.save(&self.learner)?;
+        // The ack table goes inside the checkpoint: a checkpoint never exists without the
+        // positions it goes with (a restore would otherwise store resent transitions twice).
+        let service = serde_json::to_value(&self.state)?;
+        let path = self.ckpt.save_with(&self.learner, Some(&service))?;
+        // A readable copy beside it, for people and tools; a restore reads the one inside.
         let side = sidecar_of(&path);
         write_atomic(&side, &serde_json::to_vec_pretty(&self.state)?)
             .with_context(|| format!("writing {}", side.display()))?;
@@ -696,6 +751,7 @@ impl Trainer {
             stale: self.state.stale,
             lost: self.state.lost,
             agents: self.state.acks.agents.len(),
+            fault: self.fault.clone(),
             ..Snapshot::default()
         };
         if let Some(stats) = &self.last_stats {
@@ -710,6 +766,21 @@ impl Trainer {
         }
         self.snapshot.send_replace(s);
     }
+}
+
+/// The first non-finite loss or entropy coefficient of a gradient step, named (`None`: all
+/// finite). One device-to-host copy of four scalars a step.
+fn non_finite_loss(stats: &UpdateStats) -> Option<String> {
+    let h = stats.to_host();
+    [
+        ("critic loss", h.critic_loss),
+        ("actor loss", h.actor_loss),
+        ("entropy coefficient", h.ent_coef),
+        ("entropy coefficient loss", h.ent_coef_loss.unwrap_or(0.0)),
+    ]
+    .into_iter()
+    .find(|(_, v)| !v.is_finite())
+    .map(|(name, v)| format!("{name} is {v}"))
 }
 
 /// Hands at most `most` of the items already waiting in `inbox` to `handle` (no waiting); how
@@ -886,6 +957,62 @@ mod tests {
         assert_eq!(names.len(), 3, "{names:?}");
         // The final checkpoint tightened the bound written ahead of the publications.
         assert_eq!(read_published_version(dir.path()).unwrap(), Some(v_before + 2));
+    }
+
+    #[test]
+    fn a_non_finite_update_stops_training_keeps_the_last_good_weights_and_names_the_fault() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = small_config(dir.path());
+        cfg.publish = PublishSettings { every_updates: 1, every_seconds: 0.0 };
+        cfg.env.max_agents = 1;
+        let (tx, inbox) = sync_channel(64);
+        let (outbox, _out_rx) = mpsc::unbounded_channel();
+        let (weights, weights_rx) = watch::channel(None);
+        let (snapshot, snap_rx) = watch::channel(Snapshot::default());
+        let (ready_tx, ready_rx) = oneshot::channel();
+        let shared = Arc::new(Shared::default());
+        let args = TrainerArgs {
+            cfg: cfg.clone(),
+            checkpoint_dir: cfg.checkpoint.dir.clone(),
+            resume: false,
+            max_updates: None,
+            exit_after: None,
+        };
+        let ch = Channels { inbox, shared: shared.clone(), outbox, weights, snapshot, ready: ready_tx };
+        let handle = spawn(args, ch).unwrap();
+        ready_rx.blocking_recv().unwrap().unwrap();
+        // Good data first, then (past the screening a live learner does) rewards at f32::MAX.
+        tx.send(batch("a0", 0..32)).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while snap_rx.borrow().policy_version == 0 {
+            assert!(Instant::now() < deadline, "no weights from the good data");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let mut poison = batch("a0", 32..200);
+        for t in &mut poison.transitions {
+            t.reward = f32::MAX;
+        }
+        tx.send(poison).unwrap();
+        // A second agent is over `max_agents = 1`: refused and counted.
+        tx.send(batch("a1", 0..8)).unwrap();
+        while snap_rx.borrow().fault.is_none() {
+            assert!(Instant::now() < deadline, "no fault: {:?}", *snap_rx.borrow());
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let fault = snap_rx.borrow().fault.clone().unwrap();
+        assert!(fault.contains(" is "), "{fault}");
+        let published = weights_rx.borrow().as_ref().map(|p| p.version).unwrap();
+        let updates = snap_rx.borrow().updates;
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(snap_rx.borrow().updates, updates, "no gradient step after the fault");
+        assert_eq!(weights_rx.borrow().as_ref().map(|p| p.version), Some(published), "no push after it");
+        let w = kgrl_protocol::decode(&weights_rx.borrow().as_ref().unwrap().payload.to_bytes()).unwrap();
+        assert!(matches!(w.body, Body::PolicyWeights(_)), "the last good weights are valid");
+        assert_eq!(shared.rejected.load(Ordering::Relaxed), 1, "the agent over the limit");
+        shared.stop.store(true, Ordering::Relaxed);
+        let e = handle.join().unwrap().unwrap_err();
+        assert!(format!("{e:#}").contains("no final checkpoint of a non-finite state"), "{e:#}");
+        assert!(CheckpointManager::new(dir.path(), 1).unwrap().list().unwrap().is_empty());
     }
 
     #[test]
