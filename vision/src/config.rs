@@ -59,8 +59,9 @@ pub struct NetworkConfig {
     pub zenoh_config: Option<PathBuf>,
 }
 
-/// Where a camera's frames come from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Where a camera's frames come from. Read by its `kind`, so that an error names the key that
+/// is wrong (an untagged enum would only say that no variant matched).
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum CameraSource {
     /// `kind = "synthetic"`: the synthetic camera (renders with this camera's calibration).
@@ -69,12 +70,37 @@ pub enum CameraSource {
     Capture(SourceSpec),
 }
 
-/// `{ kind = "synthetic", … }` (see [`SyntheticSpec`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+impl<'de> Deserialize<'de> for CameraSource {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let table = toml::Table::deserialize(d)?;
+        let value = toml::Value::Table(table);
+        if value.get("kind").and_then(toml::Value::as_str) == Some("synthetic") {
+            SyntheticSource::deserialize(value).map(CameraSource::Synthetic).map_err(D::Error::custom)
+        } else {
+            SourceSpec::deserialize(value).map(CameraSource::Capture).map_err(D::Error::custom)
+        }
+    }
+}
+
+/// `{ kind = "synthetic", … }` (see [`SyntheticSpec`]). Every key but `kind` is the spec's; an
+/// unknown one is refused by name (serde's `flatten` would pass it over silently).
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SyntheticSource {
     pub kind: SyntheticKind,
     #[serde(flatten)]
     pub spec: SyntheticSpec,
+}
+
+impl<'de> Deserialize<'de> for SyntheticSource {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut table = toml::Table::deserialize(d)?;
+        let kind = table.remove("kind").ok_or_else(|| D::Error::missing_field("kind"))?;
+        let kind = SyntheticKind::deserialize(kind).map_err(D::Error::custom)?;
+        let spec = SyntheticSpec::deserialize(toml::Value::Table(table)).map_err(D::Error::custom)?;
+        Ok(SyntheticSource { kind, spec })
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -115,13 +141,25 @@ pub enum CovarianceMode {
     Window,
 }
 
-/// A detector in front of the pose stage.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A detector in front of the pose stage: `class` and the [`YoloConfig`] keys in one table; an
+/// unknown key is refused by name (serde's `flatten` would pass it over silently).
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DetectorConfig {
     /// The class whose best box the pose stage searches.
     pub class: String,
     #[serde(flatten)]
     pub yolo: YoloConfig,
+}
+
+impl<'de> Deserialize<'de> for DetectorConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut table = toml::Table::deserialize(d)?;
+        let class = table.remove("class").ok_or_else(|| D::Error::missing_field("class"))?;
+        let class = String::deserialize(class).map_err(D::Error::custom)?;
+        let yolo = YoloConfig::deserialize(toml::Value::Table(table)).map_err(D::Error::custom)?;
+        Ok(DetectorConfig { class, yolo })
+    }
 }
 
 /// One object a camera looks for.

@@ -89,6 +89,17 @@ fn bad_vision_configs_are_refused_with_the_problem() {
     assert!(load(&cam("colour = 1\n", obj)).contains("unknown field"));
     let det = "[[camera.object]]\nid = \"board\"\ndetector = { model = \"m.onnx\", classes = [\"a\"], class = \"plate\" }\n";
     assert!(load(&cam("", det)).contains("detector class `plate` is not in its classes"));
+    // Typos inside the flattened tables are refused by name, not passed over.
+    let typo = "[[camera.object]]\nid = \"board\"\ndetector = { model = \"m.onnx\", classes = [\"plate\"], class = \"plate\", conf_treshold = 0.5 }\n";
+    let e = load(&cam("", typo));
+    assert!(e.contains("unknown field") && e.contains("conf_treshold"), "{e}");
+    let synthetic = |key: &str| {
+        format!(
+            "[[camera]]\nid = \"cam0\"\ncalibration = \"c.yaml\"\nsource = {{ kind = \"synthetic\", model = \"pi_board\", {key} = [0.5, 0.1, 0.0] }}\n{obj}"
+        )
+    };
+    let e = load(&synthetic("postion"));
+    assert!(e.contains("postion"), "{e}");
     let two = format!("{}{}", cam("", obj), cam("", obj));
     assert!(load(&two).contains("appears twice"));
     // A calibration without extrinsics is refused when the camera is opened.
