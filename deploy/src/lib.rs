@@ -15,9 +15,11 @@
 //! * [`stats`] — moving averages and confidence bands;
 //! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`);
 //! * [`fleet_bench`] — `kgrl bench fleet`: N agents feeding one learner;
+//! * [`estop_bench`] — `kgrl bench estop`: an agent's e-stop latency, quiet and under a flood;
 //! * [`ros2`] — `kgrl ros2-bridge`: poses as ROS 2 topics for a ROS 2 Jazzy system on rmw_zenoh.
 
 pub mod acl;
+pub mod estop_bench;
 pub mod fleet_bench;
 pub mod insertion_study;
 pub mod log_tool;

@@ -135,6 +135,32 @@ struct Ros2BridgeArgs {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// One sim2d agent (no learner) e-stopped by an operator's session, alternately quiet and
+    /// in the middle of another session's flood of large garbage weights and malformed commands:
+    /// the latency from the command's send time to the control loop seeing it (p50 / p99 / max).
+    Estop {
+        /// Trials of each kind.
+        #[arg(long, default_value_t = 50)]
+        trials: usize,
+        /// The agent's control rate, Hz.
+        #[arg(long, default_value_t = 1000.0)]
+        rate_hz: f64,
+        /// Garbage payloads on the weights key per flooded trial (and as many malformed commands).
+        #[arg(long, default_value_t = 16)]
+        flood_messages: usize,
+        /// Size of each garbage weights payload, MiB.
+        #[arg(long, default_value_t = 4)]
+        flood_mib: usize,
+        /// The figures (JSON).
+        #[arg(long, default_value = "results/bench/estop.json")]
+        out: PathBuf,
+        /// The agent's log (default: a folder under /tmp).
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        /// Folder of the `robot-agent` binary (default: next to `kgrl`).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+    },
     /// N sim2d agents (separate processes) feeding one learner on loopback: transitions stored
     /// per second, the learner's updates per second, and the delivery latency of its weight
     /// pushes to every agent (p50 / p99), per fleet size and mode: `saturated` (agents
@@ -766,6 +792,23 @@ fn main() -> anyhow::Result<()> {
                 }
                 None => print!("{text}"),
             }
+        }
+        Cmd::Bench {
+            which: BenchCmd::Estop { trials, rate_hz, flood_messages, flood_mib, out, work_dir, bin_dir },
+        } => {
+            use kgrl_deploy::estop_bench::{run_estop_bench, EstopBenchSpec};
+            let work_dir = work_dir.unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("kgrl-estop-bench-{}", std::process::id()))
+            });
+            let spec = EstopBenchSpec { trials, rate_hz, flood_messages, flood_mib, work_dir };
+            let bins = kgrl_deploy::run::Binaries::locate(bin_dir.as_deref())?;
+            let report = run_estop_bench(&spec, &bins)?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)?;
+            }
+            std::fs::write(&out, serde_json::to_string_pretty(&report)? + "\n")?;
+            println!("{report}");
+            eprintln!("wrote {}", out.display());
         }
         Cmd::Bench {
             which:

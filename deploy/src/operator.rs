@@ -98,7 +98,14 @@ pub fn run(
                 let (key, cmd) = route(keys, agent, kind)?;
                 sent += 1;
                 let env = Envelope::new(Header::new("operator", sent), Body::Command(cmd.clone()));
-                session.put(&key, encode(&env)?).wait().map_err(|e| anyhow::anyhow!("put on {key}: {e}"))?;
+                // Commands go ahead of bulk traffic on a shared link (Zenoh's priority queues),
+                // and unbatched.
+                session
+                    .put(&key, encode(&env)?)
+                    .priority(zenoh::qos::Priority::RealTime)
+                    .express(true)
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("put on {key}: {e}"))?;
                 writeln!(echo, "sent {:?} to {key}", cmd.kind)?;
             }
             Err(e) => writeln!(echo, "error: {e:#}")?,
