@@ -63,12 +63,23 @@ pub struct EstopBenchReport {
     pub flood_mib: usize,
     pub quiet: LatencyStats,
     pub flooded: LatencyStats,
+    /// Trials whose e-stop came between two episodes (no control loop running to stop).
+    pub between_episodes: usize,
     /// `AgentStatus` at the end: what the agent refused (the flood) and its link's errors.
     pub rejected_messages: u64,
     pub link_errors: u64,
 }
 
 fn stats(samples: Vec<f64>) -> LatencyStats {
+    if samples.is_empty() {
+        return LatencyStats {
+            trials: 0,
+            p50_ms: f64::NAN,
+            p99_ms: f64::NAN,
+            max_ms: f64::NAN,
+            samples_ms: samples,
+        };
+    }
     let mut s = samples.clone();
     s.sort_by(f64::total_cmp);
     let q = |p: f64| s[((p * (s.len() - 1) as f64).round() as usize).min(s.len() - 1)];
@@ -142,15 +153,21 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
         .wait()
         .map_err(anyhow::Error::msg)?;
     let phase = || status.lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|s| s.phase);
-    let wait = |what: &str, limit: Duration, f: &dyn Fn() -> bool| -> anyhow::Result<()> {
-        let deadline = Instant::now() + limit;
-        while !f() {
-            if Instant::now() > deadline {
-                bail!("timed out waiting for {what} (agent log: {})", log.display());
+    // Polls every `every`. The latency itself is measured by the agent, not by this polling; the
+    // agent's log is polled slowly, so that re-reading it does not take the CPU the e-stop needs.
+    let wait_every =
+        |what: &str, limit: Duration, every: Duration, f: &dyn Fn() -> bool| -> anyhow::Result<()> {
+            let deadline = Instant::now() + limit;
+            while !f() {
+                if Instant::now() > deadline {
+                    bail!("timed out waiting for {what} (agent log: {})", log.display());
+                }
+                std::thread::sleep(every);
             }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        Ok(())
+            Ok(())
+        };
+    let wait = |what: &str, limit: Duration, f: &dyn Fn() -> bool| {
+        wait_every(what, limit, Duration::from_millis(5), f)
     };
     wait("the agent's status", Duration::from_secs(120), &|| phase().is_some())?;
     let command_key = keys.agent_command("a0")?;
@@ -168,7 +185,7 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
             .wait()
             .map_err(anyhow::Error::msg)
     };
-    let (mut quiet, mut flooded) = (Vec::new(), Vec::new());
+    let (mut quiet, mut flooded, mut between_episodes) = (Vec::new(), Vec::new(), 0usize);
     let progress = indicatif::ProgressBar::new(2 * spec.trials as u64);
     for trial in 0..2 * spec.trials {
         let flood = trial % 2 == 1;
@@ -197,16 +214,17 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
         } else {
             send(CommandKind::EStop)?;
         }
-        wait("the e-stop's latency in the agent's log", Duration::from_secs(60), &|| {
-            logged_latencies(&log).len() > before
-        })?;
-        let ms = logged_latencies(&log)[before];
-        if flood {
-            flooded.push(ms);
-        } else {
-            quiet.push(ms);
-        }
         wait("the agent e-stopped", Duration::from_secs(30), &|| phase() == Some(Phase::EStopped))?;
+        // An e-stop between two episodes stops no control loop (nothing was being commanded): the
+        // agent logs no latency for it, and the trial is counted apart.
+        let logged = wait_every("the latency", Duration::from_secs(2), Duration::from_millis(100), &|| {
+            logged_latencies(&log).len() > before
+        });
+        match (logged, flood) {
+            (Ok(()), true) => flooded.push(logged_latencies(&log)[before]),
+            (Ok(()), false) => quiet.push(logged_latencies(&log)[before]),
+            (Err(_), _) => between_episodes += 1,
+        }
         progress.inc(1);
     }
     progress.finish_and_clear();
@@ -230,6 +248,7 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
         flood_mib: spec.flood_mib,
         quiet: stats(quiet),
         flooded: stats(flooded),
+        between_episodes,
         rejected_messages: last.rejected_messages,
         link_errors: last.link_errors,
     })
@@ -251,8 +270,14 @@ impl std::fmt::Display for EstopBenchReport {
         }
         write!(
             f,
-            "  flood: {} × {} MiB on the weights key + {} malformed commands a trial; agent refused {} messages, link errors {}",
-            self.flood_messages, self.flood_mib, self.flood_messages, self.rejected_messages, self.link_errors
+            "  flood: {} × {} MiB on the weights key + {} malformed commands a trial; agent refused {} messages, \
+             link errors {}; {} e-stops came between episodes (not timed)",
+            self.flood_messages,
+            self.flood_mib,
+            self.flood_messages,
+            self.rejected_messages,
+            self.link_errors,
+            self.between_episodes
         )
     }
 }

@@ -360,6 +360,13 @@ impl<T: Task> ControlLoop<T> {
                 .step(n, &self.zeta[..ad], &mut self.p_cmd[..ad])
                 .map_err(|e| AdapterFault::Other(format!("primitive step {n}: {e}")))?;
             self.workspace.check(&self.p_cmd[..ad])?;
+            // An e-stop that came while this step was computed: its target is not sent.
+            if self.estop.load(Ordering::Acquire) {
+                rec.estopped = true;
+                rec.estop_seen_ns = kgrl_protocol::now_ns();
+                rec.truncated = true;
+                break;
+            }
             self.task.note_action(&self.action[..ad]);
             self.task.command(&self.p_cmd[..ad])?;
             // Fixed rate: the robot moves for one period before the step is judged.
@@ -369,8 +376,13 @@ impl<T: Task> ControlLoop<T> {
                 if now > next_deadline {
                     self.counters.deadline_misses.fetch_add(1, Ordering::Relaxed);
                     next_deadline = now;
-                } else {
-                    std::thread::sleep(next_deadline - now);
+                } else if self.wait_or_estop(next_deadline) {
+                    // The e-stop came while the robot moved: this step is not judged, nothing
+                    // more is commanded.
+                    rec.estopped = true;
+                    rec.estop_seen_ns = kgrl_protocol::now_ns();
+                    rec.truncated = true;
+                    break;
                 }
             }
             let s = self.task.outcome()?;
@@ -418,6 +430,23 @@ impl<T: Task> ControlLoop<T> {
         }
         self.counters.episodes.fetch_add(1, Ordering::Relaxed);
         Ok(rec)
+    }
+
+    /// Waits until `deadline`, or less when the e-stop is set meanwhile (`true`). The thread
+    /// parks: whoever sets the e-stop unparks it ([`crate::link::OperatorFlags::apply`] does, for
+    /// the thread registered with it), so an e-stop takes effect within the period, not after it.
+    /// A spurious wake-up parks again. No allocation.
+    fn wait_or_estop(&self, deadline: Instant) -> bool {
+        loop {
+            if self.estop.load(Ordering::Acquire) {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            std::thread::park_timeout(deadline - now);
+        }
     }
 
     fn push(&self, mut record: StepRecord) {

@@ -146,6 +146,9 @@ pub struct OperatorFlags {
     pub stop: AtomicBool,
     /// Emergency stop: the control loop ends the episode at once and commands nothing more.
     pub estop: Arc<AtomicBool>,
+    /// The control loop's thread ([`OperatorFlags::wake_on_estop`]): unparked by an e-stop, so
+    /// that a fixed-rate loop waiting out its period stops at once.
+    pub control_thread: OnceLock<Thread>,
     /// The send time (`Header::stamp_ns`) of the latest e-stop command: with the control loop's
     /// [`EpisodeRecord::estop_seen_ns`] it gives the e-stop's latency, sender to control loop.
     pub estop_sent_ns: AtomicU64,
@@ -175,6 +178,7 @@ impl OperatorFlags {
             running: AtomicBool::new(running),
             stop: AtomicBool::new(false),
             estop: Arc::new(AtomicBool::new(false)),
+            control_thread: OnceLock::new(),
             estop_sent_ns: AtomicU64::new(0),
             interrupt: Arc::new(AtomicBool::new(false)),
             training_paused: AtomicBool::new(false),
@@ -182,6 +186,11 @@ impl OperatorFlags {
             fault: Mutex::new(None),
             corrections: ArrayQueue::new(256),
         }
+    }
+
+    /// Registers the calling thread as the control loop's: an e-stop unparks it.
+    pub fn wake_on_estop(&self) {
+        let _ = self.control_thread.set(std::thread::current());
     }
 
     /// Records the fault the agent stopped on and holds it (not running) until `Start`.
@@ -213,7 +222,10 @@ impl OperatorFlags {
                 tracing::info!("operator: stop after this episode");
             }
             CommandKind::EStop => {
-                self.estop.store(true, Ordering::Relaxed);
+                self.estop.store(true, Ordering::Release);
+                if let Some(t) = self.control_thread.get() {
+                    t.unpark();
+                }
                 self.running.store(false, Ordering::Relaxed);
                 tracing::warn!("operator: EMERGENCY STOP (send Start to resume)");
             }

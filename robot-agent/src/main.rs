@@ -874,6 +874,7 @@ fn drive<T: kgrl_robot_agent::task::Task>(
     control.estop = operator.estop.clone();
     control.interrupt = operator.interrupt.clone();
     control.link_lost = link.lost_flag();
+    operator.wake_on_estop();
     let rejected_estimates = estimates.map(|e| e.rejected());
     // SIGINT / SIGTERM: cut the episode short, then stop as on the operator's `Stop`: what is
     // queued is sent, acknowledged (up to `--ack-grace-s`) and the MCAP log finished.
