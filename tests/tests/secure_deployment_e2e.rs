@@ -222,6 +222,30 @@ fn access_control_admits_each_role_to_its_own_keys_only() {
     assert!(learner.wait_exit(Duration::from_secs(60)).success(), "the learner stops cleanly");
 }
 
+/// A compromised robot host cannot pose as the router: its certificate is for clients only (no
+/// `serverAuth`, no router address), so a fleet client refuses a "router" presenting it, and
+/// connects to one presenting the learner's.
+#[test]
+fn a_robot_certificate_cannot_pose_as_the_router() {
+    let tmp = tempfile::tempdir().unwrap();
+    let certs = tmp.path().join("certs");
+    make_certs(&certs, &["learner", "agent-a0", "agent-a1"]);
+    let serve_as = |identity: &str| {
+        let port = kgrl_deploy::session::free_loopback_port().unwrap();
+        let endpoint = format!("tls/127.0.0.1:{port}");
+        let mut args = router_args(&certs, repo_root().join("deploy/zenoh/router.json5"), &endpoint);
+        args.security.identity = Some(identity.into());
+        let session = zenoh::open(args.zenoh_config().unwrap()).wait().unwrap();
+        wait_for_port(port, Duration::from_secs(20));
+        (session, endpoint)
+    };
+    let (_impostor, endpoint) = serve_as("agent-a1");
+    let err = refused(&client_args(&certs, "agent-a0", &endpoint));
+    assert!(!err.is_empty());
+    let (_real, endpoint) = serve_as("learner");
+    drop(client(&certs, "agent-a0", &endpoint));
+}
+
 #[test]
 fn bad_security_flags_are_named() {
     let tmp = tempfile::tempdir().unwrap();
