@@ -405,3 +405,52 @@ fn the_agent_owns_its_bounds_and_its_e_stop_under_attack() {
     assert_eq!((s.link_errors, s.last_link_error.as_deref()), (0, None), "{s:?}");
     assert!(s.rejected_messages >= rejected_before + 2 + 40, "the malformed commands counted: {s:?}");
 }
+
+/// The same refusals for an attacker that is not this project's code: the `eclipse-zenoh` Python
+/// client with a postcard encoder of its own (`tests/attack/forge.py`, written from the message
+/// definitions). Its weights with a ±20 box and of version 2⁴⁰ are refused by name, its e-stop and
+/// stop are obeyed (the default mode trusts every process on the host: README, "Security and
+/// fault tests").
+#[test]
+fn an_independent_client_is_refused_and_obeyed_the_same_way() {
+    let tmp = tempfile::tempdir().unwrap();
+    let agent_ep = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let agent_log = tmp.path().join("agent.log");
+    let log = std::fs::File::create(&agent_log).unwrap();
+    let mut agent = Proc::spawn(
+        Command::new(bin("robot-agent"))
+            .args(["run", "--adapter", "sim2d", "--agent-id", "a0", "--episodes", "100000"])
+            .args(["--rate-hz", "1000", "--state-every", "0", "--free-running", "--prefix", "indep"])
+            .args(["--listen", &agent_ep])
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log),
+    );
+    let read = || std::fs::read_to_string(&agent_log).unwrap_or_default();
+    wait_until("the agent's first episodes", Duration::from_secs(120), || read().contains("episode 10/"));
+    let root = kgrl_tests::repo_root();
+    let out = Command::new(root.join(".venv/bin/python"))
+        .arg(root.join("tests/attack/forge.py"))
+        .args(["--connect", &agent_ep, "--prefix", "indep", "--agent", "a0"])
+        .args(["box-weights", "sleep", "jump-weights", "sleep", "estop", "sleep", "stop"])
+        .output()
+        .expect(
+            "running tests/attack/forge.py with the venv's python (scripts/setup.sh installs eclipse-zenoh)",
+        );
+    assert!(out.status.success(), "forge.py: {}", String::from_utf8_lossy(&out.stderr));
+    let st = agent.wait_exit(Duration::from_secs(60));
+    assert!(st.success(), "agent exited with {st}\n{}", read());
+    let log = read();
+    for expected in [
+        "rejected weights: policy weights carry the action box [-20, 20] in dimension 0",
+        "rejected weights: policy weights version 1099511627776 jumps more than 1048576",
+        "operator: EMERGENCY STOP",
+        "stopping on the operator's request",
+    ] {
+        assert!(log.contains(expected), "agent log lacks {expected:?}\n{log}");
+    }
+    assert!(
+        !log.contains("trailing bytes") && !log.contains("malformed"),
+        "the two encoders disagree\n{log}"
+    );
+}
