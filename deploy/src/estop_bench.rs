@@ -11,7 +11,8 @@
 //! The target (issue 31) is p99 ≤ one control period.
 //!
 //! The figures go to `--out` (default `results/bench/estop.json`) with the machine, the command
-//! line and the commit.
+//! line and the commit (`-dirty` when the working tree has uncommitted changes: run it from a
+//! committed tree, whose binaries were built from it).
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -238,6 +239,12 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
         .filter(|o| o.status.success())
         .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
         .unwrap_or_else(|| "unknown".into());
+    // A tree with uncommitted changes is not the commit it names.
+    let dirty = std::process::Command::new("git")
+        .args(["status", "--porcelain", "--untracked-files=no"])
+        .output()
+        .is_ok_and(|o| o.status.success() && !o.stdout.is_empty());
+    let commit = if dirty { format!("{commit}-dirty") } else { commit };
     Ok(EstopBenchReport {
         command: std::env::args().collect::<Vec<_>>().join(" "),
         machine: crate::study::machine(),
