@@ -235,3 +235,41 @@ fn crafted_checkpoints_give_named_errors_not_panics() {
     let restored = mgr.restore_latest_with(&mut fresh).unwrap().unwrap();
     assert_eq!(restored.service, Some(state));
 }
+
+/// Restoring never panics on a damaged file that passes the CRC (as a crafted one would): seeded
+/// mutations of the header (noise, digits, truncation) with the CRC recomputed give a named error
+/// or a restore, and an error leaves the learner as it was.
+#[test]
+fn damaged_checkpoints_with_a_valid_crc_give_errors_never_panics() {
+    use rand::Rng;
+    let l = filled_learner(71, OBS, ACT, 10);
+    let good = checkpoint::encode(&l);
+    let body = &good[..good.len() - 4];
+    let hlen = u64::from_le_bytes(body[8..16].try_into().unwrap()) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(72);
+    let mut fresh = filled_learner(73, OBS, ACT, 0);
+    let before = all_params(&fresh);
+    let mut refused = 0;
+    for _ in 0..400 {
+        let mut b = body.to_vec();
+        for _ in 0..rng.random_range(1..4) {
+            let i = rng.random_range(8..16 + hlen);
+            b[i] = if rng.random_bool(0.5) { rng.random() } else { b"0123456789"[rng.random_range(0..10)] };
+        }
+        if rng.random_bool(0.1) {
+            b.truncate(rng.random_range(0..b.len()));
+        }
+        match checkpoint::decode_into(&mut fresh, &with_crc(b)) {
+            Err(_) => {
+                refused += 1;
+                assert_eq!(
+                    max_abs_diff(&all_params(&fresh), &before),
+                    0.0,
+                    "a refused file changed the learner"
+                );
+            }
+            Ok(()) => fresh = filled_learner(73, OBS, ACT, 0),
+        }
+    }
+    assert!(refused > 200, "{refused} of 400 refused");
+}

@@ -202,3 +202,53 @@ fn demos_fit_and_gmr_give_a_reference_near_the_demos() {
     assert!(err < 0.05, "GMR mean far from the demos: {err}");
     assert!(r.sigma.iter().all(|s| s.symmetric_eigenvalues().min() > 0.0));
 }
+
+/// The loaders never panic on damaged input: thousands of seeded mutations (bytes overwritten
+/// with noise or digits, truncations, inserted bytes) of valid `.npy`, CSV and JSON files each
+/// give a demonstration set or a named error. (A fuzzing pass CI can run: `cargo-fuzz` needs a
+/// nightly toolchain.)
+#[test]
+fn damaged_demonstration_files_give_errors_never_panics() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+    let mut mutate = |good: &[u8]| -> Vec<u8> {
+        let mut b = good.to_vec();
+        for _ in 0..rng.random_range(1..4) {
+            match rng.random_range(0..4) {
+                0 if !b.is_empty() => {
+                    let i = rng.random_range(0..b.len());
+                    b[i] = rng.random();
+                }
+                1 if !b.is_empty() => {
+                    let i = rng.random_range(0..b.len());
+                    b[i] = b"0123456789-,.e("[rng.random_range(0..15)];
+                }
+                2 => b.truncate(rng.random_range(0..=b.len())),
+                _ => {
+                    let i = rng.random_range(0..=b.len());
+                    let digits: Vec<u8> =
+                        (0..rng.random_range(1..12)).map(|_| b'0' + rng.random_range(0..10)).collect();
+                    b.splice(i..i, digits);
+                }
+            }
+        }
+        b
+    };
+    let npy = npy_bytes(&[3, 3], &[0.0, 0.0, 0.0, 0.5, 0.1, 0.2, 1.0, 0.2, 0.4], false);
+    let p = Path::new("m.npy");
+    let mut refused = 0;
+    for _ in 0..5000 {
+        refused += parse_npy(&mutate(&npy), p).is_err() as usize;
+    }
+    assert!(refused > 1000, "mutations reached the checks: {refused} refused");
+    let dir = tempfile::tempdir().unwrap();
+    let csv = b"t,x,y\n0.0,0.0,0.0\n0.5,0.1,0.2\n1.0,0.2,0.4\n".to_vec();
+    let json = b"[[[0.0,0.0,0.0],[0.5,0.1,0.2],[1.0,0.2,0.4]]]".to_vec();
+    for (ext, good) in [("csv", &csv), ("json", &json)] {
+        let path = dir.path().join(format!("m.{ext}"));
+        for _ in 0..800 {
+            std::fs::write(&path, mutate(good)).unwrap();
+            let _ = DemoSet::load(&[&path]);
+        }
+    }
+}

@@ -165,7 +165,8 @@ impl Default for PublishSettings {
 pub struct CheckpointSettings {
     /// Directory of `ckpt-<seq>.kgrl` files (relative paths: to the working directory).
     pub dir: PathBuf,
-    /// Save after this many gradient steps since the last save (0 = only on shutdown).
+    /// Save after this many gradient steps since the last save (0 = only on shutdown; the
+    /// agents then keep every transition for resending until that final checkpoint).
     pub every_updates: u64,
     /// Checkpoints kept (older ones are deleted).
     pub keep_last: usize,

@@ -602,12 +602,10 @@ impl Trainer {
     }
 
     /// What of `agent_id`'s stream at `pos` the newest checkpoint holds. Without periodic
-    /// checkpoints (`every_updates = 0`) nothing stored would outlive a crash anyway, so all of it
-    /// counts (the agent keeps nothing it need not).
+    /// checkpoints (`every_updates = 0`) that is nothing until the final one: the agents keep
+    /// every transition (up to their resend capacity), so that a learner that crashed and starts
+    /// again, from no checkpoint, is sent them all again instead of losing them.
     fn durable_through(&self, agent_id: &str, pos: StreamPosition) -> u64 {
-        if self.cfg.checkpoint.every_updates == 0 {
-            return pos.next_expected;
-        }
         match self.durable.get(agent_id) {
             Some(d) if d.stream == pos.stream => d.next_expected.min(pos.next_expected),
             _ => 0,
