@@ -835,11 +835,21 @@ mod tests {
         ready: Ready,
     }
 
-    /// Feed `batches` to a training thread, wait for `updates` gradient steps, stop it.
-    fn run(cfg: &ServiceConfig, resume: bool, batches: Vec<TransitionBatch>, updates: u64) -> Run {
+    /// A training thread started on `cfg`, and the test's ends of its channels.
+    struct Started {
+        tx: std::sync::mpsc::SyncSender<TransitionBatch>,
+        out_rx: mpsc::UnboundedReceiver<Outbound>,
+        weights_rx: watch::Receiver<Option<Published>>,
+        snap_rx: watch::Receiver<Snapshot>,
+        shared: Arc<Shared>,
+        handle: JoinHandle<anyhow::Result<Finished>>,
+        ready: Ready,
+    }
+
+    fn start(cfg: &ServiceConfig, resume: bool) -> Started {
         let (tx, inbox) = sync_channel(64);
-        let (outbox, mut out_rx) = mpsc::unbounded_channel();
-        let (weights, mut weights_rx) = watch::channel(None);
+        let (outbox, out_rx) = mpsc::unbounded_channel();
+        let (weights, weights_rx) = watch::channel(None);
         let (snapshot, snap_rx) = watch::channel(Snapshot::default());
         let (ready_tx, ready_rx) = oneshot::channel();
         let shared = Arc::new(Shared::default());
@@ -853,6 +863,12 @@ mod tests {
         let ch = Channels { inbox, shared: shared.clone(), outbox, weights, snapshot, ready: ready_tx };
         let handle = spawn(args, ch).unwrap();
         let ready = ready_rx.blocking_recv().unwrap().unwrap();
+        Started { tx, out_rx, weights_rx, snap_rx, shared, handle, ready }
+    }
+
+    /// Feed `batches` to a training thread, wait for `updates` gradient steps, stop it.
+    fn run(cfg: &ServiceConfig, resume: bool, batches: Vec<TransitionBatch>, updates: u64) -> Run {
+        let Started { tx, mut out_rx, mut weights_rx, snap_rx, shared, handle, ready } = start(cfg, resume);
         for b in batches {
             tx.send(b).unwrap();
         }
@@ -963,22 +979,7 @@ mod tests {
         let mut cfg = small_config(dir.path());
         cfg.publish = PublishSettings { every_updates: 1, every_seconds: 0.0 };
         cfg.env.max_agents = 1;
-        let (tx, inbox) = sync_channel(64);
-        let (outbox, _out_rx) = mpsc::unbounded_channel();
-        let (weights, weights_rx) = watch::channel(None);
-        let (snapshot, snap_rx) = watch::channel(Snapshot::default());
-        let (ready_tx, ready_rx) = oneshot::channel();
-        let shared = Arc::new(Shared::default());
-        let args = TrainerArgs {
-            cfg: cfg.clone(),
-            checkpoint_dir: cfg.checkpoint.dir.clone(),
-            resume: false,
-            max_updates: None,
-            exit_after: None,
-        };
-        let ch = Channels { inbox, shared: shared.clone(), outbox, weights, snapshot, ready: ready_tx };
-        let handle = spawn(args, ch).unwrap();
-        ready_rx.blocking_recv().unwrap().unwrap();
+        let Started { tx, weights_rx, snap_rx, shared, handle, .. } = start(&cfg, false);
         // Good data first, then (past the screening a live learner does) rewards at f32::MAX.
         tx.send(batch("a0", 0..32)).unwrap();
         let deadline = Instant::now() + Duration::from_secs(60);
