@@ -68,7 +68,8 @@ pub struct Preamble {
 /// the kind's limit ([`crate::limits::max_message_bytes`]): everything [`decode`] checks before
 /// it deserialises or validates the body.
 pub fn peek(bytes: &[u8]) -> Result<Preamble, DecodeError> {
-    peek_prefix(bytes, bytes.len())
+    // Only the first bytes: a header claiming a sender of megabytes fails here, unread.
+    peek_prefix(&bytes[..bytes.len().min(PREAMBLE_BYTES)], bytes.len())
 }
 
 /// Bytes enough for any header and the kind after it ([`peek_prefix`]): the version, a sender

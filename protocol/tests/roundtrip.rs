@@ -893,6 +893,12 @@ fn the_kind_and_the_size_are_checked_before_the_body_is_decoded() {
     unknown.push(99);
     assert!(decode(&unknown).unwrap_err().to_string().contains("unknown message kind 99"));
     assert_eq!(decode_body(&head, "Command").unwrap(), cmd);
+    // A header claiming a sender of 8 MiB: refused from the first bytes, nothing copied.
+    let mut long_sender = postcard::to_allocvec(&PROTOCOL_VERSION).unwrap();
+    long_sender.extend(postcard::to_allocvec(&(8u32 << 20)).unwrap());
+    long_sender.resize(8 << 20, b'a');
+    let e = decode(&long_sender).unwrap_err();
+    assert!(matches!(e, DecodeError::Malformed(ref m) if m.starts_with("header")), "{e}");
 }
 
 #[test]
