@@ -41,8 +41,8 @@ pub use keys::{KeyError, KeySpace};
 pub use messages::*;
 pub use validate::{check_covariance, Validate, ValidationError, COVARIANCE_TOLERANCE, QUATERNION_TOLERANCE};
 pub use wire::{
-    decode, decode_body, encode, encode_unvalidated, peek, peek_prefix, DecodeError, EncodeError, Preamble,
-    PREAMBLE_BYTES,
+    decode, decode_body, encode, encode_unvalidated, peek, peek_kind, peek_prefix, DecodeError, EncodeError,
+    Preamble, PREAMBLE_BYTES,
 };
 
 /// The protocol version this build speaks. Bump on any change of a message's wire layout.

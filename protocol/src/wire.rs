@@ -121,9 +121,16 @@ fn decode_checked(bytes: &[u8]) -> Result<Envelope, DecodeError> {
 /// limit are checked from the first bytes ([`peek`]), before the body is deserialised or
 /// validated: a message of another kind costs the receiver nothing more.
 pub fn decode_body(bytes: &[u8], expected: &'static str) -> Result<Envelope, DecodeError> {
-    let found = peek(bytes)?.kind;
-    if found != expected {
-        return Err(DecodeError::UnexpectedKind { expected, found });
-    }
+    peek_kind(&bytes[..bytes.len().min(PREAMBLE_BYTES)], bytes.len(), expected)?;
     decode_checked(bytes)
+}
+
+/// [`peek_prefix`], and the body must be of kind `expected`: what [`decode_body`] checks before
+/// it decodes, for a receiver that holds only the first bytes of a payload.
+pub fn peek_kind(prefix: &[u8], total_len: usize, expected: &'static str) -> Result<Preamble, DecodeError> {
+    let p = peek_prefix(prefix, total_len)?;
+    if p.kind != expected {
+        return Err(DecodeError::UnexpectedKind { expected, found: p.kind });
+    }
+    Ok(p)
 }

@@ -68,6 +68,15 @@ pub struct EpisodeRecord {
     pub rng_word_pos: u128,
 }
 
+impl EpisodeRecord {
+    /// The episode ends here by the e-stop, seen now (truncated; nothing more is commanded).
+    fn mark_estopped(&mut self) {
+        self.estopped = true;
+        self.estop_seen_ns = kgrl_protocol::now_ns();
+        self.truncated = true;
+    }
+}
+
 /// Latest-only slot for policy weights: the network side overwrites, the control loop takes.
 /// Each posting is stamped with its arrival time: how old the policy is counts from there, not
 /// from when an episode boundary let the control loop take it.
@@ -332,10 +341,8 @@ impl<T: Task> ControlLoop<T> {
         };
         let mut next_deadline = Instant::now();
         for n in 1..=horizon {
-            if self.estop.load(Ordering::Relaxed) {
-                rec.estopped = true;
-                rec.estop_seen_ns = kgrl_protocol::now_ns();
-                rec.truncated = true;
+            if self.estop.load(Ordering::Acquire) {
+                rec.mark_estopped();
                 break;
             }
             if self.interrupt.load(Ordering::Relaxed) {
@@ -362,9 +369,7 @@ impl<T: Task> ControlLoop<T> {
             self.workspace.check(&self.p_cmd[..ad])?;
             // An e-stop that came while this step was computed: its target is not sent.
             if self.estop.load(Ordering::Acquire) {
-                rec.estopped = true;
-                rec.estop_seen_ns = kgrl_protocol::now_ns();
-                rec.truncated = true;
+                rec.mark_estopped();
                 break;
             }
             self.task.note_action(&self.action[..ad]);
@@ -379,9 +384,7 @@ impl<T: Task> ControlLoop<T> {
                 } else if self.wait_or_estop(next_deadline) {
                     // The e-stop came while the robot moved: this step is not judged, nothing
                     // more is commanded.
-                    rec.estopped = true;
-                    rec.estop_seen_ns = kgrl_protocol::now_ns();
-                    rec.truncated = true;
+                    rec.mark_estopped();
                     break;
                 }
             }

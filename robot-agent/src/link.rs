@@ -450,13 +450,7 @@ impl AgentLink {
                         Ok(k) => n += k,
                     }
                 }
-                let preamble = kgrl_protocol::peek_prefix(&prefix[..n], payload.len()).and_then(|p| {
-                    match p.kind {
-                        "PolicyWeights" => Ok(p),
-                        found => Err(kgrl_protocol::DecodeError::UnexpectedKind { expected: "PolicyWeights", found }),
-                    }
-                });
-                if let Err(e) = preamble {
+                if let Err(e) = kgrl_protocol::peek_kind(&prefix[..n], payload.len(), "PolicyWeights") {
                     c.bad_messages.fetch_add(1, Ordering::Relaxed);
                     tracing::warn!("rejected policy weights: {e}");
                     return;

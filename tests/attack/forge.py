@@ -111,7 +111,14 @@ def main() -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
     session = zenoh.open(conf)
-    time.sleep(1.0)  # the agent's subscriptions reach this session
+    # Until the agent's liveliness token is visible, its subscriptions may not have reached this
+    # session either (a put now could go nowhere).
+    token, deadline = f"{a.prefix}/agent/{a.agent}/alive", time.time() + 30.0
+    while not any(getattr(r, "ok", None) is not None for r in session.liveliness().get(token, timeout=1.0)):
+        if time.time() > deadline:
+            print(f"forge.py: no liveliness token on {token}", file=sys.stderr)
+            return 1
+        time.sleep(0.05)
     policy, cmd_key, all_key = f"{a.prefix}/learner/policy", f"{a.prefix}/agent/{a.agent}/command", f"{a.prefix}/command"
     for n, step in enumerate(a.steps, 1):
         if step == "box-weights":

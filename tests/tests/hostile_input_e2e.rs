@@ -429,15 +429,28 @@ fn an_independent_client_is_refused_and_obeyed_the_same_way() {
     let read = || std::fs::read_to_string(&agent_log).unwrap_or_default();
     wait_until("the agent's first episodes", Duration::from_secs(120), || read().contains("episode 10/"));
     let root = kgrl_tests::repo_root();
-    let out = Command::new(root.join(".venv/bin/python"))
-        .arg(root.join("tests/attack/forge.py"))
-        .args(["--connect", &agent_ep, "--prefix", "indep", "--agent", "a0"])
-        .args(["box-weights", "sleep", "jump-weights", "sleep", "estop", "sleep", "stop"])
-        .output()
-        .expect(
-            "running tests/attack/forge.py with the venv's python (scripts/setup.sh installs eclipse-zenoh)",
-        );
-    assert!(out.status.success(), "forge.py: {}", String::from_utf8_lossy(&out.stderr));
+    // One step a run, each awaited in the agent's log: the agent takes weights at episode
+    // boundaries from a latest-only slot, so a second push must not overtake the first.
+    let forge = |step: &str| {
+        let out = Command::new(root.join(".venv/bin/python"))
+            .arg(root.join("tests/attack/forge.py"))
+            .args(["--connect", &agent_ep, "--prefix", "indep", "--agent", "a0", step])
+            .output()
+            .expect("running tests/attack/forge.py with the venv's python (scripts/setup.sh installs eclipse-zenoh)");
+        assert!(out.status.success(), "forge.py {step}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    let logged = |what: &str| {
+        wait_until(&format!("the agent to log {what:?}\n{}", read()), Duration::from_secs(60), || {
+            read().contains(what)
+        })
+    };
+    forge("box-weights");
+    logged("rejected weights: policy weights carry the action box [-20, 20] in dimension 0");
+    forge("jump-weights");
+    logged("rejected weights: policy weights version 1099511627776 jumps more than 1048576");
+    forge("estop");
+    logged("operator: EMERGENCY STOP");
+    forge("stop");
     let st = agent.wait_exit(Duration::from_secs(60));
     assert!(st.success(), "agent exited with {st}\n{}", read());
     let log = read();
