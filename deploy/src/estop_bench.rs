@@ -24,7 +24,7 @@ use serde::Serialize;
 use zenoh::Wait;
 
 use crate::run::{Binaries, Proc};
-use crate::session::{free_loopback_port, ConnectArgs};
+use kgrl_session::{free_loopback_port, ConnectArgs};
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -138,7 +138,7 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
     let open = || -> anyhow::Result<zenoh::Session> {
         let mut c = ConnectArgs::connecting(&endpoint);
         c.prefix = prefix.into();
-        zenoh::open(c.zenoh_config()?).wait().map_err(anyhow::Error::msg)
+        Ok(c.open_blocking()?)
     };
     let (operator, attacker) = (open()?, open()?);
     let keys = kgrl_protocol::KeySpace::new(prefix)?;
@@ -247,7 +247,7 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
     let commit = if dirty { format!("{commit}-dirty") } else { commit };
     Ok(EstopBenchReport {
         command: std::env::args().collect::<Vec<_>>().join(" "),
-        machine: crate::study::machine(),
+        machine: kgrl_session::machine(),
         commit,
         rate_hz: spec.rate_hz,
         control_period_ms: 1e3 / spec.rate_hz,

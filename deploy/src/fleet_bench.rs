@@ -43,10 +43,10 @@ use kgrl_protocol::{decode, decode_body, Body, Envelope, LearnerMetrics};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::log_tool::LogFile;
-use crate::mcap_log::part_path;
 use crate::run::{Binaries, Proc};
-use crate::session::{free_loopback_port, ConnectArgs};
+use kgrl_log::recorder::part_path;
+use kgrl_log_tools::LogFile;
+use kgrl_session::{free_loopback_port, ConnectArgs};
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -162,7 +162,7 @@ pub fn run_fleet_bench(spec: &FleetBenchSpec, bins: &Binaries) -> anyhow::Result
     );
     let mut report = FleetReport {
         command: spec.command.clone(),
-        machine: machine(),
+        machine: kgrl_session::machine(),
         learner_device: String::new(),
         publish_every_s: spec.publish_every_s,
         agent_batch: spec.batch,
@@ -209,17 +209,6 @@ fn flush_to_disk() {
     };
 }
 
-/// `"<cores> cores, <model>"` from /proc.
-fn machine() -> String {
-    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let model = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.to_string()))
-        .and_then(|l| l.split_once(':').map(|(_, m)| m.trim().to_string()))
-        .unwrap_or_else(|| "unknown CPU".into());
-    format!("{cpus} cores, {model}")
-}
-
 fn one_fleet(
     spec: &FleetBenchSpec,
     bins: &Binaries,
@@ -257,8 +246,7 @@ fn one_fleet(
     own.prefix = prefix.clone();
     own.no_shared_memory = !spec.shared_memory;
     let keys = own.key_space()?;
-    let session =
-        zenoh::open(own.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+    let session = own.open_blocking()?;
     let latest: Arc<Mutex<Option<(Instant, LearnerMetrics)>>> = Arc::default();
     let l = latest.clone();
     let _metrics = session
@@ -424,7 +412,7 @@ fn agent_log(mcap: &Path, from_ns: u64, to_ns: u64) -> anyhow::Result<AgentWindo
     w.dropped = end
         .metadata
         .iter()
-        .find(|m| m.name == crate::mcap_log::RECORDER_METADATA)
+        .find(|m| m.name == kgrl_log::recorder::RECORDER_METADATA)
         .and_then(|m| m.metadata.get("dropped"))
         .and_then(|d| d.parse().ok());
     tracing::debug!(log = %mcap.display(), ?kinds, dropped = ?w.dropped, "agent log read");

@@ -31,10 +31,10 @@ use kgrl_protocol::Method;
 use serde::{Deserialize, Serialize};
 
 use crate::plots::{insertion_curves, success_vs_error, StudyRows};
-use crate::record::{read_episodes, EpisodeRow};
 use crate::run::{Binaries, RunJson, RunSpec};
 use crate::stats::{first_reaching, mean, mean_ci95, moving_average, tail_mean};
-use crate::study::{execute_runs, finish_study, machine};
+use crate::study::{execute_runs, finish_study};
+use kgrl_log::records::{read_episodes, EpisodeRow};
 
 /// The learner settings of the insertion (`deploy/configs/learner-insertion.toml`), written into
 /// every study folder so a study is self-contained.
@@ -522,7 +522,7 @@ pub fn summarize_insertion(
         wall_clock_s: 0.0,
         jobs: 0,
         command: String::new(),
-        machine: machine(),
+        machine: kgrl_session::machine(),
     };
     let mut rows_by_method: StudyRows = Vec::new();
     let mut sweep_series = Vec::new();
@@ -638,7 +638,7 @@ pub fn replot_insertion(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::{EpisodeCsv, EpisodeRow};
+    use kgrl_log::records::{EpisodeCsv, EpisodeRow};
 
     #[test]
     fn a_sweep_folder_is_replotted_with_the_errors_its_runs_have() {

@@ -45,7 +45,7 @@ enum Cmd {
         #[arg(long)]
         agent: Option<String>,
         #[command(flatten)]
-        net: kgrl_deploy::ConnectArgs,
+        net: kgrl_session::ConnectArgs,
     },
     /// The MCAP logs of runs (`<run>/run.mcap`, `--mcap FILE`): list, summary, filter, replay.
     Log {
@@ -130,7 +130,7 @@ struct Ros2BridgeArgs {
     #[arg(long, default_value_t = 10)]
     depth: u32,
     #[command(flatten)]
-    net: kgrl_deploy::ConnectArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 #[derive(Subcommand)]
@@ -303,13 +303,13 @@ struct ReplayArgs {
     /// Endpoint(s) to listen on (repeatable).
     #[arg(long, value_name = "ENDPOINT")]
     listen: Vec<String>,
-    /// Zenoh mode: `peer` (default), `client` or `router`.
-    #[arg(long, value_name = "MODE")]
-    mode: Option<String>,
+    /// Zenoh mode (default: the config file's, else `peer`).
+    #[arg(long, value_enum)]
+    mode: Option<kgrl_session::Mode>,
     /// TLS and user/password flags, as for every binary (`--tls-certs`, `--identity`,
     /// `--password-file`, `--users-file`): replay into a secured fleet.
     #[command(flatten)]
-    security: kgrl_deploy::SecurityArgs,
+    security: kgrl_session::SecurityArgs,
 }
 
 #[derive(Subcommand)]
@@ -494,7 +494,7 @@ struct StudyArgs {
 /// Ctrl-C / SIGTERM set the flag; the runs then stop their children in order.
 fn stop_on_signal() -> anyhow::Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
-    kgrl_deploy::signals::stop_on_signals(stop.clone(), || {
+    kgrl_session::signals::stop_on_signals(stop.clone(), || {
         tracing::warn!("stopping: agents first, then the learner (final checkpoint)")
     })?;
     Ok(stop)
@@ -604,7 +604,7 @@ fn study(
 
 /// `kgrl log …`.
 fn log(which: LogCmd) -> anyhow::Result<()> {
-    use kgrl_deploy::log_tool::{self, FilterSpec, LogFile, ReplayOptions};
+    use kgrl_log_tools::{self as log_tool, FilterSpec, LogFile, ReplayOptions};
     use zenoh::Wait;
     let warn = |file: &std::path::Path, problem: &Option<String>| {
         if let Some(p) = problem {
@@ -644,7 +644,7 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
                 a.wait_for_subscribers
             );
             let file = LogFile::open(&a.file)?;
-            let net = kgrl_deploy::ConnectArgs {
+            let net = kgrl_session::ConnectArgs {
                 config: a.config,
                 connect: a.connect,
                 listen: a.listen,
@@ -652,8 +652,7 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
                 security: a.security,
                 ..Default::default()
             };
-            let session =
-                zenoh::open(net.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+            let session = net.open_blocking()?;
             let opts = ReplayOptions {
                 speed,
                 prefix: a.prefix,
@@ -672,7 +671,7 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    kgrl_deploy::signals::init_logging("info,zenoh=error");
+    kgrl_session::signals::init_logging("info,zenoh=error");
     match Cli::parse().command {
         Cmd::Run(a) => {
             let OneRun { method, seed, episodes } = a.run;
@@ -758,9 +757,8 @@ fn main() -> anyhow::Result<()> {
                 kgrl_protocol::keys::check_id(a).map_err(|e| anyhow::anyhow!("--agent: {e}"))?;
             }
             let keys = net.key_space()?;
-            let session =
-                zenoh::open(net.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
-            let mcap = net.start_mcap(&session, "operator")?;
+            let session = net.open_blocking()?;
+            let mcap = kgrl_log::McapRecorder::for_connect_args(&net, &session, "operator")?;
             eprintln!("operator: one command per line (start, stop, estop, pause, resume, label EP success|failure, reward EP VALUE, quit)");
             let stdin = std::io::stdin();
             let sent = kgrl_deploy::operator::run(
@@ -973,38 +971,38 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn ros2_bridge(a: Ros2BridgeArgs) -> anyhow::Result<()> {
-    use kgrl_deploy::ros2::{BridgeOptions, RosNode};
+    use kgrl_ros2::{BridgeOptions, RosNode};
     let keys = a.net.key_space()?;
     let options = BridgeOptions {
         domain_id: a.domain_id,
         namespace: a.ros_namespace.unwrap_or_else(|| BridgeOptions::namespace_of(&keys)),
         node_name: a.node_name,
         agent_frame_id: a.agent_frame_id,
-        qos: kgrl_deploy::ros2::rmw_zenoh::PublisherQos { depth: a.depth, ..Default::default() },
+        qos: kgrl_ros2::rmw_zenoh::PublisherQos { depth: a.depth, ..Default::default() },
     };
     options.check().context("ros2-bridge")?;
     anyhow::ensure!(a.depth > 0, "--depth must be at least 1");
     let ros_side = match a.ros_config {
-        Some(file) => kgrl_deploy::ConnectArgs { config: Some(file), ..Default::default() },
-        None => kgrl_deploy::ConnectArgs {
+        Some(file) => kgrl_session::ConnectArgs { config: Some(file), ..Default::default() },
+        None => kgrl_session::ConnectArgs {
             connect: a.ros_connect,
-            mode: Some("client".into()),
+            mode: Some(kgrl_session::Mode::Client),
             ..Default::default()
         },
     };
     let ros_config = ros_side.zenoh_config().context("the ROS 2 side (--ros-connect / --ros-config)")?;
     let fleet_config = a.net.zenoh_config().context("the fleet side")?;
     let stop = Arc::new(AtomicBool::new(false));
-    kgrl_deploy::signals::stop_on_signals(stop.clone(), || tracing::info!("ros2-bridge: stopping"))?;
+    kgrl_session::signals::stop_on_signals(stop.clone(), || tracing::info!("ros2-bridge: stopping"))?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
         let fleet =
             zenoh::open(fleet_config).await.map_err(|e| anyhow::anyhow!("opening the fleet session: {e}"))?;
         let ros =
             zenoh::open(ros_config).await.map_err(|e| anyhow::anyhow!("opening the ROS 2 session: {e}"))?;
-        let mcap = a.net.start_mcap(&fleet, "ros2-bridge")?;
+        let mcap = kgrl_log::McapRecorder::for_connect_args(&a.net, &fleet, "ros2-bridge")?;
         let node = RosNode::declare(ros.clone(), options).await?;
-        let stats = kgrl_deploy::ros2::run(&fleet, &keys, node, stop).await?;
+        let stats = kgrl_ros2::run(&fleet, &keys, node, stop).await?;
         if let Some(m) = mcap {
             m.finish()?;
         }

@@ -17,8 +17,8 @@ use std::sync::OnceLock;
 use anyhow::{anyhow, Context};
 use plotters::prelude::*;
 
-use crate::record::{EpisodeRow, Scene, Trajectories};
 use crate::stats::{band, moving_average};
+use kgrl_log::records::{EpisodeRow, Scene, Trajectories};
 
 const FONT_PATHS: [&str; 2] =
     ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/dejavu/DejaVuSans.ttf"];

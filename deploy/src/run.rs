@@ -14,9 +14,9 @@
 //!
 //! The run directory gets `episodes.csv`, `trajectories.csv`, `null_trajectory.csv`, `run.json`,
 //! for 6-D runs (the insertion) `states.csv` (the kept episodes' pose, commanded pose, wrench and
-//! ζ per step, [`crate::record::StateTrajectories`]), the learner's checkpoints (`checkpoints/`), one log file per process and, with
+//! ζ per step, [`kgrl_log::records::StateTrajectories`]), the learner's checkpoints (`checkpoints/`), one log file per process and, with
 //! [`RunSpec::mcap_log`], `run.mcap`: every message under the run's prefix as the launcher
-//! received it ([`crate::mcap_log`]). Stopping (Ctrl-C, or the caller's stop flag): the agents get
+//! received it ([`kgrl_log::recorder`]). Stopping (Ctrl-C, or the caller's stop flag): the agents get
 //! SIGTERM, then the learner, which saves its final checkpoint; nothing already recorded is lost.
 //!
 //! Episode summaries are put once. When the launcher sees a hole in an agent's episode ids (a
@@ -39,9 +39,9 @@ use kgrl_protocol::{decode, decode_body, Body, Envelope, EpisodeSummary, Method}
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
-use crate::mcap_log::{McapRecorder, RecorderOptions};
-use crate::record::{write_points, EpisodeCsv, EpisodeRow, StateTrajectories, Trajectories};
-use crate::session::{free_loopback_port, ConnectArgs};
+use kgrl_log::recorder::{McapRecorder, RecorderOptions};
+use kgrl_log::records::{write_points, EpisodeCsv, EpisodeRow, StateTrajectories, Trajectories};
+use kgrl_session::{free_loopback_port, ConnectArgs};
 
 /// The run's MCAP log, in its folder.
 pub const MCAP_FILE: &str = "run.mcap";
@@ -110,7 +110,7 @@ pub struct RunSpec {
     #[serde(default)]
     pub rerun_scene: Option<PathBuf>,
     /// Log every message under the run's prefix to `<out_dir>/run.mcap` (the launcher's own
-    /// session records it; see [`crate::mcap_log`]).
+    /// session records it; see [`kgrl_log::recorder`]).
     #[serde(default)]
     pub mcap_log: bool,
     /// Demonstrations the agents fit their primitive on (`robot-agent run --demos`); empty: the
@@ -369,8 +369,7 @@ pub fn run_training(
     let mut own = ConnectArgs::listening(&endpoint(p0));
     own.prefix = spec.prefix.clone();
     let keys = own.key_space()?;
-    let session =
-        zenoh::open(own.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
+    let session = own.open_blocking()?;
     // The MCAP log of everything under the prefix, started before any other process.
     let mcap = if spec.mcap_log {
         let opts = RecorderOptions { prefix: Some(spec.prefix.clone()), ..Default::default() };
@@ -808,7 +807,7 @@ mod tests {
         assert_eq!(r.take(&summary("a0", 1), &csv, false), None);
         assert_eq!(r.rows.len(), 7);
         drop(csv);
-        let rows = crate::record::read_episodes(&dir.path().join("episodes.csv")).unwrap();
+        let rows = kgrl_log::records::read_episodes(&dir.path().join("episodes.csv")).unwrap();
         assert_eq!(rows.len(), 7);
     }
 
@@ -825,7 +824,7 @@ mod tests {
         let mut net = ConnectArgs::listening(&endpoint);
         net.prefix = "recov".into();
         let keys = net.key_space().unwrap();
-        let session = zenoh::open(net.zenoh_config().unwrap()).wait().unwrap();
+        let session = net.open_blocking().unwrap();
         let mut agent = Proc::spawn(
             "a0",
             &agent_exe,

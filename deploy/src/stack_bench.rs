@@ -19,9 +19,9 @@ use anyhow::{bail, Context};
 use kgrl_protocol::Method;
 use serde::{Deserialize, Serialize};
 
-use crate::record::read_episodes;
 use crate::run::{Binaries, RunJson};
-use crate::study::{machine, run_dir, run_study, StudySpec};
+use crate::study::{run_dir, run_study, StudySpec};
+use kgrl_log::records::read_episodes;
 
 /// What `kgrl bench stack` measures.
 #[derive(Debug, Clone)]
@@ -126,7 +126,7 @@ pub fn run_stack_bench(
     let ratio_per_gradient_step = rust.as_ref().and_then(|r| Some(per_step(&python)? / per_step(r)?));
     Ok(StackReport {
         command: spec.command.clone(),
-        machine: machine(),
+        machine: kgrl_session::machine(),
         method: spec.method,
         seed: spec.seed,
         episodes: spec.episodes,
@@ -173,7 +173,7 @@ fn rust_side(spec: &StackBenchSpec, bins: &Binaries, stop: Arc<AtomicBool>) -> a
 
 fn side_from_rows(
     run: &RunJson,
-    rows: &[crate::record::EpisodeRow],
+    rows: &[kgrl_log::records::EpisodeRow],
     threads: usize,
 ) -> anyhow::Result<StackSide> {
     if rows.is_empty() {

@@ -27,9 +27,9 @@ use kgrl_protocol::Method;
 use serde::{Deserialize, Serialize};
 
 use crate::plots::{exploration, learning_curves, ExplorationPanel, StudyRows};
-use crate::record::{read_episodes, read_points, EpisodeRow, Scene, Trajectories};
 use crate::run::{run_training, Binaries, RunJson, RunSpec};
 use crate::stats::{first_reaching, mean, moving_average, tail_mean};
+use kgrl_log::records::{read_episodes, read_points, EpisodeRow, Scene, Trajectories};
 
 /// A study: methods × seeds, each a run of `episodes` episodes.
 #[derive(Debug, Clone)]
@@ -367,20 +367,6 @@ impl RecordedStudy {
     }
 }
 
-/// This machine in one line, for recorded results: `"<cores> cores, <CPU model>"`.
-pub fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    format!("{cores} cores, {cpu}")
-}
-
 /// Reads every run of `methods × seeds` under `out`, writes the figures, returns the summary
 /// (also the on-disk `summary.json` when called by `kgrl plot`). Missing runs, and runs whose
 /// `run.json` says they were interrupted, are skipped with a warning; a study without any run is
@@ -393,7 +379,7 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
         jobs: 0,
         invocations: 1,
         command: String::new(),
-        machine: machine(),
+        machine: kgrl_session::machine(),
     };
     for &m in methods {
         let mut runs = Vec::new();
@@ -619,9 +605,9 @@ mod tests {
         for (seed, interrupted) in [(0, false), (1, true)] {
             let run = spec(out.path(), Method::Kgrl, seed, 3);
             write_run_json(&run, 3, interrupted);
-            let mut csv = crate::record::EpisodeCsv::create(&run.out_dir.join("episodes.csv")).unwrap();
+            let mut csv = kgrl_log::records::EpisodeCsv::create(&run.out_dir.join("episodes.csv")).unwrap();
             for e in 0..3 {
-                csv.append(&crate::record::EpisodeRow {
+                csv.append(&kgrl_log::records::EpisodeRow {
                     episode: e,
                     agent_id: "a0".into(),
                     episode_return: 10.0,

@@ -43,7 +43,7 @@ struct Cli {
     #[arg(long, value_name = "DIR")]
     checkpoint_dir: Option<PathBuf>,
     #[command(flatten)]
-    net: kgrl_deploy::ConnectArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 fn main() -> anyhow::Result<()> {

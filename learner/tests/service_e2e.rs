@@ -13,8 +13,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{bail, ensure, Context};
-use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
 use kgrl_protocol::*;
+use kgrl_session::{free_loopback_port, ConnectArgs};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use zenoh::handlers::FifoChannelHandler;

@@ -221,7 +221,7 @@ fn main() -> anyhow::Result<()> {
 
     let doc = json!({
         "command": "cargo run --release -p kgrl-robot-agent --example bench_agent",
-        "machine": kgrl_deploy::study::machine(),
+        "machine": kgrl_session::machine(),
         "episodes_per_case": episodes,
         "transitions_consumed": consumed,
         "target": "p99 <= 1000 us per control step on one core",

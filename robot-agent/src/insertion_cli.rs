@@ -120,7 +120,7 @@ enum ActionSource {
 impl ActionSource {
     /// Episode `episode` of a `states.csv` a run wrote.
     fn replay(path: &std::path::Path, episode: u64) -> anyhow::Result<Self> {
-        let states = kgrl_deploy::record::StateTrajectories::read(path)?;
+        let states = kgrl_log::records::StateTrajectories::read(path)?;
         let steps = states.steps.get(&episode).with_context(|| {
             format!("{}: no episode {episode} (it has {:?})", path.display(), states.keep)
         })?;
@@ -470,7 +470,7 @@ pub fn logged_offsets(
     episodes: u64,
 ) -> anyhow::Result<Vec<[f64; 3]>> {
     let mut rows: Vec<_> =
-        kgrl_deploy::record::read_episodes(csv)?.into_iter().filter(|r| r.agent_id == "a0").collect();
+        kgrl_log::records::read_episodes(csv)?.into_iter().filter(|r| r.agent_id == "a0").collect();
     rows.sort_by_key(|r| r.episode);
     anyhow::ensure!(!rows.is_empty(), "--estimates-from {}: no episodes of agent a0", csv.display());
     for (k, r) in rows.iter().enumerate() {
@@ -517,7 +517,6 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::link::AgentLink;
     use kgrl_robot_agent::target::TargetEstimates;
     use std::sync::Arc;
-    use zenoh::Wait;
 
     let crate::RunTimes { lockstep_timeout, status_every, target_max_age } = crate::run_times(args)?;
     let keys = args.net.key_space()?;
@@ -558,8 +557,8 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             "--offsets-mm must be finite offsets within the ±20 mm constraint tube, got {o:?}"
         );
     }
-    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
-    let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
+    let session = args.net.open_blocking()?;
+    let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
     let mut correction = [0.0; 3];
     let estimates = match &args.target_object {
         Some(object) => {

@@ -94,7 +94,7 @@ struct RecordArgs {
     #[arg(long, default_value = "rec")]
     agent_id: String,
     #[command(flatten)]
-    net: kgrl_deploy::ConnectArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 fn record(args: RecordArgs) -> anyhow::Result<()> {
@@ -119,8 +119,8 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         anyhow::bail!("--operator scripted exists only for --adapter sim2d; a real robot is moved by a person (use keyboard)");
     }
     let keys = args.net.key_space()?;
-    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
-    let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
+    let session = args.net.open_blocking()?;
+    let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
     let robot = match args.adapter {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
@@ -349,7 +349,7 @@ struct PointMassArgs {
     #[arg(long, default_value_t = 1.0)]
     max_target_jump_m: f64,
     #[command(flatten)]
-    net: kgrl_deploy::ConnectArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 #[derive(Subcommand)]
@@ -540,7 +540,7 @@ struct RunArgs {
     #[arg(long)]
     wait_for_start: bool,
     #[command(flatten)]
-    net: kgrl_deploy::ConnectArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 /// The agent's own bounds on its policy, whatever a weights message says.
@@ -594,7 +594,6 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::target::{planar_covariance, TargetEstimates};
     use kgrl_robot_agent::task::Sim2dTask;
     use std::sync::Arc;
-    use zenoh::Wait;
 
     if args.adapter == Adapter::Insertion {
         return insertion_cli::run(&args);
@@ -623,9 +622,9 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     let cfg = loop_config(&args, rate_hz)?;
     let limits = args.policy_limits.limits()?;
-    let session = zenoh::open(args.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
+    let session = args.net.open_blocking()?;
     // `--mcap FILE`: everything under the prefix, finished when this function returns.
-    let _mcap = args.net.start_mcap(&session, &args.agent_id)?;
+    let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
 
     // The target estimate: Σ_E comes from the first fresh one (method.md §11.2).
     let estimates = match &args.target_object {
@@ -879,7 +878,7 @@ fn drive<T: kgrl_robot_agent::task::Task>(
     // SIGINT / SIGTERM: cut the episode short, then stop as on the operator's `Stop`: what is
     // queued is sent, acknowledged (up to `--ack-grace-s`) and the MCAP log finished.
     let on_signal = operator.clone();
-    kgrl_deploy::signals::stop_on_signals(operator.interrupt.clone(), move || {
+    kgrl_session::signals::stop_on_signals(operator.interrupt.clone(), move || {
         tracing::info!("SIGINT / SIGTERM: ending the episode, sending what is queued, then stopping");
         on_signal.stop.store(true, Ordering::Relaxed);
     })?;
@@ -1012,10 +1011,10 @@ struct ResimArgs {
     json: bool,
 }
 
-/// `robot-agent resim`: reads the log (`kgrl_deploy::log_tool`), gathers the agent's messages
+/// `robot-agent resim`: reads the log (`kgrl_log_tools`), gathers the agent's messages
 /// under its run's prefix and re-simulates them (`kgrl_robot_agent::resim`).
 fn resim(a: ResimArgs) -> anyhow::Result<()> {
-    use kgrl_deploy::log_tool::LogFile;
+    use kgrl_log_tools::LogFile;
     use kgrl_protocol::Body;
     use kgrl_robot_agent::resim::{resimulate, AgentLog};
     use std::collections::{BTreeMap, BTreeSet};
@@ -1110,11 +1109,11 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     }
     cfg.validate().context("point-mass parameters")?;
     let keys = a.net.key_space()?;
-    let session = zenoh::open(a.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
-    let _mcap = a.net.start_mcap(&session, &cfg.robot_id)?;
+    let session = a.net.open_blocking()?;
+    let _mcap = kgrl_log::McapRecorder::for_connect_args(&a.net, &session, &cfg.robot_id)?;
     // Runs until SIGINT / SIGTERM, then closes the session and finishes `--mcap`'s log.
     let stop = std::sync::Arc::new(AtomicBool::new(false));
-    kgrl_deploy::signals::stop_on_signals(stop.clone(), || tracing::info!("point mass: stopping"))?;
+    kgrl_session::signals::stop_on_signals(stop.clone(), || tracing::info!("point mass: stopping"))?;
     tracing::info!(
         "point mass `{}` ({} D) at {} Hz: m = {} kg, K = {} N/m, D = {} N·s/m",
         cfg.robot_id,
@@ -1131,7 +1130,7 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    kgrl_deploy::signals::init_logging("info");
+    kgrl_session::signals::init_logging("info");
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => run(*args)?,

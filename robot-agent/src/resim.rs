@@ -26,7 +26,7 @@
 //! position and weights), so one can be re-simulated alone (`--episode K`).
 //!
 //! Pure Rust: the caller decodes the messages (the `robot-agent resim` CLI reads an MCAP log with
-//! `kgrl_deploy::log_tool`) and hands them to [`AgentLog::add`].
+//! `kgrl_log_tools`) and hands them to [`AgentLog::add`].
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;

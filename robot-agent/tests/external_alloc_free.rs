@@ -15,7 +15,6 @@ use kgrl_robot_agent::policy::ActMode;
 use kgrl_robot_agent::primitives::Method;
 use kgrl_robot_agent::sim2d::setup::{build, reference, Sim2dPrimitiveParams};
 use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules, Sim2dSceneTask};
-use zenoh::Wait;
 
 #[path = "common/counting_alloc.rs"]
 mod counting_alloc;
@@ -23,8 +22,8 @@ use counting_alloc::{count_this_thread, ALLOCS};
 
 #[test]
 fn external_episodes_allocate_nothing_on_the_control_thread() {
-    let cfg = kgrl_deploy::ConnectArgs::default();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let cfg = kgrl_session::ConnectArgs::default();
+    let session = cfg.open_blocking().unwrap();
     let keys = KeySpace::new("alloc").unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let controller = {

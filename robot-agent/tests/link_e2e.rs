@@ -9,8 +9,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
 use kgrl_protocol::*;
+use kgrl_session::{free_loopback_port, ConnectArgs};
 use zenoh::Wait;
 
 fn weights(version: u64) -> PolicyWeights {
@@ -35,7 +35,7 @@ impl StandInLearner {
     fn listen(prefix: &str) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
         let keys = KeySpace::new(prefix).unwrap();
-        let session = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+        let session = ConnectArgs::listening(&endpoint).open_blocking().unwrap();
         let received: Arc<Mutex<Vec<u64>>> = Arc::default();
         let stream: Arc<Mutex<Option<u64>>> = Arc::default();
         let (r, st) = (received.clone(), stream.clone());
@@ -178,7 +178,7 @@ fn agent_streams_every_transition_resends_unacked_ones_and_applies_weights() {
 fn the_agent_answers_queries_for_the_summaries_it_put() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
     let keys = KeySpace::new("histtest").unwrap();
-    let watcher = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let watcher = ConnectArgs::listening(&endpoint).open_blocking().unwrap();
     let put: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
     let p = put.clone();
     let _esub = watcher

@@ -42,7 +42,7 @@ fn raw(body: Body) -> Vec<u8> {
 
 #[test]
 fn bad_estimates_are_refused_counted_and_never_taken() {
-    let session = zenoh::open(kgrl_deploy::ConnectArgs::default().zenoh_config().unwrap()).wait().unwrap();
+    let session = kgrl_session::ConnectArgs::default().open_blocking().unwrap();
     let keys = KeySpace::new("targets").unwrap();
     let filter = EstimateFilter { frame_id: "robot_base".into(), max_clock_skew: Duration::from_secs(5) };
     let estimates = TargetEstimates::subscribe(&session, &keys, Some("cam0"), "port", filter).unwrap();

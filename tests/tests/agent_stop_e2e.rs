@@ -11,10 +11,10 @@ use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use kgrl_deploy::log_tool::LogFile;
-use kgrl_deploy::mcap_log::{part_path, RECORDER_METADATA};
-use kgrl_deploy::session::free_loopback_port;
+use kgrl_log::recorder::{part_path, RECORDER_METADATA};
+use kgrl_log_tools::LogFile;
 use kgrl_protocol::{decode, Body, EpisodeSummary, TransitionAck, TransitionBatch};
+use kgrl_session::free_loopback_port;
 use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::Wait;
 
@@ -96,8 +96,7 @@ fn a_sigterm_ends_the_episode_and_loses_nothing_recorded() {
     // connects to it, the agent connects to both.
     let own = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
     let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
-    let session =
-        zenoh::open(kgrl_deploy::ConnectArgs::listening(&own).zenoh_config().unwrap()).wait().unwrap();
+    let session = kgrl_session::ConnectArgs::listening(&own).open_blocking().unwrap();
     let (_sub, (step, seqs)) = watch_transitions(&session);
     let learner_log = std::fs::File::create(tmp.path().join("learner.log")).unwrap();
     let mut learner = Proc::spawn(
@@ -190,8 +189,7 @@ fn without_a_learner_a_sigterm_does_not_wait_for_acks() {
     // The test's session listens and watches the wire, but it is no learner (no liveliness
     // token, no acks): the agent runs on its own.
     let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
-    let session =
-        zenoh::open(kgrl_deploy::ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let session = kgrl_session::ConnectArgs::listening(&endpoint).open_blocking().unwrap();
     let (_sub, (step, _)) = watch_transitions(&session);
     let (mcap, log) = (tmp.path().join("a0.mcap"), tmp.path().join("a0.log"));
     let mut a0 = agent(&[&endpoint], &mcap, &log, "3600");

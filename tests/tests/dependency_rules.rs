@@ -1,5 +1,6 @@
-//! Crate-boundary rules from `cargo metadata`: the robot agent stays pure Rust (no libtorch,
-//! OpenCV or ONNX Runtime anywhere in its dependency tree), and `protocol` stays light.
+//! Crate-boundary rules from `cargo metadata`: the launcher sits on top (no process crate depends
+//! on it), the robot agent stays pure Rust and lean (no libtorch, OpenCV, ONNX Runtime, Rerun,
+//! plotting, MCAP or progress bars anywhere in its dependency tree), and `protocol` stays light.
 
 use std::collections::{BTreeSet, HashMap};
 use std::process::Command;
@@ -46,17 +47,61 @@ fn closure(meta: &Value, root: &str) -> BTreeSet<String> {
     names
 }
 
+/// The crates of the running system's processes and the libraries below them.
+const BELOW_THE_LAUNCHER: [&str; 8] = [
+    "kgrl-protocol",
+    "kgrl-session",
+    "kgrl-log",
+    "kgrl-robot-agent",
+    "kgrl-learner",
+    "kgrl-vision",
+    "kgrl-viz",
+    "kgrl-ros2",
+];
+
 #[test]
-fn robot_agent_never_pulls_in_libtorch_opencv_or_onnx_runtime() {
+fn robot_agent_never_pulls_in_heavy_or_offline_crates() {
     let meta = metadata();
     let deps = closure(&meta, "kgrl-robot-agent");
     assert!(deps.contains("nalgebra"), "sanity: the closure walk found the agent's own deps: {deps:?}");
-    for banned in ["tch", "torch-sys", "opencv", "opencv-binding-generator", "ort", "ort-sys", "rerun"] {
+    assert!(deps.contains("kgrl-session"), "sanity: the agent joins the fleet through kgrl-session");
+    for banned in [
+        "tch",
+        "torch-sys",
+        "opencv",
+        "opencv-binding-generator",
+        "ort",
+        "ort-sys",
+        "rerun",
+        "plotters",
+        "mcap",
+        "indicatif",
+        "kgrl-deploy",
+    ] {
         assert!(!deps.contains(banned), "robot-agent depends on {banned}");
     }
-    // And the heavy crates really are in the workspace, so this test can fail.
+    // And the banned crates really are in the workspace, so this test can fail.
     assert!(closure(&meta, "kgrl-learner").contains("tch"));
     assert!(closure(&meta, "kgrl-vision").contains("opencv"));
+    let launcher = closure(&meta, "kgrl-deploy");
+    for present in ["plotters", "mcap", "indicatif"] {
+        assert!(launcher.contains(present), "sanity: the launcher's tree has {present}");
+    }
+}
+
+#[test]
+fn nothing_depends_on_the_launcher() {
+    let meta = metadata();
+    for krate in BELOW_THE_LAUNCHER {
+        let deps = closure(&meta, krate);
+        assert!(!deps.contains("kgrl-deploy"), "{krate} depends on the launcher crate kgrl-deploy");
+    }
+    // The walk follows the workspace's path dependencies (so a process depending on the launcher
+    // would be seen): the launcher's tree holds the libraries below it.
+    let launcher = closure(&meta, "kgrl-deploy");
+    for lib in ["kgrl-session", "kgrl-log", "kgrl-ros2", "kgrl-protocol"] {
+        assert!(launcher.contains(lib), "sanity: the launcher's tree has {lib}");
+    }
 }
 
 #[test]

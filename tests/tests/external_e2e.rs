@@ -43,9 +43,9 @@ struct Seen {
 
 #[test]
 fn the_agent_drives_an_impedance_controller_and_stops_on_a_stale_state() {
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let ctrl_endpoint = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let ctrl_endpoint = format!("tcp/127.0.0.1:{}", kgrl_session::free_loopback_port().unwrap());
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
             .args(["run", "--adapter", "external", "--robot-id", "r7", "--agent-id", "x1", "--episodes", "3"])
@@ -59,11 +59,11 @@ fn the_agent_drives_an_impedance_controller_and_stops_on_a_stale_state() {
             .unwrap(),
     );
     let mut ctrl = controller(&endpoint, &ctrl_endpoint);
-    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&endpoint);
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&endpoint);
     cfg.connect.push(ctrl_endpoint.clone());
     cfg.prefix = "ext".into();
     let keys = cfg.key_space().unwrap();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let session = cfg.open_blocking().unwrap();
     let seen = Arc::new(Mutex::new(Seen { min_lag: f64::INFINITY, ..Seen::default() }));
     let mut subs = Vec::new();
     for key in [

@@ -27,8 +27,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use kgrl_deploy::log_tool::LogFile;
-use kgrl_deploy::mcap_log::part_path;
+use kgrl_log::recorder::part_path;
+use kgrl_log_tools::LogFile;
 use kgrl_protocol::{
     decode, Body, EpisodeSummary, LearnerMetrics, LinkState, PolicyWeights, TransitionAck, TransitionBatch,
 };

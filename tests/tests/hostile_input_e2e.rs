@@ -54,15 +54,15 @@ fn raw(body: Body) -> Vec<u8> {
 #[test]
 fn every_bad_message_is_refused_and_counted_and_both_processes_train_on() {
     let tmp = tempfile::tempdir().unwrap();
-    let port = || kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = || kgrl_session::free_loopback_port().unwrap();
     let (learner_ep, agent_ep) = (format!("tcp/127.0.0.1:{}", port()), format!("tcp/127.0.0.1:{}", port()));
 
     // The learner and the agent listen (the agent also connects to the learner); this test opens
     // one session to each, so that each hears exactly what is put at it.
     let open = |endpoint: &str| {
-        let mut c = kgrl_deploy::ConnectArgs::connecting(endpoint);
+        let mut c = kgrl_session::ConnectArgs::connecting(endpoint);
         c.prefix = "hostile".into();
-        (c.key_space().unwrap(), zenoh::open(c.zenoh_config().unwrap()).wait().unwrap())
+        (c.key_space().unwrap(), c.open_blocking().unwrap())
     };
     let (keys, session) = open(&learner_ep);
     let (_, at_agent) = open(&agent_ep);
@@ -272,11 +272,11 @@ struct Heard {
 fn the_agent_owns_its_bounds_and_its_e_stop_under_attack() {
     use kgrl_protocol::{Command as Cmd, CommandKind, CommandTarget, Phase, TrainingProgress};
     let tmp = tempfile::tempdir().unwrap();
-    let agent_ep = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
-    let mut c = kgrl_deploy::ConnectArgs::connecting(&agent_ep);
+    let agent_ep = format!("tcp/127.0.0.1:{}", kgrl_session::free_loopback_port().unwrap());
+    let mut c = kgrl_session::ConnectArgs::connecting(&agent_ep);
     c.prefix = "bounds".into();
     let keys = c.key_space().unwrap();
-    let session = zenoh::open(c.zenoh_config().unwrap()).wait().unwrap();
+    let session = c.open_blocking().unwrap();
     let heard: Arc<Mutex<Heard>> = Arc::default();
     let h = heard.clone();
     let _sub = session
@@ -414,7 +414,7 @@ fn the_agent_owns_its_bounds_and_its_e_stop_under_attack() {
 #[test]
 fn an_independent_client_is_refused_and_obeyed_the_same_way() {
     let tmp = tempfile::tempdir().unwrap();
-    let agent_ep = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
+    let agent_ep = format!("tcp/127.0.0.1:{}", kgrl_session::free_loopback_port().unwrap());
     let agent_log = tmp.path().join("agent.log");
     let log = std::fs::File::create(&agent_log).unwrap();
     let mut agent = Proc::spawn(

@@ -48,7 +48,7 @@ fn vision_and_viz_refuse_bad_input_name_it_and_keep_running() {
     let dir = tempfile::tempdir().unwrap();
     let cam0 = synthetic_camera::cam0_seeing_the_board(dir.path(), 20.0, [0.47, 0.1, 0.0], 20.0);
     std::fs::write(dir.path().join("vision.toml"), cam0).unwrap();
-    let port = || kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = || kgrl_session::free_loopback_port().unwrap();
     let (vision_port, viz_port) = (port(), port());
     let (vision_ep, viz_ep) = (format!("tcp/127.0.0.1:{vision_port}"), format!("tcp/127.0.0.1:{viz_port}"));
     let mut vision = Proc::spawn(
@@ -73,11 +73,11 @@ fn vision_and_viz_refuse_bad_input_name_it_and_keep_running() {
     );
     wait_for_port(viz_port, Duration::from_secs(30));
 
-    let mut args = kgrl_deploy::ConnectArgs::connecting(&vision_ep);
+    let mut args = kgrl_session::ConnectArgs::connecting(&vision_ep);
     args.connect.push(viz_ep.clone());
     args.prefix = "hv".into();
     let keys = args.key_space().unwrap();
-    let session = zenoh::open(args.zenoh_config().unwrap()).wait().unwrap();
+    let session = args.open_blocking().unwrap();
     let estimates: Arc<Mutex<usize>> = Arc::default();
     let e = estimates.clone();
     let target_key = keys.vision_target("cam0", "board").unwrap();

@@ -383,7 +383,7 @@ fn the_summarys_port_frame_is_the_agents_target_frame() {
     let target = thesis_target();
     for d in [[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0], [0.0, 0.0, 1e-3], [0.3e-3, -1.7e-3, 0.9e-3]] {
         let t = target.translation.vector;
-        let row = kgrl_deploy::record::EpisodeRow {
+        let row = kgrl_log::records::EpisodeRow {
             episode: 0,
             agent_id: "a0".into(),
             episode_return: 0.0,

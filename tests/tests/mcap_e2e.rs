@@ -10,8 +10,8 @@ use std::process::{Command, Output};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use kgrl_deploy::log_tool::LogFile;
-use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
+use kgrl_log_tools::LogFile;
+use kgrl_session::{free_loopback_port, ConnectArgs};
 use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::Wait;
 
@@ -121,7 +121,7 @@ fn the_main_job_logs_every_message_and_the_log_replays_onto_zenoh() {
     // replay at full speed under a new prefix, into this test's subscriber.
     let port = free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let session = zenoh::open(ConnectArgs::listening(&endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let session = ConnectArgs::listening(&endpoint).open_blocking().unwrap();
     let got: Arc<Mutex<Vec<Sample>>> = Arc::default();
     let g = got.clone();
     let _sub = session
@@ -163,7 +163,7 @@ fn bad_log_commands_name_the_problem() {
     fails_naming(&["log", "list", not.to_str().unwrap()], "is not an MCAP file");
     // A valid (empty) log to aim the other errors at.
     let empty = tmp.path().join("empty.mcap");
-    drop(kgrl_deploy::mcap_log::McapLogWriter::create(&empty, "test", Some("kgrl")).unwrap());
+    drop(kgrl_log::recorder::McapLogWriter::create(&empty, "test", Some("kgrl")).unwrap());
     let e = empty.to_str().unwrap();
     fails_naming(&["log", "replay", e, "--speed", "0"], "--speed must be a positive, finite number, got 0");
     fails_naming(&["log", "replay", e, "--speed", "fast"], "invalid value 'fast' for '--speed <X>'");

@@ -26,7 +26,7 @@ fn operator(endpoint: &str, lines: &str) {
 
 #[test]
 fn start_estop_and_stop_from_the_operator_tool() {
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut agent = Command::new(bin("robot-agent"))
         .args(["run", "--wait-for-start", "--episodes", "100000", "--agent-id", "a3", "--state-every", "0"])
@@ -38,10 +38,10 @@ fn start_estop_and_stop_from_the_operator_tool() {
         .spawn()
         .unwrap();
 
-    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&endpoint);
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&endpoint);
     cfg.prefix = "op".into();
     let keys = cfg.key_space().unwrap();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let session = cfg.open_blocking().unwrap();
     let episodes = Arc::new(Mutex::new(0u64));
     let summaries = Arc::new(Mutex::new(Vec::<EpisodeSummary>::new()));
     let phase = Arc::new(Mutex::new(None::<Phase>));

@@ -19,7 +19,7 @@ fn meta(dir: &std::path::Path) -> serde_json::Value {
 fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demos");
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let ep = format!("tcp/127.0.0.1:{port}");
     let mut rec = Proc(
         Command::new(bin("robot-agent"))
@@ -42,10 +42,10 @@ fn keyboard_recording_keeps_saves_refuses_and_discards_then_trains() {
             .spawn()
             .unwrap(),
     );
-    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&ep);
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&ep);
     cfg.prefix = "rt".into();
     let keys = cfg.key_space().unwrap();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let session = cfg.open_blocking().unwrap();
     // Live poses of the demonstration being recorded: (demo number, samples so far).
     let live = Arc::new((AtomicU64::new(0), AtomicU64::new(0)));
     let l = live.clone();
@@ -200,8 +200,8 @@ fn a_teleoperated_robot_is_recorded_through_the_external_adapter() {
     // targets along x (0 → 0.2 m in 1 s). The recorder samples the controller's reports.
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demos");
-    let rec_ep = format!("tcp/127.0.0.1:{}", kgrl_deploy::session::free_loopback_port().unwrap());
-    let ctrl_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let rec_ep = format!("tcp/127.0.0.1:{}", kgrl_session::free_loopback_port().unwrap());
+    let ctrl_port = kgrl_session::free_loopback_port().unwrap();
     let ctrl_ep = format!("tcp/127.0.0.1:{ctrl_port}");
     let mut rec = Proc(
         Command::new(bin("robot-agent"))
@@ -234,11 +234,11 @@ fn a_teleoperated_robot_is_recorded_through_the_external_adapter() {
             .unwrap(),
     );
     kgrl_tests::wait_for_port(ctrl_port, Duration::from_secs(30));
-    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&rec_ep);
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&rec_ep);
     cfg.connect.push(ctrl_ep.clone());
     cfg.prefix = "rx".into();
     let keys = cfg.key_space().unwrap();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let session = cfg.open_blocking().unwrap();
     let last_x = Arc::new(std::sync::Mutex::new(f64::NAN));
     let samples = Arc::new(AtomicU64::new(0));
     let (lx, n) = (last_x.clone(), samples.clone());

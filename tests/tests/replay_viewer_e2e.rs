@@ -26,7 +26,7 @@ fn a_logged_run_replays_into_a_recording() {
     let log = run.join("eu-kgrl/seed-0/run.mcap");
     assert!(log.is_file(), "no {}", log.display());
 
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let ep = format!("tcp/127.0.0.1:{port}");
     let rrd = dir.path().join("replay.rrd");
     let mut viz = Proc(

@@ -13,8 +13,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use kgrl_deploy::log_tool::LogFile;
-use kgrl_deploy::mcap_log::McapLogWriter;
+use kgrl_log::recorder::McapLogWriter;
+use kgrl_log_tools::LogFile;
 use kgrl_protocol::{decode, encode, Body};
 use kgrl_tests::bin;
 

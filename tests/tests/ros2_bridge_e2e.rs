@@ -14,12 +14,12 @@ use std::process::Stdio;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use kgrl_deploy::ros2::cdr::{PoseStamped, PoseWithCovarianceStamped, RosHeader, RosPose, Time};
-use kgrl_deploy::ros2::rmw_zenoh::{self, NodeIdentity, PublisherQos};
 use kgrl_protocol::{
     encode, AgentState, Body, Command, CommandKind, CommandTarget, Envelope, Header, Phase,
     PoseWithCovariance,
 };
+use kgrl_ros2::cdr::{PoseStamped, PoseWithCovarianceStamped, RosHeader, RosPose, Time};
+use kgrl_ros2::rmw_zenoh::{self, NodeIdentity, PublisherQos};
 use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
@@ -69,7 +69,7 @@ fn wire(header: Header, body: Body) -> Vec<u8> {
 
 #[test]
 fn poses_reach_the_ros_side_as_rmw_zenoh_topics_and_bad_input_is_refused() {
-    let port = || kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = || kgrl_session::free_loopback_port().unwrap();
     let (fleet_port, ros_port) = (port(), port());
 
     // The ROS 2 side: a Zenoh router on loopback, as `rmw_zenohd` is.
@@ -105,10 +105,10 @@ fn poses_reach_the_ros_side_as_rmw_zenoh_topics_and_bad_input_is_refused() {
         .unwrap();
 
     // The fleet: a peer the bridge connects to, under the prefix `rosbr`.
-    let mut fleet_args = kgrl_deploy::ConnectArgs::listening(&format!("tcp/127.0.0.1:{fleet_port}"));
+    let mut fleet_args = kgrl_session::ConnectArgs::listening(&format!("tcp/127.0.0.1:{fleet_port}"));
     fleet_args.prefix = "rosbr".into();
     let keys = fleet_args.key_space().unwrap();
-    let fleet = zenoh::open(fleet_args.zenoh_config().unwrap()).wait().unwrap();
+    let fleet = fleet_args.open_blocking().unwrap();
 
     let mut bridge = Proc::spawn(
         std::process::Command::new(bin("kgrl"))
@@ -235,7 +235,7 @@ fn poses_reach_the_ros_side_as_rmw_zenoh_topics_and_bad_input_is_refused() {
         RosHeader { stamp: Time { sec: 1_765_636_801, nanosec: 7 }, frame_id: "task".into() }
     );
     assert_eq!(msg.pose.position, [0.4, 0.05, 0.2]);
-    assert_eq!(msg.pose.orientation, kgrl_deploy::ros2::bridge::quaternion_zyx(0.3, -0.1, 0.05));
+    assert_eq!(msg.pose.orientation, kgrl_ros2::bridge::quaternion_zyx(0.3, -0.1, 0.05));
 
     // Publisher tokens, and attachments carrying each publisher's gid and a count from 1.
     let qos = PublisherQos::default();

@@ -16,7 +16,7 @@ use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use kgrl_deploy::{ConnectArgs, SecurityArgs};
+use kgrl_session::{ConnectArgs, SecurityArgs};
 use kgrl_tests::{bin, repo_root, small_learner_settings, wait_for_port, wait_until, Proc};
 use zenoh::Wait;
 
@@ -61,7 +61,7 @@ fn router_args(certs: &Path, config: PathBuf, endpoint: &str) -> ConnectArgs {
 
 /// A client session that must reach the router.
 fn client(certs: &Path, identity: &str, endpoint: &str) -> zenoh::Session {
-    let s = zenoh::open(client_args(certs, identity, endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let s = client_args(certs, identity, endpoint).open_blocking().unwrap();
     wait_until(&format!("{identity} connected to the router"), Duration::from_secs(20), || {
         s.info().routers_zid().wait().count() == 1
     });
@@ -111,7 +111,7 @@ fn access_control_admits_each_role_to_its_own_keys_only() {
     make_certs(&certs, &["learner", "viz", "agent-a0", "agent-a1", "stranger"]);
     let other_ca = tmp.path().join("other-ca");
     make_certs(&other_ca, &["agent-a0"]);
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tls/127.0.0.1:{port}");
 
     // The learner host: router, TLS with mutual authentication, passwords, access control.
@@ -231,11 +231,11 @@ fn a_robot_certificate_cannot_pose_as_the_router() {
     let certs = tmp.path().join("certs");
     make_certs(&certs, &["learner", "agent-a0", "agent-a1"]);
     let serve_as = |identity: &str| {
-        let port = kgrl_deploy::session::free_loopback_port().unwrap();
+        let port = kgrl_session::free_loopback_port().unwrap();
         let endpoint = format!("tls/127.0.0.1:{port}");
         let mut args = router_args(&certs, repo_root().join("deploy/zenoh/router.json5"), &endpoint);
         args.security.identity = Some(identity.into());
-        let session = zenoh::open(args.zenoh_config().unwrap()).wait().unwrap();
+        let session = args.open_blocking().unwrap();
         wait_for_port(port, Duration::from_secs(20));
         (session, endpoint)
     };
@@ -290,9 +290,9 @@ fn a_generated_fleet_lets_each_agent_drive_only_its_own_robot() {
 
     // The router: the generated file with the learner host's identity (this test's own session:
     // the access control is the Zenoh router's, whichever process opens it).
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tls/127.0.0.1:{port}");
-    let _router = zenoh::open(router_args(&certs, config, &endpoint).zenoh_config().unwrap()).wait().unwrap();
+    let _router = router_args(&certs, config, &endpoint).open_blocking().unwrap();
     wait_for_port(port, Duration::from_secs(20));
 
     let viz = client(&certs, "viz", &endpoint);

@@ -36,7 +36,7 @@ fn estimate() -> PoseWithCovariance {
 
 #[test]
 fn episodes_wait_for_fresh_estimates_and_take_sigma_e_from_them() {
-    let port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
@@ -50,10 +50,10 @@ fn episodes_wait_for_fresh_estimates_and_take_sigma_e_from_them() {
             .spawn()
             .unwrap(),
     );
-    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&endpoint);
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&endpoint);
     cfg.prefix = "vis".into();
     let keys = cfg.key_space().unwrap();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let session = cfg.open_blocking().unwrap();
     let episodes = Arc::new(Mutex::new(Vec::<EpisodeSummary>::new()));
     let phase = Arc::new(Mutex::new(None::<Phase>));
     let e = episodes.clone();

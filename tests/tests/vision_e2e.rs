@@ -68,8 +68,8 @@ id = "board"
     );
     std::fs::write(dir.path().join("vision.toml"), config).unwrap();
 
-    let vision_port = kgrl_deploy::session::free_loopback_port().unwrap();
-    let test_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let vision_port = kgrl_session::free_loopback_port().unwrap();
+    let test_port = kgrl_session::free_loopback_port().unwrap();
     let vision_ep = format!("tcp/127.0.0.1:{vision_port}");
     let test_ep = format!("tcp/127.0.0.1:{test_port}");
     let mut vision = Proc(
@@ -82,11 +82,11 @@ id = "board"
             .spawn()
             .unwrap(),
     );
-    let mut cfg = kgrl_deploy::ConnectArgs::connecting(&vision_ep);
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&vision_ep);
     cfg.listen.push(test_ep.clone());
     cfg.prefix = "vt".into();
     let keys = cfg.key_space().unwrap();
-    let session = zenoh::open(cfg.zenoh_config().unwrap()).wait().unwrap();
+    let session = cfg.open_blocking().unwrap();
 
     let poses = Arc::new(Mutex::new(Vec::<(PoseWithCovariance, u64)>::new()));
     let p = poses.clone();

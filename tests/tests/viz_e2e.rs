@@ -46,7 +46,7 @@ fn record_run(
     let out = Command::new(bin("robot-agent")).args(geometry).output().unwrap();
     assert!(out.status.success(), "robot-agent {geometry:?}: {}", String::from_utf8_lossy(&out.stderr));
     std::fs::write(&scene, &out.stdout).unwrap();
-    let viz_port = kgrl_deploy::session::free_loopback_port().unwrap();
+    let viz_port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{viz_port}");
     let mut viz = Proc(
         Command::new(bin("viz"))
@@ -232,7 +232,7 @@ fn assert_drawn_in_browser(source: &[&str], png: &std::path::Path) {
 #[test]
 fn viz_serves_a_live_run_to_a_browser() {
     let dir = tempfile::tempdir().unwrap();
-    let free = || kgrl_deploy::session::free_loopback_port().unwrap();
+    let free = || kgrl_session::free_loopback_port().unwrap();
     let (endpoint, grpc, web) = (format!("tcp/127.0.0.1:{}", free()), free(), free());
     // The viewer's version is checked first: `rerun` from the venv.
     let venv_bin = repo_root().join(".venv/bin");

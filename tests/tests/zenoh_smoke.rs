@@ -3,8 +3,8 @@
 
 use std::time::Duration;
 
-use kgrl_deploy::session::{free_loopback_port, ConnectArgs};
 use kgrl_protocol::*;
+use kgrl_session::{free_loopback_port, ConnectArgs};
 
 fn weights(version: u64) -> Envelope {
     let arch = PolicyArchitecture::unit_range(2, 2, &[3], Activation::Relu);
@@ -87,7 +87,7 @@ async fn two_peers_exchange_messages_by_pub_sub_and_query() -> anyhow::Result<()
 /// `--no-shared-memory` gets the same bytes through the socket.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_push_from_the_pool_arrives_in_shared_memory_unless_the_peer_opts_out() -> anyhow::Result<()> {
-    use kgrl_deploy::shared_memory::{memlock_allows_shared_memory, SharedMemoryPool, POLICY_POOL_BYTES};
+    use kgrl_session::shared_memory::{memlock_allows_shared_memory, SharedMemoryPool, POLICY_POOL_BYTES};
     if let Err(why) = memlock_allows_shared_memory() {
         eprintln!("skipped: {why}");
         return Ok(());

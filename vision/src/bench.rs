@@ -87,7 +87,7 @@ pub fn run(frames: usize) -> Result<VisionBench, VisionError> {
     let total = StageStats::of(t);
     Ok(VisionBench {
         command: format!("vision bench --frames {frames}"),
-        machine: kgrl_deploy::study::machine(),
+        machine: kgrl_session::machine(),
         width: cam.size.0,
         height: cam.size.1,
         frames,

@@ -54,7 +54,7 @@ pub struct NetworkConfig {
     pub connect: Vec<String>,
     #[serde(default)]
     pub listen: Vec<String>,
-    pub mode: Option<String>,
+    pub mode: Option<kgrl_session::Mode>,
     /// A Zenoh JSON5 config file (relative to the vision.toml).
     pub zenoh_config: Option<PathBuf>,
 }

@@ -1,7 +1,7 @@
 //! `vision`: the vision host.
 //!
 //! ```text
-//! vision --settings vision.toml [--config zenoh.json5] [--connect E] [--listen E] [--mode M] [--prefix P]
+//! vision --settings vision.toml [connection flags: --config zenoh.json5 --connect E --listen E --mode M --prefix P …]
 //! vision analyze [--out results/vision-analysis] [--frames 50] [--positions 10] [--offset-mm X,Y,Z] [--offset-deg R,P,Y]
 //! vision bench [--frames 300] [--out results/bench/vision.json]
 //! vision fit-bias --pairs pairs.csv --out bias.toml
@@ -12,7 +12,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use kgrl_vision::analysis::{run_analysis, table_csv, table_text, AnalysisConfig};
 use kgrl_vision::bias::BiasCorrection;
 use kgrl_vision::config::VisionConfig;
@@ -24,31 +24,10 @@ struct Cli {
     /// The vision service's settings (`vision.toml`): cameras, objects, network.
     #[arg(long, value_name = "FILE")]
     settings: Option<PathBuf>,
-    /// A Zenoh JSON5 config file (the other connection flags override it), as in every binary.
-    #[arg(long, value_name = "FILE")]
-    config: Option<PathBuf>,
-    /// Zenoh endpoints to connect to, e.g. `tcp/10.0.0.2:7447`.
-    #[arg(long)]
-    connect: Vec<String>,
-    /// Zenoh endpoints to listen on.
-    #[arg(long)]
-    listen: Vec<String>,
-    /// Zenoh mode: peer, client or router.
-    #[arg(long)]
-    mode: Option<String>,
-    /// Key-expression prefix of the fleet.
-    #[arg(long)]
-    prefix: Option<String>,
-    /// Write everything under the prefix (what this host publishes and what it hears) to an
-    /// MCAP file (`kgrl log list|summary|replay`).
-    #[arg(long, value_name = "FILE")]
-    mcap: Option<PathBuf>,
-    /// Never exchange payloads through shared memory with same-host peers (see the crate docs
-    /// of `kgrl_deploy::session`).
-    #[arg(long)]
-    no_shared_memory: bool,
+    /// The connection flags of every binary; each one given overrides the settings' `[network]`
+    /// key of the same name (`--config` overrides `zenoh_config`).
     #[command(flatten)]
-    security: kgrl_deploy::SecurityArgs,
+    net: kgrl_session::ConnectArgs,
     /// Seed of every synthetic camera's noise, lighting and pose jitter (camera `i` gets
     /// `seed + i`), overriding the config's: one config, a different scene draw per run.
     #[arg(long)]
@@ -93,8 +72,11 @@ enum Cmd {
 }
 
 fn main() -> anyhow::Result<()> {
-    kgrl_deploy::signals::init_logging("info,zenoh=warn");
-    let cli = Cli::parse();
+    kgrl_session::signals::init_logging("info,zenoh=warn");
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches)?;
+    // `--prefix` has a default: only one given on the command line overrides the settings'.
+    let prefix_given = matches.value_source("prefix") == Some(clap::parser::ValueSource::CommandLine);
     match &cli.command {
         Some(Cmd::Analyze { out, frames, positions, offset_mm, offset_deg, seed }) => {
             let config = AnalysisConfig {
@@ -109,7 +91,7 @@ fn main() -> anyhow::Result<()> {
         }
         Some(Cmd::Bench { frames, out }) => kgrl_vision::bench::run_and_write(*frames, out),
         Some(Cmd::FitBias { pairs, out }) => fit_bias(pairs, out),
-        None => serve(&cli),
+        None => serve(&cli, prefix_given),
     }
 }
 
@@ -166,8 +148,9 @@ fn fit_bias(pairs: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()
     Ok(())
 }
 
-fn serve(cli: &Cli) -> anyhow::Result<()> {
-    if let Some(c) = cli.config.as_ref().filter(|c| c.extension().is_some_and(|e| e == "toml")) {
+/// `prefix_given`: `--prefix` was on the command line (else the settings' prefix wins).
+fn serve(cli: &Cli, prefix_given: bool) -> anyhow::Result<()> {
+    if let Some(c) = cli.net.config.as_ref().filter(|c| c.extension().is_some_and(|e| e == "toml")) {
         anyhow::bail!(
             "--config takes the Zenoh JSON5 config (as in every binary); {} looks like the vision settings: pass it with --settings",
             c.display()
@@ -186,25 +169,22 @@ fn serve(cli: &Cli) -> anyhow::Result<()> {
         }
     }
     let net = &config.network;
-    let args = kgrl_deploy::ConnectArgs {
-        config: cli.config.clone().or(net.zenoh_config.clone()),
-        connect: if cli.connect.is_empty() { net.connect.clone() } else { cli.connect.clone() },
-        listen: if cli.listen.is_empty() { net.listen.clone() } else { cli.listen.clone() },
-        mode: cli.mode.clone().or(net.mode.clone()),
-        prefix: cli
-            .prefix
-            .clone()
-            .or(net.prefix.clone())
-            .unwrap_or_else(|| kgrl_protocol::KeySpace::DEFAULT_PREFIX.into()),
-        mcap: cli.mcap.clone(),
-        no_shared_memory: cli.no_shared_memory,
-        security: cli.security.clone(),
+    let args = kgrl_session::ConnectArgs {
+        config: cli.net.config.clone().or(net.zenoh_config.clone()),
+        connect: if cli.net.connect.is_empty() { net.connect.clone() } else { cli.net.connect.clone() },
+        listen: if cli.net.listen.is_empty() { net.listen.clone() } else { cli.net.listen.clone() },
+        mode: cli.net.mode.or(net.mode),
+        prefix: match (&net.prefix, prefix_given) {
+            (Some(p), false) => p.clone(),
+            _ => cli.net.prefix.clone(),
+        },
+        ..cli.net.clone()
     };
     let keys = args.key_space()?;
-    let session = zenoh::open(args.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
-    let mcap = args.start_mcap(&session, "vision")?;
+    let session = args.open_blocking()?;
+    let mcap = kgrl_log::McapRecorder::for_connect_args(&args, &session, "vision")?;
     let stop = Arc::new(AtomicBool::new(false));
-    kgrl_deploy::signals::stop_on_signals(stop.clone(), || {})?;
+    kgrl_session::signals::stop_on_signals(stop.clone(), || {})?;
     kgrl_vision::service::run_service(&config, &session, &keys, stop)?;
     if let Some(m) = mcap {
         let stats = m.finish()?;

@@ -54,7 +54,7 @@ struct Cli {
     #[arg(long, default_value = "rerun")]
     rerun: String,
     #[command(flatten)]
-    net: kgrl_deploy::ConnectArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 /// Reads and parses a scene file given by a flag; the error names the file.
@@ -70,7 +70,7 @@ fn read_scene<T>(
 }
 
 fn main() -> anyhow::Result<()> {
-    kgrl_deploy::signals::init_logging("info,zenoh=warn");
+    kgrl_session::signals::init_logging("info,zenoh=warn");
     let cli = Cli::parse();
     let live = match (&cli.viewer, cli.spawn, cli.serve) {
         (Some(url), _, _) => Live::Connect(url.clone()),
@@ -106,8 +106,8 @@ fn main() -> anyhow::Result<()> {
     }
 
     let keys = cli.net.key_space()?;
-    let session = zenoh::open(cli.net.zenoh_config()?).wait().map_err(anyhow::Error::msg)?;
-    let mcap = cli.net.start_mcap(&session, "viz")?;
+    let session = cli.net.open_blocking()?;
+    let mcap = kgrl_log::McapRecorder::for_connect_args(&cli.net, &session, "viz")?;
     let (tx, rx) = std::sync::mpsc::channel::<Vec<u8>>();
     let t = tx.clone();
     let _all = session
@@ -132,7 +132,7 @@ fn main() -> anyhow::Result<()> {
     query_primitive(keys.all_agents("primitive"));
 
     let stop = Arc::new(AtomicBool::new(false));
-    kgrl_deploy::signals::stop_on_signals(stop.clone(), || {})?;
+    kgrl_session::signals::stop_on_signals(stop.clone(), || {})?;
     let started = Instant::now();
     let mut asked: std::collections::BTreeSet<String> = Default::default();
     let mut bad = 0u64;

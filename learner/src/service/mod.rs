@@ -7,7 +7,7 @@
 //!
 //! * `--settings FILE` (alias `--learner-config`): the learner's TOML settings ([`config`]; no
 //!   file = the thesis's 2-D simulation). `--config` is the *Zenoh* config file, as for every
-//!   binary of the system (`kgrl_deploy::ConnectArgs`).
+//!   binary of the system (`kgrl_session::ConnectArgs`).
 //! * `--resume [DIR]`: restore the newest intact checkpoint of `DIR` (default: the settings'
 //!   `[checkpoint] dir`) — networks, optimisers, α, replay buffer, RNG, counters, scheduler and
 //!   the agents' acknowledged sequence numbers — and keep checkpointing into `DIR`. The scheduler's

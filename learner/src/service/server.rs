@@ -8,9 +8,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use kgrl_deploy::shared_memory::{SharedMemoryPool, POLICY_POOL_BYTES};
-use kgrl_deploy::ConnectArgs;
 use kgrl_protocol::{encode, Body, Envelope, Header, KeySpace, LearnerMetrics};
+use kgrl_session::shared_memory::{SharedMemoryPool, POLICY_POOL_BYTES};
+use kgrl_session::ConnectArgs;
 use tokio::sync::{mpsc, oneshot, watch};
 use zenoh::Wait;
 
@@ -113,7 +113,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     }
 
     // Policy pushes go from a shared-memory pool where the session may use shared memory
-    // (same-host agents get a descriptor, others the bytes; kgrl_deploy::shared_memory).
+    // (same-host agents get a descriptor, others the bytes; kgrl_session::shared_memory).
     let push_pool = Arc::new(SharedMemoryPool::for_config(&zenoh_config, POLICY_POOL_BYTES));
     tracing::info!(
         shared_memory = push_pool.is_active(),
@@ -130,7 +130,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             anyhow::bail!("opening the zenoh session failed: {e}");
         }
     };
-    let mcap = opts.net.start_mcap(&session, &cfg.sender_id)?;
+    let mcap = kgrl_log::McapRecorder::for_connect_args(&opts.net, &session, &cfg.sender_id)?;
     let token = session.liveliness().declare_token(keys.learner_alive()).await.map_err(anyhow::Error::msg)?;
     let policy_key = keys.learner_policy();
     let queryable = {

@@ -1,4 +1,8 @@
-//! `kgrl log`: reading the MCAP logs that [`crate::mcap_log`] writes.
+//! # kgrl-log-tools
+//!
+//! `kgrl log` and `resim`: reading the MCAP logs that [`kgrl_log::recorder`] writes (with the
+//! `mcap` crate, which is why this is a crate of its own: the processes that only write logs,
+//! the robot agent among them, do not link it).
 //!
 //! * [`list`] — the channels: key, kind, count, first / last time, rate;
 //! * [`summarize`] — episodes per agent (from `EpisodeSummary`), policy versions seen
@@ -37,7 +41,10 @@ use serde::Serialize;
 use thiserror::Error;
 use zenoh::Wait;
 
-use crate::mcap_log::{McapLogError, PartFile, RECORDER_METADATA, REJECTED_KIND, SCHEMA_PREFIX};
+use kgrl_log::mcap_writer::{McapWriteError, McapWriter, MessageHeader};
+use kgrl_log::recorder::{
+    McapLogError, PartFile, RecorderOptions, RECORDER_METADATA, REJECTED_KIND, SCHEMA_PREFIX,
+};
 
 /// Why a log could not be read, filtered or replayed.
 #[derive(Debug, Error)]
@@ -839,8 +846,10 @@ pub fn filter(file: &LogFile, spec: &FilterSpec, out: &Path) -> Result<FilterRep
         }
     }
     let start = start.unwrap_or(0);
-    let mut part = PartFile::create(out, crate::mcap_log::write_options())?;
-    let mut mcap_channels: HashMap<u16, Arc<mcap::Channel<'static>>> = HashMap::new();
+    let mut part = PartFile::create(out, RecorderOptions::DEFAULT_CHUNK_SIZE)?;
+    // Source schema / channel id → the id in the filtered file (added when first kept).
+    let mut schema_ids: HashMap<u16, u16> = HashMap::new();
+    let mut channel_ids: HashMap<u16, u16> = HashMap::new();
     let mut matches_key: HashMap<u16, bool> = HashMap::new();
     let (mut kept, mut failed) = (0u64, None);
     let end = file.scan(|m| {
@@ -860,15 +869,16 @@ pub fn filter(file: &LogFile, spec: &FilterSpec, out: &Path) -> Result<FilterRep
         {
             return;
         }
-        let channel = mcap_channels.entry(c.id).or_insert_with(|| Arc::new(to_mcap_channel(c))).clone();
-        let msg = mcap::Message {
-            channel,
-            sequence: m.sequence,
-            log_time: m.log_time,
-            publish_time: m.publish_time,
-            data: std::borrow::Cow::Borrowed(m.data),
-        };
-        match part.w().write(&msg) {
+        let written = copy_channel(part.w(), c, &mut schema_ids, &mut channel_ids).and_then(|channel_id| {
+            let h = MessageHeader {
+                channel_id,
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+            };
+            part.w().write_message(&h, m.data)
+        });
+        match written {
             Ok(()) => kept += 1,
             Err(e) => failed = Some(part.mcap_err(e)),
         }
@@ -877,7 +887,7 @@ pub fn filter(file: &LogFile, spec: &FilterSpec, out: &Path) -> Result<FilterRep
         return Err(e.into());
     }
     for meta in &end.metadata {
-        part.w().write_metadata(meta).map_err(|e| part.mcap_err(e))?;
+        part.w().write_metadata(&meta.name, &meta.metadata).map_err(|e| part.mcap_err(e))?;
     }
     let mut m = BTreeMap::new();
     m.insert("source".to_string(), file.path.display().to_string());
@@ -887,9 +897,7 @@ pub fn filter(file: &LogFile, spec: &FilterSpec, out: &Path) -> Result<FilterRep
     m.insert("to_s".to_string(), spec.to_s.map(|v| v.to_string()).unwrap_or_default());
     m.insert("kept".to_string(), kept.to_string());
     m.insert("of".to_string(), end.messages.to_string());
-    part.w()
-        .write_metadata(&Metadata { name: "kgrl.filter".into(), metadata: m })
-        .map_err(|e| part.mcap_err(e))?;
+    part.w().write_metadata("kgrl.filter", &m).map_err(|e| part.mcap_err(e))?;
     let out = part.finish()?;
     Ok(FilterReport { out, kept, of: end.messages, problem: end.problem })
 }
@@ -901,22 +909,28 @@ fn same_file(a: &Path, b: &Path) -> bool {
     }
 }
 
-fn to_mcap_channel(c: &ChannelInfo) -> mcap::Channel<'static> {
-    let schema = (c.schema_id != 0).then(|| {
-        Arc::new(mcap::Schema {
-            id: c.schema_id,
-            name: c.schema.clone(),
-            encoding: c.schema_encoding.clone(),
-            data: std::borrow::Cow::Owned(c.schema_data.clone()),
-        })
-    });
-    mcap::Channel {
-        id: c.id,
-        topic: c.key.clone(),
-        schema,
-        message_encoding: c.message_encoding.clone(),
-        metadata: c.metadata.clone(),
+/// The id of `c` in `w`, adding its schema and channel there on first use.
+fn copy_channel<W: std::io::Write>(
+    w: &mut McapWriter<W>,
+    c: &ChannelInfo,
+    schema_ids: &mut HashMap<u16, u16>,
+    channel_ids: &mut HashMap<u16, u16>,
+) -> Result<u16, McapWriteError> {
+    if let Some(&id) = channel_ids.get(&c.id) {
+        return Ok(id);
     }
+    let schema = match (c.schema_id, schema_ids.get(&c.schema_id)) {
+        (0, _) => 0,
+        (_, Some(&id)) => id,
+        (source, None) => {
+            let id = w.add_schema(&c.schema, &c.schema_encoding, &c.schema_data)?;
+            schema_ids.insert(source, id);
+            id
+        }
+    };
+    let id = w.add_channel(schema, &c.key, &c.message_encoding, &c.metadata)?;
+    channel_ids.insert(c.id, id);
+    Ok(id)
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -1101,7 +1115,7 @@ pub fn replay(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mcap_log::{part_path, McapLogWriter};
+    use kgrl_log::recorder::{part_path, McapLogWriter};
     use kgrl_protocol::*;
 
     fn episode(agent: &str, episode_id: u64, seq: u64, success: bool, ret: f64) -> Vec<u8> {
@@ -1424,7 +1438,7 @@ mod tests {
     fn replay_republishes_identical_payloads_with_their_spacing() {
         let dir = tempfile::tempdir().unwrap();
         let log = LogFile::open(&sample_log(dir.path())).unwrap();
-        let session = zenoh::open(crate::ConnectArgs::default().zenoh_config().unwrap()).wait().unwrap();
+        let session = kgrl_session::ConnectArgs::default().open_blocking().unwrap();
         let got = Arc::new(std::sync::Mutex::new(Vec::new()));
         let g = got.clone();
         let _sub = session

@@ -9,7 +9,7 @@
 //!
 //! | MCAP record | what it holds |
 //! |---|---|
-//! | Header | profile [`PROFILE`] (`kgrl`), library `kgrl-deploy/<version>` |
+//! | Header | profile [`PROFILE`] (`kgrl`), library `kgrl-log/<version>` |
 //! | Schema | one per message kind: name `kgrl_protocol/<Kind>` ([`kgrl_protocol::Body::kind`]), encoding [`SCHEMA_ENCODING`] (`kgrl-postcard`), data = the protocol version as decimal text (e.g. `4`) |
 //! | Channel | one per (concrete key, kind): topic = the Zenoh key (e.g. `kgrl/agent/a0/ack` carries two channels, `TransitionAck` and `TrainingProgress`), message encoding [`MESSAGE_ENCODING`] (`postcard`), metadata `protocol_version`, `process` (the recording process) and, when known, `prefix` (its key prefix) |
 //! | Message | the payload exactly as received (`postcard(Envelope)`, what [`kgrl_protocol::decode`] reads); `log_time` = wall-clock receive time (ns since the UNIX epoch), `publish_time` = the header's `stamp_ns`, `sequence` = the header's `seq` truncated to its low 32 bits (the full `u64` is in the payload) |
@@ -33,7 +33,7 @@
 //! `flush_every` of traffic; it is only in memory) and the summary (no index, no statistics). MCAP
 //! promises no more than that: a record cut by the crash is unreadable, and `mcap::MessageStream`
 //! hands out the records of a chunk before it has checked the chunk's CRC, so `kgrl log`
-//! ([`crate::log_tool`]) reads with the CRC checked first and uses whole, intact chunks only.
+//! (`kgrl-log-tools`) reads with the CRC checked first and uses whole, intact chunks only.
 //! `kgrl log summary` of such a file reports what it could read and says that the file is
 //! incomplete.
 
@@ -47,9 +47,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use crate::mcap_writer::{McapWriteError, McapWriter, MessageHeader};
 use kgrl_protocol::{decode, now_ns, PROTOCOL_VERSION};
-use mcap::records::{MessageHeader, Metadata};
-use mcap::write::NoSeek;
 use thiserror::Error;
 use zenoh::Wait;
 
@@ -87,7 +86,7 @@ pub enum McapLogError {
     Mcap {
         path: PathBuf,
         #[source]
-        source: mcap::McapError,
+        source: McapWriteError,
     },
     #[error("subscribing to `{key}` for the MCAP log: {message}")]
     Subscribe { key: String, message: String },
@@ -95,6 +94,8 @@ pub enum McapLogError {
     NoKeys,
     #[error("the MCAP writer thread of {path} panicked")]
     WriterPanicked { path: PathBuf },
+    #[error("--mcap: {0}")]
+    Prefix(#[from] kgrl_session::SessionError),
 }
 
 /// `PATH.part`.
@@ -104,50 +105,41 @@ pub fn part_path(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// The writer options every log of this crate uses (recorder and `kgrl log filter`).
-pub(crate) fn write_options() -> mcap::WriteOptions {
-    mcap::WriteOptions::new()
-        .compression(None)
-        .profile(PROFILE)
-        .library(concat!("kgrl-deploy/", env!("CARGO_PKG_VERSION"), " ", "mcap-rust"))
-        .disable_seeking(true)
-        .chunk_size(Some(RecorderOptions::DEFAULT_CHUNK_SIZE))
-}
+/// The library string of every log this crate writes.
+pub const LIBRARY: &str = concat!("kgrl-log/", env!("CARGO_PKG_VERSION"));
 
-type FileWriter = mcap::Writer<NoSeek<BufWriter<File>>>;
+type FileWriter = McapWriter<BufWriter<File>>;
 
-/// An MCAP file being written to `PATH.part`, renamed to `PATH` by [`PartFile::finish`].
-pub(crate) struct PartFile {
-    pub(crate) writer: Option<FileWriter>,
-    pub(crate) path: PathBuf,
-    pub(crate) part: PathBuf,
+/// An MCAP file being written to `PATH.part`, renamed to `PATH` by [`PartFile::finish`]
+/// (profile [`PROFILE`], uncompressed chunks of about `chunk_size` bytes).
+pub struct PartFile {
+    writer: Option<FileWriter>,
+    path: PathBuf,
+    part: PathBuf,
 }
 
 impl PartFile {
-    pub(crate) fn create(path: &Path, opts: mcap::WriteOptions) -> Result<Self, McapLogError> {
+    pub fn create(path: &Path, chunk_size: u64) -> Result<Self, McapLogError> {
         let part = part_path(path);
         let file = File::create(&part).map_err(|source| McapLogError::Io { path: part.clone(), source })?;
-        let writer = opts
-            .create(NoSeek::new(BufWriter::new(file)))
+        let writer = McapWriter::new(BufWriter::new(file), PROFILE, LIBRARY, chunk_size)
             .map_err(|source| McapLogError::Mcap { path: part.clone(), source })?;
         Ok(Self { writer: Some(writer), path: path.to_path_buf(), part })
     }
 
-    pub(crate) fn mcap_err(&self, source: mcap::McapError) -> McapLogError {
+    pub fn mcap_err(&self, source: McapWriteError) -> McapLogError {
         McapLogError::Mcap { path: self.part.clone(), source }
     }
 
-    pub(crate) fn w(&mut self) -> &mut FileWriter {
+    /// The writer (open until [`PartFile::finish`]).
+    pub fn w(&mut self) -> &mut FileWriter {
         self.writer.as_mut().expect("the MCAP writer is open until finish")
     }
 
     /// Summary + footer, flush, rename `.part` → path.
-    pub(crate) fn finish(&mut self) -> Result<PathBuf, McapLogError> {
-        let Some(mut w) = self.writer.take() else { return Ok(self.path.clone()) };
-        w.finish().map_err(|e| self.mcap_err(e))?;
-        let mut inner = w.into_inner().into_inner();
-        std::io::Write::flush(&mut inner)
-            .map_err(|source| McapLogError::Io { path: self.part.clone(), source })?;
+    pub fn finish(&mut self) -> Result<PathBuf, McapLogError> {
+        let Some(w) = self.writer.take() else { return Ok(self.path.clone()) };
+        let inner = w.finish().map_err(|e| self.mcap_err(e))?;
         let file = inner
             .into_inner()
             .map_err(|e| McapLogError::Io { path: self.part.clone(), source: e.into_error() })?;
@@ -200,7 +192,7 @@ impl McapLogWriter {
         prefix: Option<&str>,
         chunk_size: u64,
     ) -> Result<Self, McapLogError> {
-        let file = PartFile::create(path, write_options().chunk_size(Some(chunk_size.max(1))))?;
+        let file = PartFile::create(path, chunk_size)?;
         Ok(Self {
             file,
             process: process.to_string(),
@@ -306,7 +298,7 @@ impl McapLogWriter {
                 (h, Written::Rejected { error })
             }
         };
-        self.file.w().write_to_known_channel(&header, payload).map_err(|e| self.file.mcap_err(e))?;
+        self.file.w().write_message(&header, payload).map_err(|e| self.file.mcap_err(e))?;
         self.written += 1;
         self.dirty = true;
         Ok(outcome)
@@ -344,8 +336,7 @@ impl McapLogWriter {
         m.insert("written".to_string(), self.written.to_string());
         m.insert("rejected".to_string(), self.rejected.to_string());
         m.extend(extra.iter().map(|(k, v)| (k.clone(), v.clone())));
-        let meta = Metadata { name: RECORDER_METADATA.to_string(), metadata: m };
-        self.file.w().write_metadata(&meta).map_err(|e| self.file.mcap_err(e))?;
+        self.file.w().write_metadata(RECORDER_METADATA, &m).map_err(|e| self.file.mcap_err(e))?;
         self.file.finish()
     }
 }
@@ -447,6 +438,21 @@ impl McapRecorder {
         keys: &[String],
     ) -> Result<Self, McapLogError> {
         Self::start_with(session, path, process, keys, RecorderOptions::default())
+    }
+
+    /// With `--mcap FILE` among `net`: starts recording `<prefix>/**` on `session` to FILE for
+    /// `process`. Keep the recorder alive until exit and call [`McapRecorder::finish`] on a clean
+    /// exit (dropping it finishes too). `None` without the flag.
+    pub fn for_connect_args(
+        net: &kgrl_session::ConnectArgs,
+        session: &zenoh::Session,
+        process: &str,
+    ) -> Result<Option<Self>, McapLogError> {
+        let Some(path) = &net.mcap else { return Ok(None) };
+        let keys = net.key_space()?;
+        let opts = RecorderOptions { prefix: Some(keys.prefix().to_string()), ..Default::default() };
+        let all = format!("{}/**", keys.prefix());
+        Ok(Some(Self::start_with(session, path, process, &[all], opts)?))
     }
 
     /// [`McapRecorder::start`] with settings.
@@ -799,7 +805,7 @@ mod tests {
 
     #[test]
     fn the_recorder_writes_what_a_zenoh_session_carries() {
-        let session = zenoh::open(crate::ConnectArgs::default().zenoh_config().unwrap()).wait().unwrap();
+        let session = kgrl_session::ConnectArgs::default().open_blocking().unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("rec.mcap");
         let opts = RecorderOptions { prefix: Some("rt".into()), ..Default::default() };
@@ -837,7 +843,7 @@ mod tests {
 
     #[test]
     fn a_full_queue_drops_and_counts_instead_of_blocking() {
-        let session = zenoh::open(crate::ConnectArgs::default().zenoh_config().unwrap()).wait().unwrap();
+        let session = kgrl_session::ConnectArgs::default().open_blocking().unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("q.mcap");
         let opts = RecorderOptions { queue_capacity: 1, ..Default::default() };
@@ -863,7 +869,7 @@ mod tests {
     fn a_missing_folder_is_named() {
         let err = McapLogWriter::create(Path::new("/nonexistent/dir/x.mcap"), "p", None).err().unwrap();
         assert!(err.to_string().contains("/nonexistent/dir/x.mcap.part"), "{err}");
-        let session = zenoh::open(crate::ConnectArgs::default().zenoh_config().unwrap()).wait().unwrap();
+        let session = kgrl_session::ConnectArgs::default().open_blocking().unwrap();
         let dir = tempfile::tempdir().unwrap();
         assert!(matches!(
             McapRecorder::start(&session, dir.path().join("x"), "p", &[]),

@@ -31,9 +31,20 @@ pub const POLICY_POOL_BYTES: usize = 4 << 20;
 /// pool that is being replaced. 8 MiB, the Linux default for unprivileged processes.
 pub const MEMLOCK_NEEDED: u64 = 2 * POLICY_POOL_BYTES as u64;
 
+/// Why this process may not use shared memory.
+#[derive(Debug, thiserror::Error)]
+pub enum MemlockError {
+    #[error("getrlimit(RLIMIT_MEMLOCK) failed: {0}")]
+    Query(std::io::Error),
+    #[error(
+        "this process may lock {allowed_kib} KiB of memory (ulimit -l), shared memory needs {needed_kib} KiB"
+    )]
+    TooLow { allowed_kib: u64, needed_kib: u64 },
+}
+
 /// `Ok` where this process may lock [`MEMLOCK_NEEDED`] bytes (root, or `RLIMIT_MEMLOCK` at least
 /// that), else why not.
-pub fn memlock_allows_shared_memory() -> Result<(), String> {
+pub fn memlock_allows_shared_memory() -> Result<(), MemlockError> {
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } == 0 {
         return Ok(()); // CAP_IPC_LOCK: no limit applies
@@ -41,16 +52,12 @@ pub fn memlock_allows_shared_memory() -> Result<(), String> {
     let mut limit = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
     // SAFETY: `limit` is a valid rlimit for getrlimit to fill.
     if unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut limit) } != 0 {
-        return Err(format!("getrlimit(RLIMIT_MEMLOCK) failed: {}", std::io::Error::last_os_error()));
+        return Err(MemlockError::Query(std::io::Error::last_os_error()));
     }
     if limit.rlim_cur == libc::RLIM_INFINITY || limit.rlim_cur >= MEMLOCK_NEEDED {
         Ok(())
     } else {
-        Err(format!(
-            "this process may lock {} KiB of memory (ulimit -l), shared memory needs {} KiB",
-            limit.rlim_cur / 1024,
-            MEMLOCK_NEEDED / 1024
-        ))
+        Err(MemlockError::TooLow { allowed_kib: limit.rlim_cur / 1024, needed_kib: MEMLOCK_NEEDED / 1024 })
     }
 }
 

@@ -1,4 +1,6 @@
-//! ROS 2 interop: the vision pose and the agents' commanded poses as ordinary ROS 2 topics to a
+//! # kgrl-ros2
+//!
+//! ROS 2 interop, apart from the processes and the launcher: the vision pose and the agents' commanded poses as ordinary ROS 2 topics to a
 //! ROS 2 Jazzy system on `rmw_zenoh` (`kgrl ros2-bridge`).
 //!
 //! * [`cdr`] — `geometry_msgs/msg/PoseStamped` and `PoseWithCovarianceStamped` in CDR;

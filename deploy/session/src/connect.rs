@@ -18,7 +18,7 @@ use thiserror::Error;
 
 use kgrl_protocol::KeySpace;
 
-use crate::mcap_log::{McapLogError, McapRecorder, RecorderOptions};
+use zenoh::Wait;
 
 /// The connection flags every binary of the system takes. `Default` is no flags at all (the
 /// default prefix, [`KeySpace::DEFAULT_PREFIX`]).
@@ -33,14 +33,15 @@ pub struct ConnectArgs {
     /// Endpoint(s) to listen on, e.g. `tcp/127.0.0.1:7447` (repeatable).
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
-    /// Zenoh mode: `peer` (default), `client` or `router`.
-    #[arg(long, value_name = "MODE")]
-    pub mode: Option<String>,
+    /// Zenoh mode (default: a config file's, else `peer`).
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
     /// Key-expression prefix of this fleet / experiment.
     #[arg(long, default_value = KeySpace::DEFAULT_PREFIX)]
     pub prefix: String,
     /// Log every message this process sees under `<prefix>/**` to this MCAP file (written as
-    /// `FILE.part`, renamed on exit; read it with `kgrl log`).
+    /// `FILE.part`, renamed on exit; read it with `kgrl log`). The flag is parsed here; the
+    /// recorder is `kgrl_log::McapRecorder::for_connect_args`.
     #[arg(long, value_name = "FILE")]
     pub mcap: Option<std::path::PathBuf>,
     /// Never exchange payloads through shared memory with peers on the same host (Zenoh's
@@ -67,6 +68,35 @@ impl Default for ConnectArgs {
             no_shared_memory: false,
             security: SecurityArgs::default(),
         }
+    }
+}
+
+/// The Zenoh session mode (`--mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Talks to other peers directly (the default; a router is optional).
+    Peer,
+    /// Connects to one router or peer and talks only through it.
+    Client,
+    /// Routes for clients and peers (the learner host's `deploy/zenoh/router.json5`).
+    Router,
+}
+
+impl Mode {
+    /// The name Zenoh's config and this flag use.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 
@@ -101,16 +131,12 @@ pub enum SessionError {
     ConfigFile { path: String, message: String },
     #[error("zenoh config key `{key}`: {message}")]
     ConfigKey { key: String, message: String },
-    #[error("--mode must be peer, client or router, got `{0}`")]
-    BadMode(String),
     #[error("endpoint `{0}` must look like `tcp/HOST:PORT` (or `tls/HOST:PORT`)")]
     BadEndpoint(String),
     #[error("key prefix: {0}")]
     BadPrefix(#[from] kgrl_protocol::KeyError),
     #[error("opening the zenoh session failed: {0}")]
     Open(String),
-    #[error("--mcap: {0}")]
-    Mcap(#[from] McapLogError),
     #[error("{flag} {path}: {message}")]
     SecurityFile { flag: &'static str, path: String, message: String },
     #[error("--identity `{0}` must be letters, digits, `.`, `_` or `-`")]
@@ -145,8 +171,8 @@ impl ConnectArgs {
         for e in &self.listen {
             out.extend(["--listen".to_string(), e.clone()]);
         }
-        if let Some(m) = &self.mode {
-            out.extend(["--mode".to_string(), m.clone()]);
+        if let Some(m) = self.mode {
+            out.extend(["--mode".to_string(), m.to_string()]);
         }
         out.extend(["--prefix".to_string(), self.prefix.clone()]);
         if let Some(p) = &self.mcap {
@@ -166,22 +192,6 @@ impl ConnectArgs {
             }
         }
         out
-    }
-
-    /// With `--mcap FILE`: starts recording `<prefix>/**` on `session` to FILE for `process`
-    /// (see [`crate::mcap_log`]). Keep the recorder alive until exit and call
-    /// [`McapRecorder::finish`] on a clean exit (dropping it finishes too). `None` without the
-    /// flag.
-    pub fn start_mcap(
-        &self,
-        session: &zenoh::Session,
-        process: &str,
-    ) -> Result<Option<McapRecorder>, SessionError> {
-        let Some(path) = &self.mcap else { return Ok(None) };
-        let keys = self.key_space()?;
-        let opts = RecorderOptions { prefix: Some(keys.prefix().to_string()), ..Default::default() };
-        let all = format!("{}/**", keys.prefix());
-        Ok(Some(McapRecorder::start_with(session, path, process, &[all], opts)?))
     }
 
     /// Builds the Zenoh config: file (if any), then the embedded defaults for anything the file
@@ -207,10 +217,7 @@ impl ConnectArgs {
                 c
             }
         };
-        if let Some(mode) = &self.mode {
-            if !matches!(mode.as_str(), "peer" | "client" | "router") {
-                return Err(SessionError::BadMode(mode.clone()));
-            }
+        if let Some(mode) = self.mode {
             insert(&mut config, "mode", &format!("\"{mode}\""))?;
         }
         for (key, endpoints) in [("connect/endpoints", &self.connect), ("listen/endpoints", &self.listen)] {
@@ -238,10 +245,16 @@ impl ConnectArgs {
         Ok(config)
     }
 
-    /// Opens the session.
+    /// Opens the session, from async code.
     pub async fn open(&self) -> Result<zenoh::Session, SessionError> {
         let config = self.zenoh_config()?;
         zenoh::open(config).await.map_err(|e| SessionError::Open(e.to_string()))
+    }
+
+    /// Opens the session, from blocking code (the agent's, the vision pipeline's threads).
+    pub fn open_blocking(&self) -> Result<zenoh::Session, SessionError> {
+        let config = self.zenoh_config()?;
+        zenoh::open(config).wait().map_err(|e| SessionError::Open(e.to_string()))
     }
 }
 
@@ -342,7 +355,7 @@ mod tests {
     fn flags_round_trip_through_to_args() {
         let a = ConnectArgs {
             connect: vec!["tcp/127.0.0.1:7447".into()],
-            mode: Some("client".into()),
+            mode: Some(Mode::Client),
             prefix: "lab/x".into(),
             mcap: Some("/tmp/x.mcap".into()),
             no_shared_memory: true,
@@ -355,8 +368,11 @@ mod tests {
 
     #[test]
     fn bad_flags_are_named() {
-        let a = ConnectArgs { mode: Some("mesh".into()), ..Default::default() };
-        assert!(matches!(a.zenoh_config(), Err(SessionError::BadMode(m)) if m == "mesh"));
+        let e = Cli::try_parse_from(["bin", "--mode", "mesh"]).err().expect("mesh is no mode").to_string();
+        assert!(
+            e.contains("invalid value 'mesh' for '--mode <MODE>'") && e.contains("peer, client, router"),
+            "{e}"
+        );
         for bad in ["127.0.0.1:7447", "tcp/127.0.0.1", "tcp/:80", "http/x:1", "tcp/h:99999"] {
             let a = ConnectArgs::connecting(bad);
             assert!(matches!(a.zenoh_config(), Err(SessionError::BadEndpoint(e)) if e == bad), "{bad}");
@@ -378,7 +394,7 @@ mod tests {
     /// The default config and every committed one give each link room for a whole policy push.
     #[test]
     fn every_config_queues_a_whole_policy_push_per_link() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("zenoh");
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../zenoh");
         let mut configs = vec![("default".to_string(), ConnectArgs::default().zenoh_config().unwrap())];
         for name in ["router.json5", "client.json5", "peer.json5"] {
             let a = ConnectArgs { config: Some(root.join(name)), ..Default::default() };
@@ -404,7 +420,7 @@ mod tests {
     /// `--no-shared-memory` switches shared memory off, over a config file's setting too.
     #[test]
     fn no_shared_memory_overrides_the_file() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("zenoh");
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../zenoh");
         for config in [None, Some(root.join("peer.json5"))] {
             let a = ConnectArgs { config, no_shared_memory: true, ..Default::default() };
             let c = a.zenoh_config().unwrap();
