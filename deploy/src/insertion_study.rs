@@ -135,8 +135,9 @@ pub fn insertion_agent_args(settings: &InsertionAgentSettings) -> anyhow::Result
 /// Where a study keeps `robot-agent insertion geometry`'s JSON (`viz --insertion-scene`).
 pub const INSERTION_SCENE_FILE: &str = "insertion-scene.json";
 
-/// `robot-agent insertion geometry`'s JSON text (checked to parse).
-pub fn insertion_scene_from_agent(agent: &Path) -> anyhow::Result<Vec<u8>> {
+/// `robot-agent-tools insertion geometry`'s JSON text (checked to parse; `tools`: that binary).
+pub fn insertion_scene_from_agent(tools: &Path) -> anyhow::Result<Vec<u8>> {
+    let agent = tools;
     let out = std::process::Command::new(agent)
         .args(["insertion", "geometry"])
         .output()
@@ -251,7 +252,7 @@ pub fn run_insertion_study(
     let rerun_scene = match spec.rerun_recording {
         true => {
             let p = std::path::absolute(spec.out.join(INSERTION_SCENE_FILE))?;
-            std::fs::write(&p, insertion_scene_from_agent(&bins.agent)?)
+            std::fs::write(&p, insertion_scene_from_agent(&bins.agent_tools)?)
                 .with_context(|| format!("writing {}", p.display()))?;
             Some(p)
         }

@@ -51,6 +51,8 @@ pub const MCAP_FILE: &str = "run.mcap";
 pub struct Binaries {
     pub learner: PathBuf,
     pub agent: PathBuf,
+    /// The agent's offline tools (`robot-agent-tools`: scene geometry, peer cases).
+    pub agent_tools: PathBuf,
     /// The Rerun recorder (`viz`), when it was built.
     pub viz: Option<PathBuf>,
     /// The vision host (`vision`), when it was built.
@@ -58,7 +60,7 @@ pub struct Binaries {
 }
 
 impl Binaries {
-    /// `dir/learner` and `dir/robot-agent`; `dir` defaults to the folder of the running `kgrl`
+    /// `dir/learner`, `dir/robot-agent` and `dir/robot-agent-tools`; `dir` defaults to the folder of the running `kgrl`
     /// (cargo puts all workspace binaries there).
     pub fn locate(dir: Option<&Path>) -> anyhow::Result<Self> {
         let dir = match dir {
@@ -71,8 +73,14 @@ impl Binaries {
         };
         let viz = Some(dir.join("viz")).filter(|p| p.is_file());
         let vision = Some(dir.join("vision")).filter(|p| p.is_file());
-        let b = Binaries { learner: dir.join("learner"), agent: dir.join("robot-agent"), viz, vision };
-        for p in [&b.learner, &b.agent] {
+        let b = Binaries {
+            learner: dir.join("learner"),
+            agent: dir.join("robot-agent"),
+            agent_tools: dir.join("robot-agent-tools"),
+            viz,
+            vision,
+        };
+        for p in [&b.learner, &b.agent, &b.agent_tools] {
             if !p.is_file() {
                 bail!(
                     "{} not found; build the workspace binaries (`cargo build --release --workspace --bins`) \

@@ -94,15 +94,15 @@ pub fn run_stack_bench(
     std::fs::create_dir_all(&spec.work_dir)
         .with_context(|| format!("creating {}", spec.work_dir.display()))?;
     let case = spec.work_dir.join("case.json");
-    let status = Command::new(&bins.agent)
+    let status = Command::new(&bins.agent_tools)
         .args(["sim2d", "case", "--method", &spec.method.to_string(), "--seed", &spec.seed.to_string()])
         .args(["--episodes", &spec.episodes.to_string(), "--out"])
         .arg(&case)
         .stdout(std::process::Stdio::null())
         .status()
-        .with_context(|| format!("starting {}", bins.agent.display()))?;
+        .with_context(|| format!("starting {}", bins.agent_tools.display()))?;
     if !status.success() {
-        bail!("robot-agent sim2d case exited with {status}");
+        bail!("robot-agent-tools sim2d case exited with {status}");
     }
 
     let rust = if spec.python_only { None } else { Some(rust_side(spec, bins, stop)?) };
@@ -230,7 +230,13 @@ mod tests {
             python_only: false,
             command: String::new(),
         };
-        let bins = Binaries { learner: "x".into(), agent: "y".into(), viz: None, vision: None };
+        let bins = Binaries {
+            learner: "x".into(),
+            agent: "y".into(),
+            agent_tools: "z".into(),
+            viz: None,
+            vision: None,
+        };
         let e = run_stack_bench(&spec, &bins, Arc::new(AtomicBool::new(false))).unwrap_err().to_string();
         assert!(e.contains("residual") && e.contains("kgrl and eu-kgrl"), "{e}");
         assert!(!spec.work_dir.exists(), "nothing was created");

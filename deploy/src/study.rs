@@ -71,7 +71,7 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
     std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
     let sim2d = spec.adapter == "sim2d";
     if sim2d {
-        let scene = scene_from_agent(&bins.agent)?;
+        let scene = scene_from_agent(&bins.agent_tools)?;
         std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
     }
     let started = Instant::now();
@@ -258,8 +258,9 @@ pub fn execute_runs(runs: Vec<RunSpec>, bins: &Binaries, stop: &Arc<AtomicBool>,
     failures
 }
 
-/// `robot-agent sim2d geometry`.
-pub fn scene_from_agent(agent: &Path) -> anyhow::Result<Scene> {
+/// `robot-agent-tools sim2d geometry` (`tools`: that binary).
+pub fn scene_from_agent(tools: &Path) -> anyhow::Result<Scene> {
+    let agent = tools;
     let out = std::process::Command::new(agent)
         .args(["sim2d", "geometry"])
         .output()
@@ -267,7 +268,8 @@ pub fn scene_from_agent(agent: &Path) -> anyhow::Result<Scene> {
     if !out.status.success() {
         bail!("{} sim2d geometry failed: {}", agent.display(), String::from_utf8_lossy(&out.stderr));
     }
-    serde_json::from_slice(&out.stdout).context("parsing the scene printed by `robot-agent sim2d geometry`")
+    serde_json::from_slice(&out.stdout)
+        .context("parsing the scene printed by `robot-agent-tools sim2d geometry`")
 }
 
 /// Per method: what the thesis reports, over the seeds found on disk.

@@ -4,7 +4,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
-mod insertion_cli;
+mod insertion_run;
 
 #[derive(Parser)]
 #[command(name = "robot-agent", version, about = "EU-KGRL robot agent")]
@@ -17,23 +17,8 @@ struct Cli {
 #[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
-    /// Movement primitives (LC-NS-KMP, KGRL, EU-KGRL).
-    Primitive {
-        #[command(subcommand)]
-        command: PrimitiveCommand,
-    },
     /// Run episodes: the control loop on this thread, transitions and episodes over Zenoh.
     Run(Box<RunArgs>),
-    /// The insertion simulation: demonstrations, exploration bound, null-trajectory check.
-    Insertion {
-        #[command(subcommand)]
-        command: insertion_cli::InsertionCommand,
-    },
-    /// The thesis's 2-D simulation.
-    Sim2d {
-        #[command(subcommand)]
-        command: Sim2dCommand,
-    },
     /// The reference robot controller of the `external` adapter: a point mass under an impedance
     /// law at a fixed rate, publishing `RobotStateReport`s and following `TargetPose`s.
     PointMass(Box<PointMassArgs>),
@@ -41,10 +26,6 @@ enum Command {
     /// tool's `Start` / `Stop` / `Discard` (or let a scripted operator do it), save them resampled
     /// (CSV + NPY + meta.json), then fit the primitive and report what the demonstrations allow.
     Record(Box<RecordArgs>),
-    /// Re-simulate a logged run: re-run the agent's control code (policy, primitive) on the
-    /// observations, weights and per-episode facts of an MCAP log and check that it produces the
-    /// logged actions and commanded poses bit for bit (exit status 1 on the first difference).
-    Resim(Box<ResimArgs>),
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -352,50 +333,6 @@ struct PointMassArgs {
     net: kgrl_session::ConnectArgs,
 }
 
-#[derive(Subcommand)]
-enum Sim2dCommand {
-    /// Write the nine seeded demonstrations (`demo_1.csv … demo_9.csv`, columns t,x,y).
-    Demos {
-        /// Output folder (the committed copy lives in robot-agent/data/sim2d).
-        #[arg(long, default_value = "robot-agent/data/sim2d")]
-        out: PathBuf,
-    },
-    /// Print the scene as JSON (walls, obstacle, restricted zone, μ_g, Σ_g, success radius) plus
-    /// the primitive's EU-KGRL switch index `t_s`, for plots.
-    Geometry,
-    /// Write one (method, seed) run as a case file for the Python peer of `kgrl bench stack`
-    /// (`deploy/benches/sb3_sim2d.py`): the primitive's reference, covariances and constraints,
-    /// the start, the seeded goals, the scene and rules, and Rust outputs to check against.
-    Case {
-        /// kgrl | eu-kgrl
-        #[arg(long, default_value = "eu-kgrl")]
-        method: kgrl_protocol::Method,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Goals to write (one per episode).
-        #[arg(long, default_value_t = 250)]
-        episodes: usize,
-        /// Fidelity samples (primitive outputs for random ζ the peer must reproduce).
-        #[arg(long, default_value_t = 200)]
-        check_steps: usize,
-        /// Output JSON file.
-        #[arg(long)]
-        out: PathBuf,
-    },
-}
-
-#[derive(Subcommand)]
-enum PrimitiveCommand {
-    /// Evaluate a primitive case file (keys: see `kgrl_robot_agent::primitives` docs).
-    Eval {
-        /// The case JSON file.
-        case: PathBuf,
-        /// Output JSON file (stdout when omitted).
-        #[arg(short, long)]
-        out: Option<PathBuf>,
-    },
-}
-
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum Adapter {
     /// The thesis's 2-D simulation, in this process.
@@ -482,9 +419,9 @@ struct RunArgs {
     #[arg(long)]
     c_mod: Option<f64>,
     #[command(flatten)]
-    primitive: insertion_cli::PrimitiveOverrides,
+    primitive: kgrl_robot_agent::insertion::overrides::PrimitiveOverrides,
     #[command(flatten)]
-    rules: insertion_cli::RuleOverrides,
+    rules: kgrl_robot_agent::insertion::overrides::RuleOverrides,
     /// kgrl | eu-kgrl | eu-kgrl-corrected | residual | residual-constrained
     #[arg(long, default_value = "eu-kgrl")]
     method: kgrl_protocol::Method,
@@ -596,7 +533,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     use std::sync::Arc;
 
     if args.adapter == Adapter::Insertion {
-        return insertion_cli::run(&args);
+        return insertion_run::run(&args);
     }
     anyhow::ensure!(
         !args.primitive.any(),
@@ -726,7 +663,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             control.set_queue_waker(link.queue_waker());
             drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
         }
-        Adapter::Insertion => unreachable!("handled by insertion_cli::run"),
+        Adapter::Insertion => unreachable!("handled by insertion_run::run"),
     }
 }
 
@@ -992,106 +929,6 @@ fn drive<T: kgrl_robot_agent::task::Task>(
     link.shutdown(Duration::from_secs_f64(args.ack_grace_s))
 }
 
-#[derive(clap::Args)]
-struct ResimArgs {
-    /// The MCAP log: a run's `<run>/run.mcap` (`kgrl run`) or an agent's own `--mcap FILE`.
-    #[arg(long)]
-    log: PathBuf,
-    /// The agent to re-simulate.
-    #[arg(long, default_value = "a0")]
-    agent: String,
-    /// Re-simulate this episode only (default: every episode of the agent in the log).
-    #[arg(long)]
-    episode: Option<u64>,
-    /// The run's key prefix, where the log holds several runs with this agent id.
-    #[arg(long)]
-    prefix: Option<String>,
-    /// Print the report as JSON.
-    #[arg(long)]
-    json: bool,
-}
-
-/// `robot-agent resim`: reads the log (`kgrl_log_tools`), gathers the agent's messages
-/// under its run's prefix and re-simulates them (`kgrl_robot_agent::resim`).
-fn resim(a: ResimArgs) -> anyhow::Result<()> {
-    use kgrl_log_tools::LogFile;
-    use kgrl_protocol::Body;
-    use kgrl_robot_agent::resim::{resimulate, AgentLog};
-    use std::collections::{BTreeMap, BTreeSet};
-
-    kgrl_protocol::keys::check_id(&a.agent).map_err(|e| anyhow::anyhow!("--agent `{}`: {e}", a.agent))?;
-    let file = LogFile::open(&a.log)?;
-    const NEEDED: [&str; 6] = [
-        "AgentRunConfig",
-        "PrimitiveSummary",
-        "EpisodeSummary",
-        "AgentState",
-        "TransitionBatch",
-        "PolicyWeights",
-    ];
-    let (mut messages, mut undecodable, mut total) = (Vec::new(), BTreeMap::<String, u64>::new(), 0u64);
-    let end = file.scan(|m| {
-        total += 1;
-        if m.channel.kind == "Rejected" {
-            let why = m.channel.metadata.get("error").cloned().unwrap_or_default();
-            *undecodable.entry(why).or_default() += 1;
-        } else if NEEDED.contains(&m.channel.kind.as_str()) {
-            match kgrl_protocol::decode(m.data) {
-                Ok(env) => messages.push((m.channel.key.clone(), env.body)),
-                Err(e) => *undecodable.entry(e.to_string()).or_default() += 1,
-            }
-        }
-    });
-    if let Some(problem) = &end.problem {
-        tracing::warn!("{}: {problem}", a.log.display());
-    }
-    if messages.is_empty() {
-        let why = match undecodable.iter().next() {
-            Some((e, n)) => format!("; {n} message(s) fail to decode: {e}"),
-            None => String::new(),
-        };
-        anyhow::bail!(
-            "{} holds {total} message(s), none an agent message this build (protocol version {}) can re-simulate from{why}",
-            a.log.display(),
-            kgrl_protocol::PROTOCOL_VERSION
-        );
-    }
-    // The run's prefix: where this agent put its config.
-    let leaf = format!("/agent/{}/config", a.agent);
-    let prefixes: BTreeSet<String> = messages
-        .iter()
-        .filter(|(_, b)| matches!(b, Body::AgentRunConfig(c) if c.agent_id == a.agent))
-        .filter_map(|(k, _)| k.strip_suffix(&leaf).map(str::to_owned))
-        .collect();
-    let prefix = match (&a.prefix, prefixes.len()) {
-        (Some(p), _) => Some(p.clone()),
-        (None, 0) => None,
-        (None, 1) => prefixes.into_iter().next(),
-        (None, _) => anyhow::bail!(
-            "{} holds runs of agent `{}` under several prefixes ({}); choose one with --prefix",
-            a.log.display(),
-            a.agent,
-            prefixes.into_iter().collect::<Vec<_>>().join(", ")
-        ),
-    };
-    let mut log = AgentLog::new(&a.agent);
-    for (key, body) in messages {
-        if prefix.as_ref().is_none_or(|p| key.starts_with(&format!("{p}/"))) {
-            log.add(body);
-        }
-    }
-    let report = resimulate(&log, a.episode).with_context(|| format!("re-simulating {}", a.log.display()))?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        println!("{report}");
-    }
-    if let Some(m) = report.first_mismatch() {
-        anyhow::bail!("the re-simulation of `{}` differs from {}: {m}", a.agent, a.log.display());
-    }
-    Ok(())
-}
-
 fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::external::{run_point_mass, PointMassConfig};
     use std::sync::atomic::AtomicBool;
@@ -1129,54 +966,40 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The subcommands that moved to `robot-agent-tools` (the offline tools): `robot-agent X …` runs
+/// `robot-agent-tools X …` from this binary's folder, so that scripts written for the one binary
+/// keep working while the robot binary carries the runtime only.
+const MOVED_TO_TOOLS: [&str; 4] = ["primitive", "insertion", "sim2d", "resim"];
+
+/// Replaces this process with `robot-agent-tools` and the same arguments; returns only on error.
+fn forward_to_tools(args: &[std::ffi::OsString]) -> anyhow::Error {
+    use std::os::unix::process::CommandExt;
+    let tools = match std::env::current_exe() {
+        Ok(exe) => exe.with_file_name("robot-agent-tools"),
+        Err(e) => return anyhow::anyhow!("locating robot-agent-tools next to this binary: {e}"),
+    };
+    if !tools.is_file() {
+        return anyhow::anyhow!(
+            "`robot-agent {}` is `robot-agent-tools {0}` now, and {} is not built (`cargo build --release -p kgrl-agent-tools`)",
+            args[0].to_string_lossy(),
+            tools.display()
+        );
+    }
+    let e = std::process::Command::new(&tools).args(args).exec();
+    anyhow::anyhow!("running {}: {e}", tools.display())
+}
+
 fn main() -> anyhow::Result<()> {
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if argv.get(1).and_then(|a| a.to_str()).is_some_and(|a| MOVED_TO_TOOLS.contains(&a)) {
+        return Err(forward_to_tools(&argv[1..]));
+    }
     kgrl_session::signals::init_logging("info");
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => run(*args)?,
         Command::PointMass(a) => point_mass(*a)?,
         Command::Record(a) => record(*a)?,
-        Command::Resim(a) => resim(*a)?,
-        Command::Primitive { command: PrimitiveCommand::Eval { case, out } } => {
-            let result = kgrl_robot_agent::primitives::case::evaluate_case_file(&case)
-                .with_context(|| format!("evaluating case {}", case.display()))?;
-            let text = serde_json::to_string_pretty(&result)?;
-            match out {
-                Some(p) => {
-                    std::fs::write(&p, text + "\n").with_context(|| format!("writing {}", p.display()))?
-                }
-                None => println!("{text}"),
-            }
-        }
-        Command::Sim2d { command: Sim2dCommand::Geometry } => {
-            let geometry = kgrl_robot_agent::sim2d::Sim2dGeometry::default();
-            let params = kgrl_robot_agent::sim2d::setup::Sim2dPrimitiveParams::default();
-            let rules = kgrl_robot_agent::sim2d::Sim2dRules::default();
-            let mut v = serde_json::to_value(&geometry)?;
-            v["t_s"] = params.t_s.into();
-            v["horizon"] = rules.horizon.into();
-            println!("{}", serde_json::to_string_pretty(&v)?);
-        }
-        Command::Insertion { command } => insertion_cli::insertion(command)?,
-        Command::Sim2d { command: Sim2dCommand::Case { method, seed, episodes, check_steps, out } } => {
-            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-            let case = kgrl_robot_agent::sim2d::peer_case::peer_case(
-                kgrl_robot_agent::resim::primitive_method(method),
-                seed,
-                episodes,
-                check_steps,
-            )?;
-            std::fs::write(&out, serde_json::to_vec(&case)?)
-                .with_context(|| format!("writing {}", out.display()))?;
-            println!("{}", out.display());
-        }
-        Command::Sim2d { command: Sim2dCommand::Demos { out } } => {
-            let paths = kgrl_robot_agent::sim2d::demos::write_demos(&out)
-                .with_context(|| format!("writing demonstrations to {}", out.display()))?;
-            for p in paths {
-                println!("{}", p.display());
-            }
-        }
     }
     Ok(())
 }

@@ -162,28 +162,3 @@ fn bad_cases_name_the_key() {
     assert!(matches!(evaluate_case_str(&c.to_string()), Err(PrimitiveError::InfeasibleConstraints(_))));
     assert!(matches!(evaluate_case_str("{not json"), Err(PrimitiveError::Invalid { .. })));
 }
-
-#[test]
-fn cli_primitive_eval_writes_output_json() {
-    let dir = tempfile::tempdir().unwrap();
-    let case = dir.path().join("case.json");
-    let out = dir.path().join("out.json");
-    std::fs::write(&case, base(20).to_string()).unwrap();
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_robot-agent"))
-        .args(["primitive", "eval", case.to_str().unwrap(), "-o", out.to_str().unwrap()])
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    assert_eq!(v["trajectory"].as_array().unwrap().len(), 20);
-    assert!(v["max_violation"].as_f64().unwrap() <= 1e-8);
-    // A bad case fails with a message naming the key.
-    std::fs::write(&case, "{\"mode\": \"rollout\"}").unwrap();
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_robot-agent"))
-        .args(["primitive", "eval", case.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("reference"), "{err}");
-}

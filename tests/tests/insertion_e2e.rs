@@ -414,7 +414,8 @@ fn the_summarys_port_frame_is_the_agents_target_frame() {
 /// The last row (step 400) of `robot-agent insertion bound ARGS`: KGRL's diagonal (µm) and
 /// EU-KGRL's (mm), port x, y, z.
 fn bound_at_400(args: &[&str]) -> (Vec<f64>, Vec<f64>) {
-    let out = Command::new(bin("robot-agent")).args(["insertion", "bound"]).args(args).output().unwrap();
+    let out =
+        Command::new(bin("robot-agent-tools")).args(["insertion", "bound"]).args(args).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     let row: Vec<f64> = text
@@ -513,7 +514,8 @@ fn the_tasks_settings_are_flags_and_reach_every_run() {
 /// `robot-agent insertion check` with its arguments; stdout's result lines (after the header),
 /// each split into its columns.
 fn check(args: &[&str]) -> Vec<Vec<String>> {
-    let out = Command::new(bin("robot-agent")).args(["insertion", "check"]).args(args).output().unwrap();
+    let out =
+        Command::new(bin("robot-agent-tools")).args(["insertion", "check"]).args(args).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{args:?}: {text} {}", String::from_utf8_lossy(&out.stderr));
     text.lines()
@@ -580,7 +582,8 @@ fn the_check_plays_eu_kgrls_primitive_with_fixed_random_and_traced_actions() {
         (vec!["--random-zeta", "--zeta-mask", "1,1,2,1,1,1"], "--zeta-mask needs 6 flags of 0 or 1"),
         (vec!["--replay", "/nonexistent/states.csv", "--replay-episode", "0"], "/nonexistent/states.csv"),
     ] {
-        let out = Command::new(bin("robot-agent")).args(["insertion", "check"]).args(&args).output().unwrap();
+        let out =
+            Command::new(bin("robot-agent-tools")).args(["insertion", "check"]).args(&args).output().unwrap();
         assert!(!out.status.success(), "{args:?} was accepted");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(named), "{args:?}: {err}");

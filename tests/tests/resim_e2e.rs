@@ -19,7 +19,7 @@ use kgrl_protocol::{decode, encode, Body};
 use kgrl_tests::bin;
 
 fn resim(args: &[&str]) -> Output {
-    Command::new(bin("robot-agent")).arg("resim").args(args).env("RUST_LOG", "warn").output().unwrap()
+    Command::new(bin("robot-agent-tools")).arg("resim").args(args).env("RUST_LOG", "warn").output().unwrap()
 }
 
 fn text(o: &Output) -> String {

@@ -82,7 +82,7 @@ fn both_stacks_train_the_same_episodes_and_the_report_holds_both_wall_clocks() {
 fn the_python_peer_refuses_a_primitive_that_is_not_the_rust_one() {
     let tmp = tempfile::tempdir().unwrap();
     let case = tmp.path().join("case.json");
-    let st = Command::new(bin("robot-agent"))
+    let st = Command::new(bin("robot-agent-tools"))
         .args(["sim2d", "case", "--method", "kgrl", "--episodes", "2", "--out"])
         .arg(&case)
         .status()
@@ -108,7 +108,7 @@ fn the_python_peer_refuses_a_primitive_that_is_not_the_rust_one() {
     assert!(!tmp.path().join("py/episodes.csv").exists());
 
     // A method without a NumPy peer is refused by name.
-    let out = Command::new(bin("robot-agent"))
+    let out = Command::new(bin("robot-agent-tools"))
         .args(["sim2d", "case", "--method", "residual", "--out"])
         .arg(tmp.path().join("r.json"))
         .output()

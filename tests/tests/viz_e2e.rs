@@ -43,8 +43,8 @@ fn record_run(
     agent_args: &[&str],
 ) -> serde_json::Value {
     let scene = dir.join("scene.json");
-    let out = Command::new(bin("robot-agent")).args(geometry).output().unwrap();
-    assert!(out.status.success(), "robot-agent {geometry:?}: {}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(bin("robot-agent-tools")).args(geometry).output().unwrap();
+    assert!(out.status.success(), "robot-agent-tools {geometry:?}: {}", String::from_utf8_lossy(&out.stderr));
     std::fs::write(&scene, &out.stdout).unwrap();
     let viz_port = kgrl_session::free_loopback_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{viz_port}");

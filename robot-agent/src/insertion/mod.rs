@@ -11,12 +11,14 @@
 //! | [`task`] | observation, reward, success, collision, estimated target frame |
 //! | [`demos`] | the five seeded demonstrations |
 //! | [`setup`] | the LC-NS-KMP primitive with the `±2 cm` constraints and `Σ_E` |
+//! | [`overrides`] | the settings flags override (primitive hyperparameters, rules, Σ_E), checked once |
 //!
 //! A real arm uses the same [`task::InsertionTask`] through the `external` adapter: the task only
 //! needs poses, a wrench and a collision report from its adapter.
 
 pub mod contact;
 pub mod demos;
+pub mod overrides;
 pub mod pose;
 pub mod setup;
 pub mod sim;
