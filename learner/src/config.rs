@@ -145,6 +145,14 @@ pub enum DeviceChoice {
     Cuda,
 }
 
+/// A TQC setting [`TqcConfig::validate`] refuses: the keys and the rule they break.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{keys} {rule}")]
+pub struct TqcConfigError {
+    pub keys: &'static str,
+    pub rule: &'static str,
+}
+
 /// TQC hyper-parameters. Defaults are sb3-contrib's `TQC(...)` / `TQCPolicy` defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -246,27 +254,28 @@ impl TqcConfig {
     }
 
     /// Sanity checks that would otherwise surface as shape errors deep inside libtorch.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), TqcConfigError> {
+        let bad = |keys, rule| Err(TqcConfigError { keys, rule });
         if self.n_critics == 0 || self.n_quantiles == 0 {
-            return Err("n_critics and n_quantiles must be >= 1".into());
+            return bad("n_critics and n_quantiles", "must be >= 1");
         }
         if self.top_quantiles_to_drop_per_net >= self.n_quantiles {
-            return Err("top_quantiles_to_drop_per_net must be < n_quantiles".into());
+            return bad("top_quantiles_to_drop_per_net", "must be < n_quantiles");
         }
         if self.batch_size == 0 || self.buffer_size == 0 || self.train_freq == 0 {
-            return Err("batch_size, buffer_size and train_freq must be >= 1".into());
+            return bad("batch_size, buffer_size and train_freq", "must be >= 1");
         }
         if self.gradient_steps < -1 {
-            return Err("gradient_steps must be >= -1".into());
+            return bad("gradient_steps", "must be >= -1");
         }
         if self.target_update_interval == 0 {
-            return Err("target_update_interval must be >= 1".into());
+            return bad("target_update_interval", "must be >= 1");
         }
         if self.net_arch.is_empty() || self.net_arch.contains(&0) {
-            return Err("net_arch needs at least one non-zero layer".into());
+            return bad("net_arch", "needs at least one non-zero layer");
         }
         if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {
-            return Err("tau and gamma must lie in [0, 1]".into());
+            return bad("tau and gamma", "must lie in [0, 1]");
         }
         Ok(())
     }

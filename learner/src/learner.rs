@@ -91,7 +91,7 @@ pub struct Learner {
 
 impl Learner {
     pub fn new(cfg: TqcConfig, spec: EnvSpec) -> anyhow::Result<Self> {
-        cfg.validate().map_err(anyhow::Error::msg)?;
+        cfg.validate()?;
         anyhow::ensure!(
             spec.action_low.len() == spec.act_dim && spec.action_high.len() == spec.act_dim,
             "action bounds must have act_dim entries"

@@ -172,10 +172,10 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         rules.horizon,
         params.t_s,
     )?;
-    let sim = InsertionSim::new(sim_params, args.seed).map_err(anyhow::Error::msg)?;
+    let sim = InsertionSim::new(sim_params, args.seed)?;
     let (success_depth_mm, observation, force_weight) =
         (rules.success_depth * 1e3, rules.observation, rules.force_weight);
-    let mut task = InsertionTask::new(sim, rules, truth, schedule).map_err(anyhow::Error::msg)?;
+    let mut task = InsertionTask::new(sim, rules, truth, schedule)?;
     task.set_estimate_correction(correction);
     let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();

@@ -45,6 +45,23 @@ pub struct VisionConfig {
     pub cameras: Vec<CameraConfig>,
 }
 
+/// A `vision.toml` that [`VisionConfig::validate`] refuses, naming the camera or object.
+#[derive(Debug, thiserror::Error)]
+pub enum VisionConfigError {
+    #[error("no [[camera]]")]
+    NoCamera,
+    #[error("{at}: {source}")]
+    BadId {
+        at: String,
+        #[source]
+        source: kgrl_protocol::KeyError,
+    },
+    #[error("{at} appears twice")]
+    Duplicate { at: String },
+    #[error("{at}: {problem}")]
+    Invalid { at: String, problem: String },
+}
+
 /// Zenoh connection settings (the same meaning as every binary's connection flags).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -248,44 +265,57 @@ impl VisionConfig {
     }
 
     /// Checks ids, rates and windows (files are checked when opened).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), VisionConfigError> {
+        use VisionConfigError as E;
         if self.cameras.is_empty() {
-            return Err("no [[camera]]".into());
+            return Err(E::NoCamera);
         }
         let mut ids = std::collections::HashSet::new();
         for c in &self.cameras {
             kgrl_protocol::KeySpace::default()
                 .vision_target(&c.id, "x")
-                .map_err(|e| format!("camera id `{}`: {e}", c.id))?;
+                .map_err(|source| E::BadId { at: format!("camera id `{}`", c.id), source })?;
             if !ids.insert(&c.id) {
-                return Err(format!("camera id `{}` appears twice", c.id));
+                return Err(E::Duplicate { at: format!("camera id `{}`", c.id) });
             }
+            let at = || format!("camera `{}`", c.id);
             if !(c.rate_hz.is_finite() && c.rate_hz > 0.0) {
-                return Err(format!("camera `{}`: rate_hz must be > 0, got {}", c.id, c.rate_hz));
+                return Err(E::Invalid {
+                    at: at(),
+                    problem: format!("rate_hz must be > 0, got {}", c.rate_hz),
+                });
             }
             if !(0.0..=1.0).contains(&c.alpha) {
-                return Err(format!("camera `{}`: alpha must be in [0, 1], got {}", c.id, c.alpha));
+                return Err(E::Invalid {
+                    at: at(),
+                    problem: format!("alpha must be in [0, 1], got {}", c.alpha),
+                });
             }
             if c.objects.is_empty() {
-                return Err(format!("camera `{}`: no [[camera.object]]", c.id));
+                return Err(E::Invalid { at: at(), problem: "no [[camera.object]]".into() });
             }
             let mut oids = std::collections::HashSet::new();
             for o in &c.objects {
-                kgrl_protocol::KeySpace::default()
-                    .vision_target("x", &o.id)
-                    .map_err(|e| format!("camera `{}`, object id `{}`: {e}", c.id, o.id))?;
+                kgrl_protocol::KeySpace::default().vision_target("x", &o.id).map_err(|source| E::BadId {
+                    at: format!("camera `{}`, object id `{}`", c.id, o.id),
+                    source,
+                })?;
                 if !oids.insert(&o.id) {
-                    return Err(format!("camera `{}`: object id `{}` appears twice", c.id, o.id));
+                    return Err(E::Duplicate { at: format!("camera `{}`: object id `{}`", c.id, o.id) });
                 }
+                let at = || format!("camera `{}`, object `{}`", c.id, o.id);
                 if o.window < 2 {
-                    return Err(format!("camera `{}`, object `{}`: window must be ≥ 2", c.id, o.id));
+                    return Err(E::Invalid { at: at(), problem: "window must be ≥ 2".into() });
                 }
                 if let Some(d) = &o.detector {
                     if !d.yolo.classes.contains(&d.class) {
-                        return Err(format!(
-                            "camera `{}`, object `{}`: detector class `{}` is not in its classes {:?}",
-                            c.id, o.id, d.class, d.yolo.classes
-                        ));
+                        return Err(E::Invalid {
+                            at: at(),
+                            problem: format!(
+                                "detector class `{}` is not in its classes {:?}",
+                                d.class, d.yolo.classes
+                            ),
+                        });
                     }
                 }
             }

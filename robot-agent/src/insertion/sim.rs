@@ -96,9 +96,24 @@ impl Default for InsertionParams {
     }
 }
 
+/// An insertion simulator parameter [`InsertionParams::validate`] refuses, by name.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InsertionParamError {
+    #[error("{name} must be a positive number, got {value}")]
+    NotPositive { name: &'static str, value: f64 },
+    #[error("{name} must be a non-negative number, got {value}")]
+    Negative { name: &'static str, value: f64 },
+    #[error("{name} must be positive per axis, got {values:?}")]
+    NotPositivePerAxis { name: &'static str, values: [f64; 3] },
+    #[error("control_hz {control_hz} is below agent_hz {agent_hz}")]
+    ControlSlowerThanAgent { control_hz: f64, agent_hz: f64 },
+    #[error("the port pose has a non-finite entry: {0}")]
+    NonFinitePort(String),
+}
+
 impl InsertionParams {
     /// Checks every parameter; the error names the bad one.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InsertionParamError> {
         let positive = [
             ("control_hz", self.control_hz),
             ("agent_hz", self.agent_hz),
@@ -115,7 +130,7 @@ impl InsertionParams {
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{name} must be a positive number, got {v}"));
+                return Err(InsertionParamError::NotPositive { name, value: v });
             }
         }
         let non_negative = [
@@ -127,7 +142,7 @@ impl InsertionParams {
         ];
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("{name} must be a non-negative number, got {v}"));
+                return Err(InsertionParamError::Negative { name, value: v });
             }
         }
         for (name, k) in [
@@ -135,16 +150,19 @@ impl InsertionParams {
             ("rotational stiffness", self.impedance.rotational),
         ] {
             if !k.iter().all(|v| v.is_finite() && *v > 0.0) {
-                return Err(format!("{name} must be positive per axis, got {k:?}"));
+                return Err(InsertionParamError::NotPositivePerAxis { name, values: k });
             }
         }
         if self.control_hz < self.agent_hz {
-            return Err(format!("control_hz {} is below agent_hz {}", self.control_hz, self.agent_hz));
+            return Err(InsertionParamError::ControlSlowerThanAgent {
+                control_hz: self.control_hz,
+                agent_hz: self.agent_hz,
+            });
         }
         if !(self.port.translation.vector.iter().chain(self.port.rotation.coords.iter()))
             .all(|v| v.is_finite())
         {
-            return Err(format!("the port pose has a non-finite entry: {}", self.port));
+            return Err(InsertionParamError::NonFinitePort(self.port.to_string()));
         }
         Ok(())
     }
@@ -171,7 +189,7 @@ pub struct InsertionSim {
 
 impl InsertionSim {
     /// A simulator at rest with the plug 5 cm above the port; `seed` fixes the sensor noise.
-    pub fn new(params: InsertionParams, seed: u64) -> Result<Self, String> {
+    pub fn new(params: InsertionParams, seed: u64) -> Result<Self, InsertionParamError> {
         params.validate()?;
         let start = Isometry3::translation(0.0, 0.0, params.geometry.seat_depth + 0.05);
         let mut sim = Self {
@@ -441,6 +459,6 @@ mod tests {
         assert!(s.wrench.iter().all(|v| v.abs() < 0.05), "free: noise only {:?}", s.wrench);
         assert!(sim.command(&[f64::NAN; 6]).is_err());
         let bad = InsertionParams { agent_hz: -1.0, ..Default::default() };
-        assert!(InsertionSim::new(bad, 0).unwrap_err().contains("agent_hz"));
+        assert!(InsertionSim::new(bad, 0).unwrap_err().to_string().contains("agent_hz"));
     }
 }

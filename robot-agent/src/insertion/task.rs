@@ -112,15 +112,28 @@ impl ObservationScaling {
     }
 }
 
-impl std::str::FromStr for ObservationScaling {
-    type Err = String;
+/// Why an insertion task or its settings are refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InsertionTaskError {
+    #[error("observation scaling {0:?}: expected one of {names:?}", names = ObservationScaling::NAMES)]
+    UnknownScaling(String),
+    #[error(
+        "the insertion task needs a 6-D adapter with a force-torque sensor (got output_dim {output_dim}, wrench {has_wrench})"
+    )]
+    Adapter { output_dim: usize, has_wrench: bool },
+    #[error("the estimate cycle needs finite offsets, got {0:?}")]
+    EstimateCycle(Vec<[f64; 3]>),
+}
 
-    fn from_str(s: &str) -> Result<Self, String> {
+impl std::str::FromStr for ObservationScaling {
+    type Err = InsertionTaskError;
+
+    fn from_str(s: &str) -> Result<Self, InsertionTaskError> {
         match s {
             "linear" => Ok(Self::Linear),
             "coarse" => Ok(Self::Coarse),
             "log" => Ok(Self::Log),
-            other => Err(format!("observation scaling {other:?}: expected one of {:?}", Self::NAMES)),
+            other => Err(InsertionTaskError::UnknownScaling(other.to_string())),
         }
     }
 }
@@ -191,17 +204,17 @@ impl<A: HardwareAdapter> InsertionTask<A> {
         rules: InsertionRules,
         truth: Isometry3<f64>,
         schedule: EstimateSchedule,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, InsertionTaskError> {
         let caps = adapter.capabilities();
         if caps.output_dim != 6 || !caps.has_wrench {
-            return Err(format!(
-                "the insertion task needs a 6-D adapter with a force-torque sensor (got output_dim {}, wrench {})",
-                caps.output_dim, caps.has_wrench
-            ));
+            return Err(InsertionTaskError::Adapter {
+                output_dim: caps.output_dim,
+                has_wrench: caps.has_wrench,
+            });
         }
         if let EstimateSchedule::Cycle(c) = &schedule {
             if c.is_empty() || !c.iter().flatten().all(|v| v.is_finite()) {
-                return Err(format!("the estimate cycle needs finite offsets, got {c:?}"));
+                return Err(InsertionTaskError::EstimateCycle(c.clone()));
             }
         }
         Ok(Self {
@@ -473,7 +486,7 @@ mod tests {
         for name in ObservationScaling::NAMES {
             assert!(name.parse::<ObservationScaling>().is_ok());
         }
-        let err = "cm".parse::<ObservationScaling>().unwrap_err();
+        let err = "cm".parse::<ObservationScaling>().unwrap_err().to_string();
         assert!(err.contains("\"cm\"") && err.contains("coarse"), "{err}");
     }
 
@@ -560,7 +573,8 @@ mod tests {
         let err =
             InsertionTask::new(sim2d, InsertionRules::default(), thesis_target(), EstimateSchedule::Live)
                 .err()
-                .unwrap();
+                .unwrap()
+                .to_string();
         assert!(err.contains("6-D adapter"), "{err}");
     }
 }

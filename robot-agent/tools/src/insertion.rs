@@ -281,10 +281,9 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 offsets = vec![[e[1] * 1e-3, e[2] * 1e-3, e[0] * 1e-3]; repeats];
                 labels = vec![format!("{:.2}/{:.2}/{:.2}", e[0], e[1], e[2]); repeats];
             }
-            let sim = InsertionSim::new(InsertionParams::default(), 0).map_err(anyhow::Error::msg)?;
+            let sim = InsertionSim::new(InsertionParams::default(), 0)?;
             let mut task =
-                InsertionTask::new(sim, rules.rules()?, thesis_target(), EstimateSchedule::Cycle(offsets))
-                    .map_err(anyhow::Error::msg)?;
+                InsertionTask::new(sim, rules.rules()?, thesis_target(), EstimateSchedule::Cycle(offsets))?;
             println!("offset_mm  success  steps  force_cost  peak_force_n  final_depth_mm  final_x_mm  final_y_mm  collision");
             for (k, d) in labels.iter().enumerate() {
                 prim.reset();
