@@ -61,6 +61,7 @@ fn window_case_matches_rollout_first_step_and_eu_keys() {
     let n = 30;
     let mut c = base(n);
     c["mode"] = json!("window");
+    c.as_object_mut().unwrap().remove("h"); // a rollout key
     c["window"] = json!({"start": 1, "length": 8});
     c["zeta"] = json!([[1.0, -1.0]]);
     let w = evaluate_case_str(&c.to_string()).unwrap();
@@ -146,6 +147,7 @@ fn bad_cases_name_the_key() {
     assert_eq!(key_of(evaluate_case_str(&c.to_string()).unwrap_err()), "kernel.length_scale");
     let mut c = base(n);
     c["mode"] = json!("window");
+    c.as_object_mut().unwrap().remove("h"); // a rollout key
     assert_eq!(key_of(evaluate_case_str(&c.to_string()).unwrap_err()), "window");
     let mut c = base(n);
     c["ns_variant"] = json!("gamma");
@@ -161,4 +163,42 @@ fn bad_cases_name_the_key() {
     c["constraints"] = json!({"G": [[1.0, 0.0], [-1.0, 0.0]], "c": [0.5, 0.0], "steps": [3]});
     assert!(matches!(evaluate_case_str(&c.to_string()), Err(PrimitiveError::InfeasibleConstraints(_))));
     assert!(matches!(evaluate_case_str("{not json"), Err(PrimitiveError::Invalid { .. })));
+}
+
+/// A rollout's horizon comes from `window.length` (the documented way), equals the same number
+/// given as `h`, and keys a mode does not use are refused by name instead of being ignored.
+#[test]
+fn rollout_horizon_is_window_length_and_foreign_keys_are_refused() {
+    let n = 30;
+    let mut with_h = base(n);
+    with_h["h"] = json!(4);
+    let mut with_window = base(n);
+    with_window.as_object_mut().unwrap().remove("h");
+    with_window["window"] = json!({"start": 1, "length": 4});
+    let (a, b) = (
+        evaluate_case_str(&with_h.to_string()).unwrap(),
+        evaluate_case_str(&with_window.to_string()).unwrap(),
+    );
+    assert_eq!(a, b, "window.length 4 is the horizon h = 4");
+    // And the horizon matters, so the comparison above could fail: a longer one sees further.
+    let mut longer = with_window.clone();
+    longer["window"] = json!({"start": 1, "length": 12});
+    assert_ne!(evaluate_case_str(&longer.to_string()).unwrap().trajectory, b.trajectory);
+
+    let mut both = with_window.clone();
+    both["h"] = json!(5);
+    let e = evaluate_case_str(&both.to_string()).unwrap_err();
+    assert_eq!(key_of(e), "h");
+    let mut late = with_window.clone();
+    late["window"] = json!({"start": 3, "length": 4});
+    assert_eq!(key_of(evaluate_case_str(&late.to_string()).unwrap_err()), "window.start");
+    let mut zeta_at = base(n);
+    zeta_at["zeta_at"] = json!([1]);
+    assert_eq!(key_of(evaluate_case_str(&zeta_at.to_string()).unwrap_err()), "zeta_at");
+    let mut window_mode_h = base(n);
+    window_mode_h["mode"] = json!("window");
+    window_mode_h["window"] = json!({"start": 1, "length": 5});
+    let e = evaluate_case_str(&window_mode_h.to_string()).unwrap_err();
+    assert!(e.to_string().contains("not used in window mode"), "{e}");
+    assert_eq!(key_of(e), "h");
 }

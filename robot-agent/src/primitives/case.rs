@@ -352,6 +352,16 @@ pub fn evaluate_case(v: &Value) -> Result<CaseOutput> {
         (None, true) => Method::ResidualConstrained,
         (None, false) => Method::Kgrl,
     };
+    // Keys one mode reads and the other would silently ignore are refused by name.
+    let (own, foreign): (&str, &[&str]) =
+        if mode == "window" { ("window", &["h"]) } else { ("rollout", &["zeta_at"]) };
+    if let Some(k) = foreign.iter().find(|k| obj.contains_key(**k)) {
+        let why = match *k {
+            "h" => "the rollout horizon; window mode's horizon is `window.length`",
+            _ => "window mode's null-space inputs; a rollout applies one `zeta` row per step",
+        };
+        return Err(invalid(*k, format!("not used in {own} mode (it is {why})")));
+    }
     let zeta: Option<Vec<Vec<f64>>> = get(&obj, "zeta")?;
     let zeta = zeta.map(|z| matrix(&z, "zeta", Some(o))).transpose()?;
     if mode == "window" {
@@ -419,8 +429,25 @@ pub fn evaluate_case(v: &Value) -> Result<CaseOutput> {
             window: Some([a, e]),
         });
     }
-    // Rollout.
-    let h: usize = get(&obj, "h")?.unwrap_or(n.saturating_sub(1));
+    // Rollout: the horizon is `window.length` (the window at step n is n..=min(n + length, N)),
+    // or `h`, the same number under its older name; the whole remaining reference without either.
+    let from_window = match get::<WindowSpec>(&obj, "window")? {
+        Some(w) if w.start != 1 => {
+            return Err(invalid(
+                "window.start",
+                format!("{}: a rollout runs from step 1 (give `window: {{start: 1, length: h}}`)", w.start),
+            ))
+        }
+        Some(w) => Some(w.length),
+        None => None,
+    };
+    let h = match (from_window, get::<usize>(&obj, "h")?) {
+        (Some(l), Some(h)) if l != h => {
+            return Err(invalid("h", format!("{h} differs from window.length {l}; give the horizon once")))
+        }
+        (Some(l), _) | (None, Some(l)) => l,
+        (None, None) => n.saturating_sub(1),
+    };
     let steps = zeta.as_ref().map_or(n, |z| z.nrows());
     let zeta = zeta.unwrap_or_else(|| DMatrix::zeros(n, o));
     let mut cfg = RecedingConfig::new(reference.clone(), Arc::new(kernel), lambda, beta, h);

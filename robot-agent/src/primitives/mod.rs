@@ -43,7 +43,8 @@
 //!
 //! # Case files (`robot-agent primitive eval CASE.json [-o OUT.json]`)
 //!
-//! A JSON object; unknown keys are errors, and every error names its key.
+//! A JSON object; unknown keys are errors, so are keys the chosen mode does not use (`h` in window
+//! mode, `zeta_at` in rollout mode), and every error names its key.
 //!
 //! | key | type | meaning |
 //! |---|---|---|
@@ -56,11 +57,11 @@
 //! | `ns_variant` | `"thesis"` (default) \| `"exact"` | §7 |
 //! | `constraints` | `{G: F×O, c: F, steps?: [1-based]}` or `{per_step: [{G, c} \| null, … N entries]}` | rows of `G` are `gᵀ`; `gᵀη ≥ c`; `steps` defaults to all |
 //! | `eu` | `{t_s, C_mod, Sigma_E: O×O or N×O×O, null_trajectory_correction=false, mode="replace"\|"add"}` | EU-KGRL (§11) |
-//! | `window` | `{start, length}` | window mode: points `start..=min(start+length, N)` (1-based; the §10 window with `h = length`) |
-//! | `zeta_at` | list of 1-based indices in the window | window mode: null-space inputs `ŝ`; default `[start]` |
+//! | `window` | `{start, length}` | window mode (required): points `start..=min(start+length, N)` (1-based; the §10 window with `h = length`); rollout mode (optional): `start` must be 1 and `length` is the horizon `h` of every step's window `n..=min(n+h, N)` |
+//! | `zeta_at` | list of 1-based indices in the window | window mode only: null-space inputs `ŝ`; default `[start]` |
 //! | `zeta` | rows of length `O` | window mode: one row per `zeta_at` (default zeros); rollout: one row per step (default `N` zero rows); steps `n > N` reuse index `N` |
 //! | `residual` | bool | residual baseline (§9): `Residual` without, `ResidualConstrained` with `constraints` |
-//! | `h` | integer | rollout horizon (default `N − 1`: the whole remaining reference) |
+//! | `h` | integer | rollout mode only: the horizon under its older name, the same as `window.length` (both given must agree); neither: `N − 1`, the whole remaining reference |
 //! | `solver` | `"active_set"` (default) \| `"clarabel"` | QP solver |
 //!
 //! Output: `{mode, method, trajectory, null_trajectory, alpha, max_violation, s, window}` — see
