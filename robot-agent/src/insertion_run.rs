@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 
-use kgrl_robot_agent::insertion::overrides::check_sigma_e6;
+use kgrl_robot_agent::insertion::overrides::sigma_e_flag;
 use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
 use kgrl_robot_agent::insertion::task::{thesis_target, EstimateSchedule, InsertionTask, R1_OFFSETS_MM};
 use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
@@ -81,7 +81,8 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     }
     let truth = thesis_target();
     if let Some(v) = &args.sigma_e {
-        params.sigma_e = covariance_in_target(&truth, &check_sigma_e6(v)?);
+        params.sigma_e =
+            covariance_in_target(&truth, &sigma_e_flag(v)?).context("--sigma-e in the target frame")?;
     }
     if !args.demos.is_empty() {
         let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
@@ -115,15 +116,19 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             let first = crate::external_covariance_source(args, &session, &keys, &e, target_max_age)?;
             let c = &first.covariance;
             // R2: Σ̃_g = blockdiag(Σ_g, 1e−6 I₃) (method.md §14.2, §15.10).
-            let mut world = thesis_sigma_world();
+            let mut world = thesis_sigma_world().row_major();
             for i in 0..3 {
                 for j in 0..3 {
                     world[i * 6 + j] = c[i * 6 + j];
                 }
             }
-            params.sigma_e = covariance_in_target(&truth, &world);
+            let world = kgrl_robot_agent::primitives::ExternalCovariance::<6>::from_row_major(&world)
+                .with_context(|| {
+                    format!("Σ_E from {}'s estimate of `{}`", first.camera_id, first.object_id)
+                })?;
+            params.sigma_e = covariance_in_target(&truth, &world)?;
             // The whole matrix, so that `insertion check --sigma-e` can rebuild this primitive.
-            let all: Vec<String> = world.iter().map(|v| format!("{v:e}")).collect();
+            let all: Vec<String> = world.row_major().iter().map(|v| format!("{v:e}")).collect();
             tracing::info!("Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}", all.join(","));
             tracing::info!(
                 "Σ_E position block from {}'s estimate of `{}` over {} frames: σ = ({:.3}, {:.3}, {:.3}) mm (world x, y, z)",

@@ -584,7 +584,9 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         params.c_mod = c;
     }
     if let Some(v) = &args.sigma_e {
-        params.sigma_e = Some(check_sigma_e(v)?);
+        let s = kgrl_robot_agent::primitives::ExternalCovariance::<2>::from_flag(v)
+            .map_err(|e| anyhow::anyhow!("--sigma-e {e}"))?;
+        params.sigma_e = Some(s);
     }
     if !args.demos.is_empty() {
         let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
@@ -599,16 +601,19 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(e) = &estimates {
         let first = external_covariance_source(&args, &session, &keys, e, target_max_age)?;
-        let sigma_e = planar_covariance(&first);
+        let sigma_e = planar_covariance(&first).with_context(|| {
+            format!("Σ_E from {}'s estimate of `{}` (its x-y block)", first.camera_id, first.object_id)
+        })?;
+        let [xx, xy, yx, yy] = sigma_e.row_major()[..] else { unreachable!("a 2×2") };
         tracing::info!(
             "Σ_E from {}'s estimate of `{}` ({} frames): [[{:.3e}, {:.3e}], [{:.3e}, {:.3e}]] m²",
             first.camera_id,
             first.object_id,
             first.frames_used,
-            sigma_e[0],
-            sigma_e[1],
-            sigma_e[2],
-            sigma_e[3]
+            xx,
+            xy,
+            yx,
+            yy
         );
         params.sigma_e = Some(sigma_e);
     }
@@ -768,26 +773,6 @@ fn external_covariance_source(
         }
         None => Ok(estimates.wait_fresh(target_max_age, || false).expect("waits until one arrives")),
     }
-}
-
-/// Σ_E from the command line: four finite numbers forming a symmetric positive definite 2×2.
-fn check_sigma_e(v: &[f64]) -> anyhow::Result<[f64; 4]> {
-    anyhow::ensure!(v.len() == 4, "--sigma-e needs 4 numbers (xx,xy,yx,yy), got {}", v.len());
-    anyhow::ensure!(v.iter().all(|x| x.is_finite()), "--sigma-e: non-finite entry in {v:?}");
-    let tol = 1e-12 * v.iter().fold(1.0f64, |m, x| m.max(x.abs()));
-    anyhow::ensure!(
-        (v[1] - v[2]).abs() <= tol,
-        "--sigma-e is not symmetric: xy = {} but yx = {}",
-        v[1],
-        v[2]
-    );
-    let det = v[0] * v[3] - v[1] * v[2];
-    anyhow::ensure!(
-        v[0] > 0.0 && det > 0.0,
-        "--sigma-e is not positive definite (xx = {}, det = {det:e})",
-        v[0]
-    );
-    Ok([v[0], v[1], v[2], v[3]])
 }
 
 /// The episode loop: operator holds, target estimate, lockstep with the learner, weight swap,

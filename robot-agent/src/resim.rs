@@ -43,7 +43,7 @@ use serde::Serialize;
 use crate::control::{ControlLoop, LoopConfig, Rate, StepRecord, WeightMailbox};
 use crate::policy::{ActMode, PolicyError, PolicyMlp};
 use crate::primitives::demos::DemoSet;
-use crate::primitives::{Method, PrimitiveError, RecedingHorizon};
+use crate::primitives::{ExternalCovariance, Method, PrimitiveError, RecedingHorizon, SigmaEError};
 use crate::sim2d::setup::{build, committed_demos, reference, Sim2dPrimitiveParams};
 use crate::sim2d::Sim2dGeometry;
 use crate::task::{AdapterFault, EpisodeTargets, Task, TaskStep, MAX_ACT, MAX_OBS};
@@ -85,6 +85,8 @@ pub enum ResimError {
     Demos(String),
     #[error("rebuilding the primitive: {0}")]
     Primitive(#[from] PrimitiveError),
+    #[error("the logged Σ_E {0}")]
+    SigmaE(#[from] SigmaEError),
     #[error(
         "the rebuilt primitive differs from the agent's: null-trajectory digest {rebuilt:#018x}, logged {logged:#018x} (another build of the agent, or parameters the config does not carry)"
     )]
@@ -367,7 +369,10 @@ pub fn run_config<T: Task>(control: &ControlLoop<T>, facts: &RunFacts<'_>) -> Ag
             gmm_seed: p.gmm_seed,
             t_s: p.t_s as u32,
             c_mod: p.c_mod,
-            sigma_e: p.sigma_e,
+            sigma_e: p.sigma_e.map(|s| {
+                let v = s.row_major();
+                [v[0], v[1], v[2], v[3]]
+            }),
         },
         demos_source: facts.demos_source.to_owned(),
         demos_count: demos.demos.len() as u32,
@@ -405,7 +410,7 @@ pub fn rebuild_primitive(
         gmm_seed: p.gmm_seed,
         t_s: p.t_s as usize,
         c_mod: p.c_mod,
-        sigma_e: p.sigma_e,
+        sigma_e: p.sigma_e.map(|v| ExternalCovariance::from_row_major(&v)).transpose()?,
         demos: None,
     };
     if demos_digest(&committed_demos()) != config.demos_digest {

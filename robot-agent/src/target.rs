@@ -22,6 +22,8 @@ use std::time::{Duration, Instant};
 use kgrl_protocol::{decode_body, Body, Envelope, KeySpace, PoseWithCovariance};
 use zenoh::Wait;
 
+use crate::primitives::{ExternalCovariance, SigmaEError};
+
 /// Latest estimate and when it arrived.
 type Latest = Arc<Mutex<Option<(PoseWithCovariance, Instant)>>>;
 
@@ -223,10 +225,10 @@ pub fn query_estimate(
     }
 }
 
-/// The `x, y` block of a pose covariance (row-major 2×2, m²): `Σ_E` of the 2-D scene.
-pub fn planar_covariance(p: &PoseWithCovariance) -> [f64; 4] {
+/// The `x, y` block of a pose covariance (m²): `Σ_E` of the 2-D scene, checked.
+pub fn planar_covariance(p: &PoseWithCovariance) -> Result<ExternalCovariance<2>, SigmaEError> {
     let c = &p.covariance;
-    [c[0], c[1], c[6], c[7]]
+    ExternalCovariance::from_row_major(&[c[0], c[1], c[6], c[7]])
 }
 
 #[cfg(test)]
@@ -251,6 +253,6 @@ mod tests {
             camera_id: "cam".into(),
             object_id: "goal".into(),
         };
-        assert_eq!(planar_covariance(&p), [1.0, 0.5, 0.5, 2.0]);
+        assert_eq!(planar_covariance(&p).unwrap().row_major(), [1.0, 0.5, 0.5, 2.0]);
     }
 }

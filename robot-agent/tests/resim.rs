@@ -15,7 +15,7 @@ use kgrl_protocol::{
 use kgrl_robot_agent::control::{ControlLoop, LoopConfig, Rate, WeightMailbox};
 use kgrl_robot_agent::link::{agent_state, episode_summary, to_transition};
 use kgrl_robot_agent::policy::ActMode;
-use kgrl_robot_agent::primitives::Method;
+use kgrl_robot_agent::primitives::{ExternalCovariance, Method};
 use kgrl_robot_agent::resim::{resimulate, run_config, AgentLog, ResimError, RunFacts, Value};
 use kgrl_robot_agent::sim2d::setup::{build, reference, Sim2dPrimitiveParams};
 use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules};
@@ -42,7 +42,10 @@ fn wire(body: Body) -> Body {
 /// publish (config, transitions in batches of 8, every step's state, summaries) plus the weights.
 fn capture() -> Vec<Body> {
     let g = Sim2dGeometry::default();
-    let params = Sim2dPrimitiveParams { sigma_e: Some([2e-4, 1e-5, 1e-5, 3e-4]), ..Default::default() };
+    let params = Sim2dPrimitiveParams {
+        sigma_e: Some(ExternalCovariance::from_row_major(&[2e-4, 1e-5, 1e-5, 3e-4]).unwrap()),
+        ..Default::default()
+    };
     let prim = build(Method::EuKgrl, &params, &g, reference(&params).unwrap()).unwrap();
     let task = Sim2dTask::new(g, Sim2dRules::default(), 7);
     let queue = Arc::new(ArrayQueue::new(4096));

@@ -7,6 +7,7 @@ use clap::builder::TypedValueParser as _;
 use super::setup::InsertionPrimitiveParams;
 use super::task::InsertionRules;
 use super::ObservationScaling;
+use crate::primitives::{ExternalCovariance, SigmaEError};
 
 /// A flag value these settings refuse.
 #[derive(Debug, thiserror::Error)]
@@ -17,14 +18,8 @@ pub enum OverrideError {
     SuccessDepth(f64),
     #[error("--force-weight must be a non-negative number, got {0}")]
     ForceWeight(f64),
-    #[error("--sigma-e for the insertion needs 6 numbers (a diagonal) or 36 (6×6), got {0}")]
-    SigmaELength(usize),
-    #[error("--sigma-e: non-finite entry in {0:?}")]
-    SigmaENonFinite(Vec<f64>),
-    #[error("--sigma-e is not symmetric (largest |Σ − Σᵀ| = {0:e})")]
-    SigmaEAsymmetric(f64),
-    #[error("--sigma-e is not positive definite")]
-    SigmaENotPositiveDefinite,
+    #[error("--sigma-e for the insertion {0}")]
+    SigmaE(SigmaEError),
 }
 
 /// The insertion primitive's hyperparameters the thesis does not state (method.md §14.1: choose
@@ -116,23 +111,6 @@ impl RuleOverrides {
 
 /// Σ_E of the insertion from `--sigma-e`: 6 numbers (a diagonal) or 36 (row-major 6×6), world
 /// frame `[x y z | rotation]` in m² and rad², symmetric positive definite.
-pub fn check_sigma_e6(v: &[f64]) -> Result<[f64; 36], OverrideError> {
-    let mut s = [0.0; 36];
-    match v.len() {
-        6 => (0..6).for_each(|i| s[i * 6 + i] = v[i]),
-        36 => s.copy_from_slice(v),
-        n => return Err(OverrideError::SigmaELength(n)),
-    }
-    if !s.iter().all(|x| x.is_finite()) {
-        return Err(OverrideError::SigmaENonFinite(v.to_vec()));
-    }
-    let m = nalgebra::SMatrix::<f64, 6, 6>::from_row_slice(&s);
-    let asym = (m - m.transpose()).abs().max();
-    if asym > 1e-12 * m.abs().max() {
-        return Err(OverrideError::SigmaEAsymmetric(asym));
-    }
-    if m.cholesky().is_none() {
-        return Err(OverrideError::SigmaENotPositiveDefinite);
-    }
-    Ok(s)
+pub fn sigma_e_flag(v: &[f64]) -> Result<ExternalCovariance<6>, OverrideError> {
+    ExternalCovariance::from_flag(v).map_err(OverrideError::SigmaE)
 }

@@ -27,7 +27,8 @@ use crate::primitives::demos::DemoSet;
 use crate::primitives::gmm::{fit_gmm, Gmm, GmmFitConfig};
 use crate::primitives::gmr::gmr;
 use crate::primitives::{
-    ConstraintSet, EuConfig, EuMode, Method, Rbf, RecedingConfig, RecedingHorizon, Reference, Result, SigmaE,
+    ConstraintSet, EuConfig, EuMode, ExternalCovariance, Method, Rbf, RecedingConfig, RecedingHorizon,
+    Reference, Result,
 };
 
 /// The committed demonstrations (`robot-agent/data/insertion/demo_*.csv`, from
@@ -58,9 +59,9 @@ pub struct InsertionPrimitiveParams {
     pub t_s: usize,
     /// EU-KGRL covariance modifier (thesis: 40).
     pub c_mod: f64,
-    /// `Σ_E` in the target frame, row-major 6×6 (m², rad²; layout `[x y z a_z a_y a_x]`);
-    /// default: the thesis's `Σ̃_g` rotated from the world into the target frame.
-    pub sigma_e: [f64; 36],
+    /// `Σ_E` in the target frame (m², rad²; layout `[x y z a_z a_y a_x]`); default: the
+    /// thesis's `Σ̃_g` rotated from the world into the target frame.
+    pub sigma_e: ExternalCovariance<6>,
     /// The lateral constraint `|x|, |y| ≤ limit` (m; thesis 0.02).
     pub lateral_limit: f64,
     /// The demonstrations; `None`: the committed ones.
@@ -79,7 +80,8 @@ impl Default for InsertionPrimitiveParams {
             gmm_reg_covar: GmmFitConfig::default().reg_covar,
             t_s: 200,
             c_mod: 40.0,
-            sigma_e: covariance_in_target(&thesis_target(), &thesis_sigma_world()),
+            sigma_e: covariance_in_target(&thesis_target(), &thesis_sigma_world())
+                .expect("the thesis's Σ̃_g rotated is a covariance"),
             lateral_limit: 0.02,
             demos: None,
         }
@@ -140,7 +142,7 @@ pub fn build(
     cfg.eu = Some(EuConfig {
         t_s: params.t_s,
         c_mod: params.c_mod,
-        sigma_e: SigmaE::Constant(DMatrix::from_row_slice(6, 6, &params.sigma_e)),
+        sigma_e: params.sigma_e.sigma_e(),
         mode: EuMode::Replace,
     });
     RecedingHorizon::new(cfg)

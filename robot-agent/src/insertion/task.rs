@@ -25,6 +25,7 @@
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use super::pose::{isometry, pose6};
+use crate::primitives::{ExternalCovariance, SigmaEError};
 use crate::task::{
     AdapterFault, EpisodeTargets, EstimateOutOfRange, HardwareAdapter, RobotState, Task, TaskStep,
 };
@@ -39,13 +40,9 @@ pub fn thesis_target() -> Isometry3<f64> {
 }
 
 /// The thesis's R1 covariance `Σ̃_g = diag(1e−3, 1e−4, 1e−4, 1e−6, 1e−6, 1e−6)`, world frame
-/// (m², rad²), as a row-major 6×6.
-pub fn thesis_sigma_world() -> [f64; 36] {
-    let mut s = [0.0; 36];
-    for (i, v) in [1e-3, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6].iter().enumerate() {
-        s[i * 6 + i] = *v;
-    }
-    s
+/// (m², rad²).
+pub fn thesis_sigma_world() -> ExternalCovariance<6> {
+    ExternalCovariance::from_flag(&[1e-3, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6]).expect("a positive diagonal")
 }
 
 /// The R1 offset cycle (eq. 6.12): `Δx = 0, +1, −1, +2, −2` mm along the world's `x` for
@@ -54,23 +51,22 @@ pub const R1_OFFSETS_MM: [f64; 5] = [0.0, 1.0, -1.0, 2.0, -2.0];
 
 /// A world-frame covariance of `[x y z | rotation vector]` expressed in the target frame `T` with
 /// the pose layout `[x y z a_z a_y a_x]` (small angles: `a_z, a_y, a_x ≈ ω_z, ω_y, ω_x`).
-/// `sigma` is row-major 6×6; the result too.
-pub fn covariance_in_target(target: &Isometry3<f64>, sigma: &[f64; 36]) -> [f64; 36] {
+/// The congruence keeps `Σ` symmetric positive definite; an error only where it overflows.
+pub fn covariance_in_target(
+    target: &Isometry3<f64>,
+    sigma: &ExternalCovariance<6>,
+) -> Result<ExternalCovariance<6>, SigmaEError> {
     let r = target.rotation.to_rotation_matrix().into_inner(); // T → W
-    let s = nalgebra::SMatrix::<f64, 6, 6>::from_row_slice(sigma);
+    let s = sigma.matrix();
     let mut rot = nalgebra::SMatrix::<f64, 6, 6>::zeros();
     rot.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
     rot.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
     let local = rot.transpose() * s * rot; // [x y z ω_x ω_y ω_z] in T
                                            // Reorder the rotation block to [a_z a_y a_x].
     let perm = [0, 1, 2, 5, 4, 3];
-    let mut out = [0.0; 36];
-    for i in 0..6 {
-        for j in 0..6 {
-            out[i * 6 + j] = local[(perm[i], perm[j])];
-        }
-    }
-    out
+    let out = nalgebra::SMatrix::<f64, 6, 6>::from_fn(|i, j| local[(perm[i], perm[j])]);
+    // Rounding leaves `RᵀΣR` symmetric only to an ulp: average it with its transpose.
+    ExternalCovariance::new((out + out.transpose()) * 0.5)
 }
 
 /// How the observation scales the tip's position and the measured force (the thesis does not
@@ -412,7 +408,7 @@ mod tests {
 
     #[test]
     fn the_world_covariance_rotates_into_the_target_frame() {
-        let s = covariance_in_target(&thesis_target(), &thesis_sigma_world());
+        let s = covariance_in_target(&thesis_target(), &thesis_sigma_world()).unwrap().row_major();
         let diag: Vec<f64> = (0..6).map(|i| s[i * 6 + i]).collect();
         // World x (1e-3) is the port's y.
         assert_eq!(diag, vec![1e-4, 1e-3, 1e-4, 1e-6, 1e-6, 1e-6]);

@@ -24,6 +24,7 @@
 //! | §10 table | `b_r, R_r, S_r, P_r, q₀_r, Q_r` per index, `K − KAK = λKAΣ` | `RecedingHorizon::new` (private `build_row`), view: [`receding::RecedingHorizon::table`] |
 //! | eq. 5.2 §11.1 | `Σ'_n = Σ̂_n` (`n ≤ t_s`) else `C_mod Σ_E(n)` (`replace`) / `Σ̂_n + C_mod Σ_E(n)` (`add`) | [`eu::modified_sigma`], [`eu::SigmaE`] (constant, per step, function of `n`) |
 //! | §11.2 | EU-KGRL output with `Σ'` everywhere | [`receding::Method::EuKgrl`] |
+//! | §11 `Σ_E` | one checked `O × O` SPD matrix per scenario (flag, estimate or default) | [`external_covariance::ExternalCovariance`] |
 //! | §11.3 | null-trajectory correction (LC part `Σ̂`, NS part `Σ'`, α from LCNS-QP with `T'`) | [`receding::Method::EuKgrlCorrected`] |
 //! | §6 feasibility | infeasible constraint sets | [`constraints::ConstraintSet::check_feasible`], [`PrimitiveError::InfeasibleConstraints`] |
 //!
@@ -75,6 +76,7 @@ pub mod constraints;
 pub mod demos;
 pub mod error;
 pub mod eu;
+pub mod external_covariance;
 pub mod gmm;
 pub mod gmr;
 pub mod kernel;
@@ -87,6 +89,7 @@ pub use constraints::ConstraintSet;
 pub use demos::DemoSet;
 pub use error::{PrimitiveError, Result};
 pub use eu::{EuConfig, EuMode, SigmaE};
+pub use external_covariance::{ExternalCovariance, SigmaEError};
 pub use gmm::{fit_gmm, Gmm, GmmFitConfig};
 pub use gmr::gmr;
 pub use kernel::{Kernel, Rbf};

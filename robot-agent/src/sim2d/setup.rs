@@ -25,7 +25,8 @@ use crate::primitives::demos::DemoSet;
 use crate::primitives::gmm::{fit_gmm, Gmm, GmmFitConfig};
 use crate::primitives::gmr::gmr;
 use crate::primitives::{
-    ConstraintSet, EuConfig, EuMode, Method, Rbf, RecedingConfig, RecedingHorizon, Reference, Result, SigmaE,
+    ConstraintSet, EuConfig, EuMode, ExternalCovariance, Method, Rbf, RecedingConfig, RecedingHorizon,
+    Reference, Result, SigmaE,
 };
 
 use kgrl_protocol::PrimitiveSummary;
@@ -58,8 +59,8 @@ pub struct Sim2dPrimitiveParams {
     pub t_s: usize,
     /// EU-KGRL covariance modifier (thesis: 40).
     pub c_mod: f64,
-    /// External covariance `Σ_E` (row-major 2×2, m²); `None`: the simulation's `Σ_g` (thesis).
-    pub sigma_e: Option<[f64; 4]>,
+    /// External covariance `Σ_E` (2×2, m²); `None`: the simulation's `Σ_g` (thesis).
+    pub sigma_e: Option<ExternalCovariance<2>>,
     /// The demonstrations (`robot-agent run --demos DIR`, e.g. recorded with `robot-agent
     /// record`); `None`: the committed ones.
     pub demos: Option<DemoSet>,
@@ -149,11 +150,10 @@ pub fn build(
     cfg.eu = Some(EuConfig {
         t_s: params.t_s,
         c_mod: params.c_mod,
-        sigma_e: SigmaE::Constant(DMatrix::from_row_slice(
-            2,
-            2,
-            params.sigma_e.as_ref().unwrap_or(&geometry.sigma_g),
-        )),
+        sigma_e: match &params.sigma_e {
+            Some(s) => s.sigma_e(),
+            None => SigmaE::Constant(DMatrix::from_row_slice(2, 2, &geometry.sigma_g)),
+        },
         mode: EuMode::Replace,
     });
     RecedingHorizon::new(cfg)

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::Subcommand;
 use rand::SeedableRng;
 
-use kgrl_robot_agent::insertion::overrides::{check_sigma_e6, PrimitiveOverrides, RuleOverrides};
+use kgrl_robot_agent::insertion::overrides::{sigma_e_flag, PrimitiveOverrides, RuleOverrides};
 use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
 use kgrl_robot_agent::insertion::task::{
     thesis_target, EstimateSchedule, InsertionRules, InsertionTask, R1_OFFSETS_MM,
@@ -161,9 +161,9 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
             let mut params = InsertionPrimitiveParams::default();
             primitive.apply(&mut params)?;
             if let Some(v) = &sigma_e {
-                let world = check_sigma_e6(v)?;
+                let world = sigma_e_flag(v)?;
                 params.sigma_e =
-                    kgrl_robot_agent::insertion::task::covariance_in_target(&thesis_target(), &world);
+                    kgrl_robot_agent::insertion::task::covariance_in_target(&thesis_target(), &world)?;
             }
             let kgrl = build(Method::Kgrl, &params, params.reference()?)?;
             let eu = build(Method::EuKgrl, &params, params.reference()?)?;
@@ -239,8 +239,8 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 anyhow::ensure!(method == "eu-kgrl", "--sigma-e needs --method eu-kgrl");
                 params.sigma_e = kgrl_robot_agent::insertion::task::covariance_in_target(
                     &thesis_target(),
-                    &check_sigma_e6(v)?,
-                );
+                    &sigma_e_flag(v)?,
+                )?;
             }
             let method = if method == "kgrl" { Method::Kgrl } else { Method::EuKgrl };
             let mut prim = build(method, &params, params.reference()?)?;
