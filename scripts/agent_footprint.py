@@ -3,17 +3,18 @@
 runs the 2-D scenario and the insertion scenario standalone (no learner: `--eval`, the policy
 the agent starts with, `--ack-grace-s 0`).
 
-    python3 scripts/agent_footprint.py [--bin target/release/robot-agent] [--episodes 20]
+    python3 scripts/agent_footprint.py [--bin target/release/robot-agent] [--episodes 20] [--repeats 5]
 
-Prints one JSON object. Peak RSS is the child's `ru_maxrss` (getrusage), in MiB.
+Prints one JSON object. Peak RSS is the child's `ru_maxrss` (getrusage), in MiB: every repeat's,
+and their median.
 """
 import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
-import tempfile
 
 
 def peak_rss_mib(cmd):
@@ -39,20 +40,22 @@ def main():
     target = os.environ.get("CARGO_TARGET_DIR", "target")
     p.add_argument("--bin", default=os.path.join(target, "release", "robot-agent"))
     p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=5)
     a = p.parse_args()
     common = ["run", "--eval", "--ack-grace-s", "0", "--episodes", str(a.episodes), "--seed", "1"]
-    with tempfile.TemporaryDirectory() as tmp:
-        runs = {
-            "sim2d": [a.bin, *common, "--adapter", "sim2d", "--prefix", "fp2d"],
-            "insertion": [a.bin, *common, "--adapter", "insertion", "--prefix", "fpins"],
-        }
-        report = {
-            "binary": os.path.abspath(a.bin),
-            "binary_mib": os.path.getsize(a.bin) / (1 << 20),
-            "episodes": a.episodes,
-            "peak_rss_mib": {name: peak_rss_mib(cmd) for name, cmd in runs.items()},
-        }
-        del tmp
+    runs = {
+        "sim2d": [a.bin, *common, "--adapter", "sim2d", "--prefix", "fp2d"],
+        "insertion": [a.bin, *common, "--adapter", "insertion", "--prefix", "fpins"],
+    }
+    report = {
+        "binary": os.path.abspath(a.bin),
+        "binary_mib": os.path.getsize(a.bin) / (1 << 20),
+        "episodes": a.episodes,
+        "peak_rss_mib": {},
+    }
+    for name, cmd in runs.items():
+        each = [peak_rss_mib(cmd) for _ in range(a.repeats)]
+        report["peak_rss_mib"][name] = {"median": statistics.median(each), "each": each}
     print(json.dumps(report, indent=2))
 
 
