@@ -1,12 +1,9 @@
 //! `robot-agent run --adapter insertion`: the insertion simulator in this process, its estimates
 //! (the R1 cycle, a logged run's, or the vision host's) and Σ_E.
 
-use anyhow::Context;
-
-use kgrl_robot_agent::insertion::overrides::sigma_e_flag;
-use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
-use kgrl_robot_agent::insertion::task::{thesis_target, EstimateSchedule, InsertionTask, R1_OFFSETS_MM};
+use kgrl_robot_agent::insertion::task::{EstimateSchedule, InsertionTask, R1_OFFSETS_MM};
 use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
+use kgrl_robot_agent::scenario::{InsertionScenario, Scenario};
 
 /// The per-episode estimate offsets (estimate − truth, world, m) an earlier run logged in its
 /// `episodes.csv` (agent `a0`, episodes `0..` in order), for `--estimates-from`.
@@ -56,43 +53,18 @@ pub fn logged_offsets(
 /// `robot-agent run --adapter insertion`: the insertion simulator, this process, the thesis's
 /// R1 estimate cycle by default (`--offsets-mm`), or the vision host's estimates
 /// (`--target-object`, Σ_E from the first one: its position block plus `1e−6 I₃` for the angles,
-/// as the thesis's R2).
+/// as the thesis's R2; [`InsertionScenario`]).
 pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
-    use kgrl_robot_agent::control::{ControlLoop, WeightMailbox};
-    use kgrl_robot_agent::insertion::task::{covariance_in_target, thesis_sigma_world};
-    use kgrl_robot_agent::link::AgentLink;
     use kgrl_robot_agent::target::TargetEstimates;
-    use std::sync::Arc;
 
-    let crate::RunTimes { lockstep_timeout, status_every, target_max_age } = crate::run_times(args)?;
+    let times = crate::run_times(args)?;
     let keys = args.net.key_space()?;
     let sim_params = InsertionParams::default();
     let cfg = crate::loop_config(args, args.rate_hz)?;
     let limits = args.policy_limits.limits()?;
-    let mut params = InsertionPrimitiveParams::default();
-    args.primitive.apply(&mut params)?;
-    if let Some(t_s) = args.t_s {
-        anyhow::ensure!(t_s <= 400, "--t-s {t_s}: must be at most the reference length 400");
-        params.t_s = t_s;
-    }
-    if let Some(c) = args.c_mod {
-        anyhow::ensure!(c.is_finite() && c > 0.0, "--c-mod must be a positive number, got {c}");
-        params.c_mod = c;
-    }
-    let truth = thesis_target();
-    if let Some(v) = &args.sigma_e {
-        params.sigma_e =
-            covariance_in_target(&truth, &sigma_e_flag(v)?).context("--sigma-e in the target frame")?;
-    }
-    if !args.demos.is_empty() {
-        let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
-        anyhow::ensure!(
-            set.o() == 6,
-            "--demos: the insertion needs 6-D poses [x y z a_z a_y a_x], got {} columns",
-            set.o()
-        );
-        params.demos = Some(set);
-    }
+    let mut scenario = InsertionScenario::default();
+    args.primitive.apply(&mut scenario.params)?;
+    let rules = args.rules.rules()?;
     anyhow::ensure!(
         !matches!(args.method, kgrl_protocol::Method::Residual | kgrl_protocol::Method::ResidualConstrained),
         "--method {:?}: the insertion runs kgrl, eu-kgrl or eu-kgrl-corrected",
@@ -104,32 +76,19 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             "--offsets-mm must be finite offsets within the ±20 mm constraint tube, got {o:?}"
         );
     }
+    crate::apply_settings(&mut scenario, args)?;
     let session = args.net.open_blocking()?;
     let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
     let mut correction = [0.0; 3];
-    let estimates = match &args.target_object {
+    let truth = scenario.truth;
+    let (estimates, first) = match &args.target_object {
         Some(object) => {
-            let filter = crate::estimate_filter(args, "world")?;
+            let filter = crate::estimate_filter(args, scenario.estimate_frame())?;
             let e =
                 TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
-            let first = crate::external_covariance_source(args, &session, &keys, &e, target_max_age)?;
+            let first = crate::external_covariance_source(args, &session, &keys, &e, times.target_max_age)?;
             let c = &first.covariance;
-            // R2: Σ̃_g = blockdiag(Σ_g, 1e−6 I₃) (method.md §14.2, §15.10).
-            let mut world = thesis_sigma_world().row_major();
-            for i in 0..3 {
-                for j in 0..3 {
-                    world[i * 6 + j] = c[i * 6 + j];
-                }
-            }
-            let world = kgrl_robot_agent::primitives::ExternalCovariance::<6>::from_row_major(&world)
-                .with_context(|| {
-                    format!("Σ_E from {}'s estimate of `{}`", first.camera_id, first.object_id)
-                })?;
-            params.sigma_e = covariance_in_target(&truth, &world)?;
-            // The whole matrix, so that `insertion check --sigma-e` can rebuild this primitive.
-            let all: Vec<String> = world.row_major().iter().map(|v| format!("{v:e}")).collect();
-            tracing::info!("Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}", all.join(","));
             tracing::info!(
                 "Σ_E position block from {}'s estimate of `{}` over {} frames: σ = ({:.3}, {:.3}, {:.3}) mm (world x, y, z)",
                 first.camera_id,
@@ -150,9 +109,9 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
                     correction[2] * 1e3
                 );
             }
-            Some(e)
+            (Some(e), Some(first))
         }
-        None => None,
+        None => (None, None),
     };
     let schedule = match (&args.offsets_mm, &args.target_object, &args.estimates_from) {
         (_, Some(_), _) => EstimateSchedule::Live,
@@ -162,32 +121,20 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             EstimateSchedule::Cycle(R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect())
         }
     };
-    let method = kgrl_robot_agent::resim::primitive_method(args.method);
-    let primitive = build(method, &params, params.reference()?)
-        .context("building the insertion primitive (is Σ_E positive definite?)")?;
-    let rules = args.rules.rules()?;
-    let demos = params.demo_set();
-    let gmm = params.fit(&demos)?;
-    let summary = kgrl_robot_agent::summary::primitive_summary(
-        &args.agent_id,
-        args.method,
-        &demos,
-        &gmm,
-        &primitive,
-        rules.horizon,
-        params.t_s,
-    )?;
+    let (primitive, summary) = crate::prepare(&mut scenario, args, first.as_ref(), rules.horizon)?;
+    if first.is_some() {
+        // The whole matrix in the world, so that `insertion check --sigma-e` can rebuild this primitive.
+        tracing::info!(
+            "Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}",
+            sigma_world_text(&first)
+        );
+    }
+    let params = &scenario.params;
     let sim = InsertionSim::new(sim_params, args.seed)?;
     let (success_depth_mm, observation, force_weight) =
         (rules.success_depth * 1e3, rules.observation, rules.force_weight);
     let mut task = InsertionTask::new(sim, rules, truth, schedule)?;
     task.set_estimate_correction(correction);
-    let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
-    let mailbox = WeightMailbox::default();
-    // Re-simulation (`robot-agent-tools resim`) rebuilds the 2-D simulation's primitive only: no run
-    // configuration for it.
-    let mut link_cfg = crate::link_config(args, &keys, status_every, summary);
-    link_cfg.also_rejected = estimates.as_ref().map(TargetEstimates::rejected);
     tracing::info!(
         "insertion: {:?}, t_s = {}, C_mod = {}, λ = {}, β = {}, GMM reg_covar = {:e}, {} Hz agent / {} Hz controller, success within {:.3} mm of the seat, {:?} observation, force weight {}",
         args.method,
@@ -202,9 +149,22 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         observation,
         force_weight
     );
-    let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
-    control.set_policy_limits(limits);
-    let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
-    control.set_queue_waker(link.queue_waker());
-    crate::drive(args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
+    // Re-simulation (`robot-agent-tools resim`) rebuilds the 2-D simulation's primitive only: no
+    // run configuration for this one.
+    let no_run_config = |_: &_| None;
+    let link = crate::Linked { session, keys, times, estimates };
+    crate::launch(args, link, task, (primitive, summary), (cfg, limits), no_run_config)
+}
+
+/// R2's `Σ̃_g = blockdiag(Σ_g, 1e−6 I₃)` in the world as `--sigma-e` takes it (36 numbers).
+fn sigma_world_text(first: &Option<kgrl_protocol::PoseWithCovariance>) -> String {
+    let mut world = kgrl_robot_agent::insertion::task::thesis_sigma_world().row_major();
+    if let Some(e) = first {
+        for i in 0..3 {
+            for j in 0..3 {
+                world[i * 6 + j] = e.covariance[i * 6 + j];
+            }
+        }
+    }
+    world.iter().map(|v| format!("{v:e}")).collect::<Vec<_>>().join(",")
 }

@@ -523,14 +523,13 @@ fn estimate_filter(
 }
 
 fn run(args: RunArgs) -> anyhow::Result<()> {
-    use kgrl_robot_agent::control::{ControlLoop, WeightMailbox};
+    use kgrl_robot_agent::control::ControlLoop;
     use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
-    use kgrl_robot_agent::link::{AgentLink, LinkConfig};
-    use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
-    use kgrl_robot_agent::sim2d::{Sim2dGeometry, Sim2dRules, Sim2dSceneTask};
-    use kgrl_robot_agent::target::{planar_covariance, TargetEstimates};
+    use kgrl_robot_agent::resim::run_config;
+    use kgrl_robot_agent::scenario::{Scenario, Sim2dScenario};
+    use kgrl_robot_agent::sim2d::{Sim2dRules, Sim2dSceneTask};
+    use kgrl_robot_agent::target::TargetEstimates;
     use kgrl_robot_agent::task::Sim2dTask;
-    use std::sync::Arc;
 
     if args.adapter == Adapter::Insertion {
         return insertion_run::run(&args);
@@ -550,7 +549,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         "--align-estimates and --estimates-from are for the insertion (--adapter insertion)"
     );
     kgrl_protocol::keys::check_id(&args.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
-    let RunTimes { lockstep_timeout, status_every, target_max_age } = run_times(&args)?;
+    let times = run_times(&args)?;
     let keys = args.net.key_space()?;
     let rate_hz = match (args.rate_hz, args.adapter) {
         (Some(hz), _) => Some(hz),
@@ -559,6 +558,8 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     };
     let cfg = loop_config(&args, rate_hz)?;
     let limits = args.policy_limits.limits()?;
+    let mut scenario = Sim2dScenario::default();
+    apply_settings(&mut scenario, &args)?;
     let session = args.net.open_blocking()?;
     // `--mcap FILE`: everything under the prefix, finished when this function returns.
     let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
@@ -566,7 +567,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     // The target estimate: Σ_E comes from the first fresh one (method.md §11.2).
     let estimates = match &args.target_object {
         Some(object) => {
-            let filter = estimate_filter(&args, "robot_base")?;
+            let filter = estimate_filter(&args, scenario.estimate_frame())?;
             let e =
                 TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
@@ -574,61 +575,13 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let mut params = Sim2dPrimitiveParams::default();
-    if let Some(t_s) = args.t_s {
-        anyhow::ensure!(t_s <= 400, "--t-s {t_s}: must be at most the reference length 400");
-        params.t_s = t_s;
-    }
-    if let Some(c) = args.c_mod {
-        anyhow::ensure!(c.is_finite() && c > 0.0, "--c-mod must be a positive number, got {c}");
-        params.c_mod = c;
-    }
-    if let Some(v) = &args.sigma_e {
-        let s = kgrl_robot_agent::primitives::ExternalCovariance::<2>::from_flag(v)
-            .map_err(|e| anyhow::anyhow!("--sigma-e {e}"))?;
-        params.sigma_e = Some(s);
-    }
-    if !args.demos.is_empty() {
-        let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
-        let n = set.demos[0].nrows();
-        anyhow::ensure!(
-            n >= params.t_s,
-            "--demos: demonstrations have {n} steps, fewer than t_s = {} (resample them to 400, as `robot-agent record` does)",
-            params.t_s
-        );
-        tracing::info!("primitive fitted on {} demonstrations from {:?}", set.demos.len(), args.demos);
-        params.demos = Some(set);
-    }
-    if let Some(e) = &estimates {
-        let first = external_covariance_source(&args, &session, &keys, e, target_max_age)?;
-        let sigma_e = planar_covariance(&first).with_context(|| {
-            format!("Σ_E from {}'s estimate of `{}` (its x-y block)", first.camera_id, first.object_id)
-        })?;
-        let [xx, xy, yx, yy] = sigma_e.row_major()[..] else { unreachable!("a 2×2") };
-        tracing::info!(
-            "Σ_E from {}'s estimate of `{}` ({} frames): [[{:.3e}, {:.3e}], [{:.3e}, {:.3e}]] m²",
-            first.camera_id,
-            first.object_id,
-            first.frames_used,
-            xx,
-            xy,
-            yx,
-            yy
-        );
-        params.sigma_e = Some(sigma_e);
-    }
-    let geometry = Sim2dGeometry::default();
-    let method = kgrl_robot_agent::resim::primitive_method(args.method);
-    let primitive = build(method, &params, &geometry, reference(&params)?).context(
-        "building the primitive (with a live Σ_E: is the estimate's x-y covariance positive definite?)",
-    )?;
+    let first = match &estimates {
+        Some(e) => Some(external_covariance_source(&args, &session, &keys, e, times.target_max_age)?),
+        None => None,
+    };
     let rules = Sim2dRules::default();
-    let summary = primitive_summary(&args.agent_id, args.method, &params, &primitive, rules.horizon)?;
-    let steps = Arc::new(crossbeam_queue::ArrayQueue::new(4096));
-    let mailbox = WeightMailbox::default();
-    let mut link_cfg = link_config(&args, &keys, status_every, summary);
-    link_cfg.also_rejected = estimates.as_ref().map(TargetEstimates::rejected);
-    // What a re-simulation of this run needs (`robot-agent resim`), put once by the link.
+    let (primitive, summary) = prepare(&mut scenario, &args, first.as_ref(), rules.horizon)?;
+    // What a re-simulation of this run needs (`robot-agent-tools resim`), put once by the link.
     let adapter_name = clap::ValueEnum::to_possible_value(&args.adapter)
         .map(|v| v.get_name().to_owned())
         .unwrap_or_default();
@@ -640,20 +593,17 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
         agent_id: &args.agent_id,
         method: args.method,
         adapter: &adapter_name,
-        params: &params,
+        params: &scenario.params,
         demos_source: &demos_source,
         state_every: args.state_every,
     };
-    let with_config = |cfg: LinkConfig, run_config| LinkConfig { run_config: Some(run_config), ..cfg };
+    let geometry = scenario.geometry.clone();
     match args.adapter {
         Adapter::Sim2d => {
             let task = Sim2dTask::new(geometry, rules, args.seed);
-            let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
-            control.set_policy_limits(limits.clone());
-            let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
-            let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
-            control.set_queue_waker(link.queue_waker());
-            drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
+            let config = |c: &ControlLoop<_>| Some(run_config(c, &facts));
+            let link = Linked { session, keys, times, estimates };
+            launch(&args, link, task, (primitive, summary), (cfg, limits), config)
         }
         Adapter::External => {
             let mut ext = ExternalConfig::new(args.robot_id.clone(), 2);
@@ -661,15 +611,97 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
             ext.reset_timeout = seconds(args.reset_timeout_s, "--reset-timeout-s")?;
             let robot = ExternalRobot::connect(&session, &keys, ext)?;
             let task = Sim2dSceneTask::new(robot, geometry, rules, args.seed).map_err(anyhow::Error::msg)?;
-            let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
-            control.set_policy_limits(limits.clone());
-            let link_cfg = with_config(link_cfg, kgrl_robot_agent::resim::run_config(&control, &facts));
-            let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
-            control.set_queue_waker(link.queue_waker());
-            drive(&args, control, link, &mailbox, estimates.as_ref(), target_max_age, lockstep_timeout)
+            let config = |c: &ControlLoop<_>| Some(run_config(c, &facts));
+            let link = Linked { session, keys, times, estimates };
+            launch(&args, link, task, (primitive, summary), (cfg, limits), config)
         }
         Adapter::Insertion => unreachable!("handled by insertion_run::run"),
     }
+}
+
+/// The flags every scenario takes (`--t-s`, `--c-mod`, `--sigma-e`, `--demos`), each checked by
+/// the scenario once; called before the network so that a bad one is named at once.
+fn apply_settings<S: kgrl_robot_agent::scenario::Scenario>(
+    scenario: &mut S,
+    args: &RunArgs,
+) -> anyhow::Result<()> {
+    scenario.set_eu(args.t_s, args.c_mod)?;
+    if let Some(v) = &args.sigma_e {
+        scenario.set_sigma_e_flag(v)?;
+    }
+    if !args.demos.is_empty() {
+        let set = kgrl_robot_agent::record::load_demo_dir(&args.demos)?;
+        let count = set.demos.len();
+        scenario.set_demos(set, &args.demos)?;
+        tracing::info!("primitive fitted on {count} demonstrations from {:?}", args.demos);
+    }
+    Ok(())
+}
+
+/// What every scenario's start shares after [`apply_settings`]: `Σ_E` from the estimate collected
+/// before training when there is one (method.md §11.2), the primitive and what the agent
+/// publishes about it over `horizon` steps.
+fn prepare<S: kgrl_robot_agent::scenario::Scenario>(
+    scenario: &mut S,
+    args: &RunArgs,
+    first_estimate: Option<&kgrl_protocol::PoseWithCovariance>,
+    horizon: usize,
+) -> anyhow::Result<(kgrl_robot_agent::primitives::RecedingHorizon, kgrl_protocol::PrimitiveSummary)> {
+    if let Some(first) = first_estimate {
+        scenario.set_sigma_e_estimate(first)?;
+        tracing::info!(
+            "Σ_E from {}'s estimate of `{}` ({} frames), row-major {o}×{o} in the {} primitive's frame (m², rad²): [{}]",
+            first.camera_id,
+            first.object_id,
+            first.frames_used,
+            scenario.name(),
+            scenario.sigma_e_row_major().iter().map(|v| format!("{v:.3e}")).collect::<Vec<_>>().join(", "),
+            o = scenario.output_dim(),
+        );
+    }
+    let method = kgrl_robot_agent::resim::primitive_method(args.method);
+    let primitive = scenario.build_primitive(method).with_context(|| {
+        format!(
+            "building the {} primitive (with a live Σ_E: is the estimate's covariance positive definite?)",
+            scenario.name()
+        )
+    })?;
+    let summary = scenario.summary(&args.agent_id, args.method, &primitive, horizon)?;
+    Ok((primitive, summary))
+}
+
+/// What every scenario's run ends with: the control loop over `task` on this thread, the link on
+/// its own, and the episode loop ([`drive`]). `run_config`: what a re-simulation needs, where the
+/// scenario has one.
+fn launch<T: kgrl_robot_agent::task::Task>(
+    args: &RunArgs,
+    Linked { session, keys, times, estimates }: Linked,
+    task: T,
+    (primitive, summary): (kgrl_robot_agent::primitives::RecedingHorizon, kgrl_protocol::PrimitiveSummary),
+    (cfg, limits): (kgrl_robot_agent::control::LoopConfig, kgrl_robot_agent::policy::PolicyLimits),
+    run_config: impl FnOnce(&kgrl_robot_agent::control::ControlLoop<T>) -> Option<kgrl_protocol::AgentRunConfig>,
+) -> anyhow::Result<()> {
+    use kgrl_robot_agent::control::{ControlLoop, WeightMailbox};
+    use kgrl_robot_agent::link::AgentLink;
+    let steps = std::sync::Arc::new(crossbeam_queue::ArrayQueue::new(4096));
+    let mailbox = WeightMailbox::default();
+    let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+    control.set_policy_limits(limits);
+    let mut link_cfg = link_config(args, &keys, times.status_every, summary);
+    link_cfg.also_rejected = estimates.as_ref().map(kgrl_robot_agent::target::TargetEstimates::rejected);
+    link_cfg.run_config = run_config(&control);
+    let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
+    control.set_queue_waker(link.queue_waker());
+    drive(args, control, link, &mailbox, estimates.as_ref(), times.target_max_age, times.lockstep_timeout)
+}
+
+/// What a run has open on the network by the time its task is built: the session, its key space,
+/// the checked durations and the live target estimates (with `--target-object`).
+struct Linked {
+    session: zenoh::Session,
+    keys: kgrl_protocol::KeySpace,
+    times: RunTimes,
+    estimates: Option<kgrl_robot_agent::target::TargetEstimates>,
 }
 
 /// The durations of `robot-agent run`'s flags, checked.

@@ -225,10 +225,11 @@ pub fn query_estimate(
     }
 }
 
-/// The `x, y` block of a pose covariance (m²): `Σ_E` of the 2-D scene, checked.
+/// The `x, y` block of a pose covariance (m²): `Σ_E` of the 2-D scene, checked (its symmetric
+/// part: the protocol has checked the message's symmetry to its own tolerance).
 pub fn planar_covariance(p: &PoseWithCovariance) -> Result<ExternalCovariance<2>, SigmaEError> {
     let c = &p.covariance;
-    ExternalCovariance::from_row_major(&[c[0], c[1], c[6], c[7]])
+    ExternalCovariance::symmetric_part(&[c[0], c[1], c[6], c[7]])
 }
 
 #[cfg(test)]

@@ -52,6 +52,17 @@ impl<const O: usize> ExternalCovariance<O> {
         Self::new(SMatrix::from_row_slice(v))
     }
 
+    /// The symmetric part `(M + Mᵀ)/2` of `O × O` row-major numbers, if positive definite: for a
+    /// block of a received estimate's covariance, whose symmetry the protocol has checked to its
+    /// own tolerance (`kgrl_protocol::COVARIANCE_TOLERANCE`), looser than [`Self::new`]'s.
+    pub fn symmetric_part(v: &[f64]) -> Result<Self, SigmaEError> {
+        if v.len() != O * O {
+            return Err(SigmaEError::Length { o: O, got: v.len() });
+        }
+        let m = SMatrix::<f64, O, O>::from_row_slice(v);
+        Self::new(m * 0.5 + m.transpose() * 0.5)
+    }
+
     /// From a flag's numbers: `O` (the diagonal) or `O × O` (row-major).
     pub fn from_flag(v: &[f64]) -> Result<Self, SigmaEError> {
         match v.len() {
@@ -106,6 +117,20 @@ mod tests {
         assert!(ExternalCovariance::<2>::from_flag(&huge).is_err());
         let e = ExternalCovariance::<6>::from_flag(&[1.0; 5]).unwrap_err().to_string();
         assert_eq!(e, "needs 6 numbers (a diagonal) or 36 (6×6, row-major), got 5");
+    }
+
+    /// An estimate's block within the protocol's tolerance is taken by its symmetric part.
+    #[test]
+    fn an_estimates_block_is_symmetrised() {
+        let v = [1e-6, 2e-7 + 1e-12, 2e-7, 1e-6];
+        assert!(
+            ExternalCovariance::<2>::from_row_major(&v).is_err(),
+            "asymmetric beyond 1e-12 of the largest"
+        );
+        let s = ExternalCovariance::<2>::symmetric_part(&v).unwrap();
+        let m = s.matrix();
+        assert_eq!(m[(0, 1)], m[(1, 0)]);
+        assert!((m[(0, 1)] - (2e-7 + 0.5e-12)).abs() < 1e-20);
     }
 
     /// The primitive's matrix is the same matrix, in its own (column-major) storage.
