@@ -60,7 +60,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let times = crate::run_times(args)?;
     let keys = args.net.key_space()?;
     let sim_params = InsertionParams::default();
-    let cfg = crate::loop_config(args, args.rate_hz)?;
+    let cfg = crate::loop_config(args, args.rate_hz.or(InsertionScenario::DEFAULT_RATE_HZ))?;
     let limits = args.policy_limits.limits()?;
     let mut scenario = InsertionScenario::default();
     args.primitive.apply(&mut scenario.params)?;
@@ -83,7 +83,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let truth = scenario.truth;
     let (estimates, first) = match &args.target_object {
         Some(object) => {
-            let filter = crate::estimate_filter(args, scenario.estimate_frame())?;
+            let filter = crate::estimate_filter(args, InsertionScenario::ESTIMATE_FRAME)?;
             let e =
                 TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());

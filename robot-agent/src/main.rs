@@ -554,7 +554,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     let rate_hz = match (args.rate_hz, args.adapter) {
         (Some(hz), _) => Some(hz),
         (None, Adapter::External) => Some(100.0),
-        (None, Adapter::Sim2d | Adapter::Insertion) => None,
+        (None, Adapter::Sim2d | Adapter::Insertion) => Sim2dScenario::DEFAULT_RATE_HZ,
     };
     let cfg = loop_config(&args, rate_hz)?;
     let limits = args.policy_limits.limits()?;
@@ -567,7 +567,7 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     // The target estimate: Σ_E comes from the first fresh one (method.md §11.2).
     let estimates = match &args.target_object {
         Some(object) => {
-            let filter = estimate_filter(&args, scenario.estimate_frame())?;
+            let filter = estimate_filter(&args, Sim2dScenario::ESTIMATE_FRAME)?;
             let e =
                 TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
@@ -654,16 +654,16 @@ fn prepare<S: kgrl_robot_agent::scenario::Scenario>(
             first.camera_id,
             first.object_id,
             first.frames_used,
-            scenario.name(),
+            S::NAME,
             scenario.sigma_e_row_major().iter().map(|v| format!("{v:.3e}")).collect::<Vec<_>>().join(", "),
-            o = scenario.output_dim(),
+            o = S::OUTPUT_DIM,
         );
     }
     let method = kgrl_robot_agent::resim::primitive_method(args.method);
     let primitive = scenario.build_primitive(method).with_context(|| {
         format!(
             "building the {} primitive (with a live Σ_E: is the estimate's covariance positive definite?)",
-            scenario.name()
+            S::NAME
         )
     })?;
     let summary = scenario.summary(&args.agent_id, args.method, &primitive, horizon)?;

@@ -7,8 +7,8 @@
 //!
 //! | scenario | output | `Σ_E` from an estimate | live estimates' frame | default rate |
 //! |---|---|---|---|---|
-//! | [`Sim2dScenario`] | `O = 2`, the plane (m) | its `x, y` block | `robot_base` | as fast as possible (in process), 100 Hz (`external`) |
-//! | [`InsertionScenario`] | `O = 6`, `[x y z a_z a_y a_x]` in the target frame (m, rad) | its position block with the thesis's `1e−6 I₃` for the angles (R2), rotated into the target frame | `world` | the simulator's 50 Hz steps, as fast as possible |
+//! | [`Sim2dScenario`] | `O = 2`, the plane (m) | its `x, y` block | `robot_base` | as fast as possible (the `external` adapter: 100 Hz, its controller's) |
+//! | [`InsertionScenario`] | `O = 6`, `[x y z a_z a_y a_x]` in the target frame (m, rad) | its position block with the thesis's `1e−6 I₃` for the angles (R2), rotated into the target frame | `world` | as fast as possible (each agent step advances the simulated arm by 50 ms: 20 Hz of arm time) |
 
 use std::path::PathBuf;
 
@@ -48,15 +48,33 @@ pub enum ScenarioError {
 /// summary. See the [module docs](self).
 pub trait Scenario {
     /// The scenario's name (its `--adapter` world).
-    fn name(&self) -> &'static str;
+    const NAME: &'static str;
     /// The primitive's output dimension `O`.
-    fn output_dim(&self) -> usize;
+    const OUTPUT_DIM: usize;
     /// The reference length `N` the demonstrations are resampled to.
-    fn reference_length(&self) -> usize;
+    const REFERENCE_LENGTH: usize;
     /// The frame live target estimates must be expressed in (`--target-frame`'s default).
-    fn estimate_frame(&self) -> &'static str;
-    /// EU-KGRL's switch index `t_s` (1-based) and covariance modifier `C_mod`.
-    fn set_eu(&mut self, t_s: Option<usize>, c_mod: Option<f64>) -> Result<(), ScenarioError>;
+    const ESTIMATE_FRAME: &'static str;
+    /// The control rate without `--rate-hz`, Hz (`None`: as fast as possible, for a world
+    /// simulated in this process; an adapter to a real controller sets its own).
+    const DEFAULT_RATE_HZ: Option<f64>;
+    /// EU-KGRL's switch index `t_s` (1-based) and covariance modifier `C_mod`, in the
+    /// scenario's parameters.
+    fn eu_mut(&mut self) -> (&mut usize, &mut f64);
+    /// Sets `t_s` (at most [`Scenario::REFERENCE_LENGTH`]) and `C_mod` (positive), where given.
+    fn set_eu(&mut self, t_s: Option<usize>, c_mod: Option<f64>) -> Result<(), ScenarioError> {
+        let n = Self::REFERENCE_LENGTH;
+        if let Some(t_s) = t_s.filter(|&t| t > n) {
+            return Err(ScenarioError::SwitchIndex { t_s, n });
+        }
+        if let Some(c) = c_mod.filter(|c| !(c.is_finite() && *c > 0.0)) {
+            return Err(ScenarioError::CovarianceModifier(c));
+        }
+        let (switch, modifier) = self.eu_mut();
+        *switch = t_s.unwrap_or(*switch);
+        *modifier = c_mod.unwrap_or(*modifier);
+        Ok(())
+    }
     /// `Σ_E` from `--sigma-e`'s numbers (`O` for a diagonal or `O × O`), in the scenario's
     /// flag frame (the 2-D scene: the plane; the insertion: the world).
     fn set_sigma_e_flag(&mut self, numbers: &[f64]) -> Result<(), ScenarioError>;
@@ -78,16 +96,6 @@ pub trait Scenario {
     ) -> Result<PrimitiveSummary, PrimitiveError>;
 }
 
-fn check_eu(t_s: Option<usize>, c_mod: Option<f64>, n: usize) -> Result<(), ScenarioError> {
-    if let Some(t_s) = t_s.filter(|&t| t > n) {
-        return Err(ScenarioError::SwitchIndex { t_s, n });
-    }
-    if let Some(c) = c_mod.filter(|c| !(c.is_finite() && *c > 0.0)) {
-        return Err(ScenarioError::CovarianceModifier(c));
-    }
-    Ok(())
-}
-
 fn estimate_error(e: &PoseWithCovariance) -> impl FnOnce(SigmaEError) -> ScenarioError + '_ {
     |source| ScenarioError::SigmaEEstimate {
         camera: e.camera_id.clone(),
@@ -104,27 +112,14 @@ pub struct Sim2dScenario {
 }
 
 impl Scenario for Sim2dScenario {
-    fn name(&self) -> &'static str {
-        "sim2d"
-    }
+    const NAME: &'static str = "sim2d";
+    const OUTPUT_DIM: usize = 2;
+    const REFERENCE_LENGTH: usize = 400;
+    const ESTIMATE_FRAME: &'static str = "robot_base";
+    const DEFAULT_RATE_HZ: Option<f64> = None;
 
-    fn output_dim(&self) -> usize {
-        2
-    }
-
-    fn reference_length(&self) -> usize {
-        400
-    }
-
-    fn estimate_frame(&self) -> &'static str {
-        "robot_base"
-    }
-
-    fn set_eu(&mut self, t_s: Option<usize>, c_mod: Option<f64>) -> Result<(), ScenarioError> {
-        check_eu(t_s, c_mod, self.reference_length())?;
-        self.params.t_s = t_s.unwrap_or(self.params.t_s);
-        self.params.c_mod = c_mod.unwrap_or(self.params.c_mod);
-        Ok(())
+    fn eu_mut(&mut self) -> (&mut usize, &mut f64) {
+        (&mut self.params.t_s, &mut self.params.c_mod)
     }
 
     fn set_sigma_e_flag(&mut self, numbers: &[f64]) -> Result<(), ScenarioError> {
@@ -195,27 +190,14 @@ impl Default for InsertionScenario {
 }
 
 impl Scenario for InsertionScenario {
-    fn name(&self) -> &'static str {
-        "insertion"
-    }
+    const NAME: &'static str = "insertion";
+    const OUTPUT_DIM: usize = 6;
+    const REFERENCE_LENGTH: usize = 400;
+    const ESTIMATE_FRAME: &'static str = "world";
+    const DEFAULT_RATE_HZ: Option<f64> = None;
 
-    fn output_dim(&self) -> usize {
-        6
-    }
-
-    fn reference_length(&self) -> usize {
-        400
-    }
-
-    fn estimate_frame(&self) -> &'static str {
-        "world"
-    }
-
-    fn set_eu(&mut self, t_s: Option<usize>, c_mod: Option<f64>) -> Result<(), ScenarioError> {
-        check_eu(t_s, c_mod, self.reference_length())?;
-        self.params.t_s = t_s.unwrap_or(self.params.t_s);
-        self.params.c_mod = c_mod.unwrap_or(self.params.c_mod);
-        Ok(())
+    fn eu_mut(&mut self) -> (&mut usize, &mut f64) {
+        (&mut self.params.t_s, &mut self.params.c_mod)
     }
 
     fn set_sigma_e_flag(&mut self, numbers: &[f64]) -> Result<(), ScenarioError> {
@@ -287,27 +269,27 @@ mod tests {
     }
 
     /// Every scenario refuses the shared settings alike, by flag, and keeps what it had.
+    fn refuses_alike<S: Scenario + Default>() {
+        let mut s = S::default();
+        let before = s.sigma_e_row_major();
+        assert!(matches!(s.set_eu(Some(401), None), Err(ScenarioError::SwitchIndex { t_s: 401, n: 400 })));
+        assert!(matches!(s.set_eu(None, Some(f64::NAN)), Err(ScenarioError::CovarianceModifier(_))));
+        let e = s.set_sigma_e_flag(&[1.0; 3]).unwrap_err().to_string();
+        assert!(e.starts_with("--sigma-e needs"), "{}: {e}", S::NAME);
+        let mut bad = vec![0.0; 36];
+        bad[0] = -1.0;
+        let e = s.set_sigma_e_estimate(&estimate(bad)).unwrap_err().to_string();
+        assert!(e.contains("cam0's estimate of `port`") && e.contains("not positive definite"), "{e}");
+        assert_eq!(s.sigma_e_row_major(), before, "{}: a refused Σ_E leaves the old one", S::NAME);
+        assert_eq!(before.len(), S::OUTPUT_DIM * S::OUTPUT_DIM);
+        s.set_eu(Some(100), Some(7.0)).unwrap();
+        assert_eq!(s.eu_mut(), (&mut 100, &mut 7.0));
+    }
+
     #[test]
     fn shared_settings_are_checked_once_for_every_scenario() {
-        let scenarios: [&mut dyn Scenario; 2] =
-            [&mut Sim2dScenario::default(), &mut InsertionScenario::default()];
-        for s in scenarios {
-            let before = s.sigma_e_row_major();
-            assert!(matches!(
-                s.set_eu(Some(401), None),
-                Err(ScenarioError::SwitchIndex { t_s: 401, n: 400 })
-            ));
-            assert!(matches!(s.set_eu(None, Some(f64::NAN)), Err(ScenarioError::CovarianceModifier(_))));
-            let e = s.set_sigma_e_flag(&[1.0; 3]).unwrap_err().to_string();
-            assert!(e.starts_with("--sigma-e needs"), "{}: {e}", s.name());
-            let mut bad = vec![0.0; 36];
-            bad[0] = -1.0;
-            let e = s.set_sigma_e_estimate(&estimate(bad)).unwrap_err().to_string();
-            assert!(e.contains("cam0's estimate of `port`") && e.contains("not positive definite"), "{e}");
-            assert_eq!(s.sigma_e_row_major(), before, "{}: a refused Σ_E leaves the old one", s.name());
-            let o = s.output_dim();
-            assert_eq!(before.len(), o * o);
-        }
+        refuses_alike::<Sim2dScenario>();
+        refuses_alike::<InsertionScenario>();
     }
 
     /// The estimate's block lands where each scenario's primitive reads it.
