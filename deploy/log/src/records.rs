@@ -9,11 +9,38 @@
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
 use kgrl_protocol::{AgentState, EpisodeSummary};
 use serde::{Deserialize, Serialize};
+
+/// Why a run record could not be written or read; names the file and, for a bad line, the line.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordsError {
+    #[error("{action} {path}: {source}")]
+    Io {
+        action: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: header must be `{expected}`, found `{found}`")]
+    Header { path: PathBuf, expected: &'static str, found: String },
+    #[error("{path} line {line}: {problem}")]
+    Line { path: PathBuf, line: usize, problem: String },
+}
+
+fn io<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> RecordsError + 'a {
+    move |source| RecordsError::Io { action, path: path.to_path_buf(), source }
+}
+
+fn create(path: &Path) -> Result<BufWriter<File>, RecordsError> {
+    Ok(BufWriter::new(File::create(path).map_err(io("creating", path))?))
+}
+
+fn read_text(path: &Path) -> Result<String, RecordsError> {
+    std::fs::read_to_string(path).map_err(io("reading", path))
+}
 
 /// One episode, as the CSV holds it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,37 +136,40 @@ impl EpisodeRow {
         )
     }
 
-    fn from_csv(line: &str) -> anyhow::Result<Self> {
+    /// One data line; the error says which column is wrong and how.
+    fn from_csv(line: &str) -> Result<Self, String> {
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
         if f.len() != 13 && f.len() != 18 {
-            bail!("expected 18 columns ({EPISODE_COLUMNS}) or the 13 of older files, found {}", f.len());
+            return Err(format!(
+                "expected 18 columns ({EPISODE_COLUMNS}) or the 13 of older files, found {}",
+                f.len()
+            ));
         }
-        let num = |i: usize| -> anyhow::Result<f64> {
-            f[i].parse::<f64>().with_context(|| format!("column {} `{}` is not a number", i + 1, f[i]))
+        let num = |i: usize| -> Result<f64, String> {
+            f[i].parse::<f64>().map_err(|e| format!("column {} `{}` is not a number: {e}", i + 1, f[i]))
         };
-        let flag = |i: usize| -> anyhow::Result<bool> {
+        let flag = |i: usize| -> Result<bool, String> {
             match f[i] {
                 "0" => Ok(false),
                 "1" => Ok(true),
-                other => bail!("column {} must be 0 or 1, found `{other}`", i + 1),
+                other => Err(format!("column {} must be 0 or 1, found `{other}`", i + 1)),
             }
         };
+        let int = |i: usize, name: &str| format!("{name} `{}` is not a whole number", f[i]);
         Ok(EpisodeRow {
-            episode: f[0].parse().with_context(|| format!("episode `{}`", f[0]))?,
+            episode: f[0].parse().map_err(|_| int(0, "episode"))?,
             agent_id: f[1].to_string(),
             episode_return: num(2)?,
             success: flag(3)?,
             action_cost: num(4)?,
             obstacle_cost: num(5)?,
             terminal_reward: num(6)?,
-            length: f[7].parse().with_context(|| format!("length `{}`", f[7]))?,
+            length: f[7].parse().map_err(|_| int(7, "length"))?,
             truncated: flag(8)?,
             goal_x: num(9)?,
             goal_y: num(10)?,
-            policy_version: f[11].parse().with_context(|| format!("policy_version `{}`", f[11]))?,
-            restricted_zone_entries: f[12]
-                .parse()
-                .with_context(|| format!("restricted_zone_entries `{}`", f[12]))?,
+            policy_version: f[11].parse().map_err(|_| int(11, "policy_version"))?,
+            restricted_zone_entries: f[12].parse().map_err(|_| int(12, "restricted_zone_entries"))?,
             force_cost: if f.len() > 13 { num(13)? } else { 0.0 },
             estimate_x: if f.len() > 13 { num(14)? } else { f64::NAN },
             estimate_y: if f.len() > 13 { num(15)? } else { f64::NAN },
@@ -152,40 +182,49 @@ impl EpisodeRow {
 /// Appends rows to `episodes.csv`, flushing each one.
 pub struct EpisodeCsv {
     out: BufWriter<File>,
+    path: PathBuf,
 }
 
 impl EpisodeCsv {
-    pub fn create(path: &Path) -> anyhow::Result<Self> {
-        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut out = BufWriter::new(file);
-        writeln!(out, "{EPISODE_COLUMNS}")?;
-        out.flush()?;
-        Ok(Self { out })
+    /// Creates `path` with the header [`EPISODE_COLUMNS`].
+    pub fn create(path: &Path) -> Result<Self, RecordsError> {
+        let mut out = create(path)?;
+        writeln!(out, "{EPISODE_COLUMNS}").and_then(|()| out.flush()).map_err(io("writing", path))?;
+        Ok(Self { out, path: path.to_path_buf() })
     }
 
-    pub fn append(&mut self, row: &EpisodeRow) -> anyhow::Result<()> {
-        writeln!(self.out, "{}", row.to_csv())?;
-        self.out.flush()?;
-        Ok(())
+    /// Appends one row and flushes it.
+    pub fn append(&mut self, row: &EpisodeRow) -> Result<(), RecordsError> {
+        let out = &mut self.out;
+        writeln!(out, "{}", row.to_csv()).and_then(|()| out.flush()).map_err(io("writing", &self.path))
     }
 }
 
 /// Reads an `episodes.csv` written by [`EpisodeCsv`]; a bad line is an error naming file and line.
-pub fn read_episodes(path: &Path) -> anyhow::Result<Vec<EpisodeRow>> {
-    let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>, RecordsError> {
+    let file = File::open(path).map_err(io("opening", path))?;
     let mut rows = Vec::new();
     for (i, line) in BufReader::new(file).lines().enumerate() {
-        let line = line.with_context(|| format!("reading {}", path.display()))?;
+        let line = line.map_err(io("reading", path))?;
         if i == 0 {
             if line.trim() != EPISODE_COLUMNS && line.trim() != EPISODE_COLUMNS_V1 {
-                bail!("{}: header must be `{EPISODE_COLUMNS}`, found `{line}`", path.display());
+                return Err(RecordsError::Header {
+                    path: path.into(),
+                    expected: EPISODE_COLUMNS,
+                    found: line,
+                });
             }
             continue;
         }
         if line.trim().is_empty() {
             continue;
         }
-        rows.push(EpisodeRow::from_csv(&line).with_context(|| format!("{} line {}", path.display(), i + 1))?);
+        let row = EpisodeRow::from_csv(&line).map_err(|problem| RecordsError::Line {
+            path: path.into(),
+            line: i + 1,
+            problem,
+        })?;
+        rows.push(row);
     }
     Ok(rows)
 }
@@ -217,23 +256,26 @@ impl Trajectories {
         ));
     }
 
-    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
-        let mut out =
-            BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
-        writeln!(out, "episode,step,x,y,cmd_x,cmd_y")?;
-        for (e, pts) in &self.points {
-            let mut pts = pts.clone();
-            pts.sort_by_key(|p| p.0);
-            for (step, p, c) in pts {
-                writeln!(out, "{e},{step},{},{},{},{}", p[0], p[1], c[0], c[1])?;
+    /// Writes `episode,step,x,y,cmd_x,cmd_y`, episodes and steps in order.
+    pub fn write(&self, path: &Path) -> Result<(), RecordsError> {
+        let mut out = create(path)?;
+        let mut lines = || -> std::io::Result<()> {
+            writeln!(out, "episode,step,x,y,cmd_x,cmd_y")?;
+            for (e, pts) in &self.points {
+                let mut pts = pts.clone();
+                pts.sort_by_key(|p| p.0);
+                for (step, p, c) in pts {
+                    writeln!(out, "{e},{step},{},{},{},{}", p[0], p[1], c[0], c[1])?;
+                }
             }
-        }
-        out.flush()?;
-        Ok(())
+            out.flush()
+        };
+        lines().map_err(io("writing", path))
     }
 
-    pub fn read(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    /// Reads what [`Trajectories::write`] wrote.
+    pub fn read(path: &Path) -> Result<Self, RecordsError> {
+        let text = read_text(path)?;
         let mut t = Trajectories::default();
         for (i, line) in text.lines().enumerate().skip(1) {
             let f = numbers(path, i + 1, line, 6)?;
@@ -249,14 +291,15 @@ impl Trajectories {
 
 /// Line `line_no` (1-based) of `path`: `columns` comma-separated numbers; anything else is an
 /// error naming the file and the line.
-fn numbers(path: &Path, line_no: usize, line: &str, columns: usize) -> anyhow::Result<Vec<f64>> {
+fn numbers(path: &Path, line_no: usize, line: &str, columns: usize) -> Result<Vec<f64>, RecordsError> {
+    let bad = |problem: String| RecordsError::Line { path: path.into(), line: line_no, problem };
     let f: Vec<f64> = line
         .split(',')
         .map(|v| v.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .with_context(|| format!("{} line {line_no}", path.display()))?;
+        .map_err(|e| bad(format!("not comma-separated numbers: {e}")))?;
     if f.len() != columns {
-        bail!("{} line {line_no}: expected {columns} columns, found {}", path.display(), f.len());
+        return Err(bad(format!("expected {columns} columns, found {}", f.len())));
     }
     Ok(f)
 }
@@ -322,32 +365,37 @@ impl StateTrajectories {
     }
 
     /// Writes [`STATE_COLUMNS`] and one line per step, episodes and steps in order.
-    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
-        let mut out =
-            BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
-        writeln!(out, "{STATE_COLUMNS}")?;
-        for (e, steps) in &self.steps {
-            let mut steps = steps.clone();
-            steps.sort_by_key(|p| p.0);
-            for (step, row) in steps {
-                write!(out, "{e},{step}")?;
-                for v in row.blocks().into_iter().flatten() {
-                    write!(out, ",{v}")?;
+    pub fn write(&self, path: &Path) -> Result<(), RecordsError> {
+        let mut out = create(path)?;
+        let mut lines = || -> std::io::Result<()> {
+            writeln!(out, "{STATE_COLUMNS}")?;
+            for (e, steps) in &self.steps {
+                let mut steps = steps.clone();
+                steps.sort_by_key(|p| p.0);
+                for (step, row) in steps {
+                    write!(out, "{e},{step}")?;
+                    for v in row.blocks().into_iter().flatten() {
+                        write!(out, ",{v}")?;
+                    }
+                    writeln!(out)?;
                 }
-                writeln!(out)?;
             }
-        }
-        out.flush()?;
-        Ok(())
+            out.flush()
+        };
+        lines().map_err(io("writing", path))
     }
 
     /// Reads a file [`StateTrajectories::write`] wrote; a bad line is an error naming it.
-    pub fn read(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    pub fn read(path: &Path) -> Result<Self, RecordsError> {
+        let text = read_text(path)?;
         let mut lines = text.lines();
         let header = lines.next().unwrap_or_default();
         if header.trim() != STATE_COLUMNS {
-            bail!("{}: header must be `{STATE_COLUMNS}`, found `{header}`", path.display());
+            return Err(RecordsError::Header {
+                path: path.into(),
+                expected: STATE_COLUMNS,
+                found: header.into(),
+            });
         }
         let mut t = StateTrajectories::default();
         for (i, line) in lines.enumerate() {
@@ -365,33 +413,32 @@ impl StateTrajectories {
 }
 
 /// Writes `rows × 2` points as `step,x,y` (1-based steps).
-pub fn write_points(path: &Path, points: &[[f64; 2]]) -> anyhow::Result<()> {
-    let mut out = BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
-    writeln!(out, "step,x,y")?;
-    for (i, p) in points.iter().enumerate() {
-        writeln!(out, "{},{},{}", i + 1, p[0], p[1])?;
-    }
-    out.flush()?;
-    Ok(())
+pub fn write_points(path: &Path, points: &[[f64; 2]]) -> Result<(), RecordsError> {
+    let mut out = create(path)?;
+    let mut lines = || -> std::io::Result<()> {
+        writeln!(out, "step,x,y")?;
+        for (i, p) in points.iter().enumerate() {
+            writeln!(out, "{},{},{}", i + 1, p[0], p[1])?;
+        }
+        out.flush()
+    };
+    lines().map_err(io("writing", path))
 }
 
 /// Reads what [`write_points`] wrote.
-pub fn read_points(path: &Path) -> anyhow::Result<Vec<[f64; 2]>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+pub fn read_points(path: &Path) -> Result<Vec<[f64; 2]>, RecordsError> {
+    let text = read_text(path)?;
     text.lines()
         .enumerate()
         .skip(1)
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            let f: Vec<f64> = l
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("{} line {}", path.display(), i + 1))?;
-            match f.as_slice() {
-                [_, x, y] => Ok([*x, *y]),
-                _ => bail!("{} line {}: expected step,x,y", path.display(), i + 1),
-            }
+            let f = numbers(path, i + 1, l, 3).map_err(|_| RecordsError::Line {
+                path: path.into(),
+                line: i + 1,
+                problem: "expected step,x,y".into(),
+            })?;
+            Ok([f[1], f[2]])
         })
         .collect()
 }
@@ -540,5 +587,30 @@ mod tests {
         std::fs::write(&path, format!("{STATE_COLUMNS}\n3,1,0.5\n")).unwrap();
         let err = format!("{:#}", StateTrajectories::read(&path).unwrap_err());
         assert!(err.contains("line 2") && err.contains("26 columns"), "{err}");
+    }
+
+    /// Each way a record can be bad is its own error, and its text names the file, the line and
+    /// the column (the whole chain in `Display`, no `{:#}` needed).
+    #[test]
+    fn bad_records_name_file_line_and_column() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("none.csv");
+        let e = read_episodes(&missing).unwrap_err();
+        assert!(
+            matches!(&e, RecordsError::Io { action: "opening", .. }) && e.to_string().contains("none.csv"),
+            "{e}"
+        );
+        let path = dir.path().join("episodes.csv");
+        std::fs::write(&path, "episode,return\n").unwrap();
+        let e = read_episodes(&path).unwrap_err();
+        assert!(matches!(&e, RecordsError::Header { expected: EPISODE_COLUMNS, .. }), "{e}");
+        let bad = row(1).to_csv().replacen("-1.5", "x", 1);
+        std::fs::write(&path, format!("{EPISODE_COLUMNS}\n{bad}\n")).unwrap();
+        let e = read_episodes(&path).unwrap_err().to_string();
+        assert!(e.contains("episodes.csv line 2: column 3 `x` is not a number"), "{e}");
+        let points = dir.path().join("null.csv");
+        std::fs::write(&points, "step,x,y\n1,0.5\n").unwrap();
+        let e = read_points(&points).unwrap_err().to_string();
+        assert!(e.ends_with("null.csv line 2: expected step,x,y"), "{e}");
     }
 }
