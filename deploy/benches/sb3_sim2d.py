@@ -7,7 +7,7 @@ LC-NS-KMP step of `robot-agent/benches/numpy_step.py` followed by the 2-D simula
 `kgrl run --method M --seed S --episodes E`:
 
 * the primitive, the start, the seeded goals, the scene and the rules come from the case file
-  `robot-agent sim2d case` writes (the Rust fit of demonstrations -> GMM -> GMR is not redone:
+  `robot-agent-tools sim2d case` writes (the Rust fit of demonstrations -> GMM -> GMR is not redone:
   that is a one-off of well under a second on either side);
 * the TQC settings are the thesis's simulation settings (method.md §12) with sb3-contrib's
   defaults elsewhere (learning_starts 100, buffer 10^6, batch 256, 2 x 256 networks,

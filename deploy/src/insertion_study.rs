@@ -132,7 +132,7 @@ pub fn insertion_agent_args(settings: &InsertionAgentSettings) -> anyhow::Result
     Ok(args)
 }
 
-/// Where a study keeps `robot-agent insertion geometry`'s JSON (`viz --insertion-scene`).
+/// Where a study keeps `robot-agent-tools insertion geometry`'s JSON (`viz --insertion-scene`).
 pub const INSERTION_SCENE_FILE: &str = "insertion-scene.json";
 
 /// `robot-agent-tools insertion geometry`'s JSON text (checked to parse; `tools`: that binary).
@@ -149,7 +149,7 @@ pub fn insertion_scene_from_agent(tools: &Path) -> anyhow::Result<Vec<u8>> {
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice::<serde_json::Value>(&out.stdout)
-        .context("parsing the JSON printed by `robot-agent insertion geometry`")?;
+        .context("parsing the JSON printed by `robot-agent-tools insertion geometry`")?;
     Ok(out.stdout)
 }
 

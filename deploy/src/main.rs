@@ -375,7 +375,7 @@ struct InsertionArgs {
     #[arg(long, default_value_t = 1)]
     learner_threads: usize,
     /// The insertion primitive's KMP regulariser λ for every run (`robot-agent run --lambda`;
-    /// default 0.1). Check a choice with `robot-agent insertion bound` first.
+    /// default 0.1). Check a choice with `robot-agent-tools insertion bound` first.
     #[arg(long)]
     lambda: Option<f64>,
     /// The primitive's null-space gain β for every run (default 1).

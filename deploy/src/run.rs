@@ -113,8 +113,8 @@ pub struct RunSpec {
     /// Longest wait for the learner to come up (libtorch start-up).
     pub learner_start_timeout: Duration,
     /// Record the run for the Rerun viewer (`viz --save <out_dir>/recording.rrd`) with this scene
-    /// file: `robot-agent sim2d geometry`'s (`viz --sim2d-scene`) or, with the insertion adapter,
-    /// `robot-agent insertion geometry`'s (`viz --insertion-scene`).
+    /// file: `robot-agent-tools sim2d geometry`'s (`viz --sim2d-scene`) or, with the insertion adapter,
+    /// `robot-agent-tools insertion geometry`'s (`viz --insertion-scene`).
     #[serde(default)]
     pub rerun_scene: Option<PathBuf>,
     /// Log every message under the run's prefix to `<out_dir>/run.mcap` (the launcher's own

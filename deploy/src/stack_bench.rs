@@ -4,7 +4,7 @@
 //! primitive step in one process, `deploy/benches/sb3_sim2d.py`), and the ratio of their wall
 //! clocks.
 //!
-//! The Python peer gets the run as a case file from `robot-agent sim2d case` (the same primitive,
+//! The Python peer gets the run as a case file from `robot-agent-tools sim2d case` (the same primitive,
 //! start, seeded goals, scene and rules) and checks its primitive against the Rust outputs before
 //! it trains. Both train with the thesis's simulation TQC settings and one gradient step per
 //! transition (8 per 8), so both do about the same number of gradient steps; the report holds each

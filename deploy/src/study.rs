@@ -5,7 +5,7 @@
 //! Layout of a study folder:
 //!
 //! ```text
-//! <out>/scene.json                      the 2-D scene (robot-agent sim2d geometry)
+//! <out>/scene.json                      the 2-D scene (robot-agent-tools sim2d geometry)
 //! <out>/<method>/seed-<s>/episodes.csv  one row per episode (see record::EPISODE_COLUMNS)
 //! <out>/<method>/seed-<s>/run.json      spec, wall clock, learner updates, t_s
 //! <out>/<method>/seed-<s>/trajectories.csv, null_trajectory.csv, *.log, checkpoints/

@@ -12,7 +12,7 @@
 //!   shapes, symmetric PSD covariances, unit quaternions, weight checksums).
 //! * **Key expressions**: built in one place, [`keys::KeySpace`], under a configurable prefix.
 //! * **Re-simulation**: an agent's log is complete enough to re-run its control code bit for bit
-//!   (`robot-agent resim`): [`AgentRunConfig`] (put once at start: method, act mode, loop seed,
+//!   (`robot-agent-tools resim`): [`AgentRunConfig`] (put once at start: method, act mode, loop seed,
 //!   primitive parameters incl. Σ_E / t_s / C_mod, digests of the demonstrations and of the null
 //!   trajectory), per episode [`EpisodeSummary`]'s policy version, RNG position and ζ = 0
 //!   fallback, per step [`TransitionBatch`] (observations, actions) and [`AgentState`]

@@ -301,7 +301,7 @@ pub struct EpisodeSummary {
     pub null_space_fallback: bool,
     /// Position of the control loop's ChaCha8 RNG (`get_word_pos`, in 32-bit words) when the
     /// episode started: with [`AgentRunConfig::loop_seed`] it fixes the episode's exploration
-    /// noise, so that the episode can be re-simulated on its own (`robot-agent resim`).
+    /// noise, so that the episode can be re-simulated on its own (`robot-agent-tools resim`).
     pub rng_word_pos: u128,
 }
 
@@ -847,7 +847,7 @@ pub struct PrimitiveParams {
 /// `<prefix>/agent/<id>/config`: with the logged observations ([`TransitionBatch`]), weights
 /// ([`PolicyWeights`]) and per-episode facts ([`EpisodeSummary::policy_version`],
 /// [`EpisodeSummary::rng_word_pos`], [`EpisodeSummary::null_space_fallback`]) it is everything a
-/// re-simulation of the agent needs (`robot-agent resim`).
+/// re-simulation of the agent needs (`robot-agent-tools resim`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentRunConfig {
     pub agent_id: String,

@@ -5,7 +5,7 @@
 //! Pure Rust (nalgebra, clarabel): no libtorch, OpenCV or ONNX Runtime in this crate.
 //!
 //! [`resim`] re-runs the control code on a logged run's inputs and checks that it reproduces the
-//! logged actions and commanded poses bit for bit (`robot-agent resim`).
+//! logged actions and commanded poses bit for bit (`robot-agent-tools resim`).
 
 pub mod control;
 pub mod episode_history;

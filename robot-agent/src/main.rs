@@ -106,7 +106,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
         Adapter::Insertion => anyhow::bail!(
-            "record --adapter insertion: not available yet; the insertion's demonstrations come from `robot-agent insertion demos`"
+            "record --adapter insertion: not available yet; the insertion's demonstrations come from `robot-agent-tools insertion demos`"
         ),
     };
     let limits = RecordLimits { max_speed_m_s: args.max_speed_m_s, ..RecordLimits::default() };

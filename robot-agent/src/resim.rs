@@ -25,7 +25,7 @@
 //! the next episode's logged start. Episodes are independent (each starts from its logged RNG
 //! position and weights), so one can be re-simulated alone (`--episode K`).
 //!
-//! Pure Rust: the caller decodes the messages (the `robot-agent resim` CLI reads an MCAP log with
+//! Pure Rust: the caller decodes the messages (the `robot-agent-tools resim` CLI reads an MCAP log with
 //! `kgrl_log_tools`) and hands them to [`AgentLog::add`].
 
 use std::collections::{BTreeMap, BTreeSet};

@@ -1,4 +1,4 @@
-//! Case files and the `robot-agent primitive eval` CLI.
+//! Case files and the `robot-agent-tools primitive eval` CLI.
 
 use kgrl_robot_agent::primitives::case::evaluate_case_str;
 use kgrl_robot_agent::primitives::PrimitiveError;

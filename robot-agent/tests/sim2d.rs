@@ -99,7 +99,7 @@ fn the_same_seed_gives_the_same_goals() {
 fn generated_demos_match_the_committed_files() {
     let demos = generate(DEMO_COUNT, DEMO_STEPS, DEMO_SEED);
     for (d, text) in demos.iter().zip(DEMO_CSV) {
-        assert_eq!(&to_csv(d), text, "regenerate with `robot-agent sim2d demos`");
+        assert_eq!(&to_csv(d), text, "regenerate with `robot-agent-tools sim2d demos`");
     }
     assert_eq!(committed_demos().demos.len(), 9);
 }

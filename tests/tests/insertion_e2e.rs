@@ -411,7 +411,7 @@ fn the_summarys_port_frame_is_the_agents_target_frame() {
     }
 }
 
-/// The last row (step 400) of `robot-agent insertion bound ARGS`: KGRL's diagonal (µm) and
+/// The last row (step 400) of `robot-agent-tools insertion bound ARGS`: KGRL's diagonal (µm) and
 /// EU-KGRL's (mm), port x, y, z.
 fn bound_at_400(args: &[&str]) -> (Vec<f64>, Vec<f64>) {
     let out =
@@ -511,7 +511,7 @@ fn the_tasks_settings_are_flags_and_reach_every_run() {
     );
 }
 
-/// `robot-agent insertion check` with its arguments; stdout's result lines (after the header),
+/// `robot-agent-tools insertion check` with its arguments; stdout's result lines (after the header),
 /// each split into its columns.
 fn check(args: &[&str]) -> Vec<Vec<String>> {
     let out =

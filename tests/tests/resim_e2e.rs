@@ -1,5 +1,5 @@
 //! Deterministic re-simulation end to end: a short real `kgrl run` (learner and robot agent over
-//! Zenoh, weights swapped between episodes) writes `run.mcap`; `robot-agent resim` re-runs the
+//! Zenoh, weights swapped between episodes) writes `run.mcap`; `robot-agent-tools resim` re-runs the
 //! agent's control code on the logged inputs and finds every action and commanded pose identical
 //! bit for bit, for the whole run and for one episode alone. A copy of the log with one action
 //! changed by one ulp is caught at that episode, step and field; a log without the weights an
@@ -28,10 +28,10 @@ fn text(o: &Output) -> String {
 
 fn fails_naming(args: &[&str], needle: &str) {
     let out = resim(args);
-    assert!(!out.status.success(), "robot-agent resim {args:?} succeeded: {}", text(&out));
+    assert!(!out.status.success(), "robot-agent-tools resim {args:?} succeeded: {}", text(&out));
     assert!(
         text(&out).contains(needle),
-        "robot-agent resim {args:?}: expected `{needle}` in: {}",
+        "robot-agent-tools resim {args:?}: expected `{needle}` in: {}",
         text(&out)
     );
 }

@@ -142,7 +142,7 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     assert_drawn_in_browser(&[rrd.as_os_str().to_str().unwrap()], &dir.path().join("viewer.png"));
 }
 
-/// The insertion over viz: `viz --insertion-scene` (from `robot-agent insertion geometry`) draws
+/// The insertion over viz: `viz --insertion-scene` (from `robot-agent-tools insertion geometry`) draws
 /// the port, every episode's true port relative to the estimate, and the measured wrench as
 /// arrows from the agent's `AgentState`s.
 #[test]

@@ -38,11 +38,11 @@ struct Cli {
     grpc_port: u16,
     #[arg(long, default_value_t = 9090, requires = "serve")]
     web_port: u16,
-    /// The 2-D simulation's scene (`robot-agent sim2d geometry > scene.json`): walls, obstacle,
+    /// The 2-D simulation's scene (`robot-agent-tools sim2d geometry > scene.json`): walls, obstacle,
     /// restricted zone, μ_g and Σ_g are drawn.
     #[arg(long, value_name = "FILE")]
     sim2d_scene: Option<PathBuf>,
-    /// The insertion's port (`robot-agent insertion geometry > port.json`): the pocket is drawn
+    /// The insertion's port (`robot-agent-tools insertion geometry > port.json`): the pocket is drawn
     /// in the port frame the agents' poses use, each episode's true port relative to the
     /// estimate, and the measured wrench as arrows.
     #[arg(long, value_name = "FILE", conflicts_with = "sim2d_scene")]

@@ -51,7 +51,7 @@ pub const FORCE_SCALE_M_PER_N: f32 = 1e-3;
 /// Torque arrows: metres per newton-metre.
 pub const TORQUE_SCALE_M_PER_NM: f32 = 0.1;
 
-/// The insertion's port and plug, as `robot-agent insertion geometry` prints it (port frame, m:
+/// The insertion's port and plug, as `robot-agent-tools insertion geometry` prints it (port frame, m:
 /// the pocket runs along +z from its bottom, the seated tip at the origin, to the face at
 /// `seat_depth`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -74,7 +74,7 @@ pub struct InsertionScene {
 }
 
 impl InsertionScene {
-    /// Parses the JSON of `robot-agent insertion geometry`; the error names the problem.
+    /// Parses the JSON of `robot-agent-tools insertion geometry`; the error names the problem.
     pub fn from_json(text: &str) -> anyhow::Result<Self> {
         let s: Self = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("insertion scene JSON: {e}"))?;
         let lengths = [
@@ -169,7 +169,7 @@ fn rectangle(hx: f64, hy: f64, z: f64, o: [f64; 3]) -> Vec<[f32; 3]> {
         .collect()
 }
 
-/// The 2-D simulation's scene, as `robot-agent sim2d geometry` prints it.
+/// The 2-D simulation's scene, as `robot-agent-tools sim2d geometry` prints it.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Sim2dScene {
     pub walls: Vec<Segment>,
@@ -197,7 +197,7 @@ pub struct Zone {
 }
 
 impl Sim2dScene {
-    /// Parses the JSON of `robot-agent sim2d geometry`; the error names the problem.
+    /// Parses the JSON of `robot-agent-tools sim2d geometry`; the error names the problem.
     pub fn from_json(text: &str) -> anyhow::Result<Self> {
         let s: Self = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("sim2d scene JSON: {e}"))?;
         let nums = s.walls.iter().flat_map(|w| w.a.into_iter().chain(w.b)).chain(s.obstacle).chain(s.mu_g);

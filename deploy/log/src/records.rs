@@ -443,7 +443,7 @@ pub fn read_points(path: &Path) -> Result<Vec<[f64; 2]>, RecordsError> {
         .collect()
 }
 
-/// The 2-D scene, as `robot-agent sim2d geometry` prints it.
+/// The 2-D scene, as `robot-agent-tools sim2d geometry` prints it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Scene {
     pub walls: Vec<SceneWall>,

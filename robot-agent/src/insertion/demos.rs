@@ -1,7 +1,7 @@
 //! The seeded generator of the five 400-step kinesthetic-style insertion demonstrations
 //! (method.md §14.2, like the thesis's Fig 6.14).
 //!
-//! `robot-agent insertion demos --out robot-agent/data/insertion` writes `demo_1.csv …
+//! `robot-agent-tools insertion demos --out robot-agent/data/insertion` writes `demo_1.csv …
 //! demo_5.csv` (columns `t, x, y, z, a_z, a_y, a_x`; `t = linspace(0, 1, 400)`; m and rad; the
 //! plug tip's pose in the target frame). They are committed; the test
 //! `generated_demos_match_the_committed_files` keeps them in sync.
@@ -219,7 +219,7 @@ mod tests {
             assert_eq!(
                 committed,
                 to_csv(rows),
-                "{} differs: rerun `robot-agent insertion demos`",
+                "{} differs: rerun `robot-agent-tools insertion demos`",
                 p.display()
             );
         }

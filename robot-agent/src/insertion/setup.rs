@@ -15,7 +15,7 @@
 //!
 //! so KGRL cannot move the plug by the ±2 mm the R1 estimates are off, while EU-KGRL can along
 //! exactly the axis the estimate is uncertain in — and, being the null space of the
-//! constraints, never outside the ±2 cm tube. `robot-agent insertion bound` prints the bound
+//! constraints, never outside the ±2 cm tube. `robot-agent-tools insertion bound` prints the bound
 //! along the null trajectory.
 
 use std::sync::Arc;

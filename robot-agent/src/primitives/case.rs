@@ -1,4 +1,4 @@
-//! Case files for `robot-agent primitive eval CASE.json [-o OUT.json]` (see the module docs of
+//! Case files for `robot-agent-tools primitive eval CASE.json [-o OUT.json]` (see the module docs of
 //! [`super`] for the key reference).
 
 use nalgebra::{DMatrix, DVector};

@@ -42,7 +42,7 @@
 //! # let _ = (info, null, bound); Ok(()) }
 //! ```
 //!
-//! # Case files (`robot-agent primitive eval CASE.json [-o OUT.json]`)
+//! # Case files (`robot-agent-tools primitive eval CASE.json [-o OUT.json]`)
 //!
 //! A JSON object; unknown keys are errors, so are keys the chosen mode does not use (`h` in window
 //! mode, `zeta_at` in rollout mode), and every error names its key.

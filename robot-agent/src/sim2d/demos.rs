@@ -1,6 +1,6 @@
 //! The seeded generator of the nine 400-step demonstrations of the 2-D simulation.
 //!
-//! `robot-agent sim2d demos --out robot-agent/data/sim2d` writes `demo_1.csv … demo_9.csv`
+//! `robot-agent-tools sim2d demos --out robot-agent/data/sim2d` writes `demo_1.csv … demo_9.csv`
 //! (columns `t, x, y`; `t = linspace(0, 1, 400)`), the files the simulation loads. They are
 //! committed; the test `generated_demos_match_the_committed_files` keeps them in sync.
 //!

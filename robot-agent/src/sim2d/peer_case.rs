@@ -1,4 +1,4 @@
-//! The 2-D run as a case file for a Python peer (`robot-agent sim2d case`): everything a NumPy
+//! The 2-D run as a case file for a Python peer (`robot-agent-tools sim2d case`): everything a NumPy
 //! re-implementation of one (method, seed) training run needs to do the *same* run as
 //! `kgrl run --method M --seed S`, without re-fitting the primitive.
 //!

@@ -328,7 +328,7 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The JSON of `robot-agent insertion geometry`: the default simulator's geometry and limits.
+/// The JSON of `robot-agent-tools insertion geometry`: the default simulator's geometry and limits.
 fn scene_json() -> serde_json::Value {
     let p = InsertionParams::default();
     let rules = InsertionRules::default();
