@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 mod insertion_run;
+mod settings;
 
 #[derive(Parser)]
 #[command(name = "robot-agent", version, about = "EU-KGRL robot agent")]
@@ -346,6 +347,12 @@ enum Adapter {
 
 #[derive(clap::Args)]
 struct RunArgs {
+    /// A settings file: each key is one of these flags in snake_case (`rate_hz = 100`,
+    /// `connect = ["tcp/10.0.0.2:7447"]`, `eval = true`) and becomes its default, so the flags
+    /// given here still override it; unknown keys and bad values are refused by name. Every key:
+    /// `deploy/configs/agent.toml`.
+    #[arg(long, value_name = "FILE")]
+    settings: Option<PathBuf>,
     /// Hardware adapter.
     #[arg(long, value_enum, default_value = "sim2d")]
     adapter: Adapter,
@@ -983,6 +990,22 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The command line, with `run --settings FILE`'s keys as the defaults of `run`'s flags.
+fn parse(argv: &[std::ffi::OsString]) -> anyhow::Result<Cli> {
+    use clap::{CommandFactory, FromArgMatches};
+    let Some(path) = settings::settings_path(argv) else { return Ok(Cli::parse_from(argv)) };
+    let command = Cli::command();
+    let run = command.find_subcommand("run").expect("`run` is a subcommand").clone();
+    let run = settings::with_settings(run, &path)?;
+    let command = command.mut_subcommand("run", |_| run);
+    let matches = match command.try_get_matches_from(argv) {
+        Ok(m) => m,
+        Err(e) if !e.use_stderr() => e.exit(), // --help, --version
+        Err(e) => anyhow::bail!("with the settings of {}: {e}", path.display()),
+    };
+    Ok(Cli::from_arg_matches(&matches)?)
+}
+
 /// The subcommands that moved to `robot-agent-tools` (the offline tools): `robot-agent X …` runs
 /// `robot-agent-tools X …` from this binary's folder, so that scripts written for the one binary
 /// keep working while the robot binary carries the runtime only.
@@ -1012,7 +1035,7 @@ fn main() -> anyhow::Result<()> {
         return Err(forward_to_tools(&argv[1..]));
     }
     kgrl_session::signals::init_logging("info");
-    let cli = Cli::parse();
+    let cli = parse(&argv)?;
     match cli.command {
         Command::Run(args) => run(*args)?,
         Command::PointMass(a) => point_mass(*a)?,
