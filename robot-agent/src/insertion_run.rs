@@ -3,7 +3,7 @@
 
 use kgrl_robot_agent::insertion::task::{EstimateSchedule, InsertionTask, R1_OFFSETS_MM};
 use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
-use kgrl_robot_agent::scenario::{InsertionScenario, Scenario};
+use kgrl_robot_agent::scenario::{r2_sigma_world, InsertionScenario, Scenario};
 
 /// The per-episode estimate offsets (estimate − truth, world, m) an earlier run logged in its
 /// `episodes.csv` (agent `a0`, episodes `0..` in order), for `--estimates-from`.
@@ -122,12 +122,10 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         }
     };
     let (primitive, summary) = crate::prepare(&mut scenario, args, first.as_ref(), rules.horizon)?;
-    if first.is_some() {
+    if let Some(e) = &first {
         // The whole matrix in the world, so that `insertion check --sigma-e` can rebuild this primitive.
-        tracing::info!(
-            "Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}",
-            sigma_world_text(&first)
-        );
+        let world: Vec<String> = r2_sigma_world(e).iter().map(|v| format!("{v:e}")).collect();
+        tracing::info!("Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}", world.join(","));
     }
     let params = &scenario.params;
     let sim = InsertionSim::new(sim_params, args.seed)?;
@@ -154,17 +152,4 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let no_run_config = |_: &_| None;
     let link = crate::Linked { session, keys, times, estimates };
     crate::launch(args, link, task, (primitive, summary), (cfg, limits), no_run_config)
-}
-
-/// R2's `Σ̃_g = blockdiag(Σ_g, 1e−6 I₃)` in the world as `--sigma-e` takes it (36 numbers).
-fn sigma_world_text(first: &Option<kgrl_protocol::PoseWithCovariance>) -> String {
-    let mut world = kgrl_robot_agent::insertion::task::thesis_sigma_world().row_major();
-    if let Some(e) = first {
-        for i in 0..3 {
-            for j in 0..3 {
-                world[i * 6 + j] = e.covariance[i * 6 + j];
-            }
-        }
-    }
-    world.iter().map(|v| format!("{v:e}")).collect::<Vec<_>>().join(",")
 }

@@ -667,12 +667,8 @@ fn prepare<S: kgrl_robot_agent::scenario::Scenario>(
         );
     }
     let method = kgrl_robot_agent::resim::primitive_method(args.method);
-    let primitive = scenario.build_primitive(method).with_context(|| {
-        format!(
-            "building the {} primitive (with a live Σ_E: is the estimate's covariance positive definite?)",
-            S::NAME
-        )
-    })?;
+    let primitive =
+        scenario.build_primitive(method).with_context(|| format!("building the {} primitive", S::NAME))?;
     let summary = scenario.summary(&args.agent_id, args.method, &primitive, horizon)?;
     Ok((primitive, summary))
 }

@@ -40,8 +40,6 @@ pub enum ScenarioError {
     },
     #[error("--demos {paths:?}: {problem}")]
     Demos { paths: Vec<PathBuf>, problem: String },
-    #[error("{0}")]
-    Primitive(#[from] PrimitiveError),
 }
 
 /// One world's primitive: its parameters, `Σ_E` in its own dimension, the primitive and its
@@ -175,6 +173,18 @@ impl Scenario for Sim2dScenario {
     }
 }
 
+/// R2's `Σ̃_g = blockdiag(Σ_g, 1e−6 I₃)` in the world, row-major 6×6 (m², rad²): the estimate's
+/// position block with the thesis's angle variances (the form `--sigma-e` takes).
+pub fn r2_sigma_world(e: &PoseWithCovariance) -> Vec<f64> {
+    let mut world = thesis_sigma_world().row_major();
+    for i in 0..3 {
+        for j in 0..3 {
+            world[i * 6 + j] = e.covariance[i * 6 + j];
+        }
+    }
+    world
+}
+
 /// The connector insertion: the plug's 6-D pose in the (estimated) target frame.
 #[derive(Debug, Clone)]
 pub struct InsertionScenario {
@@ -209,13 +219,7 @@ impl Scenario for InsertionScenario {
     /// R2: `Σ̃_g = blockdiag(Σ_g, 1e−6 I₃)` (method.md §14.2, §15.10), `Σ_g` the estimate's
     /// position block (world), then into the target frame.
     fn set_sigma_e_estimate(&mut self, e: &PoseWithCovariance) -> Result<(), ScenarioError> {
-        let mut world = thesis_sigma_world().row_major();
-        for i in 0..3 {
-            for j in 0..3 {
-                world[i * 6 + j] = e.covariance[i * 6 + j];
-            }
-        }
-        let world = ExternalCovariance::<6>::symmetric_part(&world).map_err(estimate_error(e))?;
+        let world = ExternalCovariance::<6>::symmetric_part(&r2_sigma_world(e)).map_err(estimate_error(e))?;
         self.params.sigma_e = covariance_in_target(&self.truth, &world).map_err(estimate_error(e))?;
         Ok(())
     }

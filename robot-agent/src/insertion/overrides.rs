@@ -1,13 +1,12 @@
 //! The insertion's settings that flags override, shared by `robot-agent run --adapter insertion`
 //! and `robot-agent-tools insertion bound | check`: the primitive's hyperparameters, the task's
-//! rules and Σ_E. Each value is checked here, once, and a bad one is named by its flag.
+//! rules (Σ_E is the scenario's: [`crate::scenario::Scenario::set_sigma_e_flag`]). Each value is checked here, once, and a bad one is named by its flag.
 
 use clap::builder::TypedValueParser as _;
 
 use super::setup::InsertionPrimitiveParams;
 use super::task::InsertionRules;
 use super::ObservationScaling;
-use crate::primitives::{ExternalCovariance, SigmaEError};
 
 /// A flag value these settings refuse.
 #[derive(Debug, thiserror::Error)]
@@ -18,8 +17,6 @@ pub enum OverrideError {
     SuccessDepth(f64),
     #[error("--force-weight must be a non-negative number, got {0}")]
     ForceWeight(f64),
-    #[error("--sigma-e for the insertion {0}")]
-    SigmaE(SigmaEError),
 }
 
 /// The insertion primitive's hyperparameters the thesis does not state (method.md §14.1: choose
@@ -107,10 +104,4 @@ impl RuleOverrides {
         }
         Ok(rules)
     }
-}
-
-/// Σ_E of the insertion from `--sigma-e`: 6 numbers (a diagonal) or 36 (row-major 6×6), world
-/// frame `[x y z | rotation]` in m² and rad², symmetric positive definite.
-pub fn sigma_e_flag(v: &[f64]) -> Result<ExternalCovariance<6>, OverrideError> {
-    ExternalCovariance::from_flag(v).map_err(OverrideError::SigmaE)
 }

@@ -8,13 +8,14 @@ use anyhow::Context;
 use clap::Subcommand;
 use rand::SeedableRng;
 
-use kgrl_robot_agent::insertion::overrides::{sigma_e_flag, PrimitiveOverrides, RuleOverrides};
-use kgrl_robot_agent::insertion::setup::{build, InsertionPrimitiveParams};
+use kgrl_robot_agent::insertion::overrides::{PrimitiveOverrides, RuleOverrides};
+use kgrl_robot_agent::insertion::setup::build;
 use kgrl_robot_agent::insertion::task::{
     thesis_target, EstimateSchedule, InsertionRules, InsertionTask, R1_OFFSETS_MM,
 };
 use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
 use kgrl_robot_agent::primitives::Method;
+use kgrl_robot_agent::scenario::{InsertionScenario, Scenario};
 use kgrl_robot_agent::task::Task;
 
 /// What `insertion check` plays as ζ ∈ [−1, 1]⁶ at step `n` (1-based).
@@ -158,13 +159,12 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
             }
         }
         InsertionCommand::Bound { sigma_e, primitive } => {
-            let mut params = InsertionPrimitiveParams::default();
-            primitive.apply(&mut params)?;
+            let mut scenario = InsertionScenario::default();
+            primitive.apply(&mut scenario.params)?;
             if let Some(v) = &sigma_e {
-                let world = sigma_e_flag(v)?;
-                params.sigma_e =
-                    kgrl_robot_agent::insertion::task::covariance_in_target(&thesis_target(), &world)?;
+                scenario.set_sigma_e_flag(v)?;
             }
+            let params = scenario.params;
             let kgrl = build(Method::Kgrl, &params, params.reference()?)?;
             let eu = build(Method::EuKgrl, &params, params.reference()?)?;
             let null = eu.null_trajectory();
@@ -233,15 +233,13 @@ pub fn insertion(command: InsertionCommand) -> anyhow::Result<()> {
                 random_zeta || fixed_zeta.is_some() || zeta_from == 1,
                 "--zeta-from needs --random-zeta or --zeta"
             );
-            let mut params = InsertionPrimitiveParams::default();
-            primitive.apply(&mut params)?;
+            let mut scenario = InsertionScenario::default();
+            primitive.apply(&mut scenario.params)?;
             if let Some(v) = &sigma_e {
                 anyhow::ensure!(method == "eu-kgrl", "--sigma-e needs --method eu-kgrl");
-                params.sigma_e = kgrl_robot_agent::insertion::task::covariance_in_target(
-                    &thesis_target(),
-                    &sigma_e_flag(v)?,
-                )?;
+                scenario.set_sigma_e_flag(v)?;
             }
+            let params = scenario.params;
             let method = if method == "kgrl" { Method::Kgrl } else { Method::EuKgrl };
             let mut prim = build(method, &params, params.reference()?)?;
             let null = prim.null_trajectory();
