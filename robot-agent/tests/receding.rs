@@ -52,8 +52,8 @@ fn fast_step_equals_direct_window_formulas_all_methods() {
                     assert!(d < 1e-7, "{method:?} {variant:?} O={o} step {step}: fast {out:?} vs direct {pred} (diff {d:e})");
                     // Table pieces equal the direct matrices.
                     let t = rh.table(step);
-                    assert!(max_abs_diff(t.q0, slow.q0.as_slice()) < 1e-9);
-                    let pd = max_abs_diff(t.p, slow.p.as_slice());
+                    assert!(max_abs_diff(&t.q0, slow.q0.as_slice()) < 1e-9);
+                    let pd = max_abs_diff(&t.p, slow.p.as_slice());
                     assert!(pd < 1e-9 * (1.0 + slow.p.amax()), "P differs by {pd:e}");
                     let qd = (0..slow.m())
                         .flat_map(|j| (0..o).map(move |dd| (j, dd)))
@@ -69,5 +69,99 @@ fn fast_step_equals_direct_window_formulas_all_methods() {
                 }
             }
         }
+    }
+}
+
+/// issue 32 item 7: the faer precompute (shared directions, packed P̃) gives the reference
+/// nalgebra path's tables and trajectories, for every method, both NS forms and a long window.
+#[test]
+fn faer_precompute_equals_the_nalgebra_reference_path() {
+    let n = 60;
+    for (o, h) in [(2usize, 6usize), (6, 6), (6, 25)] {
+        for method in [
+            Method::Kgrl,
+            Method::EuKgrl,
+            Method::EuKgrlCorrected,
+            Method::ResidualConstrained,
+            Method::Residual,
+        ] {
+            for variant in [NsVariant::Thesis, NsVariant::Exact] {
+                let mut cfg = config(reference(n, o, 11), 20.0, 5.0, h);
+                cfg.ns_variant = variant;
+                cfg.method = method;
+                cfg.constraints = box_halfplane(n, o, 0.25, o == 2);
+                let mut se = DMatrix::identity(o, o) * 1e-3;
+                se[(0, 1)] = 5e-4;
+                se[(1, 0)] = 5e-4;
+                cfg.eu = Some(EuConfig {
+                    t_s: 30,
+                    c_mod: 10.0,
+                    sigma_e: SigmaE::Constant(se),
+                    mode: EuMode::Replace,
+                });
+                cfg.precompute = Precompute::Nalgebra;
+                let mut reference_path = RecedingHorizon::new(cfg.clone()).unwrap();
+                cfg.precompute = Precompute::Faer;
+                let mut fast = RecedingHorizon::new(cfg).unwrap();
+                let label = format!("{method:?} {variant:?} O={o} h={h}");
+                // Tables, expanded to one column per constraint.
+                for step in [1, n / 2, n - h, n] {
+                    let (a, b) = (reference_path.table(step), fast.table(step));
+                    assert_eq!(a.window, b.window);
+                    assert_eq!(a.directions, a.q0.len(), "{label}: the reference path shares nothing");
+                    for (what, x, y) in [
+                        ("b", &a.b, &b.b),
+                        ("R", &a.r, &b.r),
+                        ("S", &a.s, &b.s),
+                        ("P", &a.p, &b.p),
+                        ("q0", &a.q0, &b.q0),
+                        ("Q", &a.q, &b.q),
+                    ] {
+                        let scale = x.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
+                        let d = max_abs_diff(x, y);
+                        assert!(
+                            d <= 1e-9 * scale,
+                            "{label} step {step}: {what} differs by {d:e} (scale {scale:e})"
+                        );
+                    }
+                }
+                // Trajectories under the same ζ sequence.
+                let mut rng = ChaCha8Rng::seed_from_u64(5);
+                let (mut out_a, mut out_b) = (vec![0.0; o], vec![0.0; o]);
+                let mut worst = 0.0f64;
+                let mut scale = 1e-300f64;
+                for step in 1..=n {
+                    let z = rand_zeta(&mut rng, o);
+                    reference_path.step(step, &z, &mut out_a).unwrap();
+                    fast.step(step, &z, &mut out_b).unwrap();
+                    worst = worst.max(max_abs_diff(&out_a, &out_b));
+                    scale = out_a.iter().fold(scale, |m, v| m.max(v.abs()));
+                }
+                assert!(worst <= 1e-9 * scale, "{label}: trajectories differ by {worst:e} (scale {scale:e})");
+            }
+        }
+    }
+}
+
+/// A box's opposite faces share one table column: 4 constraints per point give 2 directions
+/// per point, the half-plane of the O = 2 case a third; the table shrinks accordingly.
+#[test]
+fn parallel_constraint_normals_share_one_table_column() {
+    let n = 30;
+    for (o, with_halfplane, per_point) in [(6usize, false, 2usize), (2, true, 3)] {
+        let mut cfg = config(reference(n, o, 2), 20.0, 5.0, 8);
+        cfg.constraints = box_halfplane(n, o, 0.25, with_halfplane);
+        let fast = RecedingHorizon::new(cfg.clone()).unwrap();
+        cfg.precompute = Precompute::Nalgebra;
+        let full = RecedingHorizon::new(cfg).unwrap();
+        let t = fast.table(1);
+        assert_eq!(t.q0.len(), 9 * if with_halfplane { 5 } else { 4 });
+        assert_eq!(t.directions, 9 * per_point, "O = {o}");
+        assert!(
+            fast.table_bytes() < full.table_bytes() / 2,
+            "{} vs {}",
+            fast.table_bytes(),
+            full.table_bytes()
+        );
     }
 }

@@ -21,7 +21,7 @@
 //! | (LC-NS) §8 | `τ₁ + τ₂ + τ₃` | [`kmp::LcNsKmp::predict`], [`receding::RecedingHorizon::step`] |
 //! | (LCNS-QP) §8 | `α*(ζ) = argmin_{α≥0} ½αᵀPα + q(ζ)ᵀα`, `q(ζ) = q₀ + Qζ` | [`kmp::LcNsKmp::solve`], `RecedingHorizon::step` with [`qp::ActiveSetQp`] / [`qp::solve_clarabel`] |
 //! | §9 | KGRL, residual baseline (plain / constrained) | [`receding::Method`] (`Kgrl`, `Residual`, `ResidualConstrained`), [`kmp::NullSpace::Residual`] |
-//! | §10 table | `b_r, R_r, S_r, P_r, q₀_r, Q_r` per index, `K − KAK = λKAΣ` | `RecedingHorizon::new` (private `build_row`), view: [`receding::RecedingHorizon::table`] |
+//! | §10 table | `b_r, R_r, S_r, P_r, q₀_r, Q_r` per index, `K − KAK = λKAΣ`; parallel normals share a column (`P[i,j] = s_i s_j P̃[u_i,u_j]`) | `RecedingHorizon::new` (private `build_row`, faer by default, [`receding::Precompute`]), view: [`receding::RecedingHorizon::table`]; `P` through [`qp::SharedDirections`] |
 //! | eq. 5.2 §11.1 | `Σ'_n = Σ̂_n` (`n ≤ t_s`) else `C_mod Σ_E(n)` (`replace`) / `Σ̂_n + C_mod Σ_E(n)` (`add`) | [`eu::modified_sigma`], [`eu::SigmaE`] (constant, per step, function of `n`) |
 //! | §11.2 | EU-KGRL output with `Σ'` everywhere | [`receding::Method::EuKgrl`] |
 //! | §11 `Σ_E` | one checked `O × O` SPD matrix per scenario (flag, estimate or default) | [`external_covariance::ExternalCovariance`] |
@@ -95,5 +95,7 @@ pub use gmr::gmr;
 pub use kernel::{Kernel, Rbf};
 pub use kmp::{KmpParams, LcNsKmp, NsVariant, NullSpace, PointConstraint};
 pub use qp::{QpSettings, QpSolverKind};
-pub use receding::{ExplorationBound, Method, RecedingConfig, RecedingHorizon, StepInfo, TableRow};
+pub use receding::{
+    ExplorationBound, Method, Precompute, RecedingConfig, RecedingHorizon, StepInfo, TableRow,
+};
 pub use reference::Reference;

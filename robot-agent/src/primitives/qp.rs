@@ -86,6 +86,126 @@ pub fn slack_of(p: &[f64], q: &[f64], alpha: &[f64], slack: &mut [f64]) {
     }
 }
 
+/// The symmetric PSD matrix `P` of a non-negative QP, read by [`ActiveSetQp::solve_with`]
+/// entry by entry and as the product `Pα`. Two layouts: [`DenseColumnMajor`] (a full `m × m`
+/// array) and the receding-horizon table's [`SharedDirections`].
+pub trait QpMatrix {
+    /// `m`, the number of variables.
+    fn dim(&self) -> usize;
+    /// `P[i, j]`.
+    fn entry(&self, i: usize, j: usize) -> f64;
+    /// `slack = Pα + q` (all length `m`). `scratch` holds at least `2m` values; its contents
+    /// on entry and exit are unspecified. No allocation.
+    fn slack(&self, q: &[f64], alpha: &[f64], slack: &mut [f64], scratch: &mut [f64]);
+}
+
+/// A column-major `m × m` array.
+#[derive(Debug, Clone, Copy)]
+pub struct DenseColumnMajor<'a> {
+    p: &'a [f64],
+    m: usize,
+}
+
+impl<'a> DenseColumnMajor<'a> {
+    /// `p`: `m × m`, column-major. Panics if `p.len() != m²`.
+    pub fn new(p: &'a [f64], m: usize) -> Self {
+        assert_eq!(p.len(), m * m, "P must hold m² = {} values", m * m);
+        Self { p, m }
+    }
+}
+
+impl QpMatrix for DenseColumnMajor<'_> {
+    fn dim(&self) -> usize {
+        self.m
+    }
+    #[inline]
+    fn entry(&self, i: usize, j: usize) -> f64 {
+        self.p[i + j * self.m]
+    }
+    fn slack(&self, q: &[f64], alpha: &[f64], slack: &mut [f64], _scratch: &mut [f64]) {
+        slack_of(self.p, q, alpha, slack);
+    }
+}
+
+/// `P[i, j] = s_i s_j P̃[u_i, u_j]`: constraints whose normals are parallel at one point (a
+/// box's opposite faces, `g = −g'`) share one direction `u` of the table, with the signed scale
+/// `s` (`g_j = s_j ĝ_{u_j}`). `P̃` (`d × d`, symmetric) is stored packed: the upper triangle
+/// column by column, entry `(a, b)`, `a ≤ b`, at `b(b+1)/2 + a`.
+#[derive(Debug, Clone, Copy)]
+pub struct SharedDirections<'a> {
+    /// Packed upper triangle of `P̃`, `d(d+1)/2` values.
+    pub packed: &'a [f64],
+    /// `d`, the number of distinct directions.
+    pub d: usize,
+    /// `u_j` per variable (`m` entries, each `< d`).
+    pub direction: &'a [u32],
+    /// `s_j` per variable (`m` entries).
+    pub scale: &'a [f64],
+}
+
+/// Index of `(a, b)` in a packed upper triangle (see [`SharedDirections`]).
+#[inline]
+pub fn packed_index(a: usize, b: usize) -> usize {
+    let (lo, hi) = if a <= b { (a, b) } else { (b, a) };
+    hi * (hi + 1) / 2 + lo
+}
+
+impl SharedDirections<'_> {
+    /// `P̃[a, b]`.
+    #[inline]
+    pub fn reduced(&self, a: usize, b: usize) -> f64 {
+        self.packed[packed_index(a, b)]
+    }
+
+    /// The full `m × m` column-major `P` (allocates; for clarabel and for inspection).
+    pub fn to_dense(&self) -> Vec<f64> {
+        let m = self.dim();
+        let mut out = vec![0.0; m * m];
+        for j in 0..m {
+            for i in 0..m {
+                out[i + j * m] = self.entry(i, j);
+            }
+        }
+        out
+    }
+}
+
+impl QpMatrix for SharedDirections<'_> {
+    fn dim(&self) -> usize {
+        self.direction.len()
+    }
+    #[inline]
+    fn entry(&self, i: usize, j: usize) -> f64 {
+        self.scale[i] * self.scale[j] * self.reduced(self.direction[i] as usize, self.direction[j] as usize)
+    }
+    fn slack(&self, q: &[f64], alpha: &[f64], slack: &mut [f64], scratch: &mut [f64]) {
+        // a_u = Σ_{j: u_j = u} s_j α_j, then t = P̃ a, then slack_j = q_j + s_j t_{u_j}.
+        let d = self.d;
+        let (a, t) = scratch[..2 * d].split_at_mut(d);
+        a.iter_mut().for_each(|v| *v = 0.0);
+        for (j, &al) in alpha.iter().enumerate() {
+            if al != 0.0 {
+                a[self.direction[j] as usize] += self.scale[j] * al;
+            }
+        }
+        t.iter_mut().for_each(|v| *v = 0.0);
+        for (u, &au) in a.iter().enumerate() {
+            if au != 0.0 {
+                let col = u * (u + 1) / 2;
+                for (v, tv) in t.iter_mut().enumerate().take(u + 1) {
+                    *tv += au * self.packed[col + v];
+                }
+                for (v, tv) in t.iter_mut().enumerate().skip(u + 1) {
+                    *tv += au * self.packed[v * (v + 1) / 2 + u];
+                }
+            }
+        }
+        for j in 0..q.len() {
+            slack[j] = q[j] + self.scale[j] * t[self.direction[j] as usize];
+        }
+    }
+}
+
 /// Warm-started active-set solver with preallocated storage for QPs of size `≤ max_m`.
 #[derive(Debug, Clone)]
 pub struct ActiveSetQp {
@@ -97,6 +217,7 @@ pub struct ActiveSetQp {
     z: Vec<f64>,
     res: Vec<f64>,
     dz: Vec<f64>,
+    scratch: Vec<f64>,
     settings: QpSettings,
 }
 
@@ -112,6 +233,7 @@ impl ActiveSetQp {
             z: vec![0.0; max_m],
             res: vec![0.0; max_m],
             dz: vec![0.0; max_m],
+            scratch: vec![0.0; 2 * max_m],
             settings,
         }
     }
@@ -131,19 +253,30 @@ impl ActiveSetQp {
         alpha: &mut [f64],
         slack: &mut [f64],
     ) -> Result<QpStats, QpFailure> {
+        self.solve_with(&DenseColumnMajor::new(p, q.len()), q, alpha, slack)
+    }
+
+    /// [`ActiveSetQp::solve`] for any [`QpMatrix`] layout of `P` (`p.dim() = m`).
+    pub fn solve_with<P: QpMatrix>(
+        &mut self,
+        p: &P,
+        q: &[f64],
+        alpha: &mut [f64],
+        slack: &mut [f64],
+    ) -> Result<QpStats, QpFailure> {
         let m = q.len();
-        assert!(m <= self.max_m && p.len() == m * m && alpha.len() == m && slack.len() == m);
+        assert!(m <= self.max_m && p.dim() == m && alpha.len() == m && slack.len() == m);
         let qmax = q.iter().fold(0.0f64, |a, &v| a.max(v.abs()));
         let tol = self.settings.abs_tol + self.settings.rel_tol * qmax;
         if m == 0 {
             return Ok(QpStats { tol, converged: true, ..QpStats::default() });
         }
-        let dmax = (0..m).fold(0.0f64, |a, j| a.max(p[j * m + j]));
+        let dmax = (0..m).fold(0.0f64, |a, j| a.max(p.entry(j, j)));
         let reg = 1e-13 * dmax.max(f64::MIN_POSITIVE);
         let max_iter = if self.settings.max_iter == 0 { 3 * m + 50 } else { self.settings.max_iter };
         let mut nf = 0;
         for j in 0..m {
-            if alpha[j] > 0.0 && p[j * m + j] > 0.0 {
+            if alpha[j] > 0.0 && p.entry(j, j) > 0.0 {
                 self.free[j] = true;
                 self.fidx[nf] = j;
                 nf += 1;
@@ -157,7 +290,7 @@ impl ActiveSetQp {
         'outer: loop {
             // Inner loop: move towards the minimiser on the free set, keeping α ≥ 0.
             while nf > 0 {
-                self.solve_free(p, q, m, nf, reg);
+                self.solve_free(p, q, nf, reg);
                 let mut all_pos = true;
                 for k in 0..nf {
                     if self.z[k] <= 0.0 {
@@ -212,11 +345,11 @@ impl ActiveSetQp {
             if amax * dmax > 1e12 * qmax.max(1e-300) {
                 return Err(QpFailure::Unbounded);
             }
-            slack_of(p, q, alpha, slack);
+            p.slack(q, alpha, slack, &mut self.scratch);
             let mut jmin = usize::MAX;
             let mut smin = -tol;
             for j in 0..m {
-                if !self.free[j] && slack[j] < smin && p[j * m + j] > 0.0 {
+                if !self.free[j] && slack[j] < smin && p.entry(j, j) > 0.0 {
                     smin = slack[j];
                     jmin = j;
                 }
@@ -233,11 +366,11 @@ impl ActiveSetQp {
                 break;
             }
         }
-        slack_of(p, q, alpha, slack);
+        p.slack(q, alpha, slack, &mut self.scratch);
         let kkt = kkt_residual(alpha, slack);
         // A zero column of P (constraint independent of α) with negative slack is infeasible.
         for j in 0..m {
-            if p[j * m + j] <= 0.0 && slack[j] < -tol {
+            if p.entry(j, j) <= 0.0 && slack[j] < -tol {
                 return Err(QpFailure::Unbounded);
             }
         }
@@ -255,14 +388,14 @@ impl ActiveSetQp {
 
     /// Solves `(P_FF + reg I) z = −q_F` by Cholesky with two steps of iterative refinement
     /// against the unregularised `P_FF`. Result in `self.z[..nf]`.
-    fn solve_free(&mut self, p: &[f64], q: &[f64], m: usize, nf: usize, reg: f64) {
+    fn solve_free<P: QpMatrix>(&mut self, p: &P, q: &[f64], nf: usize, reg: f64) {
         let l = &mut self.chol[..nf * nf];
         // Lower Cholesky, column-major nf × nf.
         for jc in 0..nf {
             let gj = self.fidx[jc];
             for ic in jc..nf {
                 let gi = self.fidx[ic];
-                l[ic + jc * nf] = p[gi + gj * m];
+                l[ic + jc * nf] = p.entry(gi, gj);
             }
             l[jc + jc * nf] += reg;
         }
@@ -294,7 +427,7 @@ impl ActiveSetQp {
                 let gi = self.fidx[ic];
                 let mut acc = self.rhs[ic];
                 for kc in 0..nf {
-                    acc -= p[gi + self.fidx[kc] * m] * self.z[kc];
+                    acc -= p.entry(gi, self.fidx[kc]) * self.z[kc];
                 }
                 self.res[ic] = acc;
             }
@@ -436,4 +569,50 @@ pub fn solve_clarabel(p: &[f64], q: &[f64], settings: &QpSettings) -> Result<(Ve
         return Err(QpFailure::NotConverged(kkt));
     }
     Ok((alpha, stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `SharedDirections` reads the same `P` and `Pα + q` as its dense expansion.
+    #[test]
+    fn shared_directions_match_their_dense_expansion() {
+        // d = 3 directions, m = 5 variables: 0 and 1 share u = 0 with opposite signs, 3 scales u = 2.
+        let reduced = [[4.0, 1.0, -0.5], [1.0, 3.0, 0.25], [-0.5, 0.25, 2.0]];
+        let mut packed = vec![0.0; 6];
+        for (a, row) in reduced.iter().enumerate() {
+            for (b, &v) in row.iter().enumerate() {
+                packed[packed_index(a, b)] = v;
+            }
+        }
+        let direction = [0u32, 0, 1, 2, 2];
+        let scale = [1.0, -1.0, 1.0, 0.5, -2.0];
+        let p = SharedDirections { packed: &packed, d: 3, direction: &direction, scale: &scale };
+        let dense = p.to_dense();
+        for i in 0..5 {
+            for j in 0..5 {
+                let want = scale[i] * scale[j] * reduced[direction[i] as usize][direction[j] as usize];
+                assert_eq!(dense[i + j * 5], want);
+                assert_eq!(dense[i + j * 5], dense[j + i * 5]);
+            }
+        }
+        let q = [-0.1, 0.2, -0.3, 0.4, -0.5];
+        let alpha = [0.0, 1.5, 0.0, 2.0, 0.25];
+        let (mut a, mut b) = ([0.0; 5], [0.0; 5]);
+        p.slack(&q, &alpha, &mut a, &mut [7.0; 10]);
+        slack_of(&dense, &q, &alpha, &mut b);
+        for k in 0..5 {
+            assert!((a[k] - b[k]).abs() < 1e-14, "{a:?} vs {b:?}");
+        }
+        // The solver gives the same α on both layouts.
+        let mut qp = ActiveSetQp::new(5, QpSettings::default());
+        let (mut x1, mut s1, mut x2, mut s2) = ([0.0; 5], [0.0; 5], [0.0; 5], [0.0; 5]);
+        let st1 = qp.solve_with(&p, &q, &mut x1, &mut s1).unwrap();
+        let st2 = qp.solve(&dense, &q, &mut x2, &mut s2).unwrap();
+        assert!(st1.converged && st2.converged);
+        for k in 0..5 {
+            assert!((s1[k] - s2[k]).abs() < 1e-12, "slack {s1:?} vs {s2:?}");
+        }
+    }
 }

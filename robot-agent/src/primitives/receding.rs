@@ -11,6 +11,13 @@
 //! `P = ḠᵀΣḠ − ρ Z_Ḡᵀ Z_Ḡ`, `R = E₁ᵀΣḠ − ρ Z_1ᵀ Z_Ḡ`, `M₁₁ = Σ₁ − ρ Z_1ᵀ Z_1`,
 //! `S = (βρ/γ) M₁₁ / k₀`, `Q = (βρ/γ) [MḠ]ᵀ_{1} / k₀ = (βρ/γ) Rᵀ / k₀`; for the corrected
 //! variant `S, Q` come from the same formulas with `Σ'` and its own factor.
+//!
+//! **Shared directions.** Constraints of one point whose normals are parallel (a box's opposite
+//! faces: `g' = −g`) give columns of `Z`, `P`, `R` and `Q` that differ only by the signed scale
+//! `s` (`g_j = s_j ĝ_u`). [`Precompute::Faer`] keeps one column per direction `u` and, per
+//! constraint, `(u_j, s_j)`; `P̃` (`d × d`) is stored as a packed upper triangle. The QP reads
+//! `P[i, j] = s_i s_j P̃[u_i, u_j]` through [`super::qp::SharedDirections`]. For the ±2 cm box of
+//! §14.2 this halves the columns of `Z` and quarters `P`.
 
 use nalgebra::{Cholesky, DMatrix, DVector};
 use std::sync::Arc;
@@ -20,7 +27,7 @@ use super::error::{invalid, PrimitiveError, Result};
 use super::eu::{modified_sigma, EuConfig, SigmaE};
 use super::kernel::{kron_eye, Kernel};
 use super::kmp::{qp_err, stack_rows, NsVariant};
-use super::qp::{solve_clarabel, ActiveSetQp, QpSettings, QpSolverKind};
+use super::qp::{packed_index, solve_clarabel, ActiveSetQp, QpSettings, QpSolverKind, SharedDirections};
 use super::reference::Reference;
 
 /// The policy-in-the-loop variant (§9, §11).
@@ -37,6 +44,20 @@ pub enum Method {
     Residual,
     /// Constrained residual baseline `k*Aμ + k*AΣḠα + ζ` (§9).
     ResidualConstrained,
+}
+
+/// How [`RecedingHorizon::new`] computes the §10 tables. Both give the same tables to rounding;
+/// the per-step evaluation is the same code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precompute {
+    /// faer's blocked Cholesky, triangular solve and matrix product, with constraints of
+    /// parallel normals sharing one table column (see the module docs). Default.
+    #[default]
+    Faer,
+    /// The reference path: nalgebra's Cholesky, column-by-column forward substitution, one
+    /// table column per constraint (the implementation before faer; kept for cross-checks and
+    /// as the peer of `examples/bench_primitives.rs`).
+    Nalgebra,
 }
 
 /// Configuration of [`RecedingHorizon::new`].
@@ -64,6 +85,8 @@ pub struct RecedingConfig {
     pub solver: QpSolverKind,
     /// QP tolerances.
     pub qp: QpSettings,
+    /// How the tables are computed.
+    pub precompute: Precompute,
 }
 
 impl RecedingConfig {
@@ -82,6 +105,7 @@ impl RecedingConfig {
             eu: None,
             solver: QpSolverKind::ActiveSet,
             qp: QpSettings::default(),
+            precompute: Precompute::default(),
         }
     }
 }
@@ -117,23 +141,26 @@ pub struct ExplorationBound {
     pub singular_values: DVector<f64>,
 }
 
-/// Read-only view of the §10 table at one reference index (all column-major).
-#[derive(Debug, Clone, Copy)]
-pub struct TableRow<'a> {
+/// The §10 table at one reference index, expanded to one column per constraint (all
+/// column-major unless noted). Built by [`RecedingHorizon::table`] for inspection (allocates).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TableRow {
     /// Window `(start, end)`, 1-based inclusive.
     pub window: (usize, usize),
     /// `b_r` (`O`).
-    pub b: &'a [f64],
-    /// `R_r` (`O × m_r`, column-major).
-    pub r: &'a [f64],
-    /// `S_r` (`O × O`, column-major).
-    pub s: &'a [f64],
-    /// `P_r` (`m_r × m_r`, column-major).
-    pub p: &'a [f64],
+    pub b: Vec<f64>,
+    /// `R_r` (`O × m_r`).
+    pub r: Vec<f64>,
+    /// `S_r` (`O × O`).
+    pub s: Vec<f64>,
+    /// `P_r` (`m_r × m_r`).
+    pub p: Vec<f64>,
     /// `q₀_r` (`m_r`).
-    pub q0: &'a [f64],
+    pub q0: Vec<f64>,
     /// `Q_r` (`m_r × O`, **row-major**: row `j` is the ζ-slope of constraint `j`).
-    pub q: &'a [f64],
+    pub q: Vec<f64>,
+    /// `d_r`, the number of distinct constraint directions the table stores (`≤ m_r`).
+    pub directions: usize,
 }
 
 /// Receding-horizon LC-NS-KMP evaluator with precomputed per-index tables (§10).
@@ -144,22 +171,37 @@ pub struct RecedingHorizon {
     o: usize,
     sigma_mod: Option<Vec<DMatrix<f64>>>,
     win_end: Vec<usize>,
+    /// Constraints `m_r` and directions `d_r` per index, and their prefix sums: `off_m` over
+    /// `m_r` (q₀, direction, scale), `off_d` over `d_r` (R̃, Q̃ in units of `O`), `off_p` over
+    /// `d_r(d_r+1)/2` (packed P̃).
     m_r: Vec<usize>,
-    off_r: Vec<usize>,
+    d_r: Vec<usize>,
+    off_m: Vec<usize>,
+    off_d: Vec<usize>,
     off_p: Vec<usize>,
     b: Vec<f64>,
     s_tab: Vec<f64>,
+    /// R̃: `O × d_r` per index, column-major.
     r_tab: Vec<f64>,
+    /// Q̃: `d_r × O` per index, row-major.
     q_tab: Vec<f64>,
     q0_tab: Vec<f64>,
     p_tab: Vec<f64>,
+    dir_tab: Vec<u32>,
+    scale_tab: Vec<f64>,
     qp: ActiveSetQp,
     alpha: Vec<f64>,
     alpha_prev: Vec<f64>,
     q: Vec<f64>,
+    qd: Vec<f64>,
     slack: Vec<f64>,
     prev_r: Option<usize>,
     null: DMatrix<f64>,
+    /// `k(s_i, s_{i+δ})` for `δ = 0..=h` (`N × (h+1)`, row-major): every window's `K_W` is read
+    /// from it instead of evaluating the kernel `W²` times per index.
+    kernel_band: Vec<f64>,
+    /// `min(h, N − 1) + 1`, the row length of `kernel_band`.
+    band_width: usize,
 }
 
 fn forward_sub(l: &[f64], n: usize, start: usize, x: &mut [f64]) {
@@ -213,40 +255,68 @@ impl RecedingHorizon {
             _ => None,
         };
         cfg.constraints.check_feasible()?;
+        let share = cfg.precompute == Precompute::Faer;
         let mut win_end = Vec::with_capacity(n);
-        let mut m_r = Vec::with_capacity(n);
-        let mut off_r = vec![0usize];
-        let mut off_p = vec![0usize];
+        let (mut m_r, mut d_r) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        let (mut off_m, mut off_d, mut off_p) = (vec![0usize], vec![0usize], vec![0usize]);
+        let (mut dir_tab, mut scale_tab) = (Vec::new(), Vec::new());
         for r in 1..=n {
             let e = (r + cfg.h).min(n);
-            let m = cfg.constraints.offset(e + 1) - cfg.constraints.offset(r);
+            let layout = WindowLayout::new(&cfg.constraints, r, e, share);
+            let (m, d) = (layout.constraints.len(), layout.directions.len());
             win_end.push(e);
             m_r.push(m);
-            off_r.push(off_r[r - 1] + m * o);
-            off_p.push(off_p[r - 1] + m * m);
+            d_r.push(d);
+            off_m.push(off_m[r - 1] + m);
+            off_d.push(off_d[r - 1] + d);
+            off_p.push(off_p[r - 1] + d * (d + 1) / 2);
+            for &(_, _, u, sc) in &layout.constraints {
+                dir_tab.push(u as u32);
+                scale_tab.push(sc);
+            }
         }
         let max_m = m_r.iter().copied().max().unwrap_or(0);
+        let max_d = d_r.iter().copied().max().unwrap_or(0);
+        let band_width = cfg.h.min(n.saturating_sub(1)) + 1;
         let mut this = Self {
             n,
             o,
             sigma_mod,
             b: vec![0.0; n * o],
             s_tab: vec![0.0; n * o * o],
-            r_tab: vec![0.0; off_r[n]],
-            q_tab: vec![0.0; off_r[n]],
-            q0_tab: vec![0.0; off_r[n] / o.max(1)],
+            r_tab: vec![0.0; off_d[n] * o],
+            q_tab: vec![0.0; off_d[n] * o],
+            q0_tab: vec![0.0; off_m[n]],
             p_tab: vec![0.0; off_p[n]],
+            dir_tab,
+            scale_tab,
             win_end,
             m_r,
-            off_r,
+            d_r,
+            off_m,
+            off_d,
             off_p,
             qp: ActiveSetQp::new(max_m, cfg.qp),
             alpha: vec![0.0; max_m],
             alpha_prev: vec![0.0; max_m],
             q: vec![0.0; max_m],
+            qd: vec![0.0; max_d],
             slack: vec![0.0; max_m],
             prev_r: None,
             null: DMatrix::zeros(n, o),
+            kernel_band: (0..n)
+                .flat_map(|i| (0..band_width).map(move |dl| (i, i + dl)))
+                .map(
+                    |(i, j)| {
+                        if j < n {
+                            cfg.kernel.eval(cfg.reference.s[i], cfg.reference.s[j])
+                        } else {
+                            0.0
+                        }
+                    },
+                )
+                .collect(),
+            band_width,
             cfg,
         };
         for r in 1..=n {
@@ -302,111 +372,70 @@ impl RecedingHorizon {
         let o = self.o;
         let e = self.win_end[r - 1];
         let w = e - r + 1;
-        let wo = w * o;
-        let m = self.m_r[r - 1];
         let cfg = &self.cfg;
         let refc = &cfg.reference;
-        let s_w = &refc.s[r - 1..e];
-        let mut kw = DMatrix::zeros(w, w);
-        for i in 0..w {
-            for j in 0..w {
-                kw[(i, j)] = cfg.kernel.eval(s_w[i], s_w[j]);
-            }
-        }
-        let k0 = cfg.kernel.eval(s_w[0], s_w[0]);
-        let kbig = kron_eye(&kw, o);
+        let cons = &cfg.constraints;
+        let layout = WindowLayout::new(cons, r, e, cfg.precompute == Precompute::Faer);
+        let (m, d) = (layout.constraints.len(), layout.directions.len());
+        debug_assert_eq!((m, d), (self.m_r[r - 1], self.d_r[r - 1]));
+        let band = |i: usize, j: usize| {
+            let (lo, hi) = (i.min(j), i.max(j));
+            self.kernel_band[(r - 1 + lo) * self.band_width + hi - lo]
+        };
+        let kw = DMatrix::from_fn(w, w, band);
+        let k0 = band(0, 0);
         let residual = matches!(cfg.method, Method::Residual | Method::ResidualConstrained);
         let rho = if residual { cfg.lambda } else { cfg.ns_variant.rho(cfg.lambda, cfg.beta) };
         let gamma = cfg.lambda + cfg.beta;
         let cs = cfg.beta * rho / gamma / k0;
-        let eu_lc = matches!(cfg.method, Method::EuKgrl);
-        let sig_lc: &[DMatrix<f64>] =
-            if eu_lc { &self.sigma_mod.as_ref().expect("eu")[r - 1..e] } else { &refc.sigma[r - 1..e] };
-        // Local constraints: (point, global index).
-        let c0 = cfg.constraints.offset(r);
-        let mut points = Vec::with_capacity(m);
-        for i in r..=e {
-            for k in cfg.constraints.offset(i)..cfg.constraints.offset(i + 1) {
-                points.push((i - r, k));
-            }
-        }
-        debug_assert_eq!(points.len(), m);
-        let _ = c0;
-        let cons = &cfg.constraints;
-        // Factor K + ρΣ and form Z = L^{-1}[Σ E₁ | Σ Ḡ].
-        let zmat = |sig: &[DMatrix<f64>]| -> Result<(DMatrix<f64>, Cholesky<f64, nalgebra::Dyn>)> {
-            let mut a = kbig.clone();
-            for (i, sb) in sig.iter().enumerate() {
-                for c in 0..o {
-                    for rr in 0..o {
-                        a[(i * o + rr, i * o + c)] += rho * 0.5 * (sb[(rr, c)] + sb[(c, rr)]);
-                    }
-                }
-            }
-            let ch = Cholesky::new(a).ok_or_else(|| {
+        let sig_lc: &[DMatrix<f64>] = if cfg.method == Method::EuKgrl {
+            &self.sigma_mod.as_ref().expect("eu")[r - 1..e]
+        } else {
+            &refc.sigma[r - 1..e]
+        };
+        let normals: Vec<(usize, &[f64])> =
+            layout.directions.iter().map(|&(pt, k)| (pt, cons.g_row(k))).collect();
+        let mu_w = stack_rows(&refc.mu.rows(r - 1, w).into_owned());
+        let gram = WindowGram::compute(cfg.precompute, &kw, sig_lc, rho, &normals, Some(mu_w.as_slice()))
+            .map_err(|()| {
                 PrimitiveError::NotPositiveDefinite(format!("K_W + ρΣ_W at reference index {r}"))
             })?;
-            let l = ch.l();
-            let ls = l.as_slice();
-            let mut z = DMatrix::zeros(wo, o + m);
-            for d in 0..o {
-                for rr in 0..o {
-                    z[(rr, d)] = sig[0][(rr, d)];
-                }
-                forward_sub(ls, wo, 0, &mut z.as_mut_slice()[d * wo..(d + 1) * wo]);
-            }
-            for (j, &(pt, k)) in points.iter().enumerate() {
-                let g = cons.g_row(k);
-                let col = &mut z.as_mut_slice()[(o + j) * wo..(o + j + 1) * wo];
-                for rr in 0..o {
-                    col[pt * o + rr] = (0..o).map(|d| sig[pt][(rr, d)] * g[d]).sum();
-                }
-                forward_sub(ls, wo, pt * o, col);
-            }
-            Ok((z, ch))
+        let mean = gram.mean.as_ref().expect("asked for the mean terms");
+        let kk = o + d;
+        let ztz = |i: usize, j: usize| gram.ztz[i + j * kk];
+        let sym_quad = |sig: &DMatrix<f64>, ga: &[f64], gb: &[f64]| -> f64 {
+            (0..o).map(|a| ga[a] * (0..o).map(|b| sig[(a, b)] * gb[b]).sum::<f64>()).sum()
         };
-        let (z, ch) = zmat(sig_lc)?;
-        // KAμ (WO).
-        let mu_w = stack_rows(&refc.mu.rows(r - 1, w).into_owned());
-        let a_mu = ch.solve(&mu_w);
-        let ka_mu = &kbig * a_mu;
-        let gsig = |sig: &[DMatrix<f64>], pt: usize, gk: &[f64], gj: &[f64]| -> f64 {
-            let mut acc = 0.0;
-            for a in 0..o {
-                for b in 0..o {
-                    acc += gk[a] * sig[pt][(a, b)] * gj[b];
-                }
-            }
-            acc
-        };
-        let ztz = z.tr_mul(&z);
         // b_r
-        let bslot = &mut self.b[(r - 1) * o..r * o];
-        bslot.copy_from_slice(&ka_mu.as_slice()[..o]);
-        // P, q0, R
+        self.b[(r - 1) * o..r * o].copy_from_slice(&mean.b);
+        // P̃ (packed), q₀ per constraint, R̃ per direction.
         let p = &mut self.p_tab[self.off_p[r - 1]..self.off_p[r]];
-        let q0 = &mut self.q0_tab[self.off_r[r - 1] / o..self.off_r[r] / o];
-        let rt = &mut self.r_tab[self.off_r[r - 1]..self.off_r[r]];
-        for (j, &(ptj, kj)) in points.iter().enumerate() {
-            let gj = cons.g_row(kj);
-            for (i, &(pti, ki)) in points.iter().enumerate() {
-                let mut v = -rho * 0.5 * (ztz[(o + i, o + j)] + ztz[(o + j, o + i)]);
-                if pti == ptj {
-                    v += gsig(sig_lc, pti, cons.g_row(ki), gj);
+        for (v, &(ptv, _)) in layout.directions.iter().enumerate() {
+            for (u, &(ptu, _)) in layout.directions.iter().enumerate().take(v + 1) {
+                let mut val = -rho * 0.5 * (ztz(o + u, o + v) + ztz(o + v, o + u));
+                if ptu == ptv {
+                    val += sym_quad(&sig_lc[ptu], normals[u].1, normals[v].1);
                 }
-                p[i + j * m] = v;
+                p[packed_index(u, v)] = val;
             }
-            q0[j] = (0..o).map(|d| gj[d] * ka_mu[ptj * o + d]).sum::<f64>() - cons.c(kj);
-            for d in 0..o {
-                let mut v = -rho * ztz[(d, o + j)];
-                if ptj == 0 {
-                    v += (0..o).map(|a| sig_lc[0][(d, a)] * gj[a]).sum::<f64>();
+        }
+        let q0 = &mut self.q0_tab[self.off_m[r - 1]..self.off_m[r]];
+        for (j, &(_, k, u, sc)) in layout.constraints.iter().enumerate() {
+            q0[j] = sc * mean.along[u] - cons.c(k);
+        }
+        let rt = &mut self.r_tab[self.off_d[r - 1] * o..self.off_d[r] * o];
+        for (u, &(pt, _)) in layout.directions.iter().enumerate() {
+            let g = normals[u].1;
+            for a in 0..o {
+                let mut v = -rho * ztz(a, o + u);
+                if pt == 0 {
+                    v += (0..o).map(|b| sig_lc[0][(a, b)] * g[b]).sum::<f64>();
                 }
-                rt[d + j * o] = v;
+                rt[a + u * o] = v;
             }
         }
         let s = &mut self.s_tab[(r - 1) * o * o..r * o * o];
-        let qt = &mut self.q_tab[self.off_r[r - 1]..self.off_r[r]];
+        let qt = &mut self.q_tab[self.off_d[r - 1] * o..self.off_d[r] * o];
         if residual {
             // S = I; Q places ζ on the constraints of the current point.
             for a in 0..o {
@@ -414,10 +443,9 @@ impl RecedingHorizon {
                     s[a + b * o] = if a == b { 1.0 } else { 0.0 };
                 }
             }
-            for (j, &(ptj, kj)) in points.iter().enumerate() {
-                let gj = cons.g_row(kj);
-                for d in 0..o {
-                    qt[j * o + d] = if ptj == 0 { gj[d] } else { 0.0 };
+            for (u, &(pt, _)) in layout.directions.iter().enumerate() {
+                for a in 0..o {
+                    qt[u * o + a] = if pt == 0 { normals[u].1[a] } else { 0.0 };
                 }
             }
             return Ok(());
@@ -428,34 +456,34 @@ impl RecedingHorizon {
                 for b in 0..o {
                     s[a + b * o] = cs
                         * (0.5 * (sig_lc[0][(a, b)] + sig_lc[0][(b, a)])
-                            - rho * 0.5 * (ztz[(a, b)] + ztz[(b, a)]));
+                            - rho * 0.5 * (ztz(a, b) + ztz(b, a)));
                 }
             }
-            for j in 0..m {
-                for d in 0..o {
-                    qt[j * o + d] = cs * rt[d + j * o];
+            for u in 0..d {
+                for a in 0..o {
+                    qt[u * o + a] = cs * rt[a + u * o];
                 }
             }
         } else {
             let sig_ns = &self.sigma_mod.as_ref().expect("eu")[r - 1..e];
-            let (z2, _) = zmat(sig_ns)?;
-            let z1 = z2.columns(0, o);
-            let g2 = z1.tr_mul(&z2);
+            let g2 = WindowGram::compute(cfg.precompute, &kw, sig_ns, rho, &normals, None).map_err(|()| {
+                PrimitiveError::NotPositiveDefinite(format!("K_W + ρΣ'_W at reference index {r}"))
+            })?;
+            let g2 = |i: usize, j: usize| g2.ztz[i + j * kk];
             for a in 0..o {
                 for b in 0..o {
                     s[a + b * o] = cs
-                        * (0.5 * (sig_ns[0][(a, b)] + sig_ns[0][(b, a)])
-                            - rho * 0.5 * (g2[(a, b)] + g2[(b, a)]));
+                        * (0.5 * (sig_ns[0][(a, b)] + sig_ns[0][(b, a)]) - rho * 0.5 * (g2(a, b) + g2(b, a)));
                 }
             }
-            for (j, &(ptj, kj)) in points.iter().enumerate() {
-                let gj = cons.g_row(kj);
-                for d in 0..o {
-                    let mut v = -rho * g2[(d, o + j)];
-                    if ptj == 0 {
-                        v += (0..o).map(|a| sig_ns[0][(d, a)] * gj[a]).sum::<f64>();
+            for (u, &(pt, _)) in layout.directions.iter().enumerate() {
+                let g = normals[u].1;
+                for a in 0..o {
+                    let mut v = -rho * g2(a, o + u);
+                    if pt == 0 {
+                        v += (0..o).map(|b| sig_ns[0][(a, b)] * g[b]).sum::<f64>();
                     }
-                    qt[j * o + d] = cs * v;
+                    qt[u * o + a] = cs * v;
                 }
             }
         }
@@ -496,36 +524,49 @@ impl RecedingHorizon {
             }
             None => self.alpha[..m].iter_mut().for_each(|a| *a = 0.0),
         }
-        let q0 = &self.q0_tab[self.off_r[r - 1] / o.max(1)..self.off_r[r] / o.max(1)];
-        let qz = &self.q_tab[self.off_r[r - 1]..self.off_r[r]];
-        for j in 0..m {
-            let row = &qz[j * o..(j + 1) * o];
-            let mut v = q0[j];
-            for d in 0..o {
-                v += row[d] * zeta[d];
+        let d = self.d_r[r - 1];
+        let q0 = &self.q0_tab[self.off_m[r - 1]..self.off_m[r]];
+        let dir = &self.dir_tab[self.off_m[r - 1]..self.off_m[r]];
+        let scale = &self.scale_tab[self.off_m[r - 1]..self.off_m[r]];
+        // q = q₀ + Qζ, one slope per direction: q_j = q₀_j + s_j (Q̃_{u_j} · ζ).
+        let qz = &self.q_tab[self.off_d[r - 1] * o..self.off_d[r] * o];
+        for (u, qd) in self.qd[..d].iter_mut().enumerate() {
+            let row = &qz[u * o..(u + 1) * o];
+            let mut v = 0.0;
+            for k in 0..o {
+                v += row[k] * zeta[k];
             }
-            self.q[j] = v;
+            *qd = v;
         }
-        let p = &self.p_tab[self.off_p[r - 1]..self.off_p[r]];
+        for j in 0..m {
+            self.q[j] = q0[j] + scale[j] * self.qd[dir[j] as usize];
+        }
+        let p = SharedDirections {
+            packed: &self.p_tab[self.off_p[r - 1]..self.off_p[r]],
+            d,
+            direction: dir,
+            scale,
+        };
         let stats = match self.cfg.solver {
             QpSolverKind::ActiveSet => self
                 .qp
-                .solve(p, &self.q[..m], &mut self.alpha[..m], &mut self.slack[..m])
+                .solve_with(&p, &self.q[..m], &mut self.alpha[..m], &mut self.slack[..m])
                 .map_err(|e| qp_err(e, r))?,
             QpSolverKind::Clarabel => {
-                let (a, st) = solve_clarabel(p, &self.q[..m], &self.cfg.qp).map_err(|e| qp_err(e, r))?;
+                let dense = p.to_dense();
+                let (a, st) = solve_clarabel(&dense, &self.q[..m], &self.cfg.qp).map_err(|e| qp_err(e, r))?;
                 self.alpha[..m].copy_from_slice(&a);
-                super::qp::slack_of(p, &self.q[..m], &self.alpha[..m], &mut self.slack[..m]);
+                super::qp::slack_of(&dense, &self.q[..m], &self.alpha[..m], &mut self.slack[..m]);
                 st
             }
         };
         let b = &self.b[(r - 1) * o..r * o];
         let s = &self.s_tab[(r - 1) * o * o..r * o * o];
-        let rt = &self.r_tab[self.off_r[r - 1]..self.off_r[r]];
+        let rt = &self.r_tab[self.off_d[r - 1] * o..self.off_d[r] * o];
         out.copy_from_slice(b);
-        for d in 0..o {
-            let col = &s[d * o..(d + 1) * o];
-            let z = zeta[d];
+        for k in 0..o {
+            let col = &s[k * o..(k + 1) * o];
+            let z = zeta[k];
             for a in 0..o {
                 out[a] += col[a] * z;
             }
@@ -533,9 +574,11 @@ impl RecedingHorizon {
         for j in 0..m {
             let a = self.alpha[j];
             if a != 0.0 {
-                let col = &rt[j * o..(j + 1) * o];
-                for d in 0..o {
-                    out[d] += col[d] * a;
+                let u = dir[j] as usize;
+                let col = &rt[u * o..(u + 1) * o];
+                let sa = scale[j] * a;
+                for k in 0..o {
+                    out[k] += col[k] * sa;
                 }
             }
         }
@@ -597,18 +640,35 @@ impl RecedingHorizon {
         ExplorationBound { s, singular_values: sv }
     }
 
-    /// The §10 table of step `n` (`r = min(n, N)`).
-    pub fn table(&self, n: usize) -> TableRow<'_> {
+    /// The §10 table of step `n` (`r = min(n, N)`), expanded to one column per constraint
+    /// (allocates; for inspection and tests).
+    pub fn table(&self, n: usize) -> TableRow {
         let r = n.clamp(1, self.n);
         let o = self.o;
+        let (m, d) = (self.m_r[r - 1], self.d_r[r - 1]);
+        let dir = &self.dir_tab[self.off_m[r - 1]..self.off_m[r]];
+        let scale = &self.scale_tab[self.off_m[r - 1]..self.off_m[r]];
+        let rt = &self.r_tab[self.off_d[r - 1] * o..self.off_d[r] * o];
+        let qt = &self.q_tab[self.off_d[r - 1] * o..self.off_d[r] * o];
+        let p = SharedDirections {
+            packed: &self.p_tab[self.off_p[r - 1]..self.off_p[r]],
+            d,
+            direction: dir,
+            scale,
+        };
+        let column = |tab: &[f64], j: usize| -> Vec<f64> {
+            let u = dir[j] as usize;
+            tab[u * o..(u + 1) * o].iter().map(|v| scale[j] * v).collect()
+        };
         TableRow {
             window: (r, self.win_end[r - 1]),
-            b: &self.b[(r - 1) * o..r * o],
-            r: &self.r_tab[self.off_r[r - 1]..self.off_r[r]],
-            s: &self.s_tab[(r - 1) * o * o..r * o * o],
-            p: &self.p_tab[self.off_p[r - 1]..self.off_p[r]],
-            q0: &self.q0_tab[self.off_r[r - 1] / o..self.off_r[r] / o],
-            q: &self.q_tab[self.off_r[r - 1]..self.off_r[r]],
+            b: self.b[(r - 1) * o..r * o].to_vec(),
+            r: (0..m).flat_map(|j| column(rt, j)).collect(),
+            s: self.s_tab[(r - 1) * o * o..r * o * o].to_vec(),
+            p: p.to_dense(),
+            q0: self.q0_tab[self.off_m[r - 1]..self.off_m[r]].to_vec(),
+            q: (0..m).flat_map(|j| column(qt, j)).collect(),
+            directions: d,
         }
     }
 
@@ -646,13 +706,279 @@ impl RecedingHorizon {
         }
     }
 
-    /// Total bytes of the precomputed tables.
+    /// Total bytes of the precomputed tables (values, directions, their index arrays and the
+    /// kernel band).
     pub fn table_bytes(&self) -> usize {
-        8 * (self.b.len()
+        let f64s = self.b.len()
             + self.s_tab.len()
             + self.r_tab.len()
             + self.q_tab.len()
             + self.q0_tab.len()
-            + self.p_tab.len())
+            + self.p_tab.len()
+            + self.scale_tab.len();
+        let f64s = f64s + self.kernel_band.len();
+        let usizes = self.win_end.len()
+            + self.m_r.len()
+            + self.d_r.len()
+            + self.off_m.len()
+            + self.off_d.len()
+            + self.off_p.len();
+        8 * f64s + 4 * self.dir_tab.len() + std::mem::size_of::<usize>() * usizes
+    }
+}
+
+/// The constraints of one window and the directions their normals share.
+struct WindowLayout {
+    /// Per window constraint (window order): point offset in the window, global constraint
+    /// index, direction `u`, scale `s` (`g = s ĝ_u`).
+    constraints: Vec<(usize, usize, usize, f64)>,
+    /// Per direction: point offset in the window and the global index of the constraint whose
+    /// normal is the direction's `ĝ_u`.
+    directions: Vec<(usize, usize)>,
+}
+
+impl WindowLayout {
+    /// `share`: group constraints of one point whose normals are parallel (relative residual
+    /// `‖g − s ĝ‖∞ ≤ 1e-12 ‖g‖∞`); otherwise every constraint is its own direction.
+    fn new(cons: &ConstraintSet, r: usize, e: usize, share: bool) -> Self {
+        let mut constraints = Vec::new();
+        let mut directions: Vec<(usize, usize)> = Vec::new();
+        for i in r..=e {
+            let first = directions.len();
+            for k in cons.offset(i)..cons.offset(i + 1) {
+                let g = cons.g_row(k);
+                let shared = share
+                    .then(|| {
+                        directions[first..].iter().enumerate().find_map(|(du, &(_, kr))| {
+                            parallel_scale(g, cons.g_row(kr)).map(|sc| (first + du, sc))
+                        })
+                    })
+                    .flatten();
+                let (u, sc) = shared.unwrap_or_else(|| {
+                    directions.push((i - r, k));
+                    (directions.len() - 1, 1.0)
+                });
+                constraints.push((i - r, k, u, sc));
+            }
+        }
+        Self { constraints, directions }
+    }
+}
+
+/// `s` with `g = s ĝ` when `g` and `ĝ` are parallel (to `1e-12` of `‖g‖∞`), else `None`.
+fn parallel_scale(g: &[f64], g_hat: &[f64]) -> Option<f64> {
+    let nn: f64 = g_hat.iter().map(|v| v * v).sum();
+    let gmax = g.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    if nn <= 0.0 || gmax <= 0.0 {
+        return None;
+    }
+    let s = g.iter().zip(g_hat).map(|(a, b)| a * b).sum::<f64>() / nn;
+    let res = g.iter().zip(g_hat).fold(0.0f64, |a, (x, y)| a.max((x - s * y).abs()));
+    (s != 0.0 && res <= 1e-12 * gmax).then_some(s)
+}
+
+/// The window products every table entry is read from: with `L Lᵀ = K_W ⊗ I_O + ρ sym(Σ_W)`
+/// (`WO × WO`) and `Z = L⁻¹ [Σ_1 E₁ | Σ_{pt(u)} ĝ_u …]` (`WO × (O + d)`), the Gram matrix
+/// `ZᵀZ` (column-major, `(O + d)²`) and, when `μ_W` is given, the mean terms.
+struct WindowGram {
+    ztz: Vec<f64>,
+    mean: Option<MeanTerms>,
+}
+
+/// The mean part of the table, from `m = (K_W ⊗ I)(K_W ⊗ I + ρΣ_W)⁻¹ μ_W` (point-major, `WO`):
+/// `b = m_1` (`O`) and, per direction, `ĝ_uᵀ m_{pt(u)}` (`d`), so that `q₀_j = s_j ĝ_uᵀ m − c_j`.
+struct MeanTerms {
+    b: Vec<f64>,
+    along: Vec<f64>,
+}
+
+impl WindowGram {
+    /// `kw`: `W × W` scalar kernel matrix; `sig`: the `W` blocks `Σ_i` (`O × O`); `normals`:
+    /// per direction, its point offset in the window and `ĝ_u` (length `O`); `mu`: `μ_W`
+    /// (length `WO`). `Err(())` when `K_W + ρΣ_W` is not positive definite.
+    fn compute(
+        how: Precompute,
+        kw: &DMatrix<f64>,
+        sig: &[DMatrix<f64>],
+        rho: f64,
+        normals: &[(usize, &[f64])],
+        mu: Option<&[f64]>,
+    ) -> std::result::Result<Self, ()> {
+        match how {
+            Precompute::Faer => Self::faer(kw, sig, rho, normals, mu),
+            Precompute::Nalgebra => Self::nalgebra(kw, sig, rho, normals, mu),
+        }
+    }
+
+    /// The right-hand side's column `c` (`c < O`: `Σ_1 e_c`; else direction `c − O`), written
+    /// into `col` (length `WO`, zero on entry); returns the first row that can be non-zero.
+    fn rhs_column(sig: &[DMatrix<f64>], normals: &[(usize, &[f64])], c: usize, col: &mut [f64]) -> usize {
+        let o = sig[0].nrows();
+        if c < o {
+            for a in 0..o {
+                col[a] = sig[0][(a, c)];
+            }
+            0
+        } else {
+            let (pt, g) = normals[c - o];
+            for a in 0..o {
+                col[pt * o + a] = (0..o).map(|b| sig[pt][(a, b)] * g[b]).sum();
+            }
+            pt * o
+        }
+    }
+
+    fn faer(
+        kw: &DMatrix<f64>,
+        sig: &[DMatrix<f64>],
+        rho: f64,
+        normals: &[(usize, &[f64])],
+        mu: Option<&[f64]>,
+    ) -> std::result::Result<Self, ()> {
+        use faer::dyn_stack::{MemBuffer, MemStack};
+        use faer::linalg::cholesky::llt::factor::{
+            cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
+        };
+        use faer::linalg::matmul::triangular::{matmul, BlockStructure};
+        use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+        use faer::{Accum, Mat, Par, Spec};
+        let (w, o) = (kw.nrows(), sig[0].nrows());
+        let wo = w * o;
+        let kk = o + normals.len();
+        // Lower triangle of K_W ⊗ I_O + ρ sym(Σ_W): the Kronecker factor only on the diagonals
+        // of its O × O blocks.
+        let mut l = Mat::<f64>::zeros(wo, wo);
+        for bj in 0..w {
+            for bi in bj..w {
+                let k = kw[(bi, bj)];
+                for a in 0..o {
+                    l[(bi * o + a, bj * o + a)] = k;
+                }
+            }
+            let sb = &sig[bj];
+            for c in 0..o {
+                for a in c..o {
+                    l[(bj * o + a, bj * o + c)] += rho * 0.5 * (sb[(a, c)] + sb[(c, a)]);
+                }
+            }
+        }
+        let params = Spec::new(<LltParams as faer::Auto<f64>>::auto());
+        let mut buf = MemBuffer::new(cholesky_in_place_scratch::<f64>(wo, Par::Seq, params));
+        cholesky_in_place(
+            l.as_mut(),
+            LltRegularization::default(),
+            Par::Seq,
+            MemStack::new(&mut buf),
+            params,
+        )
+        .map_err(|_| ())?;
+        let l = l.as_ref();
+        // Z = L⁻¹ B. A direction's column is zero above its point's rows, so the columns (in
+        // point order) are solved in groups of POINTS points, each on the trailing part of L
+        // from its first row; μ_W's column on the whole of L.
+        const POINTS: usize = 8;
+        let kz = kk + usize::from(mu.is_some());
+        let mut z = Mat::<f64>::zeros(wo, kz);
+        let mut start = vec![0usize; kk];
+        for (c, first) in start.iter_mut().enumerate() {
+            *first = Self::rhs_column(
+                sig,
+                normals,
+                c,
+                z.col_mut(c).try_as_col_major_mut().expect("contiguous").as_slice_mut(),
+            );
+        }
+        if let Some(mu) = mu {
+            z.col_mut(kk).try_as_col_major_mut().expect("contiguous").as_slice_mut().copy_from_slice(mu);
+        }
+        if mu.is_some() {
+            solve_lower_triangular_in_place(l, z.as_mut().subcols_mut(kk, 1), Par::Seq);
+        }
+        let mut c0 = 0;
+        while c0 < kk {
+            let r0 = start[c0];
+            let mut c1 = c0 + 1;
+            while c1 < kk && start[c1] < r0 + POINTS * o {
+                c1 += 1;
+            }
+            solve_lower_triangular_in_place(
+                l.submatrix(r0, r0, wo - r0, wo - r0),
+                z.as_mut().submatrix_mut(r0, c0, wo - r0, c1 - c0),
+                Par::Seq,
+            );
+            c0 = c1;
+        }
+        // ZᵀZ: the lower triangle.
+        let mut g = Mat::<f64>::zeros(kz, kz);
+        matmul(
+            g.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Replace,
+            z.transpose(),
+            BlockStructure::Rectangular,
+            z.as_ref(),
+            BlockStructure::Rectangular,
+            1.0,
+            Par::Seq,
+        );
+        let ztz = (0..kk)
+            .flat_map(|j| (0..kk).map(move |i| (i.max(j), i.min(j))))
+            .map(|(i, j)| g[(i, j)])
+            .collect();
+        // The mean terms through (K ⊗ I)A⁻¹ = I − ρ sym(Σ) A⁻¹, with μ_W as Z's last column:
+        // b_a = μ_1,a − ρ Z_aᵀ Z_μ and ĝ_uᵀ m_pt = ĝ_uᵀ μ_pt − ρ Z_uᵀ Z_μ.
+        let mean = mu.map(|mu| MeanTerms {
+            b: (0..o).map(|a| mu[a] - rho * g[(kk, a)]).collect(),
+            along: normals
+                .iter()
+                .enumerate()
+                .map(|(u, &(pt, gu))| {
+                    (0..o).map(|a| gu[a] * mu[pt * o + a]).sum::<f64>() - rho * g[(kk, o + u)]
+                })
+                .collect(),
+        });
+        Ok(Self { ztz, mean })
+    }
+
+    fn nalgebra(
+        kw: &DMatrix<f64>,
+        sig: &[DMatrix<f64>],
+        rho: f64,
+        normals: &[(usize, &[f64])],
+        mu: Option<&[f64]>,
+    ) -> std::result::Result<Self, ()> {
+        let o = sig[0].nrows();
+        let wo = kw.nrows() * o;
+        let kk = o + normals.len();
+        let kbig = kron_eye(kw, o);
+        let mut a = kbig.clone();
+        for (i, sb) in sig.iter().enumerate() {
+            for c in 0..o {
+                for rr in 0..o {
+                    a[(i * o + rr, i * o + c)] += rho * 0.5 * (sb[(rr, c)] + sb[(c, rr)]);
+                }
+            }
+        }
+        let ch = Cholesky::new(a).ok_or(())?;
+        let l = ch.l();
+        let ls = l.as_slice();
+        let mut z = DMatrix::zeros(wo, kk);
+        for c in 0..kk {
+            let col = &mut z.as_mut_slice()[c * wo..(c + 1) * wo];
+            let start = Self::rhs_column(sig, normals, c, col);
+            forward_sub(ls, wo, start, col);
+        }
+        let ztz = z.tr_mul(&z);
+        let mean = mu.map(|mu| {
+            let ka_mu = &kbig * ch.solve(&DVector::from_column_slice(mu));
+            MeanTerms {
+                b: ka_mu.as_slice()[..o].to_vec(),
+                along: normals
+                    .iter()
+                    .map(|&(pt, g)| (0..o).map(|a| g[a] * ka_mu[pt * o + a]).sum())
+                    .collect(),
+            }
+        });
+        Ok(Self { ztz: ztz.as_slice().to_vec(), mean })
     }
 }
