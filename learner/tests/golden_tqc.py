@@ -1,4 +1,4 @@
-"""Independent reference for the Rust TQC update (learner/tests/golden.rs).
+"""Independent reference for the Rust TQC update (learner/tests/learner/golden.rs).
 
 Reads DIR/input.json written by the Rust test (initial weights, minibatches, noise), runs the
 gradient steps the way sb3-contrib's `TQC.train` does (same operation order, `torch.optim.Adam`,

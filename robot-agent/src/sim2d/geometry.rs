@@ -2,7 +2,7 @@
 //! point obstacle, a restricted zone kept out by linear constraints, and the goal distribution.
 //!
 //! The thesis does not give coordinates; this geometry is ours and is built to meet the six
-//! requirements of §14.1 (checked in `robot-agent/tests/sim2d.rs`):
+//! requirements of §14.1 (checked in `robot-agent/tests/agent/sim2d.rs`):
 //!
 //! ```text
 //!  y

@@ -1,6 +1,6 @@
 //! Receding-horizon evaluator vs. the direct formulas (method.md §10, §16).
 
-mod common;
+use crate::common;
 
 use common::*;
 use kgrl_robot_agent::primitives::*;

@@ -101,7 +101,7 @@ fn each_step_sees_only_what_sb3_had_collected_when_it_ran() {
     assert_eq!(s.visible_for_next_step(), 3);
 }
 
-mod common;
+use crate::common;
 
 #[test]
 fn training_does_not_depend_on_how_the_transitions_were_batched() {

@@ -1,7 +1,7 @@
 //! The properties of method.md §16 (GMR/EM, kernel vs. weight space, β → 0, variance shaping,
 //! EU-KGRL identities, solver agreement, infeasibility).
 
-mod common;
+use crate::common;
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT};

@@ -1,7 +1,7 @@
 //! Export: plain tensors, evaluated by naive pure-Rust matrix-vector products, give the tch
 //! actor's deterministic action.
 
-mod common;
+use crate::common;
 
 use common::{filled_learner, host};
 use kgrl_learner::export::ExportedActor;

@@ -10,7 +10,7 @@ use kgrl_vision::yolo::{OnnxYoloDetector, YoloConfig, YoloLayout};
 use opencv::core::{Mat, Rect, Scalar, CV_32FC3, CV_8UC1, CV_8UC3};
 use opencv::imgproc;
 
-mod common;
+use crate::common;
 use common::models;
 
 fn config(dir: &Path, model: &str) -> YoloConfig {

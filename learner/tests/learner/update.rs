@@ -1,7 +1,7 @@
 //! Pieces of the TQC update in isolation: separation of parameter stores, the loss, the target,
 //! the policy's log-probability, init and Polyak averaging.
 
-mod common;
+use crate::common;
 
 use common::host;
 use kgrl_learner::actor::LOG_STD_MAX;

@@ -2,7 +2,7 @@
 //! (b) the actor's outputs survive save/load, (c) a corrupt newest checkpoint falls back to the
 //! previous one; plus rotation and the no-catch-up-burst rule.
 
-mod common;
+use crate::common;
 
 use common::{all_params, filled_learner, max_abs_diff, random_transition};
 use kgrl_learner::checkpoint::{self, CheckpointManager};

@@ -3,7 +3,7 @@
 
 use kgrl_vision::onnx::OnnxModel;
 
-mod common;
+use crate::common;
 
 #[test]
 fn tiny_dense_relu_model_gives_exact_numbers() {

@@ -9,7 +9,7 @@ use kgrl_vision::render::{RenderSettings, SyntheticCamera};
 use kgrl_vision::service::build_pipeline;
 use kgrl_vision::VisionError;
 
-mod common;
+use crate::common;
 use common::{models, root};
 
 #[test]

@@ -1,7 +1,7 @@
 //! Golden test: losses and parameters after TQC gradient steps equal an independent PyTorch
 //! computation written after sb3-contrib's `TQC.train` (tests/golden_tqc.py), to 1e-5.
 
-mod common;
+use crate::common;
 
 use common::{host, venv_python};
 use kgrl_learner::buffer::{Batch, TensorBatch};

@@ -2,7 +2,7 @@
 //! point and at every executed point; with the constraints removed the same runs violate them
 //! (method.md §16).
 
-mod common;
+use crate::common;
 
 use common::*;
 use kgrl_robot_agent::primitives::*;

@@ -16,7 +16,7 @@ use opencv::core::{Mat, Point, Rect, Scalar, Vector, CV_64F, CV_8UC1};
 use opencv::imgproc;
 use opencv::prelude::*;
 
-mod common;
+use crate::common;
 use common::models;
 
 const SIDE: f64 = 0.10;

@@ -1,0 +1,15 @@
+//! The vision crate's integration tests as one binary: a binary per file linked OpenCV, ONNX
+//! Runtime and the whole crate once per file (issue 32 item 8).
+
+#[path = "../common/mod.rs"]
+mod common;
+
+mod analysis_study;
+mod calibration_files;
+mod frame_sources;
+mod keypoints_onnx;
+mod onnx_smoke;
+mod opencv_smoke;
+mod pipeline_onnx;
+mod synthetic_pose;
+mod yolo_onnx;
