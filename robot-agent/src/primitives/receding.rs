@@ -396,7 +396,8 @@ impl RecedingHorizon {
         let normals: Vec<(usize, &[f64])> =
             layout.directions.iter().map(|&(pt, k)| (pt, cons.g_row(k))).collect();
         let mu_w = stack_rows(&refc.mu.rows(r - 1, w).into_owned());
-        let gram = WindowGram::compute(cfg.precompute, &kw, sig_lc, rho, &normals, Some(mu_w.as_slice()))
+        let gram = WindowSystem { kw: &kw, sig: sig_lc, rho, normals: &normals }
+            .gram(cfg.precompute, Some(mu_w.as_slice()))
             .map_err(|()| {
                 PrimitiveError::NotPositiveDefinite(format!("K_W + ρΣ_W at reference index {r}"))
             })?;
@@ -466,9 +467,11 @@ impl RecedingHorizon {
             }
         } else {
             let sig_ns = &self.sigma_mod.as_ref().expect("eu")[r - 1..e];
-            let g2 = WindowGram::compute(cfg.precompute, &kw, sig_ns, rho, &normals, None).map_err(|()| {
-                PrimitiveError::NotPositiveDefinite(format!("K_W + ρΣ'_W at reference index {r}"))
-            })?;
+            let g2 = WindowSystem { kw: &kw, sig: sig_ns, rho, normals: &normals }
+                .gram(cfg.precompute, None)
+                .map_err(|()| {
+                    PrimitiveError::NotPositiveDefinite(format!("K_W + ρΣ'_W at reference index {r}"))
+                })?;
             let g2 = |i: usize, j: usize| g2.ztz[i + j * kk];
             for a in 0..o {
                 for b in 0..o {
@@ -792,27 +795,32 @@ struct MeanTerms {
     along: Vec<f64>,
 }
 
-impl WindowGram {
-    /// `kw`: `W × W` scalar kernel matrix; `sig`: the `W` blocks `Σ_i` (`O × O`); `normals`:
-    /// per direction, its point offset in the window and `ĝ_u` (length `O`); `mu`: `μ_W`
-    /// (length `WO`). `Err(())` when `K_W + ρΣ_W` is not positive definite.
-    fn compute(
-        how: Precompute,
-        kw: &DMatrix<f64>,
-        sig: &[DMatrix<f64>],
-        rho: f64,
-        normals: &[(usize, &[f64])],
-        mu: Option<&[f64]>,
-    ) -> std::result::Result<Self, ()> {
+/// One window's system `K_W ⊗ I_O + ρ sym(Σ_W)` and the directions of its right-hand side.
+struct WindowSystem<'a> {
+    /// `W × W` scalar kernel matrix `K_W`.
+    kw: &'a DMatrix<f64>,
+    /// The `W` blocks `Σ_i` (`O × O`).
+    sig: &'a [DMatrix<f64>],
+    /// `ρ` (§7).
+    rho: f64,
+    /// Per direction: its point offset in the window and `ĝ_u` (length `O`).
+    normals: &'a [(usize, &'a [f64])],
+}
+
+impl WindowSystem<'_> {
+    /// [`WindowGram`] of this window, with the mean terms when `mu` (`μ_W`, length `WO`) is
+    /// given. `Err(())` when `K_W + ρΣ_W` is not positive definite.
+    fn gram(&self, how: Precompute, mu: Option<&[f64]>) -> std::result::Result<WindowGram, ()> {
         match how {
-            Precompute::Faer => Self::faer(kw, sig, rho, normals, mu),
-            Precompute::Nalgebra => Self::nalgebra(kw, sig, rho, normals, mu),
+            Precompute::Faer => self.gram_faer(mu),
+            Precompute::Nalgebra => self.gram_nalgebra(mu),
         }
     }
 
     /// The right-hand side's column `c` (`c < O`: `Σ_1 e_c`; else direction `c − O`), written
     /// into `col` (length `WO`, zero on entry); returns the first row that can be non-zero.
-    fn rhs_column(sig: &[DMatrix<f64>], normals: &[(usize, &[f64])], c: usize, col: &mut [f64]) -> usize {
+    fn rhs_column(&self, c: usize, col: &mut [f64]) -> usize {
+        let (sig, normals) = (self.sig, self.normals);
         let o = sig[0].nrows();
         if c < o {
             for a in 0..o {
@@ -828,13 +836,8 @@ impl WindowGram {
         }
     }
 
-    fn faer(
-        kw: &DMatrix<f64>,
-        sig: &[DMatrix<f64>],
-        rho: f64,
-        normals: &[(usize, &[f64])],
-        mu: Option<&[f64]>,
-    ) -> std::result::Result<Self, ()> {
+    fn gram_faer(&self, mu: Option<&[f64]>) -> std::result::Result<WindowGram, ()> {
+        let (kw, sig, rho, normals) = (self.kw, self.sig, self.rho, self.normals);
         use faer::dyn_stack::{MemBuffer, MemStack};
         use faer::linalg::cholesky::llt::factor::{
             cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
@@ -881,12 +884,8 @@ impl WindowGram {
         let mut z = Mat::<f64>::zeros(wo, kz);
         let mut start = vec![0usize; kk];
         for (c, first) in start.iter_mut().enumerate() {
-            *first = Self::rhs_column(
-                sig,
-                normals,
-                c,
-                z.col_mut(c).try_as_col_major_mut().expect("contiguous").as_slice_mut(),
-            );
+            *first =
+                self.rhs_column(c, z.col_mut(c).try_as_col_major_mut().expect("contiguous").as_slice_mut());
         }
         if let Some(mu) = mu {
             z.col_mut(kk).try_as_col_major_mut().expect("contiguous").as_slice_mut().copy_from_slice(mu);
@@ -937,16 +936,11 @@ impl WindowGram {
                 })
                 .collect(),
         });
-        Ok(Self { ztz, mean })
+        Ok(WindowGram { ztz, mean })
     }
 
-    fn nalgebra(
-        kw: &DMatrix<f64>,
-        sig: &[DMatrix<f64>],
-        rho: f64,
-        normals: &[(usize, &[f64])],
-        mu: Option<&[f64]>,
-    ) -> std::result::Result<Self, ()> {
+    fn gram_nalgebra(&self, mu: Option<&[f64]>) -> std::result::Result<WindowGram, ()> {
+        let (kw, sig, rho, normals) = (self.kw, self.sig, self.rho, self.normals);
         let o = sig[0].nrows();
         let wo = kw.nrows() * o;
         let kk = o + normals.len();
@@ -965,7 +959,7 @@ impl WindowGram {
         let mut z = DMatrix::zeros(wo, kk);
         for c in 0..kk {
             let col = &mut z.as_mut_slice()[c * wo..(c + 1) * wo];
-            let start = Self::rhs_column(sig, normals, c, col);
+            let start = self.rhs_column(c, col);
             forward_sub(ls, wo, start, col);
         }
         let ztz = z.tr_mul(&z);
@@ -979,6 +973,6 @@ impl WindowGram {
                     .collect(),
             }
         });
-        Ok(Self { ztz: ztz.as_slice().to_vec(), mean })
+        Ok(WindowGram { ztz: ztz.as_slice().to_vec(), mean })
     }
 }

@@ -8,6 +8,15 @@ use nalgebra::DMatrix;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+/// Every policy-in-the-loop variant.
+const METHODS: [Method; 5] =
+    [Method::Kgrl, Method::EuKgrl, Method::EuKgrlCorrected, Method::ResidualConstrained, Method::Residual];
+
+/// EU-KGRL with a constant `Σ_E`, `C_mod = 10`, from `t_s` on.
+fn eu(sigma_e: DMatrix<f64>, t_s: usize) -> Option<EuConfig> {
+    Some(EuConfig { t_s, c_mod: 10.0, sigma_e: SigmaE::Constant(sigma_e), mode: EuMode::Replace })
+}
+
 fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).fold(0.0, |m, (x, y)| f64::max(m, (x - y).abs()))
 }
@@ -16,13 +25,7 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
 fn fast_step_equals_direct_window_formulas_all_methods() {
     let n = 40;
     for o in [2usize, 6] {
-        for method in [
-            Method::Kgrl,
-            Method::EuKgrl,
-            Method::EuKgrlCorrected,
-            Method::ResidualConstrained,
-            Method::Residual,
-        ] {
+        for method in METHODS {
             for variant in [NsVariant::Thesis, NsVariant::Exact] {
                 let reference = reference(n, o, 7);
                 let mut cfg = config(reference, 20.0, 5.0, 6);
@@ -31,12 +34,7 @@ fn fast_step_equals_direct_window_formulas_all_methods() {
                 cfg.constraints = box_halfplane(n, o, 0.25, o == 2);
                 let mut se = DMatrix::identity(o, o) * 1e-3;
                 se[(0, 0)] = 4e-3;
-                cfg.eu = Some(EuConfig {
-                    t_s: 22,
-                    c_mod: 10.0,
-                    sigma_e: SigmaE::Constant(se),
-                    mode: EuMode::Replace,
-                });
+                cfg.eu = eu(se, 22);
                 let mut rh = RecedingHorizon::new(cfg).unwrap();
                 let kernel = Rbf::new(0.1, 1.0).unwrap();
                 let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -78,13 +76,7 @@ fn fast_step_equals_direct_window_formulas_all_methods() {
 fn faer_precompute_equals_the_nalgebra_reference_path() {
     let n = 60;
     for (o, h) in [(2usize, 6usize), (6, 6), (6, 25)] {
-        for method in [
-            Method::Kgrl,
-            Method::EuKgrl,
-            Method::EuKgrlCorrected,
-            Method::ResidualConstrained,
-            Method::Residual,
-        ] {
+        for method in METHODS {
             for variant in [NsVariant::Thesis, NsVariant::Exact] {
                 let mut cfg = config(reference(n, o, 11), 20.0, 5.0, h);
                 cfg.ns_variant = variant;
@@ -93,12 +85,7 @@ fn faer_precompute_equals_the_nalgebra_reference_path() {
                 let mut se = DMatrix::identity(o, o) * 1e-3;
                 se[(0, 1)] = 5e-4;
                 se[(1, 0)] = 5e-4;
-                cfg.eu = Some(EuConfig {
-                    t_s: 30,
-                    c_mod: 10.0,
-                    sigma_e: SigmaE::Constant(se),
-                    mode: EuMode::Replace,
-                });
+                cfg.eu = eu(se, 30);
                 cfg.precompute = Precompute::Nalgebra;
                 let mut reference_path = RecedingHorizon::new(cfg.clone()).unwrap();
                 cfg.precompute = Precompute::Faer;
