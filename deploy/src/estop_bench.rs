@@ -23,7 +23,8 @@ use kgrl_protocol::{decode, encode, Body, Command, CommandKind, CommandTarget, E
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::run::{Binaries, Proc};
+use crate::run::{spawn_agent, Binaries};
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 use kgrl_session::{free_loopback_port, ConnectArgs};
 
 /// What to measure.
@@ -108,33 +109,21 @@ pub fn run_estop_bench(spec: &EstopBenchSpec, bins: &Binaries) -> anyhow::Result
         .with_context(|| format!("creating {}", spec.work_dir.display()))?;
     let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port()?);
     let prefix = "estopbench";
-    let log = spec.work_dir.join("agent.log");
-    let rate = format!("{}", spec.rate_hz);
-    let args: Vec<String> = [
-        "run",
-        "--adapter",
-        "sim2d",
-        "--agent-id",
-        "a0",
-        "--episodes",
-        "1000000000",
-        "--rate-hz",
-        &rate,
-        "--state-every",
-        "0",
-        "--status-every-s",
-        "0.05",
-        "--free-running",
-        "--wait-for-start",
-        "--prefix",
-        prefix,
-        "--listen",
-        &endpoint,
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    let mut agent = Proc::spawn("robot-agent", &bins.agent, &args, &log)?;
+    let log = spec.work_dir.join("agent-a0.log");
+    let mut settings = RunSettings {
+        adapter: Adapter::Sim2d,
+        agent_id: "a0".into(),
+        episodes: 1_000_000_000,
+        rate_hz: Some(spec.rate_hz),
+        state_every: 0,
+        status_every_s: 0.05,
+        free_running: true,
+        wait_for_start: true,
+        ..Default::default()
+    };
+    settings.net.prefix = prefix.into();
+    settings.net.listen = vec![endpoint.clone()];
+    let mut agent = spawn_agent(&bins.agent, &settings, &spec.work_dir, "the e-stop bench")?;
     let open = || -> anyhow::Result<zenoh::Session> {
         let mut c = ConnectArgs::connecting(&endpoint);
         c.prefix = prefix.into();

@@ -43,9 +43,10 @@ use kgrl_protocol::{decode, decode_body, Body, Envelope, LearnerMetrics};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::run::{Binaries, Proc};
+use crate::run::{spawn_agent, Binaries, Proc};
 use kgrl_log::recorder::part_path;
 use kgrl_log_tools::LogFile;
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 use kgrl_session::{free_loopback_port, ConnectArgs};
 
 /// What to measure.
@@ -271,18 +272,21 @@ fn one_fleet(
         net.prefix = prefix.clone();
         net.no_shared_memory = !spec.shared_memory;
         net.mcap = Some(dir.join(format!("{id}.mcap")));
-        let mut args: Vec<String> = ["run", "--adapter", "sim2d", "--method", "eu-kgrl", "--free-running"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        args.extend(["--agent-id".into(), id.clone(), "--seed".into(), i.to_string()]);
-        args.extend(["--episodes".into(), "1000000".into(), "--batch".into(), spec.batch.to_string()]);
-        args.extend(["--state-every".into(), "0".into(), "--ack-grace-s".into(), "0".into()]);
-        if mode == FleetMode::Paced {
-            args.extend(["--rate-hz".into(), spec.paced_rate_hz.to_string()]);
-        }
-        args.extend(net.to_args());
-        agents.push(Proc::spawn(&id, &bins.agent, &args, &dir.join(format!("{id}.log")))?);
+        let agent = RunSettings {
+            adapter: Adapter::Sim2d,
+            method: kgrl_protocol::Method::EuKgrl,
+            free_running: true,
+            agent_id: id.clone(),
+            seed: i as u64,
+            episodes: 1_000_000,
+            batch: spec.batch,
+            state_every: 0,
+            ack_grace_s: 0.0,
+            rate_hz: (mode == FleetMode::Paced).then_some(spec.paced_rate_hz),
+            net,
+            ..Default::default()
+        };
+        agents.push(spawn_agent(&bins.agent, &agent, dir, "the fleet bench")?);
     }
     // Warm-up: every agent connected and training under way (`ingest`: transitions arriving).
     let t_start = Instant::now();

@@ -35,6 +35,7 @@ use crate::run::{Binaries, RunJson, RunSpec};
 use crate::stats::{first_reaching, mean, mean_ci95, moving_average, tail_mean};
 use crate::study::{execute_runs, finish_study};
 use kgrl_log::records::{read_episodes, EpisodeRow};
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 
 /// The learner settings of the insertion (`deploy/configs/learner-insertion.toml`), written into
 /// every study folder so a study is self-contained.
@@ -81,55 +82,10 @@ pub struct InsertionStudySpec {
     /// Every run's `trajectories.csv` and `states.csv` keep its first and last this many
     /// episodes.
     pub trajectory_episodes: u64,
-    /// `robot-agent run` flags every run's agent gets before its own (the primitive's
-    /// hyperparameters and the task's settings: [`insertion_agent_args`]).
-    pub agent_args: Vec<String>,
-}
-
-/// The insertion task's settings a study gives every run's agent (`None`: the agent's default).
-#[derive(Debug, Clone, Default)]
-pub struct InsertionAgentSettings {
-    /// The primitive's KMP regulariser λ, null-space gain β and GMM covariance floor (m²).
-    pub lambda: Option<f64>,
-    pub beta: Option<f64>,
-    pub reg_covar: Option<f64>,
-    /// The task's success depth (mm), observation scaling (`linear`, `coarse` or `log`) and
-    /// force-cost weight.
-    pub success_depth_mm: Option<f64>,
-    pub observation: Option<String>,
-    pub force_weight: Option<f64>,
-}
-
-/// The `robot-agent run` flags for `settings`; a number out of range (λ, β, the floor and the
-/// depth positive, the weight non-negative, all finite) or a scaling other than `linear`,
-/// `coarse` and `log` is an error naming its flag.
-pub fn insertion_agent_args(settings: &InsertionAgentSettings) -> anyhow::Result<Vec<String>> {
-    let InsertionAgentSettings { lambda, beta, reg_covar, success_depth_mm, observation, force_weight } =
-        settings;
-    let mut args = Vec::new();
-    for (flag, v) in [
-        ("--lambda", lambda),
-        ("--beta", beta),
-        ("--reg-covar", reg_covar),
-        ("--success-depth-mm", success_depth_mm),
-    ] {
-        if let Some(v) = *v {
-            ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, got {v}");
-            args.push(format!("{flag}={v:e}"));
-        }
-    }
-    if let Some(w) = *force_weight {
-        ensure!(w.is_finite() && w >= 0.0, "--force-weight must be a non-negative number, got {w}");
-        args.push(format!("--force-weight={w:e}"));
-    }
-    if let Some(o) = observation {
-        ensure!(
-            matches!(o.as_str(), "linear" | "coarse" | "log"),
-            "--observation must be linear, coarse or log, got {o:?}"
-        );
-        args.push(format!("--observation={o}"));
-    }
-    Ok(args)
+    /// Every run's agent settings before the run's own (the estimates): the primitive's
+    /// hyperparameters and the task's settings. `adapter` is `insertion` whatever this says;
+    /// the keys of [`crate::run::LAUNCHER_KEYS`] are refused ([`crate::run::check_base_agent_settings`]).
+    pub agent: RunSettings,
 }
 
 /// Where a study keeps `robot-agent-tools insertion geometry`'s JSON (`viz --insertion-scene`).
@@ -158,18 +114,18 @@ pub fn error_label(e: f64) -> String {
     format!("err-{e}mm")
 }
 
-fn offsets_arg(offsets: &[f64]) -> String {
-    // `+ 0.0` turns −0 into 0.
-    let v: Vec<String> = offsets.iter().map(|o| (o + 0.0).to_string()).collect();
-    format!("--offsets-mm={}", v.join(","))
-}
+/// The agent settings an insertion study gives each run itself (the target estimates).
+pub const STUDY_KEYS: [&str; 6] =
+    ["offsets_mm", "target_object", "target_camera", "estimate_frames", "align_estimates", "estimates_from"];
 
-/// Every run of the study: (folder, `--offsets-mm` argument).
-fn settings(kind: &InsertionStudyKind) -> Vec<(Option<String>, String)> {
+/// Every run of the study: (folder, the estimates' offsets along x in mm, one per episode).
+fn settings(kind: &InsertionStudyKind) -> Vec<(Option<String>, Vec<f64>)> {
+    // `+ 0.0` turns −0 into 0.
+    let offsets = |o: &[f64]| o.iter().map(|v| v + 0.0).collect();
     match kind {
-        InsertionStudyKind::R1 { offsets_mm } => vec![(None, offsets_arg(offsets_mm))],
+        InsertionStudyKind::R1 { offsets_mm } => vec![(None, offsets(offsets_mm))],
         InsertionStudyKind::Sweep { errors_mm } => {
-            errors_mm.iter().map(|&e| (Some(error_label(e)), offsets_arg(&[e, -e]))).collect()
+            errors_mm.iter().map(|&e| (Some(error_label(e)), offsets(&[e, -e]))).collect()
         }
         InsertionStudyKind::R2 { .. } => vec![],
     }
@@ -188,14 +144,10 @@ fn r2_runs(
     for &m in &live {
         for &seed in &spec.seeds {
             let mut r = base(m, seed, None);
-            r.agent_args.extend([
-                "--target-object".into(),
-                R2_OBJECT.into(),
-                "--target-camera".into(),
-                R2_CAMERA.into(),
-                format!("--estimate-frames={estimate_frames}"),
-                "--align-estimates".into(),
-            ]);
+            r.agent.target_object = Some(R2_OBJECT.into());
+            r.agent.target_camera = Some(R2_CAMERA.into());
+            r.agent.estimate_frames = Some(estimate_frames);
+            r.agent.align_estimates = true;
             r.vision_config = Some(vision_config.to_path_buf());
             first.push(r);
         }
@@ -208,7 +160,7 @@ fn r2_runs(
         for &seed in &spec.seeds {
             let mut r = base(Method::Kgrl, seed, None);
             let logged = run_folder(&spec.out, source, None, seed).join("episodes.csv");
-            r.agent_args.push(format!("--estimates-from={}", std::path::absolute(&logged)?.display()));
+            r.agent.estimates_from = Some(std::path::absolute(&logged)?);
             second.push(r);
         }
     }
@@ -238,6 +190,12 @@ pub fn run_insertion_study(
             errors_mm.iter().all(|e| e.is_finite() && e.abs() <= 20.0),
             "offsets must be finite and within the ±20 mm constraint tube, got {errors_mm:?}"
         );
+    }
+    let agent = RunSettings { adapter: Adapter::Insertion, ..spec.agent.clone() };
+    crate::run::check_base_agent_settings(&agent, "the agents' settings")?;
+    let given = agent.to_table()?;
+    if let Some(k) = STUDY_KEYS.iter().find(|k| given.contains_key(**k)) {
+        bail!("the agents' settings: `{k}` is set by the study for each run (the study's own flags give the estimates)");
     }
     std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
     let write = |name: &str, text: &str| -> anyhow::Result<PathBuf> {
@@ -274,9 +232,7 @@ pub fn run_insertion_study(
             learner_start_timeout: Duration::from_secs(120),
             rerun_scene: rerun_scene.clone(),
             mcap_log: spec.mcap_log,
-            demos: vec![],
-            adapter: "insertion".into(),
-            agent_args: spec.agent_args.clone(),
+            agent: RunSettings { adapter: Adapter::Insertion, ..spec.agent.clone() },
             vision_config: None,
         }
     };
@@ -304,7 +260,7 @@ pub fn run_insertion_study(
                 for (label, offsets) in settings(kind) {
                     for &seed in &spec.seeds {
                         let mut r = base(method, seed, label.as_deref());
-                        r.agent_args.push(offsets.clone());
+                        r.agent.offsets_mm = Some(offsets.clone());
                         runs.push(r);
                     }
                 }
@@ -786,8 +742,9 @@ mod tests {
     #[test]
     fn sweep_runs_alternate_plus_and_minus_the_error() {
         let s = settings(&InsertionStudyKind::Sweep { errors_mm: vec![0.0, 1.5] });
-        assert_eq!(s[0], (Some("err-0mm".into()), "--offsets-mm=0,0".into()));
-        assert_eq!(s[1], (Some("err-1.5mm".into()), "--offsets-mm=1.5,-1.5".into()));
+        assert_eq!(s[0], (Some("err-0mm".into()), vec![0.0, 0.0]));
+        assert!(s[0].1[1].is_sign_positive(), "−0 is written as 0");
+        assert_eq!(s[1], (Some("err-1.5mm".into()), vec![1.5, -1.5]));
         assert_eq!(offset_key(2.0000000000000018), "2");
         assert_eq!(offset_key(-0.0000000001), "0");
     }

@@ -21,6 +21,8 @@ use clap::{Args, Parser, Subcommand};
 use kgrl_deploy::run::Binaries;
 use kgrl_deploy::study::{run_study, summarize, StudySpec, Summary};
 use kgrl_protocol::Method;
+use kgrl_robot_agent::insertion::overrides::{PrimitiveOverrides, RuleOverrides};
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 
 #[derive(Parser)]
 #[command(name = "kgrl", version, about = "EU-KGRL launcher: learner + robot agents over Zenoh, experiments")]
@@ -374,28 +376,19 @@ struct InsertionArgs {
     learner_settings: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     learner_threads: usize,
-    /// The insertion primitive's KMP regulariser λ for every run (`robot-agent run --lambda`;
-    /// default 0.1). Check a choice with `robot-agent-tools insertion bound` first.
-    #[arg(long)]
-    lambda: Option<f64>,
-    /// The primitive's null-space gain β for every run (default 1).
-    #[arg(long)]
-    beta: Option<f64>,
-    /// The primitive's GMM covariance floor for every run, m² (default 1e-5).
-    #[arg(long)]
-    reg_covar: Option<f64>,
-    /// The task's success depth for every run, mm (`robot-agent run --success-depth-mm`;
-    /// default 0.5).
-    #[arg(long)]
-    success_depth_mm: Option<f64>,
-    /// The task's observation units of position and force for every run, `linear`, `coarse` or
-    /// `log` (`robot-agent run --observation`; default linear).
-    #[arg(long, value_parser = ["linear", "coarse", "log"])]
-    observation: Option<String>,
-    /// The force cost's weight for every run (`robot-agent run --force-weight`; default the
-    /// thesis's 0.01; another value studies the reward, not the thesis).
-    #[arg(long)]
-    force_weight: Option<f64>,
+    /// The insertion primitive's hyperparameters for every run (`robot-agent run --lambda`,
+    /// `--beta`, `--reg-covar`; check a choice with `robot-agent-tools insertion bound` first).
+    #[command(flatten)]
+    primitive: PrimitiveOverrides,
+    /// The task's settings for every run (`--success-depth-mm`, `--observation`,
+    /// `--force-weight`).
+    #[command(flatten)]
+    rules: RuleOverrides,
+    /// Every run's agent settings (`robot-agent run --settings`; see deploy/configs/agent.toml);
+    /// the flags above override its keys. The keys the launcher or the study sets per run
+    /// (method, seed, episodes, agent id, connect, prefix, the estimates) are refused.
+    #[arg(long, value_name = "FILE")]
+    agent_settings: Option<PathBuf>,
     /// Every run's `trajectories.csv` and `states.csv` keep its first and last this many
     /// episodes (every step of each; `--trajectory-episodes` at least half of `--episodes`
     /// keeps them all).
@@ -424,13 +417,23 @@ struct Common {
     #[arg(long, value_name = "DIR|FILE", num_args = 1..)]
     demos: Vec<PathBuf>,
     /// The agents' adapter: `sim2d` (the thesis's 2-D simulation) or `insertion` (connector
-    /// insertion; give `--learner-settings deploy/configs/learner-insertion.toml`).
-    #[arg(long, default_value = "sim2d", value_parser = ["sim2d", "insertion"])]
-    adapter: String,
-    /// More `robot-agent run` arguments for every agent, e.g. `--agent-args=--offsets-mm=2,-2`
-    /// (repeatable).
-    #[arg(long, value_name = "ARG", allow_hyphen_values = true)]
-    agent_args: Vec<String>,
+    /// insertion; give `--learner-settings deploy/configs/learner-insertion.toml`). Default: the
+    /// `--agent-settings` file's, else `sim2d`.
+    #[arg(long, value_enum)]
+    adapter: Option<Adapter>,
+    /// Every agent's settings (`robot-agent run --settings`; every key: deploy/configs/agent.toml),
+    /// checked before anything starts; `--adapter` and `--demos` override its keys. The keys the
+    /// launcher sets per agent (method, seed, episodes, agent id, connect, prefix) are refused.
+    #[arg(long, value_name = "FILE")]
+    agent_settings: Option<PathBuf>,
+}
+
+/// The agents' settings of `--agent-settings FILE` (the defaults without one).
+fn agent_settings(file: Option<&std::path::Path>) -> anyhow::Result<RunSettings> {
+    Ok(match file {
+        Some(f) => RunSettings::from_file(f)?,
+        None => RunSettings::default(),
+    })
 }
 
 /// One (method, seed) training run.
@@ -545,20 +548,25 @@ fn study(
     options: StudyOptions,
 ) -> anyhow::Result<()> {
     let bins = Binaries::locate(c.bin_dir.as_deref())?;
-    if c.adapter == "insertion" {
-        // The insertion has its own study layout and summary (R1's estimate cycle unless
-        // `--agent-args=--offsets-mm=…` says otherwise).
+    let mut agent = agent_settings(c.agent_settings.as_deref())?;
+    if let Some(a) = c.adapter {
+        agent.adapter = a;
+    }
+    if !c.demos.is_empty() {
+        agent.demos = c.demos.iter().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())).collect();
+    }
+    if agent.adapter == Adapter::External {
+        anyhow::bail!(
+            "--adapter external: `kgrl run` trains simulated agents (sim2d, insertion); a robot's agent runs on its host (`robot-agent run --adapter external`)"
+        );
+    }
+    if agent.adapter == Adapter::Insertion {
+        // The insertion has its own study layout and summary (R1's estimate cycle unless the
+        // agent settings' `offsets_mm` says otherwise).
         use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
-        anyhow::ensure!(c.demos.is_empty(), "--demos: the insertion uses its committed demonstrations");
+        anyhow::ensure!(agent.demos.is_empty(), "--demos: the insertion uses its committed demonstrations");
         anyhow::ensure!(!options.resume, "--resume: not available for --adapter insertion");
-        let offsets = c
-            .agent_args
-            .iter()
-            .find_map(|a| a.strip_prefix("--offsets-mm="))
-            .map(|v| v.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<Vec<_>, _>>())
-            .transpose()
-            .context("--agent-args=--offsets-mm=…: not a list of numbers")?
-            .unwrap_or_else(|| vec![0.0, 1.0, -1.0, 2.0, -2.0]);
+        let offsets = agent.offsets_mm.take().unwrap_or_else(|| vec![0.0, 1.0, -1.0, 2.0, -2.0]);
         let spec = InsertionStudySpec {
             kind: InsertionStudyKind::R1 { offsets_mm: offsets },
             methods,
@@ -572,7 +580,7 @@ fn study(
             mcap_log: options.mcap,
             rerun_recording: options.rerun,
             trajectory_episodes: 5,
-            agent_args: vec![],
+            agent,
         };
         let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;
         println!("{}", serde_json::to_string_pretty(&s.methods)?);
@@ -591,9 +599,7 @@ fn study(
         command: command_line(),
         rerun_recording: options.rerun,
         mcap_log: options.mcap,
-        demos: c.demos.iter().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())).collect(),
-        adapter: c.adapter,
-        agent_args: c.agent_args,
+        agent,
         resume: options.resume,
     };
     let s = run_study(&spec, &bins, stop_on_signal()?)?;
@@ -712,16 +718,18 @@ fn main() -> anyhow::Result<()> {
                 mcap_log: a.mcap,
                 rerun_recording: a.recording,
                 trajectory_episodes: a.trajectory_episodes,
-                agent_args: kgrl_deploy::insertion_study::insertion_agent_args(
-                    &kgrl_deploy::insertion_study::InsertionAgentSettings {
-                        lambda: a.lambda,
-                        beta: a.beta,
-                        reg_covar: a.reg_covar,
-                        success_depth_mm: a.success_depth_mm,
-                        observation: a.observation,
-                        force_weight: a.force_weight,
-                    },
-                )?,
+                agent: {
+                    let mut agent = agent_settings(a.agent_settings.as_deref())?;
+                    agent.adapter = Adapter::Insertion;
+                    let given = |o: Option<f64>, key: &mut Option<f64>| *key = o.or(*key);
+                    given(a.primitive.lambda, &mut agent.primitive.lambda);
+                    given(a.primitive.beta, &mut agent.primitive.beta);
+                    given(a.primitive.reg_covar, &mut agent.primitive.reg_covar);
+                    given(a.rules.success_depth_mm, &mut agent.rules.success_depth_mm);
+                    given(a.rules.force_weight, &mut agent.rules.force_weight);
+                    agent.rules.observation = a.rules.observation.or(agent.rules.observation);
+                    agent
+                },
             };
             let bins = Binaries::locate(a.bin_dir.as_deref())?;
             let s = run_insertion_study(&spec, &bins, stop_on_signal()?)?;

@@ -41,6 +41,7 @@ use zenoh::Wait;
 
 use kgrl_log::recorder::{McapRecorder, RecorderOptions};
 use kgrl_log::records::{write_points, EpisodeCsv, EpisodeRow, StateTrajectories, Trajectories};
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 use kgrl_session::{free_loopback_port, ConnectArgs};
 
 /// The run's MCAP log, in its folder.
@@ -121,24 +122,87 @@ pub struct RunSpec {
     /// session records it; see [`kgrl_log::recorder`]).
     #[serde(default)]
     pub mcap_log: bool,
-    /// Demonstrations the agents fit their primitive on (`robot-agent run --demos`); empty: the
-    /// committed ones.
-    #[serde(default)]
-    pub demos: Vec<PathBuf>,
-    /// The agents' hardware adapter (`robot-agent run --adapter`): `sim2d` or `insertion`.
-    #[serde(default = "default_adapter")]
-    pub adapter: String,
-    /// More `robot-agent run` arguments, the same for every agent (e.g. `--offsets-mm 2`).
-    #[serde(default)]
-    pub agent_args: Vec<String>,
+    /// The agents' settings (`robot-agent run --settings`), the same for every agent: the adapter,
+    /// the demonstrations, the primitive's and the task's settings. The launcher sets the keys
+    /// of [`LAUNCHER_KEYS`] per agent and writes `<out_dir>/agent-<id>.toml`. In `run.json`: the
+    /// keys that differ from the agent's defaults.
+    #[serde(with = "settings_table")]
+    pub agent: RunSettings,
     /// Run a vision host with this `vision.toml` (`vision --settings`, its synthetic cameras
     /// seeded with the run's seed); the agents connect to it.
     #[serde(default)]
     pub vision_config: Option<PathBuf>,
 }
 
-fn default_adapter() -> String {
-    "sim2d".into()
+/// The keys of an agent's settings the launcher sets itself, per agent: a run's base settings
+/// ([`RunSpec::agent`]) may not give them.
+pub const LAUNCHER_KEYS: [&str; 6] = ["method", "episodes", "seed", "agent_id", "connect", "prefix"];
+
+/// Refuses base agent settings that give a key of [`LAUNCHER_KEYS`] (the launcher's own flag
+/// sets it), naming the key; `origin` names where they came from.
+pub fn check_base_agent_settings(agent: &RunSettings, origin: &str) -> anyhow::Result<()> {
+    let table = agent.to_table()?;
+    if let Some(k) = LAUNCHER_KEYS.iter().find(|k| table.contains_key(**k)) {
+        bail!("{origin}: `{k}` is set by the launcher for each agent (use kgrl's own flags: --method, --seeds, --episodes, --agents)");
+    }
+    agent.check().with_context(|| origin.to_string())?;
+    Ok(())
+}
+
+/// Starts `robot-agent run --settings <dir>/agent-<id>.toml` with `agent` written there (`why`:
+/// who starts it, in the file's header), its output in `<dir>/agent-<id>.log`.
+pub(crate) fn spawn_agent(bin: &Path, agent: &RunSettings, dir: &Path, why: &str) -> anyhow::Result<Proc> {
+    let id = &agent.agent_id;
+    let file = dir.join(format!("agent-{id}.toml"));
+    let header = format!("Written by the launcher ({why}): robot-agent run --settings {}", file.display());
+    agent.write_file(&file, &header).with_context(|| format!("agent {id}"))?;
+    let args = ["run".to_string(), "--settings".into(), file.display().to_string()];
+    Proc::spawn(id, bin, &args, &dir.join(format!("agent-{id}.log")))
+}
+
+/// [`RunSpec::agent`] in `run.json`: the settings table ([`RunSettings::to_table`]), read back
+/// through the agent's own parser.
+mod settings_table {
+    use kgrl_robot_agent::run_settings::RunSettings;
+    use serde::{Deserialize, Serialize};
+
+    pub fn serialize<S: serde::Serializer>(agent: &RunSettings, s: S) -> Result<S::Ok, S::Error> {
+        agent.to_table().map_err(serde::ser::Error::custom)?.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<RunSettings, D::Error> {
+        let table = toml::Table::deserialize(d)?;
+        RunSettings::from_table(&table, "run.json's agent settings").map_err(serde::de::Error::custom)
+    }
+}
+
+/// A `run.json` spec written before the typed settings (`adapter`, `demos` and `agent_args`,
+/// argv text) with those turned into `agent`, the settings they gave; other specs unchanged.
+fn upgrade_spec(spec: &mut serde_json::Value) -> anyhow::Result<()> {
+    let Some(obj) = spec.as_object_mut() else { return Ok(()) };
+    if obj.contains_key("agent") {
+        return Ok(());
+    }
+    let text = |v: Option<serde_json::Value>| -> Vec<String> {
+        match v {
+            Some(serde_json::Value::Array(a)) => {
+                a.iter().filter_map(|x| x.as_str().map(str::to_owned)).collect()
+            }
+            Some(serde_json::Value::String(s)) => vec![s],
+            _ => vec![],
+        }
+    };
+    let mut argv = vec!["--adapter".to_owned()];
+    argv.extend(text(obj.remove("adapter")).into_iter().next().or(Some("sim2d".into())));
+    let demos = text(obj.remove("demos"));
+    if !demos.is_empty() {
+        argv.push("--demos".into());
+        argv.extend(demos);
+    }
+    argv.extend(text(obj.remove("agent_args")));
+    let agent = RunSettings::from_args(&argv)?;
+    obj.insert("agent".into(), serde_json::to_value(agent.to_table()?)?);
+    Ok(())
 }
 
 /// What a run produced.
@@ -487,7 +551,8 @@ pub fn run_training(
         let args = vec![
             "--save".to_string(),
             out.join("recording.rrd").display().to_string(),
-            if spec.adapter == "insertion" { "--insertion-scene" } else { "--sim2d-scene" }.into(),
+            if spec.agent.adapter == Adapter::Insertion { "--insertion-scene" } else { "--sim2d-scene" }
+                .into(),
             scene.display().to_string(),
         ];
         let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, &[], out)?;
@@ -556,28 +621,14 @@ pub fn run_training(
         let id = format!("a{i}");
         let connect =
             [vec![endpoint(p0), endpoint(p1)], extra_connect.clone(), vision_connect.clone()].concat();
-        let mut aargs = ConnectArgs { connect, ..Default::default() };
-        aargs.prefix = spec.prefix.clone();
-        let mut args = vec![
-            "run".to_string(),
-            "--adapter".into(),
-            spec.adapter.clone(),
-            "--method".into(),
-            spec.method.to_string(),
-            "--episodes".into(),
-            spec.episodes.to_string(),
-            "--seed".into(),
-            (spec.seed + i as u64).to_string(),
-            "--agent-id".into(),
-            id.clone(),
-        ];
-        if !spec.demos.is_empty() {
-            args.push("--demos".into());
-            args.extend(spec.demos.iter().map(|d| d.display().to_string()));
-        }
-        args.extend(spec.agent_args.iter().cloned());
-        args.extend(aargs.to_args());
-        agents.push(Proc::spawn(&id, &bins.agent, &args, &out.join(format!("agent-{id}.log")))?);
+        let mut agent = spec.agent.clone();
+        agent.method = spec.method;
+        agent.episodes = spec.episodes;
+        agent.seed = spec.seed + i as u64;
+        agent.agent_id = id.clone();
+        agent.net.connect = connect;
+        agent.net.prefix = spec.prefix.clone();
+        agents.push(spawn_agent(&bins.agent, &agent, out, &format!("run {}", spec.prefix))?);
     }
 
     // Wait for the agents; ask for the primitive once the first episode is in.
@@ -724,8 +775,12 @@ pub struct RunJson {
 
 impl RunJson {
     /// The `run.json` in run folder `dir`, if there is a readable one.
+    /// Folders written before the typed agent settings are read too ([`upgrade_spec`]).
     pub fn read(dir: &Path) -> Option<Self> {
-        std::fs::read(dir.join("run.json")).ok().and_then(|b| serde_json::from_slice(&b).ok())
+        let mut v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("run.json")).ok()?).ok()?;
+        upgrade_spec(v.get_mut("spec")?).ok()?;
+        serde_json::from_value(v).ok()
     }
 }
 

@@ -156,9 +156,7 @@ fn rust_side(spec: &StackBenchSpec, bins: &Binaries, stop: Arc<AtomicBool>) -> a
         command: spec.command.clone(),
         rerun_recording: false,
         mcap_log: false,
-        demos: Vec::new(),
-        adapter: "sim2d".into(),
-        agent_args: Vec::new(),
+        agent: kgrl_robot_agent::run_settings::RunSettings::default(),
         resume: false,
     };
     run_study(&study, bins, stop)?;

@@ -30,6 +30,7 @@ use crate::plots::{exploration, learning_curves, ExplorationPanel, StudyRows};
 use crate::run::{run_training, Binaries, RunJson, RunSpec};
 use crate::stats::{first_reaching, mean, moving_average, tail_mean};
 use kgrl_log::records::{read_episodes, read_points, EpisodeRow, Scene, Trajectories};
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 
 /// A study: methods × seeds, each a run of `episodes` episodes.
 #[derive(Debug, Clone)]
@@ -48,12 +49,8 @@ pub struct StudySpec {
     pub rerun_recording: bool,
     /// Log every run's messages to `<run>/run.mcap`.
     pub mcap_log: bool,
-    /// Demonstrations for the agents' primitive (`robot-agent run --demos`); empty: committed.
-    pub demos: Vec<PathBuf>,
-    /// The agents' adapter (`sim2d`, `insertion`).
-    pub adapter: String,
-    /// More `robot-agent run` arguments for every agent.
-    pub agent_args: Vec<String>,
+    /// Every run's agents' settings ([`RunSpec::agent`]: the adapter, the demonstrations, …).
+    pub agent: RunSettings,
     /// Keep the runs already complete in `out` (a `run.json` of the same spec, not interrupted,
     /// with every episode) and run only the others; an incomplete run folder is moved aside to
     /// `seed-<s>.partial-<unix time>` first. The study's wall clock adds up over the invocations.
@@ -68,8 +65,9 @@ pub fn run_dir(out: &Path, method: Method, seed: u64) -> PathBuf {
 /// Runs every (method, seed), then summarises. Runs that fail are reported and the others go on;
 /// the error lists them.
 pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
+    crate::run::check_base_agent_settings(&spec.agent, "the agents' settings")?;
     std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
-    let sim2d = spec.adapter == "sim2d";
+    let sim2d = spec.agent.adapter == Adapter::Sim2d;
     if sim2d {
         let scene = scene_from_agent(&bins.agent_tools)?;
         std::fs::write(spec.out.join("scene.json"), serde_json::to_vec_pretty(&scene)?)?;
@@ -94,9 +92,7 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             learner_start_timeout: Duration::from_secs(120),
             rerun_scene: (spec.rerun_recording && sim2d).then(|| spec.out.join("scene.json")),
             mcap_log: spec.mcap_log,
-            demos: spec.demos.clone(),
-            adapter: spec.adapter.clone(),
-            agent_args: spec.agent_args.clone(),
+            agent: spec.agent.clone(),
             vision_config: None,
         })
         .collect();
@@ -138,23 +134,21 @@ pub fn keep_incomplete_runs(runs: Vec<RunSpec>) -> anyhow::Result<Vec<RunSpec>> 
                     && a.seed == b.seed
                     && a.episodes == b.episodes
                     && a.agents == b.agents
-                    && a.adapter == b.adapter
                     && a.learner_settings == b.learner_settings
-                    && a.demos == b.demos
-                    && a.agent_args == b.agent_args;
+                    && a.agent == b.agent;
                 if !same {
                     bail!(
-                        "--resume: {} holds a different run ({} episodes × {} agent(s), adapter {}, \
-                         settings {:?}); this study asks for {} × {} ({}, {:?}): use another --out",
+                        "--resume: {} holds a different run ({} episodes × {} agent(s), learner settings \
+                         {:?}, agent settings {}); this study asks for {} × {} ({:?}, {}): use another --out",
                         dir.display(),
                         a.episodes,
                         a.agents,
-                        a.adapter,
                         a.learner_settings,
+                        a.agent.to_table().map(|t| t.to_string()).unwrap_or_default().trim(),
                         b.episodes,
                         b.agents,
-                        b.adapter,
-                        b.learner_settings
+                        b.learner_settings,
+                        b.agent.to_table().map(|t| t.to_string()).unwrap_or_default().trim(),
                     );
                 }
                 let want = (b.episodes * b.agents as u64) as usize;
@@ -546,9 +540,7 @@ mod tests {
             learner_start_timeout: Duration::from_secs(120),
             rerun_scene: None,
             mcap_log: false,
-            demos: vec![],
-            adapter: "sim2d".into(),
-            agent_args: vec![],
+            agent: RunSettings::default(),
             vision_config: None,
         }
     }
@@ -638,6 +630,40 @@ mod tests {
             Err(e) if format!("{e:#}").contains("font") => {}
             Err(e) => panic!("{e:#}"),
         }
+    }
+
+    /// The committed results were written before the typed agent settings (argv text in
+    /// `agent_args`); `--resume` reads them as the settings they gave.
+    #[test]
+    fn run_json_written_before_the_typed_settings_reads_as_their_settings() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/insertion-r2/kgrl/seed-0");
+        let run = RunJson::read(&dir).expect("the committed run.json reads");
+        let agent = &run.spec.agent;
+        assert_eq!(agent.adapter, Adapter::Insertion);
+        assert_eq!(
+            (agent.primitive.lambda, agent.primitive.beta, agent.primitive.reg_covar),
+            (Some(1e4), Some(150.0), Some(1e-8))
+        );
+        assert_eq!(agent.rules.observation, Some(kgrl_robot_agent::insertion::ObservationScaling::Coarse));
+        assert!(agent.estimates_from.as_ref().is_some_and(|p| p.ends_with("eu-kgrl/seed-0/episodes.csv")));
+        let sim =
+            RunJson::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/sim-study/kgrl/seed-0"))
+                .expect("the committed 2-D run.json reads");
+        assert_eq!(sim.spec.agent.adapter, Adapter::Sim2d);
+        assert_eq!(sim.spec.agent.lockstep_timeout_s, 86400.0);
+    }
+
+    #[test]
+    fn resume_refuses_a_run_of_other_agent_settings() {
+        let out = tempfile::tempdir().unwrap();
+        let old = spec(out.path(), Method::Kgrl, 0, 30);
+        write_run_json(&old, 30, false);
+        let mut new = spec(out.path(), Method::Kgrl, 0, 30);
+        new.agent.policy_limits.zeta_max = 0.5;
+        let err = keep_incomplete_runs(vec![new]).unwrap_err().to_string();
+        assert!(err.contains("zeta_max = 0.5"), "{err}");
+        let same = spec(out.path(), Method::Kgrl, 0, 30);
+        assert!(keep_incomplete_runs(vec![same]).unwrap().is_empty(), "the same settings: kept");
     }
 
     #[test]

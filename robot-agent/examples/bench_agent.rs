@@ -162,7 +162,8 @@ fn main() -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     for h in [0usize, 10, 50] {
         // obs 2 / act 2: sim2d.
-        let params = Sim2dPrimitiveParams { h, ..Default::default() };
+        let mut params = Sim2dPrimitiveParams::default();
+        params.recipe.h = h;
         let geometry = Sim2dGeometry::default();
         let mut prim = build(Method::EuKgrl, &params, &geometry, reference(&params)?)?;
         let rules = Sim2dRules::default();

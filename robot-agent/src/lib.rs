@@ -17,6 +17,7 @@ pub mod policy;
 pub mod primitives;
 pub mod record;
 pub mod resim;
+pub mod run_settings;
 pub mod scenario;
 pub mod sim2d;
 pub mod summary;

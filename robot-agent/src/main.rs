@@ -5,7 +5,8 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 mod insertion_run;
-mod settings;
+
+use kgrl_robot_agent::run_settings::{Adapter, RunSettings as RunArgs};
 
 #[derive(Parser)]
 #[command(name = "robot-agent", version, about = "EU-KGRL robot agent")]
@@ -334,187 +335,6 @@ struct PointMassArgs {
     net: kgrl_session::ConnectArgs,
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum Adapter {
-    /// The thesis's 2-D simulation, in this process.
-    Sim2d,
-    /// A robot controller in its own process over Zenoh (`robot-agent point-mass` is the
-    /// reference one); the 2-D scene's rules are judged on the poses it reports.
-    External,
-    /// The connector-insertion simulator (6-D, wrench, collisions), in this process.
-    Insertion,
-}
-
-#[derive(clap::Args)]
-struct RunArgs {
-    /// A settings file: each key is one of these flags in snake_case (`rate_hz = 100`,
-    /// `connect = ["tcp/10.0.0.2:7447"]`, `eval = true`) and becomes its default, so the flags
-    /// given here still override it; unknown keys and bad values are refused by name. Every key:
-    /// `deploy/configs/agent.toml`.
-    #[arg(long, value_name = "FILE")]
-    settings: Option<PathBuf>,
-    /// Hardware adapter.
-    #[arg(long, value_enum, default_value = "sim2d")]
-    adapter: Adapter,
-    /// `external`: the controller's robot id.
-    #[arg(long, default_value = "r0")]
-    robot_id: String,
-    /// `external`: a robot state older than this (ms) is a fault: the agent stops commanding.
-    #[arg(long, default_value_t = 100.0)]
-    state_timeout_ms: f64,
-    /// `external`: longest wait for the robot to settle at the start pose, seconds.
-    #[arg(long, default_value_t = 10.0)]
-    reset_timeout_s: f64,
-    /// Take the target estimate (frame of the observation) and, from the first one, the external
-    /// covariance Σ_E from the vision host's pose-with-covariance of this object. Each episode
-    /// waits for a fresh estimate from a newer frame than the previous episode's.
-    #[arg(long)]
-    target_object: Option<String>,
-    /// Camera of `--target-object` (default: any camera).
-    #[arg(long, requires = "target_object")]
-    target_camera: Option<String>,
-    /// An estimate older than this (seconds since it arrived) is not fresh.
-    #[arg(long, default_value_t = 1.0)]
-    target_max_age_s: f64,
-    /// The frame the target estimates must be in (their `frame_id`); others are refused and
-    /// counted. Default: `world` for `insertion`, `robot_base` otherwise (the vision host's
-    /// default).
-    #[arg(long)]
-    target_frame: Option<String>,
-    /// Largest offset of the vision host's clock ahead of this host's, seconds: an estimate
-    /// stamped further in the future is refused (it would hold the agent's "newer frame" wait).
-    #[arg(long, default_value_t = 5.0)]
-    target_clock_skew_s: f64,
-    /// With `--target-object`: Σ_E from the vision host's "estimate now" over this many new
-    /// frames (their empirical covariance; the thesis's R2 takes 50) instead of the first
-    /// estimate's own covariance.
-    #[arg(long, requires = "target_object", value_parser = clap::value_parser!(u32).range(2..=10_000))]
-    estimate_frames: Option<u32>,
-    /// Longest wait for the `--estimate-frames` answer, seconds.
-    #[arg(long, default_value_t = 60.0)]
-    estimate_timeout_s: f64,
-    /// `insertion` with `--estimate-frames`: the thesis's R2 bias correction. The mean of those
-    /// frames is aligned to the simulator's true target (a translation) and every episode's
-    /// estimate is corrected by the same translation.
-    #[arg(long, requires = "estimate_frames")]
-    align_estimates: bool,
-    /// `insertion`: replay the per-episode target estimates of an earlier run (its
-    /// `episodes.csv`, agent a0): episode k uses row k's `estimate_x,y,z`. The thesis trains
-    /// KGRL on the estimates EU-KGRL logged in R2.
-    #[arg(long, value_name = "CSV", conflicts_with_all = ["target_object", "offsets_mm"])]
-    estimates_from: Option<PathBuf>,
-    /// External covariance Σ_E, row-major 2×2 in m² (`xx,xy,yx,yy`); default: the simulation's
-    /// Σ_g (thesis). `insertion`: 6 numbers (diagonal) or 36 (6×6), world frame, m² and rad²
-    /// (default: the thesis's Σ̃_g). Must be symmetric positive definite. `--target-object`
-    /// overrides it.
-    #[arg(long, value_delimiter = ',', conflicts_with = "target_object")]
-    sigma_e: Option<Vec<f64>>,
-    /// Fit the primitive on these demonstrations instead of the committed ones: a folder's
-    /// `demo_*.csv` (as `robot-agent record` writes them) or files (`.csv`, `.json`, `.npy`,
-    /// `.npz`).
-    #[arg(long, value_name = "DIR|FILE", num_args = 1..)]
-    demos: Vec<PathBuf>,
-    /// `insertion`: the estimates of the target cycle through these offsets along the world x
-    /// (mm), one per episode (default: the thesis's R1 cycle 0,1,-1,2,-2). Ignored with
-    /// `--target-object`.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    offsets_mm: Option<Vec<f64>>,
-    /// EU-KGRL switch index t_s (thesis: 284 for the simulation, 200 for the insertion).
-    #[arg(long)]
-    t_s: Option<usize>,
-    /// EU-KGRL covariance modifier C_mod (thesis: 40).
-    #[arg(long)]
-    c_mod: Option<f64>,
-    #[command(flatten)]
-    primitive: kgrl_robot_agent::insertion::overrides::PrimitiveOverrides,
-    #[command(flatten)]
-    rules: kgrl_robot_agent::insertion::overrides::RuleOverrides,
-    /// kgrl | eu-kgrl | eu-kgrl-corrected | residual | residual-constrained
-    #[arg(long, default_value = "eu-kgrl")]
-    method: kgrl_protocol::Method,
-    /// Episodes to run.
-    #[arg(long, default_value_t = 250)]
-    episodes: u64,
-    /// Seed of the goals (simulation) and of the exploration noise.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// This agent's id (a key chunk).
-    #[arg(long, default_value = "a0")]
-    agent_id: String,
-    /// Act deterministically (`tanh(mean)`) instead of sampling.
-    #[arg(long)]
-    eval: bool,
-    #[command(flatten)]
-    policy_limits: PolicyLimitArgs,
-    /// Run the control loop at this fixed rate (Hz, deadline misses counted) instead of as fast
-    /// as possible (`external` default: 100 Hz).
-    #[arg(long)]
-    rate_hz: Option<f64>,
-    /// Transitions per published batch.
-    #[arg(long, default_value_t = 8)]
-    batch: usize,
-    /// Fall back to ζ = 0 after this many seconds without fresh weights (once weights came).
-    #[arg(long)]
-    weight_staleness_s: Option<f64>,
-    /// Wait this long at the end for the learner to acknowledge every transition.
-    #[arg(long, default_value_t = 10.0)]
-    ack_grace_s: f64,
-    /// Transitions kept for resending: everything the learner has not yet checkpointed, so that
-    /// none is lost when the learner crashes and resumes. Over this bound the oldest is dropped
-    /// (counted in the status's `dropped_transitions`; the learner counts it lost).
-    #[arg(long, default_value_t = 1 << 20, value_parser = clap::value_parser!(u64).range(1..))]
-    resend_capacity: u64,
-    /// Do not wait for the learner between episodes. By default an agent whose learner is alive
-    /// (liveliness) starts an episode only once training has caught up with every transition it
-    /// sent and it holds the weights published then (SB3's collect-then-train schedule, with the
-    /// policy changing only at episode boundaries).
-    #[arg(long)]
-    free_running: bool,
-    /// Longest wait for the learner between two episodes; then the episode starts anyway
-    /// (logged and counted).
-    #[arg(long, default_value_t = 300.0)]
-    lockstep_timeout_s: f64,
-    /// Publish every N-th control step as an `AgentState` for viewers (0 = none).
-    #[arg(long, default_value_t = 1)]
-    state_every: u32,
-    /// Period of the `AgentStatus` messages, seconds.
-    #[arg(long, default_value_t = 1.0)]
-    status_every_s: f64,
-    /// Do not run episodes until an operator's `Start` command arrives (`kgrl operator`).
-    #[arg(long)]
-    wait_for_start: bool,
-    #[command(flatten)]
-    net: kgrl_session::ConnectArgs,
-}
-
-/// The agent's own bounds on its policy, whatever a weights message says.
-#[derive(clap::Args)]
-struct PolicyLimitArgs {
-    /// Largest |ζ_i| the control loop commands, in (0, 1]: every action is clamped to
-    /// [−B, B]^d on the control thread (1: the method's exploration bound S_r · unit ball).
-    #[arg(long, default_value_t = 1.0)]
-    zeta_max: f64,
-    /// The learner's actor's hidden widths (e.g. `256,256`): weights of another architecture
-    /// are refused by name. Default: any within the protocol's limits.
-    #[arg(long, value_delimiter = ',')]
-    policy_hidden: Option<Vec<u32>>,
-    /// Weights whose version is more than this past the version in use are refused (a forged
-    /// far-future version would lock out every later learner update).
-    #[arg(long, default_value_t = kgrl_robot_agent::policy::PolicyLimits::DEFAULT_MAX_VERSION_JUMP)]
-    max_version_jump: u64,
-}
-
-impl PolicyLimitArgs {
-    fn limits(&self) -> anyhow::Result<kgrl_robot_agent::policy::PolicyLimits> {
-        kgrl_robot_agent::policy::PolicyLimits::new(
-            self.zeta_max,
-            self.policy_hidden.clone(),
-            self.max_version_jump,
-        )
-        .map_err(|e| anyhow::anyhow!("--zeta-max / --policy-hidden / --max-version-jump: {e}"))
-    }
-}
-
 /// What the agent takes as its target estimates: the frame (`--target-frame`, default
 /// `default_frame`) and the clock skew.
 fn estimate_filter(
@@ -538,24 +358,10 @@ fn run(args: RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::target::TargetEstimates;
     use kgrl_robot_agent::task::Sim2dTask;
 
+    args.check()?;
     if args.adapter == Adapter::Insertion {
         return insertion_run::run(&args);
     }
-    anyhow::ensure!(
-        !args.primitive.any(),
-        "--lambda, --beta and --reg-covar are for the insertion's primitive (--adapter insertion)"
-    );
-    anyhow::ensure!(
-        args.rules.success_depth_mm.is_none()
-            && args.rules.observation.is_none()
-            && args.rules.force_weight.is_none(),
-        "--success-depth-mm, --observation and --force-weight are for the insertion (--adapter insertion)"
-    );
-    anyhow::ensure!(
-        !args.align_estimates && args.estimates_from.is_none(),
-        "--align-estimates and --estimates-from are for the insertion (--adapter insertion)"
-    );
-    kgrl_protocol::keys::check_id(&args.robot_id).map_err(|e| anyhow::anyhow!("--robot-id: {e}"))?;
     let times = run_times(&args)?;
     let keys = args.net.key_space()?;
     let rate_hz = match (args.rate_hz, args.adapter) {
@@ -719,10 +525,8 @@ fn seconds(v: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
     std::time::Duration::try_from_secs_f64(v).with_context(|| format!("{flag} {v}"))
 }
 
-/// Checks the flags every adapter shares (batch, agent id) and returns the durations.
+/// The durations every adapter shares (checked by [`RunArgs::check`] already).
 fn run_times(args: &RunArgs) -> anyhow::Result<RunTimes> {
-    anyhow::ensure!(args.batch > 0, "--batch must be at least 1");
-    kgrl_protocol::keys::check_id(&args.agent_id).map_err(|e| anyhow::anyhow!("--agent-id: {e}"))?;
     Ok(RunTimes {
         lockstep_timeout: seconds(args.lockstep_timeout_s, "--lockstep-timeout-s")?,
         status_every: seconds(args.status_every_s, "--status-every-s")?,
@@ -989,10 +793,11 @@ fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {
 /// The command line, with `run --settings FILE`'s keys as the defaults of `run`'s flags.
 fn parse(argv: &[std::ffi::OsString]) -> anyhow::Result<Cli> {
     use clap::{CommandFactory, FromArgMatches};
-    let Some(path) = settings::settings_path(argv) else { return Ok(Cli::parse_from(argv)) };
+    use kgrl_robot_agent::run_settings::{read_table, settings_path, with_defaults};
+    let Some(path) = settings_path(argv) else { return Ok(Cli::parse_from(argv)) };
     let command = Cli::command();
     let run = command.find_subcommand("run").expect("`run` is a subcommand").clone();
-    let run = settings::with_settings(run, &path)?;
+    let run = with_defaults(run, &read_table(&path)?, &path.display().to_string())?;
     let command = command.mut_subcommand("run", |_| run);
     let matches = match command.try_get_matches_from(argv) {
         Ok(m) => m,

@@ -487,15 +487,12 @@ pub struct ReportRow {
 /// Fits the simulation's primitive to `demos` and reports on it (2-D, the simulation's scene and
 /// hyperparameters, [`crate::sim2d::setup`]).
 pub fn sim2d_report(demos: &DemoSet) -> Result<DemoReport, PrimitiveError> {
-    use crate::primitives::gmm::{fit_gmm, GmmFitConfig};
+    use crate::primitives::gmm::fit_gmm;
     use crate::primitives::Method;
     use crate::sim2d::setup::{build, reference, Sim2dPrimitiveParams};
     use crate::sim2d::Sim2dGeometry;
     let params = Sim2dPrimitiveParams { demos: Some(demos.clone()), ..Default::default() };
-    let fit = fit_gmm(
-        &demos.data_matrix(),
-        &GmmFitConfig { n_components: params.gmm_components, seed: params.gmm_seed, ..Default::default() },
-    )?;
+    let fit = fit_gmm(&demos.data_matrix(), &params.recipe.gmm_config())?;
     let geometry = Sim2dGeometry::default();
     let kgrl = build(Method::Kgrl, &params, &geometry, reference(&params)?)?;
     let eu = build(Method::EuKgrl, &params, &geometry, reference(&params)?)?;

@@ -43,7 +43,9 @@ use serde::Serialize;
 use crate::control::{ControlLoop, LoopConfig, Rate, StepRecord, WeightMailbox};
 use crate::policy::{ActMode, PolicyError, PolicyMlp};
 use crate::primitives::demos::DemoSet;
-use crate::primitives::{ExternalCovariance, Method, PrimitiveError, RecedingHorizon, SigmaEError};
+use crate::primitives::{
+    ExternalCovariance, Method, PrimitiveError, PrimitiveRecipe, RecedingHorizon, SigmaEError,
+};
 use crate::sim2d::setup::{build, committed_demos, reference, Sim2dPrimitiveParams};
 use crate::sim2d::Sim2dGeometry;
 use crate::task::{AdapterFault, EpisodeTargets, Task, TaskStep, MAX_ACT, MAX_OBS};
@@ -361,14 +363,14 @@ pub fn run_config<T: Task>(control: &ControlLoop<T>, facts: &RunFacts<'_>) -> Ag
         act_dim: control.primitive.o() as u32,
         horizon: control.task.horizon() as u32,
         primitive: PrimitiveParams {
-            lambda: p.lambda,
-            beta: p.beta,
-            length_scale: p.length_scale,
-            h: p.h as u32,
-            gmm_components: p.gmm_components as u32,
-            gmm_seed: p.gmm_seed,
-            t_s: p.t_s as u32,
-            c_mod: p.c_mod,
+            lambda: p.recipe.lambda,
+            beta: p.recipe.beta,
+            length_scale: p.recipe.length_scale,
+            h: p.recipe.h as u32,
+            gmm_components: p.recipe.gmm_components as u32,
+            gmm_seed: p.recipe.gmm_seed,
+            t_s: p.recipe.t_s as u32,
+            c_mod: p.recipe.c_mod,
             sigma_e: p.sigma_e.map(|s| {
                 let v = s.row_major();
                 [v[0], v[1], v[2], v[3]]
@@ -402,14 +404,17 @@ pub fn rebuild_primitive(
     }
     let p = &config.primitive;
     let mut params = Sim2dPrimitiveParams {
-        lambda: p.lambda,
-        beta: p.beta,
-        length_scale: p.length_scale,
-        h: p.h as usize,
-        gmm_components: p.gmm_components as usize,
-        gmm_seed: p.gmm_seed,
-        t_s: p.t_s as usize,
-        c_mod: p.c_mod,
+        recipe: PrimitiveRecipe {
+            lambda: p.lambda,
+            beta: p.beta,
+            length_scale: p.length_scale,
+            h: p.h as usize,
+            gmm_components: p.gmm_components as usize,
+            gmm_seed: p.gmm_seed,
+            t_s: p.t_s as usize,
+            c_mod: p.c_mod,
+            ..Sim2dPrimitiveParams::default().recipe
+        },
         sigma_e: p.sigma_e.map(|v| ExternalCovariance::from_row_major(&v)).transpose()?,
         demos: None,
     };

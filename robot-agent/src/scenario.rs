@@ -117,7 +117,7 @@ impl Scenario for Sim2dScenario {
     const DEFAULT_RATE_HZ: Option<f64> = None;
 
     fn eu_mut(&mut self) -> (&mut usize, &mut f64) {
-        (&mut self.params.t_s, &mut self.params.c_mod)
+        (&mut self.params.recipe.t_s, &mut self.params.recipe.c_mod)
     }
 
     fn set_sigma_e_flag(&mut self, numbers: &[f64]) -> Result<(), ScenarioError> {
@@ -135,10 +135,10 @@ impl Scenario for Sim2dScenario {
         let (o, n) = (demos.o(), demos.demos[0].nrows());
         let problem = if o != 2 {
             Some(format!("the 2-D scene needs 2-D positions [x y], got {o} columns"))
-        } else if n < self.params.t_s {
+        } else if n < self.params.recipe.t_s {
             Some(format!(
                 "demonstrations have {n} steps, fewer than t_s = {} (resample them to 400, as `robot-agent record` does)",
-                self.params.t_s
+                self.params.recipe.t_s
             ))
         } else {
             None
@@ -207,7 +207,7 @@ impl Scenario for InsertionScenario {
     const DEFAULT_RATE_HZ: Option<f64> = None;
 
     fn eu_mut(&mut self) -> (&mut usize, &mut f64) {
-        (&mut self.params.t_s, &mut self.params.c_mod)
+        (&mut self.params.recipe.t_s, &mut self.params.recipe.c_mod)
     }
 
     fn set_sigma_e_flag(&mut self, numbers: &[f64]) -> Result<(), ScenarioError> {
@@ -251,7 +251,15 @@ impl Scenario for InsertionScenario {
     ) -> Result<PrimitiveSummary, PrimitiveError> {
         let demos = self.params.demo_set();
         let gmm = self.params.fit(&demos)?;
-        crate::summary::primitive_summary(agent_id, method, &demos, &gmm, primitive, horizon, self.params.t_s)
+        crate::summary::primitive_summary(
+            agent_id,
+            method,
+            &demos,
+            &gmm,
+            primitive,
+            horizon,
+            self.params.recipe.t_s,
+        )
     }
 }
 

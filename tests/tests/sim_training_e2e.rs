@@ -10,6 +10,10 @@ use std::path::Path;
 use std::process::Command;
 
 fn kgrl_run(out: &Path, settings: &Path, seed: u64, episodes: u64) {
+    // Every agent's settings as a file: a key that changes nothing the comparisons below see.
+    let agent = out.with_extension("agent.toml");
+    std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+    std::fs::write(&agent, "status_every_s = 0.5\nbatch = 8\n").unwrap();
     let status = Command::new(bin("kgrl"))
         .args([
             "run",
@@ -24,10 +28,48 @@ fn kgrl_run(out: &Path, settings: &Path, seed: u64, episodes: u64) {
         .arg(out)
         .arg("--learner-settings")
         .arg(settings)
+        .arg("--agent-settings")
+        .arg(&agent)
         .env("RUST_LOG", "info,zenoh=warn")
         .status()
         .unwrap();
     assert!(status.success(), "kgrl run exited with {status}");
+}
+
+/// `kgrl run` with `agent_settings` as `--agent-settings` must stop before starting anything,
+/// naming `named`.
+fn kgrl_run_refuses(agent_settings: &str, extra: &[&str], named: &str) {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("agent.toml");
+    std::fs::write(&file, agent_settings).unwrap();
+    let out = Command::new(bin("kgrl"))
+        .args(["run", "--episodes", "1", "--no-recording", "--no-mcap", "--agent-settings"])
+        .arg(&file)
+        .args(extra)
+        .arg("--out")
+        .arg(tmp.path().join("run"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{agent_settings:?} {extra:?} was accepted");
+    assert!(err.contains(named), "{agent_settings:?}: `{named}` not in: {err}");
+    assert!(!tmp.path().join("run").join("eu-kgrl").exists(), "nothing ran");
+}
+
+#[test]
+fn bad_agent_settings_stop_the_launcher_before_anything_runs() {
+    kgrl_run_refuses("zeta_maxx = 0.5\n", &[], "unknown key `zeta_maxx`");
+    kgrl_run_refuses("zeta_max = 2.0\n", &[], "ζ bound must be in (0, 1]");
+    kgrl_run_refuses("seed = 3\n", &[], "`seed` is set by the launcher");
+    kgrl_run_refuses("connect = [\"tcp/10.0.0.1:7447\"]\n", &[], "`connect` is set by the launcher");
+    kgrl_run_refuses("lambda = 10.0\n", &[], "are for the insertion's primitive");
+    kgrl_run_refuses("episodes = \"many\"\n", &[], "'many' for '--episodes");
+    kgrl_run_refuses("", &["--adapter", "external"], "--adapter external");
+    kgrl_run_refuses(
+        "adapter = \"insertion\"\nestimates_from = \"x.csv\"\n",
+        &[],
+        "`estimates_from` is set by the study",
+    );
 }
 
 fn csv(path: &Path) -> Vec<Vec<String>> {
@@ -53,6 +95,13 @@ fn a_short_training_flows_through_the_real_processes() {
     kgrl_run(&out, &settings, 3, 4);
 
     let run = out.join("eu-kgrl").join("seed-3");
+    // The agent ran on the settings the launcher wrote: the file's keys and its own, per agent.
+    let written = std::fs::read_to_string(run.join("agent-a0.toml")).unwrap();
+    let table: toml::Table = toml::from_str(&written).unwrap();
+    assert_eq!(table.get("status_every_s"), Some(&toml::Value::Float(0.5)), "{written}");
+    assert_eq!(table.get("seed"), Some(&toml::Value::Integer(3)), "{written}");
+    assert_eq!(table.get("episodes"), Some(&toml::Value::Integer(4)), "{written}");
+    assert!(!table.contains_key("batch"), "a default is not written: {written}");
     let rows = csv(&run.join("episodes.csv"));
     assert_eq!(rows.len(), 4, "one row per episode: {rows:?}");
     let episodes: Vec<u64> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
@@ -72,6 +121,7 @@ fn a_short_training_flows_through_the_real_processes() {
     let steps: u64 = rows.iter().map(|r| r[7].parse::<u64>().unwrap()).sum();
     assert!(updates > 0 && updates <= steps, "updates {updates} for {steps} transitions");
     assert_eq!(run_json["t_s"].as_u64(), Some(284));
+    assert_eq!(run_json["spec"]["agent"]["status_every_s"].as_f64(), Some(0.5), "{run_json}");
     // The learner saved its final checkpoint on SIGTERM.
     let ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints")).unwrap().flatten().collect();
     assert!(ckpts.iter().any(|e| e.file_name().to_string_lossy().ends_with(".kgrl")), "{ckpts:?}");

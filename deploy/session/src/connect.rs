@@ -22,7 +22,9 @@ use zenoh::Wait;
 
 /// The connection flags every binary of the system takes. `Default` is no flags at all (the
 /// default prefix, [`KeySpace::DEFAULT_PREFIX`]).
-#[derive(Debug, Clone, Args, PartialEq)]
+///
+/// Serialises (for a settings file) with each flag's id as its key.
+#[derive(Debug, Clone, Args, PartialEq, serde::Serialize)]
 pub struct ConnectArgs {
     /// A Zenoh JSON5 config file (see deploy/zenoh/*.json5); the flags below override it.
     #[arg(long, value_name = "FILE")]
@@ -53,6 +55,7 @@ pub struct ConnectArgs {
     #[arg(long)]
     pub no_shared_memory: bool,
     #[command(flatten)]
+    #[serde(flatten)]
     pub security: SecurityArgs,
 }
 
@@ -102,7 +105,7 @@ impl std::fmt::Display for Mode {
 
 /// TLS and user/password authentication (every binary; see deploy/zenoh/ and
 /// deploy/security/).
-#[derive(Debug, Clone, Default, Args, PartialEq)]
+#[derive(Debug, Clone, Default, Args, PartialEq, serde::Serialize)]
 pub struct SecurityArgs {
     /// TLS with mutual authentication: the folder of `deploy/security/make-certs.sh` (`ca.pem`,
     /// `<identity>.pem`, `<identity>-key.pem`). Needs `--identity`; use `tls/HOST:PORT`

@@ -22,7 +22,7 @@ pub enum OverrideError {
 /// The insertion primitive's hyperparameters the thesis does not state (method.md §14.1: choose
 /// them so the reported behaviour can appear, and check the bound before training); unset
 /// flags keep the defaults of [`InsertionPrimitiveParams`].
-#[derive(clap::Args, Debug, Clone, Default)]
+#[derive(clap::Args, Debug, Clone, Default, serde::Serialize)]
 pub struct PrimitiveOverrides {
     /// `insertion`: the KMP regulariser λ (default 0.1).
     #[arg(long)]
@@ -45,9 +45,9 @@ impl PrimitiveOverrides {
     /// error that names its flag.
     pub fn apply(&self, params: &mut InsertionPrimitiveParams) -> Result<(), OverrideError> {
         for (flag, v, slot) in [
-            ("--lambda", self.lambda, &mut params.lambda),
-            ("--beta", self.beta, &mut params.beta),
-            ("--reg-covar", self.reg_covar, &mut params.gmm_reg_covar),
+            ("--lambda", self.lambda, &mut params.recipe.lambda),
+            ("--beta", self.beta, &mut params.recipe.beta),
+            ("--reg-covar", self.reg_covar, &mut params.recipe.gmm_reg_covar),
         ] {
             if let Some(v) = v {
                 if !(v.is_finite() && v > 0.0) {
@@ -63,7 +63,7 @@ impl PrimitiveOverrides {
 /// The insertion task's settings the thesis does not give (method.md §15.9: the success
 /// threshold; §14.2: the observation's units) or that study its reward; unset flags keep
 /// [`InsertionRules::default`].
-#[derive(clap::Args, Debug, Clone, Default)]
+#[derive(clap::Args, Debug, Clone, Default, serde::Serialize)]
 pub struct RuleOverrides {
     /// `insertion`: success needs the plug's tip within this distance of the true seat along the
     /// port's axis, mm (default 0.5).

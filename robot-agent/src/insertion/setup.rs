@@ -18,17 +18,13 @@
 //! constraints, never outside the ±2 cm tube. `robot-agent-tools insertion bound` prints the bound
 //! along the null trajectory.
 
-use std::sync::Arc;
-
 use nalgebra::{DMatrix, DVector};
 
 use super::task::{covariance_in_target, thesis_sigma_world, thesis_target};
 use crate::primitives::demos::DemoSet;
-use crate::primitives::gmm::{fit_gmm, Gmm, GmmFitConfig};
-use crate::primitives::gmr::gmr;
+use crate::primitives::gmm::{Gmm, GmmFitConfig};
 use crate::primitives::{
-    ConstraintSet, EuConfig, EuMode, ExternalCovariance, Method, Rbf, RecedingConfig, RecedingHorizon,
-    Reference, Result,
+    ConstraintSet, ExternalCovariance, Method, PrimitiveRecipe, RecedingHorizon, Reference, Result,
 };
 
 /// The committed demonstrations (`robot-agent/data/insertion/demo_*.csv`, from
@@ -44,21 +40,9 @@ pub const DEMO_CSV: [&str; 5] = [
 /// Hyperparameters of the insertion primitive (defaults: see the module docs).
 #[derive(Debug, Clone, PartialEq)]
 pub struct InsertionPrimitiveParams {
-    pub lambda: f64,
-    pub beta: f64,
-    pub length_scale: f64,
-    pub h: usize,
-    /// Thesis: 7.
-    pub gmm_components: usize,
-    pub gmm_seed: u64,
-    /// The GMM's covariance floor, added to every diagonal entry (m², rad², and the time's; the
-    /// primitives' default 1e−5). Near the target it, not the demonstrations' spread, is the
-    /// reference's variance.
-    pub gmm_reg_covar: f64,
-    /// EU-KGRL switch index (thesis: 200).
-    pub t_s: usize,
-    /// EU-KGRL covariance modifier (thesis: 40).
-    pub c_mod: f64,
+    /// `λ, β, ℓ, h`, the GMM (thesis: 7 components; its floor `gmm_reg_covar` in m², rad²),
+    /// `t_s` (thesis: 200) and `C_mod` (thesis: 40).
+    pub recipe: PrimitiveRecipe,
     /// `Σ_E` in the target frame (m², rad²; layout `[x y z a_z a_y a_x]`); default: the
     /// thesis's `Σ̃_g` rotated from the world into the target frame.
     pub sigma_e: ExternalCovariance<6>,
@@ -71,15 +55,17 @@ pub struct InsertionPrimitiveParams {
 impl Default for InsertionPrimitiveParams {
     fn default() -> Self {
         Self {
-            lambda: 0.1,
-            beta: 1.0,
-            length_scale: 0.1,
-            h: 0,
-            gmm_components: 7,
-            gmm_seed: 0,
-            gmm_reg_covar: GmmFitConfig::default().reg_covar,
-            t_s: 200,
-            c_mod: 40.0,
+            recipe: PrimitiveRecipe {
+                lambda: 0.1,
+                beta: 1.0,
+                length_scale: 0.1,
+                h: 0,
+                gmm_components: 7,
+                gmm_seed: 0,
+                gmm_reg_covar: GmmFitConfig::default().reg_covar,
+                t_s: 200,
+                c_mod: 40.0,
+            },
             sigma_e: covariance_in_target(&thesis_target(), &thesis_sigma_world())
                 .expect("the thesis's Σ̃_g rotated is a covariance"),
             lateral_limit: 0.02,
@@ -101,19 +87,12 @@ impl InsertionPrimitiveParams {
 
     /// The GMM of the demonstrations.
     pub fn fit(&self, demos: &DemoSet) -> Result<Gmm> {
-        let cfg = GmmFitConfig {
-            n_components: self.gmm_components,
-            seed: self.gmm_seed,
-            reg_covar: self.gmm_reg_covar,
-            ..Default::default()
-        };
-        Ok(fit_gmm(&demos.data_matrix(), &cfg)?.gmm)
+        self.recipe.fit(demos)
     }
 
     /// The GMR reference of the demonstrations.
     pub fn reference(&self) -> Result<Reference> {
-        let demos = self.demo_set();
-        gmr(&self.fit(&demos)?, &demos.time_grid())
+        self.recipe.reference(&self.demo_set())
     }
 }
 
@@ -134,18 +113,8 @@ pub fn build(
     params: &InsertionPrimitiveParams,
     reference: Reference,
 ) -> Result<RecedingHorizon> {
-    let n = reference.n();
-    let kernel = Arc::new(Rbf::new(params.length_scale, 1.0)?);
-    let mut cfg = RecedingConfig::new(reference, kernel, params.lambda, params.beta, params.h);
-    cfg.method = method;
-    cfg.constraints = lateral_constraints(n, params.lateral_limit)?;
-    cfg.eu = Some(EuConfig {
-        t_s: params.t_s,
-        c_mod: params.c_mod,
-        sigma_e: params.sigma_e.sigma_e(),
-        mode: EuMode::Replace,
-    });
-    RecedingHorizon::new(cfg)
+    let constraints = lateral_constraints(reference.n(), params.lateral_limit)?;
+    params.recipe.build(method, reference, constraints, params.sigma_e.sigma_e())
 }
 
 #[cfg(test)]

@@ -71,7 +71,8 @@ pub fn covariance_in_target(
 
 /// How the observation scales the tip's position and the measured force (the thesis does not
 /// give units; the angles, torques, time and previous action are scaled the same either way).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ObservationScaling {
     /// Position in cm, force in 10 N (the module table): one scale from the approach (10 cm) to
     /// the seat, so a millimetre near the seat is 0.1.

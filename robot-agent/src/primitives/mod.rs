@@ -83,6 +83,7 @@ pub mod kernel;
 pub mod kmp;
 pub mod qp;
 pub mod receding;
+pub mod recipe;
 pub mod reference;
 
 pub use constraints::ConstraintSet;
@@ -98,4 +99,5 @@ pub use qp::{QpSettings, QpSolverKind};
 pub use receding::{
     ExplorationBound, Method, Precompute, RecedingConfig, RecedingHorizon, StepInfo, TableRow,
 };
+pub use recipe::PrimitiveRecipe;
 pub use reference::Reference;

@@ -17,16 +17,12 @@
 //! left after `t_s` (x ≈ 0.47 → 0.16), the "abrupt offset" the thesis reports, and the corrected
 //! variant keeps KGRL's null trajectory.
 
-use std::sync::Arc;
-
 use nalgebra::{DMatrix, DVector};
 
 use crate::primitives::demos::DemoSet;
-use crate::primitives::gmm::{fit_gmm, Gmm, GmmFitConfig};
-use crate::primitives::gmr::gmr;
+use crate::primitives::gmm::GmmFitConfig;
 use crate::primitives::{
-    ConstraintSet, EuConfig, EuMode, ExternalCovariance, Method, Rbf, RecedingConfig, RecedingHorizon,
-    Reference, Result, SigmaE,
+    ConstraintSet, ExternalCovariance, Method, PrimitiveRecipe, RecedingHorizon, Reference, Result, SigmaE,
 };
 
 use kgrl_protocol::PrimitiveSummary;
@@ -49,16 +45,8 @@ pub const DEMO_CSV: [&str; 9] = [
 /// Hyperparameters of the simulation's primitive (defaults: see the module docs).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sim2dPrimitiveParams {
-    pub lambda: f64,
-    pub beta: f64,
-    pub length_scale: f64,
-    pub h: usize,
-    pub gmm_components: usize,
-    pub gmm_seed: u64,
-    /// EU-KGRL switch index (thesis: 284).
-    pub t_s: usize,
-    /// EU-KGRL covariance modifier (thesis: 40).
-    pub c_mod: f64,
+    /// `λ, β, ℓ, h`, the GMM, `t_s` (thesis: 284) and `C_mod` (thesis: 40).
+    pub recipe: PrimitiveRecipe,
     /// External covariance `Σ_E` (2×2, m²); `None`: the simulation's `Σ_g` (thesis).
     pub sigma_e: Option<ExternalCovariance<2>>,
     /// The demonstrations (`robot-agent run --demos DIR`, e.g. recorded with `robot-agent
@@ -69,14 +57,17 @@ pub struct Sim2dPrimitiveParams {
 impl Default for Sim2dPrimitiveParams {
     fn default() -> Self {
         Self {
-            lambda: 50.0,
-            beta: 200.0,
-            length_scale: 0.1,
-            h: 0,
-            gmm_components: 5,
-            gmm_seed: 0,
-            t_s: 284,
-            c_mod: 40.0,
+            recipe: PrimitiveRecipe {
+                lambda: 50.0,
+                beta: 200.0,
+                length_scale: 0.1,
+                h: 0,
+                gmm_components: 5,
+                gmm_seed: 0,
+                gmm_reg_covar: GmmFitConfig::default().reg_covar,
+                t_s: 284,
+                c_mod: 40.0,
+            },
             sigma_e: None,
             demos: None,
         }
@@ -97,14 +88,7 @@ impl Sim2dPrimitiveParams {
 
 /// GMR reference of the demonstrations (`params.demos`, default the committed ones).
 pub fn reference(params: &Sim2dPrimitiveParams) -> Result<Reference> {
-    let demos = params.demo_set();
-    gmr(&fit(params, &demos)?, &demos.time_grid())
-}
-
-fn fit(params: &Sim2dPrimitiveParams, demos: &DemoSet) -> Result<Gmm> {
-    let cfg =
-        GmmFitConfig { n_components: params.gmm_components, seed: params.gmm_seed, ..Default::default() };
-    Ok(fit_gmm(&demos.data_matrix(), &cfg)?.gmm)
+    params.recipe.reference(&params.demo_set())
 }
 
 /// What the agent publishes about its primitive (`PrimitiveSummary`): the demonstrations, the
@@ -118,8 +102,8 @@ pub fn primitive_summary(
     horizon: usize,
 ) -> Result<PrimitiveSummary> {
     let demos = params.demo_set();
-    let gmm = fit(params, &demos)?;
-    crate::summary::primitive_summary(agent_id, method, &demos, &gmm, primitive, horizon, params.t_s)
+    let gmm = params.recipe.fit(&demos)?;
+    crate::summary::primitive_summary(agent_id, method, &demos, &gmm, primitive, horizon, params.recipe.t_s)
 }
 
 /// The restricted zone's constraints on `n` reference indices.
@@ -142,19 +126,10 @@ pub fn build(
     geometry: &Sim2dGeometry,
     reference: Reference,
 ) -> Result<RecedingHorizon> {
-    let n = reference.n();
-    let kernel = Arc::new(Rbf::new(params.length_scale, 1.0)?);
-    let mut cfg = RecedingConfig::new(reference, kernel, params.lambda, params.beta, params.h);
-    cfg.method = method;
-    cfg.constraints = zone_constraints(geometry, n)?;
-    cfg.eu = Some(EuConfig {
-        t_s: params.t_s,
-        c_mod: params.c_mod,
-        sigma_e: match &params.sigma_e {
-            Some(s) => s.sigma_e(),
-            None => SigmaE::Constant(DMatrix::from_row_slice(2, 2, &geometry.sigma_g)),
-        },
-        mode: EuMode::Replace,
-    });
-    RecedingHorizon::new(cfg)
+    let constraints = zone_constraints(geometry, reference.n())?;
+    let sigma_e = match &params.sigma_e {
+        Some(s) => s.sigma_e(),
+        None => SigmaE::Constant(DMatrix::from_row_slice(2, 2, &geometry.sigma_g)),
+    };
+    params.recipe.build(method, reference, constraints, sigma_e)
 }

@@ -124,7 +124,7 @@ fn geometry_meets_the_six_requirements() {
         .map(|n| (n, ((at(n)[0] - g.obstacle[0]).powi(2) + (at(n)[1] - g.obstacle[1]).powi(2)).sqrt()))
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .unwrap();
-    assert!(dmin < 0.01 && closest < p.t_s, "closest {closest} at {dmin}");
+    assert!(dmin < 0.01 && closest < p.recipe.t_s, "closest {closest} at {dmin}");
     // 4. Crossing the passage (y = 0.25 between the walls) at about step 284.
     let cross = (2..=400).find(|&n| at(n - 1)[1] > 0.25 && at(n)[1] <= 0.25).unwrap();
     assert!((278..=290).contains(&cross), "crossing at {cross}");
@@ -141,7 +141,7 @@ fn geometry_meets_the_six_requirements() {
     assert!(kgrl.exploration_bound(140).singular_values[0] > 0.02);
     // The EU-KGRL null trajectory jumps left after t_s; the corrected one equals KGRL's.
     let eu_null = eu.null_trajectory();
-    assert!(eu_null[(p.t_s, 0)] < at(p.t_s + 1)[0] - 0.1);
+    assert!(eu_null[(p.recipe.t_s, 0)] < at(p.recipe.t_s + 1)[0] - 0.1);
     let cor = build(Method::EuKgrlCorrected, &p, &g, r).unwrap();
     assert_eq!(cor.null_trajectory(), &null);
     // 3 and 6 are exercised by running episodes below (zone entries, blocking).

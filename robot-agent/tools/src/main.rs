@@ -215,7 +215,7 @@ fn main() -> anyhow::Result<()> {
             let params = kgrl_robot_agent::sim2d::setup::Sim2dPrimitiveParams::default();
             let rules = kgrl_robot_agent::sim2d::Sim2dRules::default();
             let mut v = serde_json::to_value(&geometry)?;
-            v["t_s"] = params.t_s.into();
+            v["t_s"] = params.recipe.t_s.into();
             v["horizon"] = rules.horizon.into();
             println!("{}", serde_json::to_string_pretty(&v)?);
         }
