@@ -22,7 +22,6 @@ use crate::adam::Adam;
 use crate::config::TqcConfig;
 use crate::learner::{Counters, EnvSpec, Learner};
 use crate::scheduler::UpdateScheduler;
-use anyhow::{bail, ensure, Context};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -31,6 +30,42 @@ use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::{no_grad, Device, Tensor};
+
+/// Why a checkpoint could not be written, read or restored.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// The bytes are not an intact checkpoint of this format (torn, corrupt or crafted).
+    #[error("{0}")]
+    Corrupt(String),
+    /// An intact checkpoint of another learner (its env spec, network shapes, buffer capacity or
+    /// entropy mode differ from this learner's).
+    #[error("{0}")]
+    Mismatch(String),
+    /// A file operation failed (`what`: creating, reading, writing, removing, listing).
+    #[error("{what} {path}: {source}")]
+    Io { what: &'static str, path: PathBuf, source: std::io::Error },
+    /// `keep_last` of a [`CheckpointManager`] is 0.
+    #[error("keep_last must be >= 1")]
+    KeepLast,
+    /// The checkpoint at `path` is not usable ([`verify`]).
+    #[error("{}: {source}", path.display())]
+    Unusable { path: PathBuf, source: Box<CheckpointError> },
+}
+
+/// Returns `Err(CheckpointError::$kind(format!(…)))` unless `$cond` holds.
+macro_rules! require {
+    ($kind:ident, $cond:expr, $($fmt:tt)+) => {
+        let holds: bool = $cond;
+        if !holds {
+            return Err(CheckpointError::$kind(format!($($fmt)+)));
+        }
+    };
+}
+
+fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError {
+    let path = path.to_path_buf();
+    move |source| CheckpointError::Io { what, path, source }
+}
 
 const MAGIC: &[u8; 8] = b"KGRLCKP1";
 const FORMAT: u32 = 1;
@@ -194,59 +229,72 @@ pub fn encode_with(l: &Learner, service: Option<&serde_json::Value>) -> Vec<u8> 
 }
 
 /// Check the envelope and split it into header and blob.
-fn parse(bytes: &[u8]) -> anyhow::Result<(Header, Vec<f32>)> {
-    ensure!(bytes.len() >= 8 + 8 + 4, "file too short ({} bytes)", bytes.len());
+fn parse(bytes: &[u8]) -> Result<(Header, Vec<f32>), CheckpointError> {
+    require!(Corrupt, bytes.len() >= 8 + 8 + 4, "file too short ({} bytes)", bytes.len());
     let (body, crc) = bytes.split_at(bytes.len() - 4);
     let stored = u32::from_le_bytes(crc.try_into().unwrap());
     let actual = crc32fast::hash(body);
-    ensure!(stored == actual, "CRC mismatch (stored {stored:08x}, computed {actual:08x})");
-    ensure!(&body[..8] == MAGIC, "bad magic");
+    require!(Corrupt, stored == actual, "CRC mismatch (stored {stored:08x}, computed {actual:08x})");
+    require!(Corrupt, &body[..8] == MAGIC, "bad magic");
     let hlen = u64::from_le_bytes(body[8..16].try_into().unwrap());
     let header_end = usize::try_from(hlen).ok().and_then(|h| h.checked_add(16)).filter(|&e| e <= body.len());
     let Some(header_end) = header_end else {
-        bail!("header length {hlen} is past the end of the file ({} bytes)", bytes.len());
+        return Err(CheckpointError::Corrupt(format!(
+            "header length {hlen} is past the end of the file ({} bytes)",
+            bytes.len()
+        )));
     };
-    let header: Header = serde_json::from_slice(&body[16..header_end]).context("header JSON")?;
-    ensure!(header.format == FORMAT, "unknown format {}", header.format);
+    let header: Header = serde_json::from_slice(&body[16..header_end])
+        .map_err(|e| CheckpointError::Corrupt(format!("header JSON: {e}")))?;
+    require!(Corrupt, header.format == FORMAT, "unknown format {}", header.format);
     let raw = &body[header_end..];
-    ensure!(raw.len() % 4 == 0, "blob is not a whole number of f32");
+    require!(Corrupt, raw.len() % 4 == 0, "blob is not a whole number of f32");
     let blob: Vec<f32> = raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
     for e in &header.tensors {
         let end = e.offset.checked_add(e.len);
-        ensure!(end.is_some_and(|end| end <= blob.len()), "tensor {} out of range", e.name);
+        require!(Corrupt, end.is_some_and(|end| end <= blob.len()), "tensor {} out of range", e.name);
         let n = e.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
-        ensure!(n == Some(e.len), "tensor {}: shape {:?} does not hold {} values", e.name, e.shape, e.len);
+        require!(
+            Corrupt,
+            n == Some(e.len),
+            "tensor {}: shape {:?} does not hold {} values",
+            e.name,
+            e.shape,
+            e.len
+        );
     }
     Ok((header, blob))
 }
 
 /// Restore `l` from checkpoint bytes. Everything is validated before anything is changed, so an
 /// error leaves `l` untouched.
-pub fn decode_into(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<()> {
+pub fn decode_into(l: &mut Learner, bytes: &[u8]) -> Result<(), CheckpointError> {
     decode_with(l, bytes).map(|_| ())
 }
 
 /// [`decode_into`], returning the state saved with the learner ([`encode_with`]).
-pub fn decode_with(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<Option<serde_json::Value>> {
+pub fn decode_with(l: &mut Learner, bytes: &[u8]) -> Result<Option<serde_json::Value>, CheckpointError> {
     let (h, blob) = parse(bytes)?;
-    ensure!(h.spec == l.spec, "checkpoint env spec {:?} != learner {:?}", h.spec, l.spec);
-    ensure!(
+    require!(Mismatch, h.spec == l.spec, "checkpoint env spec {:?} != learner {:?}", h.spec, l.spec);
+    require!(
+        Mismatch,
         h.cfg.net_arch == l.cfg.net_arch
             && h.cfg.n_critics == l.cfg.n_critics
             && h.cfg.n_quantiles == l.cfg.n_quantiles,
         "checkpoint network shapes differ from the learner's config"
     );
-    ensure!(
+    require!(
+        Mismatch,
         h.buffer_capacity == l.buffer.capacity,
         "buffer capacity {} != {}",
         h.buffer_capacity,
         l.buffer.capacity
     );
-    ensure!(h.adam_step_ent.is_some() == l.tqc.ent.is_some(), "ent_coef mode differs");
+    require!(Mismatch, h.adam_step_ent.is_some() == l.tqc.ent.is_some(), "ent_coef mode differs");
     let table: HashMap<&str, &TensorEntry> = h.tensors.iter().map(|e| (e.name.as_str(), e)).collect();
-    let get = |name: &str, shape: &[usize]| -> anyhow::Result<&[f32]> {
-        let e = table.get(name).with_context(|| format!("missing tensor {name}"))?;
-        ensure!(e.shape == shape, "tensor {name}: shape {:?} != {:?}", e.shape, shape);
+    let get = |name: &str, shape: &[usize]| -> Result<&[f32], CheckpointError> {
+        let e = table.get(name).ok_or_else(|| CheckpointError::Mismatch(format!("missing tensor {name}")))?;
+        require!(Mismatch, e.shape == shape, "tensor {name}: shape {:?} != {:?}", e.shape, shape);
         Ok(&blob[e.offset..e.offset + e.len])
     };
 
@@ -258,8 +306,8 @@ pub fn decode_with(l: &mut Learner, bytes: &[u8]) -> anyhow::Result<Option<serde
         values.push(get(name, &shape)?);
     }
     let (o, a, n) = (l.buffer.obs_dim, l.buffer.act_dim, h.buffer_len);
-    ensure!(n <= h.buffer_capacity && h.buffer_pos < h.buffer_capacity, "buffer ring state");
-    ensure!(n.checked_mul(o.max(a)).is_some(), "buffer length {n} overflows");
+    require!(Corrupt, n <= h.buffer_capacity && h.buffer_pos < h.buffer_capacity, "buffer ring state");
+    require!(Corrupt, n.checked_mul(o.max(a)).is_some(), "buffer length {n} overflows");
     let b_obs = get("buffer.obs", &[n, o])?;
     let b_next = get("buffer.next_obs", &[n, o])?;
     let b_act = get("buffer.actions", &[n, a])?;
@@ -316,10 +364,12 @@ pub struct CheckpointManager {
 }
 
 impl CheckpointManager {
-    pub fn new(dir: impl Into<PathBuf>, keep_last: usize) -> anyhow::Result<Self> {
+    pub fn new(dir: impl Into<PathBuf>, keep_last: usize) -> Result<Self, CheckpointError> {
         let dir = dir.into();
-        ensure!(keep_last >= 1, "keep_last must be >= 1");
-        fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        if keep_last == 0 {
+            return Err(CheckpointError::KeepLast);
+        }
+        fs::create_dir_all(&dir).map_err(io("creating", &dir))?;
         Ok(CheckpointManager { dir, keep_last })
     }
 
@@ -329,8 +379,9 @@ impl CheckpointManager {
     }
 
     /// Checkpoint files, oldest first.
-    pub fn list(&self) -> anyhow::Result<Vec<PathBuf>> {
-        let mut files: Vec<(u64, PathBuf)> = fs::read_dir(&self.dir)?
+    pub fn list(&self) -> Result<Vec<PathBuf>, CheckpointError> {
+        let mut files: Vec<(u64, PathBuf)> = fs::read_dir(&self.dir)
+            .map_err(io("listing", &self.dir))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter_map(|p| Self::seq_of(&p).map(|s| (s, p)))
             .collect();
@@ -339,22 +390,25 @@ impl CheckpointManager {
     }
 
     /// Save a new checkpoint and delete all but the newest `keep_last`.
-    pub fn save(&self, l: &Learner) -> anyhow::Result<PathBuf> {
+    pub fn save(&self, l: &Learner) -> Result<PathBuf, CheckpointError> {
         self.save_with(l, None)
     }
 
     /// [`CheckpointManager::save`] with `service` (the caller's state) inside the same file: both
     /// are written, or neither, and older checkpoints are removed only once it is on disk.
-    pub fn save_with(&self, l: &Learner, service: Option<&serde_json::Value>) -> anyhow::Result<PathBuf> {
+    pub fn save_with(
+        &self,
+        l: &Learner,
+        service: Option<&serde_json::Value>,
+    ) -> Result<PathBuf, CheckpointError> {
         let files = self.list()?;
         let seq = files.last().and_then(|p| Self::seq_of(p)).map_or(0, |s| s + 1);
         let path = self.dir.join(format!("ckpt-{seq:010}.kgrl"));
-        write_atomic(&path, &encode_with(l, service))
-            .with_context(|| format!("writing {}", path.display()))?;
+        write_atomic(&path, &encode_with(l, service)).map_err(io("writing", &path))?;
         let files = self.list()?;
         if files.len() > self.keep_last {
             for old in &files[..files.len() - self.keep_last] {
-                fs::remove_file(old).with_context(|| format!("removing {}", old.display()))?;
+                fs::remove_file(old).map_err(io("removing", old))?;
             }
         }
         tracing::debug!(path = %path.display(), "checkpoint saved");
@@ -364,15 +418,15 @@ impl CheckpointManager {
     /// Restore the newest checkpoint that is intact, falling back to older ones (with a warning
     /// for each bad one). Returns the file used, or `None` if there is none usable. On success
     /// the scheduler's outstanding debt is forgiven (no catch-up burst).
-    pub fn restore_latest(&self, l: &mut Learner) -> anyhow::Result<Option<PathBuf>> {
+    pub fn restore_latest(&self, l: &mut Learner) -> Result<Option<PathBuf>, CheckpointError> {
         Ok(self.restore_latest_with(l)?.map(|r| r.path))
     }
 
     /// [`CheckpointManager::restore_latest`], with the state saved in the checkpoint.
-    pub fn restore_latest_with(&self, l: &mut Learner) -> anyhow::Result<Option<Restored>> {
+    pub fn restore_latest_with(&self, l: &mut Learner) -> Result<Option<Restored>, CheckpointError> {
         for path in self.list()?.into_iter().rev() {
             let result =
-                fs::read(&path).map_err(anyhow::Error::from).and_then(|bytes| decode_with(l, &bytes));
+                fs::read(&path).map_err(io("reading", &path)).and_then(|bytes| decode_with(l, &bytes));
             match result {
                 Ok(service) => {
                     l.scheduler.on_resume();
@@ -391,10 +445,9 @@ impl CheckpointManager {
 }
 
 /// Fail loudly if `path` is not a usable checkpoint (tooling / tests).
-pub fn verify(path: &Path) -> anyhow::Result<()> {
-    let bytes = fs::read(path)?;
-    match parse(&bytes) {
-        Ok(_) => Ok(()),
-        Err(e) => bail!("{}: {e}", path.display()),
-    }
+pub fn verify(path: &Path) -> Result<(), CheckpointError> {
+    let bytes = fs::read(path).map_err(io("reading", path))?;
+    parse(&bytes)
+        .map(|_| ())
+        .map_err(|e| CheckpointError::Unusable { path: path.to_path_buf(), source: Box::new(e) })
 }

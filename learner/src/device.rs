@@ -3,13 +3,18 @@
 use crate::config::DeviceChoice;
 use tch::Device;
 
+/// `device = "cuda"` on a machine where libtorch sees no GPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("device = \"cuda\" but tch::Cuda::is_available() is false")]
+pub struct CudaUnavailable;
+
 /// Resolve the configured device. `Cuda` without a usable GPU is an error (a silent fallback
 /// would hide a misconfigured deployment); `Auto` falls back to the CPU.
-pub fn select(choice: DeviceChoice) -> anyhow::Result<Device> {
+pub fn select(choice: DeviceChoice) -> Result<Device, CudaUnavailable> {
     match choice {
         DeviceChoice::Cpu => Ok(Device::Cpu),
         DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
-        DeviceChoice::Cuda => anyhow::bail!("device = \"cuda\" but tch::Cuda::is_available() is false"),
+        DeviceChoice::Cuda => Err(CudaUnavailable),
         DeviceChoice::Auto => Ok(Device::cuda_if_available()),
     }
 }

@@ -89,13 +89,29 @@ pub struct Learner {
     pub counters: Counters,
 }
 
+/// Why a [`Learner`] could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LearnerError {
+    #[error(transparent)]
+    Config(#[from] crate::config::TqcConfigError),
+    #[error("action bounds must have act_dim = {act_dim} entries, got {low} low and {high} high")]
+    ActionBounds { act_dim: usize, low: usize, high: usize },
+    #[error(transparent)]
+    Device(#[from] device::CudaUnavailable),
+}
+
 impl Learner {
-    pub fn new(cfg: TqcConfig, spec: EnvSpec) -> anyhow::Result<Self> {
+    /// A fresh learner for `spec` with `cfg`; a refused setting, action bounds of another
+    /// length than `act_dim` or a CUDA device that is not there is an error naming it.
+    pub fn new(cfg: TqcConfig, spec: EnvSpec) -> Result<Self, LearnerError> {
         cfg.validate()?;
-        anyhow::ensure!(
-            spec.action_low.len() == spec.act_dim && spec.action_high.len() == spec.act_dim,
-            "action bounds must have act_dim entries"
-        );
+        if spec.action_low.len() != spec.act_dim || spec.action_high.len() != spec.act_dim {
+            return Err(LearnerError::ActionBounds {
+                act_dim: spec.act_dim,
+                low: spec.action_low.len(),
+                high: spec.action_high.len(),
+            });
+        }
         let dev = device::select(cfg.device)?;
         if cfg.threads.is_some() {
             device::set_threads(cfg.threads);

@@ -13,6 +13,7 @@ pub mod event_count;
 pub mod external;
 pub mod insertion;
 pub mod link;
+pub mod net;
 pub mod policy;
 pub mod primitives;
 pub mod record;

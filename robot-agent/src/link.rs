@@ -58,6 +58,7 @@ use zenoh::Wait;
 use crate::control::{EpisodeRecord, LoopCounters, QueueWaker, StepRecord, WeightMailbox};
 use crate::episode_history::EpisodeHistory;
 use crate::event_count::EventCount;
+use crate::net::{zenoh_error, NetError};
 
 /// Settings of the link.
 #[derive(Debug, Clone)]
@@ -358,7 +359,7 @@ pub struct AgentLink {
     fetch_weights: Box<dyn Fn() + Send + Sync>,
     /// Transitions per batch (`LinkConfig::batch_size`), for [`AgentLink::queue_waker`].
     batch_size: usize,
-    handle: Option<JoinHandle<anyhow::Result<()>>>,
+    handle: Option<JoinHandle<Result<(), NetError>>>,
     /// Set when the link thread has ended, however (returned, panicked): the control loop stops
     /// commanding ([`crate::control::ControlLoop::link_lost`]).
     lost: Arc<AtomicBool>,
@@ -404,7 +405,7 @@ impl AgentLink {
         steps: Arc<ArrayQueue<StepRecord>>,
         mailbox: WeightMailbox,
         loop_counters: Arc<LoopCounters>,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, NetError> {
         let counters = Arc::new(LinkCounters {
             operator: Arc::new(OperatorFlags::new(cfg.start_running)),
             ..LinkCounters::default()
@@ -463,7 +464,7 @@ impl AgentLink {
                 }
             })
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the policy-weights subscriber"))?;
         let (c, sh, lc) = (counters.clone(), shared.clone(), loop_counters.clone());
         let (agent, stream, max_jump) = (cfg.agent_id.clone(), cfg.stream, cfg.max_version_jump);
         let ack_sub = session
@@ -524,7 +525,7 @@ impl AgentLink {
                 }
             })
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the acknowledgement subscriber"))?;
         // Operator commands: for this agent, or for all.
         let mut command_subs = Vec::new();
         for key in [cfg.keys.agent_command(&cfg.agent_id)?, cfg.keys.command_all()] {
@@ -554,7 +555,7 @@ impl AgentLink {
                         }
                     })
                     .wait()
-                    .map_err(anyhow::Error::msg)?,
+                    .map_err(zenoh_error("declaring an operator-command subscriber"))?,
             );
         }
         // Learner presence from its liveliness token (history: a token that exists already counts).
@@ -577,12 +578,12 @@ impl AgentLink {
                 }
             })
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the learner-liveliness subscriber"))?;
         let own_token = session
             .liveliness()
             .declare_token(cfg.keys.agent_alive(&cfg.agent_id)?)
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the agent's liveliness token"))?;
         // The run configuration, once, before any transition (recorders listen already). A
         // diagnostic message: refusing it stops re-simulation of this run, not the run.
         if let Some(c) = &cfg.run_config {
@@ -593,7 +594,7 @@ impl AgentLink {
                 Ok(bytes) => session
                     .put(cfg.keys.agent_config(&cfg.agent_id)?, bytes)
                     .wait()
-                    .map_err(anyhow::Error::msg)?,
+                    .map_err(zenoh_error("putting the run configuration"))?,
                 Err(e) => {
                     tracing::warn!("run configuration not published (no re-simulation of this run): {e}")
                 }
@@ -620,13 +621,16 @@ impl AgentLink {
                             }
                         })
                         .wait()
-                        .map_err(anyhow::Error::msg)?,
+                        .map_err(zenoh_error("declaring the primitive queryable"))?,
                 )
             }
             None => None,
         };
         if let Some(bytes) = primitive_bytes {
-            session.put(&primitive_key, bytes).wait().map_err(anyhow::Error::msg)?;
+            session
+                .put(&primitive_key, bytes)
+                .wait()
+                .map_err(zenoh_error("putting the primitive summary"))?;
         }
         query_latest_weights(&session, cfg.keys.learner_policy(), on_weights.clone());
         let fetch_weights: Box<dyn Fn() + Send + Sync> = {
@@ -658,7 +662,7 @@ impl AgentLink {
                 }
             })
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the episodes queryable"))?;
         let (sd, ep, cn, lc) = (shared.clone(), episodes.clone(), counters.clone(), loop_counters.clone());
         let lost = Arc::new(AtomicBool::new(false));
         let on_exit = SetOnDrop(lost.clone());
@@ -775,7 +779,7 @@ impl AgentLink {
     /// Sends what is queued (a partial batch too: an episode cut by a signal ends without a
     /// terminal step), waits up to `grace` for the learner to acknowledge everything (not at all
     /// while no learner's liveliness token is visible: no ack can come), closes the session.
-    pub fn shutdown(mut self, grace: Duration) -> anyhow::Result<()> {
+    pub fn shutdown(mut self, grace: Duration) -> Result<(), NetError> {
         let deadline = Instant::now() + grace;
         self.shared.drain.store(true, Ordering::Relaxed);
         self.shared.wake();
@@ -788,7 +792,7 @@ impl AgentLink {
         self.shared.stop.store(true, Ordering::Relaxed);
         self.shared.wake();
         match self.handle.take() {
-            Some(h) => h.join().map_err(|_| anyhow::anyhow!("link thread panicked"))?,
+            Some(h) => h.join().map_err(|_| NetError::Panicked("link"))?,
             None => Ok(()),
         }
     }
@@ -930,7 +934,7 @@ fn run(
     counters: Arc<LinkCounters>,
     loop_counters: Arc<LoopCounters>,
     shared: Arc<LinkShared>,
-) -> anyhow::Result<()> {
+) -> Result<(), NetError> {
     let tkey = cfg.keys.agent_transitions(&cfg.agent_id)?;
     // Transitions are a reliable stream (acked, resent): their puts wait for room in Zenoh's
     // transmit queue rather than drop (`CongestionControl::Drop`, Zenoh's default, drops after
@@ -1115,6 +1119,6 @@ fn run(
             }
         }
     }
-    session.close().wait().map_err(anyhow::Error::msg)?;
+    session.close().wait().map_err(zenoh_error("closing the session"))?;
     Ok(())
 }

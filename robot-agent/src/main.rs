@@ -750,7 +750,7 @@ fn drive<T: kgrl_robot_agent::task::Task>(
         }
         e += 1;
     }
-    link.shutdown(Duration::from_secs_f64(args.ack_grace_s))
+    Ok(link.shutdown(Duration::from_secs_f64(args.ack_grace_s))?)
 }
 
 fn point_mass(a: PointMassArgs) -> anyhow::Result<()> {

@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use kgrl_protocol::{decode_body, Body, Envelope, KeySpace, PoseWithCovariance};
 use zenoh::Wait;
 
+use crate::net::{zenoh_error, NetError};
 use crate::primitives::{ExternalCovariance, SigmaEError};
 
 /// Latest estimate and when it arrived.
@@ -97,7 +98,7 @@ impl TargetEstimates {
         camera: Option<&str>,
         object: &str,
         filter: EstimateFilter,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, NetError> {
         let key = match camera {
             Some(c) => keys.vision_target(c, object)?,
             None => keys.vision_target_any_camera(object)?,
@@ -126,7 +127,7 @@ impl TargetEstimates {
                 }
             })
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the target-estimate subscriber"))?;
         Ok(Self { latest, key, rejected, _subscriber: subscriber })
     }
 
@@ -185,7 +186,7 @@ pub fn query_estimate(
     object: &str,
     frames: u32,
     timeout: Duration,
-) -> anyhow::Result<PoseWithCovariance> {
+) -> Result<PoseWithCovariance, NetError> {
     use kgrl_protocol::{encode, EstimateRequest, Header};
     let key = match camera {
         Some(c) => keys.vision_estimate(c, object)?,
@@ -204,24 +205,29 @@ pub fn query_estimate(
             .payload(request.clone())
             .timeout(timeout + Duration::from_secs(2))
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("querying the vision host's estimate"))?;
         if let Ok(reply) = replies.recv() {
             break reply;
         }
         if std::time::Instant::now() >= deadline {
-            anyhow::bail!("no vision host answered `{key}` within {:.1} s", timeout.as_secs_f64());
+            return Err(NetError::Answer(format!(
+                "no vision host answered `{key}` within {:.1} s",
+                timeout.as_secs_f64()
+            )));
         }
         std::thread::sleep(Duration::from_millis(200));
     };
     match reply.result() {
         Ok(sample) => match decode_body(&sample.payload().to_bytes(), "PoseWithCovariance")? {
             Envelope { body: Body::PoseWithCovariance(p), .. } => Ok(p),
-            other => anyhow::bail!("`{key}` answered a {} instead of a pose", other.body.kind()),
+            other => {
+                Err(NetError::Answer(format!("`{key}` answered a {} instead of a pose", other.body.kind())))
+            }
         },
-        Err(e) => anyhow::bail!(
+        Err(e) => Err(NetError::Answer(format!(
             "the vision host refused the estimate on `{key}`: {}",
             e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_else(|_| "(binary)".into())
-        ),
+        ))),
     }
 }
 

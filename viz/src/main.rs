@@ -60,7 +60,7 @@ struct Cli {
 /// Reads and parses a scene file given by a flag; the error names the file.
 fn read_scene<T>(
     path: Option<&std::path::Path>,
-    parse: impl Fn(&str) -> anyhow::Result<T>,
+    parse: impl Fn(&str) -> Result<T, kgrl_viz::scene::SceneError>,
 ) -> anyhow::Result<Option<T>> {
     path.map(|p| {
         let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;

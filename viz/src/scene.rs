@@ -73,10 +73,27 @@ pub struct InsertionScene {
     pub port_rotation_xyzw: [f64; 4],
 }
 
+/// A scene file (`--sim2d-scene`, `--insertion-scene`) that does not parse or holds a value out
+/// of range; the message names the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct SceneError(pub String);
+
+/// Returns `Err(SceneError(format!(…)))` unless `$cond` holds.
+macro_rules! ensure {
+    ($cond:expr, $($fmt:tt)+) => {
+        let holds: bool = $cond;
+        if !holds {
+            return Err(SceneError(format!($($fmt)+)));
+        }
+    };
+}
+
 impl InsertionScene {
     /// Parses the JSON of `robot-agent-tools insertion geometry`; the error names the problem.
-    pub fn from_json(text: &str) -> anyhow::Result<Self> {
-        let s: Self = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("insertion scene JSON: {e}"))?;
+    pub fn from_json(text: &str) -> Result<Self, SceneError> {
+        let s: Self =
+            serde_json::from_str(text).map_err(|e| SceneError(format!("insertion scene JSON: {e}")))?;
         let lengths = [
             ("plug_half_x", s.plug_half_x),
             ("plug_half_y", s.plug_half_y),
@@ -91,15 +108,12 @@ impl InsertionScene {
             ("pocket_half_face", s.pocket_half_face[1]),
         ];
         for (name, v) in lengths.into_iter().chain(widths) {
-            anyhow::ensure!(
-                v.is_finite() && v > 0.0,
-                "insertion scene JSON: {name} must be positive, got {v}"
-            );
+            ensure!(v.is_finite() && v > 0.0, "insertion scene JSON: {name} must be positive, got {v}");
         }
         for (name, v) in [("clearance", s.clearance), ("chamfer", s.chamfer)] {
-            anyhow::ensure!(v.is_finite() && v >= 0.0, "insertion scene JSON: {name} must be ≥ 0, got {v}");
+            ensure!(v.is_finite() && v >= 0.0, "insertion scene JSON: {name} must be ≥ 0, got {v}");
         }
-        anyhow::ensure!(
+        ensure!(
             s.chamfer < s.seat_depth,
             "insertion scene JSON: the chamfer ({}) must be shallower than the pocket ({})",
             s.chamfer,
@@ -107,7 +121,7 @@ impl InsertionScene {
         );
         let q = s.port_rotation_xyzw;
         let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-        anyhow::ensure!(
+        ensure!(
             q.iter().all(|v| v.is_finite()) && (norm - 1.0).abs() < 1e-6,
             "insertion scene JSON: port_rotation_xyzw must be a unit quaternion, got {q:?} (norm {norm})"
         );
@@ -198,16 +212,16 @@ pub struct Zone {
 
 impl Sim2dScene {
     /// Parses the JSON of `robot-agent-tools sim2d geometry`; the error names the problem.
-    pub fn from_json(text: &str) -> anyhow::Result<Self> {
-        let s: Self = serde_json::from_str(text).map_err(|e| anyhow::anyhow!("sim2d scene JSON: {e}"))?;
+    pub fn from_json(text: &str) -> Result<Self, SceneError> {
+        let s: Self = serde_json::from_str(text).map_err(|e| SceneError(format!("sim2d scene JSON: {e}")))?;
         let nums = s.walls.iter().flat_map(|w| w.a.into_iter().chain(w.b)).chain(s.obstacle).chain(s.mu_g);
-        anyhow::ensure!(
+        ensure!(
             nums.chain(s.sigma_g)
                 .chain([s.obstacle_cost_radius, s.success_radius, s.zone.c])
                 .all(f64::is_finite),
             "sim2d scene JSON: non-finite number"
         );
-        anyhow::ensure!(s.zone.g[0] != 0.0 || s.zone.g[1] != 0.0, "sim2d scene JSON: zone normal g is zero");
+        ensure!(s.zone.g[0] != 0.0 || s.zone.g[1] != 0.0, "sim2d scene JSON: zone normal g is zero");
         Ok(s)
     }
 }
@@ -306,7 +320,7 @@ impl SceneLogger {
 
     /// Logs the static scene of the 2-D simulation, and its `μ_g, Σ_g` as the target until a
     /// vision estimate arrives.
-    pub fn log_sim2d_scene(&mut self, s: &Sim2dScene) -> anyhow::Result<()> {
+    pub fn log_sim2d_scene(&mut self, s: &Sim2dScene) -> Result<(), rerun::RecordingStreamError> {
         let gray = rerun::Color::from_rgb(120, 120, 120);
         let walls: Vec<Vec<[f32; 3]>> = s.walls.iter().map(|w| vec![p3(&w.a), p3(&w.b)]).collect();
         self.rec.log_static(
@@ -344,7 +358,7 @@ impl SceneLogger {
 
     /// Logs the insertion's port in its own frame (the frame of the agents' insertion poses).
     /// Each episode then adds the true port's opening where it was relative to the estimate.
-    pub fn log_insertion_scene(&mut self, s: &InsertionScene) -> anyhow::Result<()> {
+    pub fn log_insertion_scene(&mut self, s: &InsertionScene) -> Result<(), rerun::RecordingStreamError> {
         let gray = rerun::Color::from_rgb(120, 120, 120);
         let o = [0.0; 3];
         let (z_chamfer, z_face) = (s.seat_depth - s.chamfer, s.seat_depth);
@@ -391,7 +405,12 @@ impl SceneLogger {
         }
     }
 
-    fn log_target(&mut self, position: [f64; 3], cov: &[f64; 9], as_static: bool) -> anyhow::Result<()> {
+    fn log_target(
+        &mut self,
+        position: [f64; 3],
+        cov: &[f64; 9],
+        as_static: bool,
+    ) -> Result<(), rerun::RecordingStreamError> {
         let c = [p3(&position)];
         let point = rerun::Points3D::new(c)
             .with_radii([self.target_radius()])
@@ -411,7 +430,7 @@ impl SceneLogger {
     }
 
     /// Logs one decoded message that arrived on `key` (`agent` from the key where it names one).
-    pub fn on_message(&mut self, body: &Body) -> anyhow::Result<()> {
+    pub fn on_message(&mut self, body: &Body) -> Result<(), rerun::RecordingStreamError> {
         self.rec.reset_time();
         self.rec.set_timestamp_nanos_since_epoch("wall_time", kgrl_protocol::now_ns() as i64);
         match body {
@@ -425,7 +444,7 @@ impl SceneLogger {
         }
     }
 
-    fn on_primitive(&mut self, p: &PrimitiveSummary) -> anyhow::Result<()> {
+    fn on_primitive(&mut self, p: &PrimitiveSummary) -> Result<(), rerun::RecordingStreamError> {
         let o = p.output_dim as usize;
         let base = format!("world/agents/{}", p.agent_id);
         let rows = |m: &kgrl_protocol::Matrix, skip: usize| -> Vec<[f32; 3]> {
@@ -505,7 +524,7 @@ impl SceneLogger {
         Ok(())
     }
 
-    fn on_state(&mut self, s: &AgentState) -> anyhow::Result<()> {
+    fn on_state(&mut self, s: &AgentState) -> Result<(), rerun::RecordingStreamError> {
         let view = self.agents.entry(s.agent_id.clone()).or_default();
         if view.episode != Some(s.episode_id) {
             Self::finish_episode(&self.rec, &s.agent_id, view)?;
@@ -552,7 +571,11 @@ impl SceneLogger {
         Ok(())
     }
 
-    fn log_current(rec: &RecordingStream, agent: &str, view: &AgentView) -> anyhow::Result<()> {
+    fn log_current(
+        rec: &RecordingStream,
+        agent: &str,
+        view: &AgentView,
+    ) -> Result<(), rerun::RecordingStreamError> {
         let base = format!("world/agents/{agent}/episode");
         rec.log(
             format!("{base}/before_ts"),
@@ -568,7 +591,11 @@ impl SceneLogger {
     }
 
     /// Moves the current trajectory to the faded recent ones.
-    fn finish_episode(rec: &RecordingStream, agent: &str, view: &mut AgentView) -> anyhow::Result<()> {
+    fn finish_episode(
+        rec: &RecordingStream,
+        agent: &str,
+        view: &mut AgentView,
+    ) -> Result<(), rerun::RecordingStreamError> {
         if view.before.is_empty() {
             return Ok(());
         }
@@ -591,7 +618,7 @@ impl SceneLogger {
         Ok(())
     }
 
-    fn on_episode(&mut self, e: &EpisodeSummary) -> anyhow::Result<()> {
+    fn on_episode(&mut self, e: &EpisodeSummary) -> Result<(), rerun::RecordingStreamError> {
         let view = self.agents.entry(e.agent_id.clone()).or_default();
         if view.episode == Some(e.episode_id) {
             Self::finish_episode(&self.rec, &e.agent_id, view)?;
@@ -659,7 +686,7 @@ impl SceneLogger {
         Ok(())
     }
 
-    fn on_status(&mut self, s: &AgentStatus) -> anyhow::Result<()> {
+    fn on_status(&mut self, s: &AgentStatus) -> Result<(), rerun::RecordingStreamError> {
         let base = format!("status/{}", s.agent_id);
         let link = matches!(s.learner_link, LinkState::Connected) as u8 as f64;
         for (name, v) in [
@@ -674,7 +701,7 @@ impl SceneLogger {
         Ok(())
     }
 
-    fn on_metrics(&mut self, m: &LearnerMetrics) -> anyhow::Result<()> {
+    fn on_metrics(&mut self, m: &LearnerMetrics) -> Result<(), rerun::RecordingStreamError> {
         let fill = if m.buffer_capacity > 0 { m.buffer_len as f64 / m.buffer_capacity as f64 } else { 0.0 };
         for (name, v) in [
             ("updates_per_s", m.updates_per_s),
@@ -690,7 +717,7 @@ impl SceneLogger {
         Ok(())
     }
 
-    fn on_estimate(&mut self, p: &PoseWithCovariance) -> anyhow::Result<()> {
+    fn on_estimate(&mut self, p: &PoseWithCovariance) -> Result<(), rerun::RecordingStreamError> {
         let cov = position_block(&p.covariance, 6, 0, 3);
         if !self.have_estimate {
             tracing::info!("target estimates from camera `{}` replace the scene's μ_g, Σ_g", p.camera_id);

@@ -40,8 +40,28 @@ pub enum Sink {
     Spawn,
 }
 
+/// Why a recording's destination could not be opened, or the viewer is not the SDK's version.
+#[derive(Debug, thiserror::Error)]
+pub enum SinkError {
+    /// The destination or the viewer (the message names which and why).
+    #[error("{0}")]
+    Setup(String),
+    #[error(transparent)]
+    Rerun(#[from] rerun::RecordingStreamError),
+}
+
+/// Returns `Err(SinkError::Setup(format!(…)))` unless `$cond` holds.
+macro_rules! ensure {
+    ($cond:expr, $($fmt:tt)+) => {
+        let holds: bool = $cond;
+        if !holds {
+            return Err(SinkError::Setup(format!($($fmt)+)));
+        }
+    };
+}
+
 /// Opens a recording with application id `app_id` to one destination.
-pub fn open_recording(app_id: &'static str, sink: &Sink) -> anyhow::Result<rerun::RecordingStream> {
+pub fn open_recording(app_id: &'static str, sink: &Sink) -> Result<rerun::RecordingStream, SinkError> {
     let out = match sink {
         Sink::File(p) => Output { live: Live::None, save: Some(p.clone()), rerun_exe: "rerun".into() },
         Sink::Connect(url) => {
@@ -53,21 +73,17 @@ pub fn open_recording(app_id: &'static str, sink: &Sink) -> anyhow::Result<rerun
 }
 
 /// The installed viewer's version (`rerun --version`, first token that parses as a version).
-pub fn viewer_version(rerun_exe: &str) -> anyhow::Result<String> {
+pub fn viewer_version(rerun_exe: &str) -> Result<String, SinkError> {
     let out = Command::new(rerun_exe)
         .arg("--version")
         .output()
-        .map_err(|e| anyhow::anyhow!("running `{rerun_exe} --version`: {e} (is the Rerun viewer installed? scripts/setup.sh installs it)"))?;
-    anyhow::ensure!(
-        out.status.success(),
-        "`{rerun_exe} --version` failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .map_err(|e| SinkError::Setup(format!("running `{rerun_exe} --version`: {e} (is the Rerun viewer installed? scripts/setup.sh installs it)")))?;
+    ensure!(out.status.success(), "`{rerun_exe} --version` failed: {}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     text.split_whitespace()
         .find(|t| t.split('.').count() == 3 && t.split('.').all(|p| p.parse::<u32>().is_ok()))
         .map(str::to_owned)
-        .ok_or_else(|| anyhow::anyhow!("no version in `{rerun_exe} --version` output: {text}"))
+        .ok_or_else(|| SinkError::Setup(format!("no version in `{rerun_exe} --version` output: {text}")))
 }
 
 /// The SDK's version (the `rerun` crate this binary was built with).
@@ -76,9 +92,9 @@ pub fn sdk_version() -> String {
 }
 
 /// Fails with a clear message unless the installed viewer has the SDK's version.
-pub fn check_viewer_version(rerun_exe: &str) -> anyhow::Result<String> {
+pub fn check_viewer_version(rerun_exe: &str) -> Result<String, SinkError> {
     let (viewer, sdk) = (viewer_version(rerun_exe)?, sdk_version());
-    anyhow::ensure!(
+    ensure!(
         viewer == sdk,
         "the Rerun viewer `{rerun_exe}` is version {viewer} but this build's SDK is {sdk}; \
          install rerun-sdk=={sdk} (scripts/setup.sh does) or put the matching `rerun` first on PATH"
@@ -86,11 +102,13 @@ pub fn check_viewer_version(rerun_exe: &str) -> anyhow::Result<String> {
     Ok(viewer)
 }
 
-fn grpc_sink(url: &str) -> anyhow::Result<rerun::sink::GrpcSink> {
+fn grpc_sink(url: &str) -> Result<rerun::sink::GrpcSink, SinkError> {
     match url.parse::<RedapUri>() {
         Ok(RedapUri::Proxy(uri)) => Ok(rerun::sink::GrpcSink::new(uri)),
-        Ok(_) => anyhow::bail!("`{url}` is not a viewer proxy URL (rerun+http://HOST:PORT/proxy)"),
-        Err(e) => anyhow::bail!("viewer URL `{url}`: {e}"),
+        Ok(_) => {
+            Err(SinkError::Setup(format!("`{url}` is not a viewer proxy URL (rerun+http://HOST:PORT/proxy)")))
+        }
+        Err(e) => Err(SinkError::Setup(format!("viewer URL `{url}`: {e}"))),
     }
 }
 
@@ -100,7 +118,7 @@ pub fn open(
     app_id: &'static str,
     out: &Output,
     blueprint: Option<rerun::blueprint::Blueprint>,
-) -> anyhow::Result<(rerun::RecordingStream, Option<Child>)> {
+) -> Result<(rerun::RecordingStream, Option<Child>), SinkError> {
     let mut builder = rerun::RecordingStreamBuilder::new(app_id);
     if let Some(b) = blueprint {
         builder = builder.with_blueprint(b);
@@ -112,7 +130,7 @@ pub fn open(
         Live::Spawn => {
             let opts =
                 rerun::SpawnOptions { executable_path: Some(out.rerun_exe.clone()), ..Default::default() };
-            rerun::spawn(&opts).map_err(|e| anyhow::anyhow!("starting the Rerun viewer: {e}"))?;
+            rerun::spawn(&opts).map_err(|e| SinkError::Setup(format!("starting the Rerun viewer: {e}")))?;
             sinks.push(Box::new(grpc_sink(&format!("rerun+http://127.0.0.1:{}/proxy", opts.port))?));
         }
         Live::Connect(url) => sinks.push(Box::new(grpc_sink(url)?)),
@@ -131,7 +149,7 @@ pub fn open(
                 .stdout(Stdio::null())
                 .process_group(0)
                 .spawn()
-                .map_err(|e| anyhow::anyhow!("starting `rerun --serve-web`: {e}"))?;
+                .map_err(|e| SinkError::Setup(format!("starting `rerun --serve-web`: {e}")))?;
             wait_for_port(*grpc_port)?;
             sinks.push(Box::new(grpc_sink(&format!("rerun+http://127.0.0.1:{grpc_port}/proxy"))?));
             server = Some(child);
@@ -139,23 +157,17 @@ pub fn open(
     }
     if let Some(path) = &out.save {
         let file = rerun::sink::FileSink::new(path.clone())
-            .map_err(|e| anyhow::anyhow!("recording file {}: {e}", path.display()))?;
+            .map_err(|e| SinkError::Setup(format!("recording file {}: {e}", path.display())))?;
         sinks.push(Box::new(file));
     }
-    anyhow::ensure!(
-        !sinks.is_empty(),
-        "no output: give --save FILE and/or --spawn / --connect URL / --serve"
-    );
+    ensure!(!sinks.is_empty(), "no output: give --save FILE and/or --spawn / --connect URL / --serve");
     Ok((builder.set_sinks(sinks)?, server))
 }
 
-fn wait_for_port(port: u16) -> anyhow::Result<()> {
+fn wait_for_port(port: u16) -> Result<(), SinkError> {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        anyhow::ensure!(
-            std::time::Instant::now() < deadline,
-            "`rerun --serve-web` did not open port {port} in 20 s"
-        );
+        ensure!(std::time::Instant::now() < deadline, "`rerun --serve-web` did not open port {port} in 20 s");
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     Ok(())

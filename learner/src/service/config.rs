@@ -36,7 +36,32 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, ensure, Context};
+/// A learner setting refused, by its key (`[env] obs_dim`, `[tqc] gamma`, …), or a settings file
+/// that cannot be read or parsed.
+#[derive(Debug, thiserror::Error)]
+pub enum SettingsError {
+    /// A value breaks its rule (the message names the key and the rule).
+    #[error("{0}")]
+    Invalid(String),
+    /// The TOML does not parse, or a key is unknown or of the wrong type.
+    #[error("{context}: {message}")]
+    Toml { context: &'static str, message: String },
+    #[error("reading {path}: {source}")]
+    Read { path: std::path::PathBuf, source: std::io::Error },
+    /// One of the above in the settings file at `path`.
+    #[error("settings file {}: {source}", path.display())]
+    File { path: std::path::PathBuf, source: Box<SettingsError> },
+}
+
+/// Returns `Err(SettingsError::Invalid(format!(…)))` unless `$cond` holds.
+macro_rules! ensure {
+    ($cond:expr, $($fmt:tt)+) => {
+        let holds: bool = $cond;
+        if !holds {
+            return Err(SettingsError::Invalid(format!($($fmt)+)));
+        }
+    };
+}
 use serde::Deserialize;
 
 use crate::config::TqcConfig;
@@ -82,7 +107,7 @@ impl Default for EnvSettings {
 
 impl EnvSettings {
     /// What a received transition is held to beyond its shape ([`super::ingest::screen`]).
-    pub fn input_limits(&self) -> anyhow::Result<InputLimits> {
+    pub fn input_limits(&self) -> Result<InputLimits, SettingsError> {
         for (name, v) in [("reward_limit", self.reward_limit), ("observation_limit", self.observation_limit)]
         {
             ensure!(v.is_finite() && v > 0.0, "[env] {name} must be a positive finite number, got {v}");
@@ -95,7 +120,7 @@ impl EnvSettings {
         })
     }
 
-    pub fn spec(&self) -> anyhow::Result<EnvSpec> {
+    pub fn spec(&self) -> Result<EnvSpec, SettingsError> {
         ensure!(self.obs_dim > 0 && self.act_dim > 0, "[env] obs_dim and act_dim must be >= 1");
         let low = self.action_low.clone().unwrap_or_else(|| vec![-1.0; self.act_dim]);
         let high = self.action_high.clone().unwrap_or_else(|| vec![1.0; self.act_dim]);
@@ -234,34 +259,45 @@ struct RawConfig {
 }
 
 /// The `[tqc] preset` names.
-pub fn tqc_preset(name: &str) -> anyhow::Result<TqcConfig> {
+pub fn tqc_preset(name: &str) -> Result<TqcConfig, SettingsError> {
     Ok(match name {
         "thesis-sim" | "thesis_sim" => TqcConfig::thesis_sim(),
         "thesis-robot" | "thesis_robot" => TqcConfig::thesis_robot(),
         "sb3" | "default" => TqcConfig::default(),
-        other => bail!("[tqc] preset `{other}`: expected \"thesis-sim\", \"thesis-robot\" or \"sb3\""),
+        other => {
+            return Err(SettingsError::Invalid(format!(
+                "[tqc] preset `{other}`: expected \"thesis-sim\", \"thesis-robot\" or \"sb3\""
+            )))
+        }
     })
 }
 
 /// `[tqc]`: the preset's fields, overridden by the keys the table sets.
-fn tqc_from_table(table: Option<toml::Table>) -> anyhow::Result<TqcConfig> {
+fn tqc_from_table(table: Option<toml::Table>) -> Result<TqcConfig, SettingsError> {
     let Some(mut table) = table else {
         return Ok(TqcConfig::thesis_sim());
     };
     let preset = match table.remove("preset") {
         None => TqcConfig::thesis_sim(),
         Some(toml::Value::String(s)) => tqc_preset(&s)?,
-        Some(v) => bail!("[tqc] preset must be a string, got {v}"),
+        Some(v) => return Err(SettingsError::Invalid(format!("[tqc] preset must be a string, got {v}"))),
     };
-    let mut merged = toml::Table::try_from(&preset).context("serialising the [tqc] preset")?;
+    let mut merged = toml::Table::try_from(&preset).map_err(|e| SettingsError::Toml {
+        context: "serialising the [tqc] preset",
+        message: e.to_string(),
+    })?;
     merged.extend(table);
-    let cfg: TqcConfig = merged.try_into().context("[tqc]")?;
+    let cfg: TqcConfig = merged
+        .try_into()
+        .map_err(|e: toml::de::Error| SettingsError::Toml { context: "[tqc]", message: e.to_string() })?;
     Ok(cfg)
 }
 
 impl ServiceConfig {
-    pub fn from_toml(text: &str) -> anyhow::Result<Self> {
-        let raw: RawConfig = toml::from_str(text)?;
+    /// The settings `text` gives (every key checked: [`ServiceConfig::validate`]).
+    pub fn from_toml(text: &str) -> Result<Self, SettingsError> {
+        let raw: RawConfig = toml::from_str(text)
+            .map_err(|e| SettingsError::Toml { context: "learner settings", message: e.to_string() })?;
         let d = ServiceConfig::default();
         let cfg = ServiceConfig {
             env: raw.env,
@@ -277,15 +313,19 @@ impl ServiceConfig {
         Ok(cfg)
     }
 
-    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        Self::from_toml(&text).with_context(|| format!("settings file {}", path.display()))
+    /// The settings of the file at `path` ([`ServiceConfig::from_toml`]).
+    pub fn from_file(path: &Path) -> Result<Self, SettingsError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| SettingsError::Read { path: path.to_path_buf(), source })?;
+        Self::from_toml(&text)
+            .map_err(|e| SettingsError::File { path: path.to_path_buf(), source: Box::new(e) })
     }
 
-    pub fn validate(&self) -> anyhow::Result<()> {
+    /// Checks every setting; the error names the key and its rule.
+    pub fn validate(&self) -> Result<(), SettingsError> {
         self.env.spec()?;
         self.env.input_limits()?;
-        self.tqc.validate().map_err(|e| anyhow::anyhow!("[tqc] {e}"))?;
+        self.tqc.validate().map_err(|e| SettingsError::Invalid(format!("[tqc] {e}")))?;
         ensure!(
             self.metrics_every_seconds.is_finite() && self.metrics_every_seconds > 0.0,
             "metrics_every_seconds must be > 0"
@@ -301,7 +341,8 @@ impl ServiceConfig {
         ensure!(self.checkpoint.keep_last >= 1, "[checkpoint] keep_last must be >= 1");
         ensure!(self.queue_capacity >= 1, "queue_capacity must be >= 1");
         ensure!(self.updates_per_loop >= 1, "updates_per_loop must be >= 1");
-        kgrl_protocol::keys::check_id(&self.sender_id).context("sender_id")?;
+        kgrl_protocol::keys::check_id(&self.sender_id)
+            .map_err(|e| SettingsError::Invalid(format!("sender_id: {e}")))?;
         Ok(())
     }
 }

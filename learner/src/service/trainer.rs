@@ -650,7 +650,7 @@ impl Trainer {
     fn publish(&mut self) {
         let updates = self.learner.counters.updates;
         let actor = self.learner.export_policy();
-        let result = policy_weights(&actor, updates).and_then(|w| {
+        let result = policy_weights(&actor, updates).map_err(anyhow::Error::from).and_then(|w| {
             let env =
                 Envelope::new(Header::new(self.cfg.sender_id.clone(), w.version), Body::PolicyWeights(w));
             Ok(encode(&env)?)

@@ -1,15 +1,33 @@
 //! [`ExportedActor`] → protocol [`PolicyWeights`] (names and shapes of
 //! [`PolicyArchitecture::expected_tensors`]: the library's `mu.*` head is the protocol's `mean.*`).
 
-use anyhow::{ensure, Context};
-use kgrl_protocol::{Activation, NamedTensor, PolicyArchitecture, PolicyWeights, Validate};
+use kgrl_protocol::{Activation, NamedTensor, PolicyArchitecture, PolicyWeights, Validate, ValidationError};
 
 use crate::export::ExportedActor;
 
+/// Why an exported actor has no protocol message.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WeightsError {
+    #[error("activation `{0}` has no protocol name")]
+    Activation(String),
+    #[error("exported actor without layer sizes")]
+    NoLayers,
+    #[error("exported actor lacks `{0}`")]
+    MissingTensor(String),
+    #[error("`{name}` has shape {got:?}, expected {expected:?}")]
+    Shape { name: String, got: Vec<u32>, expected: Vec<u32> },
+    #[error("exported policy weights: {0}")]
+    Invalid(#[from] ValidationError),
+}
+
 /// The protocol message for an exported actor after `updates` gradient steps, validated.
-pub fn policy_weights(actor: &ExportedActor, updates: u64) -> anyhow::Result<PolicyWeights> {
-    ensure!(actor.activation == "relu", "activation `{}` has no protocol name", actor.activation);
-    ensure!(!actor.layer_sizes.is_empty(), "exported actor without layer sizes");
+pub fn policy_weights(actor: &ExportedActor, updates: u64) -> Result<PolicyWeights, WeightsError> {
+    if actor.activation != "relu" {
+        return Err(WeightsError::Activation(actor.activation.clone()));
+    }
+    if actor.layer_sizes.is_empty() {
+        return Err(WeightsError::NoLayers);
+    }
     let architecture = PolicyArchitecture {
         obs_dim: actor.obs_dim as u32,
         act_dim: actor.act_dim as u32,
@@ -27,14 +45,16 @@ pub fn policy_weights(actor: &ExportedActor, updates: u64) -> anyhow::Result<Pol
                 None => name.clone(),
             };
             let (src_shape, data) =
-                actor.tensor(&source).with_context(|| format!("exported actor lacks `{source}`"))?;
+                actor.tensor(&source).ok_or_else(|| WeightsError::MissingTensor(source.clone()))?;
             let src_shape: Vec<u32> = src_shape.iter().map(|&d| d as u32).collect();
-            ensure!(src_shape == shape, "`{source}` has shape {src_shape:?}, expected {shape:?}");
+            if src_shape != shape {
+                return Err(WeightsError::Shape { name: source, got: src_shape, expected: shape });
+            }
             Ok(NamedTensor { name, shape, data: data.to_vec() })
         })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .collect::<Result<Vec<_>, WeightsError>>()?;
     let w = PolicyWeights::new(actor.version, updates, architecture, tensors);
-    w.validate().context("exported policy weights")?;
+    w.validate()?;
     Ok(w)
 }
 

@@ -26,6 +26,7 @@ use kgrl_protocol::{decode_body, encode, Body, Envelope, Header, KeySpace, Robot
 use zenoh::Wait;
 
 use super::slot::LatestSlot;
+use crate::net::{zenoh_error, NetError};
 use crate::task::{AdapterFault, Capabilities, HardwareAdapter, RobotState};
 
 /// Settings of the adapter.
@@ -105,12 +106,13 @@ pub struct ExternalRobot {
 
 impl ExternalRobot {
     /// Subscribes to the controller's state and starts the target publisher on `session`.
-    pub fn connect(session: &zenoh::Session, keys: &KeySpace, cfg: ExternalConfig) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            (1..=6).contains(&cfg.output_dim),
-            "external adapter: output dimension {} is not in 1..=6",
-            cfg.output_dim
-        );
+    pub fn connect(session: &zenoh::Session, keys: &KeySpace, cfg: ExternalConfig) -> Result<Self, NetError> {
+        if !(1..=6).contains(&cfg.output_dim) {
+            return Err(NetError::Setting(format!(
+                "external adapter: output dimension {} is not in 1..=6",
+                cfg.output_dim
+            )));
+        }
         let shared = Arc::new(Shared {
             epoch: Instant::now(),
             state: LatestSlot::default(),
@@ -132,11 +134,11 @@ impl ExternalRobot {
                 }
             })
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the robot-state subscriber"))?;
         let publisher = session
             .declare_publisher(keys.robot_target(&cfg.robot_id)?)
             .wait()
-            .map_err(anyhow::Error::msg)?;
+            .map_err(zenoh_error("declaring the target publisher"))?;
         let (sh, robot) = (shared.clone(), cfg.robot_id.clone());
         let handle = std::thread::Builder::new()
             .name("robot-target".into())

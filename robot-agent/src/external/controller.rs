@@ -22,6 +22,8 @@ use std::time::{Duration, Instant};
 use kgrl_protocol::{decode_body, encode, Body, Envelope, Header, KeySpace, RobotStateReport, TargetPose};
 use zenoh::Wait;
 
+use crate::net::{zenoh_error, NetError};
+
 /// Parameters of the point mass and its impedance law.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PointMassConfig {
@@ -54,27 +56,27 @@ impl PointMassConfig {
     }
 
     /// Checks the parameters; the error names the bad one.
-    pub fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!((1..=6).contains(&self.dims), "dims {} is not in 1..=6", self.dims);
+    pub fn validate(&self) -> Result<(), NetError> {
+        let bad = |m: String| Err(NetError::Setting(m));
+        if !(1..=6).contains(&self.dims) {
+            return bad(format!("dims {} is not in 1..=6", self.dims));
+        }
         for (name, v) in [
             ("rate_hz", self.rate_hz),
             ("mass_kg", self.mass_kg),
             ("stiffness_n_m", self.stiffness_n_m),
             ("max_target_jump_m", self.max_target_jump_m),
         ] {
-            anyhow::ensure!(v.is_finite() && v > 0.0, "{name} must be a positive number, got {v}");
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{name} must be a positive number, got {v}"));
+            }
         }
-        anyhow::ensure!(
-            self.damping_n_s_m.is_finite() && self.damping_n_s_m >= 0.0,
-            "damping_n_s_m must be a non-negative number, got {}",
-            self.damping_n_s_m
-        );
-        anyhow::ensure!(
-            self.start.len() == self.dims && self.start.iter().all(|x| x.is_finite()),
-            "start must have {} finite entries, got {:?}",
-            self.dims,
-            self.start
-        );
+        if !(self.damping_n_s_m.is_finite() && self.damping_n_s_m >= 0.0) {
+            return bad(format!("damping_n_s_m must be a non-negative number, got {}", self.damping_n_s_m));
+        }
+        if !(self.start.len() == self.dims && self.start.iter().all(|x| x.is_finite())) {
+            return bad(format!("start must have {} finite entries, got {:?}", self.dims, self.start));
+        }
         Ok(())
     }
 }
@@ -160,7 +162,7 @@ pub fn run_point_mass(
     keys: &KeySpace,
     cfg: &PointMassConfig,
     stop: &AtomicBool,
-) -> anyhow::Result<u64> {
+) -> Result<u64, NetError> {
     cfg.validate()?;
     let latest: Arc<Mutex<Option<TargetPose>>> = Arc::default();
     let (slot, robot) = (latest.clone(), cfg.robot_id.clone());
@@ -178,9 +180,11 @@ pub fn run_point_mass(
             Err(e) => tracing::warn!("rejected target pose: {e}"),
         })
         .wait()
-        .map_err(anyhow::Error::msg)?;
-    let publisher =
-        session.declare_publisher(keys.robot_state(&cfg.robot_id)?).wait().map_err(anyhow::Error::msg)?;
+        .map_err(zenoh_error("declaring the target subscriber"))?;
+    let publisher = session
+        .declare_publisher(keys.robot_state(&cfg.robot_id)?)
+        .wait()
+        .map_err(zenoh_error("declaring the robot-state publisher"))?;
     let mut mass = PointMass::new(cfg);
     let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
     let dt = period.as_secs_f64();
@@ -196,7 +200,7 @@ pub fn run_point_mass(
             Header::new(cfg.robot_id.clone(), ticks),
             Body::RobotStateReport(mass.report(&cfg.robot_id)),
         ))?;
-        publisher.put(bytes).wait().map_err(anyhow::Error::msg)?;
+        publisher.put(bytes).wait().map_err(zenoh_error("putting a robot state"))?;
         next += period;
         let now = Instant::now();
         if next > now {
