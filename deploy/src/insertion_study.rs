@@ -335,6 +335,12 @@ pub struct InsertionSummary {
     pub jobs: usize,
     pub command: String,
     pub machine: String,
+    /// Every run's provenance as its `run.json` records it ([`crate::provenance`]).
+    #[serde(default)]
+    pub runs: Vec<crate::provenance::RunBuild>,
+    /// The runs come from more than one build.
+    #[serde(default)]
+    pub mixed_builds: bool,
 }
 
 fn offset_key(mm: f64) -> String {
@@ -480,7 +486,10 @@ pub fn summarize_insertion(
         jobs: 0,
         command: String::new(),
         machine: kgrl_session::machine(),
+        runs: vec![],
+        mixed_builds: false,
     };
+    (summary.runs, summary.mixed_builds) = crate::provenance::study_builds(out);
     let mut rows_by_method: StudyRows = Vec::new();
     let mut sweep_series = Vec::new();
     for &m in methods {

@@ -9,6 +9,7 @@
 //! * [`study`] — the experiment runner (methods × seeds, `--jobs`), `summary.json`;
 //! * [`insertion_study`] — the connector-insertion studies (R1, the estimate-error sweep);
 //! * [`plots`] — the study's PNG figures (plotters);
+//! * [`provenance`] — what each run was made with (binaries' sha256, commit, command, settings);
 //! * [`stats`] — moving averages and confidence bands;
 //! * [`operator`] — the human-in-the-loop terminal tool (`kgrl operator`);
 //! * [`fleet_bench`] — `kgrl bench fleet`: N agents feeding one learner;
@@ -20,6 +21,7 @@ pub mod fleet_bench;
 pub mod insertion_study;
 pub mod operator;
 pub mod plots;
+pub mod provenance;
 pub mod run;
 pub mod stack_bench;
 pub mod stats;

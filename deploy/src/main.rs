@@ -490,6 +490,10 @@ struct StudyArgs {
     /// rest; an incomplete run starts again, its old folder moved to `seed-<s>.partial-<time>`.
     #[arg(long)]
     resume: bool,
+    /// With `--resume`: keep complete runs of another build (other binaries, or none recorded)
+    /// too; the summary then says `mixed_builds`. Without it they are refused by name.
+    #[arg(long, requires = "resume")]
+    allow_mixed_builds: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -535,6 +539,8 @@ struct StudyOptions {
     mcap: bool,
     /// `--resume`: keep the complete runs already there.
     resume: bool,
+    /// `--allow-mixed-builds`: keep them whatever build made them.
+    allow_mixed_builds: bool,
 }
 
 /// Runs methods × seeds (a single run for `kgrl run`) and prints the summary.
@@ -601,6 +607,7 @@ fn study(
         mcap_log: options.mcap,
         agent,
         resume: options.resume,
+        allow_mixed_builds: options.allow_mixed_builds,
     };
     let s = run_study(&spec, &bins, stop_on_signal()?)?;
     print_summary(&s);
@@ -682,7 +689,12 @@ fn main() -> anyhow::Result<()> {
         Cmd::Run(a) => {
             let OneRun { method, seed, episodes } = a.run;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-            let options = StudyOptions { rerun: !a.no_recording, mcap: !a.no_mcap, resume: false };
+            let options = StudyOptions {
+                rerun: !a.no_recording,
+                mcap: !a.no_mcap,
+                resume: false,
+                allow_mixed_builds: false,
+            };
             study(a.common, vec![method], vec![seed], episodes, 1, a.out, options)?;
         }
         Cmd::Experiment { which: Experiment::Insertion(a) } => {
@@ -756,7 +768,12 @@ fn main() -> anyhow::Result<()> {
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
             anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
             let seeds = (a.first_seed..a.first_seed + a.seeds).collect();
-            let options = StudyOptions { rerun: a.recording, mcap: a.mcap, resume: a.resume };
+            let options = StudyOptions {
+                rerun: a.recording,
+                mcap: a.mcap,
+                resume: a.resume,
+                allow_mixed_builds: a.allow_mixed_builds,
+            };
             study(a.common, a.methods, seeds, a.episodes, a.jobs, a.out, options)?;
         }
         Cmd::Operator { agent, net } => {

@@ -39,6 +39,7 @@ use kgrl_protocol::{decode, decode_body, Body, Envelope, EpisodeSummary, Method}
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
+use crate::provenance::{Build, Provenance};
 use kgrl_log::recorder::{McapRecorder, RecorderOptions};
 use kgrl_log::records::{write_points, EpisodeCsv, EpisodeRow, StateTrajectories, Trajectories};
 use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
@@ -217,6 +218,8 @@ pub struct RunResult {
     pub t_s: Option<u32>,
     /// Episode summaries the launcher missed and got back from the agents by query.
     pub episodes_recovered: u64,
+    /// The build, command, settings and machine of the run ([`crate::provenance`]).
+    pub provenance: Option<Provenance>,
 }
 
 #[derive(Default)]
@@ -431,6 +434,7 @@ pub fn run_training(
     stop: &AtomicBool,
 ) -> anyhow::Result<RunResult> {
     let started = Instant::now();
+    let build = Build::of(bins)?;
     std::fs::create_dir_all(&spec.out_dir).with_context(|| format!("creating {}", spec.out_dir.display()))?;
     let out = &spec.out_dir;
     let total = spec.episodes * spec.agents as u64;
@@ -741,6 +745,9 @@ pub fn run_training(
             "episodes.csv rewritten in episode order (recovered summaries)"
         );
     }
+    let settings_files: Vec<PathBuf> = (spec.learner_settings.iter().chain(&spec.vision_config).cloned())
+        .chain((0..spec.agents).map(|i| out.join(format!("agent-a{i}.toml"))))
+        .collect();
     let result = RunResult {
         spec: spec.clone(),
         rows,
@@ -749,6 +756,7 @@ pub fn run_training(
         learner_updates: r.learner_updates,
         t_s: null_written,
         episodes_recovered: r.recovered,
+        provenance: Some(Provenance::new(build, &settings_files, spec.learner_threads)),
     };
     std::fs::write(out.join("run.json"), serde_json::to_vec_pretty(&RunJson::from(&result))?)?;
     if !failures.is_empty() {
@@ -771,6 +779,10 @@ pub struct RunJson {
     /// this field existed.
     #[serde(default)]
     pub episodes_recovered: u64,
+    /// The build, command line, settings files and machine of the run; `None` in runs written
+    /// before it was recorded.
+    #[serde(default)]
+    pub provenance: Option<Provenance>,
 }
 
 impl RunJson {
@@ -794,6 +806,7 @@ impl From<&RunResult> for RunJson {
             learner_updates: r.learner_updates,
             t_s: r.t_s,
             episodes_recovered: r.episodes_recovered,
+            provenance: r.provenance.clone(),
         }
     }
 }

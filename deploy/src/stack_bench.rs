@@ -158,6 +158,7 @@ fn rust_side(spec: &StackBenchSpec, bins: &Binaries, stop: Arc<AtomicBool>) -> a
         mcap_log: false,
         agent: kgrl_robot_agent::run_settings::RunSettings::default(),
         resume: false,
+        allow_mixed_builds: false,
     };
     run_study(&study, bins, stop)?;
     let dir = run_dir(&out, spec.method, spec.seed);

@@ -27,6 +27,7 @@ use kgrl_protocol::Method;
 use serde::{Deserialize, Serialize};
 
 use crate::plots::{exploration, learning_curves, ExplorationPanel, StudyRows};
+use crate::provenance::{study_builds, Build, RunBuild};
 use crate::run::{run_training, Binaries, RunJson, RunSpec};
 use crate::stats::{first_reaching, mean, moving_average, tail_mean};
 use kgrl_log::records::{read_episodes, read_points, EpisodeRow, Scene, Trajectories};
@@ -55,6 +56,9 @@ pub struct StudySpec {
     /// with every episode) and run only the others; an incomplete run folder is moved aside to
     /// `seed-<s>.partial-<unix time>` first. The study's wall clock adds up over the invocations.
     pub resume: bool,
+    /// With `resume`: keep complete runs of another build too (or of no recorded build); the
+    /// summary then says `mixed_builds`. Without it such a run is an error that names both builds.
+    pub allow_mixed_builds: bool,
 }
 
 /// The run folder of (method, seed).
@@ -99,7 +103,8 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
     let mut earlier_wall_clock_s = 0.0;
     let mut invocations = 1;
     if spec.resume {
-        runs = keep_incomplete_runs(runs)?;
+        let build = Build::of(bins)?;
+        runs = keep_incomplete_runs(runs, &build, spec.allow_mixed_builds)?;
         if let Some(previous) = RecordedStudy::read(&spec.out) {
             earlier_wall_clock_s = previous.wall_clock_s.unwrap_or(0.0);
             invocations += previous.invocations.unwrap_or(1);
@@ -118,8 +123,14 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
 /// `--resume`: the runs of `runs` that still have to run. A run folder whose `run.json` records
 /// the same run, complete, is kept; one without a complete `run.json` is moved aside
 /// (nothing is deleted); one that records a different run (other episodes, agents, adapter,
-/// settings) is an error that names it, so two studies never mix in one folder.
-pub fn keep_incomplete_runs(runs: Vec<RunSpec>) -> anyhow::Result<Vec<RunSpec>> {
+/// settings) is an error that names it, so two studies never mix in one folder. A complete run
+/// of another build than `build` (other binaries, or none recorded) is an error naming both,
+/// unless `allow_mixed_builds`.
+pub fn keep_incomplete_runs(
+    runs: Vec<RunSpec>,
+    build: &Build,
+    allow_mixed_builds: bool,
+) -> anyhow::Result<Vec<RunSpec>> {
     let mut todo = Vec::new();
     for run in runs {
         let dir = &run.out_dir;
@@ -152,6 +163,21 @@ pub fn keep_incomplete_runs(runs: Vec<RunSpec>) -> anyhow::Result<Vec<RunSpec>> 
                     );
                 }
                 let want = (b.episodes * b.agents as u64) as usize;
+                let other_build = match &done.provenance {
+                    Some(p) if p.build.same_binaries(build) => None,
+                    Some(p) => Some(p.build.describe()),
+                    None => Some("no recorded build (written before provenance was recorded)".to_owned()),
+                };
+                if let (Some(theirs), true, false) =
+                    (&other_build, done.episodes_recorded >= want, allow_mixed_builds)
+                {
+                    bail!(
+                        "--resume: {} was run by another build ({theirs}); this one is {}: rebuild that one, \
+                         use another --out, or give --allow-mixed-builds (the summary then says mixed_builds)",
+                        dir.display(),
+                        build.describe()
+                    );
+                }
                 if done.episodes_recorded >= want {
                     tracing::info!(dir = %dir.display(), "--resume: run already complete; kept");
                     continue;
@@ -303,6 +329,12 @@ pub struct Summary {
     pub invocations: u32,
     pub command: String,
     pub machine: String,
+    /// Every run's provenance as its `run.json` records it ([`crate::provenance`]).
+    #[serde(default)]
+    pub runs: Vec<RunBuild>,
+    /// The runs come from more than one build (`--resume --allow-mixed-builds`).
+    #[serde(default)]
+    pub mixed_builds: bool,
 }
 
 fn one() -> u32 {
@@ -376,7 +408,10 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
         invocations: 1,
         command: String::new(),
         machine: kgrl_session::machine(),
+        runs: vec![],
+        mixed_builds: false,
     };
+    (summary.runs, summary.mixed_builds) = study_builds(out);
     for &m in methods {
         let mut runs = Vec::new();
         let mut ms = MethodSummary {
@@ -545,7 +580,26 @@ mod tests {
         }
     }
 
+    /// A build whose executables' digests are `tag`.
+    fn build(tag: &str) -> Build {
+        let binaries = ["learner", "robot-agent"].iter().map(|n| (n.to_string(), tag.to_string())).collect();
+        Build { commit: Some(format!("commit-{tag}")), dirty: Some(false), binaries }
+    }
+
+    fn provenance(tag: &str) -> crate::provenance::Provenance {
+        crate::provenance::Provenance::new(build(tag), &[], 1)
+    }
+
     fn write_run_json(run: &RunSpec, episodes_recorded: usize, interrupted: bool) {
+        write_run_json_of(run, episodes_recorded, interrupted, Some(provenance("b1")));
+    }
+
+    fn write_run_json_of(
+        run: &RunSpec,
+        episodes_recorded: usize,
+        interrupted: bool,
+        provenance: Option<crate::provenance::Provenance>,
+    ) {
         std::fs::create_dir_all(&run.out_dir).unwrap();
         let j = RunJson {
             spec: run.clone(),
@@ -555,6 +609,7 @@ mod tests {
             learner_updates: Some(100),
             t_s: Some(60),
             episodes_recovered: 0,
+            provenance,
         };
         std::fs::write(run.out_dir.join("run.json"), serde_json::to_vec(&j).unwrap()).unwrap();
         std::fs::write(run.out_dir.join("episodes.csv"), "recorded").unwrap();
@@ -570,7 +625,7 @@ mod tests {
         write_run_json(&runs[2], 2, false); // fewer episodes than asked: runs again
         std::fs::create_dir_all(&runs[3].out_dir).unwrap(); // no run.json: runs again
                                                             // runs[4] has no folder at all: runs.
-        let todo = keep_incomplete_runs(runs).unwrap();
+        let todo = keep_incomplete_runs(runs, &build("b1"), false).unwrap();
         assert_eq!(todo.iter().map(|r| r.seed).collect::<Vec<_>>(), [1, 2, 3, 4]);
         let method_dir = out.path().join(m.to_string());
         assert!(method_dir.join("seed-0/run.json").is_file(), "the complete run stays where it was");
@@ -632,6 +687,36 @@ mod tests {
         }
     }
 
+    /// `--resume` keeps complete runs of this build; one of another build, or of no recorded
+    /// build, is refused naming both, unless mixed builds are allowed, and the summary's run
+    /// list then says the study is mixed.
+    #[test]
+    fn resume_refuses_runs_of_another_build_unless_allowed() {
+        let out = tempfile::tempdir().unwrap();
+        let runs: Vec<RunSpec> = (0..3).map(|s| spec(out.path(), Method::Kgrl, s, 4)).collect();
+        write_run_json_of(&runs[0], 4, false, Some(provenance("b1")));
+        write_run_json_of(&runs[1], 4, false, Some(provenance("b2")));
+        write_run_json_of(&runs[2], 4, false, None);
+        let err = keep_incomplete_runs(runs[..2].to_vec(), &build("b1"), false).unwrap_err().to_string();
+        assert!(err.contains("seed-1") && err.contains("commit-b2") && err.contains("commit-b1"), "{err}");
+        assert!(err.contains("--allow-mixed-builds"), "{err}");
+        let err = keep_incomplete_runs(vec![runs[2].clone()], &build("b1"), false).unwrap_err().to_string();
+        assert!(err.contains("no recorded build"), "{err}");
+        assert!(keep_incomplete_runs(vec![runs[0].clone()], &build("b1"), false).unwrap().is_empty());
+        assert!(
+            keep_incomplete_runs(runs.clone(), &build("b1"), true).unwrap().is_empty(),
+            "allowed: all kept"
+        );
+        let (listed, mixed) = study_builds(out.path());
+        let names: Vec<&str> = listed.iter().map(|r| r.run.as_str()).collect();
+        assert_eq!(names, ["kgrl/seed-0", "kgrl/seed-1", "kgrl/seed-2"]);
+        assert!(mixed, "b1 and b2");
+        assert!(listed[2].provenance.is_none());
+        assert_eq!(listed[0].provenance.as_ref().unwrap().build.binaries["learner"], "b1");
+        std::fs::remove_dir_all(&runs[1].out_dir).unwrap();
+        assert!(!study_builds(out.path()).1, "one build and one unrecorded: not mixed");
+    }
+
     /// The committed results were written before the typed agent settings (argv text in
     /// `agent_args`); `--resume` reads them as the settings they gave.
     #[test]
@@ -660,10 +745,13 @@ mod tests {
         write_run_json(&old, 30, false);
         let mut new = spec(out.path(), Method::Kgrl, 0, 30);
         new.agent.policy_limits.zeta_max = 0.5;
-        let err = keep_incomplete_runs(vec![new]).unwrap_err().to_string();
+        let err = keep_incomplete_runs(vec![new], &build("b1"), false).unwrap_err().to_string();
         assert!(err.contains("zeta_max = 0.5"), "{err}");
         let same = spec(out.path(), Method::Kgrl, 0, 30);
-        assert!(keep_incomplete_runs(vec![same]).unwrap().is_empty(), "the same settings: kept");
+        assert!(
+            keep_incomplete_runs(vec![same], &build("b1"), false).unwrap().is_empty(),
+            "the same settings: kept"
+        );
     }
 
     #[test]
@@ -671,7 +759,9 @@ mod tests {
         let out = tempfile::tempdir().unwrap();
         let old = spec(out.path(), Method::Kgrl, 0, 30);
         write_run_json(&old, 30, false);
-        let err = keep_incomplete_runs(vec![spec(out.path(), Method::Kgrl, 0, 250)]).unwrap_err().to_string();
+        let err = keep_incomplete_runs(vec![spec(out.path(), Method::Kgrl, 0, 250)], &build("b1"), false)
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("holds a different run") && err.contains("30 episodes") && err.contains("250"),
             "{err}"

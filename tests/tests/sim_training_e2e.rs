@@ -122,6 +122,21 @@ fn a_short_training_flows_through_the_real_processes() {
     assert!(updates > 0 && updates <= steps, "updates {updates} for {steps} transitions");
     assert_eq!(run_json["t_s"].as_u64(), Some(284));
     assert_eq!(run_json["spec"]["agent"]["status_every_s"].as_f64(), Some(0.5), "{run_json}");
+    // Provenance: the executables' sha256, the source tree's commit, the settings files' digests.
+    let prov = &run_json["provenance"];
+    for bin in ["kgrl", "learner", "robot-agent", "robot-agent-tools"] {
+        let d = prov["binaries"][bin].as_str().unwrap_or_else(|| panic!("no digest of {bin}: {prov}"));
+        assert!(d.len() == 64 && d.chars().all(|c| c.is_ascii_hexdigit()), "{bin}: {d}");
+    }
+    assert!(prov["commit"].as_str().is_some_and(|c| c.len() == 40), "{prov}");
+    assert!(prov["dirty"].is_boolean(), "{prov}");
+    assert!(prov["command"].as_str().is_some_and(|c| c.contains("--agent-settings")), "{prov}");
+    let hashed: Vec<&String> = prov["settings"].as_object().unwrap().keys().collect();
+    assert!(hashed.iter().any(|k| k.ends_with("agent-a0.toml")), "{hashed:?}");
+    assert!(
+        hashed.iter().any(|k| k.ends_with(".toml") && !k.ends_with("agent-a0.toml")),
+        "the learner's: {hashed:?}"
+    );
     // The learner saved its final checkpoint on SIGTERM.
     let ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints")).unwrap().flatten().collect();
     assert!(ckpts.iter().any(|e| e.file_name().to_string_lossy().ends_with(".kgrl")), "{ckpts:?}");
@@ -133,6 +148,9 @@ fn a_short_training_flows_through_the_real_processes() {
     // Summary and figures.
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["runs"][0]["run"].as_str(), Some("eu-kgrl/seed-3"), "{summary}");
+    assert_eq!(summary["runs"][0]["provenance"]["binaries"], prov["binaries"]);
+    assert_eq!(summary["mixed_builds"].as_bool(), Some(false));
     let m = &summary["methods"]["eu-kgrl"];
     assert_eq!(m["seeds"].as_u64(), Some(1));
     assert_eq!(m["episodes"].as_u64(), Some(4));

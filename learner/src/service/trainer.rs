@@ -21,7 +21,7 @@ use super::config::ServiceConfig;
 use super::ingest::{to_buffer, AckTable, StreamPosition};
 use super::manual_reward::{Applied, ManualRewardLedger};
 use super::weights::policy_weights;
-use crate::checkpoint::{write_atomic, CheckpointManager};
+use crate::checkpoint::{write_atomic, CheckpointError, CheckpointManager};
 use crate::learner::Learner;
 use crate::tqc::UpdateStats;
 
@@ -119,16 +119,18 @@ pub fn published_version_path(checkpoint_dir: &Path) -> PathBuf {
 }
 
 /// The version [`published_version_path`] holds (`None`: no file; an error names a damaged one).
-pub fn read_published_version(checkpoint_dir: &Path) -> anyhow::Result<Option<u64>> {
+pub fn read_published_version(checkpoint_dir: &Path) -> Result<Option<u64>, CheckpointError> {
     let path = published_version_path(checkpoint_dir);
     match std::fs::read_to_string(&path) {
-        Ok(text) => text
-            .trim()
-            .parse()
-            .map(Some)
-            .with_context(|| format!("{}: not a policy version: {:?}", path.display(), text.trim())),
+        Ok(text) => text.trim().parse().map(Some).map_err(|e| {
+            CheckpointError::Corrupt(format!(
+                "{}: not a policy version: {:?} ({e})",
+                path.display(),
+                text.trim()
+            ))
+        }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+        Err(source) => Err(CheckpointError::Io { what: "reading", path, source }),
     }
 }
 
