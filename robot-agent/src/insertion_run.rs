@@ -57,10 +57,10 @@ pub fn logged_offsets(
 pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::target::TargetEstimates;
 
-    let times = crate::run_times(args)?;
+    let times = crate::run_path::run_times(args)?;
     let keys = args.net.key_space()?;
     let sim_params = InsertionParams::default();
-    let cfg = crate::loop_config(args, args.rate_hz.or(InsertionScenario::DEFAULT_RATE_HZ))?;
+    let cfg = crate::run_path::loop_config(args, args.rate_hz.or(InsertionScenario::DEFAULT_RATE_HZ))?;
     let limits = args.policy_limits.limits()?;
     let mut scenario = InsertionScenario::default();
     args.primitive.apply(&mut scenario.params)?;
@@ -76,18 +76,19 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             "--offsets-mm must be finite offsets within the ±20 mm constraint tube, got {o:?}"
         );
     }
-    crate::apply_settings(&mut scenario, args)?;
+    crate::run_path::apply_settings(&mut scenario, args)?;
     let session = args.net.open_blocking()?;
     let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
     let mut correction = [0.0; 3];
     let truth = scenario.truth;
     let (estimates, first) = match &args.target_object {
         Some(object) => {
-            let filter = crate::estimate_filter(args, InsertionScenario::ESTIMATE_FRAME)?;
+            let filter = crate::run_path::estimate_filter(args, InsertionScenario::ESTIMATE_FRAME)?;
             let e =
                 TargetEstimates::subscribe(&session, &keys, args.target_camera.as_deref(), object, filter)?;
             tracing::info!("waiting for a target estimate on {}", e.key());
-            let first = crate::external_covariance_source(args, &session, &keys, &e, times.target_max_age)?;
+            let first =
+                crate::run_path::external_covariance_source(args, &session, &keys, &e, times.target_max_age)?;
             let c = &first.covariance;
             tracing::info!(
                 "Σ_E position block from {}'s estimate of `{}` over {} frames: σ = ({:.3}, {:.3}, {:.3}) mm (world x, y, z)",
@@ -121,7 +122,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
             EstimateSchedule::Cycle(R1_OFFSETS_MM.iter().map(|d| [d * 1e-3, 0.0, 0.0]).collect())
         }
     };
-    let (primitive, summary) = crate::prepare(&mut scenario, args, first.as_ref(), rules.horizon)?;
+    let (primitive, summary) = crate::run_path::prepare(&mut scenario, args, first.as_ref(), rules.horizon)?;
     if let Some(e) = &first {
         // The whole matrix in the world, so that `insertion check --sigma-e` can rebuild this primitive.
         let world: Vec<String> = r2_sigma_world(e).iter().map(|v| format!("{v:e}")).collect();
@@ -150,6 +151,6 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     // Re-simulation (`robot-agent-tools resim`) rebuilds the 2-D simulation's primitive only: no
     // run configuration for this one.
     let no_run_config = |_: &_| None;
-    let link = crate::Linked { session, keys, times, estimates };
-    crate::launch(args, link, task, (primitive, summary), (cfg, limits), no_run_config)
+    let link = crate::run_path::Linked { session, keys, times, estimates };
+    crate::run_path::launch(args, link, task, (primitive, summary), (cfg, limits), no_run_config)
 }
