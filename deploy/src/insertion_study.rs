@@ -443,13 +443,9 @@ fn summarize_runs(
                 e.1 += 1;
             }
         }
-        match RunJson::read(dir) {
-            Some(j) => {
-                ms.wall_clock_s += j.wall_clock_s;
-                ms.learner_updates_per_seed.push(j.learner_updates);
-            }
-            None => ms.learner_updates_per_seed.push(None),
-        }
+        let (wall_clock_s, updates) = RunJson::figures(dir);
+        ms.wall_clock_s += wall_clock_s;
+        ms.learner_updates_per_seed.push(updates);
         runs.push(rows);
     }
     if ms.seeds == 0 {

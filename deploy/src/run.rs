@@ -787,6 +787,12 @@ pub struct RunJson {
 
 impl RunJson {
     /// The `run.json` in run folder `dir`, if there is a readable one.
+    /// What a study's summary takes from the run in `dir`: its wall clock (s; 0 without a
+    /// readable `run.json`) and its learner's updates (`None` where not recorded).
+    pub fn figures(dir: &Path) -> (f64, Option<u64>) {
+        Self::read(dir).map_or((0.0, None), |j| (j.wall_clock_s, j.learner_updates))
+    }
+
     /// Folders written before the typed agent settings are read too ([`upgrade_spec`]).
     pub fn read(dir: &Path) -> Option<Self> {
         let mut v: serde_json::Value =

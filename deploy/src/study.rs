@@ -460,13 +460,9 @@ pub fn summarize(out: &Path, methods: &[Method], seeds: &[u64]) -> anyhow::Resul
             act.push(tail_mean(&f(|r| r.action_cost), 50));
             obs10.push(mean(&f(|r| r.obstacle_cost)[..rows.len().min(10)]));
             suc10.push(mean(&success[..rows.len().min(10)]));
-            match RunJson::read(&dir) {
-                Some(j) => {
-                    ms.wall_clock_s += j.wall_clock_s;
-                    ms.learner_updates_per_seed.push(j.learner_updates);
-                }
-                None => ms.learner_updates_per_seed.push(None),
-            }
+            let (wall_clock_s, updates) = RunJson::figures(&dir);
+            ms.wall_clock_s += wall_clock_s;
+            ms.learner_updates_per_seed.push(updates);
             runs.push(rows);
         }
         if ms.seeds == 0 {

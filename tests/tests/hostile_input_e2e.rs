@@ -361,15 +361,26 @@ fn the_agent_owns_its_bounds_and_its_e_stop_under_attack() {
         let (wkey, ckey) = (keys.learner_policy(), keys.agent_command("a0").unwrap());
         std::thread::spawn(move || {
             let big = vec![0xa5u8; 4 << 20];
+            // Blocking puts: every malformed message reaches the agent (Zenoh's default for a
+            // put drops it at the sender when the queue is full), so each one must be counted.
+            let block = zenoh::qos::CongestionControl::Block;
             for i in 0..40 {
-                session.put(&wkey, big.clone()).wait().unwrap();
-                session.put(&ckey, vec![i as u8; 3000]).wait().unwrap();
+                session.put(&wkey, big.clone()).congestion_control(block).wait().unwrap();
+                session.put(&ckey, vec![i as u8; 3000]).congestion_control(block).wait().unwrap();
             }
         })
     };
     std::thread::sleep(Duration::from_millis(100));
     let estop = Cmd { target: CommandTarget::Agent("a0".into()), kind: CommandKind::EStop };
-    session.put(keys.agent_command("a0").unwrap(), wire(Body::Command(estop))).wait().unwrap();
+    // Sent as `kgrl operator` sends it: real-time priority, unbatched (at the default priority it
+    // queues behind the flood's 4 MiB puts and can be dropped at this sender).
+    session
+        .put(keys.agent_command("a0").unwrap(), wire(Body::Command(estop)))
+        .priority(zenoh::qos::Priority::RealTime)
+        .express(true)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .unwrap();
     wait_until("the e-stop through the flood", Duration::from_secs(30), || {
         status().is_some_and(|s| s.phase == Phase::EStopped)
     });
