@@ -194,7 +194,7 @@ fn upgrade_spec(spec: &mut serde_json::Value) -> anyhow::Result<()> {
         }
     };
     let mut argv = vec!["--adapter".to_owned()];
-    argv.extend(text(obj.remove("adapter")).into_iter().next().or(Some("sim2d".into())));
+    argv.push(text(obj.remove("adapter")).into_iter().next().unwrap_or_else(|| "sim2d".into()));
     let demos = text(obj.remove("demos"));
     if !demos.is_empty() {
         argv.push("--demos".into());

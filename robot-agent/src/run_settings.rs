@@ -147,24 +147,28 @@ impl RunSettings {
     /// own parser; `origin` names the table in errors.
     pub fn from_table(table: &toml::Table, origin: &str) -> Result<Self, SettingsError> {
         let command = with_defaults(Self::command(), table, origin)?;
+        Self::parse_with(command, std::iter::empty::<OsString>(), origin)
+    }
+
+    /// `command` (`run`'s, maybe with defaults from a table) on `args`; `origin` names them in
+    /// the error.
+    fn parse_with<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(
+        command: clap::Command,
+        args: I,
+        origin: &str,
+    ) -> Result<Self, SettingsError> {
         let refused = |e: clap::Error| SettingsError::Refused {
             origin: origin.to_owned(),
             message: e.render().to_string().trim().to_owned(),
         };
-        let matches = command.try_get_matches_from(std::iter::empty::<OsString>()).map_err(refused)?;
+        let matches = command.try_get_matches_from(args).map_err(refused)?;
         Self::from_arg_matches(&matches).map_err(refused)
     }
 
     /// The settings a `run` command line gives (`args` without `run` itself, e.g.
     /// `["--adapter", "insertion", "--lambda=1e4"]`), through `run`'s parser.
     pub fn from_args<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Result<Self, SettingsError> {
-        let refused = |e: clap::Error| SettingsError::Refused {
-            origin: "the command line".into(),
-            message: e.render().to_string().trim().to_owned(),
-        };
-        let matches =
-            Self::command().try_get_matches_from(args.iter().map(|a| a.as_ref())).map_err(refused)?;
-        Self::from_arg_matches(&matches).map_err(refused)
+        Self::parse_with(Self::command(), args.iter().map(|a| a.as_ref().to_os_string()), "the command line")
     }
 
     /// The settings of the file at `path` ([`Self::from_table`]).
