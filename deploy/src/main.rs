@@ -572,7 +572,10 @@ fn study(
         use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
         anyhow::ensure!(agent.demos.is_empty(), "--demos: the insertion uses its committed demonstrations");
         anyhow::ensure!(!options.resume, "--resume: not available for --adapter insertion");
-        let offsets = agent.offsets_mm.take().unwrap_or_else(|| vec![0.0, 1.0, -1.0, 2.0, -2.0]);
+        let offsets = agent
+            .offsets_mm
+            .take()
+            .unwrap_or_else(|| kgrl_robot_agent::insertion::task::R1_OFFSETS_MM.to_vec());
         let spec = InsertionStudySpec {
             kind: InsertionStudyKind::R1 { offsets_mm: offsets },
             methods,
