@@ -84,6 +84,7 @@
 //! session closed, exit status 0.
 
 pub mod config;
+pub mod error;
 pub mod ingest;
 pub mod manual_reward;
 pub mod progress;
@@ -92,4 +93,5 @@ pub mod trainer;
 pub mod weights;
 
 pub use config::ServiceConfig;
+pub use error::ServiceError;
 pub use server::{run, Outcome, RunOptions};

@@ -7,7 +7,6 @@ use std::sync::mpsc::{sync_channel, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use kgrl_protocol::{encode, Body, Envelope, Header, KeySpace, LearnerMetrics};
 use kgrl_session::shared_memory::{SharedMemoryPool, POLICY_POOL_BYTES};
 use kgrl_session::ConnectArgs;
@@ -15,6 +14,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use zenoh::Wait;
 
 use super::config::ServiceConfig;
+use super::error::{zenoh_error, ServiceError};
 use super::ingest::screen;
 use super::progress::{Line, Progress};
 use super::trainer::{self, Channels, Outbound, Published, Shared, Snapshot, TrainerArgs};
@@ -54,11 +54,13 @@ async fn shutdown_signal(
 }
 
 /// Run the service until SIGINT / SIGTERM (or `--max-updates` / `--exit-after-seconds`).
-pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
+pub async fn run(opts: RunOptions) -> Result<Outcome, ServiceError> {
     // Installed first, so a signal during start-up is held until the service can act on it.
     use tokio::signal::unix::{signal as unix_signal, SignalKind};
-    let int = unix_signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
-    let term = unix_signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+    let int = unix_signal(SignalKind::interrupt())
+        .map_err(|error| ServiceError::Signal { signal: "SIGINT", error })?;
+    let term = unix_signal(SignalKind::terminate())
+        .map_err(|error| ServiceError::Signal { signal: "SIGTERM", error })?;
     let signal = shutdown_signal(int, term);
     tokio::pin!(signal);
 
@@ -94,11 +96,11 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
             ready: ready_tx,
         },
     )
-    .context("starting the training thread")?;
+    .map_err(ServiceError::SpawnTrainer)?;
     let mut join = tokio::task::spawn_blocking(move || handle.join());
     let ready = match ready_rx.await {
         Ok(r) => r?,
-        Err(_) => anyhow::bail!("the training thread ended before it was ready"),
+        Err(_) => return Err(ServiceError::TrainerGone),
     };
     match &ready.restored_from {
         Some(p) => tracing::info!(
@@ -127,11 +129,15 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
         Err(e) => {
             shared.stop.store(true, Ordering::Relaxed);
             let _ = join.await;
-            anyhow::bail!("opening the zenoh session failed: {e}");
+            return Err(zenoh_error("opening the zenoh session")(e));
         }
     };
     let mcap = kgrl_log::McapRecorder::for_connect_args(&opts.net, &session, &cfg.sender_id)?;
-    let token = session.liveliness().declare_token(keys.learner_alive()).await.map_err(anyhow::Error::msg)?;
+    let token = session
+        .liveliness()
+        .declare_token(keys.learner_alive())
+        .await
+        .map_err(zenoh_error("declaring the learner's liveliness token"))?;
     let policy_key = keys.learner_policy();
     let queryable = {
         let weights = weights_rx.clone();
@@ -147,7 +153,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                 }
             })
             .await
-            .map_err(anyhow::Error::msg)?
+            .map_err(zenoh_error("declaring the policy queryable"))?
     };
     let subscriber = {
         let keys = keys.clone();
@@ -175,7 +181,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                 }
             })
             .await
-            .map_err(anyhow::Error::msg)?
+            .map_err(zenoh_error("declaring the transitions subscriber"))?
     };
     // Human-in-the-loop: PauseTraining on <prefix>/command (ingestion and acks go on; the
     // schedule's debt is kept, so the update-to-data ratio holds after resuming).
@@ -226,7 +232,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
                     }
                 })
                 .await
-                .map_err(anyhow::Error::msg)?,
+                .map_err(zenoh_error("declaring a command subscriber"))?,
         );
     }
     tracing::info!(
@@ -344,15 +350,14 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     };
 
     // Stop taking input, let the training thread drain its queue and save.
-    subscriber.undeclare().await.map_err(anyhow::Error::msg)?;
+    subscriber.undeclare().await.map_err(zenoh_error("undeclaring the transitions subscriber"))?;
     shared.stop.store(true, Ordering::Relaxed);
     let joined = match finished_early {
         Some(r) => r,
         None => join.await,
     };
-    let finished = joined
-        .context("joining the training thread")?
-        .map_err(|_| anyhow::anyhow!("the training thread panicked"))?;
+    let finished =
+        joined.map_err(|_| ServiceError::TrainerPanicked)?.map_err(|_| ServiceError::TrainerPanicked)?;
     // Last metrics and the remaining acks go out before the session closes.
     if let Some(bytes) = publish_metrics(&mut progress) {
         let _ = session.put(&metrics_key, bytes).await;
@@ -361,12 +366,12 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<Outcome> {
     let _ = publisher.await;
     let (in_shared_memory, as_bytes) = push_pool.counts();
     tracing::info!(in_shared_memory, as_bytes, "policy pushes put");
-    queryable.undeclare().await.map_err(anyhow::Error::msg)?;
-    token.undeclare().await.map_err(anyhow::Error::msg)?;
+    queryable.undeclare().await.map_err(zenoh_error("undeclaring the policy queryable"))?;
+    token.undeclare().await.map_err(zenoh_error("undeclaring the liveliness token"))?;
     if let Some(m) = mcap {
         m.finish()?;
     }
-    session.close().await.map_err(anyhow::Error::msg)?;
+    session.close().await.map_err(zenoh_error("closing the zenoh session"))?;
     let finished = finished?;
     Ok(Outcome {
         reason: finished.own_reason.unwrap_or_else(|| "signal".into()),

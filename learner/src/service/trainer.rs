@@ -11,13 +11,13 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use kgrl_protocol::{encode, Body, CommandTarget, Envelope, Header, TransitionBatch};
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, watch};
 use zenoh::bytes::ZBytes;
 
 use super::config::ServiceConfig;
+use super::error::ServiceError;
 use super::ingest::{to_buffer, AckTable, StreamPosition};
 use super::manual_reward::{Applied, ManualRewardLedger};
 use super::weights::policy_weights;
@@ -188,19 +188,19 @@ pub struct Channels {
     pub outbox: mpsc::UnboundedSender<Outbound>,
     pub weights: watch::Sender<Option<Published>>,
     pub snapshot: watch::Sender<Snapshot>,
-    pub ready: oneshot::Sender<anyhow::Result<Ready>>,
+    pub ready: oneshot::Sender<Result<Ready, ServiceError>>,
 }
 
 /// Start the training thread. It reports on `ready` once the learner is built (and restored).
-pub fn spawn(args: TrainerArgs, ch: Channels) -> std::io::Result<JoinHandle<anyhow::Result<Finished>>> {
+pub fn spawn(args: TrainerArgs, ch: Channels) -> std::io::Result<JoinHandle<Result<Finished, ServiceError>>> {
     std::thread::Builder::new().name("learner-train".into()).spawn(move || {
         let Channels { inbox, shared, outbox, weights, snapshot, ready } = ch;
         let mut t = match Trainer::new(args, shared, outbox, weights, snapshot) {
             Ok(t) => t,
             Err(e) => {
-                let msg = format!("{e:#}");
+                let msg = e.to_string();
                 let _ = ready.send(Err(e));
-                anyhow::bail!("learner start failed: {msg}");
+                return Err(ServiceError::Start(msg));
             }
         };
         t.update_snapshot(true);
@@ -252,9 +252,9 @@ impl Trainer {
         outbox: mpsc::UnboundedSender<Outbound>,
         weights: watch::Sender<Option<Published>>,
         snapshot: watch::Sender<Snapshot>,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, ServiceError> {
         let spec = args.cfg.env.spec()?;
-        let mut learner = Learner::new(args.cfg.tqc.clone(), spec).context("building the learner")?;
+        let mut learner = Learner::new(args.cfg.tqc.clone(), spec)?;
         tracing::info!(device = ?learner.tqc.device, time_limit = ?learner.spec.time_limit, "learner built");
         let ckpt = CheckpointManager::new(&args.checkpoint_dir, args.cfg.checkpoint.keep_last)?;
         let mut state = ServiceState::default();
@@ -266,31 +266,28 @@ impl Trainer {
             );
         } else if args.resume {
             // restore_latest forgives the scheduler's outstanding debt (on_resume): no burst.
-            let restored = ckpt.restore_latest_with(&mut learner)?.with_context(|| {
-                format!(
-                    "--resume: no usable checkpoint in {} (every one is damaged or of another configuration)",
-                    args.checkpoint_dir.display()
-                )
-            })?;
+            let restored = ckpt
+                .restore_latest_with(&mut learner)?
+                .ok_or_else(|| ServiceError::NoUsableCheckpoint { dir: args.checkpoint_dir.clone() })?;
             let path = restored.path;
             let side = sidecar_of(&path);
             match restored.service {
                 // The service state travels inside the checkpoint (one atomic unit).
                 Some(v) => {
                     state = serde_json::from_value(v)
-                        .with_context(|| format!("the service state inside {}", path.display()))?
+                        .map_err(|error| ServiceError::ServiceState { path: path.clone(), error })?
                 }
                 // Checkpoints written before it did have it beside them.
                 None => match std::fs::read(&side) {
                     Ok(bytes) => {
                         state = serde_json::from_slice(&bytes)
-                            .with_context(|| format!("reading {}", side.display()))?
+                            .map_err(|error| ServiceError::ServiceState { path: side.clone(), error })?
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::NotFound => tracing::warn!(
                         path = %side.display(),
                         "no service state in or next to the checkpoint: agents' sequence numbers start afresh"
                     ),
-                    Err(e) => return Err(e).with_context(|| format!("reading {}", side.display())),
+                    Err(error) => return Err(ServiceError::Io { what: "reading", path: side, error }),
                 },
             }
             shared.rejected.store(state.rejected, Ordering::Relaxed);
@@ -350,7 +347,7 @@ impl Trainer {
         }
     }
 
-    fn run(&mut self, inbox: &Receiver<TransitionBatch>) -> anyhow::Result<Finished> {
+    fn run(&mut self, inbox: &Receiver<TransitionBatch>) -> Result<Finished, ServiceError> {
         // A resumed learner that had trained serves its weights at once (late-joining agents).
         if self.learner.counters.updates > 0 {
             self.publish();
@@ -427,7 +424,7 @@ impl Trainer {
                         }
                         Ok(_) => {}
                         Err(e) => {
-                            tracing::error!(error = %format!("{e:#}"), "periodic checkpoint failed; training continues")
+                            tracing::error!(error = %e, "periodic checkpoint failed; training continues")
                         }
                     }
                 }
@@ -446,9 +443,9 @@ impl Trainer {
         // (One queue's worth: agents still flooding cannot hold the shutdown.)
         self.drain(inbox);
         if let Some(fault) = &self.fault {
-            anyhow::bail!("{fault}: no final checkpoint of a non-finite state (the newest one on disk is the last good one)");
+            return Err(ServiceError::NonFinite(fault.clone()));
         }
-        let path = self.save().context("final checkpoint")?;
+        let path = self.save().map_err(|e| ServiceError::FinalCheckpoint(Box::new(e)))?;
         self.update_snapshot(true);
         let c = self.learner.counters;
         tracing::info!(path = %path.display(), updates = c.updates, env_steps = c.env_steps, "final checkpoint saved");
@@ -652,10 +649,10 @@ impl Trainer {
     fn publish(&mut self) {
         let updates = self.learner.counters.updates;
         let actor = self.learner.export_policy();
-        let result = policy_weights(&actor, updates).map_err(anyhow::Error::from).and_then(|w| {
+        let result = policy_weights(&actor, updates).map_err(|e| e.to_string()).and_then(|w| {
             let env =
                 Envelope::new(Header::new(self.cfg.sender_id.clone(), w.version), Body::PolicyWeights(w));
-            Ok(encode(&env)?)
+            encode(&env).map_err(|e| e.to_string())
         });
         self.last_publish = Some((Instant::now(), updates));
         if actor.version > self.versions_reserved {
@@ -672,7 +669,7 @@ impl Trainer {
                     payload: ZBytes::from(bytes),
                 }));
             }
-            Err(e) => tracing::error!(error = %format!("{e:#}"), "policy weights not published"),
+            Err(e) => tracing::error!(error = %e, "policy weights not published"),
         }
         if actor.version == self.versions_reserved {
             // The last covered version is out: reserve the next block now, after the push was
@@ -696,30 +693,42 @@ impl Trainer {
 
     /// Checkpoint with the service state inside, plus its readable copy (`.service.json`);
     /// copies of rotated-out checkpoints are removed.
-    fn save(&mut self) -> anyhow::Result<PathBuf> {
+    fn save(&mut self) -> Result<PathBuf, ServiceError> {
         self.state.rejected = self.shared.rejected.load(Ordering::Relaxed);
         self.state.queue_full = self.shared.queue_full.load(Ordering::Relaxed);
         // The ack table goes inside the checkpoint: a checkpoint never exists without the
         // positions it goes with (a restore would otherwise store resent transitions twice).
-        let service = serde_json::to_value(&self.state)?;
+        let service = serde_json::to_value(&self.state).map_err(ServiceError::SerialiseState)?;
         let path = self.ckpt.save_with(&self.learner, Some(&service))?;
         // A readable copy beside it, for people and tools; a restore reads the one inside.
         let side = sidecar_of(&path);
-        write_atomic(&side, &serde_json::to_vec_pretty(&self.state)?)
-            .with_context(|| format!("writing {}", side.display()))?;
+        let readable = serde_json::to_vec_pretty(&self.state).map_err(ServiceError::SerialiseState)?;
+        write_atomic(&side, &readable).map_err(|error| ServiceError::Io {
+            what: "writing",
+            path: side,
+            error,
+        })?;
         // Tighten the bound on published versions to the newest one handed out: a clean stop
         // (or a crash right after this checkpoint) resumes without a jump in versions.
         let newest = self.learner.counters.policy_version;
         if self.versions_reserved != newest {
             let mark = published_version_path(&self.ckpt.dir);
-            write_atomic(&mark, newest.to_string().as_bytes())
-                .with_context(|| format!("writing {}", mark.display()))?;
+            write_atomic(&mark, newest.to_string().as_bytes()).map_err(|error| ServiceError::Io {
+                what: "writing",
+                path: mark,
+                error,
+            })?;
             self.versions_reserved = newest;
         }
         self.last_ckpt_updates = self.learner.counters.updates;
         self.durable = self.state.acks.agents.clone();
         let kept = self.ckpt.list()?;
-        for entry in std::fs::read_dir(&self.ckpt.dir)?.flatten() {
+        let entries = std::fs::read_dir(&self.ckpt.dir).map_err(|error| ServiceError::Io {
+            what: "listing",
+            path: self.ckpt.dir.clone(),
+            error,
+        })?;
+        for entry in entries.flatten() {
             let p = entry.path();
             let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
             if let Some(stem) = name.strip_suffix(".service.json") {
@@ -844,7 +853,7 @@ mod tests {
         weights_rx: watch::Receiver<Option<Published>>,
         snap_rx: watch::Receiver<Snapshot>,
         shared: Arc<Shared>,
-        handle: JoinHandle<anyhow::Result<Finished>>,
+        handle: JoinHandle<Result<Finished, ServiceError>>,
         ready: Ready,
     }
 
@@ -1012,7 +1021,8 @@ mod tests {
         assert_eq!(shared.rejected.load(Ordering::Relaxed), 1, "the agent over the limit");
         shared.stop.store(true, Ordering::Relaxed);
         let e = handle.join().unwrap().unwrap_err();
-        assert!(format!("{e:#}").contains("no final checkpoint of a non-finite state"), "{e:#}");
+        assert!(matches!(e, ServiceError::NonFinite(_)), "{e}");
+        assert!(e.to_string().contains("no final checkpoint of a non-finite state"), "{e}");
         assert!(CheckpointManager::new(dir.path(), 1).unwrap().list().unwrap().is_empty());
     }
 
@@ -1085,6 +1095,7 @@ mod tests {
         )
         .err()
         .expect("a damaged version file is refused");
-        assert!(format!("{e:#}").contains("published-version: not a policy version"), "{e:#}");
+        assert!(matches!(e, ServiceError::Checkpoint(CheckpointError::Corrupt(_))), "{e}");
+        assert!(e.to_string().contains("published-version: not a policy version"), "{e}");
     }
 }
