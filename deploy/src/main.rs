@@ -17,7 +17,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::Context;
-use clap::{Args, Parser, Subcommand};
+use clap::{ArgMatches, Args, CommandFactory, FromArgMatches, Parser, Subcommand};
 use kgrl_deploy::run::Binaries;
 use kgrl_deploy::study::{run_study, summarize, StudySpec, Summary};
 use kgrl_protocol::Method;
@@ -287,31 +287,17 @@ struct ReplayArgs {
     /// Publish one message after the other without waiting.
     #[arg(long, conflicts_with = "speed")]
     as_fast_as_possible: bool,
-    /// Publish under this key prefix instead of the recorded one.
-    #[arg(long, value_name = "NEW")]
-    prefix: Option<String>,
-    /// The recorded prefix that --prefix replaces (default: the one the log records).
+    /// The recorded prefix that `--prefix` replaces (default: the one the log records).
     #[arg(long, value_name = "OLD", requires = "prefix")]
     from_prefix: Option<String>,
     /// Wait up to S seconds for a subscriber of the replayed keys before publishing.
     #[arg(long, default_value_t = 5.0, value_name = "S")]
     wait_for_subscribers: f64,
-    /// A Zenoh JSON5 config file; the flags below override it.
-    #[arg(long, value_name = "FILE")]
-    config: Option<PathBuf>,
-    /// Endpoint(s) to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable).
-    #[arg(long, value_name = "ENDPOINT")]
-    connect: Vec<String>,
-    /// Endpoint(s) to listen on (repeatable).
-    #[arg(long, value_name = "ENDPOINT")]
-    listen: Vec<String>,
-    /// Zenoh mode (default: the config file's, else `peer`).
-    #[arg(long, value_enum)]
-    mode: Option<kgrl_session::Mode>,
-    /// TLS and user/password flags, as for every binary (`--tls-certs`, `--identity`,
-    /// `--password-file`, `--users-file`): replay into a secured fleet.
+    /// The connection flags every binary takes (`--config`, `--connect`, `--listen`, `--mode`,
+    /// TLS and user/password). Here `--prefix NEW` publishes under NEW instead of the recorded
+    /// prefix; without it the recorded keys are replayed as they are.
     #[command(flatten)]
-    security: kgrl_session::SecurityArgs,
+    net: kgrl_session::ConnectArgs,
 }
 
 #[derive(Subcommand)]
@@ -618,8 +604,19 @@ fn study(
     Ok(())
 }
 
-/// `kgrl log …`.
-fn log(which: LogCmd) -> anyhow::Result<()> {
+/// Whether `kgrl log replay` was given `--prefix` (on the command line or from the environment):
+/// `ConnectArgs::prefix` always holds a value, its default included, and only a prefix the user
+/// gave replaces the recorded one.
+fn replay_prefix_given(matches: &ArgMatches) -> bool {
+    matches
+        .subcommand_matches("log")
+        .and_then(|m| m.subcommand_matches("replay"))
+        .and_then(|m| m.value_source("prefix"))
+        .is_some_and(|source| source != clap::parser::ValueSource::DefaultValue)
+}
+
+/// `kgrl log …`; `replay_prefix_given`: see [`replay_prefix_given`].
+fn log(which: LogCmd, replay_prefix_given: bool) -> anyhow::Result<()> {
     use kgrl_log_tools::{self as log_tool, FilterSpec, LogFile, ReplayOptions};
     use zenoh::Wait;
     let warn = |file: &std::path::Path, problem: &Option<String>| {
@@ -659,19 +656,17 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
                 "--wait-for-subscribers must be a number of seconds ≥ 0, got {}",
                 a.wait_for_subscribers
             );
+            anyhow::ensure!(
+                a.net.mcap.is_none(),
+                "kgrl log replay: --mcap is not taken here (the input is a log already); record the \
+                 replayed messages with the receiving process's --mcap"
+            );
             let file = LogFile::open(&a.file)?;
-            let net = kgrl_session::ConnectArgs {
-                config: a.config,
-                connect: a.connect,
-                listen: a.listen,
-                mode: a.mode,
-                security: a.security,
-                ..Default::default()
-            };
-            let session = net.open_blocking()?;
+            let prefix = replay_prefix_given.then(|| a.net.prefix.clone());
+            let session = a.net.open_blocking()?;
             let opts = ReplayOptions {
                 speed,
-                prefix: a.prefix,
+                prefix,
                 from_prefix: a.from_prefix,
                 wait_for_subscribers: std::time::Duration::from_secs_f64(a.wait_for_subscribers),
             };
@@ -688,7 +683,9 @@ fn log(which: LogCmd) -> anyhow::Result<()> {
 
 fn main() -> anyhow::Result<()> {
     kgrl_session::signals::init_logging("info,zenoh=error");
-    match Cli::parse().command {
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    match cli.command {
         Cmd::Run(a) => {
             let OneRun { method, seed, episodes } = a.run;
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
@@ -804,7 +801,7 @@ fn main() -> anyhow::Result<()> {
             session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
             eprintln!("operator: {sent} command(s) sent");
         }
-        Cmd::Log { which } => log(which)?,
+        Cmd::Log { which } => log(which, replay_prefix_given(&matches))?,
         Cmd::Ros2Bridge(a) => ros2_bridge(a)?,
         Cmd::Config { which: ConfigCmd::Router { prefix, agents, robots, out } } => {
             use kgrl_deploy::acl::FleetAcl;

@@ -169,8 +169,11 @@ fn bad_log_commands_name_the_problem() {
     fails_naming(&["log", "replay", e, "--speed", "fast"], "invalid value 'fast' for '--speed <X>'");
     fails_naming(&["log", "replay", e, "--speed", "2", "--as-fast-as-possible"], "cannot be used with");
     fails_naming(&["log", "replay", e, "--prefix", "a//b"], "--prefix `a//b`");
+    // `--from-prefix` needs a `--prefix` given (the connection flags' default does not count).
+    fails_naming(&["log", "replay", e, "--from-prefix", "kgrl"], "--prefix <PREFIX>");
     let out = tmp.path().join("out.mcap");
     let o = out.to_str().unwrap();
+    fails_naming(&["log", "replay", e, "--mcap", o], "--mcap is not taken here");
     fails_naming(
         &["log", "filter", e, "--key", "kgrl/**/", "--out", o],
         "--key `kgrl/**/` is not a valid key expression",
