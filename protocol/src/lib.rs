@@ -65,4 +65,8 @@ pub use wire::{
 /// agent's link thread, counted instead of ending it) and [`LearnerMetrics::fault`] (a training
 /// step that went non-finite and was refused). Decoding reads the kind and checks the size limit
 /// of each kind ([`limits`]) before it deserialises a body.
-pub const PROTOCOL_VERSION: u16 = 8;
+///
+/// Version 9: [`RobotStateReport::reflexes`] / [`RobotStateReport::reflex_force_n`] and
+/// [`TargetPose::reflexes_seen`]: a controller's collision reflex, told apart from its faults
+/// (an episode's collision, not an operator's stop) and acknowledged by the agent.
+pub const PROTOCOL_VERSION: u16 = 9;

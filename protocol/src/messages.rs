@@ -791,9 +791,16 @@ pub struct RobotStateReport {
     pub controller_time_s: f64,
     /// `seq` of the last [`TargetPose`] the controller applied (0 = none yet).
     pub last_target_seq: u64,
-    /// A fault the controller raised (protective stop, collision, limit); it holds position and
-    /// ignores targets while this is set.
+    /// A fault the controller raised (protective stop, limit); it holds position and ignores
+    /// targets while this is set.
     pub fault: Option<String>,
+    /// Collision reflexes since the controller started: a contact force over its threshold made
+    /// it stop and hold where it was. Each new one ends the agent's episode as a collision; the
+    /// controller follows targets again from the first one that acknowledges it
+    /// ([`TargetPose::reflexes_seen`] equal to this count). 0 for a controller without a reflex.
+    pub reflexes: u64,
+    /// The contact force (N) that tripped the newest reflex (0 before the first).
+    pub reflex_force_n: f64,
 }
 
 /// A target pose for the robot controller, on `<prefix>/robot/<robot_id>/target`.
@@ -804,6 +811,9 @@ pub struct TargetPose {
     pub seq: u64,
     /// Target pose, same layout as [`RobotStateReport::pose`].
     pub pose: Vec<f64>,
+    /// The [`RobotStateReport::reflexes`] count the agent has seen and ended its episode on: a
+    /// controller holding after a reflex ignores targets that acknowledge fewer.
+    pub reflexes_seen: u64,
 }
 
 // ------------------------------------------------------------------------------------------------

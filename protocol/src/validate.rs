@@ -575,7 +575,15 @@ impl Validate for RobotStateReport {
         if let Some(w) = &self.wrench {
             finite64("robot_state.wrench", w)?;
         }
-        finite64("robot_state.controller_time_s", &[self.controller_time_s])
+        finite64("robot_state.controller_time_s", &[self.controller_time_s])?;
+        finite64("robot_state.reflex_force_n", &[self.reflex_force_n])?;
+        if self.reflex_force_n < 0.0 {
+            return Err(ValidationError::Invalid {
+                field: "robot_state.reflex_force_n".into(),
+                problem: format!("{} N: a force magnitude is never negative", self.reflex_force_n),
+            });
+        }
+        Ok(())
     }
 }
 

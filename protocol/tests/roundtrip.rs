@@ -228,25 +228,34 @@ fn agent_status() -> impl Strategy<Value = AgentStatus> {
 }
 
 fn robot_state_report() -> impl Strategy<Value = RobotStateReport> {
-    (id(), 1usize..=6, vec(-10f64..10.0, 12), any::<bool>(), 0f64..1e6, any::<u64>(), any::<bool>()).prop_map(
-        |(robot_id, o, v, has_wrench, t, seq, fault)| RobotStateReport {
-            robot_id,
-            pose: v[..o].to_vec(),
-            velocity: v[6..6 + o].to_vec(),
-            wrench: has_wrench.then(|| [v[0], v[1], v[2], v[3], v[4], v[5]]),
-            controller_time_s: t,
-            last_target_seq: seq,
-            fault: fault.then(|| "protective stop".to_string()),
-        },
+    (
+        id(),
+        1usize..=6,
+        vec(-10f64..10.0, 12),
+        any::<bool>(),
+        0f64..1e6,
+        any::<u64>(),
+        any::<bool>(),
+        (any::<u64>(), 0f64..1e3),
     )
+        .prop_map(|(robot_id, o, v, has_wrench, t, seq, fault, (reflexes, reflex_force_n))| {
+            RobotStateReport {
+                robot_id,
+                pose: v[..o].to_vec(),
+                velocity: v[6..6 + o].to_vec(),
+                wrench: has_wrench.then(|| [v[0], v[1], v[2], v[3], v[4], v[5]]),
+                controller_time_s: t,
+                last_target_seq: seq,
+                fault: fault.then(|| "protective stop".to_string()),
+                reflexes,
+                reflex_force_n,
+            }
+        })
 }
 
 fn target_pose() -> impl Strategy<Value = TargetPose> {
-    (id(), any::<u64>(), vec(-10f64..10.0, 1..=6)).prop_map(|(robot_id, seq, pose)| TargetPose {
-        robot_id,
-        seq,
-        pose,
-    })
+    (id(), any::<u64>(), vec(-10f64..10.0, 1..=6), any::<u64>())
+        .prop_map(|(robot_id, seq, pose, reflexes_seen)| TargetPose { robot_id, seq, pose, reflexes_seen })
 }
 
 fn vision_status() -> impl Strategy<Value = VisionStatus> {
@@ -693,6 +702,8 @@ fn bad_robot_messages_are_rejected() {
         controller_time_s: 1.0,
         last_target_seq: 3,
         fault: None,
+        reflexes: 0,
+        reflex_force_n: 0.0,
     };
     let mut r = good.clone();
     r.pose[1] = f64::NAN;
@@ -713,9 +724,21 @@ fn bad_robot_messages_are_rejected() {
         decode_bad(Body::RobotStateReport(r)),
         DecodeError::Invalid(ValidationError::Invalid { ref field, .. }) if field == "robot_state.pose"
     ));
-    let t = TargetPose { robot_id: "r0".into(), seq: 1, pose: vec![] };
+    let mut r = good.clone();
+    r.reflex_force_n = -1.0;
+    assert!(matches!(
+        decode_bad(Body::RobotStateReport(r)),
+        DecodeError::Invalid(ValidationError::Invalid { ref field, .. }) if field == "robot_state.reflex_force_n"
+    ));
+    let mut r = good.clone();
+    r.reflex_force_n = f64::NAN;
+    assert!(matches!(
+        decode_bad(Body::RobotStateReport(r)),
+        DecodeError::Invalid(ValidationError::NonFinite { ref field, .. }) if field == "robot_state.reflex_force_n"
+    ));
+    let t = TargetPose { robot_id: "r0".into(), seq: 1, pose: vec![], reflexes_seen: 0 };
     assert!(matches!(decode_bad(Body::TargetPose(t)), DecodeError::Invalid(ValidationError::Empty { .. })));
-    let t = TargetPose { robot_id: "r0".into(), seq: 1, pose: vec![f64::INFINITY] };
+    let t = TargetPose { robot_id: "r0".into(), seq: 1, pose: vec![f64::INFINITY], reflexes_seen: 0 };
     assert!(matches!(
         decode_bad(Body::TargetPose(t)),
         DecodeError::Invalid(ValidationError::NonFinite { .. })

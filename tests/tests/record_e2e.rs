@@ -270,6 +270,7 @@ fn a_teleoperated_robot_is_recorded_through_the_external_adapter() {
             robot_id: "r9".into(),
             seq: i + 1,
             pose: vec![0.002 * i as f64, 0.0],
+            reflexes_seen: 0,
         };
         let env = Envelope::new(Header::new("teleop", i + 1), Body::TargetPose(t));
         session.put(&target_key, encode(&env).unwrap()).wait().unwrap();

@@ -36,6 +36,9 @@ pub struct ExternalConfig {
     pub robot_id: String,
     /// Dimension `O` of the commanded pose.
     pub output_dim: usize,
+    /// The controller measures a wrench (a 6-axis force-torque sensor): its reports must carry
+    /// one, and the adapter says so in its [`Capabilities`] (the insertion task needs it).
+    pub wrench: bool,
     /// A state report older than this is stale: the agent stops commanding and reports a fault.
     pub staleness: Duration,
     /// `reset` gives up after this long.
@@ -54,6 +57,7 @@ impl ExternalConfig {
         Self {
             robot_id: robot_id.into(),
             output_dim,
+            wrench: false,
             staleness: Duration::from_millis(100),
             reset_timeout: Duration::from_secs(10),
             reset_tolerance_m: 0.002,
@@ -71,8 +75,12 @@ const HAS_WRENCH: usize = 18;
 const TIME: usize = 19;
 const RECEIVED_NS: usize = 20;
 const FAULT: usize = 21;
-const STATE_WORDS: usize = 22;
-const TARGET_WORDS: usize = 6;
+const REFLEXES: usize = 22;
+const REFLEX_FORCE: usize = 23;
+const STATE_WORDS: usize = 24;
+// The target slot: the pose, then the reflexes acknowledged.
+const REFLEXES_SEEN: usize = 6;
+const TARGET_WORDS: usize = 7;
 
 /// Counters of the adapter's network side.
 #[derive(Debug, Default)]
@@ -102,6 +110,19 @@ pub struct ExternalRobot {
     publisher_thread: std::thread::Thread,
     _subscriber: zenoh::pubsub::Subscriber<()>,
     target_words: [u64; TARGET_WORDS],
+    /// The controller's reflex count this agent has ended an episode on (or found when it first
+    /// saw the controller); `None` before the first report.
+    reflexes_seen: Option<u64>,
+}
+
+/// The newest report as the control thread reads it.
+struct Latest {
+    state: RobotState,
+    velocity: [f64; 6],
+    age: Duration,
+    faulted: bool,
+    reflexes: u64,
+    reflex_force_n: f64,
 }
 
 impl ExternalRobot {
@@ -122,11 +143,13 @@ impl ExternalRobot {
             stop: AtomicBool::new(false),
             counters: ExternalCounters::default(),
         });
-        let (sh, robot, dims) = (shared.clone(), cfg.robot_id.clone(), cfg.output_dim);
+        let (sh, robot, dims, wrench) = (shared.clone(), cfg.robot_id.clone(), cfg.output_dim, cfg.wrench);
         let subscriber = session
             .declare_subscriber(keys.robot_state(&cfg.robot_id)?)
             .callback(move |s| match decode_body(&s.payload().to_bytes(), "RobotStateReport") {
-                Ok(Envelope { body: Body::RobotStateReport(r), .. }) => store_report(&sh, &robot, dims, r),
+                Ok(Envelope { body: Body::RobotStateReport(r), .. }) => {
+                    store_report(&sh, &robot, dims, wrench, r)
+                }
                 Ok(_) => {}
                 Err(e) => {
                     sh.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
@@ -139,7 +162,7 @@ impl ExternalRobot {
             .declare_publisher(keys.robot_target(&cfg.robot_id)?)
             .wait()
             .map_err(zenoh_error("declaring the target publisher"))?;
-        let (sh, robot) = (shared.clone(), cfg.robot_id.clone());
+        let (sh, robot, dims) = (shared.clone(), cfg.robot_id.clone(), cfg.output_dim);
         let handle = std::thread::Builder::new()
             .name("robot-target".into())
             .spawn(move || publish_targets(&sh, &robot, dims, publisher))?;
@@ -151,6 +174,7 @@ impl ExternalRobot {
             publisher_thread,
             _subscriber: subscriber,
             target_words: [0; TARGET_WORDS],
+            reflexes_seen: None,
         })
     }
 
@@ -162,9 +186,8 @@ impl ExternalRobot {
         self.shared.epoch.elapsed().as_nanos() as u64
     }
 
-    /// The latest report, its age and whether the controller reports a fault; `None` before the
-    /// first report.
-    fn latest(&self) -> Option<(RobotState, [f64; 6], Duration, bool)> {
+    /// The latest report and its age; `None` before the first report.
+    fn latest(&self) -> Option<Latest> {
         let (w, writes) = self.shared.state.read();
         if writes == 0 {
             return None;
@@ -175,13 +198,42 @@ impl ExternalRobot {
             wrench: if w[HAS_WRENCH] != 0 { std::array::from_fn(|i| f(WRENCH + i)) } else { [0.0; 6] },
             time_s: f(TIME),
         };
-        let velocity = std::array::from_fn(|i| f(VEL + i));
-        let age = Duration::from_nanos(self.now_ns().saturating_sub(w[RECEIVED_NS]));
-        Some((state, velocity, age, w[FAULT] != 0))
+        Some(Latest {
+            state,
+            velocity: std::array::from_fn(|i| f(VEL + i)),
+            age: Duration::from_nanos(self.now_ns().saturating_sub(w[RECEIVED_NS])),
+            faulted: w[FAULT] != 0,
+            reflexes: w[REFLEXES],
+            reflex_force_n: f(REFLEX_FORCE),
+        })
+    }
+
+    /// A collision reflex of the controller this agent has not yet ended an episode on. The
+    /// first report seen sets the baseline (reflexes from before this agent are not its own).
+    fn new_reflex(&mut self, latest: &Latest) -> Option<f64> {
+        match self.reflexes_seen {
+            None => {
+                self.reflexes_seen = Some(latest.reflexes);
+                None
+            }
+            Some(seen) if latest.reflexes > seen => {
+                self.reflexes_seen = Some(latest.reflexes);
+                Some(latest.reflex_force_n)
+            }
+            Some(_) => None,
+        }
     }
 }
 
-fn store_report(shared: &Shared, robot: &str, dims: usize, r: RobotStateReport) {
+fn store_report(shared: &Shared, robot: &str, dims: usize, wrench: bool, r: RobotStateReport) {
+    if wrench && r.wrench.is_none() {
+        shared.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(
+            "robot state report from `{}` without a wrench refused: this adapter needs one",
+            r.robot_id
+        );
+        return;
+    }
     if r.robot_id != robot || r.pose.len() != dims {
         shared.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
         tracing::warn!(
@@ -204,6 +256,8 @@ fn store_report(shared: &Shared, robot: &str, dims: usize, r: RobotStateReport) 
     }
     w[TIME] = r.controller_time_s.to_bits();
     w[FAULT] = r.fault.is_some() as u64;
+    w[REFLEXES] = r.reflexes;
+    w[REFLEX_FORCE] = r.reflex_force_n.to_bits();
     let _guard = shared.state_writer.lock().unwrap_or_else(|p| p.into_inner());
     if let Ok(mut text) = shared.fault_text.lock() {
         *text = r.fault;
@@ -223,6 +277,7 @@ fn publish_targets(shared: &Shared, robot: &str, dims: usize, publisher: zenoh::
                 robot_id: robot.to_owned(),
                 seq: writes,
                 pose: (0..dims).map(|i| f64::from_bits(w[i])).collect(),
+                reflexes_seen: w[REFLEXES_SEEN],
             };
             match encode(&Envelope::new(Header::new(robot, writes), Body::TargetPose(target))) {
                 Ok(bytes) => match publisher.put(bytes).wait() {
@@ -251,7 +306,7 @@ impl Drop for ExternalRobot {
 
 impl HardwareAdapter for ExternalRobot {
     fn capabilities(&self) -> Capabilities {
-        Capabilities { output_dim: self.cfg.output_dim, has_wrench: false }
+        Capabilities { output_dim: self.cfg.output_dim, has_wrench: self.cfg.wrench }
     }
 
     fn reset(&mut self, start: &[f64]) -> Result<(), AdapterFault> {
@@ -260,16 +315,31 @@ impl HardwareAdapter for ExternalRobot {
         // Wait for a fresh state, then approach the start pose along a line.
         let from = loop {
             match self.latest() {
-                Some((state, _, age, _)) if age <= self.cfg.staleness => break state.pose,
+                Some(l) if l.age <= self.cfg.staleness => {
+                    if self.reflexes_seen.is_none() {
+                        self.reflexes_seen = Some(l.reflexes);
+                    }
+                    break l.state.pose;
+                }
                 _ if t0.elapsed() >= self.cfg.reset_timeout => {
                     return Err(AdapterFault::Stale {
-                        age_s: self.latest().map_or(f64::INFINITY, |l| l.2.as_secs_f64()),
+                        age_s: self.latest().map_or(f64::INFINITY, |l| l.age.as_secs_f64()),
                         limit_s: self.cfg.staleness.as_secs_f64(),
                     })
                 }
                 _ => std::thread::sleep(Duration::from_millis(2)),
             }
         };
+        // A 6-D pose's angles (entries 3..6) approach their start on the nearer branch: a yaw
+        // of 3.1 rad goes to −3.1 rad by 0.08 rad, not by a turn the other way.
+        let mut goal = [0.0; 6];
+        goal[..o].copy_from_slice(&start[..o]);
+        if o == 6 {
+            for i in 3..6 {
+                goal[i] = crate::insertion::pose::nearest_branch(start[i], from[i]);
+            }
+        }
+        let start = &goal[..o];
         let dist = (0..o).map(|i| (from[i] - start[i]).powi(2)).sum::<f64>().sqrt();
         let approach = Duration::from_secs_f64(dist / self.cfg.approach_speed_m_s);
         let t1 = Instant::now();
@@ -289,12 +359,19 @@ impl HardwareAdapter for ExternalRobot {
         }
         self.command(start)?;
         loop {
-            let (state, velocity, _, _) = self.latest().expect("a state was seen above");
+            let Latest { state, velocity, .. } = self.latest().expect("a state was seen above");
             self.read_state()?;
             if let Some(f) = self.fault() {
                 return Err(f);
             }
-            let dist = (0..o).map(|i| (state.pose[i] - start[i]).powi(2)).sum::<f64>().sqrt();
+            let dist = (0..o)
+                .map(|i| {
+                    let d = state.pose[i] - start[i];
+                    let d = if o == 6 && i >= 3 { crate::insertion::pose::nearest_branch(d, 0.0) } else { d };
+                    d * d
+                })
+                .sum::<f64>()
+                .sqrt();
             let speed = velocity[..o].iter().map(|v| v * v).sum::<f64>().sqrt();
             if dist <= self.cfg.reset_tolerance_m && speed <= self.cfg.reset_speed_m_s {
                 return Ok(());
@@ -314,10 +391,10 @@ impl HardwareAdapter for ExternalRobot {
         let limit_s = self.cfg.staleness.as_secs_f64();
         match self.latest() {
             None => Err(AdapterFault::Stale { age_s: f64::INFINITY, limit_s }),
-            Some((_, _, age, _)) if age > self.cfg.staleness => {
-                Err(AdapterFault::Stale { age_s: age.as_secs_f64(), limit_s })
+            Some(l) if l.age > self.cfg.staleness => {
+                Err(AdapterFault::Stale { age_s: l.age.as_secs_f64(), limit_s })
             }
-            Some((state, ..)) => Ok(state),
+            Some(l) => Ok(l.state),
         }
     }
 
@@ -329,14 +406,18 @@ impl HardwareAdapter for ExternalRobot {
         for (w, x) in self.target_words.iter_mut().zip(&target[..o]) {
             *w = x.to_bits();
         }
+        self.target_words[REFLEXES_SEEN] = self.reflexes_seen.unwrap_or(0);
         self.shared.target.write(&self.target_words);
         self.publisher_thread.unpark();
         Ok(())
     }
 
     fn fault(&mut self) -> Option<AdapterFault> {
-        let (_, _, _, faulted) = self.latest()?;
-        faulted.then(|| {
+        let latest = self.latest()?;
+        if let Some(force_n) = self.new_reflex(&latest) {
+            return Some(AdapterFault::Collision { force_n });
+        }
+        latest.faulted.then(|| {
             let text = self.shared.fault_text.lock().ok().and_then(|t| t.clone());
             AdapterFault::Other(format!(
                 "controller of `{}`: {}",

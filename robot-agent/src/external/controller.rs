@@ -151,6 +151,9 @@ impl PointMass {
             controller_time_s: self.time_s,
             last_target_seq: self.last_target_seq,
             fault: self.fault.clone(),
+            // A point mass in free space never collides.
+            reflexes: 0,
+            reflex_force_n: 0.0,
         }
     }
 }
@@ -217,7 +220,7 @@ mod tests {
     use super::*;
 
     fn target(seq: u64, pose: Vec<f64>) -> TargetPose {
-        TargetPose { robot_id: "r".into(), seq, pose }
+        TargetPose { robot_id: "r".into(), seq, pose, reflexes_seen: 0 }
     }
 
     #[test]

@@ -14,8 +14,21 @@
 //! commanding, says `Fault` with the reason in its `AgentStatus`, and waits for the operator's
 //! `Start` before it resets the robot and runs the next episode.
 //!
+//! A **collision reflex** is not a fault: a controller that stops on a contact force over its
+//! threshold counts it in `reflexes` (with the force in `reflex_force_n`) and holds where it
+//! stopped. The agent ends the episode as a collision ([`crate::task::AdapterFault::Collision`],
+//! the insertion task's `−50`), resets as usual and acknowledges the reflex in every target
+//! from then on (`TargetPose::reflexes_seen`); the controller follows targets again from the
+//! first one that does. Reflexes from before the agent's first report are not its own.
+//!
+//! With [`ExternalConfig::wrench`] the adapter needs a wrench in every report and says it has a
+//! force-torque sensor: the 6-D insertion task runs over it exactly as over the simulator in
+//! this process.
+//!
 //! [`controller`] is the reference controller (`robot-agent point-mass`): a point mass under an
-//! impedance law at 1 kHz.
+//! impedance law at 1 kHz. `sim-arm` (crate `kgrl-sim-arm`) is a Franka Emika Panda in MuJoCo
+//! under a Cartesian impedance controller in joint torques, with a flange force-torque sensor
+//! and a collision reflex.
 
 pub mod adapter;
 pub mod controller;
