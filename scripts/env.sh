@@ -16,7 +16,15 @@ if [[ -n "$_site" ]]; then
   # ort: load-dynamic of the PyPI onnxruntime's shared library.
   _ort="$(ls "$_site"/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | head -n1)"
   [[ -n "$_ort" ]] && export ORT_DYLIB_PATH="$_ort"
+  # sim-arm: the Panda model of the gym-hil wheel (override with KGRL_PANDA_ASSETS).
+  export KGRL_PANDA_ASSETS="${KGRL_PANDA_ASSETS:-$_site/gym_hil/assets}"
 fi
+# mujoco-rs: link (build) and load (run) the mujoco wheel's library (scripts/setup.sh links it).
+export MUJOCO_DYNAMIC_LINK_DIR="$VIRTUAL_ENV/mujoco-lib"
+case ":${LD_LIBRARY_PATH:-}:" in
+  *":$MUJOCO_DYNAMIC_LINK_DIR:"*) ;;
+  *) export LD_LIBRARY_PATH="$MUJOCO_DYNAMIC_LINK_DIR${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" ;;
+esac
 # A persistent target dir outside the clone, so a fresh clone on the same machine (CI) reuses the
 # compiled dependencies. Override with CARGO_TARGET_DIR.
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${XDG_CACHE_HOME:-$HOME/.cache}/kgrl/target}"

@@ -547,9 +547,10 @@ fn study(
     if !c.demos.is_empty() {
         agent.demos = c.demos.iter().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.clone())).collect();
     }
-    if agent.adapter == Adapter::External {
+    if agent.adapter.is_external() {
         anyhow::bail!(
-            "--adapter external: `kgrl run` trains simulated agents (sim2d, insertion); a robot's agent runs on its host (`robot-agent run --adapter external`)"
+            "--adapter {}: `kgrl run` trains simulated agents (sim2d, insertion); a robot's agent runs on its host (`robot-agent run --adapter external…`, beside its controller, e.g. `sim-arm run`)",
+            if agent.adapter == Adapter::External { "external" } else { "external-insertion" }
         );
     }
     if agent.adapter == Adapter::Insertion {

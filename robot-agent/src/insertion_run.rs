@@ -1,9 +1,13 @@
 //! `robot-agent run --adapter insertion`: the insertion simulator in this process, its estimates
 //! (the R1 cycle, a logged run's, or the vision host's) and Σ_E.
 
-use kgrl_robot_agent::insertion::task::{EstimateSchedule, InsertionTask, R1_OFFSETS_MM};
+use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
+use kgrl_robot_agent::insertion::pose::isometry;
+use kgrl_robot_agent::insertion::task::{panda_target, EstimateSchedule, InsertionTask, R1_OFFSETS_MM};
 use kgrl_robot_agent::insertion::{InsertionParams, InsertionSim};
+use kgrl_robot_agent::run_settings::Adapter;
 use kgrl_robot_agent::scenario::{r2_sigma_world, InsertionScenario, Scenario};
+use kgrl_robot_agent::task::HardwareAdapter;
 
 /// The per-episode estimate offsets (estimate − truth, world, m) an earlier run logged in its
 /// `episodes.csv` (agent `a0`, episodes `0..` in order), for `--estimates-from`.
@@ -53,7 +57,9 @@ pub fn logged_offsets(
 /// `robot-agent run --adapter insertion`: the insertion simulator, this process, the thesis's
 /// R1 estimate cycle by default (`--offsets-mm`), or the vision host's estimates
 /// (`--target-object`, Σ_E from the first one: its position block plus `1e−6 I₃` for the angles,
-/// as the thesis's R2; [`InsertionScenario`]).
+/// as the thesis's R2; [`InsertionScenario`]). `--adapter external-insertion`: the same task over
+/// a 6-D controller with a force-torque sensor in its own process (`sim-arm`), the port at
+/// `--port-pose` (default: `sim-arm`'s).
 pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     use kgrl_robot_agent::target::TargetEstimates;
 
@@ -63,6 +69,9 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let cfg = crate::run_path::loop_config(args, args.rate_hz.or(InsertionScenario::DEFAULT_RATE_HZ))?;
     let limits = args.policy_limits.limits()?;
     let mut scenario = InsertionScenario::default();
+    if args.adapter == Adapter::ExternalInsertion {
+        scenario.truth = args.port_pose.as_deref().map(isometry).unwrap_or_else(panda_target);
+    }
     args.primitive.apply(&mut scenario.params)?;
     let rules = args.rules.rules()?;
     anyhow::ensure!(
@@ -128,29 +137,74 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         let world: Vec<String> = r2_sigma_world(e).iter().map(|v| format!("{v:e}")).collect();
         tracing::info!("Σ̃_g in the world (row-major 6×6, m² and rad², for --sigma-e): {}", world.join(","));
     }
-    let params = &scenario.params;
-    let sim = InsertionSim::new(sim_params, args.seed)?;
-    let (success_depth_mm, observation, force_weight) =
-        (rules.success_depth * 1e3, rules.observation, rules.force_weight);
-    let mut task = InsertionTask::new(sim, rules, truth, schedule)?;
-    task.set_estimate_correction(correction);
-    tracing::info!(
-        "insertion: {:?}, t_s = {}, C_mod = {}, λ = {}, β = {}, GMM reg_covar = {:e}, {} Hz agent / {} Hz controller, success within {:.3} mm of the seat, {:?} observation, force weight {}",
+    let rules_log = format!(
+        "{:?}, t_s = {}, C_mod = {}, λ = {}, β = {}, GMM reg_covar = {:e}, success within {:.3} mm of the seat, {:?} observation, force weight {}",
         args.method,
-        params.recipe.t_s,
-        params.recipe.c_mod,
-        params.recipe.lambda,
-        params.recipe.beta,
-        params.recipe.gmm_reg_covar,
-        sim_params.agent_hz,
-        sim_params.control_hz,
-        success_depth_mm,
-        observation,
-        force_weight
+        scenario.params.recipe.t_s,
+        scenario.params.recipe.c_mod,
+        scenario.params.recipe.lambda,
+        scenario.params.recipe.beta,
+        scenario.params.recipe.gmm_reg_covar,
+        rules.success_depth * 1e3,
+        rules.observation,
+        rules.force_weight
     );
+    let link = crate::run_path::Linked { session, keys, times, estimates };
+    let parts = Parts {
+        rules,
+        truth,
+        schedule,
+        correction,
+        primitive: (primitive, summary),
+        loop_cfg: (cfg, limits),
+    };
+    if args.adapter == Adapter::ExternalInsertion {
+        let mut ext = ExternalConfig::new(args.robot_id.clone(), 6);
+        ext.wrench = true;
+        // The arm trails a moving target by about 2ζ/ω·v (≈ 1 cm at 0.1 m/s for 1000 N/m and
+        // 2 kg): well inside a controller's jump limit (sim-arm: 5 cm).
+        ext.approach_speed_m_s = 0.1;
+        ext.staleness = crate::run_path::seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
+        ext.reset_timeout = crate::run_path::seconds(args.reset_timeout_s, "--reset-timeout-s")?;
+        let robot = ExternalRobot::connect(&link.session, &link.keys, ext)?;
+        tracing::info!(
+            "insertion over the external controller `{}` (6-D, F/T): {rules_log}, port at {:?}",
+            args.robot_id,
+            kgrl_robot_agent::insertion::pose::pose6(&truth)
+        );
+        finish(args, link, robot, parts)
+    } else {
+        let sim = InsertionSim::new(sim_params, args.seed)?;
+        tracing::info!(
+            "insertion: {rules_log}, {} Hz agent / {} Hz controller",
+            sim_params.agent_hz,
+            sim_params.control_hz
+        );
+        finish(args, link, sim, parts)
+    }
+}
+
+/// What [`finish`] assembles the task and the loop from.
+struct Parts {
+    rules: kgrl_robot_agent::insertion::InsertionRules,
+    truth: nalgebra::Isometry3<f64>,
+    schedule: EstimateSchedule,
+    correction: [f64; 3],
+    primitive: (kgrl_robot_agent::primitives::RecedingHorizon, kgrl_protocol::PrimitiveSummary),
+    loop_cfg: (kgrl_robot_agent::control::LoopConfig, kgrl_robot_agent::policy::PolicyLimits),
+}
+
+/// The insertion task over `adapter`, and the run.
+fn finish<A: HardwareAdapter>(
+    args: &crate::RunArgs,
+    link: crate::run_path::Linked,
+    adapter: A,
+    p: Parts,
+) -> anyhow::Result<()> {
+    let mut task = InsertionTask::new(adapter, p.rules, p.truth, p.schedule)?;
+    task.set_estimate_correction(p.correction);
     // Re-simulation (`robot-agent-tools resim`) rebuilds the 2-D simulation's primitive only: no
     // run configuration for this one.
     let no_run_config = |_: &_| None;
-    let link = crate::run_path::Linked { session, keys, times, estimates };
-    crate::run_path::launch(args, link, task, (primitive, summary), (cfg, limits), no_run_config)
+    crate::run_path::launch(args, link, task, p.primitive, p.loop_cfg, no_run_config)
 }

@@ -109,8 +109,9 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
     let robot = match args.adapter {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
-        Adapter::Insertion => anyhow::bail!(
-            "record --adapter insertion: not available yet; the insertion's demonstrations come from `robot-agent-tools insertion demos`"
+        Adapter::Insertion | Adapter::ExternalInsertion => anyhow::bail!(
+            "record --adapter {}: not available yet; the insertion's demonstrations come from `robot-agent-tools insertion demos`",
+            if args.adapter == Adapter::Insertion { "insertion" } else { "external-insertion" }
         ),
     };
     let limits = RecordLimits { max_speed_m_s: args.max_speed_m_s, ..RecordLimits::default() };
@@ -224,7 +225,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
                         std::thread::sleep(d);
                     }
                 }
-                Adapter::Insertion => unreachable!("refused above"),
+                Adapter::Insertion | Adapter::ExternalInsertion => unreachable!("refused above"),
                 Adapter::External => {
                     if let Ok((t, pose, wrench)) = reports.recv_timeout(Duration::from_millis(20)) {
                         raw.push(t, &pose, wrench);
@@ -425,7 +426,7 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => {
             args.check()?;
             match args.adapter {
-                Adapter::Insertion => insertion_run::run(&args)?,
+                Adapter::Insertion | Adapter::ExternalInsertion => insertion_run::run(&args)?,
                 Adapter::Sim2d | Adapter::External => sim2d_run::run(*args)?,
             }
         }

@@ -242,23 +242,31 @@ impl RunSettings {
         if let Err(e) = self.policy_limits.limits() {
             return bad(format!("--zeta-max / --policy-hidden / --max-version-jump: {e}"));
         }
-        if self.adapter == Adapter::Insertion {
+        if let Some(p) = &self.port_pose {
+            if self.adapter != Adapter::ExternalInsertion {
+                return bad("--port-pose is for --adapter external-insertion (the in-process simulator has its own port)".into());
+            }
+            if !(p.len() == 6 && p.iter().all(|v| v.is_finite())) {
+                return bad(format!("--port-pose must be 6 finite numbers x,y,z,a_z,a_y,a_x, got {p:?}"));
+            }
+        }
+        if self.adapter.is_insertion() {
             let mut params = crate::insertion::setup::InsertionPrimitiveParams::default();
             if let Err(e) = self.primitive.apply(&mut params).and_then(|()| self.rules.rules().map(|_| ())) {
                 return bad(e.to_string());
             }
         } else {
             if self.primitive.any() {
-                return bad("--lambda, --beta and --reg-covar are for the insertion's primitive (--adapter insertion)".into());
+                return bad("--lambda, --beta and --reg-covar are for the insertion's primitive (--adapter insertion or external-insertion)".into());
             }
             if self.rules.success_depth_mm.is_some()
                 || self.rules.observation.is_some()
                 || self.rules.force_weight.is_some()
             {
-                return bad("--success-depth-mm, --observation and --force-weight are for the insertion (--adapter insertion)".into());
+                return bad("--success-depth-mm, --observation and --force-weight are for the insertion (--adapter insertion or external-insertion)".into());
             }
             if self.align_estimates || self.estimates_from.is_some() || self.offsets_mm.is_some() {
-                return bad("--align-estimates, --estimates-from and --offsets-mm are for the insertion (--adapter insertion)".into());
+                return bad("--align-estimates, --estimates-from and --offsets-mm are for the insertion (--adapter insertion or external-insertion)".into());
             }
         }
         Ok(())
@@ -275,6 +283,24 @@ pub enum Adapter {
     External,
     /// The connector-insertion simulator (6-D, wrench, collisions), in this process.
     Insertion,
+    /// The connector insertion over a 6-D robot controller with a force-torque sensor in its own
+    /// process over Zenoh (`sim-arm`: the Franka Emika Panda in MuJoCo; or a real arm's
+    /// controller): the insertion task judged on the poses and wrenches it reports, its
+    /// collision reflexes the episodes' collisions. The port is `--port-pose` (default:
+    /// `sim-arm`'s).
+    ExternalInsertion,
+}
+
+impl Adapter {
+    /// The insertion task runs over this adapter (its primitive, rules and estimates apply).
+    pub fn is_insertion(self) -> bool {
+        matches!(self, Self::Insertion | Self::ExternalInsertion)
+    }
+
+    /// A controller in its own process (`--robot-id`, `--state-timeout-ms`, `--reset-timeout-s`).
+    pub fn is_external(self) -> bool {
+        matches!(self, Self::External | Self::ExternalInsertion)
+    }
 }
 
 #[derive(clap::Args, Debug, Clone, serde::Serialize)]
@@ -352,6 +378,11 @@ pub struct RunSettings {
     /// `--target-object`.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub offsets_mm: Option<Vec<f64>>,
+    /// `external-insertion`: the true target (the port) in the robot's base frame,
+    /// `x,y,z,a_z,a_y,a_x` (m, rad; the port's `z` out of the port). On a real robot it is taught
+    /// once; default: the port of `sim-arm`'s MuJoCo scene.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, num_args = 6, value_name = "POSE")]
+    pub port_pose: Option<Vec<f64>>,
     /// EU-KGRL switch index t_s (thesis: 284 for the simulation, 200 for the insertion).
     #[arg(long)]
     pub t_s: Option<usize>,
@@ -486,6 +517,7 @@ mod tests {
             free_running: true,
             sigma_e: Some(vec![1e-6, 2.5e-7, 0.1 + 0.2]),
             offsets_mm: Some(vec![-1.5, 0.0, 2.0]),
+            port_pose: Some(vec![0.45, -0.0, 0.3, -1.25, 1e-9, 0.0]),
             demos: vec!["a/b.csv".into(), "c".into()],
             rate_hz: Some(123.456789012345),
             ..Default::default()
@@ -547,6 +579,12 @@ mod tests {
         assert!(check(&|s| s.policy_limits.zeta_max = 2.0).contains("--zeta-max"));
         assert!(check(&|s| s.primitive.beta = Some(1.0)).contains("--adapter insertion"));
         assert!(check(&|s| s.offsets_mm = Some(vec![1.0])).contains("--offsets-mm"));
+        assert!(check(&|s| s.port_pose = Some(vec![0.0; 6])).contains("--port-pose is for"));
+        assert!(check(&|s| {
+            s.adapter = Adapter::ExternalInsertion;
+            s.port_pose = Some(vec![0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0])
+        })
+        .contains("--port-pose must be 6 finite"));
         assert!(check(&|s| {
             s.adapter = Adapter::Insertion;
             s.primitive.lambda = Some(-1.0)

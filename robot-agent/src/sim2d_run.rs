@@ -23,7 +23,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let rate_hz = match (args.rate_hz, args.adapter) {
         (Some(hz), _) => Some(hz),
         (None, Adapter::External) => Some(100.0),
-        (None, Adapter::Sim2d | Adapter::Insertion) => Sim2dScenario::DEFAULT_RATE_HZ,
+        (None, Adapter::Sim2d | Adapter::Insertion | Adapter::ExternalInsertion) => {
+            Sim2dScenario::DEFAULT_RATE_HZ
+        }
     };
     let cfg = loop_config(&args, rate_hz)?;
     let limits = args.policy_limits.limits()?;
@@ -84,6 +86,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             let link = Linked { session, keys, times, estimates };
             launch(&args, link, task, (primitive, summary), (cfg, limits), config)
         }
-        Adapter::Insertion => unreachable!("handled by insertion_run::run"),
+        Adapter::Insertion | Adapter::ExternalInsertion => unreachable!("handled by insertion_run::run"),
     }
 }

@@ -48,7 +48,7 @@ fn closure(meta: &Value, root: &str) -> BTreeSet<String> {
 }
 
 /// The crates of the running system's processes and the libraries below them.
-const BELOW_THE_LAUNCHER: [&str; 8] = [
+const BELOW_THE_LAUNCHER: [&str; 9] = [
     "kgrl-protocol",
     "kgrl-session",
     "kgrl-log",
@@ -57,6 +57,7 @@ const BELOW_THE_LAUNCHER: [&str; 8] = [
     "kgrl-vision",
     "kgrl-viz",
     "kgrl-ros2",
+    "kgrl-sim-arm",
 ];
 
 #[test]
@@ -77,11 +78,14 @@ fn robot_agent_never_pulls_in_heavy_or_offline_crates() {
         "mcap",
         "indicatif",
         "kgrl-deploy",
+        "mujoco-rs",
+        "kgrl-sim-arm",
     ] {
         assert!(!deps.contains(banned), "robot-agent depends on {banned}");
     }
     // And the banned crates really are in the workspace, so this test can fail.
     assert!(closure(&meta, "kgrl-learner").contains("tch"));
+    assert!(closure(&meta, "kgrl-sim-arm").contains("mujoco-rs"), "sanity: the arm's controller has MuJoCo");
     assert!(closure(&meta, "kgrl-vision").contains("opencv"));
     let launcher = closure(&meta, "kgrl-deploy");
     for present in ["plotters", "mcap", "indicatif"] {

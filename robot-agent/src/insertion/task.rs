@@ -39,6 +39,16 @@ pub fn thesis_target() -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::new(0.4428, 0.8496, 0.38), UnitQuaternion::from_rotation_matrix(&r))
 }
 
+/// The port of `sim-arm`'s MuJoCo scene (the Franka Emika Panda at the world origin): in front
+/// of the arm, right below the plug tip at the arm's ready pose (tip at `(0.307, 0, 0.4015)` m),
+/// its face 10.45 cm below it, with the thesis's
+/// convention of the R1 offsets (the world's `x` is the port's `y`) but facing up: the port's `z`
+/// (out of the port) is the world's `z`, its `x` the world's `−y`.
+pub fn panda_target() -> Isometry3<f64> {
+    let r = Rotation3::from_matrix_unchecked(Matrix3::new(0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0));
+    Isometry3::from_parts(Translation3::new(0.31, 0.0, 0.285), UnitQuaternion::from_rotation_matrix(&r))
+}
+
 /// The thesis's R1 covariance `Σ̃_g = diag(1e−3, 1e−4, 1e−4, 1e−6, 1e−6, 1e−6)`, world frame
 /// (m², rad²).
 pub fn thesis_sigma_world() -> ExternalCovariance<6> {

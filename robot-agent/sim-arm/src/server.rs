@@ -1,0 +1,127 @@
+//! The controller process's Zenoh side: targets in on `<prefix>/robot/<id>/target`, a
+//! [`kgrl_protocol::RobotStateReport`] out on `<prefix>/robot/<id>/state` every
+//! `publish_every` ticks, paced to the wall clock (`realtime`) or as fast as the machine steps.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use kgrl_protocol::{decode_body, encode, Body, Envelope, Header, KeySpace, TargetPose};
+use zenoh::Wait;
+
+use crate::controller::ArmController;
+
+/// How the process runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServeOptions {
+    pub robot_id: String,
+    /// Pace the simulation to the wall clock (a real robot's time); `false`: as fast as possible.
+    pub realtime: bool,
+    /// Publish a state report every this many ticks (1 = every millisecond).
+    pub publish_every: u64,
+    /// Stop after this much simulated time (s).
+    pub max_sim_seconds: Option<f64>,
+}
+
+/// Why the controller process stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("{what}: {message}")]
+    Zenoh { what: &'static str, message: String },
+    #[error(transparent)]
+    Key(#[from] kgrl_protocol::KeyError),
+    #[error(transparent)]
+    Encode(#[from] kgrl_protocol::EncodeError),
+}
+
+fn zenoh_error<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> ServeError {
+    move |e| ServeError::Zenoh { what, message: e.to_string() }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ServeStats {
+    pub ticks: u64,
+    pub sim_seconds: f64,
+    pub wall_seconds: f64,
+    /// Mean controller time per tick (the law, the limits and MuJoCo's step), µs.
+    pub mean_tick_us: f64,
+    pub reflexes: u64,
+    /// Ticks that ran later than their wall-clock slot by more than one period (`realtime`).
+    pub late_ticks: u64,
+}
+
+/// Runs `ctl` until `stop` is set (or `max_sim_seconds`).
+pub fn serve(
+    session: &zenoh::Session,
+    keys: &KeySpace,
+    ctl: &mut ArmController,
+    opts: &ServeOptions,
+    stop: &AtomicBool,
+) -> Result<ServeStats, ServeError> {
+    let latest: Arc<Mutex<Option<TargetPose>>> = Arc::default();
+    let (slot, robot) = (latest.clone(), opts.robot_id.clone());
+    let _targets = session
+        .declare_subscriber(keys.robot_target(&opts.robot_id)?)
+        .callback(move |s| match decode_body(&s.payload().to_bytes(), "TargetPose") {
+            Ok(Envelope { body: Body::TargetPose(t), .. }) if t.robot_id == robot => {
+                if let Ok(mut l) = slot.lock() {
+                    if l.as_ref().is_none_or(|old| t.seq > old.seq) {
+                        *l = Some(t);
+                    }
+                }
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!("rejected target pose: {e}"),
+        })
+        .wait()
+        .map_err(zenoh_error("declaring the target subscriber"))?;
+    let publisher = session
+        .declare_publisher(keys.robot_state(&opts.robot_id)?)
+        .wait()
+        .map_err(zenoh_error("declaring the robot-state publisher"))?;
+    let dt = ctl.arm.timestep();
+    let period = Duration::from_secs_f64(dt);
+    let t0 = Instant::now();
+    let mut next = t0;
+    let (mut ticks, mut busy, mut late) = (0u64, Duration::ZERO, 0u64);
+    let publish_every = opts.publish_every.max(1);
+    while !stop.load(Ordering::Relaxed) {
+        if opts.max_sim_seconds.is_some_and(|s| ticks as f64 * dt >= s) {
+            break;
+        }
+        let started = Instant::now();
+        if let Some(t) = latest.lock().ok().and_then(|mut l| l.take()) {
+            ctl.offer(&t);
+        }
+        ctl.tick();
+        busy += started.elapsed();
+        ticks += 1;
+        if ticks % publish_every == 0 {
+            let report = ctl.report(&opts.robot_id);
+            let bytes = encode(&Envelope::new(
+                Header::new(opts.robot_id.clone(), ticks),
+                Body::RobotStateReport(report),
+            ))?;
+            publisher.put(bytes).wait().map_err(zenoh_error("putting a robot state"))?;
+        }
+        if opts.realtime {
+            next += period;
+            let now = Instant::now();
+            if next > now {
+                std::thread::sleep(next - now);
+            } else if now - next > period {
+                late += 1;
+                next = now;
+            }
+        }
+    }
+    Ok(ServeStats {
+        ticks,
+        sim_seconds: ticks as f64 * dt,
+        wall_seconds: t0.elapsed().as_secs_f64(),
+        mean_tick_us: busy.as_secs_f64() * 1e6 / ticks.max(1) as f64,
+        reflexes: ctl.reflexes(),
+        late_ticks: late,
+    })
+}
