@@ -3,10 +3,11 @@
 //! `publish_every` ticks, paced to the wall clock (`realtime`) or as fast as the machine steps.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use kgrl_protocol::{decode_body, encode, Body, Envelope, Header, KeySpace, TargetPose};
+use kgrl_protocol::{encode, Body, Envelope, Header, KeySpace};
+use kgrl_robot_agent::external::TargetInbox;
+use kgrl_robot_agent::net::{zenoh_error, NetError};
 use zenoh::Wait;
 
 use crate::controller::ArmController;
@@ -21,21 +22,6 @@ pub struct ServeOptions {
     pub publish_every: u64,
     /// Stop after this much simulated time (s).
     pub max_sim_seconds: Option<f64>,
-}
-
-/// Why the controller process stopped with an error.
-#[derive(Debug, thiserror::Error)]
-pub enum ServeError {
-    #[error("{what}: {message}")]
-    Zenoh { what: &'static str, message: String },
-    #[error(transparent)]
-    Key(#[from] kgrl_protocol::KeyError),
-    #[error(transparent)]
-    Encode(#[from] kgrl_protocol::EncodeError),
-}
-
-fn zenoh_error<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> ServeError {
-    move |e| ServeError::Zenoh { what, message: e.to_string() }
 }
 
 /// What a run did.
@@ -58,24 +44,8 @@ pub fn serve(
     ctl: &mut ArmController,
     opts: &ServeOptions,
     stop: &AtomicBool,
-) -> Result<ServeStats, ServeError> {
-    let latest: Arc<Mutex<Option<TargetPose>>> = Arc::default();
-    let (slot, robot) = (latest.clone(), opts.robot_id.clone());
-    let _targets = session
-        .declare_subscriber(keys.robot_target(&opts.robot_id)?)
-        .callback(move |s| match decode_body(&s.payload().to_bytes(), "TargetPose") {
-            Ok(Envelope { body: Body::TargetPose(t), .. }) if t.robot_id == robot => {
-                if let Ok(mut l) = slot.lock() {
-                    if l.as_ref().is_none_or(|old| t.seq > old.seq) {
-                        *l = Some(t);
-                    }
-                }
-            }
-            Ok(_) => {}
-            Err(e) => tracing::warn!("rejected target pose: {e}"),
-        })
-        .wait()
-        .map_err(zenoh_error("declaring the target subscriber"))?;
+) -> Result<ServeStats, NetError> {
+    let targets = TargetInbox::subscribe(session, keys, &opts.robot_id)?;
     let publisher = session
         .declare_publisher(keys.robot_state(&opts.robot_id)?)
         .wait()
@@ -91,7 +61,7 @@ pub fn serve(
             break;
         }
         let started = Instant::now();
-        if let Some(t) = latest.lock().ok().and_then(|mut l| l.take()) {
+        if let Some(t) = targets.take() {
             ctl.offer(&t);
         }
         ctl.tick();

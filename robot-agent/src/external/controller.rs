@@ -158,6 +158,43 @@ impl PointMass {
     }
 }
 
+/// A controller's side of `<prefix>/robot/<id>/target`: the newest valid [`TargetPose`] for this
+/// robot (a lower `seq` than one already held is dropped), taken once per control tick.
+pub struct TargetInbox {
+    newest: Arc<Mutex<Option<TargetPose>>>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl TargetInbox {
+    /// Subscribes on `session`; targets for another robot id are ignored, undecodable or invalid
+    /// ones logged and dropped.
+    pub fn subscribe(session: &zenoh::Session, keys: &KeySpace, robot_id: &str) -> Result<Self, NetError> {
+        let newest: Arc<Mutex<Option<TargetPose>>> = Arc::default();
+        let (slot, robot) = (newest.clone(), robot_id.to_owned());
+        let subscriber = session
+            .declare_subscriber(keys.robot_target(robot_id)?)
+            .callback(move |s| match decode_body(&s.payload().to_bytes(), "TargetPose") {
+                Ok(Envelope { body: Body::TargetPose(t), .. }) if t.robot_id == robot => {
+                    if let Ok(mut l) = slot.lock() {
+                        if l.as_ref().is_none_or(|old| t.seq > old.seq) {
+                            *l = Some(t);
+                        }
+                    }
+                }
+                Ok(_) => {}
+                Err(e) => tracing::warn!("rejected target pose: {e}"),
+            })
+            .wait()
+            .map_err(zenoh_error("declaring the target subscriber"))?;
+        Ok(Self { newest, _subscriber: subscriber })
+    }
+
+    /// The newest target since the last call, if one came.
+    pub fn take(&self) -> Option<TargetPose> {
+        self.newest.lock().ok().and_then(|mut l| l.take())
+    }
+}
+
 /// Runs the controller on `session` until `stop` is set: subscribe to targets, step and publish
 /// at `cfg.rate_hz`. Returns the number of ticks run.
 pub fn run_point_mass(
@@ -167,23 +204,7 @@ pub fn run_point_mass(
     stop: &AtomicBool,
 ) -> Result<u64, NetError> {
     cfg.validate()?;
-    let latest: Arc<Mutex<Option<TargetPose>>> = Arc::default();
-    let (slot, robot) = (latest.clone(), cfg.robot_id.clone());
-    let _targets = session
-        .declare_subscriber(keys.robot_target(&cfg.robot_id)?)
-        .callback(move |s| match decode_body(&s.payload().to_bytes(), "TargetPose") {
-            Ok(Envelope { body: Body::TargetPose(t), .. }) if t.robot_id == robot => {
-                if let Ok(mut l) = slot.lock() {
-                    if l.as_ref().is_none_or(|old| t.seq > old.seq) {
-                        *l = Some(t);
-                    }
-                }
-            }
-            Ok(_) => {}
-            Err(e) => tracing::warn!("rejected target pose: {e}"),
-        })
-        .wait()
-        .map_err(zenoh_error("declaring the target subscriber"))?;
+    let targets = TargetInbox::subscribe(session, keys, &cfg.robot_id)?;
     let publisher = session
         .declare_publisher(keys.robot_state(&cfg.robot_id)?)
         .wait()
@@ -194,7 +215,7 @@ pub fn run_point_mass(
     let mut next = Instant::now();
     let mut ticks = 0u64;
     while !stop.load(Ordering::Relaxed) {
-        if let Some(t) = latest.lock().ok().and_then(|mut l| l.take()) {
+        if let Some(t) = targets.take() {
             mass.set_target(cfg, &t);
         }
         mass.step(cfg, dt);

@@ -35,5 +35,5 @@ pub mod controller;
 pub mod slot;
 
 pub use adapter::{ExternalConfig, ExternalRobot};
-pub use controller::{run_point_mass, PointMass, PointMassConfig};
+pub use controller::{run_point_mass, PointMass, PointMassConfig, TargetInbox};
 pub use slot::LatestSlot;
