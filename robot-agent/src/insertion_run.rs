@@ -66,7 +66,14 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let times = crate::run_path::run_times(args)?;
     let keys = args.net.key_space()?;
     let sim_params = InsertionParams::default();
-    let cfg = crate::run_path::loop_config(args, args.rate_hz.or(InsertionScenario::DEFAULT_RATE_HZ))?;
+    // In this process the simulator advances one agent period per command (no wall clock); a
+    // controller in its own process runs in real time, so the loop keeps the agent's rate
+    // (`InsertionParams::agent_hz`, the thesis's 20 Hz) unless `--rate-hz` says otherwise.
+    let default_rate = match args.adapter {
+        Adapter::ExternalInsertion => Some(sim_params.agent_hz),
+        _ => InsertionScenario::DEFAULT_RATE_HZ,
+    };
+    let cfg = crate::run_path::loop_config(args, args.rate_hz.or(default_rate))?;
     let limits = args.policy_limits.limits()?;
     let mut scenario = InsertionScenario::default();
     if args.adapter == Adapter::ExternalInsertion {
@@ -161,9 +168,11 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     if args.adapter == Adapter::ExternalInsertion {
         let mut ext = ExternalConfig::new(args.robot_id.clone(), 6);
         ext.wrench = true;
-        // The arm trails a moving target by about 2ζ/ω·v (≈ 1 cm at 0.1 m/s for 1000 N/m and
-        // 2 kg): well inside a controller's jump limit (sim-arm: 5 cm).
+        // The arm trails a moving target by about 2ζ/ω·v (≈ 2 cm at 0.1 m/s for 1000 N/m and
+        // 10 kg): well inside a controller's jump limit (sim-arm: 5 cm). The angles at 0.5 rad/s
+        // (a quarter turn of the hand in about 3 s).
         ext.approach_speed_m_s = 0.1;
+        ext.approach_speed_rad_s = 0.5;
         ext.staleness = crate::run_path::seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
         ext.reset_timeout = crate::run_path::seconds(args.reset_timeout_s, "--reset-timeout-s")?;
         let robot = ExternalRobot::connect(&link.session, &link.keys, ext)?;

@@ -37,7 +37,7 @@ fn the_agent_runs_insertion_episodes_on_the_panda_in_mujoco() {
         Command::new(bin("robot-agent"))
             .args(["run", "--adapter", "external-insertion", "--robot-id", "panda", "--agent-id", "a1"])
             .args(["--episodes", "2", "--method", "kgrl", "--rate-hz", "100", "--free-running"])
-            .args(["--status-every-s", "0.1", "--ack-grace-s", "0", "--reset-timeout-s", "20"])
+            .args(["--status-every-s", "0.1", "--ack-grace-s", "0"])
             .args(["--listen", &agent_endpoint, "--prefix", "arm"])
             .stdout(Stdio::null())
             .stderr(Stdio::null())

@@ -67,6 +67,16 @@ pub fn serve(
         ctl.tick();
         busy += started.elapsed();
         ticks += 1;
+        if ticks % 1000 == 0 {
+            let r = ctl.report(&opts.robot_id);
+            tracing::debug!(
+                pose = ?r.pose,
+                velocity = ?r.velocity,
+                target = ?kgrl_robot_agent::insertion::pose::pose6(ctl.target()),
+                wrench = ?r.wrench,
+                "state"
+            );
+        }
         if ticks % publish_every == 0 {
             let report = ctl.report(&opts.robot_id);
             let bytes = encode(&Envelope::new(

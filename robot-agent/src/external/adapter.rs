@@ -13,7 +13,8 @@
 //!   is not sent).
 //!
 //! [`HardwareAdapter::reset`] (between episodes) moves the target from the measured pose to the
-//! start pose along a straight line at `approach_speed_m_s` and waits until the robot stands
+//! start pose along a straight line at `approach_speed_m_s` (a 6-D pose's angles at
+//! `approach_speed_rad_s`, on their nearer branch) and waits until the robot stands
 //! there: within `reset_tolerance_m` and slower than `reset_speed_m_s`. The approach line knows
 //! no obstacles: on a real robot, keep it clear (or home the robot by other means first).
 
@@ -48,8 +49,11 @@ pub struct ExternalConfig {
     /// …and below this speed (m/s).
     pub reset_speed_m_s: f64,
     /// `reset` moves the target from the measured pose to the start pose along a straight line
-    /// at this speed (m/s), so the controller never sees a jump.
+    /// at this speed (m/s), so the controller never sees a jump…
     pub approach_speed_m_s: f64,
+    /// …and, for a 6-D pose, its angles at this rate (rad/s): whichever of the two takes longer
+    /// sets the approach's duration.
+    pub approach_speed_rad_s: f64,
 }
 
 impl ExternalConfig {
@@ -63,6 +67,7 @@ impl ExternalConfig {
             reset_tolerance_m: 0.002,
             reset_speed_m_s: 0.01,
             approach_speed_m_s: 0.5,
+            approach_speed_rad_s: 0.5,
         }
     }
 }
@@ -340,8 +345,13 @@ impl HardwareAdapter for ExternalRobot {
             }
         }
         let start = &goal[..o];
-        let dist = (0..o).map(|i| (from[i] - start[i]).powi(2)).sum::<f64>().sqrt();
-        let approach = Duration::from_secs_f64(dist / self.cfg.approach_speed_m_s);
+        let norm = |r: std::ops::Range<usize>| r.map(|i| (from[i] - start[i]).powi(2)).sum::<f64>().sqrt();
+        let seconds = if o == 6 {
+            (norm(0..3) / self.cfg.approach_speed_m_s).max(norm(3..6) / self.cfg.approach_speed_rad_s)
+        } else {
+            norm(0..o) / self.cfg.approach_speed_m_s
+        };
+        let approach = Duration::from_secs_f64(seconds);
         let t1 = Instant::now();
         let mut target = [0.0; 6];
         while t1.elapsed() < approach {
