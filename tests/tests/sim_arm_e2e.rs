@@ -142,3 +142,43 @@ fn the_agent_runs_insertion_episodes_on_the_panda_in_mujoco() {
     assert!(s.max_lag < 0.05, "the arm trails its targets by {:.3} m", s.max_lag);
     eprintln!("lag of the arm's tip behind the target: {:.2e} … {:.4} m", s.min_lag, s.max_lag);
 }
+
+#[test]
+fn sim_arm_refuses_bad_flags_and_records_its_traffic_with_mcap() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| Command::new(bin("sim-arm")).args(args).output().unwrap();
+    let out = run(&["run", "--robot-id", "a/b"]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--robot-id"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = run(&["run", "--assets", "/nonexistent", "--exit-after-seconds", "0.1"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/panda.xml"));
+    let out = run(&["bench", "--seconds", "0"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds must be a positive number"));
+    // Half a second of the arm in fast mode, logged: its own state reports are in the file.
+    let log = tmp.path().join("arm.mcap");
+    let port = kgrl_session::free_loopback_port().unwrap();
+    let out = run(&[
+        "run",
+        "--fast",
+        "--exit-after-seconds",
+        "0.5",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--prefix",
+        "armlog",
+        "--mcap",
+        log.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let file = kgrl_log_tools::LogFile::open(&log).unwrap();
+    let listing = kgrl_log_tools::list(&file);
+    assert!(listing.complete, "{:?}", listing.problem);
+    let reports: u64 =
+        listing.channels.iter().filter(|c| c.key == "armlog/robot/panda/state").map(|c| c.count).sum();
+    assert!(reports > 100, "{reports} state reports logged");
+}

@@ -135,6 +135,8 @@ fn run(a: RunArgs) -> anyhow::Result<()> {
     let mut ctl = controller(&a.arm)?;
     let keys = a.net.key_space()?;
     let session = a.net.open_blocking()?;
+    // `--mcap FILE`: every message under the prefix this process sees (finished when dropped).
+    let _mcap = kgrl_log::McapRecorder::for_connect_args(&a.net, &session, &a.robot_id)?;
     let stop = Arc::new(AtomicBool::new(false));
     kgrl_session::signals::stop_on_signals(stop.clone(), || tracing::info!("sim-arm: stopping"))?;
     let tip = ctl.state().tip;
