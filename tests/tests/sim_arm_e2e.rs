@@ -159,6 +159,12 @@ fn sim_arm_refuses_bad_flags_and_records_its_traffic_with_mcap() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/panda.xml"));
     let out = run(&["bench", "--seconds", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds must be a positive number"));
+    let out = run(&["bench", "--seconds", "0.1", "--stiffness-translational", "1500,1500"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--stiffness-translational takes 3 values"));
+    let out = run(&["bench", "--seconds", "0.1", "--stiffness-rotational", "40,40,-1"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("rotational stiffness"));
+    let out = run(&["bench", "--seconds", "0.1", "--stiffness-translational", "1200,1200,800"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // Half a second of the arm in fast mode, logged: its own state reports are in the file.
     let log = tmp.path().join("arm.mcap");
     let port = kgrl_session::free_loopback_port().unwrap();

@@ -56,10 +56,10 @@ struct ArmArgs {
     #[arg(long, value_name = "DIR")]
     assets: Option<PathBuf>,
     /// Translational stiffness along the target frame's x, y, z (N/m).
-    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [1500.0, 1500.0, 1000.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = [1500.0, 1500.0, 1000.0])]
     stiffness_translational: Vec<f64>,
     /// Rotational stiffness about the target frame's x, y, z (N·m/rad).
-    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [50.0, 50.0, 50.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = [50.0, 50.0, 50.0])]
     stiffness_rotational: Vec<f64>,
     /// Damping ratio of every axis.
     #[arg(long, default_value_t = 1.0)]
@@ -105,19 +105,16 @@ struct BenchArgs {
 }
 
 fn controller(a: &ArmArgs) -> anyhow::Result<ArmController> {
+    let three = |flag: &str, v: &[f64]| -> anyhow::Result<[f64; 3]> {
+        <[f64; 3]>::try_from(v).map_err(|_| anyhow::anyhow!("{flag} takes 3 values x,y,z, got {v:?}"))
+    };
+    let translational = three("--stiffness-translational", &a.stiffness_translational)?;
+    let rotational = three("--stiffness-rotational", &a.stiffness_rotational)?;
     let assets = assets_dir(a.assets.as_deref())?;
     let scene = SceneXml::build(&assets, &SceneParams::default())?;
     let arm = PandaArm::new(&scene, &HOME)?;
-    let gains = ImpedanceGains {
-        translational: [
-            a.stiffness_translational[0],
-            a.stiffness_translational[1],
-            a.stiffness_translational[2],
-        ],
-        rotational: [a.stiffness_rotational[0], a.stiffness_rotational[1], a.stiffness_rotational[2]],
-        damping_ratio: a.damping_ratio,
-        ..Default::default()
-    };
+    let gains =
+        ImpedanceGains { translational, rotational, damping_ratio: a.damping_ratio, ..Default::default() };
     let law = CartesianImpedance::new(gains, HOME).context("--stiffness-* / --damping-ratio")?;
     let limits = SafetyLimits {
         collision_force_n: a.collision_force_n,
