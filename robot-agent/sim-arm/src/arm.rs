@@ -150,11 +150,6 @@ impl PandaArm {
         self.data.model().ffi().opt.timestep
     }
 
-    /// The model (for viewers and tests).
-    pub fn model(&self) -> &MjModel {
-        self.data.model()
-    }
-
     /// The first half of a step (`mj_step1`) and the state the controller acts on.
     pub fn begin_tick(&mut self) -> ArmState {
         self.data.step1();
@@ -224,10 +219,5 @@ impl PandaArm {
         let cf = -(f - r_inv * support_f);
         let ct = -(t - r_inv * support_t);
         [cf.x, cf.y, cf.z, ct.x, ct.y, ct.z]
-    }
-
-    /// Number of contacts MuJoCo found in the last step.
-    pub fn contacts(&self) -> usize {
-        self.data.ffi().ncon as usize
     }
 }

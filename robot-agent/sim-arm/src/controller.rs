@@ -19,11 +19,11 @@
 //! * **Torque limits**: the actuators' own (±87 / ±12 N·m), applied by the law.
 
 use kgrl_protocol::{RobotStateReport, TargetPose};
-use kgrl_robot_agent::insertion::pose::{isometry, nearest_branch, pose6};
+use kgrl_robot_agent::insertion::pose::{isometry, nearest_branch, pose6, rotation_error};
 use nalgebra::Isometry3;
 
 use crate::arm::{ArmState, PandaArm};
-use crate::impedance::{rotation_error, CartesianImpedance};
+use crate::impedance::CartesianImpedance;
 
 /// The limits the controller enforces.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -85,15 +85,6 @@ impl SafetyLimits {
         }
         Ok(())
     }
-}
-
-/// What one tick did.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TickOutcome {
-    /// The contact wrench at the tip (tip frame).
-    pub wrench: [f64; 6],
-    /// The reflex tripped on this tick.
-    pub reflex: bool,
 }
 
 /// The controller (see the module docs).
@@ -209,8 +200,9 @@ impl ArmController {
         self.last_target_seq = t.seq;
     }
 
-    /// One control tick of the model's timestep.
-    pub fn tick(&mut self) -> TickOutcome {
+    /// One control tick of the model's timestep; returns the (filtered) contact wrench at the
+    /// tip, tip frame (N, N·m).
+    pub fn tick(&mut self) -> [f64; 6] {
         let state = self.arm.begin_tick();
         let dt = self.arm.timestep();
         // First-order low-pass: w ← w + α (raw − w), α = dt / (τ + dt), τ = 1 / (2π f_c).
@@ -221,12 +213,10 @@ impl ArmController {
             *w += alpha * (r - *w);
         }
         let force = (wrench[0].powi(2) + wrench[1].powi(2) + wrench[2].powi(2)).sqrt();
-        let mut reflex = false;
         if force > self.limits.collision_force_n && !self.holding() && self.fault.is_none() {
             self.reflexes += 1;
             self.reflex_force_n = force;
             self.target = state.tip;
-            reflex = true;
             tracing::warn!(force_n = force, reflexes = self.reflexes, "collision reflex: stopped, holding");
         }
         if self.fault.is_none() {
@@ -253,7 +243,7 @@ impl ArmController {
         self.pose = pose;
         self.last = state;
         self.wrench = wrench;
-        TickOutcome { wrench, reflex }
+        wrench
     }
 
     /// The state report of the last tick.

@@ -19,6 +19,8 @@
 
 use nalgebra::{Isometry3, Matrix3, SMatrix, Vector3, Vector6};
 
+use kgrl_robot_agent::insertion::pose::rotation_error;
+
 use crate::arm::ArmState;
 
 /// Gains of the law (SI units).
@@ -110,11 +112,6 @@ pub struct CartesianImpedance {
     pub rest: [f64; 7],
     /// Ticks whose torque had to be clamped to an actuator's limit.
     pub saturated_ticks: u64,
-}
-
-/// The rotation vector (axis · angle, rad) of `a bᵀ` (world): the rotation taking `b` to `a`.
-pub fn rotation_error(a: &nalgebra::UnitQuaternion<f64>, b: &nalgebra::UnitQuaternion<f64>) -> Vector3<f64> {
-    (a * b.inverse()).scaled_axis()
 }
 
 impl CartesianImpedance {

@@ -47,7 +47,7 @@ impl Driver {
         let n = (seconds / self.ctl.arm.timestep()).round() as usize;
         let mut peak = 0.0f64;
         for _ in 0..n {
-            let w = self.ctl.tick().wrench;
+            let w = self.ctl.tick();
             peak = peak.max(Vector3::new(w[0], w[1], w[2]).norm());
         }
         peak
@@ -67,7 +67,7 @@ impl Driver {
             let p = from.translation.vector.lerp(&goal.translation.vector, u);
             let r = from.rotation.slerp(&goal.rotation, u);
             self.send(&Isometry3::from_parts(Translation3::from(p), r));
-            let w = self.ctl.tick().wrench;
+            let w = self.ctl.tick();
             peak = peak.max(Vector3::new(w[0], w[1], w[2]).norm());
         }
         peak
