@@ -31,10 +31,11 @@ use kgrl_protocol::Method;
 use serde::{Deserialize, Serialize};
 
 use crate::plots::{insertion_curves, success_vs_error, StudyRows};
-use crate::run::{Binaries, RunJson, RunSpec};
+use crate::run::{Binaries, RunJson, RunSpec, SimArmController};
 use crate::stats::{first_reaching, mean, mean_ci95, moving_average, tail_mean};
 use crate::study::{execute_runs, finish_study};
 use kgrl_log::records::{read_episodes, EpisodeRow};
+use kgrl_robot_agent::insertion::task::{panda_target, thesis_target};
 use kgrl_robot_agent::run_settings::{Adapter, RunSettings};
 
 /// The learner settings of the insertion (`deploy/configs/learner-insertion.toml`), written into
@@ -62,10 +63,88 @@ pub enum InsertionStudyKind {
     R2 { estimate_frames: u32, vision_config: Option<PathBuf> },
 }
 
+/// The robot an insertion study trains on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "robot")]
+pub enum InsertionRobot {
+    /// The insertion simulator inside the agent (`robot-agent run --adapter insertion`: its own
+    /// contact model, the thesis's port at [`thesis_target`]).
+    Simulated,
+    /// The Franka Emika Panda in MuJoCo: every run starts `sim-arm run` beside the agent, whose
+    /// adapter is `external-insertion` (6-D pose and F/T over Zenoh), the port at
+    /// [`panda_target`]. `time_scale`: the simulation is paced at this many simulated seconds
+    /// per wall second and the agent's wall rate and reset speeds with it, so the episodes are
+    /// those of a real-time run, only sooner.
+    MujocoPanda { time_scale: f64 },
+}
+
+impl InsertionRobot {
+    /// The name in flags and in `summary.json` (`insertion-sim`, `mujoco-panda`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Simulated => "insertion-sim",
+            Self::MujocoPanda { .. } => "mujoco-panda",
+        }
+    }
+
+    /// The true port, robot base / world frame.
+    pub fn port(&self) -> nalgebra::Isometry3<f64> {
+        match self {
+            Self::Simulated => thesis_target(),
+            Self::MujocoPanda { .. } => panda_target(),
+        }
+    }
+
+    /// The port's rotation, port → world, row-major.
+    pub fn port_rotation(&self) -> [[f64; 3]; 3] {
+        let m = self.port().rotation.to_rotation_matrix().into_inner();
+        std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+    }
+
+    /// The run's controller process, if the robot has one.
+    fn controller(&self) -> Option<SimArmController> {
+        match *self {
+            Self::Simulated => None,
+            Self::MujocoPanda { time_scale } => {
+                Some(SimArmController { robot_id: "panda".into(), time_scale })
+            }
+        }
+    }
+
+    /// The agents' adapter.
+    fn adapter(&self) -> Adapter {
+        match self {
+            Self::Simulated => Adapter::Insertion,
+            Self::MujocoPanda { .. } => Adapter::ExternalInsertion,
+        }
+    }
+
+    /// The robot a study folder's `summary.json` names (`robot`; a summary without it, or no
+    /// summary, is the simulator's).
+    pub fn of_study(out: &Path) -> Self {
+        #[derive(Deserialize)]
+        struct Recorded {
+            #[serde(default)]
+            robot: Option<String>,
+            #[serde(default)]
+            time_scale: Option<f64>,
+        }
+        let r: Option<Recorded> =
+            std::fs::read(out.join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        match r {
+            Some(Recorded { robot: Some(name), time_scale }) if name == "mujoco-panda" => {
+                Self::MujocoPanda { time_scale: time_scale.unwrap_or(1.0) }
+            }
+            _ => Self::Simulated,
+        }
+    }
+}
+
 /// An insertion study.
 #[derive(Debug, Clone)]
 pub struct InsertionStudySpec {
     pub kind: InsertionStudyKind,
+    pub robot: InsertionRobot,
     pub methods: Vec<Method>,
     pub seeds: Vec<u64>,
     pub episodes: u64,
@@ -114,9 +193,20 @@ pub fn error_label(e: f64) -> String {
     format!("err-{e}mm")
 }
 
-/// The agent settings an insertion study gives each run itself (the target estimates).
-pub const STUDY_KEYS: [&str; 6] =
-    ["offsets_mm", "target_object", "target_camera", "estimate_frames", "align_estimates", "estimates_from"];
+/// The agent settings an insertion study gives each run itself (the target estimates, the
+/// robot's controller). The adapter is the robot's ([`InsertionRobot`]), whatever the settings
+/// say.
+pub const STUDY_KEYS: [&str; 9] = [
+    "offsets_mm",
+    "target_object",
+    "target_camera",
+    "estimate_frames",
+    "align_estimates",
+    "estimates_from",
+    "robot_id",
+    "time_scale",
+    "port_pose",
+];
 
 /// Every run of the study: (folder, the estimates' offsets along x in mm, one per episode).
 fn settings(kind: &InsertionStudyKind) -> Vec<(Option<String>, Vec<f64>)> {
@@ -191,12 +281,30 @@ pub fn run_insertion_study(
             "offsets must be finite and within the ±20 mm constraint tube, got {errors_mm:?}"
         );
     }
-    let agent = RunSettings { adapter: Adapter::Insertion, ..spec.agent.clone() };
-    crate::run::check_base_agent_settings(&agent, "the agents' settings")?;
-    let given = agent.to_table()?;
-    if let Some(k) = STUDY_KEYS.iter().find(|k| given.contains_key(**k)) {
-        bail!("the agents' settings: `{k}` is set by the study for each run (the study's own flags give the estimates)");
+    if let InsertionRobot::MujocoPanda { time_scale } = spec.robot {
+        anyhow::ensure!(
+            time_scale.is_finite() && time_scale > 0.0 && time_scale <= 100.0,
+            "--time-scale must be a number in (0, 100], got {time_scale}"
+        );
+        anyhow::ensure!(
+            bins.sim_arm.is_some(),
+            "--robot mujoco-panda needs the `sim-arm` binary next to `kgrl` (cargo build --release --workspace --bins)"
+        );
+        anyhow::ensure!(
+            !spec.rerun_recording,
+            "--recording: the Rerun view of the MuJoCo arm is not available yet (the recorder draws the simulator's port)"
+        );
+        anyhow::ensure!(
+            !matches!(spec.kind, InsertionStudyKind::R2 { .. }),
+            "--study r2 on the MuJoCo arm: no vision configuration sees its port yet; r1 and sweep are available"
+        );
     }
+    let given = spec.agent.to_table()?;
+    if let Some(k) = STUDY_KEYS.iter().find(|k| given.contains_key(**k)) {
+        bail!("the agents' settings: `{k}` is set by the study for each run (the study's own flags give the estimates and the robot)");
+    }
+    let agent = RunSettings { adapter: spec.robot.adapter(), ..spec.agent.clone() };
+    crate::run::check_base_agent_settings(&agent, "the agents' settings")?;
     std::fs::create_dir_all(&spec.out).with_context(|| format!("creating {}", spec.out.display()))?;
     let write = |name: &str, text: &str| -> anyhow::Result<PathBuf> {
         let p = std::path::absolute(spec.out.join(name))?;
@@ -232,8 +340,9 @@ pub fn run_insertion_study(
             learner_start_timeout: Duration::from_secs(120),
             rerun_scene: rerun_scene.clone(),
             mcap_log: spec.mcap_log,
-            agent: RunSettings { adapter: Adapter::Insertion, ..spec.agent.clone() },
+            agent: agent.clone(),
             vision_config: None,
+            controller: spec.robot.controller(),
         }
     };
     let mut rounds = Vec::new();
@@ -272,7 +381,7 @@ pub fn run_insertion_study(
     for runs in rounds {
         failures.extend(execute_runs(runs, bins, &stop, spec.jobs));
     }
-    let mut summary = summarize_insertion(&spec.out, &spec.kind, &spec.methods, &spec.seeds)?;
+    let mut summary = summarize_insertion(&spec.out, &spec.kind, &spec.robot, &spec.methods, &spec.seeds)?;
     summary.wall_clock_s = started.elapsed().as_secs_f64();
     summary.command = spec.command.clone();
     summary.jobs = spec.jobs;
@@ -326,6 +435,13 @@ pub struct InsertionMethodSummary {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct InsertionSummary {
     pub study: String,
+    /// The robot ([`InsertionRobot::name`]); absent in studies before the MuJoCo arm: the
+    /// simulator.
+    #[serde(default)]
+    pub robot: Option<String>,
+    /// `mujoco-panda`: simulated seconds per wall second of its runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_scale: Option<f64>,
     /// R1: per method. Sweep: per method the runs of all errors together.
     pub methods: BTreeMap<String, InsertionMethodSummary>,
     /// Sweep only: per method, per error label.
@@ -353,14 +469,15 @@ fn offset_key(mm: f64) -> String {
     }
 }
 
-/// The estimate's error (estimate − truth, mm) in the frame of the thesis's port, `[x, y, z]`,
-/// `z` the insertion axis pointing out of the port. The port's rotation is fixed (method.md
-/// §14.2: rows `(0,1,0), (0,0,1), (1,0,0)`, port → world), and every insertion study's estimates
-/// keep it, so world → port is its transpose: port `x` = world `z`, `y` = world `x` (R1's
-/// offsets), `z` = world `y`. NaN where the row has no estimate.
-pub fn estimate_error_in_port_mm(r: &EpisodeRow) -> [f64; 3] {
+/// The estimate's error (estimate − truth, mm) in the frame of the true port, `[x, y, z]`, `z`
+/// the insertion axis pointing out of the port. `port_to_world`: the port's rotation (row-major,
+/// [`InsertionRobot::port_rotation`]; every insertion study's estimates keep it), so world → port
+/// is its transpose. The thesis's port (method.md §14.2: rows `(0,1,0), (0,0,1), (1,0,0)`): port
+/// `x` = world `z`, `y` = world `x` (R1's offsets), `z` = world `y`. NaN where the row has no
+/// estimate.
+pub fn estimate_error_in_port_mm(r: &EpisodeRow, port_to_world: &[[f64; 3]; 3]) -> [f64; 3] {
     let world = [r.estimate_x - r.goal_x, r.estimate_y - r.goal_y, r.estimate_z - r.goal_z];
-    [world[2] * 1e3, world[0] * 1e3, world[1] * 1e3]
+    std::array::from_fn(|j| (0..3).map(|i| port_to_world[i][j] * world[i]).sum::<f64>() * 1e3)
 }
 
 /// The summary of the runs found in `folders` (one per seed); `by_offset`: success per estimate
@@ -368,6 +485,7 @@ pub fn estimate_error_in_port_mm(r: &EpisodeRow) -> [f64; 3] {
 fn summarize_runs(
     folders: &[(u64, PathBuf)],
     per_offset: bool,
+    port_to_world: &[[f64; 3]; 3],
 ) -> anyhow::Result<Option<(InsertionMethodSummary, Vec<Vec<EpisodeRow>>)>> {
     let mut ms = InsertionMethodSummary {
         seeds: 0,
@@ -424,8 +542,11 @@ fn summarize_runs(
         let errors: Vec<f64> = rows.iter().map(|r| r.estimate_error_mm()).filter(|e| e.is_finite()).collect();
         ms.estimate_mpe_mm_per_seed.push(mean(&errors));
         ms.estimate_maxpe_mm_per_seed.push(errors.iter().copied().fold(f64::NAN, f64::max));
-        let in_port: Vec<[f64; 3]> =
-            rows.iter().map(estimate_error_in_port_mm).filter(|e| e.iter().all(|v| v.is_finite())).collect();
+        let in_port: Vec<[f64; 3]> = rows
+            .iter()
+            .map(|r| estimate_error_in_port_mm(r, port_to_world))
+            .filter(|e| e.iter().all(|v| v.is_finite()))
+            .collect();
         ms.estimate_lateral_max_mm_per_seed
             .push(in_port.iter().map(|e| e[0].hypot(e[1])).fold(f64::NAN, f64::max));
         ms.estimate_axial_range_mm_per_seed.push([
@@ -467,6 +588,7 @@ fn summarize_runs(
 pub fn summarize_insertion(
     out: &Path,
     kind: &InsertionStudyKind,
+    robot: &InsertionRobot,
     methods: &[Method],
     seeds: &[u64],
 ) -> anyhow::Result<InsertionSummary> {
@@ -475,6 +597,11 @@ pub fn summarize_insertion(
             InsertionStudyKind::R1 { .. } => "insertion-r1".into(),
             InsertionStudyKind::Sweep { .. } => "insertion-sweep".into(),
             InsertionStudyKind::R2 { .. } => "insertion-r2".into(),
+        },
+        robot: Some(robot.name().into()),
+        time_scale: match robot {
+            InsertionRobot::MujocoPanda { time_scale } => Some(*time_scale),
+            InsertionRobot::Simulated => None,
         },
         methods: BTreeMap::new(),
         by_error: BTreeMap::new(),
@@ -486,6 +613,7 @@ pub fn summarize_insertion(
         mixed_builds: false,
     };
     (summary.runs, summary.mixed_builds) = crate::provenance::study_builds(out);
+    let port = robot.port_rotation();
     let mut rows_by_method: StudyRows = Vec::new();
     let mut sweep_series = Vec::new();
     for &m in methods {
@@ -494,7 +622,7 @@ pub fn summarize_insertion(
                 let folders: Vec<(u64, PathBuf)> =
                     seeds.iter().map(|&s| (s, run_folder(out, m, None, s))).collect();
                 let by_offset = matches!(kind, InsertionStudyKind::R1 { .. });
-                if let Some((ms, runs)) = summarize_runs(&folders, by_offset)? {
+                if let Some((ms, runs)) = summarize_runs(&folders, by_offset, &port)? {
                     summary.methods.insert(m.to_string(), ms);
                     rows_by_method.push((m.to_string(), runs));
                 }
@@ -507,14 +635,14 @@ pub fn summarize_insertion(
                     let label = error_label(e);
                     let folders: Vec<(u64, PathBuf)> =
                         seeds.iter().map(|&s| (s, run_folder(out, m, Some(&label), s))).collect();
-                    if let Some((ms, _)) = summarize_runs(&folders, true)? {
+                    if let Some((ms, _)) = summarize_runs(&folders, true, &port)? {
                         let (mean, half) = mean_ci95(&ms.final10_success_per_seed);
                         points.push((e, mean, half));
                         per_error.insert(label, ms);
                     }
                     all.extend(folders);
                 }
-                if let Some((ms, _)) = summarize_runs(&all, true)? {
+                if let Some((ms, _)) = summarize_runs(&all, true, &port)? {
                     summary.methods.insert(m.to_string(), ms);
                 }
                 if !per_error.is_empty() {
@@ -589,7 +717,8 @@ pub fn replot_insertion(
     seeds: &[u64],
 ) -> anyhow::Result<InsertionSummary> {
     let old = crate::study::RecordedStudy::read(out);
-    let mut s = summarize_insertion(out, kind, methods, seeds)?;
+    let robot = InsertionRobot::of_study(out);
+    let mut s = summarize_insertion(out, kind, &robot, methods, seeds)?;
     if let Some(old) = old {
         old.keep_in(&mut s.wall_clock_s, &mut s.jobs, &mut s.command, &mut s.machine);
     }
@@ -694,7 +823,13 @@ mod tests {
             }
         }
         let kind = InsertionStudyKind::R1 { offsets_mm: cycle.to_vec() };
-        let s = match summarize_insertion(dir.path(), &kind, &[Method::Kgrl], &[0, 1]) {
+        let s = match summarize_insertion(
+            dir.path(),
+            &kind,
+            &InsertionRobot::Simulated,
+            &[Method::Kgrl],
+            &[0, 1],
+        ) {
             Ok(s) => s,
             // Plots need a font; the numbers are what this test is about.
             Err(e) if format!("{e:#}").contains("font") => return,
@@ -719,13 +854,14 @@ mod tests {
         // 1 mm along the world x (R1's offset) is across the port (its y), 2 mm along the world y
         // is along the insertion axis, outward, 3 mm along the world z is the port's x.
         (r.estimate_x, r.estimate_y, r.estimate_z) = (r.goal_x + 1e-3, r.goal_y + 2e-3, r.goal_z - 3e-3);
-        let e = estimate_error_in_port_mm(&r);
+        let port = InsertionRobot::Simulated.port_rotation();
+        let e = estimate_error_in_port_mm(&r, &port);
         for (got, want) in e.iter().zip([-3.0, 1.0, 2.0]) {
             assert!((got - want).abs() < 1e-9, "{e:?}");
         }
         assert!((e.iter().map(|v| v * v).sum::<f64>().sqrt() - r.estimate_error_mm()).abs() < 1e-9);
         r.estimate_x = f64::NAN;
-        assert!(estimate_error_in_port_mm(&r)[1].is_nan());
+        assert!(estimate_error_in_port_mm(&r, &port)[1].is_nan());
 
         // Per seed: the largest lateral error and the axial extremes.
         let dir = tempfile::tempdir().unwrap();
@@ -738,7 +874,7 @@ mod tests {
             (r.estimate_y, r.estimate_z) = (r.goal_y + dy * 1e-3, r.goal_z + dz * 1e-3);
             csv.append(&r).unwrap();
         }
-        let (ms, _) = summarize_runs(&[(0, run)], false).unwrap().unwrap();
+        let (ms, _) = summarize_runs(&[(0, run)], false, &port).unwrap().unwrap();
         assert!((ms.estimate_lateral_max_mm_per_seed[0] - 1.0).abs() < 1e-9, "{ms:?}");
         let [inward, outward] = ms.estimate_axial_range_mm_per_seed[0];
         assert!((inward + 1.5).abs() < 1e-9 && (outward - 1.2).abs() < 1e-9, "{ms:?}");

@@ -317,10 +317,27 @@ enum InsertionStudy {
     Sweep,
 }
 
+/// The robot of an insertion study.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum StudyRobot {
+    /// The insertion simulator inside the agent (its own contact model).
+    Simulated,
+    /// The Franka Emika Panda in MuJoCo (`sim-arm` beside every agent, `external-insertion`).
+    MujocoPanda,
+}
+
 #[derive(Args)]
 struct InsertionArgs {
     #[arg(long, value_enum, default_value = "r1")]
     study: InsertionStudy,
+    /// The robot: the agent's own insertion simulator, or the Panda in MuJoCo (a `sim-arm`
+    /// process per run; results default to results/mujoco-r1 …).
+    #[arg(long, value_enum, default_value = "simulated")]
+    robot: StudyRobot,
+    /// `mujoco-panda`: simulated seconds per wall second (`sim-arm run --time-scale`; the agent
+    /// keeps its 20 Hz in the simulation's time).
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
     #[arg(long, value_delimiter = ',', default_value = "kgrl,eu-kgrl")]
     methods: Vec<Method>,
     /// Number of seeds (0..N, offset by --first-seed).
@@ -565,6 +582,7 @@ fn study(
             .unwrap_or_else(|| kgrl_robot_agent::insertion::task::R1_OFFSETS_MM.to_vec());
         let spec = InsertionStudySpec {
             kind: InsertionStudyKind::R1 { offsets_mm: offsets },
+            robot: kgrl_deploy::insertion_study::InsertionRobot::Simulated,
             methods,
             seeds,
             episodes,
@@ -699,7 +717,9 @@ fn main() -> anyhow::Result<()> {
             study(a.common, vec![method], vec![seed], episodes, 1, a.out, options)?;
         }
         Cmd::Experiment { which: Experiment::Insertion(a) } => {
-            use kgrl_deploy::insertion_study::{run_insertion_study, InsertionStudyKind, InsertionStudySpec};
+            use kgrl_deploy::insertion_study::{
+                run_insertion_study, InsertionRobot, InsertionStudyKind, InsertionStudySpec,
+            };
             anyhow::ensure!(a.episodes > 0 && a.seeds > 0, "--episodes and --seeds must be at least 1");
             anyhow::ensure!(!a.methods.is_empty(), "--methods must name at least one method");
             let (kind, default_out) = match a.study {
@@ -717,9 +737,23 @@ fn main() -> anyhow::Result<()> {
                     (InsertionStudyKind::Sweep { errors_mm: a.errors_mm }, "results/insertion-sweep")
                 }
             };
+            let robot = match a.robot {
+                StudyRobot::Simulated => {
+                    anyhow::ensure!(a.time_scale == 1.0, "--time-scale is for --robot mujoco-panda");
+                    InsertionRobot::Simulated
+                }
+                StudyRobot::MujocoPanda => InsertionRobot::MujocoPanda { time_scale: a.time_scale },
+            };
+            let default_out = match robot {
+                InsertionRobot::Simulated => default_out.to_string(),
+                InsertionRobot::MujocoPanda { .. } => {
+                    default_out.replace("results/insertion-", "results/mujoco-")
+                }
+            };
             let out = a.out.unwrap_or_else(|| default_out.into());
             let spec = InsertionStudySpec {
                 kind,
+                robot,
                 methods: a.methods,
                 seeds: (a.first_seed..a.first_seed + a.seeds).collect(),
                 episodes: a.episodes,

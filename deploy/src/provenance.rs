@@ -27,7 +27,7 @@ pub struct Build {
     /// --untracked-files=no` not empty).
     pub dirty: Option<bool>,
     /// sha256 (hex) of each executable by name: `kgrl` (this launcher), `learner`, `robot-agent`,
-    /// `robot-agent-tools`, and `viz`, `vision` where they are built.
+    /// `robot-agent-tools`, and `viz`, `vision`, `sim-arm` where they are built.
     pub binaries: BTreeMap<String, String>,
 }
 
@@ -93,7 +93,8 @@ impl Build {
         }
         let named = [("learner", Some(&bins.learner)), ("robot-agent", Some(&bins.agent))];
         let more = [("robot-agent-tools", Some(&bins.agent_tools)), ("viz", bins.viz.as_ref())];
-        for (name, path) in named.into_iter().chain(more).chain([("vision", bins.vision.as_ref())]) {
+        let hosts = [("vision", bins.vision.as_ref()), ("sim-arm", bins.sim_arm.as_ref())];
+        for (name, path) in named.into_iter().chain(more).chain(hosts) {
             if let Some(p) = path {
                 let digest = sha256_file(p).map_err(|e| anyhow::anyhow!("hashing {}: {e}", p.display()))?;
                 binaries.insert(name.to_owned(), digest);

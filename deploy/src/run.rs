@@ -59,6 +59,8 @@ pub struct Binaries {
     pub viz: Option<PathBuf>,
     /// The vision host (`vision`), when it was built.
     pub vision: Option<PathBuf>,
+    /// The MuJoCo arm's controller (`sim-arm`), when it was built.
+    pub sim_arm: Option<PathBuf>,
 }
 
 impl Binaries {
@@ -75,12 +77,14 @@ impl Binaries {
         };
         let viz = Some(dir.join("viz")).filter(|p| p.is_file());
         let vision = Some(dir.join("vision")).filter(|p| p.is_file());
+        let sim_arm = Some(dir.join("sim-arm")).filter(|p| p.is_file());
         let b = Binaries {
             learner: dir.join("learner"),
             agent: dir.join("robot-agent"),
             agent_tools: dir.join("robot-agent-tools"),
             viz,
             vision,
+            sim_arm,
         };
         for p in [&b.learner, &b.agent, &b.agent_tools] {
             if !p.is_file() {
@@ -133,6 +137,40 @@ pub struct RunSpec {
     /// seeded with the run's seed); the agents connect to it.
     #[serde(default)]
     pub vision_config: Option<PathBuf>,
+    /// Run the robot's controller in its own process (the MuJoCo arm, `sim-arm run`); the
+    /// agents' adapter is then `external-insertion` with its robot id and time scale.
+    #[serde(default)]
+    pub controller: Option<SimArmController>,
+}
+
+/// The MuJoCo Panda's controller a run starts (`sim-arm run`), as a real robot's controller
+/// would be running beside the agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimArmController {
+    /// Its robot id (`robot-agent run --robot-id`).
+    pub robot_id: String,
+    /// Simulated seconds per wall second (`sim-arm run --time-scale`, `robot-agent run
+    /// --time-scale`).
+    pub time_scale: f64,
+}
+
+impl SimArmController {
+    /// `sim-arm run`'s arguments before the connection flags: paced at `time_scale`, a state
+    /// report about every wall millisecond (every `ceil(time_scale)` ticks).
+    pub fn args(&self) -> Vec<String> {
+        let every = self.time_scale.ceil().max(1.0) as u64;
+        [
+            "run",
+            "--robot-id",
+            &self.robot_id,
+            "--time-scale",
+            &self.time_scale.to_string(),
+            "--publish-every",
+            &every.to_string(),
+        ]
+        .map(String::from)
+        .to_vec()
+    }
 }
 
 /// The keys of an agent's settings the launcher sets itself, per agent: a run's base settings
@@ -585,6 +623,21 @@ pub fn run_training(
         vision_connect.push(ep);
     }
 
+    // The robot's controller (the MuJoCo arm): it listens, the agents connect to it; it connects
+    // to the launcher and the viz process so that the MCAP log and the recording have its
+    // state reports.
+    let mut controller = None;
+    let mut controller_connect = Vec::new();
+    if let Some(c) = &spec.controller {
+        let exe = bins.sim_arm.as_ref().context(
+            "this run needs the `sim-arm` binary next to `kgrl` (cargo build --release --workspace --bins)",
+        )?;
+        let connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
+        let (p, ep) = spawn_listener("sim-arm", exe, c.args(), &spec.prefix, &connect, out)?;
+        controller = Some(p);
+        controller_connect.push(ep);
+    }
+
     // The learner.
     let mut largs = ConnectArgs::listening(&endpoint(p1));
     largs.connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
@@ -623,9 +676,19 @@ pub fn run_training(
     let mut agents = Vec::new();
     for i in 0..spec.agents {
         let id = format!("a{i}");
-        let connect =
-            [vec![endpoint(p0), endpoint(p1)], extra_connect.clone(), vision_connect.clone()].concat();
+        let connect = [
+            vec![endpoint(p0), endpoint(p1)],
+            extra_connect.clone(),
+            vision_connect.clone(),
+            controller_connect.clone(),
+        ]
+        .concat();
         let mut agent = spec.agent.clone();
+        if let Some(c) = &spec.controller {
+            agent.adapter = Adapter::ExternalInsertion;
+            agent.robot_id = c.robot_id.clone();
+            agent.time_scale = c.time_scale;
+        }
         agent.method = spec.method;
         agent.episodes = spec.episodes;
         agent.seed = spec.seed + i as u64;
@@ -659,6 +722,13 @@ pub fn run_training(
             failures.push(format!("the learner exited early ({st})"));
             break;
         }
+        if let Some(st) = controller.as_mut().map(|v| v.exited()).transpose()?.flatten() {
+            failures.push(format!(
+                "the robot's controller exited early ({st}); see {}",
+                out.join("sim-arm.log").display()
+            ));
+            break;
+        }
         if let Some(st) = vision.as_mut().map(|v| v.exited()).transpose()?.flatten() {
             failures.push(format!(
                 "the vision host exited early ({st}); see {}",
@@ -676,6 +746,12 @@ pub fn run_training(
     }
     if let Some(mut v) = vision.take() {
         v.stop(Duration::from_secs(10))?;
+    }
+    if let Some(mut c) = controller.take() {
+        let st = c.stop(Duration::from_secs(10))?;
+        if !st.success() {
+            failures.push(format!("sim-arm stopped with {st}; see {}", out.join("sim-arm.log").display()));
+        }
     }
     // Give the last episode summaries a moment to arrive, then stop the learner (final checkpoint).
     let settle = Instant::now() + Duration::from_secs(2);

@@ -235,6 +235,7 @@ mod tests {
             agent_tools: "z".into(),
             viz: None,
             vision: None,
+            sim_arm: None,
         };
         let e = run_stack_bench(&spec, &bins, Arc::new(AtomicBool::new(false))).unwrap_err().to_string();
         assert!(e.contains("residual") && e.contains("kgrl and eu-kgrl"), "{e}");

@@ -98,6 +98,7 @@ pub fn run_study(spec: &StudySpec, bins: &Binaries, stop: Arc<AtomicBool>) -> an
             mcap_log: spec.mcap_log,
             agent: spec.agent.clone(),
             vision_config: None,
+            controller: None,
         })
         .collect();
     let mut earlier_wall_clock_s = 0.0;
@@ -573,6 +574,7 @@ mod tests {
             mcap_log: false,
             agent: RunSettings::default(),
             vision_config: None,
+            controller: None,
         }
     }
 

@@ -73,7 +73,10 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         Adapter::ExternalInsertion => Some(sim_params.agent_hz),
         _ => InsertionScenario::DEFAULT_RATE_HZ,
     };
-    let cfg = crate::run_path::loop_config(args, args.rate_hz.or(default_rate))?;
+    // `--time-scale`: a controller whose clock runs k× the wall's gets k× the wall rate, so the
+    // agent's period in the controller's time stays 1 / rate.
+    let rate = args.rate_hz.or(default_rate).map(|hz| hz * args.time_scale);
+    let cfg = crate::run_path::loop_config(args, rate)?;
     let limits = args.policy_limits.limits()?;
     let mut scenario = InsertionScenario::default();
     if args.adapter == Adapter::ExternalInsertion {
@@ -171,14 +174,16 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         // The arm trails a moving target by about 2ζ/ω·v (≈ 2 cm at 0.1 m/s for 1000 N/m and
         // 10 kg): well inside a controller's jump limit (sim-arm: 5 cm). The angles at 0.5 rad/s
         // (a quarter turn of the hand in about 3 s).
-        ext.approach_speed_m_s = 0.1;
-        ext.approach_speed_rad_s = 0.5;
+        // Speeds in the controller's time: on the wall clock k× as fast (`--time-scale`).
+        ext.approach_speed_m_s = 0.1 * args.time_scale;
+        ext.approach_speed_rad_s = 0.5 * args.time_scale;
         ext.staleness = crate::run_path::seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
         ext.reset_timeout = crate::run_path::seconds(args.reset_timeout_s, "--reset-timeout-s")?;
         let robot = ExternalRobot::connect(&link.session, &link.keys, ext)?;
         tracing::info!(
-            "insertion over the external controller `{}` (6-D, F/T): {rules_log}, port at {:?}",
+            "insertion over the external controller `{}` (6-D, F/T, its clock at {}× the wall's): {rules_log}, port at {:?}",
             args.robot_id,
+            args.time_scale,
             kgrl_robot_agent::insertion::pose::pose6(&truth)
         );
         finish(args, link, robot, parts)

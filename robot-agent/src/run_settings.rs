@@ -250,6 +250,12 @@ impl RunSettings {
                 return bad(format!("--port-pose must be 6 finite numbers x,y,z,a_z,a_y,a_x, got {p:?}"));
             }
         }
+        if !(self.time_scale.is_finite() && self.time_scale > 0.0 && self.time_scale <= 100.0) {
+            return bad(format!("--time-scale must be a number in (0, 100], got {}", self.time_scale));
+        }
+        if self.time_scale != 1.0 && self.adapter != Adapter::ExternalInsertion {
+            return bad("--time-scale is for --adapter external-insertion (a controller whose clock runs faster than the wall's)".into());
+        }
         if self.adapter.is_insertion() {
             let mut params = crate::insertion::setup::InsertionPrimitiveParams::default();
             if let Err(e) = self.primitive.apply(&mut params).and_then(|()| self.rules.rules().map(|_| ())) {
@@ -383,6 +389,12 @@ pub struct RunSettings {
     /// once; default: the port of `sim-arm`'s MuJoCo scene.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, num_args = 6, value_name = "POSE")]
     pub port_pose: Option<Vec<f64>>,
+    /// `external-insertion`: the controller's clock runs this many times the wall clock (a
+    /// simulator paced faster than real time, `sim-arm run --time-scale`). The loop's wall rate
+    /// and the reset's approach speeds are multiplied by it, so that in the controller's time the
+    /// agent runs exactly as at 1 (`--rate-hz` is in the controller's time). A real robot: 1.
+    #[arg(long, default_value_t = 1.0)]
+    pub time_scale: f64,
     /// EU-KGRL switch index t_s (thesis: 284 for the simulation, 200 for the insertion).
     #[arg(long)]
     pub t_s: Option<usize>,
@@ -520,6 +532,7 @@ mod tests {
             port_pose: Some(vec![0.45, -0.0, 0.3, -1.25, 1e-9, 0.0]),
             demos: vec!["a/b.csv".into(), "c".into()],
             rate_hz: Some(123.456789012345),
+            time_scale: 2.5,
             ..Default::default()
         };
         s.primitive.lambda = Some(1e4);
@@ -585,6 +598,14 @@ mod tests {
             s.port_pose = Some(vec![0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0])
         })
         .contains("--port-pose must be 6 finite"));
+        assert!(check(&|s| s.time_scale = 3.0).contains("--time-scale is for --adapter external-insertion"));
+        for bad in [0.0, -1.0, f64::INFINITY, f64::NAN, 1000.0] {
+            assert!(check(&|s| {
+                s.adapter = Adapter::ExternalInsertion;
+                s.time_scale = bad
+            })
+            .contains("--time-scale must be a number in (0, 100]"));
+        }
         assert!(check(&|s| {
             s.adapter = Adapter::Insertion;
             s.primitive.lambda = Some(-1.0)

@@ -403,7 +403,8 @@ fn the_summarys_port_frame_is_the_agents_target_frame() {
             estimate_z: t.z + d[2],
             goal_z: t.z,
         };
-        let got = kgrl_deploy::insertion_study::estimate_error_in_port_mm(&row);
+        let port = kgrl_deploy::insertion_study::InsertionRobot::Simulated.port_rotation();
+        let got = kgrl_deploy::insertion_study::estimate_error_in_port_mm(&row, &port);
         let want = target.rotation.inverse() * nalgebra::Vector3::from(d) * 1e3;
         for i in 0..3 {
             assert!((got[i] - want[i]).abs() < 1e-9, "world {d:?}: {got:?} vs {want:?}");

@@ -1,7 +1,7 @@
 //! `sim-arm`: the Franka Emika Panda in MuJoCo as an `external` robot controller.
 //!
 //! ```text
-//! sim-arm run   [--robot-id panda] [--fast] [--assets DIR] [gains, limits] [connection flags]
+//! sim-arm run   [--robot-id panda] [--fast | --time-scale K] [--assets DIR] [gains, limits] [connection flags]
 //! sim-arm bench [--seconds 20] [--out FILE]     # real-time factor and controller time per tick
 //! sim-arm scene --out FILE                      # the assembled MJCF (for MuJoCo's own viewer)
 //! ```
@@ -78,8 +78,12 @@ struct RunArgs {
     #[arg(long, default_value = "panda")]
     robot_id: String,
     /// Step as fast as possible instead of in real time (a robot's own clock).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "time_scale")]
     fast: bool,
+    /// Pace the simulation at this many simulated seconds per wall second (1: real time; the
+    /// agent then runs with `--time-scale` of the same value).
+    #[arg(long, default_value_t = 1.0)]
+    time_scale: f64,
     /// Publish a state report every N ticks (1 ms each).
     #[arg(long, default_value_t = 1)]
     publish_every: u64,
@@ -129,6 +133,11 @@ fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(s) = a.exit_after_seconds {
         anyhow::ensure!(s.is_finite() && s > 0.0, "--exit-after-seconds must be a positive number, got {s}");
     }
+    anyhow::ensure!(
+        a.time_scale.is_finite() && a.time_scale > 0.0 && a.time_scale <= 100.0,
+        "--time-scale must be a number in (0, 100], got {}",
+        a.time_scale
+    );
     let mut ctl = controller(&a.arm)?;
     let keys = a.net.key_space()?;
     let session = a.net.open_blocking()?;
@@ -141,13 +150,17 @@ fn run(a: RunArgs) -> anyhow::Result<()> {
         "sim-arm `{}`: Panda in MuJoCo at {} Hz ({}), tip at {:?}, port at {:?}",
         a.robot_id,
         1.0 / ctl.arm.timestep(),
-        if a.fast { "as fast as possible" } else { "real time" },
+        match (a.fast, a.time_scale) {
+            (true, _) => "as fast as possible".to_string(),
+            (false, k) if k == 1.0 => "real time".to_string(),
+            (false, k) => format!("{k}× real time"),
+        },
         kgrl_robot_agent::insertion::pose::pose6(&tip),
         kgrl_robot_agent::insertion::pose::pose6(&SceneParams::default().port),
     );
     let opts = ServeOptions {
         robot_id: a.robot_id,
-        realtime: !a.fast,
+        time_scale: (!a.fast).then_some(a.time_scale),
         publish_every: a.publish_every,
         max_sim_seconds: a.exit_after_seconds,
     };

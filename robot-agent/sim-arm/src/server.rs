@@ -1,6 +1,7 @@
 //! The controller process's Zenoh side: targets in on `<prefix>/robot/<id>/target`, a
 //! [`kgrl_protocol::RobotStateReport`] out on `<prefix>/robot/<id>/state` every
-//! `publish_every` ticks, paced to the wall clock (`realtime`) or as fast as the machine steps.
+//! `publish_every` ticks, paced to the wall clock (`time_scale` simulated seconds per wall second;
+//! 1: a real robot's time) or as fast as the machine steps.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -16,8 +17,9 @@ use crate::controller::ArmController;
 #[derive(Debug, Clone, PartialEq)]
 pub struct ServeOptions {
     pub robot_id: String,
-    /// Pace the simulation to the wall clock (a real robot's time); `false`: as fast as possible.
-    pub realtime: bool,
+    /// Pace the simulation to the wall clock at this many simulated seconds per wall second (1: a
+    /// real robot's time); `None`: as fast as possible.
+    pub time_scale: Option<f64>,
     /// Publish a state report every this many ticks (1 = every millisecond).
     pub publish_every: u64,
     /// Stop after this much simulated time (s).
@@ -33,7 +35,7 @@ pub struct ServeStats {
     /// Mean controller time per tick (the law, the limits and MuJoCo's step), µs.
     pub mean_tick_us: f64,
     pub reflexes: u64,
-    /// Ticks that ran later than their wall-clock slot by more than one period (`realtime`).
+    /// Ticks that ran later than their wall-clock slot by more than one period (when paced).
     pub late_ticks: u64,
 }
 
@@ -51,7 +53,7 @@ pub fn serve(
         .wait()
         .map_err(zenoh_error("declaring the robot-state publisher"))?;
     let dt = ctl.arm.timestep();
-    let period = Duration::from_secs_f64(dt);
+    let period = Duration::from_secs_f64(dt / opts.time_scale.unwrap_or(1.0));
     let t0 = Instant::now();
     let mut next = t0;
     let (mut ticks, mut busy, mut late) = (0u64, Duration::ZERO, 0u64);
@@ -85,7 +87,7 @@ pub fn serve(
             ))?;
             publisher.put(bytes).wait().map_err(zenoh_error("putting a robot state"))?;
         }
-        if opts.realtime {
+        if opts.time_scale.is_some() {
             next += period;
             let now = Instant::now();
             if next > now {
