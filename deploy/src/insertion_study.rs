@@ -46,6 +46,10 @@ pub const LEARNER_SETTINGS: &str = include_str!("../configs/learner-insertion.to
 /// (`cam-insertion.yaml`), written into the study folder.
 pub const VISION_CONFIG: &str = include_str!("../configs/vision-insertion.toml");
 pub const CAMERA_CALIBRATION: &str = include_str!("../configs/cam-insertion.yaml");
+/// R2's vision host on the MuJoCo Panda (`deploy/configs/vision-mujoco.toml`, `cam-mujoco.yaml`):
+/// the same camera and housing moved rigidly with the port to the arm's port.
+pub const VISION_CONFIG_MUJOCO: &str = include_str!("../configs/vision-mujoco.toml");
+pub const CAMERA_CALIBRATION_MUJOCO: &str = include_str!("../configs/cam-mujoco.yaml");
 /// The camera and object ids of [`VISION_CONFIG`].
 pub const R2_CAMERA: &str = "cam_r2";
 pub const R2_OBJECT: &str = "port";
@@ -64,8 +68,7 @@ pub enum InsertionStudyKind {
 }
 
 /// The robot an insertion study trains on.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", tag = "robot")]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum InsertionRobot {
     /// The insertion simulator inside the agent (`robot-agent run --adapter insertion`: its own
     /// contact model, the thesis's port at [`thesis_target`]).
@@ -294,10 +297,6 @@ pub fn run_insertion_study(
             !spec.rerun_recording,
             "--recording: the Rerun view of the MuJoCo arm is not available yet (the recorder draws the simulator's port)"
         );
-        anyhow::ensure!(
-            !matches!(spec.kind, InsertionStudyKind::R2 { .. }),
-            "--study r2 on the MuJoCo arm: no vision configuration sees its port yet; r1 and sweep are available"
-        );
     }
     let given = spec.agent.to_table()?;
     if let Some(k) = STUDY_KEYS.iter().find(|k| given.contains_key(**k)) {
@@ -354,10 +353,16 @@ pub fn run_insertion_study(
             );
             let config = match vision_config {
                 Some(p) => std::path::absolute(p)?,
-                None => {
-                    write("cam-insertion.yaml", CAMERA_CALIBRATION)?;
-                    write("vision-insertion.toml", VISION_CONFIG)?
-                }
+                None => match spec.robot {
+                    InsertionRobot::Simulated => {
+                        write("cam-insertion.yaml", CAMERA_CALIBRATION)?;
+                        write("vision-insertion.toml", VISION_CONFIG)?
+                    }
+                    InsertionRobot::MujocoPanda { .. } => {
+                        write("cam-mujoco.yaml", CAMERA_CALIBRATION_MUJOCO)?;
+                        write("vision-mujoco.toml", VISION_CONFIG_MUJOCO)?
+                    }
+                },
             };
             let (first, second) = r2_runs(spec, *estimate_frames, &config, base)?;
             rounds.push(first);
@@ -426,6 +431,13 @@ pub struct InsertionMethodSummary {
     pub estimate_axial_range_mm_per_seed: Vec<[f64; 2]>,
     /// Episodes ended by a collision (terminal reward −50), over seeds.
     pub collisions: u64,
+    /// Per seed, where the run had a controller process (`--robot mujoco-panda`): the real-time
+    /// factor its clock reached (simulated s per wall s, against the study's `time_scale`) and
+    /// the fraction of its ticks that ran late by more than a period (`<run>/sim-arm.json`).
+    #[serde(default, skip_serializing_if = "all_none")]
+    pub controller_real_time_factor_per_seed: Vec<Option<f64>>,
+    #[serde(default, skip_serializing_if = "all_none")]
+    pub controller_late_tick_fraction_per_seed: Vec<Option<f64>>,
     pub learner_updates_per_seed: Vec<Option<u64>>,
     /// Sum of the runs' wall-clock times, s.
     pub wall_clock_s: f64,
@@ -457,6 +469,10 @@ pub struct InsertionSummary {
     /// The runs come from more than one build.
     #[serde(default)]
     pub mixed_builds: bool,
+}
+
+fn all_none(v: &[Option<f64>]) -> bool {
+    v.iter().all(Option::is_none)
 }
 
 fn offset_key(mm: f64) -> String {
@@ -505,6 +521,8 @@ fn summarize_runs(
         estimate_lateral_max_mm_per_seed: vec![],
         estimate_axial_range_mm_per_seed: vec![],
         collisions: 0,
+        controller_real_time_factor_per_seed: vec![],
+        controller_late_tick_fraction_per_seed: vec![],
         learner_updates_per_seed: vec![],
         wall_clock_s: 0.0,
     };
@@ -564,6 +582,12 @@ fn summarize_runs(
                 e.1 += 1;
             }
         }
+        let clock: Option<serde_json::Value> = std::fs::read(dir.join(SimArmController::STATS_FILE))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        let figure = |key: &str| clock.as_ref().and_then(|c| c[key].as_f64());
+        ms.controller_real_time_factor_per_seed.push(figure("real_time_factor"));
+        ms.controller_late_tick_fraction_per_seed.push(figure("late_tick_fraction"));
         let (wall_clock_s, updates) = RunJson::figures(dir);
         ms.wall_clock_s += wall_clock_s;
         ms.learner_updates_per_seed.push(updates);

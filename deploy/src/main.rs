@@ -354,6 +354,7 @@ struct InsertionArgs {
     #[arg(long, default_value_t = 50)]
     estimate_frames: u32,
     /// `r2`: the vision host's config (default: the committed deploy/configs/vision-insertion.toml,
+    /// or vision-mujoco.toml with `--robot mujoco-panda`,
     /// copied into the study folder with its camera calibration). It must name camera `cam_r2`
     /// and object `port`.
     #[arg(long)]

@@ -155,6 +155,13 @@ pub struct SimArmController {
 }
 
 impl SimArmController {
+    /// The controller's scheduling priority: above the learners and agents, as a real arm's
+    /// controller runs with real-time priority, so that its clock keeps the pace it was given
+    /// (`time_scale`) while learners fill the cores.
+    pub const NICE: i32 = -10;
+    /// Where in the run's folder `sim-arm` writes what its clock did (`sim-arm run --stats-out`).
+    pub const STATS_FILE: &'static str = "sim-arm.json";
+
     /// `sim-arm run`'s arguments before the connection flags: paced at `time_scale`, a state
     /// report about every wall millisecond (every `ceil(time_scale)` ticks).
     pub fn args(&self) -> Vec<String> {
@@ -387,9 +394,34 @@ pub(crate) struct Proc {
 
 impl Proc {
     pub(crate) fn spawn(name: &str, program: &Path, args: &[String], log: &Path) -> anyhow::Result<Self> {
+        Self::spawn_niced(name, program, args, log, None)
+    }
+
+    /// [`Proc::spawn`] at the scheduling priority `nice` (−20 … 19; lower runs first), set in the
+    /// child before it starts, so every thread it makes has it. A priority the launcher may not
+    /// give (an unprivileged user asking for a negative one) is warned about and the child runs
+    /// at the default.
+    pub(crate) fn spawn_niced(
+        name: &str,
+        program: &Path,
+        args: &[String],
+        log: &Path,
+        nice: Option<i32>,
+    ) -> anyhow::Result<Self> {
         use std::os::unix::process::CommandExt;
         let file = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-        let child = Command::new(program)
+        let mut command = Command::new(program);
+        if let Some(n) = nice {
+            // SAFETY: setpriority(2) is async-signal-safe; nothing else runs between fork and exec.
+            unsafe {
+                command.pre_exec(move || {
+                    // Not permitted: the child runs at the default priority (warned below).
+                    let _ = libc::setpriority(libc::PRIO_PROCESS, 0, n);
+                    Ok(())
+                });
+            }
+        }
+        let child = command
             .args(args)
             .stdin(Stdio::null())
             .stdout(file.try_clone()?)
@@ -399,6 +431,13 @@ impl Proc {
             .spawn()
             .with_context(|| format!("starting {}", program.display()))?;
         tracing::debug!(name, pid = child.id(), "started");
+        if let Some(n) = nice {
+            // SAFETY: getpriority(2) of a child we own.
+            let got = unsafe { libc::getpriority(libc::PRIO_PROCESS, child.id()) };
+            if got != n {
+                tracing::warn!(name, "could not run at priority {n} (it runs at {got}): its clock may fall behind on a busy machine");
+            }
+        }
         Ok(Proc { name: name.to_string(), child })
     }
 
@@ -447,17 +486,30 @@ impl Drop for Proc {
 fn spawn_listener(
     name: &str,
     exe: &Path,
+    args: Vec<String>,
+    prefix: &str,
+    connect: &[String],
+    out: &Path,
+) -> anyhow::Result<(Proc, String)> {
+    spawn_listener_niced(name, exe, args, prefix, connect, out, None)
+}
+
+/// [`spawn_listener`] at the scheduling priority `nice` ([`Proc::spawn_niced`]).
+fn spawn_listener_niced(
+    name: &str,
+    exe: &Path,
     mut args: Vec<String>,
     prefix: &str,
     connect: &[String],
     out: &Path,
+    nice: Option<i32>,
 ) -> anyhow::Result<(Proc, String)> {
     let ep = endpoint(free_loopback_port()?);
     let mut net = ConnectArgs::listening(&ep);
     net.connect = connect.to_vec();
     net.prefix = prefix.to_string();
     args.extend(net.to_args());
-    Ok((Proc::spawn(name, exe, &args, &out.join(format!("{name}.log")))?, ep))
+    Ok((Proc::spawn_niced(name, exe, &args, &out.join(format!("{name}.log")), nice)?, ep))
 }
 
 fn endpoint(port: u16) -> String {
@@ -633,7 +685,10 @@ pub fn run_training(
             "this run needs the `sim-arm` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
         let connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
-        let (p, ep) = spawn_listener("sim-arm", exe, c.args(), &spec.prefix, &connect, out)?;
+        let mut args = c.args();
+        args.extend(["--stats-out".into(), out.join(SimArmController::STATS_FILE).display().to_string()]);
+        let nice = Some(SimArmController::NICE);
+        let (p, ep) = spawn_listener_niced("sim-arm", exe, args, &spec.prefix, &connect, out, nice)?;
         controller = Some(p);
         controller_connect.push(ep);
     }

@@ -81,6 +81,14 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let mut scenario = InsertionScenario::default();
     if args.adapter == Adapter::ExternalInsertion {
         scenario.truth = args.port_pose.as_deref().map(isometry).unwrap_or_else(panda_target);
+        // The thesis's Σ̃_g is given in the world (its large variance along the world x, R1's
+        // offsets): in the target frame it follows the port's rotation. (For `panda_target` the
+        // result equals the simulator's: both ports take the world x to their y.)
+        scenario.params.sigma_e = kgrl_robot_agent::insertion::task::covariance_in_target(
+            &scenario.truth,
+            &kgrl_robot_agent::insertion::task::thesis_sigma_world(),
+        )
+        .map_err(|e| anyhow::anyhow!("--port-pose: the thesis's Σ̃_g in its frame: {e}"))?;
     }
     args.primitive.apply(&mut scenario.params)?;
     let rules = args.rules.rules()?;

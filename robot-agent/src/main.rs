@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 mod insertion_run;
+mod record_insertion;
 mod run_path;
 mod sim2d_run;
 
@@ -37,15 +38,19 @@ enum OperatorMode {
     /// Commands from `kgrl operator` (`s` start, `x` stop and keep, `d` discard) start and end
     /// each demonstration.
     Keyboard,
-    /// `sim2d` only: a scripted demonstrator starts and ends each demonstration itself.
+    /// A scripted demonstrator starts and ends each demonstration itself: `sim2d` (a simulated
+    /// hand on the point) or `external-insertion` (it guides the arm through `TargetPose`s along
+    /// the insertion's demonstrated motions).
     Scripted,
 }
 
 #[derive(clap::Args)]
 struct RecordArgs {
     /// Hardware adapter: `sim2d` (the demonstrator's motion is simulated: a scripted hand on the
-    /// point) or `external` (the robot in gravity compensation or teleoperated; poses and wrenches
-    /// from its controller's `RobotStateReport`s).
+    /// point), `external` (the robot in gravity compensation or teleoperated; poses and wrenches
+    /// from its controller's `RobotStateReport`s) or `external-insertion` (the same, 6-D with the
+    /// F/T wrench, saved in each demonstration's target frame as the insertion's primitive takes
+    /// them; `--operator scripted` guides the arm itself, e.g. `sim-arm run`).
     #[arg(long, value_enum, default_value = "sim2d")]
     adapter: Adapter,
     /// Output folder (created; demonstrations already in it are kept and numbered after).
@@ -62,9 +67,15 @@ struct RecordArgs {
     /// `sim2d`: sampling rate, Hz (`external`: the controller's rate).
     #[arg(long, default_value_t = 100.0)]
     rate_hz: f64,
-    /// `sim2d`: mean duration of one demonstrated motion, s.
-    #[arg(long, default_value_t = 4.0)]
-    duration_s: f64,
+    /// `sim2d`: mean duration of one demonstrated motion, s (default 4);
+    /// `external-insertion --operator scripted`: the duration of each motion played on the arm
+    /// (default 20 s, the insertion's episode).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// `external-insertion --operator scripted`: the port the motions end in, in the robot's base
+    /// frame, `x,y,z,a_z,a_y,a_x` (m, rad; default: the port of `sim-arm`'s scene).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, value_name = "POSE")]
+    port_pose: Option<Vec<f64>>,
     /// Fastest plausible motion (m/s); a faster step between two samples is a jump and the
     /// demonstration is refused.
     #[arg(long, default_value_t = 3.0)]
@@ -99,24 +110,49 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         "--rate-hz must be positive, got {}",
         args.rate_hz
     );
-    anyhow::ensure!(args.duration_s.is_finite() && args.duration_s > 0.0, "--duration-s must be positive");
+    let six = args.adapter == Adapter::ExternalInsertion;
+    let scripted_arm = six && args.operator == OperatorMode::Scripted;
+    let duration_s = args.duration_s.unwrap_or(if six { 20.0 } else { 4.0 });
+    anyhow::ensure!(
+        duration_s.is_finite() && duration_s > 0.0,
+        "--duration-s must be positive, got {duration_s}"
+    );
     if args.operator == OperatorMode::Scripted && args.adapter == Adapter::External {
-        anyhow::bail!("--operator scripted exists only for --adapter sim2d; a real robot is moved by a person (use keyboard)");
+        anyhow::bail!("--operator scripted exists for --adapter sim2d and external-insertion; a 2-D robot is moved by a person (use keyboard)");
     }
+    let port = match &args.port_pose {
+        Some(p) if !scripted_arm => {
+            anyhow::bail!("--port-pose is for --adapter external-insertion --operator scripted, got {p:?}")
+        }
+        Some(p) => {
+            anyhow::ensure!(
+                p.len() == 6 && p.iter().all(|v| v.is_finite()),
+                "--port-pose must be 6 finite numbers x,y,z,a_z,a_y,a_x, got {p:?}"
+            );
+            kgrl_robot_agent::insertion::pose::isometry(p)
+        }
+        None => kgrl_robot_agent::insertion::task::panda_target(),
+    };
     let keys = args.net.key_space()?;
     let session = args.net.open_blocking()?;
     let _mcap = kgrl_log::McapRecorder::for_connect_args(&args.net, &session, &args.agent_id)?;
     let robot = match args.adapter {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
-        Adapter::Insertion | Adapter::ExternalInsertion => anyhow::bail!(
-            "record --adapter {}: not available yet; the insertion's demonstrations come from `robot-agent-tools insertion demos`",
-            if args.adapter == Adapter::Insertion { "insertion" } else { "external-insertion" }
+        Adapter::ExternalInsertion => format!("external-insertion:{}", args.robot_id),
+        Adapter::Insertion => anyhow::bail!(
+            "record --adapter insertion: the in-process insertion simulator has no demonstrator; record on an arm \
+             (`--adapter external-insertion` beside `sim-arm run`) or generate them (`robot-agent-tools insertion demos`)"
         ),
     };
     let limits = RecordLimits { max_speed_m_s: args.max_speed_m_s, ..RecordLimits::default() };
-    let meta = DemoMeta::new(&robot, &["x", "y"], args.rate_hz, args.steps);
-    let mut folder = DemoFolder::open(&args.out, meta, limits, 2)?;
+    let (columns, position_dims): (&[&str], usize) =
+        if six { (&["x", "y", "z", "a_z", "a_y", "a_x"], 3) } else { (&["x", "y"], 2) };
+    let mut meta = DemoMeta::new(&robot, columns, args.rate_hz, args.steps);
+    if six {
+        meta.pose_frame = "the demonstration's target frame (its last pose; each entry's `target` gives it in the robot's base frame), as the insertion's primitive takes them".into();
+    }
+    let mut folder = DemoFolder::open(&args.out, meta, limits, position_dims)?;
     let already = folder.meta().demos.len();
 
     // Operator commands (this id, and all).
@@ -138,7 +174,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
     }
     // `external`: the controller's reports.
     let (rtx, reports) = mpsc::sync_channel::<(f64, Vec<f64>, Option<[f64; 6]>)>(4096);
-    if args.adapter == Adapter::External {
+    if args.adapter.is_external() && !scripted_arm {
         let robot_id = args.robot_id.clone();
         subs.push(
             session
@@ -175,7 +211,20 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         }
     };
 
-    let mut scripted = ScriptedOperator::new(args.seed, args.duration_s);
+    let mut scripted = ScriptedOperator::new(args.seed, duration_s);
+    let mut arm = match scripted_arm {
+        true => Some(record_insertion::ScriptedArm::connect(
+            &session,
+            &keys,
+            &args.robot_id,
+            port,
+            args.seed,
+            duration_s,
+            args.rate_hz,
+        )?),
+        false => None,
+    };
+    let mut faults_in_a_row = 0;
     let period = Duration::from_secs_f64(1.0 / args.rate_hz);
     let target = already + args.demos;
     tracing::info!(
@@ -188,6 +237,8 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
                 "`kgrl operator --agent {}`: s = start, x = stop and keep, d = discard",
                 args.agent_id
             ),
+            OperatorMode::Scripted if six =>
+                format!("a scripted demonstrator guiding `{}` over {duration_s} s per motion", args.robot_id),
             OperatorMode::Scripted => "scripted demonstrator".into(),
         }
     );
@@ -210,8 +261,30 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         let t0 = Instant::now();
         let mut next = t0;
         let mut ended: Option<bool> = None; // Some(keep)
+        let mut why_discarded = "operator discarded it".to_string();
         while ended.is_none() {
             match args.adapter {
+                Adapter::ExternalInsertion if arm.is_some() => {
+                    let arm = arm.as_mut().expect("checked");
+                    let mut publish = |step: u32, pose: &[f64], wrench| publish_pose(k, step, pose, wrench);
+                    match arm.play(&mut raw, &mut publish) {
+                        Ok(()) => {
+                            faults_in_a_row = 0;
+                            ended = Some(true);
+                        }
+                        Err(fault) => {
+                            faults_in_a_row += 1;
+                            why_discarded = format!("the arm faulted: {fault}");
+                            tracing::warn!("demonstration {k}: {why_discarded}");
+                            anyhow::ensure!(
+                                faults_in_a_row < 3,
+                                "three demonstrations in a row ended in a fault of the arm (the last: {fault}); \
+                                 the demonstrations saved so far are kept"
+                            );
+                            ended = Some(false);
+                        }
+                    }
+                }
                 Adapter::Sim2d => {
                     let tau = raw.len() as f64 * period.as_secs_f64();
                     let p = motion.position(tau);
@@ -225,8 +298,8 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
                         std::thread::sleep(d);
                     }
                 }
-                Adapter::Insertion | Adapter::ExternalInsertion => unreachable!("refused above"),
-                Adapter::External => {
+                Adapter::Insertion => unreachable!("refused above"),
+                Adapter::External | Adapter::ExternalInsertion => {
                     if let Ok((t, pose, wrench)) = reports.recv_timeout(Duration::from_millis(20)) {
                         raw.push(t, &pose, wrench);
                         if raw.len() % 5 == 0 {
@@ -247,11 +320,12 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
             }
         }
         if ended == Some(false) {
-            folder.discard(&raw, "operator discarded it")?;
-            tracing::info!("demonstration {k}: discarded ({} samples)", raw.len());
+            folder.discard(&raw, &why_discarded)?;
+            tracing::info!("demonstration {k}: discarded ({} samples): {why_discarded}", raw.len());
             continue;
         }
-        match folder.save(&raw)? {
+        let saved = if six { folder.save_in_target_frame(&raw)? } else { folder.save(&raw)? };
+        match saved {
             Ok(path) => tracing::info!(
                 "demonstration {k}: saved {} ({} samples, {:.2} s)",
                 path.display(),
@@ -277,11 +351,11 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         }
         Err(e) => return Err(e.into()),
     };
-    let report = sim2d_report(&set)?;
+    let report = if six { kgrl_robot_agent::record::insertion_report(&set)? } else { sim2d_report(&set)? };
     println!("{report}");
     std::fs::write(args.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
-    // The fitted primitive for viewers (`viz` draws the demonstrations, GMM and bound).
-    {
+    // The fitted primitive for viewers (`viz` draws the 2-D demonstrations, GMM and bound).
+    if !six {
         use kgrl_robot_agent::primitives::Method;
         use kgrl_robot_agent::sim2d::setup::{build, primitive_summary, reference, Sim2dPrimitiveParams};
         let params = Sim2dPrimitiveParams { demos: Some(set), ..Default::default() };
@@ -301,9 +375,10 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         }
     }
     println!(
-        "{} demonstrations in {} (meta.json, report.json); train on them with `kgrl run --demos {}`",
+        "{} demonstrations in {} (meta.json, report.json); train on them with `{} --demos {}`",
         folder.meta().demos.len(),
         args.out.display(),
+        if six { "robot-agent run --adapter external-insertion" } else { "kgrl run" },
         args.out.display()
     );
     drop(subs);

@@ -369,6 +369,46 @@ impl DemoFolder {
         Ok(Ok(self.dir.join(file)))
     }
 
+    /// Saves a 6-D demonstration recorded in the world (`[x y z a_z a_y a_x]`, the robot's base
+    /// frame) in its target frame, its last pose, as the insertion primitive takes them (and as
+    /// the committed insertion demonstrations are written): checked in the world, the poses
+    /// expressed in the target frame with their angles unwrapped, the wrenches kept (they are in
+    /// the tool's frame), and the target's world pose noted in `meta.json`. A demonstration
+    /// whose poses are not 6-D is refused (recorded in `meta.json`).
+    pub fn save_in_target_frame(&mut self, raw: &RawDemo) -> Result<Result<PathBuf, Refused>, RecordError> {
+        use crate::insertion::pose::{in_target_frame, isometry};
+        if let Err(why) = raw.check(&self.limits, self.position_dims) {
+            self.meta.refused.push(DroppedEntry { reason: why.to_string(), raw_samples: raw.len() });
+            self.write_meta()?;
+            return Ok(Err(why));
+        }
+        let world: Vec<[f64; 6]> = match raw.pose.iter().map(|p| <[f64; 6]>::try_from(&p[..])).collect() {
+            Ok(w) => w,
+            Err(_) => {
+                let why =
+                    Refused::Dims { index: 0, expected: 6, found: raw.pose.first().map_or(0, Vec::len) };
+                self.meta.refused.push(DroppedEntry { reason: why.to_string(), raw_samples: raw.len() });
+                self.write_meta()?;
+                return Ok(Err(why));
+            }
+        };
+        let target = *world.last().expect("a checked demonstration has samples");
+        let local = in_target_frame(&isometry(&target), &world);
+        let converted = RawDemo {
+            t: raw.t.clone(),
+            pose: local.iter().map(|p| p.to_vec()).collect(),
+            wrench: raw.wrench.clone(),
+        };
+        let saved = self.save(&converted)?;
+        if saved.is_ok() {
+            if let Some(entry) = self.meta.demos.last_mut() {
+                entry.target = target.to_vec();
+            }
+            self.write_meta()?;
+        }
+        Ok(saved)
+    }
+
     /// Notes a demonstration the operator threw away.
     pub fn discard(&mut self, raw: &RawDemo, reason: &str) -> Result<(), RecordError> {
         self.meta.discarded.push(DroppedEntry { reason: reason.to_string(), raw_samples: raw.len() });
@@ -496,12 +536,46 @@ pub fn sim2d_report(demos: &DemoSet) -> Result<DemoReport, PrimitiveError> {
     let geometry = Sim2dGeometry::default();
     let kgrl = build(Method::Kgrl, &params, &geometry, reference(&params)?)?;
     let eu = build(Method::EuKgrl, &params, &geometry, reference(&params)?)?;
+    Ok(report(demos, &fit, &kgrl, &eu, demos.o()))
+}
+
+/// Fits the insertion's primitive (its default hyperparameters and `Σ̃_g`,
+/// [`crate::insertion::setup`]) to 6-D `demos` in their target frames (`[x y z a_z a_y a_x]`)
+/// and reports on it: the spread and the bounds are over the position part (m), the null
+/// trajectory's rows give the position and the angles.
+pub fn insertion_report(demos: &DemoSet) -> Result<DemoReport, PrimitiveError> {
+    use crate::insertion::setup::{build, InsertionPrimitiveParams};
+    use crate::primitives::gmm::fit_gmm;
+    use crate::primitives::Method;
+    if demos.o() != 6 {
+        return Err(PrimitiveError::Dimension {
+            what: "the insertion's demonstrations (x y z a_z a_y a_x after t)",
+            expected: 6,
+            got: demos.o(),
+        });
+    }
+    let params = InsertionPrimitiveParams { demos: Some(demos.clone()), ..Default::default() };
+    let fit = fit_gmm(&demos.data_matrix(), &params.recipe.gmm_config())?;
+    let kgrl = build(Method::Kgrl, &params, params.reference()?)?;
+    let eu = build(Method::EuKgrl, &params, params.reference()?)?;
+    Ok(report(demos, &fit, &kgrl, &eu, 3))
+}
+
+/// The report of `fit` and the two primitives on `demos`; the spread over the first
+/// `position_dims` outputs (m).
+fn report(
+    demos: &DemoSet,
+    fit: &crate::primitives::gmm::GmmFit,
+    kgrl: &crate::primitives::RecedingHorizon,
+    eu: &crate::primitives::RecedingHorizon,
+    position_dims: usize,
+) -> DemoReport {
     let n = demos.demos[0].nrows();
     let o = demos.o();
     let null = kgrl.null_trajectory();
     let spread = |i: usize| -> f64 {
         let m = demos.demos.len() as f64;
-        (0..o)
+        (0..position_dims)
             .map(|d| {
                 let mean = demos.demos.iter().map(|x| x[(i, 1 + d)]).sum::<f64>() / m;
                 demos.demos.iter().map(|x| (x[(i, 1 + d)] - mean).powi(2)).sum::<f64>() / (m - 1.0).max(1.0)
@@ -520,7 +594,7 @@ pub fn sim2d_report(demos: &DemoSet) -> Result<DemoReport, PrimitiveError> {
         })
         .collect();
     let bounds: Vec<f64> = (1..=n).map(|s| kgrl.exploration_bound(s).singular_values[0]).collect();
-    Ok(DemoReport {
+    DemoReport {
         demos: demos.demos.len(),
         steps: n,
         components: fit.gmm.n_components(),
@@ -531,7 +605,7 @@ pub fn sim2d_report(demos: &DemoSet) -> Result<DemoReport, PrimitiveError> {
             bounds.iter().copied().fold(f64::INFINITY, f64::min),
             bounds.iter().copied().fold(0.0, f64::max),
         ],
-    })
+    }
 }
 
 impl std::fmt::Display for DemoReport {

@@ -5,8 +5,9 @@
 //!
 //! Checked: two episodes run to their end without a fault; the agent's poses are the arm's
 //! measured ones (they trail its commands) and carry the arm's F/T wrench; the agent's targets
-//! acknowledge the arm's reflex count; the agent exits cleanly. (Training over the arm is the
-//! launcher's `--robot mujoco-panda`, not here.)
+//! acknowledge the arm's reflex count; the agent exits cleanly. `robot-agent record` guides the
+//! arm along scripted demonstrations and saves 6-D demonstrations with wrenches. (Training over
+//! the arm is the launcher's `--robot mujoco-panda`: `mujoco_study_e2e.rs`.)
 
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
@@ -187,4 +188,117 @@ fn sim_arm_refuses_bad_flags_and_records_its_traffic_with_mcap() {
     let reports: u64 =
         listing.channels.iter().filter(|c| c.key == "armlog/robot/panda/state").map(|c| c.count).sum();
     assert!(reports > 100, "{reports} state reports logged");
+}
+
+/// `robot-agent record --adapter external-insertion --operator scripted` guides the arm through
+/// `TargetPose`s along three demonstrated motions and saves what the arm measured: 6-D poses in
+/// each demonstration's target frame (the seat), the F/T wrench beside them, the targets in the
+/// robot's base frame in `meta.json`, and the insertion primitive's fit report.
+#[test]
+fn record_on_the_arm_saves_six_d_demonstrations_with_wrenches() {
+    let tmp = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", kgrl_session::free_loopback_port().unwrap());
+    let _arm = Proc(
+        Command::new(bin("sim-arm"))
+            .args(["run", "--robot-id", "panda", "--listen", &endpoint, "--prefix", "rec"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let out = tmp.path().join("demos");
+    let run = Command::new(bin("robot-agent"))
+        .args(["record", "--adapter", "external-insertion", "--operator", "scripted", "--robot-id", "panda"])
+        .args(["--demos", "3", "--duration-s", "6", "--seed", "3", "--connect", &endpoint, "--prefix", "rec"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["robot"], "external-insertion:panda");
+    assert_eq!(meta["columns"], serde_json::json!(["t", "x", "y", "z", "a_z", "a_y", "a_x"]));
+    let demos = meta["demos"].as_array().unwrap();
+    assert_eq!(demos.len(), 3, "{meta}");
+    for (k, d) in demos.iter().enumerate() {
+        // The target: where the arm seated the plug, the port of sim-arm's scene.
+        let t: Vec<f64> = d["target"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert!((t[0] - 0.31).hypot(t[1]) < 1.5e-3, "demo {k}: seated {:?} off the port's axis", &t[..3]);
+        assert!((t[2] - 0.285).abs() < 2e-3, "demo {k}: the tip ends at z = {:.4} m, not in the seat", t[2]);
+        let rows: Vec<Vec<f64>> = std::fs::read_to_string(out.join(d["file"].as_str().unwrap()))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert_eq!(rows.len(), 400);
+        // In the target frame: from 9–12 cm out of the port (its z) to the origin.
+        assert!(
+            rows[0][3] > 0.07 && rows[0][3] < 0.14,
+            "demo {k} starts {:.3} m out of the port",
+            rows[0][3]
+        );
+        assert!(
+            rows[399][1..].iter().all(|v| v.abs() < 1e-9),
+            "demo {k} ends at its target: {:?}",
+            rows[399]
+        );
+        let wrench = std::fs::read_to_string(out.join(d["wrench"].as_str().unwrap())).unwrap();
+        let peak = wrench
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let f: Vec<f64> = l.split(',').skip(1).take(3).map(|v| v.parse().unwrap()).collect();
+                (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+            })
+            .fold(0.0, f64::max);
+        // Seating presses the plug onto the seat: a contact force, below the 40 N reflex.
+        assert!(peak > 0.05 && peak < 40.0, "demo {k}: largest axial force {peak} N");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!((report["demos"].as_u64(), report["steps"].as_u64()), (Some(3), Some(400)), "{report}");
+    assert!(stdout.contains("robot-agent run --adapter external-insertion --demos"), "{stdout}");
+
+    // Refused by name, nothing recorded.
+    let refused = |args: &[&str], named: &str| {
+        let o = Command::new(bin("robot-agent")).args(["record"]).args(args).output().unwrap();
+        assert!(!o.status.success(), "{args:?} accepted");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(named), "{args:?}: {err}");
+    };
+    let other = tmp.path().join("other");
+    let o = other.to_str().unwrap();
+    refused(
+        &["--adapter", "insertion", "--out", o],
+        "the in-process insertion simulator has no demonstrator",
+    );
+    refused(
+        &["--adapter", "external", "--operator", "scripted", "--out", o],
+        "--operator scripted exists for",
+    );
+    refused(
+        &["--adapter", "external-insertion", "--port-pose", "0.3,0,0.2,0,0,0", "--out", o],
+        "--port-pose is for",
+    );
+    refused(
+        &[
+            "--adapter",
+            "external-insertion",
+            "--operator",
+            "scripted",
+            "--port-pose",
+            "0.3,0,0.2",
+            "--out",
+            o,
+        ],
+        "--port-pose must be 6 finite numbers",
+    );
+    refused(
+        &["--adapter", "external-insertion", "--duration-s", "-1", "--out", o],
+        "--duration-s must be positive",
+    );
+    assert!(!other.exists(), "a refused recording created its folder");
 }

@@ -90,6 +90,10 @@ struct RunArgs {
     /// Stop after this much simulated time (s).
     #[arg(long, value_name = "S")]
     exit_after_seconds: Option<f64>,
+    /// At exit, write what the clock did as JSON here: ticks, simulated and wall seconds, the
+    /// real-time factor reached against the one asked for, late ticks, reflexes.
+    #[arg(long, value_name = "FILE")]
+    stats_out: Option<PathBuf>,
     #[command(flatten)]
     arm: ArmArgs,
     #[command(flatten)]
@@ -165,15 +169,32 @@ fn run(a: RunArgs) -> anyhow::Result<()> {
         max_sim_seconds: a.exit_after_seconds,
     };
     let stats = serve(&session, &keys, &mut ctl, &opts, &stop)?;
+    if let Some(path) = &a.stats_out {
+        let json = serde_json::json!({
+            "ticks": stats.ticks,
+            "simulated_s": stats.sim_seconds,
+            "wall_s": stats.wall_seconds,
+            "real_time_factor": stats.sim_seconds / stats.wall_seconds,
+            "time_scale_asked": opts.time_scale,
+            "late_ticks": stats.late_ticks,
+            "late_tick_fraction": stats.late_ticks as f64 / stats.ticks.max(1) as f64,
+            "clock_slips": stats.clock_slips,
+            "mean_tick_us": stats.mean_tick_us,
+            "reflexes": stats.reflexes,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&json)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     tracing::info!(
-        "sim-arm stopped: {} ticks, {:.1} s simulated in {:.1} s ({:.2}× real time), {:.1} µs per tick, {} reflexes, {} late ticks",
+        "sim-arm stopped: {} ticks, {:.1} s simulated in {:.1} s ({:.2}× real time), {:.1} µs per tick, {} reflexes, {} late ticks, {} clock slips",
         stats.ticks,
         stats.sim_seconds,
         stats.wall_seconds,
         stats.sim_seconds / stats.wall_seconds,
         stats.mean_tick_us,
         stats.reflexes,
-        stats.late_ticks
+        stats.late_ticks,
+        stats.clock_slips
     );
     session.close().wait().map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     Ok(())

@@ -35,9 +35,16 @@ pub struct ServeStats {
     /// Mean controller time per tick (the law, the limits and MuJoCo's step), µs.
     pub mean_tick_us: f64,
     pub reflexes: u64,
-    /// Ticks that ran later than their wall-clock slot by more than one period (when paced).
+    /// Ticks that started later than their wall-clock slot by more than one period (when paced);
+    /// the clock caught up on them by running the next ticks at once.
     pub late_ticks: u64,
+    /// Times the clock fell more than [`MAX_BEHIND`] behind the wall and gave that time up (the
+    /// simulation then runs slower than asked).
+    pub clock_slips: u64,
 }
+
+/// How far (wall time) a paced simulation may fall behind its slot and still catch up.
+pub const MAX_BEHIND: Duration = Duration::from_millis(50);
 
 /// Runs `ctl` until `stop` is set (or `max_sim_seconds`).
 pub fn serve(
@@ -56,7 +63,7 @@ pub fn serve(
     let period = Duration::from_secs_f64(dt / opts.time_scale.unwrap_or(1.0));
     let t0 = Instant::now();
     let mut next = t0;
-    let (mut ticks, mut busy, mut late) = (0u64, Duration::ZERO, 0u64);
+    let (mut ticks, mut busy, mut late, mut slips) = (0u64, Duration::ZERO, 0u64, 0u64);
     let publish_every = opts.publish_every.max(1);
     while !stop.load(Ordering::Relaxed) {
         if opts.max_sim_seconds.is_some_and(|s| ticks as f64 * dt >= s) {
@@ -88,13 +95,22 @@ pub fn serve(
             publisher.put(bytes).wait().map_err(zenoh_error("putting a robot state"))?;
         }
         if opts.time_scale.is_some() {
+            // The slots are absolute: a tick that starts late is caught up by running the next
+            // ones at once (a tick takes tens of µs), so the simulated clock keeps the asked pace
+            // on a busy machine; only a lag beyond `MAX_BEHIND` is given up.
             next += period;
             let now = Instant::now();
             if next > now {
                 std::thread::sleep(next - now);
-            } else if now - next > period {
-                late += 1;
-                next = now;
+            } else {
+                let behind = now - next;
+                if behind > period {
+                    late += 1;
+                }
+                if behind > MAX_BEHIND {
+                    slips += 1;
+                    next = now;
+                }
             }
         }
     }
@@ -105,5 +121,6 @@ pub fn serve(
         mean_tick_us: busy.as_secs_f64() * 1e6 / ticks.max(1) as f64,
         reflexes: ctl.reflexes(),
         late_ticks: late,
+        clock_slips: slips,
     })
 }

@@ -111,15 +111,26 @@ fn demo_in_port(rng: &mut ChaCha8Rng, geometry: &PortGeometry) -> Vec<[f64; 6]> 
         .collect()
 }
 
-/// The five demonstrations as `DEMO_STEPS × 7` rows `[t, x, y, z, a_z, a_y, a_x]` in the target
-/// frame (the last pose of each), recorded in the world around `port` (a port frame in the world).
-pub fn generate(seed: u64, port: &Isometry3<f64>, geometry: &PortGeometry) -> Vec<Vec<[f64; 7]>> {
+/// The five demonstrated motions of `seed` as what the arm's kinematics would log: `DEMO_STEPS`
+/// poses `[x, y, z, a_z, a_y, a_x]` of the plug tip in the world (m, rad) around `port` (a port
+/// frame in the world), ending at the seat. `robot-agent record --adapter external-insertion
+/// --operator scripted` plays them on an arm as a person guiding it would.
+pub fn world_motions(seed: u64, port: &Isometry3<f64>, geometry: &PortGeometry) -> Vec<Vec<[f64; 6]>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..DEMO_COUNT)
         .map(|_| {
             let local = demo_in_port(&mut rng, geometry);
-            // What the arm's kinematics would have logged: world poses.
-            let world: Vec<[f64; 6]> = local.iter().map(|p| pose6(&(port * isometry(p)))).collect();
+            local.iter().map(|p| pose6(&(port * isometry(p)))).collect()
+        })
+        .collect()
+}
+
+/// The five demonstrations as `DEMO_STEPS × 7` rows `[t, x, y, z, a_z, a_y, a_x]` in the target
+/// frame (the last pose of each), recorded in the world around `port` (a port frame in the world).
+pub fn generate(seed: u64, port: &Isometry3<f64>, geometry: &PortGeometry) -> Vec<Vec<[f64; 7]>> {
+    world_motions(seed, port, geometry)
+        .into_iter()
+        .map(|world| {
             let target = isometry(world.last().expect("400 samples"));
             in_target_frame(&target, &world)
                 .iter()

@@ -408,6 +408,17 @@ mod tests {
     use super::*;
     use crate::insertion::sim::{InsertionParams, InsertionSim};
 
+    /// The arm's port takes the world x to its y as the simulator's does, so the thesis's Σ̃_g
+    /// (large along the world x) is the same matrix in both target frames.
+    #[test]
+    fn the_thesis_sigma_is_the_same_in_the_arms_and_the_simulators_target_frame() {
+        let world = thesis_sigma_world();
+        let sim = covariance_in_target(&thesis_target(), &world).unwrap().matrix();
+        let arm = covariance_in_target(&panda_target(), &world).unwrap().matrix();
+        assert!((sim - arm).abs().max() < 1e-18, "{sim} vs {arm}");
+        assert!((arm[(1, 1)] - 1e-3).abs() < 1e-15, "the port's y takes the world x's variance: {arm}");
+    }
+
     #[test]
     fn the_thesis_target_maps_port_axes_onto_world_axes() {
         let t = thesis_target();
