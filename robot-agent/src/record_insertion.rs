@@ -24,6 +24,9 @@ const HOLD_S: f64 = 1.0;
 /// A tip this close to the port (m) is first pulled out this far along the port's axis.
 const LIFT_M: f64 = 0.03;
 
+/// What [`ScriptedArm::play`] hands each fifth sample to: its index, the arm's pose, its wrench.
+pub type SamplePublisher<'a> = dyn FnMut(u32, &[f64], Option<[f64; 6]>) + 'a;
+
 /// The scripted demonstrator on an arm.
 pub struct ScriptedArm {
     robot: ExternalRobot,
@@ -68,7 +71,7 @@ impl ScriptedArm {
     /// The next motion (world poses), drawing five more from the next seed when needed.
     fn next_motion(&mut self) -> Vec<[f64; 6]> {
         let per_seed = kgrl_robot_agent::insertion::demos::DEMO_COUNT;
-        if self.played % per_seed == 0 {
+        if self.played.is_multiple_of(per_seed) {
             let batch = (self.played / per_seed) as u64;
             self.motions = world_motions(self.seed + batch, &self.port, &PortGeometry::default());
         }
@@ -77,18 +80,27 @@ impl ScriptedArm {
         m
     }
 
+    /// The arm's state, waiting up to the reset's timeout for its first report (a controller
+    /// started a moment ago has not published yet).
+    fn first_state(&mut self) -> Result<kgrl_robot_agent::task::RobotState, AdapterFault> {
+        let t0 = Instant::now();
+        loop {
+            match self.robot.read_state() {
+                Ok(s) => return Ok(s),
+                Err(e) if t0.elapsed() >= Duration::from_secs(30) => return Err(e),
+                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+    }
+
     /// Plays the next motion on the arm, appending each sample of the arm's measured pose and
     /// wrench to `raw` (and handing every fifth to `publish` for viewers: sample index, pose,
     /// wrench). `Err`: the arm faulted.
-    pub fn play(
-        &mut self,
-        raw: &mut RawDemo,
-        publish: &mut dyn FnMut(u32, &[f64], Option<[f64; 6]>),
-    ) -> Result<(), AdapterFault> {
+    pub fn play(&mut self, raw: &mut RawDemo, publish: &mut SamplePublisher<'_>) -> Result<(), AdapterFault> {
         let motion = self.next_motion();
         // Out of the pocket first, straight along the port's axis, as a person would pull the
         // plug out: a line from the seat to a tilted start aside would lever it against the walls.
-        let here = self.robot.read_state()?.pose;
+        let here = self.first_state()?.pose;
         let port = self.port.translation.vector;
         let tip = nalgebra::Vector3::new(here[0], here[1], here[2]);
         if (tip - port).norm() < LIFT_M {
@@ -121,7 +133,7 @@ impl ScriptedArm {
             if state.time_s > last_t {
                 last_t = state.time_s;
                 raw.push(state.time_s, &state.pose, Some(state.wrench));
-                if raw.len() % 5 == 0 {
+                if raw.len().is_multiple_of(5) {
                     publish(raw.len() as u32, &state.pose, Some(state.wrench));
                 }
             }

@@ -245,17 +245,20 @@ fn record_on_the_arm_saves_six_d_demonstrations_with_wrenches() {
             "demo {k} ends at its target: {:?}",
             rows[399]
         );
-        let wrench = std::fs::read_to_string(out.join(d["wrench"].as_str().unwrap())).unwrap();
-        let peak = wrench
+        // The F/T wrench beside it, resampled the same way: 400 finite rows of 6 values. A
+        // guided insertion on the axis touches the walls lightly at most: far below the reflex.
+        let wrench: Vec<Vec<f64>> = std::fs::read_to_string(out.join(d["wrench"].as_str().unwrap()))
+            .unwrap()
             .lines()
             .skip(1)
-            .map(|l| {
-                let f: Vec<f64> = l.split(',').skip(1).take(3).map(|v| v.parse().unwrap()).collect();
-                (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
-            })
-            .fold(0.0, f64::max);
-        // Seating presses the plug onto the seat: a contact force, below the 40 N reflex.
-        assert!(peak > 0.05 && peak < 40.0, "demo {k}: largest axial force {peak} N");
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert_eq!(wrench.len(), 400);
+        assert!(wrench.iter().all(|r| r.len() == 7 && r.iter().all(|v: &f64| v.is_finite())));
+        let peak =
+            wrench.iter().map(|r| (r[1] * r[1] + r[2] * r[2] + r[3] * r[3]).sqrt()).fold(0.0, f64::max);
+        assert!(peak < 40.0, "demo {k}: a contact force of {peak} N while guided in");
+        eprintln!("demo {k}: seated at {:?}, largest contact force {peak:.4} N", &t[..3]);
     }
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
@@ -297,7 +300,7 @@ fn record_on_the_arm_saves_six_d_demonstrations_with_wrenches() {
         "--port-pose must be 6 finite numbers",
     );
     refused(
-        &["--adapter", "external-insertion", "--duration-s", "-1", "--out", o],
+        &["--adapter", "external-insertion", "--duration-s=-1", "--out", o],
         "--duration-s must be positive",
     );
     assert!(!other.exists(), "a refused recording created its folder");

@@ -154,10 +154,12 @@ fn run(a: RunArgs) -> anyhow::Result<()> {
         "sim-arm `{}`: Panda in MuJoCo at {} Hz ({}), tip at {:?}, port at {:?}",
         a.robot_id,
         1.0 / ctl.arm.timestep(),
-        match (a.fast, a.time_scale) {
-            (true, _) => "as fast as possible".to_string(),
-            (false, k) if k == 1.0 => "real time".to_string(),
-            (false, k) => format!("{k}× real time"),
+        if a.fast {
+            "as fast as possible".to_string()
+        } else if a.time_scale == 1.0 {
+            "real time".to_string()
+        } else {
+            format!("{}× real time", a.time_scale)
         },
         kgrl_robot_agent::insertion::pose::pose6(&tip),
         kgrl_robot_agent::insertion::pose::pose6(&SceneParams::default().port),

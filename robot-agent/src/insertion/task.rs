@@ -413,8 +413,8 @@ mod tests {
     #[test]
     fn the_thesis_sigma_is_the_same_in_the_arms_and_the_simulators_target_frame() {
         let world = thesis_sigma_world();
-        let sim = covariance_in_target(&thesis_target(), &world).unwrap().matrix();
-        let arm = covariance_in_target(&panda_target(), &world).unwrap().matrix();
+        let sim = *covariance_in_target(&thesis_target(), &world).unwrap().matrix();
+        let arm = *covariance_in_target(&panda_target(), &world).unwrap().matrix();
         assert!((sim - arm).abs().max() < 1e-18, "{sim} vs {arm}");
         assert!((arm[(1, 1)] - 1e-3).abs() < 1e-15, "the port's y takes the world x's variance: {arm}");
     }
