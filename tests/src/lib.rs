@@ -25,6 +25,30 @@ pub fn small_learner_settings(dir: &Path) -> PathBuf {
     p
 }
 
+/// The insertion's learner settings with small networks (19-D observation, 6-D action, the
+/// thesis's robot schedule), `extra` TOML lines appended under `[tqc]`: `dir/learner-insertion.toml`.
+pub fn small_insertion_learner_settings(dir: &Path, extra: &str) -> PathBuf {
+    let p = dir.join("learner-insertion.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[env]\nobs_dim = 19\nact_dim = 6\n[tqc]\npreset = \"thesis-robot\"\nnet_arch = [32, 32]\nbatch_size = 32\ngradient_steps = 1\n{extra}"
+        ),
+    )
+    .expect("writing learner-insertion.toml");
+    p
+}
+
+/// The rows of a CSV file with a header (an `episodes.csv`) as numbers; NaN where a field is not
+/// one (an agent id).
+pub fn csv_numbers(path: &Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap_or(f64::NAN)).collect())
+        .collect()
+}
+
 /// The repository root (`.venv`, `scripts/`).
 pub fn repo_root() -> PathBuf {
     // At run time first: cargo sets it for the test process, and a target dir shared between

@@ -16,24 +16,6 @@ use kgrl_tests::bin;
 use std::path::Path;
 use std::process::Command;
 
-fn csv(path: &Path) -> Vec<Vec<f64>> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    text.lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap_or(f64::NAN)).collect())
-        .collect()
-}
-
-fn small_settings(dir: &Path) -> std::path::PathBuf {
-    let p = dir.join("learner-insertion.toml");
-    std::fs::write(
-        &p,
-        "[env]\nobs_dim = 19\nact_dim = 6\n[tqc]\npreset = \"thesis-robot\"\nnet_arch = [32, 32]\nbatch_size = 32\ngradient_steps = 1\n",
-    )
-    .unwrap();
-    p
-}
-
 /// `kgrl experiment insertion` with 1 seed, the small learner settings and `args`.
 fn run_study(out: &Path, settings: &Path, args: &[&str]) {
     let status = Command::new(bin("kgrl"))
@@ -73,7 +55,7 @@ fn study_fails_naming(args: &[&str], named: &str) {
 /// The agent's log of one KGRL episode of R1 run as a study with `extra` flags.
 fn r1_agent_log(extra: &[&str]) -> String {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
+    let settings = kgrl_tests::small_insertion_learner_settings(tmp.path(), "");
     let out = tmp.path().join("r1");
     let base = ["--study", "r1", "--methods", "kgrl", "--episodes", "1"];
     run_study(&out, &settings, &[&base[..], extra].concat());
@@ -83,14 +65,14 @@ fn r1_agent_log(extra: &[&str]) -> String {
 #[test]
 fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
+    let settings = kgrl_tests::small_insertion_learner_settings(tmp.path(), "");
     let out = tmp.path().join("r1");
     run_r1(&out, &settings, "kgrl,eu-kgrl");
 
     // episodes.csv: episode,agent_id,return,success,action_cost,obstacle_cost,terminal_reward,
     // length,truncated,goal_x,goal_y,policy_version,zone,force_cost,estimate_x,estimate_y,
     // estimate_z,goal_z
-    let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));
+    let kgrl = kgrl_tests::csv_numbers(&out.join("kgrl/seed-0/episodes.csv"));
     assert_eq!(kgrl.len(), 5, "{kgrl:?}");
     let offsets: Vec<f64> = kgrl.iter().map(|r| ((r[14] - r[9]) * 1e4).round() / 10.0).collect();
     assert_eq!(offsets, vec![0.0, 1.0, -1.0, 2.0, -2.0], "the R1 cycle (eq. 6.12) along the world x");
@@ -107,10 +89,10 @@ fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
     // null_trajectory.csv: step,x,y), after t_s = 200.
     let deviation = |method: &str| {
         let run = out.join(method).join("seed-0");
-        let null = csv(&run.join("null_trajectory.csv"));
+        let null = kgrl_tests::csv_numbers(&run.join("null_trajectory.csv"));
         assert_eq!(null.len(), 400);
         let (mut dx, mut dy) = (0.0f64, 0.0f64);
-        for p in csv(&run.join("trajectories.csv")) {
+        for p in kgrl_tests::csv_numbers(&run.join("trajectories.csv")) {
             let step = p[1] as usize;
             if step > 200 {
                 assert_eq!(null[step - 1][0] as usize, step);
@@ -128,8 +110,8 @@ fn r1_through_the_real_processes_shows_kgrls_pattern_and_eu_kgrls_room() {
     let run = out.join("kgrl/seed-0");
     let header = std::fs::read_to_string(run.join("states.csv")).unwrap();
     assert_eq!(header.lines().next().unwrap().split(',').count(), 26);
-    let states = csv(&run.join("states.csv"));
-    let traj = csv(&run.join("trajectories.csv"));
+    let states = kgrl_tests::csv_numbers(&run.join("states.csv"));
+    let traj = kgrl_tests::csv_numbers(&run.join("trajectories.csv"));
     assert_eq!(states.len(), traj.len(), "one 6-D row per kept step");
     for (s, t) in states.iter().zip(&traj) {
         assert_eq!((s[0], s[1]), (t[0], t[1]));
@@ -194,12 +176,12 @@ fn bad_insertion_flags_are_named() {
 #[test]
 fn r2_trains_eu_kgrl_on_vision_estimates_and_kgrl_on_the_same_logged_ones() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
+    let settings = kgrl_tests::small_insertion_learner_settings(tmp.path(), "");
     let out = tmp.path().join("r2");
     run_study(&out, &settings, &["--study", "r2", "--episodes", "4", "--recording"]);
 
-    let eu = csv(&out.join("eu-kgrl/seed-0/episodes.csv"));
-    let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));
+    let eu = kgrl_tests::csv_numbers(&out.join("eu-kgrl/seed-0/episodes.csv"));
+    let kgrl = kgrl_tests::csv_numbers(&out.join("kgrl/seed-0/episodes.csv"));
     assert_eq!((eu.len(), kgrl.len()), (4, 4));
     let estimate = |r: &Vec<f64>| [r[14], r[15], r[16]];
     let truth = |r: &Vec<f64>| [r[9], r[10], r[17]];

@@ -17,27 +17,6 @@ use std::process::Command;
 
 use kgrl_tests::bin;
 
-/// The rows of an `episodes.csv` (numbers; NaN where a field is not one).
-fn csv(path: &Path) -> Vec<Vec<f64>> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    text.lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap_or(f64::NAN)).collect())
-        .collect()
-}
-
-/// A small learner (the insertion's 19-D observation, 6-D action) that updates from the first
-/// episode on.
-fn small_settings(dir: &Path) -> std::path::PathBuf {
-    let p = dir.join("learner-insertion.toml");
-    std::fs::write(
-        &p,
-        "[env]\nobs_dim = 19\nact_dim = 6\n[tqc]\npreset = \"thesis-robot\"\nnet_arch = [32, 32]\nbatch_size = 32\ngradient_steps = 1\nlearning_starts = 100\n",
-    )
-    .unwrap();
-    p
-}
-
 fn arm_study(out: &Path, settings: &Path, args: &[&str]) {
     let status = Command::new(bin("kgrl"))
         .args(["experiment", "insertion", "--robot", "mujoco-panda", "--time-scale", "3", "--seeds", "1"])
@@ -55,7 +34,7 @@ fn arm_study(out: &Path, settings: &Path, args: &[&str]) {
 #[test]
 fn a_short_training_on_the_arm_seats_the_plug() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
+    let settings = kgrl_tests::small_insertion_learner_settings(tmp.path(), "learning_starts = 100\n");
     let out = tmp.path().join("r1");
     arm_study(
         &out,
@@ -63,7 +42,7 @@ fn a_short_training_on_the_arm_seats_the_plug() {
         &["--study", "r1", "--methods", "eu-kgrl", "--episodes", "3", "--offsets-mm", "0"],
     );
     let run = out.join("eu-kgrl/seed-0");
-    let rows = csv(&run.join("episodes.csv"));
+    let rows = kgrl_tests::csv_numbers(&run.join("episodes.csv"));
     assert_eq!(rows.len(), 3, "three episodes");
     // success (column 3), the port of sim-arm's scene as the truth (goal_x, goal_y, goal_z).
     let seated = rows.iter().filter(|r| r[3] == 1.0).count();
@@ -106,11 +85,11 @@ fn a_short_training_on_the_arm_seats_the_plug() {
 #[test]
 fn r2_on_the_arm_estimates_the_arms_port_through_the_camera() {
     let tmp = tempfile::tempdir().unwrap();
-    let settings = small_settings(tmp.path());
+    let settings = kgrl_tests::small_insertion_learner_settings(tmp.path(), "learning_starts = 100\n");
     let out = tmp.path().join("r2");
     arm_study(&out, &settings, &["--study", "r2", "--episodes", "2"]);
-    let eu = csv(&out.join("eu-kgrl/seed-0/episodes.csv"));
-    let kgrl = csv(&out.join("kgrl/seed-0/episodes.csv"));
+    let eu = kgrl_tests::csv_numbers(&out.join("eu-kgrl/seed-0/episodes.csv"));
+    let kgrl = kgrl_tests::csv_numbers(&out.join("kgrl/seed-0/episodes.csv"));
     assert_eq!((eu.len(), kgrl.len()), (2, 2));
     for (k, (e, g)) in eu.iter().zip(&kgrl).enumerate() {
         let est = [e[14], e[15], e[16]];
