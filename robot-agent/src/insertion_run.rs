@@ -177,14 +177,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         loop_cfg: (cfg, limits),
     };
     if args.adapter == Adapter::ExternalInsertion {
-        let mut ext = ExternalConfig::new(args.robot_id.clone(), 6);
-        ext.wrench = true;
-        // The arm trails a moving target by about 2ζ/ω·v (≈ 2 cm at 0.1 m/s for 1000 N/m and
-        // 10 kg): well inside a controller's jump limit (sim-arm: 5 cm). The angles at 0.5 rad/s
-        // (a quarter turn of the hand in about 3 s).
-        // Speeds in the controller's time: on the wall clock k× as fast (`--time-scale`).
-        ext.approach_speed_m_s = 0.1 * args.time_scale;
-        ext.approach_speed_rad_s = 0.5 * args.time_scale;
+        let mut ext = arm_config(&args.robot_id, args.time_scale);
         ext.staleness = crate::run_path::seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
         ext.reset_timeout = crate::run_path::seconds(args.reset_timeout_s, "--reset-timeout-s")?;
         let robot = ExternalRobot::connect(&link.session, &link.keys, ext)?;
@@ -204,6 +197,19 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         );
         finish(args, link, sim, parts)
     }
+}
+
+/// The 6-D adapter of an arm with a force-torque sensor, as the insertion and its recorder use
+/// it. The arm trails a moving target by about 2ζ/ω·v (≈ 2 cm at 0.1 m/s for 1000 N/m and 10 kg):
+/// well inside a controller's jump limit (sim-arm: 5 cm); the angles at 0.5 rad/s (a quarter turn
+/// of the hand in about 3 s). Speeds in the controller's time: on the wall clock `time_scale`×
+/// as fast (`--time-scale`).
+pub(crate) fn arm_config(robot_id: &str, time_scale: f64) -> ExternalConfig {
+    let mut ext = ExternalConfig::new(robot_id, 6);
+    ext.wrench = true;
+    ext.approach_speed_m_s = 0.1 * time_scale;
+    ext.approach_speed_rad_s = 0.5 * time_scale;
+    ext
 }
 
 /// What [`finish`] assembles the task and the loop from.

@@ -334,9 +334,7 @@ impl DemoFolder {
     /// `meta.json`, nothing else written).
     pub fn save(&mut self, raw: &RawDemo) -> Result<Result<PathBuf, Refused>, RecordError> {
         if let Err(why) = raw.check(&self.limits, self.position_dims) {
-            self.meta.refused.push(DroppedEntry { reason: why.to_string(), raw_samples: raw.len() });
-            self.write_meta()?;
-            return Ok(Err(why));
+            return self.refuse(raw, why);
         }
         let (pose, wrench) = raw.resample(self.meta.steps);
         let mut k = self.meta.demos.len() + 1;
@@ -378,18 +376,13 @@ impl DemoFolder {
     pub fn save_in_target_frame(&mut self, raw: &RawDemo) -> Result<Result<PathBuf, Refused>, RecordError> {
         use crate::insertion::pose::{in_target_frame, isometry};
         if let Err(why) = raw.check(&self.limits, self.position_dims) {
-            self.meta.refused.push(DroppedEntry { reason: why.to_string(), raw_samples: raw.len() });
-            self.write_meta()?;
-            return Ok(Err(why));
+            return self.refuse(raw, why);
         }
         let world: Vec<[f64; 6]> = match raw.pose.iter().map(|p| <[f64; 6]>::try_from(&p[..])).collect() {
             Ok(w) => w,
             Err(_) => {
-                let why =
-                    Refused::Dims { index: 0, expected: 6, found: raw.pose.first().map_or(0, Vec::len) };
-                self.meta.refused.push(DroppedEntry { reason: why.to_string(), raw_samples: raw.len() });
-                self.write_meta()?;
-                return Ok(Err(why));
+                let found = raw.pose.first().map_or(0, Vec::len);
+                return self.refuse(raw, Refused::Dims { index: 0, expected: 6, found });
             }
         };
         let target = *world.last().expect("a checked demonstration has samples");
@@ -407,6 +400,13 @@ impl DemoFolder {
             self.write_meta()?;
         }
         Ok(saved)
+    }
+
+    /// Notes `raw` as refused for `why` in `meta.json`.
+    fn refuse(&mut self, raw: &RawDemo, why: Refused) -> Result<Result<PathBuf, Refused>, RecordError> {
+        self.meta.refused.push(DroppedEntry { reason: why.to_string(), raw_samples: raw.len() });
+        self.write_meta()?;
+        Ok(Err(why))
     }
 
     /// Notes a demonstration the operator threw away.

@@ -13,7 +13,7 @@
 
 use std::time::{Duration, Instant};
 
-use kgrl_robot_agent::external::{ExternalConfig, ExternalRobot};
+use kgrl_robot_agent::external::ExternalRobot;
 use kgrl_robot_agent::insertion::contact::PortGeometry;
 use kgrl_robot_agent::insertion::demos::world_motions;
 use kgrl_robot_agent::record::RawDemo;
@@ -51,10 +51,7 @@ impl ScriptedArm {
         duration_s: f64,
         rate_hz: f64,
     ) -> anyhow::Result<Self> {
-        let mut cfg = ExternalConfig::new(robot_id, 6);
-        cfg.wrench = true;
-        cfg.approach_speed_m_s = 0.1;
-        cfg.approach_speed_rad_s = 0.5;
+        let mut cfg = crate::insertion_run::arm_config(robot_id, 1.0);
         cfg.reset_timeout = Duration::from_secs(30);
         let robot = ExternalRobot::connect(session, keys, cfg)?;
         Ok(Self {
