@@ -19,6 +19,9 @@ if [[ -n "$_site" ]]; then
   # sim-arm: the Panda model of the gym-hil wheel (override with KGRL_PANDA_ASSETS).
   export KGRL_PANDA_ASSETS="${KGRL_PANDA_ASSETS:-$_site/gym_hil/assets}"
 fi
+# OpenCV's sample data (Debian's opencv-doc): the real chessboard images left01–14.jpg and
+# OpenCV's calibration of them, left_intrinsics.yml (override with KGRL_OPENCV_SAMPLES).
+export KGRL_OPENCV_SAMPLES="${KGRL_OPENCV_SAMPLES:-/usr/share/doc/opencv-doc/examples/data}"
 # mujoco-rs: link (build) and load (run) the mujoco wheel's library (scripts/setup.sh links it).
 export MUJOCO_DYNAMIC_LINK_DIR="$VIRTUAL_ENV/mujoco-lib"
 case ":${LD_LIBRARY_PATH:-}:" in

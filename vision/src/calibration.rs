@@ -161,6 +161,16 @@ pub fn isometry_from_matrix(m: &Matrix4<f64>) -> Result<Isometry3<f64>, VisionEr
 /// `robot_T_camera` (4×4, if any). Doubles are written with 17 significant digits, so a reload
 /// gives the same values.
 pub fn save_opencv(path: &Path, calib: &CameraCalibration) -> Result<(), VisionError> {
+    save_opencv_with(path, calib, |_| Ok(()))
+}
+
+/// [`save_opencv`], then `extra` writes more keys into the same file before it is closed (what a
+/// calibration run reports: `avg_reprojection_error`, per-view errors, …).
+pub fn save_opencv_with(
+    path: &Path,
+    calib: &CameraCalibration,
+    extra: impl FnOnce(&mut FileStorage) -> Result<(), VisionError>,
+) -> Result<(), VisionError> {
     calib.camera.validate()?;
     let format = match extension(path).as_str() {
         "yaml" | "yml" => opencv::core::FileStorage_FORMAT_YAML,
@@ -189,6 +199,7 @@ pub fn save_opencv(path: &Path, calib: &CameraCalibration) -> Result<(), VisionE
         let rows: Vec<[f64; 4]> = (0..4).map(|i| [h[(i, 0)], h[(i, 1)], h[(i, 2)], h[(i, 3)]]).collect();
         fs.write_mat(ROBOT_T_CAMERA_KEY, &Mat::from_slice_2d(&rows)?)?;
     }
+    extra(&mut fs)?;
     fs.release()?;
     Ok(())
 }

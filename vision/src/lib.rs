@@ -8,6 +8,8 @@
 //!   OpenCV's `VideoCapture`, and the [`render::SyntheticCamera`]).
 //! * [`calibration`]: intrinsics, distortion and camera-to-robot extrinsics from OpenCV YAML/XML
 //!   calibration files and ROS `camera_info` YAML.
+//! * [`intrinsics`]: intrinsic calibration from chessboard images (`vision calibrate`), with a
+//!   report of every view refused and why.
 //! * [`camera`]: pinhole intrinsics + distortion, and the [`camera::Undistorter`] that computes
 //!   OpenCV's `getOptimalNewCameraMatrix` and the remap tables once per camera.
 //! * [`detector`] / [`yolo`]: the pluggable detection stage; ONNX YOLO detectors through `ort`.
@@ -31,6 +33,7 @@ pub mod covariance;
 pub mod detector;
 pub mod estimator;
 pub mod geometry;
+pub mod intrinsics;
 pub mod keypoints;
 pub mod model;
 pub mod onnx;

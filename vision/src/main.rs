@@ -5,6 +5,7 @@
 //! vision analyze [--out results/vision-analysis] [--frames 50] [--positions 10] [--offset-mm X,Y,Z] [--offset-deg R,P,Y]
 //! vision bench [--frames 300] [--out results/bench/vision.json]
 //! vision fit-bias --pairs pairs.csv --out bias.toml
+//! vision calibrate --images DIR|FILE… --pattern chessboard:9x6:0.025 --out camera.yaml [--fix-aspect-ratio]
 //! ```
 
 use std::path::PathBuf;
@@ -62,6 +63,33 @@ enum Cmd {
         #[arg(long, default_value = "results/bench/vision.json")]
         out: PathBuf,
     },
+    /// Intrinsic calibration from images of a chessboard: writes an OpenCV calibration file, a ROS
+    /// `camera_info` YAML beside it (`<stem>.camera_info.yaml`) and a report of every view
+    /// (`<stem>.report.json`: used or refused and why, its reprojection error, the board's pose).
+    Calibrate {
+        /// Folders of images (.jpg, .jpeg, .png, .bmp, .tif, .tiff) of the board, or image files.
+        #[arg(long, value_name = "DIR|FILE", num_args = 1.., required = true)]
+        images: Vec<PathBuf>,
+        /// The board: `chessboard:COLSxROWS:SQUARE_M`, inner corners as OpenCV counts them and the
+        /// square's side in metres (OpenCV's sample board: chessboard:9x6:0.025).
+        #[arg(long)]
+        pattern: String,
+        /// The OpenCV calibration file to write (.yaml, .yml or .xml).
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        /// Hold fx = fy (OpenCV's CALIB_FIX_ASPECT_RATIO).
+        #[arg(long)]
+        fix_aspect_ratio: bool,
+        /// Refuse a view whose reprojection error is over this many times the median.
+        #[arg(long, default_value_t = 3.0)]
+        outlier_factor: f64,
+        /// Fewest views with the board found.
+        #[arg(long, default_value_t = 5)]
+        min_views: usize,
+        /// `camera_name` in the files.
+        #[arg(long)]
+        camera_name: Option<String>,
+    },
     /// Fits a Kabsch–Umeyama correction (scale 1) on `est_x,est_y,est_z,true_x,true_y,true_z` rows (m).
     FitBias {
         #[arg(long)]
@@ -91,8 +119,87 @@ fn main() -> anyhow::Result<()> {
         }
         Some(Cmd::Bench { frames, out }) => kgrl_vision::bench::run_and_write(*frames, out),
         Some(Cmd::FitBias { pairs, out }) => fit_bias(pairs, out),
+        Some(Cmd::Calibrate {
+            images,
+            pattern,
+            out,
+            fix_aspect_ratio,
+            outlier_factor,
+            min_views,
+            camera_name,
+        }) => {
+            anyhow::ensure!(
+                outlier_factor.is_finite() && *outlier_factor > 1.0,
+                "--outlier-factor must be a number above 1, got {outlier_factor}"
+            );
+            anyhow::ensure!(*min_views >= 3, "--min-views must be at least 3, got {min_views}");
+            let opts = kgrl_vision::intrinsics::CalibrationOptions {
+                min_views: *min_views,
+                outlier_factor: *outlier_factor,
+                fix_aspect_ratio: *fix_aspect_ratio,
+            };
+            calibrate(images, pattern, out, &opts, camera_name.as_deref())
+        }
         None => serve(&cli, prefix_given),
     }
+}
+
+fn calibrate(
+    inputs: &[PathBuf],
+    pattern: &str,
+    out: &std::path::Path,
+    opts: &kgrl_vision::intrinsics::CalibrationOptions,
+    camera_name: Option<&str>,
+) -> anyhow::Result<()> {
+    use kgrl_vision::intrinsics::{calibrate_images, images_in, BoardPattern};
+    let pattern: BoardPattern = pattern.parse()?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut images = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            images.extend(images_in(p)?);
+        } else if p.is_file() {
+            images.push(p.clone());
+        } else {
+            anyhow::bail!("--images {}: no such file or folder", p.display());
+        }
+    }
+    let bar = indicatif::ProgressBar::new(images.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images {elapsed}")?);
+    let calib = calibrate_images(&images, &pattern, opts, |done| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    let ros = calib.save(out, camera_name)?;
+    let stem = out.file_stem().and_then(|s| s.to_str()).unwrap_or("calibration");
+    let report = out.with_file_name(format!("{stem}.report.json"));
+    std::fs::write(&report, serde_json::to_string_pretty(&calib)? + "\n")
+        .with_context(|| format!("writing {}", report.display()))?;
+    for v in &calib.views {
+        let err = v.reprojection_error_px.map_or("-".to_string(), |e| format!("{e:.3} px"));
+        match &v.refused {
+            None => println!("  used     {err:>10}  {}", v.image.display()),
+            Some(why) => println!("  refused  {err:>10}  {}: {why}", v.image.display()),
+        }
+    }
+    let s = &calib.std_intrinsics;
+    println!(
+        "{} of {} views: RMS {:.4} px; fx {:.3} ± {:.3}, fy {:.3} ± {:.3}, cx {:.3} ± {:.3}, cy {:.3} ± {:.3} px; k1 k2 p1 p2 k3 {:?}",
+        calib.used(),
+        calib.views.len(),
+        calib.rms_px,
+        calib.fx,
+        s[0],
+        calib.fy,
+        s[1],
+        calib.cx,
+        s[2],
+        calib.cy,
+        s[3],
+        calib.distortion
+    );
+    println!("wrote {}, {} and {}", out.display(), ros.display(), report.display());
+    Ok(())
 }
 
 fn analyze(config: &AnalysisConfig, out: &std::path::Path) -> anyhow::Result<()> {

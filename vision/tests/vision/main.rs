@@ -11,5 +11,6 @@ mod keypoints_onnx;
 mod onnx_smoke;
 mod opencv_smoke;
 mod pipeline_onnx;
+mod real_images_calibration;
 mod synthetic_pose;
 mod yolo_onnx;
