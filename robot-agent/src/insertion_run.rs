@@ -209,6 +209,8 @@ pub(crate) fn arm_config(robot_id: &str, time_scale: f64) -> ExternalConfig {
     ext.wrench = true;
     ext.approach_speed_m_s = 0.1 * time_scale;
     ext.approach_speed_rad_s = 0.5 * time_scale;
+    // Checked against the arm's own clock before the first reset moves it.
+    ext.time_scale = time_scale;
     ext
 }
 

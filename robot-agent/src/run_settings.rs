@@ -393,6 +393,9 @@ pub struct RunSettings {
     /// simulator paced faster than real time, `sim-arm run --time-scale`). The loop's wall rate
     /// and the reset's approach speeds are multiplied by it, so that in the controller's time the
     /// agent runs exactly as at 1 (`--rate-hz` is in the controller's time). A real robot: 1.
+    /// Above 1 it is checked against the controller's reported clock before the first reset moves
+    /// the arm, which is refused by name when the clock runs more than 1.5× slower
+    /// (`kgrl_robot_agent::external::CLOCK_TOLERANCE`): a real arm is never driven faster.
     #[arg(long, default_value_t = 1.0)]
     pub time_scale: f64,
     /// EU-KGRL switch index t_s (thesis: 284 for the simulation, 200 for the insertion).

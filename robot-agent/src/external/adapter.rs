@@ -17,6 +17,14 @@
 //! `approach_speed_rad_s`, on their nearer branch) and waits until the robot stands
 //! there: within `reset_tolerance_m` and slower than `reset_speed_m_s`. The approach line knows
 //! no obstacles: on a real robot, keep it clear (or home the robot by other means first).
+//!
+//! A time scale `K > 1` (a simulated controller paced at K simulated seconds per wall second, the
+//! agent's wall rate and reset speeds multiplied by K) is checked against the controller's own
+//! clock before the first reset moves anything: over [`CLOCK_CHECK_WINDOW`] the reports'
+//! `controller_time_s` must advance at least `K / CLOCK_TOLERANCE` per wall second, else the reset
+//! is refused by name ([`AdapterFault::Other`]). So an agent started with `--time-scale 3`
+//! against a real arm (whose clock is the wall's) never drives its resets at three times the
+//! configured speeds: at most `CLOCK_TOLERANCE` times.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -54,6 +62,9 @@ pub struct ExternalConfig {
     /// …and, for a 6-D pose, its angles at this rate (rad/s): whichever of the two takes longer
     /// sets the approach's duration.
     pub approach_speed_rad_s: f64,
+    /// The controller's simulated seconds per wall second this agent assumes (the speeds above
+    /// already include it); above 1 it is checked against the controller's clock (module docs).
+    pub time_scale: f64,
 }
 
 impl ExternalConfig {
@@ -68,9 +79,15 @@ impl ExternalConfig {
             reset_speed_m_s: 0.01,
             approach_speed_m_s: 0.5,
             approach_speed_rad_s: 0.5,
+            time_scale: 1.0,
         }
     }
 }
+
+/// How long the adapter watches the controller's clock before its first reset (wall time).
+pub const CLOCK_CHECK_WINDOW: Duration = Duration::from_millis(300);
+/// The controller's clock may run this many times slower than the time scale assumes.
+pub const CLOCK_TOLERANCE: f64 = 1.5;
 
 // Word layout of the state slot.
 const POSE: usize = 0;
@@ -118,6 +135,9 @@ pub struct ExternalRobot {
     /// The controller's reflex count this agent has ended an episode on (or found when it first
     /// saw the controller); `None` before the first report.
     reflexes_seen: Option<u64>,
+    /// The controller's clock was found to keep the time scale (checked once, before the first
+    /// reset moves).
+    clock_checked: bool,
 }
 
 /// The newest report as the control thread reads it.
@@ -180,6 +200,7 @@ impl ExternalRobot {
             _subscriber: subscriber,
             target_words: [0; TARGET_WORDS],
             reflexes_seen: None,
+            clock_checked: false,
         })
     }
 
@@ -211,6 +232,42 @@ impl ExternalRobot {
             reflexes: w[REFLEXES],
             reflex_force_n: f(REFLEX_FORCE),
         })
+    }
+
+    /// Checks that the controller's clock keeps up with the time scale (module docs): the rate of
+    /// `controller_time_s` against the reports' arrival times over [`CLOCK_CHECK_WINDOW`].
+    fn check_clock(&mut self) -> Result<(), AdapterFault> {
+        let k = self.cfg.time_scale;
+        if self.clock_checked || k <= 1.0 {
+            return Ok(());
+        }
+        let stale = |l: Option<&Latest>, limit: Duration| AdapterFault::Stale {
+            age_s: l.map_or(f64::INFINITY, |l| l.age.as_secs_f64()),
+            limit_s: limit.as_secs_f64(),
+        };
+        let first = self.latest().ok_or_else(|| stale(None, self.cfg.staleness))?;
+        let first_received = self.now_ns().saturating_sub(first.age.as_nanos() as u64);
+        std::thread::sleep(CLOCK_CHECK_WINDOW);
+        let last = self.latest().filter(|l| l.age <= self.cfg.staleness);
+        let Some(last) = last else { return Err(stale(self.latest().as_ref(), self.cfg.staleness)) };
+        let last_received = self.now_ns().saturating_sub(last.age.as_nanos() as u64);
+        let wall_s = last_received.saturating_sub(first_received) as f64 * 1e-9;
+        let rate = (last.state.time_s - first.state.time_s) / wall_s.max(1e-9);
+        if rate.is_nan() || rate < k / CLOCK_TOLERANCE {
+            return Err(AdapterFault::Other(format!(
+                "robot `{}`: its clock ran {rate:.2} s per wall second over {:.1} s, but this agent's time scale is {k}: \
+                 its resets and its control rate would be {:.1}× too fast for the robot (a real robot runs at time scale 1)",
+                self.cfg.robot_id,
+                wall_s,
+                k / rate.max(1e-9)
+            )));
+        }
+        tracing::info!(
+            "robot `{}`: its clock runs {rate:.2} s per wall second (time scale {k})",
+            self.cfg.robot_id
+        );
+        self.clock_checked = true;
+        Ok(())
     }
 
     /// A collision reflex of the controller this agent has not yet ended an episode on. The
@@ -335,6 +392,11 @@ impl HardwareAdapter for ExternalRobot {
                 _ => std::thread::sleep(Duration::from_millis(2)),
             }
         };
+        if !self.clock_checked && self.cfg.time_scale > 1.0 {
+            self.check_clock()?;
+            // The arm may have moved while its clock was watched: start from where it is now.
+            return self.reset(&start[..o]);
+        }
         // A 6-D pose's angles (entries 3..6) approach their start on the nearer branch: a yaw
         // of 3.1 rad goes to −3.1 rad by 0.08 rad, not by a turn the other way.
         let mut goal = [0.0; 6];

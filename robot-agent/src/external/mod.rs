@@ -34,6 +34,6 @@ pub mod adapter;
 pub mod controller;
 pub mod slot;
 
-pub use adapter::{ExternalConfig, ExternalRobot};
+pub use adapter::{ExternalConfig, ExternalRobot, CLOCK_CHECK_WINDOW, CLOCK_TOLERANCE};
 pub use controller::{run_point_mass, PointMass, PointMassConfig, TargetInbox};
 pub use slot::LatestSlot;

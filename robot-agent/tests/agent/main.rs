@@ -8,6 +8,7 @@ mod common;
 mod case;
 mod constraints_hold;
 mod demos;
+mod external_clock;
 mod external_reflex;
 mod link_e2e;
 mod properties;
