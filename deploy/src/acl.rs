@@ -14,7 +14,8 @@
 //!   commands, the weights, fleet-wide commands and the target poses; asks for the weights and for
 //!   estimates; sees the learner's liveliness. With a robot: puts that robot's targets and hears
 //!   its state;
-//! * robot controller `<robot>`: puts its state, hears its targets;
+//! * robot controller `<robot>`: puts its state and link poses, answers queries for its model
+//!   (for viewers), hears its targets;
 //! * `vision`: everything under `<prefix>/vision/**`;
 //! * `operator`: puts commands, hears the agents' status;
 //! * `viz` (and any observer, e.g. `kgrl ros2-bridge`): hears everything, puts nothing.
@@ -176,14 +177,21 @@ impl FleetAcl {
         for (_, r) in &self.robots {
             let _ = writeln!(
                 out,
-                "      // robot controller {r}: only it reports that robot's state; it hears its targets"
+                "      // robot controller {r}: only it reports that robot's state and link poses and answers for its model; it hears its targets"
             );
             rule(
                 &mut out,
                 &format!("robot-{r}-reports"),
                 &["put"],
                 "ingress",
-                &[format!("{p}/robot/{r}/state")],
+                &[format!("{p}/robot/{r}/state"), format!("{p}/robot/{r}/links")],
+            );
+            rule(
+                &mut out,
+                &format!("robot-{r}-serves"),
+                &["declare_queryable", "reply"],
+                "ingress",
+                &[format!("{p}/robot/{r}/model")],
             );
             rule(
                 &mut out,
@@ -280,7 +288,7 @@ impl FleetAcl {
             policy(
                 &mut out,
                 &format!("robot-{r}"),
-                &["reports", "listens", "listens-in"].map(|x| format!("robot-{r}-{x}")),
+                &["reports", "serves", "listens", "listens-in"].map(|x| format!("robot-{r}-{x}")),
             );
         }
         policy(&mut out, "vision", &["vision-publishes", "vision-asked"].map(String::from));
@@ -440,7 +448,8 @@ mod tests {
             r["key_exprs"].as_array().unwrap().iter().map(|k| k.as_str().unwrap().to_string()).collect()
         };
         assert_eq!(keys_of("agent-a7-drives"), ["lab/b/robot/r7/target"]);
-        assert_eq!(keys_of("robot-r7-reports"), ["lab/b/robot/r7/state"]);
+        assert_eq!(keys_of("robot-r7-reports"), ["lab/b/robot/r7/state", "lab/b/robot/r7/links"]);
+        assert_eq!(keys_of("robot-r7-serves"), ["lab/b/robot/r7/model"]);
         assert_eq!(keys_of("agent-left-arm-puts")[0], "lab/b/agent/left-arm/transitions");
         assert!(rules.iter().all(|r| r["key_exprs"]
             .as_array()

@@ -175,20 +175,31 @@ pub const INSERTION_SCENE_FILE: &str = "insertion-scene.json";
 
 /// `robot-agent-tools insertion geometry`'s JSON text (checked to parse; `tools`: that binary).
 pub fn insertion_scene_from_agent(tools: &Path) -> anyhow::Result<Vec<u8>> {
-    let agent = tools;
-    let out = std::process::Command::new(agent)
-        .args(["insertion", "geometry"])
-        .output()
-        .with_context(|| format!("running {} insertion geometry", agent.display()))?;
-    anyhow::ensure!(
-        out.status.success(),
-        "{} insertion geometry failed: {}",
-        agent.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    scene_json_of(tools, &["insertion", "geometry"])
+}
+
+/// The JSON `<exe> <args…>` prints (`robot-agent-tools insertion geometry`, `sim-arm geometry`),
+/// checked to parse; errors name the command.
+fn scene_json_of(exe: &Path, args: &[&str]) -> anyhow::Result<Vec<u8>> {
+    let cmd = format!("{} {}", exe.display(), args.join(" "));
+    let out =
+        std::process::Command::new(exe).args(args).output().with_context(|| format!("running {cmd}"))?;
+    anyhow::ensure!(out.status.success(), "{cmd} failed: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice::<serde_json::Value>(&out.stdout)
-        .context("parsing the JSON printed by `robot-agent-tools insertion geometry`")?;
+        .with_context(|| format!("parsing the JSON printed by `{cmd}`"))?;
     Ok(out.stdout)
+}
+
+/// The port the recorder draws: the simulator's (`robot-agent-tools insertion geometry`) or the
+/// MuJoCo arm's (`sim-arm geometry`).
+fn rerun_scene_json(robot: InsertionRobot, bins: &Binaries) -> anyhow::Result<Vec<u8>> {
+    match (robot, &bins.sim_arm) {
+        (InsertionRobot::Simulated, _) => insertion_scene_from_agent(&bins.agent_tools),
+        (InsertionRobot::MujocoPanda { .. }, Some(arm)) => scene_json_of(arm, &["geometry"]),
+        (InsertionRobot::MujocoPanda { .. }, None) => {
+            bail!("--robot mujoco-panda needs the `sim-arm` binary")
+        }
+    }
 }
 
 /// The label of an error setting (`err-1.5mm`).
@@ -293,10 +304,6 @@ pub fn run_insertion_study(
             bins.sim_arm.is_some(),
             "--robot mujoco-panda needs the `sim-arm` binary next to `kgrl` (cargo build --release --workspace --bins)"
         );
-        anyhow::ensure!(
-            !spec.rerun_recording,
-            "--recording: the Rerun view of the MuJoCo arm is not available yet (the recorder draws the simulator's port)"
-        );
     }
     let given = spec.agent.to_table()?;
     if let Some(k) = STUDY_KEYS.iter().find(|k| given.contains_key(**k)) {
@@ -317,7 +324,7 @@ pub fn run_insertion_study(
     let rerun_scene = match spec.rerun_recording {
         true => {
             let p = std::path::absolute(spec.out.join(INSERTION_SCENE_FILE))?;
-            std::fs::write(&p, insertion_scene_from_agent(&bins.agent_tools)?)
+            std::fs::write(&p, rerun_scene_json(spec.robot, bins)?)
                 .with_context(|| format!("writing {}", p.display()))?;
             Some(p)
         }

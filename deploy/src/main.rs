@@ -371,7 +371,7 @@ struct InsertionArgs {
     #[arg(long)]
     mcap: bool,
     /// Record every run for the Rerun viewer (`<run>/recording.rrd`: the port, the plug's path,
-    /// the wrench).
+    /// the wrench; on the MuJoCo arm also the arm's links, in their own view).
     #[arg(long)]
     recording: bool,
     /// The learner's settings (default: the committed deploy/configs/learner-insertion.toml,

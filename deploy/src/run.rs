@@ -119,8 +119,9 @@ pub struct RunSpec {
     /// Longest wait for the learner to come up (libtorch start-up).
     pub learner_start_timeout: Duration,
     /// Record the run for the Rerun viewer (`viz --save <out_dir>/recording.rrd`) with this scene
-    /// file: `robot-agent-tools sim2d geometry`'s (`viz --sim2d-scene`) or, with the insertion adapter,
-    /// `robot-agent-tools insertion geometry`'s (`viz --insertion-scene`).
+    /// file: `robot-agent-tools sim2d geometry`'s (`viz --sim2d-scene`) or, with the insertion
+    /// adapters, `robot-agent-tools insertion geometry`'s or on the MuJoCo arm `sim-arm geometry`'s
+    /// (`viz --insertion-scene`; with a controller also `--arm-view`, the arm's links).
     #[serde(default)]
     pub rerun_scene: Option<PathBuf>,
     /// Log every message under the run's prefix to `<out_dir>/run.mcap` (the launcher's own
@@ -162,10 +163,16 @@ impl SimArmController {
     /// Where in the run's folder `sim-arm` writes what its clock did (`sim-arm run --stats-out`).
     pub const STATS_FILE: &'static str = "sim-arm.json";
 
+    /// Ticks between two link-pose messages when the run is recorded (about 30 Hz of simulated
+    /// time, `sim-arm run --links-every`).
+    pub const LINKS_EVERY: u64 = 33;
+
     /// `sim-arm run`'s arguments before the connection flags: paced at `time_scale`, a state
-    /// report about every wall millisecond (every `ceil(time_scale)` ticks).
-    pub fn args(&self) -> Vec<String> {
+    /// report about every wall millisecond (every `ceil(time_scale)` ticks), and the links' poses
+    /// for the Rerun recorder when `recorded` (otherwise none: nobody would draw them).
+    pub fn args(&self, recorded: bool) -> Vec<String> {
         let every = self.time_scale.ceil().max(1.0) as u64;
+        let links = if recorded { Self::LINKS_EVERY } else { 0 };
         [
             "run",
             "--robot-id",
@@ -174,6 +181,8 @@ impl SimArmController {
             &self.time_scale.to_string(),
             "--publish-every",
             &every.to_string(),
+            "--links-every",
+            &links.to_string(),
         ]
         .map(String::from)
         .to_vec()
@@ -642,13 +651,16 @@ pub fn run_training(
         let exe = bins.viz.as_ref().context(
             "a Rerun recording needs the `viz` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
-        let args = vec![
+        let insertion = matches!(spec.agent.adapter, Adapter::Insertion | Adapter::ExternalInsertion);
+        let mut args = vec![
             "--save".to_string(),
             out.join("recording.rrd").display().to_string(),
-            if spec.agent.adapter == Adapter::Insertion { "--insertion-scene" } else { "--sim2d-scene" }
-                .into(),
+            if insertion { "--insertion-scene" } else { "--sim2d-scene" }.into(),
             scene.display().to_string(),
         ];
+        if spec.controller.is_some() {
+            args.push("--arm-view".into());
+        }
         let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, &[], out)?;
         viz = Some(p);
         extra_connect.push(ep);
@@ -685,7 +697,7 @@ pub fn run_training(
             "this run needs the `sim-arm` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
         let connect = [vec![endpoint(p0)], extra_connect.clone()].concat();
-        let mut args = c.args();
+        let mut args = c.args(spec.rerun_scene.is_some());
         args.extend(["--stats-out".into(), out.join(SimArmController::STATS_FILE).display().to_string()]);
         let nice = Some(SimArmController::NICE);
         let (p, ep) = spawn_listener_niced("sim-arm", exe, args, &spec.prefix, &connect, out, nice)?;

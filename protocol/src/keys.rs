@@ -23,6 +23,8 @@
 //! | `<prefix>/vision/<camera>/estimate/<object>` | queryable: [`crate::EstimateRequest`] → [`crate::PoseWithCovariance`] | vision |
 //! | `<prefix>/robot/<robot>/state` | [`crate::RobotStateReport`] | robot controller |
 //! | `<prefix>/robot/<robot>/target` | [`crate::TargetPose`] | agent (`external` adapter) |
+//! | `<prefix>/robot/<robot>/model` | [`crate::RobotModel`] (queryable) | robot controller (`sim-arm`) |
+//! | `<prefix>/robot/<robot>/links` | [`crate::RobotLinkPoses`] | robot controller (`sim-arm`) |
 
 use thiserror::Error;
 
@@ -161,6 +163,15 @@ impl KeySpace {
         check_id(robot)?;
         Ok(format!("{}/robot/{robot}/target", self.prefix))
     }
+    /// The queryable of a controller's [`crate::RobotModel`].
+    pub fn robot_model(&self, robot: &str) -> Result<String, KeyError> {
+        check_id(robot)?;
+        Ok(format!("{}/robot/{robot}/model", self.prefix))
+    }
+    pub fn robot_links(&self, robot: &str) -> Result<String, KeyError> {
+        check_id(robot)?;
+        Ok(format!("{}/robot/{robot}/links", self.prefix))
+    }
 
     /// `<prefix>/vision/*/target/<object>`: estimates of one object from any camera.
     pub fn vision_target_any_camera(&self, object: &str) -> Result<String, KeyError> {
@@ -192,6 +203,9 @@ mod tests {
         assert_eq!(k.robot_state("r0").unwrap(), "lab1/sim/robot/r0/state");
         assert_eq!(k.robot_target("r0").unwrap(), "lab1/sim/robot/r0/target");
         assert!(k.robot_target("r/0").is_err());
+        assert_eq!(k.robot_model("r0").unwrap(), "lab1/sim/robot/r0/model");
+        assert_eq!(k.robot_links("r0").unwrap(), "lab1/sim/robot/r0/links");
+        assert!(k.robot_links("r*").is_err());
     }
 
     #[test]

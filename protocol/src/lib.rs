@@ -69,4 +69,8 @@ pub use wire::{
 /// Version 9: [`RobotStateReport::reflexes`] / [`RobotStateReport::reflex_force_n`] and
 /// [`TargetPose::reflexes_seen`]: a controller's collision reflex, told apart from its faults
 /// (an episode's collision, not an operator's stop) and acknowledged by the agent.
-pub const PROTOCOL_VERSION: u16 = 9;
+///
+/// Version 10: [`RobotModel`] (the queryable `<prefix>/robot/<id>/model`) and [`RobotLinkPoses`]
+/// (`<prefix>/robot/<id>/links`): a controller's links, their shapes and their poses, for viewers;
+/// [`AgentStatus::corrected_actions`]: the policy outputs the agent had to clamp.
+pub const PROTOCOL_VERSION: u16 = 10;

@@ -14,6 +14,8 @@
 //! | `TransitionBatch` | 16 MiB | [`MAX_BATCH_TRANSITIONS`] steps of [`MAX_OBS_DIM`] observations |
 //! | `PolicyWeights` | 64 MiB | the thesis's 2×256 actor is 0.3 MiB; the size limit, not the layer limits, bounds the largest actor |
 //! | `PrimitiveSummary` | 64 MiB | demonstrations, reference and per-step projectors |
+//! | `RobotModel` | 64 MiB | link meshes (the Panda with its gripper: 7 MiB) |
+//! | `RobotLinkPoses` | 64 KiB | a pose per link |
 //!
 //! | dimension | limit |
 //! |---|---|
@@ -24,6 +26,7 @@
 //! | a covariance's rows | [`MAX_COVARIANCE_DIM`] |
 //! | an id (agent, camera, object, sender) | [`MAX_ID_BYTES`] bytes |
 //! | a fault or reason string | [`MAX_TEXT_BYTES`] bytes |
+//! | links of a robot model (and link poses) | [`MAX_ROBOT_LINKS`] |
 
 /// Largest observation dimension of a transition or an actor.
 pub const MAX_OBS_DIM: usize = 1024;
@@ -42,6 +45,8 @@ pub const MAX_COVARIANCE_DIM: usize = 1 + MAX_ACT_DIM;
 pub const MAX_ID_BYTES: usize = 128;
 /// Longest free-text field (a fault, a reason) in bytes.
 pub const MAX_TEXT_BYTES: usize = 4096;
+/// Most links of a [`crate::RobotModel`] (the Panda with its gripper and the plug has 24 bodies).
+pub const MAX_ROBOT_LINKS: usize = 512;
 
 const KIB: usize = 1024;
 const MIB: usize = 1024 * KIB;
@@ -51,7 +56,7 @@ pub fn max_message_bytes(kind: &str) -> usize {
     match kind {
         "Command" | "TransitionAck" | "TrainingProgress" | "EstimateRequest" | "TargetPose" => 4 * KIB,
         "TransitionBatch" => 16 * MIB,
-        "PolicyWeights" | "PrimitiveSummary" => 64 * MIB,
+        "PolicyWeights" | "PrimitiveSummary" | "RobotModel" => 64 * MIB,
         _ => 64 * KIB,
     }
 }

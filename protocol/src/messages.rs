@@ -65,13 +65,15 @@ pub enum Body {
     VisionStatus(VisionStatus),
     EstimateRequest(EstimateRequest),
     AgentRunConfig(AgentRunConfig),
+    RobotModel(RobotModel),
+    RobotLinkPoses(RobotLinkPoses),
 }
 
 impl Body {
     /// Every kind's name ([`Body::kind`]) in the order of the enum's variants: the variant index
     /// postcard writes on the wire, so that [`crate::decode_body`] can tell a message's kind
     /// before it decodes the body.
-    pub const KINDS: [&'static str; 16] = [
+    pub const KINDS: [&'static str; 18] = [
         "TransitionBatch",
         "TransitionAck",
         "TrainingProgress",
@@ -88,6 +90,8 @@ impl Body {
         "VisionStatus",
         "EstimateRequest",
         "AgentRunConfig",
+        "RobotModel",
+        "RobotLinkPoses",
     ];
 
     /// The message's type name, e.g. for logs and MCAP schema names.
@@ -109,6 +113,8 @@ impl Body {
             Body::VisionStatus(_) => "VisionStatus",
             Body::EstimateRequest(_) => "EstimateRequest",
             Body::AgentRunConfig(_) => "AgentRunConfig",
+            Body::RobotModel(_) => "RobotModel",
+            Body::RobotLinkPoses(_) => "RobotLinkPoses",
         }
     }
 }
@@ -633,6 +639,11 @@ pub struct AgentStatus {
     pub dropped_transitions: u64,
     /// Weights the control loop refused to load (their shape does not fit this agent).
     pub rejected_weights: u64,
+    /// Policy outputs the control loop clamped into `[−1, 1]` or zeroed (non-finite) before the
+    /// primitive saw them, since the agent started: 0 for weights that behave; anything else
+    /// means weights that command beyond the exploration bound `S_r · unit ball`, which the agent
+    /// held to it.
+    pub corrected_actions: u64,
     /// Messages the agent received on its weights, ack, command and target-estimate keys and
     /// refused before use (undecodable, another protocol version, the wrong kind, non-finite
     /// values, inconsistent shapes, a covariance that is not symmetric PSD), each logged with its
@@ -785,7 +796,8 @@ pub struct RobotStateReport {
     pub pose: Vec<f64>,
     /// Measured velocity, same layout as `pose` (m/s, rad/s).
     pub velocity: Vec<f64>,
-    /// Wrench `[fx fy fz tx ty tz]` (N, N·m) where the controller measures one.
+    /// Wrench `[fx fy fz tx ty tz]` (N, N·m) where the controller measures one, in the tool
+    /// frame that `pose` gives (about its origin).
     pub wrench: Option<[f64; 6]>,
     /// Controller clock, seconds since it started.
     pub controller_time_s: f64,
@@ -814,6 +826,66 @@ pub struct TargetPose {
     /// The [`RobotStateReport::reflexes`] count the agent has seen and ended its episode on: a
     /// controller holding after a reflex ignores targets that acknowledge fewer.
     pub reflexes_seen: u64,
+}
+
+// ------------------------------------------------------------------------------------------------
+// Robot model and link poses (what a viewer draws of an arm)
+// ------------------------------------------------------------------------------------------------
+
+/// The shape of one visual element of a link, in the element's own frame (m).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum VisualShape {
+    /// A box of half-extents `[x y z]`.
+    Box { half_extents: [f64; 3] },
+    /// An ellipsoid of semi-axes `[x y z]` (a sphere: all three equal).
+    Ellipsoid { semi_axes: [f64; 3] },
+    /// A cylinder along the element's `z`, `half_length` either side of its origin.
+    Cylinder { radius: f64, half_length: f64 },
+    /// A capsule along the element's `z`: a cylinder of `half_length` either side of the origin
+    /// with hemispherical caps of `radius`.
+    Capsule { radius: f64, half_length: f64 },
+    /// A triangle mesh: vertices (m) and triangles as indices into them (counter-clockwise seen
+    /// from outside).
+    Mesh { vertices: Vec<[f32; 3]>, triangles: Vec<[u32; 3]> },
+}
+
+/// One visual element of a link.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkVisual {
+    /// The element's pose in its link's frame, `[x y z qx qy qz qw]` (m, unit quaternion).
+    pub pose_in_link: [f64; 7],
+    /// Colour and opacity, linear RGBA in `[0, 1]`.
+    pub rgba: [f32; 4],
+    pub shape: VisualShape,
+}
+
+/// A rigid link (a body of the robot's model) and what it looks like.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotLink {
+    /// Unique within the model (`link3`, `hand`, `plug`, …).
+    pub name: String,
+    pub visuals: Vec<LinkVisual>,
+}
+
+/// A robot controller's model for viewers: its links and their shapes, answered on the
+/// queryable `<prefix>/robot/<robot_id>/model` (meshes make it megabytes, so it is never put on
+/// the stream). [`RobotLinkPoses`] then moves the links.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotModel {
+    pub robot_id: String,
+    pub links: Vec<RobotLink>,
+}
+
+/// Where each link of the [`RobotModel`] is, on `<prefix>/robot/<robot_id>/links` at the
+/// controller's own viewer rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotLinkPoses {
+    pub robot_id: String,
+    /// Controller clock, seconds since it started (as [`RobotStateReport::controller_time_s`]).
+    pub controller_time_s: f64,
+    /// `world_T_link` of every link of the model, in its order: `[x y z qx qy qz qw]` (m, unit
+    /// quaternion), the world being the robot's base frame.
+    pub poses: Vec<[f64; 7]>,
 }
 
 // ------------------------------------------------------------------------------------------------

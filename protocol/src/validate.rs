@@ -5,7 +5,7 @@ use thiserror::Error;
 
 use crate::limits::{
     MAX_ACT_DIM, MAX_BATCH_TRANSITIONS, MAX_COVARIANCE_DIM, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH,
-    MAX_ID_BYTES, MAX_OBS_DIM, MAX_TEXT_BYTES,
+    MAX_ID_BYTES, MAX_OBS_DIM, MAX_ROBOT_LINKS, MAX_TEXT_BYTES,
 };
 use crate::messages::*;
 
@@ -594,6 +594,115 @@ impl Validate for TargetPose {
     }
 }
 
+/// `[x y z qx qy qz qw]`: finite, the quaternion of unit norm.
+fn pose7(field: &str, p: &[f64; 7]) -> Result<(), ValidationError> {
+    finite64(field, p)?;
+    let norm = p[3..].iter().map(|x| x * x).sum::<f64>().sqrt();
+    if (norm - 1.0).abs() > QUATERNION_TOLERANCE {
+        return Err(ValidationError::NotUnitQuaternion {
+            field: field.into(),
+            norm,
+            tolerance: QUATERNION_TOLERANCE,
+        });
+    }
+    Ok(())
+}
+
+/// Finite and positive lengths (m).
+fn positive_lengths(field: &str, v: &[f64]) -> Result<(), ValidationError> {
+    finite64(field, v)?;
+    if let Some(x) = v.iter().find(|x| **x <= 0.0) {
+        return Err(ValidationError::Invalid {
+            field: field.into(),
+            problem: format!("{x} m: a size must be positive"),
+        });
+    }
+    Ok(())
+}
+
+/// A link's visual shape; `field` names the element (`robot_model.links.hand.visuals[2]`).
+fn visual_shape(field: &str, shape: &VisualShape) -> Result<(), ValidationError> {
+    let at = |what: &str| format!("{field}.{what}");
+    match shape {
+        VisualShape::Box { half_extents } => positive_lengths(&at("box.half_extents"), half_extents),
+        VisualShape::Ellipsoid { semi_axes } => positive_lengths(&at("ellipsoid.semi_axes"), semi_axes),
+        VisualShape::Cylinder { radius, half_length } => {
+            positive_lengths(&at("cylinder"), &[*radius, *half_length])
+        }
+        VisualShape::Capsule { radius, half_length } => {
+            // A sphere is a capsule of zero half-length.
+            positive_lengths(&at("capsule.radius"), &[*radius])?;
+            finite64(&at("capsule.half_length"), &[*half_length])?;
+            if *half_length < 0.0 {
+                return Err(ValidationError::Invalid {
+                    field: at("capsule.half_length"),
+                    problem: format!("{half_length} m is negative"),
+                });
+            }
+            Ok(())
+        }
+        VisualShape::Mesh { vertices, triangles } => {
+            if vertices.is_empty() || triangles.is_empty() {
+                return Err(ValidationError::Empty { field: at("mesh") });
+            }
+            finite32(&at("mesh.vertices"), vertices.as_flattened())?;
+            let n = vertices.len();
+            if let Some(i) = triangles.iter().position(|t| t.iter().any(|&v| v as usize >= n)) {
+                return Err(ValidationError::Invalid {
+                    field: at("mesh.triangles"),
+                    problem: format!("triangle {i} {:?} indexes past the {n} vertices", triangles[i]),
+                });
+            }
+            Ok(())
+        }
+    }
+}
+
+impl Validate for RobotModel {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("robot_model.robot_id", &self.robot_id)?;
+        if self.links.is_empty() {
+            return Err(ValidationError::Empty { field: "robot_model.links".into() });
+        }
+        at_most("robot_model.links", self.links.len(), MAX_ROBOT_LINKS)?;
+        let mut names = std::collections::BTreeSet::new();
+        for link in &self.links {
+            non_empty_id("robot_model.links.name", &link.name)?;
+            if !names.insert(link.name.as_str()) {
+                return Err(ValidationError::Invalid {
+                    field: "robot_model.links.name".into(),
+                    problem: format!("`{}` names two links", link.name),
+                });
+            }
+            for (k, v) in link.visuals.iter().enumerate() {
+                let field = format!("robot_model.links.{}.visuals[{k}]", link.name);
+                pose7(&format!("{field}.pose_in_link"), &v.pose_in_link)?;
+                finite32(&format!("{field}.rgba"), &v.rgba)?;
+                if let Some(c) = v.rgba.iter().find(|c| !(0.0..=1.0).contains(*c)) {
+                    return Err(ValidationError::Invalid {
+                        field: format!("{field}.rgba"),
+                        problem: format!("{c} is outside [0, 1]"),
+                    });
+                }
+                visual_shape(&field, &v.shape)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Validate for RobotLinkPoses {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("robot_link_poses.robot_id", &self.robot_id)?;
+        finite64("robot_link_poses.controller_time_s", &[self.controller_time_s])?;
+        at_most("robot_link_poses.poses", self.poses.len(), MAX_ROBOT_LINKS)?;
+        for (i, p) in self.poses.iter().enumerate() {
+            pose7(&format!("robot_link_poses.poses[{i}]"), p)?;
+        }
+        Ok(())
+    }
+}
+
 impl Validate for AgentRunConfig {
     fn validate(&self) -> Result<(), ValidationError> {
         non_empty_id("agent_run_config.agent_id", &self.agent_id)?;
@@ -665,6 +774,8 @@ impl Validate for Body {
             Body::VisionStatus(m) => m.validate(),
             Body::EstimateRequest(m) => m.validate(),
             Body::AgentRunConfig(m) => m.validate(),
+            Body::RobotModel(m) => m.validate(),
+            Body::RobotLinkPoses(m) => m.validate(),
         }
     }
 }

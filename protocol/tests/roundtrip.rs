@@ -220,6 +220,7 @@ fn agent_status() -> impl Strategy<Value = AgentStatus> {
             unacked_transitions: n % 11,
             dropped_transitions: 0,
             rejected_weights: 1,
+            corrected_actions: n % 13,
             rejected_messages: n % 5,
             fault: (phase == Phase::Fault).then(|| "robot state is stale".to_string()),
             link_errors: n % 3,
@@ -256,6 +257,49 @@ fn robot_state_report() -> impl Strategy<Value = RobotStateReport> {
 fn target_pose() -> impl Strategy<Value = TargetPose> {
     (id(), any::<u64>(), vec(-10f64..10.0, 1..=6), any::<u64>())
         .prop_map(|(robot_id, seq, pose, reflexes_seen)| TargetPose { robot_id, seq, pose, reflexes_seen })
+}
+
+fn pose7() -> impl Strategy<Value = [f64; 7]> {
+    (vec(-2f64..2.0, 3), unit_quaternion()).prop_map(|(p, q)| [p[0], p[1], p[2], q[0], q[1], q[2], q[3]])
+}
+
+fn visual_shape() -> impl Strategy<Value = VisualShape> {
+    prop_oneof![
+        vec(1e-4f64..1.0, 3).prop_map(|h| VisualShape::Box { half_extents: [h[0], h[1], h[2]] }),
+        vec(1e-4f64..1.0, 3).prop_map(|a| VisualShape::Ellipsoid { semi_axes: [a[0], a[1], a[2]] }),
+        (1e-4f64..1.0, 1e-4f64..1.0)
+            .prop_map(|(radius, half_length)| VisualShape::Cylinder { radius, half_length }),
+        (1e-4f64..1.0, 0f64..1.0)
+            .prop_map(|(radius, half_length)| VisualShape::Capsule { radius, half_length }),
+        (3usize..30).prop_flat_map(|n| {
+            (vec(f32s(3), n), vec(vec(0u32..n as u32, 3), 1..20)).prop_map(|(v, t)| VisualShape::Mesh {
+                vertices: v.iter().map(|p| [p[0], p[1], p[2]]).collect(),
+                triangles: t.iter().map(|t| [t[0], t[1], t[2]]).collect(),
+            })
+        }),
+    ]
+}
+
+fn robot_model() -> impl Strategy<Value = RobotModel> {
+    let visual = (pose7(), vec(0f32..=1.0, 4), visual_shape()).prop_map(|(pose_in_link, c, shape)| {
+        LinkVisual { pose_in_link, rgba: [c[0], c[1], c[2], c[3]], shape }
+    });
+    (id(), vec(vec(visual, 0..3), 1..5)).prop_map(|(robot_id, links)| RobotModel {
+        robot_id,
+        links: links
+            .into_iter()
+            .enumerate()
+            .map(|(i, visuals)| RobotLink { name: format!("link{i}"), visuals })
+            .collect(),
+    })
+}
+
+fn robot_link_poses() -> impl Strategy<Value = RobotLinkPoses> {
+    (id(), 0f64..1e6, vec(pose7(), 0..30)).prop_map(|(robot_id, controller_time_s, poses)| RobotLinkPoses {
+        robot_id,
+        controller_time_s,
+        poses,
+    })
 }
 
 fn vision_status() -> impl Strategy<Value = VisionStatus> {
@@ -416,6 +460,8 @@ fn body() -> impl Strategy<Value = Body> {
         (2u32..1000, 1u32..100_000)
             .prop_map(|(frames, timeout_ms)| Body::EstimateRequest(EstimateRequest { frames, timeout_ms })),
         agent_run_config().prop_map(Body::AgentRunConfig),
+        robot_model().prop_map(Body::RobotModel),
+        robot_link_poses().prop_map(Body::RobotLinkPoses),
     ]
 }
 
@@ -805,6 +851,71 @@ fn bad_agent_run_configs_are_rejected() {
     let mut c = good;
     c.weight_staleness_s = Some(-1.0);
     assert!(decode_bad(Body::AgentRunConfig(c)).to_string().contains("weight_staleness_s"));
+}
+
+#[test]
+fn bad_robot_models_and_link_poses_are_rejected() {
+    let mesh = |vertices: Vec<[f32; 3]>, triangles: Vec<[u32; 3]>| RobotModel {
+        robot_id: "panda".into(),
+        links: vec![RobotLink {
+            name: "hand".into(),
+            visuals: vec![LinkVisual {
+                pose_in_link: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                rgba: [0.5, 0.5, 0.5, 1.0],
+                shape: VisualShape::Mesh { vertices, triangles },
+            }],
+        }],
+    };
+    let tri = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+    let good = mesh(tri.clone(), vec![[0, 1, 2]]);
+    let bytes = encode(&envelope(Body::RobotModel(good.clone()))).expect("a triangle is a mesh");
+    assert_eq!(decode(&bytes).unwrap().body, Body::RobotModel(good.clone()));
+    // A triangle past the vertices, a NaN vertex, an empty mesh: each named with its link.
+    let past = decode_bad(Body::RobotModel(mesh(tri.clone(), vec![[0, 1, 3]]))).to_string();
+    assert!(
+        past.contains("robot_model.links.hand.visuals[0].mesh.triangles") && past.contains("past the 3"),
+        "{past}"
+    );
+    let mut nan = tri.clone();
+    nan[1][2] = f32::NAN;
+    assert!(matches!(
+        decode_bad(Body::RobotModel(mesh(nan, vec![[0, 1, 2]]))),
+        DecodeError::Invalid(ValidationError::NonFinite { index: 5, ref field }) if field.ends_with("mesh.vertices")
+    ));
+    assert!(decode_bad(Body::RobotModel(mesh(tri, vec![]))).to_string().contains("must not be empty"));
+    // Two links of one name, no links, a colour out of range, a box of negative size, a
+    // quaternion that is not a rotation.
+    let mut twice = good.clone();
+    twice.links.push(twice.links[0].clone());
+    assert!(decode_bad(Body::RobotModel(twice)).to_string().contains("`hand` names two links"));
+    let mut none = good.clone();
+    none.links.clear();
+    assert!(decode_bad(Body::RobotModel(none)).to_string().contains("robot_model.links"));
+    let mut bright = good.clone();
+    bright.links[0].visuals[0].rgba[0] = 2.0;
+    assert!(decode_bad(Body::RobotModel(bright)).to_string().contains("rgba: 2 is outside [0, 1]"));
+    let mut flat = good.clone();
+    flat.links[0].visuals[0].shape = VisualShape::Box { half_extents: [0.1, -0.1, 0.1] };
+    assert!(decode_bad(Body::RobotModel(flat)).to_string().contains("box.half_extents: -0.1 m"));
+    let mut skew = good;
+    skew.links[0].visuals[0].pose_in_link[6] = 2.0;
+    assert!(matches!(
+        decode_bad(Body::RobotModel(skew)),
+        DecodeError::Invalid(ValidationError::NotUnitQuaternion { ref field, .. }) if field.ends_with("pose_in_link")
+    ));
+    // Link poses: a non-unit quaternion and a non-finite clock are refused by name.
+    let poses = RobotLinkPoses {
+        robot_id: "panda".into(),
+        controller_time_s: 1.0,
+        poses: vec![[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [0.1, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5]],
+    };
+    assert!(decode_bad(Body::RobotLinkPoses(poses.clone()))
+        .to_string()
+        .contains("robot_link_poses.poses[1]"));
+    let mut late = poses;
+    late.poses.pop();
+    late.controller_time_s = f64::INFINITY;
+    assert!(decode_bad(Body::RobotLinkPoses(late)).to_string().contains("controller_time_s"));
 }
 
 fn tensor(name: &str, shape: &[u32], data: Vec<f32>) -> NamedTensor {

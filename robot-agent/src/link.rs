@@ -881,6 +881,7 @@ impl StatusClock {
             unacked_transitions: link.unacked(),
             dropped_transitions: link.dropped.load(Ordering::Relaxed),
             rejected_weights: c.rejected_weights.load(Ordering::Relaxed),
+            corrected_actions: c.corrected_actions.load(Ordering::Relaxed),
             rejected_messages: link.bad_messages.load(Ordering::Relaxed)
                 + cfg.also_rejected.as_ref().map_or(0, |r| r.load(Ordering::Relaxed)),
             fault,

@@ -4,7 +4,8 @@
 //! `robot-agent run --adapter external-insertion`, all over Zenoh.
 //!
 //! Checked: a short EU-KGRL training seats the plug on the arm (the learner trains on its
-//! transitions between episodes); the runs record `sim-arm` in their provenance and its log; R2
+//! transitions between episodes) and is recorded for Rerun with the arm's links, the tool's
+//! wrench and the arm's port; the runs record `sim-arm` in their provenance and its log; R2
 //! on the arm takes its estimates from a vision host whose camera sees the arm's port (errors at
 //! the camera's level) and KGRL replays them; the flags that do not fit the arm are refused by
 //! name.
@@ -39,7 +40,7 @@ fn a_short_training_on_the_arm_seats_the_plug() {
     arm_study(
         &out,
         &settings,
-        &["--study", "r1", "--methods", "eu-kgrl", "--episodes", "3", "--offsets-mm", "0"],
+        &["--study", "r1", "--methods", "eu-kgrl", "--episodes", "3", "--offsets-mm", "0", "--recording"],
     );
     let run = out.join("eu-kgrl/seed-0");
     let rows = kgrl_tests::csv_numbers(&run.join("episodes.csv"));
@@ -77,6 +78,48 @@ fn a_short_training_on_the_arm_seats_the_plug() {
     let rtf = clock["real_time_factor"].as_f64().unwrap();
     assert!(rtf > 0.5 && rtf < 3.3, "real-time factor {rtf} for 3 asked");
     assert_eq!(summary["methods"]["eu-kgrl"]["controller_real_time_factor_per_seed"][0].as_f64(), Some(rtf));
+
+    // The recording has the arm: its model (asked of sim-arm once), its links moving, the tool's
+    // wrench, beside the arm's port drawn from `sim-arm geometry`.
+    let viz = std::fs::read_to_string(run.join("viz.log")).unwrap();
+    let count = |what: &str| -> u64 {
+        viz.split(what)
+            .next()
+            .and_then(|s| s.rsplit(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no `{what}` count in viz's log:\n{viz}"))
+    };
+    assert_eq!(count(" robot model(s)"), 1, "{viz}");
+    // Three episodes of 20 simulated seconds at 30 link poses per simulated second.
+    assert!(count(" link pose(s)") > 300, "{viz}");
+    assert!(count(" tool pose(s)") > 100, "{viz}");
+    let scene: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("insertion-scene.json")).unwrap()).unwrap();
+    assert_eq!(scene["clearance"], 0.0004, "the arm's port (sim-arm geometry), not the simulator's");
+    let rrd = run.join("recording.rrd");
+    let print = Command::new(kgrl_tests::repo_root().join(".venv/bin/rerun"))
+        .args(["rrd", "print"])
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(
+        print.status.success(),
+        "rrd print {}: {}",
+        rrd.display(),
+        String::from_utf8_lossy(&print.stderr)
+    );
+    let text = String::from_utf8_lossy(&print.stdout);
+    for entity in [
+        "/arm/panda/links/link7",
+        "/arm/panda/links/link7/visual_0",
+        "/arm/panda/links/plug",
+        "/arm/panda/links/port",
+        "/arm/panda/tool/force",
+        "/world/scene/port/pocket",
+    ] {
+        assert!(text.contains(entity), "{entity} missing from the recording");
+    }
+    assert!(text.contains("Mesh3D") && text.contains("Boxes3D"), "the arm's meshes and the port's boxes");
 }
 
 /// R2 on the arm: the vision host's camera (deploy/configs/vision-mujoco.toml) sees the arm's
@@ -130,7 +173,6 @@ fn flags_that_do_not_fit_the_arm_are_refused_by_name() {
             "--time-scale must be a number in (0, 100]",
         );
     }
-    fails_naming(&["--robot", "mujoco-panda", "--recording"], "the Rerun view of the MuJoCo arm");
     let dir = tempfile::tempdir().unwrap();
     let settings = dir.path().join("agent.toml");
     for key in ["time_scale = 2.0", "robot_id = \"ur5\"", "port_pose = [0.3, 0, 0.2, 0, 0, 0]"] {

@@ -3,8 +3,11 @@
 //!
 //! ```text
 //! viz [--save FILE.rrd] [--spawn | --viewer URL | --serve [--grpc-port P] [--web-port W]]
-//!     [--sim2d-scene FILE.json | --insertion-scene FILE.json] [--exit-after-s S] [zenoh connection flags]
+//!     [--sim2d-scene FILE.json | --insertion-scene FILE.json] [--arm-view] [--exit-after-s S] [zenoh connection flags]
 //! ```
+//!
+//! A robot controller it hears from (a `RobotStateReport` or `RobotLinkPoses`) is asked once for
+//! its `RobotModel` (`<prefix>/robot/<id>/model`); its links then move under `arm/<id>/`.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -47,6 +50,10 @@ struct Cli {
     /// estimate, and the measured wrench as arrows.
     #[arg(long, value_name = "FILE", conflicts_with = "sim2d_scene")]
     insertion_scene: Option<PathBuf>,
+    /// Give the robot controllers' links (`arm/…`, from `sim-arm`) their own 3-D view in the
+    /// layout (they are logged either way).
+    #[arg(long)]
+    arm_view: bool,
     /// Stop after this many seconds (otherwise at SIGINT / SIGTERM).
     #[arg(long)]
     exit_after_s: Option<f64>,
@@ -87,7 +94,7 @@ fn main() -> anyhow::Result<()> {
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
     let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
-    let (rec, mut server) = open("kgrl", &out, Some(blueprint(insertion.is_some())))?;
+    let (rec, mut server) = open("kgrl", &out, Some(blueprint(insertion.is_some(), cli.arm_view)))?;
     if let Some(p) = &cli.save {
         tracing::info!("recording to {}; open it with `rerun {}`", p.display(), p.display());
     }
@@ -117,9 +124,10 @@ fn main() -> anyhow::Result<()> {
         })
         .wait()
         .map_err(anyhow::Error::msg)?;
-    let query_primitive = |key: String| {
+    // Primitives are a few MiB at most; a robot model with meshes can be tens.
+    let query = |key: String, timeout: Duration| {
         let tx = tx.clone();
-        if let Ok(replies) = session.get(key).timeout(Duration::from_secs(2)).wait() {
+        if let Ok(replies) = session.get(key).timeout(timeout).wait() {
             std::thread::spawn(move || {
                 while let Ok(r) = replies.recv() {
                     if let Ok(s) = r.result() {
@@ -129,12 +137,15 @@ fn main() -> anyhow::Result<()> {
             });
         }
     };
+    let query_primitive = |key: String| query(key, Duration::from_secs(2));
+    let query_model = |key: String| query(key, Duration::from_secs(20));
     query_primitive(keys.all_agents("primitive"));
 
     let stop = Arc::new(AtomicBool::new(false));
     kgrl_session::signals::stop_on_signals(stop.clone(), || {})?;
     let started = Instant::now();
     let mut asked: std::collections::BTreeSet<String> = Default::default();
+    let mut asked_robots: std::collections::BTreeSet<String> = Default::default();
     let mut bad = 0u64;
     while !stop.load(Ordering::Relaxed) && exit_after.is_none_or(|d| started.elapsed() < d) {
         let Ok(bytes) = rx.recv_timeout(Duration::from_millis(100)) else { continue };
@@ -160,6 +171,17 @@ fn main() -> anyhow::Result<()> {
                 query_primitive(keys.agent_primitive(a)?);
             }
         }
+        // … and each robot controller for its model.
+        let robot = match &body {
+            Body::RobotStateReport(s) => Some(&s.robot_id),
+            Body::RobotLinkPoses(p) => Some(&p.robot_id),
+            _ => None,
+        };
+        if let Some(r) = robot {
+            if !logger.arms.knows_model(r) && asked_robots.insert(r.clone()) {
+                query_model(keys.robot_model(r)?);
+            }
+        }
         if let Err(e) = logger.on_message(&body) {
             tracing::warn!("logging a {} failed: {e:#}", body.kind());
         }
@@ -179,15 +201,18 @@ fn main() -> anyhow::Result<()> {
             Err(_) => bad += 1,
         }
     }
-    let l = logger.logged.clone();
+    let (l, a) = (logger.logged.clone(), logger.arms.logged.clone());
     tracing::info!(
-        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s); refused {bad} message(s)",
+        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s), {} robot model(s), {} link pose(s), {} tool pose(s); refused {bad} message(s)",
         l.primitives,
         l.episodes,
         l.states,
         l.statuses,
         l.metrics,
-        l.estimates
+        l.estimates,
+        a.models,
+        a.link_poses,
+        a.tool_poses
     );
     logger.recording().flush_blocking().context("flushing the recording")?;
     drop(logger);

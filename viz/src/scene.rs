@@ -21,7 +21,8 @@
 //! | `world/agents/<id>/recent/<k>` | `LineStrips3D`, the last 5 episodes, fading | `AgentState` |
 //! | `curves/<id>/{return,success,success_ma,length}`, `curves/<id>/terms/{action,obstacle,force,terminal}` | `Scalars` on the `episode` timeline | `EpisodeSummary` |
 //! | `learner/{updates_per_s,critic_loss,actor_loss,ent_coef,buffer_fill,policy_version}` | `Scalars` on `wall_time` | `LearnerMetrics` |
-//! | `status/<id>/{loop_rate_hz,deadline_misses,weight_version,learner_link}` | `Scalars` on `wall_time` | `AgentStatus` |
+//! | `status/<id>/{loop_rate_hz,deadline_misses,weight_version,learner_link,corrected_actions}` | `Scalars` on `wall_time` | `AgentStatus` |
+//! | `arm/<robot>/…` | a robot controller's links, tool and wrench: [`crate::arm`] | `RobotModel`, `RobotLinkPoses`, `RobotStateReport` |
 
 use std::collections::{BTreeMap, VecDeque};
 
@@ -32,6 +33,7 @@ use kgrl_protocol::{
 use rerun::RecordingStream;
 use serde::Deserialize;
 
+use crate::arm::ArmView;
 use crate::ellipsoid::covariance_ellipsoid;
 
 /// Episodes kept faded behind the current one.
@@ -288,6 +290,8 @@ pub struct SceneLogger {
     /// With an insertion scene: the world point the port frame's origin stands for (the target
     /// estimate of the newest episode, or until one ends, the first vision estimate).
     port_origin: Option<[f64; 3]>,
+    /// The robot controllers' links (`arm/…`).
+    pub arms: ArmView,
     pub logged: Logged,
 }
 
@@ -305,6 +309,7 @@ impl SceneLogger {
             have_estimate: false,
             insertion: None,
             port_origin: None,
+            arms: ArmView::default(),
             logged: Logged::default(),
         }
     }
@@ -432,7 +437,23 @@ impl SceneLogger {
     /// Logs one decoded message that arrived on `key` (`agent` from the key where it names one).
     pub fn on_message(&mut self, body: &Body) -> Result<(), rerun::RecordingStreamError> {
         self.rec.reset_time();
-        self.rec.set_timestamp_nanos_since_epoch("wall_time", kgrl_protocol::now_ns() as i64);
+        let now = kgrl_protocol::now_ns();
+        self.rec.set_timestamp_nanos_since_epoch("wall_time", now as i64);
+        let arm = match body {
+            Body::RobotModel(m) => Some(self.arms.on_model(&self.rec, m)),
+            Body::RobotLinkPoses(p) => Some(self.arms.on_link_poses(&self.rec, p)),
+            Body::RobotStateReport(s) => Some(self.arms.on_state(&self.rec, s, now)),
+            _ => None,
+        };
+        match arm {
+            Some(Err(crate::arm::ArmViewError::Rerun(e))) => return Err(e),
+            Some(Err(e)) => {
+                tracing::warn!("{e}");
+                return Ok(());
+            }
+            Some(Ok(())) => return Ok(()),
+            None => {}
+        }
         match body {
             Body::PrimitiveSummary(p) => self.on_primitive(p),
             Body::EpisodeSummary(e) => self.on_episode(e),
@@ -694,6 +715,7 @@ impl SceneLogger {
             ("deadline_misses", s.deadline_misses as f64),
             ("weight_version", s.weight_version as f64),
             ("learner_link", link),
+            ("corrected_actions", s.corrected_actions as f64),
         ] {
             self.rec.log(format!("{base}/{name}"), &rerun::Scalars::single(v))?;
         }
@@ -744,18 +766,27 @@ impl SceneLogger {
 /// close-up of the pocket (without the block face), the estimates with their ellipsoids and the
 /// true ports; only those entities, so that the view's camera fits the millimetres around the
 /// pocket, not the demonstrations' centimetres.
-pub fn blueprint(insertion: bool) -> rerun::blueprint::Blueprint {
+///
+/// With `arm`, the column starts with a third 3-D view, `/arm`: the robot controllers' links in
+/// the robot's base frame ([`crate::arm`]).
+pub fn blueprint(insertion: bool, arm: bool) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TimeSeriesView, Vertical};
-    let scene = Spatial3DView::new("scene").with_origin("/world");
-    let left = if insertion {
+    let mut views: Vec<rerun::blueprint::ContainerLike> = Vec::new();
+    if arm {
+        views.push(Spatial3DView::new("arm").with_origin("/arm").into());
+    }
+    views.push(Spatial3DView::new("scene").with_origin("/world").into());
+    if insertion {
         let port = Spatial3DView::new("port: estimates, true ports").with_origin("/world").with_contents([
             "+ /world/scene/port/pocket",
             "+ /world/scene/port/true",
             "+ /world/target/**",
         ]);
-        Vertical::new([scene.into(), port.into()]).into()
-    } else {
-        scene.into()
+        views.push(port.into());
+    }
+    let left: rerun::blueprint::ContainerLike = match views.len() {
+        1 => views.pop().expect("one view"),
+        _ => Vertical::new(views).into(),
     };
     Blueprint::new(Horizontal::new([
         left,

@@ -1159,6 +1159,7 @@ mod tests {
             unacked_transitions: 0,
             dropped_transitions: 0,
             rejected_weights: 0,
+            corrected_actions: 0,
             rejected_messages: 0,
             fault: None,
             link_errors: 0,

@@ -145,6 +145,16 @@ impl PandaArm {
         Ok(())
     }
 
+    /// The compiled model (read-only: what a viewer draws, tests).
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    /// The simulation's state (read-only).
+    pub fn data(&self) -> &MjData<Box<MjModel>> {
+        &self.data
+    }
+
     /// The model's timestep (s).
     pub fn timestep(&self) -> f64 {
         self.data.model().ffi().opt.timestep

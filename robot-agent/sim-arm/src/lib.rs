@@ -10,6 +10,7 @@
 //! | [`impedance`] | the torque law `τ = Jᵀ(K e − D ẋ) + c(q, q̇) + null-space posture` |
 //! | [`controller`] | targets, limits, the collision reflex, the state report |
 //! | [`server`] | the Zenoh loop, paced to the wall clock or as fast as possible |
+//! | [`viewer`] | the links and their shapes for viewers ([`kgrl_protocol::RobotModel`]) and their poses |
 //!
 //! Nothing of MuJoCo enters the `robot-agent` binary: the agent talks to this process through
 //! `RobotStateReport` / `TargetPose` only (`kgrl_robot_agent::external`).
@@ -19,3 +20,4 @@ pub mod controller;
 pub mod impedance;
 pub mod scene;
 pub mod server;
+pub mod viewer;

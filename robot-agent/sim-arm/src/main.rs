@@ -1,7 +1,8 @@
 //! `sim-arm`: the Franka Emika Panda in MuJoCo as an `external` robot controller.
 //!
 //! ```text
-//! sim-arm run   [--robot-id panda] [--fast | --time-scale K] [--assets DIR] [gains, limits] [connection flags]
+//! sim-arm run   [--robot-id panda] [--fast | --time-scale K] [--links-every N] [--assets DIR] [gains, limits] [connection flags]
+//! sim-arm geometry                              # the port and plug as `viz --insertion-scene` reads them
 //! sim-arm bench [--seconds 20] [--out FILE]     # real-time factor and controller time per tick
 //! sim-arm scene --out FILE                      # the assembled MJCF (for MuJoCo's own viewer)
 //! ```
@@ -39,6 +40,11 @@ enum Cmd {
     /// Step the arm without Zenoh (holding, then a square of 2 cm steps): the real-time factor and
     /// the controller's time per tick.
     Bench(BenchArgs),
+    /// Print the port and the plug as JSON, the file `viz --insertion-scene` draws the port from.
+    Geometry {
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
     /// Write the assembled scene (MJCF) to a file.
     Scene {
         #[command(flatten)]
@@ -87,6 +93,10 @@ struct RunArgs {
     /// Publish a state report every N ticks (1 ms each).
     #[arg(long, default_value_t = 1)]
     publish_every: u64,
+    /// Publish the links' poses for viewers (`<prefix>/robot/<id>/links`, drawn by `viz`) every N
+    /// ticks; 0: never. The default is about 30 Hz of simulated time.
+    #[arg(long, default_value_t = 33)]
+    links_every: u64,
     /// Stop after this much simulated time (s).
     #[arg(long, value_name = "S")]
     exit_after_seconds: Option<f64>,
@@ -168,6 +178,7 @@ fn run(a: RunArgs) -> anyhow::Result<()> {
         robot_id: a.robot_id,
         time_scale: (!a.fast).then_some(a.time_scale),
         publish_every: a.publish_every,
+        links_every: a.links_every,
         max_sim_seconds: a.exit_after_seconds,
     };
     let stats = serve(&session, &keys, &mut ctl, &opts, &stop)?;
@@ -267,6 +278,11 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Cmd::Run(a) => run(*a),
         Cmd::Bench(a) => bench(a),
+        Cmd::Geometry { arm } => {
+            let json = SceneParams::default().viewer_json(arm.collision_force_n);
+            println!("{}", serde_json::to_string_pretty(&json)?);
+            Ok(())
+        }
         Cmd::Scene { arm, out } => {
             let scene = SceneXml::build(&assets_dir(arm.assets.as_deref())?, &SceneParams::default())?;
             std::fs::write(&out, scene.xml).with_context(|| format!("writing {}", out.display()))?;

@@ -180,6 +180,31 @@ impl SceneParams {
         [self.plug_half_x + 0.5 * self.clearance, self.plug_half_y + 0.5 * self.clearance]
     }
 
+    /// The port and plug as `viz --insertion-scene` reads them (the schema of `robot-agent-tools
+    /// insertion geometry`): sizes in m, the pocket's half-widths at its bottom and at its face
+    /// (45° chamfer), the reflex's force, the task's success rules and the port's orientation in
+    /// the world `[x y z w]`.
+    pub fn viewer_json(&self, collision_force_n: f64) -> serde_json::Value {
+        let rules = kgrl_robot_agent::insertion::InsertionRules::default();
+        let [bx, by] = self.pocket_half();
+        let q = self.port.rotation.coords;
+        serde_json::json!({
+            "plug_half_x": self.plug_half_x,
+            "plug_half_y": self.plug_half_y,
+            "plug_length": self.plug_length,
+            "clearance": self.clearance,
+            "chamfer": self.chamfer,
+            "seat_depth": self.seat_depth,
+            "block_half": self.block_half,
+            "pocket_half_bottom": [bx, by],
+            "pocket_half_face": [bx + self.chamfer, by + self.chamfer],
+            "collision_force_n": collision_force_n,
+            "success_depth": rules.success_depth,
+            "success_lateral": rules.success_lateral,
+            "port_rotation_xyzw": [q.x, q.y, q.z, q.w],
+        })
+    }
+
     /// The tip's offset from the pinch site along the gripper's approach axis.
     pub fn tip_beyond_pinch(&self) -> f64 {
         self.plug_length - self.grasp

@@ -1,17 +1,21 @@
 //! The controller process's Zenoh side: targets in on `<prefix>/robot/<id>/target`, a
 //! [`kgrl_protocol::RobotStateReport`] out on `<prefix>/robot/<id>/state` every
 //! `publish_every` ticks, paced to the wall clock (`time_scale` simulated seconds per wall second;
-//! 1: a real robot's time) or as fast as the machine steps.
+//! 1: a real robot's time) or as fast as the machine steps. For viewers: the scene's
+//! [`kgrl_protocol::RobotModel`] answered on the queryable `<prefix>/robot/<id>/model`, and the
+//! links' [`kgrl_protocol::RobotLinkPoses`] on `<prefix>/robot/<id>/links` every `links_every`
+//! ticks.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use kgrl_protocol::{encode, Body, Envelope, Header, KeySpace};
+use kgrl_protocol::{encode, Body, Envelope, Header, KeySpace, RobotLinkPoses};
 use kgrl_robot_agent::external::TargetInbox;
 use kgrl_robot_agent::net::{zenoh_error, NetError};
 use zenoh::Wait;
 
 use crate::controller::ArmController;
+use crate::viewer::ViewerModel;
 
 /// How the process runs.
 #[derive(Debug, Clone, PartialEq)]
@@ -22,6 +26,8 @@ pub struct ServeOptions {
     pub time_scale: Option<f64>,
     /// Publish a state report every this many ticks (1 = every millisecond).
     pub publish_every: u64,
+    /// Publish the links' poses every this many ticks (0: never; 33 ≈ 30 Hz of simulated time).
+    pub links_every: u64,
     /// Stop after this much simulated time (s).
     pub max_sim_seconds: Option<f64>,
 }
@@ -59,6 +65,40 @@ pub fn serve(
         .declare_publisher(keys.robot_state(&opts.robot_id)?)
         .wait()
         .map_err(zenoh_error("declaring the robot-state publisher"))?;
+    // The model for viewers, encoded once (megabytes of meshes) and only ever sent on request.
+    let viewer = ViewerModel::new(&ctl.arm, &opts.robot_id);
+    let model_bytes = encode(&Envelope::new(
+        Header::new(opts.robot_id.clone(), 0),
+        Body::RobotModel(viewer.model.clone()),
+    ))?;
+    tracing::info!(
+        "viewer model: {} links, {:.1} MiB (queryable {})",
+        viewer.links(),
+        model_bytes.len() as f64 / (1024.0 * 1024.0),
+        keys.robot_model(&opts.robot_id)?
+    );
+    let model_key = keys.robot_model(&opts.robot_id)?;
+    let reply_key = model_key.clone();
+    let _model = session
+        .declare_queryable(&model_key)
+        .callback(move |q| {
+            if let Err(e) = q.reply(&reply_key, model_bytes.clone()).wait() {
+                tracing::warn!("robot model query reply failed: {e}");
+            }
+        })
+        .wait()
+        .map_err(zenoh_error("declaring the robot-model queryable"))?;
+    let links = match opts.links_every {
+        0 => None,
+        _ => Some(
+            session
+                .declare_publisher(keys.robot_links(&opts.robot_id)?)
+                .wait()
+                .map_err(zenoh_error("declaring the link-poses publisher"))?,
+        ),
+    };
+    let mut link_poses =
+        RobotLinkPoses { robot_id: opts.robot_id.clone(), controller_time_s: 0.0, poses: Vec::new() };
     let dt = ctl.arm.timestep();
     let period = Duration::from_secs_f64(dt / opts.time_scale.unwrap_or(1.0));
     let t0 = Instant::now();
@@ -93,6 +133,14 @@ pub fn serve(
                 Body::RobotStateReport(report),
             ))?;
             publisher.put(bytes).wait().map_err(zenoh_error("putting a robot state"))?;
+        }
+        if let Some(p) = links.as_ref().filter(|_| ticks.is_multiple_of(opts.links_every)) {
+            viewer.poses_into(&ctl.arm, &mut link_poses);
+            let bytes = encode(&Envelope::new(
+                Header::new(opts.robot_id.clone(), ticks),
+                Body::RobotLinkPoses(link_poses.clone()),
+            ))?;
+            p.put(bytes).wait().map_err(zenoh_error("putting link poses"))?;
         }
         if opts.time_scale.is_some() {
             // The slots are absolute: a tick that starts late is caught up by running the next
