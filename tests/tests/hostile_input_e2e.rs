@@ -413,8 +413,9 @@ fn the_agent_owns_its_bounds_and_its_e_stop_under_attack() {
     assert!(st.success(), "agent exited with {st}\n{}", read());
     let s = status().unwrap();
     assert_eq!(s.rejected_weights, 2, "the box and the version jump: {s:?}");
-    // The weights it loaded were refused before they could act out of bounds: nothing to clamp.
-    assert_eq!(s.corrected_actions, 0, "{s:?}");
+    // The extreme weights' outputs that came out NaN were zeroed on the control thread, and
+    // counted in the status.
+    assert!(s.corrected_actions > 0, "{s:?}");
     assert_eq!((s.link_errors, s.last_link_error.as_deref()), (0, None), "{s:?}");
     assert!(s.rejected_messages >= rejected_before + 2 + 40, "the malformed commands counted: {s:?}");
 }
