@@ -121,3 +121,38 @@ pub fn wait_for_port(port: u16, limit: Duration) {
         std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
     });
 }
+
+/// The text of `rerun rrd print RRD` (the venv's viewer CLI, the SDK's version): one summary line
+/// per chunk, `Chunk(…) with N rows (…) - /entity/path - data columns: […]`. Panics naming the
+/// file when the CLI fails.
+pub fn rrd_print(rrd: &Path) -> String {
+    let out = Command::new(repo_root().join(".venv/bin/rerun"))
+        .args(["rrd", "print"])
+        .arg(rrd)
+        .output()
+        .unwrap_or_else(|e| panic!("running rerun rrd print {}: {e}", rrd.display()));
+    assert!(
+        out.status.success(),
+        "rerun rrd print {}: {}",
+        rrd.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Rows per entity path over all chunks of [`rrd_print`]'s text.
+pub fn rrd_rows_per_entity(text: &str) -> std::collections::BTreeMap<String, u64> {
+    let mut rows = std::collections::BTreeMap::new();
+    for line in text.lines().filter(|l| l.starts_with("Chunk(")) {
+        let n: u64 = line
+            .split(" with ")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no row count in `{line}`"));
+        let path =
+            line.split(" - ").nth(1).unwrap_or_else(|| panic!("no entity in `{line}`")).trim().to_string();
+        *rows.entry(path).or_default() += n;
+    }
+    rows
+}

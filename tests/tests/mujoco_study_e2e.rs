@@ -96,19 +96,7 @@ fn a_short_training_on_the_arm_seats_the_plug() {
     let scene: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("insertion-scene.json")).unwrap()).unwrap();
     assert_eq!(scene["clearance"], 0.0004, "the arm's port (sim-arm geometry), not the simulator's");
-    let rrd = run.join("recording.rrd");
-    let print = Command::new(kgrl_tests::repo_root().join(".venv/bin/rerun"))
-        .args(["rrd", "print"])
-        .arg(&rrd)
-        .output()
-        .unwrap();
-    assert!(
-        print.status.success(),
-        "rrd print {}: {}",
-        rrd.display(),
-        String::from_utf8_lossy(&print.stderr)
-    );
-    let text = String::from_utf8_lossy(&print.stdout);
+    let text = kgrl_tests::rrd_print(&run.join("recording.rrd"));
     for entity in [
         "/arm/panda/links/link7",
         "/arm/panda/links/link7/visual_0",
@@ -120,6 +108,9 @@ fn a_short_training_on_the_arm_seats_the_plug() {
         assert!(text.contains(entity), "{entity} missing from the recording");
     }
     assert!(text.contains("Mesh3D") && text.contains("Boxes3D"), "the arm's meshes and the port's boxes");
+    // The links moved: a pose per link-pose message, not only the first.
+    let rows = kgrl_tests::rrd_rows_per_entity(&text);
+    assert!(rows.get("/arm/panda/links/link7").is_some_and(|n| *n > 300), "{rows:?}");
 }
 
 /// R2 on the arm: the vision host's camera (deploy/configs/vision-mujoco.toml) sees the arm's

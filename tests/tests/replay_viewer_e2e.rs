@@ -6,7 +6,7 @@
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use kgrl_tests::{bin, repo_root, wait_for_port, Proc};
+use kgrl_tests::{bin, wait_for_port, Proc};
 
 #[test]
 fn a_logged_run_replays_into_a_recording() {
@@ -52,10 +52,7 @@ fn a_logged_run_replays_into_a_recording() {
     viz.terminate();
     assert!(viz.wait_exit(Duration::from_secs(30)).success());
 
-    let print =
-        Command::new(repo_root().join(".venv/bin/rerun")).args(["rrd", "print"]).arg(&rrd).output().unwrap();
-    assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));
-    let text = String::from_utf8_lossy(&print.stdout);
+    let text = kgrl_tests::rrd_print(&rrd);
     for entity in [
         "/world/agents/a0/demos",
         "/world/agents/a0/episode/before_ts",

@@ -160,15 +160,7 @@ fn a_short_training_flows_through_the_real_processes() {
     assert!(is_png(&out.join("exploration-eu-kgrl.png")));
     // The main job records the run for the Rerun viewer (learner metrics included).
     let rrd = run.join("recording.rrd");
-    let rerun = kgrl_tests::repo_root().join(".venv/bin/rerun");
-    let print = Command::new(&rerun).args(["rrd", "print"]).arg(&rrd).output().unwrap();
-    assert!(
-        print.status.success(),
-        "rerun rrd print {}: {}",
-        rrd.display(),
-        String::from_utf8_lossy(&print.stderr)
-    );
-    let text = String::from_utf8_lossy(&print.stdout);
+    let text = kgrl_tests::rrd_print(&rrd);
     for entity in ["/learner/updates_per_s", "/curves/a0/return", "/world/agents/a0/null_trajectory"] {
         assert!(text.contains(entity), "{entity} missing from the recording");
     }

@@ -6,30 +6,12 @@
 //! gives a screenshot whose 3-D view is not blank.
 
 use kgrl_tests::{bin, repo_root, wait_for_port, wait_until, Proc};
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 fn rerun_cli() -> PathBuf {
     repo_root().join(".venv/bin/rerun")
-}
-
-/// Rows per entity path over all chunks of `rerun rrd print` (summary lines
-/// `Chunk(…) with N rows (…) - /entity/path - data columns: […]`).
-fn rows_per_entity(text: &str) -> BTreeMap<String, u64> {
-    let mut rows = BTreeMap::new();
-    for line in text.lines().filter(|l| l.starts_with("Chunk(")) {
-        let n: u64 = line
-            .split(" with ")
-            .nth(1)
-            .and_then(|r| r.split(' ').next())
-            .and_then(|n| n.parse().ok())
-            .unwrap();
-        let path = line.split(" - ").nth(1).unwrap().trim().to_string();
-        *rows.entry(path).or_default() += n;
-    }
-    rows
 }
 
 /// Records one agent run with `viz --save rrd <scene_flag> <scene>` (the scene JSON from
@@ -96,9 +78,7 @@ fn a_short_run_is_recorded_with_every_documented_entity() {
     );
     let verify = Command::new(rerun_cli()).args(["rrd", "verify"]).arg(&rrd).output().unwrap();
     assert!(verify.status.success(), "rrd verify: {}", String::from_utf8_lossy(&verify.stderr));
-    let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
-    assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));
-    let rows = rows_per_entity(&String::from_utf8_lossy(&print.stdout));
+    let rows = kgrl_tests::rrd_rows_per_entity(&kgrl_tests::rrd_print(&rrd));
     let mut missing = Vec::new();
     for e in [
         "/world/scene/walls",
@@ -177,9 +157,7 @@ fn an_insertion_run_is_recorded_with_the_port_and_the_wrench() {
     assert_eq!(json["pocket_half_bottom"][0].as_f64().map(|v| (v * 1e5).round()), Some(415.0), "{json}");
     assert_eq!(json["pocket_half_face"][0].as_f64().map(|v| (v * 1e5).round()), Some(535.0), "{json}");
 
-    let print = Command::new(rerun_cli()).args(["rrd", "print"]).arg(&rrd).output().unwrap();
-    assert!(print.status.success(), "rrd print: {}", String::from_utf8_lossy(&print.stderr));
-    let rows = rows_per_entity(&String::from_utf8_lossy(&print.stdout));
+    let rows = kgrl_tests::rrd_rows_per_entity(&kgrl_tests::rrd_print(&rrd));
     for e in [
         "/world/scene/port/pocket",
         "/world/scene/port/face",
