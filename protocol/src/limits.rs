@@ -14,7 +14,7 @@
 //! | `TransitionBatch` | 16 MiB | [`MAX_BATCH_TRANSITIONS`] steps of [`MAX_OBS_DIM`] observations |
 //! | `PolicyWeights` | 64 MiB | the thesis's 2×256 actor is 0.3 MiB; the size limit, not the layer limits, bounds the largest actor |
 //! | `PrimitiveSummary` | 64 MiB | demonstrations, reference and per-step projectors |
-//! | `RobotModel` | 64 MiB | link meshes (the Panda with its gripper: 7 MiB) |
+//! | `RobotModel` | 64 MiB | link meshes (the Panda with its gripper, the plug and the port: 6.0 MiB encoded) |
 //! | `RobotLinkPoses` | 64 KiB | a pose per link |
 //!
 //! | dimension | limit |
