@@ -176,3 +176,34 @@ fn bad_calibration_inputs_are_named() {
         calibrate_images(&mixed, &pattern, &CalibrationOptions::default(), |_| {}).unwrap_err().to_string();
     assert!(err.contains("320×240") && err.contains("640×480") && err.contains("one size"), "{err}");
 }
+
+/// `vision calibrate` end to end: the three files written (the OpenCV calibration loads), every
+/// view listed, and a bad pattern refused by name before anything is read.
+#[test]
+fn the_cli_writes_the_calibration_the_ros_file_and_the_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("cams/left.yaml");
+    let run = |pattern: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_vision"))
+            .args(["calibrate", "--pattern", pattern, "--out"])
+            .arg(&out)
+            .arg("--images")
+            .args(left_images())
+            .output()
+            .unwrap()
+    };
+    let ok = run("chessboard:9x6:0.025");
+    let stdout = String::from_utf8_lossy(&ok.stdout);
+    assert!(ok.status.success(), "{stdout}{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(stdout.contains("12 of 13 views") && stdout.contains("left02.jpg: outlier"), "{stdout}");
+    let back = load_calibration(&out).unwrap();
+    assert_eq!(back.camera.size, (640, 480));
+    assert!(load_calibration(&dir.path().join("cams/left.camera_info.yaml")).is_ok());
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("cams/left.report.json")).unwrap()).unwrap();
+    assert_eq!(report["views"].as_array().map(Vec::len), Some(13));
+    assert_eq!(report["pattern"]["cols"], 9);
+    let bad = run("chessboard:9x6");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--pattern `chessboard:9x6`"));
+}
