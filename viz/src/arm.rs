@@ -202,7 +202,11 @@ impl ArmView {
         s: &RobotStateReport,
         now_ns: u64,
     ) -> Result<(), ArmViewError> {
-        let robot = self.robots.entry(s.robot_id.clone()).or_default();
+        // Hundreds of reports a second: the robot's id is copied only the first time.
+        if !self.robots.contains_key(&s.robot_id) {
+            self.robots.insert(s.robot_id.clone(), Robot::default());
+        }
+        let robot = self.robots.get_mut(&s.robot_id).expect("inserted above");
         if robot.last_tool_ns.is_some_and(|t| now_ns.saturating_sub(t) < TOOL_LOG_PERIOD_NS) {
             return Ok(());
         }

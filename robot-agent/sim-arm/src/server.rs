@@ -71,13 +71,12 @@ pub fn serve(
         Header::new(opts.robot_id.clone(), 0),
         Body::RobotModel(viewer.model.clone()),
     ))?;
-    tracing::info!(
-        "viewer model: {} links, {:.1} MiB (queryable {})",
-        viewer.links(),
-        model_bytes.len() as f64 / (1024.0 * 1024.0),
-        keys.robot_model(&opts.robot_id)?
-    );
     let model_key = keys.robot_model(&opts.robot_id)?;
+    tracing::info!(
+        "viewer model: {} links, {:.1} MiB (queryable {model_key})",
+        viewer.links(),
+        model_bytes.len() as f64 / (1024.0 * 1024.0)
+    );
     let reply_key = model_key.clone();
     let _model = session
         .declare_queryable(&model_key)

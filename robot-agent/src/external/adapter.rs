@@ -234,22 +234,46 @@ impl ExternalRobot {
         })
     }
 
-    /// Checks that the controller's clock keeps up with the time scale (module docs): the rate of
-    /// `controller_time_s` against the reports' arrival times over [`CLOCK_CHECK_WINDOW`].
+    /// The newest report's pose once one is fresh (within the staleness limit), waiting at most
+    /// until `reset_timeout` after `t0`; the first one seen sets the reflex baseline.
+    fn fresh_pose(&mut self, t0: Instant) -> Result<[f64; 6], AdapterFault> {
+        loop {
+            match self.latest() {
+                Some(l) if l.age <= self.cfg.staleness => {
+                    if self.reflexes_seen.is_none() {
+                        self.reflexes_seen = Some(l.reflexes);
+                    }
+                    return Ok(l.state.pose);
+                }
+                _ if t0.elapsed() >= self.cfg.reset_timeout => return Err(self.stale()),
+                _ => std::thread::sleep(Duration::from_millis(2)),
+            }
+        }
+    }
+
+    /// The stale-state fault for the newest report (or for none).
+    fn stale(&self) -> AdapterFault {
+        AdapterFault::Stale {
+            age_s: self.latest().map_or(f64::INFINITY, |l| l.age.as_secs_f64()),
+            limit_s: self.cfg.staleness.as_secs_f64(),
+        }
+    }
+
+    /// Checks once that the controller's clock keeps up with a time scale above 1 (module docs):
+    /// the rate of `controller_time_s` against the reports' arrival times over
+    /// [`CLOCK_CHECK_WINDOW`]. At a time scale of 1 or below there is nothing to check.
     fn check_clock(&mut self) -> Result<(), AdapterFault> {
         let k = self.cfg.time_scale;
-        if self.clock_checked || k <= 1.0 {
+        if k <= 1.0 {
+            self.clock_checked = true;
             return Ok(());
         }
-        let stale = |l: Option<&Latest>, limit: Duration| AdapterFault::Stale {
-            age_s: l.map_or(f64::INFINITY, |l| l.age.as_secs_f64()),
-            limit_s: limit.as_secs_f64(),
-        };
-        let first = self.latest().ok_or_else(|| stale(None, self.cfg.staleness))?;
+        let first = self.latest().ok_or_else(|| self.stale())?;
         let first_received = self.now_ns().saturating_sub(first.age.as_nanos() as u64);
         std::thread::sleep(CLOCK_CHECK_WINDOW);
-        let last = self.latest().filter(|l| l.age <= self.cfg.staleness);
-        let Some(last) = last else { return Err(stale(self.latest().as_ref(), self.cfg.staleness)) };
+        let Some(last) = self.latest().filter(|l| l.age <= self.cfg.staleness) else {
+            return Err(self.stale());
+        };
         let last_received = self.now_ns().saturating_sub(last.age.as_nanos() as u64);
         let wall_s = last_received.saturating_sub(first_received) as f64 * 1e-9;
         let rate = (last.state.time_s - first.state.time_s) / wall_s.max(1e-9);
@@ -375,27 +399,11 @@ impl HardwareAdapter for ExternalRobot {
         let o = self.cfg.output_dim;
         let t0 = Instant::now();
         // Wait for a fresh state, then approach the start pose along a line.
-        let from = loop {
-            match self.latest() {
-                Some(l) if l.age <= self.cfg.staleness => {
-                    if self.reflexes_seen.is_none() {
-                        self.reflexes_seen = Some(l.reflexes);
-                    }
-                    break l.state.pose;
-                }
-                _ if t0.elapsed() >= self.cfg.reset_timeout => {
-                    return Err(AdapterFault::Stale {
-                        age_s: self.latest().map_or(f64::INFINITY, |l| l.age.as_secs_f64()),
-                        limit_s: self.cfg.staleness.as_secs_f64(),
-                    })
-                }
-                _ => std::thread::sleep(Duration::from_millis(2)),
-            }
-        };
-        if !self.clock_checked && self.cfg.time_scale > 1.0 {
+        let mut from = self.fresh_pose(t0)?;
+        if !self.clock_checked {
             self.check_clock()?;
             // The arm may have moved while its clock was watched: start from where it is now.
-            return self.reset(&start[..o]);
+            from = self.fresh_pose(t0)?;
         }
         // A 6-D pose's angles (entries 3..6) approach their start on the nearer branch: a yaw
         // of 3.1 rad goes to −3.1 rad by 0.08 rad, not by a turn the other way.
