@@ -255,3 +255,119 @@ fn vision_settings_passed_as_config_are_named() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("give --settings vision.toml"));
 }
+
+/// OpenCV's sample views (`left01.jpg` … `left14.jpg` from Debian's `opencv-doc`, a 9×6 board of
+/// 25 mm squares) through the real `vision` process with `board = "chessboard:9x6:0.025"`: every
+/// published pose is one of OpenCV's own per-view poses (`left_intrinsics.yml`) within 2 mm and
+/// 0.2°, with a positive-definite covariance (the camera is the robot frame here).
+#[test]
+fn vision_serves_a_printed_boards_pose_from_real_camera_images() {
+    let samples = std::path::PathBuf::from(
+        std::env::var_os("KGRL_OPENCV_SAMPLES")
+            .unwrap_or_else(|| "/usr/share/doc/opencv-doc/examples/data".into()),
+    );
+    assert!(
+        samples.join("left01.jpg").is_file(),
+        "{}: no left01.jpg (scripts/setup.sh installs opencv-doc)",
+        samples.display()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let views = [1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14];
+    for i in views {
+        std::fs::copy(samples.join(format!("left{i:02}.jpg")), frames.join(format!("left{i:02}.jpg")))
+            .unwrap();
+    }
+    std::fs::write(
+        dir.path().join("robot_T_camera.yaml"),
+        "%YAML:1.0\n---\nrobot_T_camera: !!opencv-matrix\n   rows: 4\n   cols: 4\n   dt: d\n   data: [ 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1. ]\n",
+    )
+    .unwrap();
+    let config = format!(
+        r#"[[camera]]
+id = "left"
+calibration = "{}"
+extrinsics = "robot_T_camera.yaml"
+rate_hz = 20.0
+source = {{ kind = "images", path = "frames", looping = true }}
+[[camera.object]]
+id = "board"
+board = "chessboard:9x6:0.025"
+board_estimator = {{ subpix_half_window_px = 11 }}
+"#,
+        samples.join("left_intrinsics.yml").display()
+    );
+    std::fs::write(dir.path().join("vision.toml"), config).unwrap();
+    let fs = opencv::core::FileStorage::new_def(
+        samples.join("left_intrinsics.yml").to_str().unwrap(),
+        opencv::core::FileStorage_READ,
+    )
+    .unwrap();
+    use opencv::prelude::*;
+    let m = fs.get("extrinsic_parameters").unwrap().mat().unwrap();
+    let theirs: Vec<[f64; 6]> =
+        (0..m.rows()).map(|r| std::array::from_fn(|c| *m.at_2d::<f64>(r, c as i32).unwrap())).collect();
+    assert_eq!(theirs.len(), views.len());
+
+    let port = kgrl_session::free_loopback_port().unwrap();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let _vision = Proc(
+        Command::new(bin("vision"))
+            .arg("--settings")
+            .arg(dir.path().join("vision.toml"))
+            .args(["--listen", &ep, "--prefix", "vr"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let mut cfg = kgrl_session::ConnectArgs::connecting(&ep);
+    cfg.prefix = "vr".into();
+    let session = cfg.open_blocking().unwrap();
+    let poses = Arc::new(Mutex::new(Vec::<PoseWithCovariance>::new()));
+    let p = poses.clone();
+    let _sub = session
+        .declare_subscriber("vr/vision/left/target/board")
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::PoseWithCovariance(x), .. }) = decode(&s.payload().to_bytes()) {
+                p.lock().unwrap().push(x);
+            }
+        })
+        .wait()
+        .unwrap();
+    wait_until("two rounds of board poses", Duration::from_secs(60), || {
+        poses.lock().unwrap().len() >= 2 * views.len()
+    });
+    let got = poses.lock().unwrap().clone();
+    let mut seen = std::collections::BTreeSet::new();
+    for pose in &got {
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            pose.orientation[3],
+            pose.orientation[0],
+            pose.orientation[1],
+            pose.orientation[2],
+        ));
+        let t = Vector3::from(pose.position);
+        // The nearest of OpenCV's views.
+        let (view, dt, dr) = theirs
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let r = nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(e[0], e[1], e[2]));
+                (i, (t - Vector3::new(e[3], e[4], e[5])).norm(), q.angle_to(&r).to_degrees())
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        assert!(
+            dt < 2e-3 && dr < 0.2,
+            "a pose {:.3} mm and {dr:.3}° from its nearest OpenCV view {view}",
+            dt * 1e3
+        );
+        assert_eq!(pose.frame_id, "robot_base");
+        let c = nalgebra::Matrix6::from_row_slice(&pose.covariance);
+        assert!(c.symmetric_eigenvalues().min() > 0.0, "covariance not positive definite");
+        seen.insert(view);
+    }
+    assert_eq!(seen.len(), views.len(), "every view served: {seen:?}");
+}

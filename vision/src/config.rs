@@ -20,6 +20,7 @@
 //! bias_correction = "bias.toml"   # from `vision analyze` or your own fit
 //! detector = { model = "det.onnx", classes = ["plate"], class = "plate" }   # optional
 //! # keypoints = { model = "kp.onnx", output = "heatmaps", model_points = [[…], …] }  # pose stage: ONNX keypoints + PnP
+//! # board = "charuco:5x7:0.04:0.03:DICT_5X5_100"   # pose stage: a printed board (chessboard, charuco, aruco-grid)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -27,6 +28,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
+use crate::board::{BoardEstimatorParams, BoardSpec};
 use crate::calibration::{load_calibration, load_extrinsics, CameraCalibration};
 use crate::estimator::EstimatorParams;
 use crate::keypoints::KeypointConfig;
@@ -197,6 +199,13 @@ pub struct ObjectConfig {
     pub estimator: EstimatorParams,
     /// Use an ONNX keypoint model + PnP as the pose stage instead of the markerless estimator.
     pub keypoints: Option<KeypointConfig>,
+    /// Use a printed board as the target instead (`"chessboard:9x6:0.025"`,
+    /// `"charuco:5x7:0.04:0.03:DICT_5X5_100"`, `"aruco-grid:4x5:0.04:0.01:DICT_6X6_250"`; see
+    /// [`crate::board`]): the pose stage is then the [`crate::board::BoardEstimator`].
+    pub board: Option<BoardSpec>,
+    /// Tuning of the board estimator.
+    #[serde(default)]
+    pub board_estimator: BoardEstimatorParams,
 }
 
 fn default_frame() -> String {
@@ -306,6 +315,20 @@ impl VisionConfig {
                 let at = || format!("camera `{}`, object `{}`", c.id, o.id);
                 if o.window < 2 {
                     return Err(E::Invalid { at: at(), problem: "window must be ≥ 2".into() });
+                }
+                if o.board.is_some() && o.keypoints.is_some() {
+                    return Err(E::Invalid {
+                        at: at(),
+                        problem: "`board` and `keypoints` are two pose stages; give one".into(),
+                    });
+                }
+                if o.board.is_some() && matches!(c.source, CameraSource::Synthetic(_)) {
+                    return Err(E::Invalid {
+                        at: at(),
+                        problem: "the synthetic camera renders a model, not a printed board; \
+                                  a `board` needs frames of a real board (images, video or v4l2)"
+                            .into(),
+                    });
                 }
                 if let Some(d) = &o.detector {
                     if !d.yolo.classes.contains(&d.class) {

@@ -1,92 +1,37 @@
-//! Intrinsic calibration from images of a chessboard: what OpenCV's own calibration sample does
-//! (`findChessboardCorners` → `cornerSubPix` → `calibrateCameraExtended`), with a report of what
-//! it refused and why.
+//! Intrinsic calibration from images of a printed board: what OpenCV's own calibration sample
+//! does (`findChessboardCorners` → `cornerSubPix` → `calibrateCameraExtended`), with a report of
+//! what it refused and why. ChArUco and ArUco-grid boards ([`BoardSpec`]) work the same way with
+//! the points their markers give (a partly hidden board still counts).
 //!
-//! Per image (read as grayscale): the board's inner corners are found (adaptive threshold,
-//! normalised image) and refined to sub-pixel (OpenCV's sample's 11 px half-window, 30 iterations
-//! or 0.0001 px); a view
-//! whose board is not found is refused with that reason, the run goes on. All images must have
+//! Per image (read as grayscale): the board's points are found ([`BoardDetector`]; chessboards:
+//! adaptive threshold, normalised image, refined to sub-pixel with OpenCV's sample's 11 px
+//! half-window, 30 iterations or 0.0001 px); a view
+//! whose board is not found (or, for marker boards, with fewer than 6 points) is refused with
+//! that reason, the run goes on. All images must have
 //! one size. The calibration then runs on the views found (at least [`CalibrationOptions::min_views`]);
 //! a view whose RMS reprojection error is above `outlier_factor ×` the median of all views is
 //! refused as an outlier and the calibration runs once more without those views.
 //!
-//! Units: pixels for the intrinsics and the errors, metres for the board (its squares are
-//! [`BoardPattern::square_m`]) and so for the per-view board poses (`rvec` in rad, Rodrigues).
+//! Units: pixels for the intrinsics and the errors, metres for the board and so for the per-view board poses (`rvec` in rad, Rodrigues).
 //! The model is OpenCV's 5-coefficient one `(k1, k2, p1, p2, k3)`; with
 //! [`CalibrationOptions::fix_aspect_ratio`] `fx = fy` (OpenCV's `CALIB_FIX_ASPECT_RATIO`, as
 //! OpenCV's sample calibration of its `left*.jpg` images used).
 
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use opencv::core::{self, Mat, Point2f, Point3f, Size, TermCriteria, Vector};
+
 use opencv::prelude::*;
-use opencv::{calib3d, imgcodecs, imgproc};
+use opencv::{calib3d, imgcodecs};
 use serde::Serialize;
 
+use crate::board::{BoardDetector, BoardSpec, BoardView};
 use crate::calibration::{save_opencv_with, save_ros_camera_info, CameraCalibration};
 use crate::camera::PinholeCamera;
 use crate::VisionError;
 
-/// A calibration board: `cols × rows` inner corners (as OpenCV counts them) of squares
-/// `square_m` wide.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct BoardPattern {
-    pub cols: i32,
-    pub rows: i32,
-    pub square_m: f64,
-}
-
-impl FromStr for BoardPattern {
-    type Err = VisionError;
-
-    /// `chessboard:COLSxROWS:SQUARE_M`, e.g. `chessboard:9x6:0.025` (OpenCV's sample board).
-    fn from_str(s: &str) -> Result<Self, VisionError> {
-        let bad = |why: &str| {
-            VisionError::Invalid(format!(
-                "--pattern `{s}`: {why} (expected chessboard:COLSxROWS:SQUARE_M, inner corners and metres, e.g. chessboard:9x6:0.025)"
-            ))
-        };
-        let parts: Vec<&str> = s.split(':').collect();
-        match parts.as_slice() {
-            ["chessboard", grid, square] => {
-                let (c, r) = grid.split_once(['x', 'X']).ok_or_else(|| bad("the grid is not COLSxROWS"))?;
-                let n = |v: &str| v.trim().parse::<i32>().ok().filter(|n| *n >= 2);
-                let (cols, rows) = n(c)
-                    .zip(n(r))
-                    .ok_or_else(|| bad("COLS and ROWS must be whole numbers of inner corners, at least 2"))?;
-                let square_m = square
-                    .trim()
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite() && *v > 0.0 && *v < 10.0)
-                    .ok_or_else(|| bad("SQUARE_M must be a positive length in metres"))?;
-                Ok(Self { cols, rows, square_m })
-            }
-            ["charuco", ..] => Err(bad(
-                "ChArUco boards need OpenCV's contrib aruco module, which this build does not enable; use a chessboard",
-            )),
-            _ => Err(bad("unknown pattern")),
-        }
-    }
-}
-
-impl BoardPattern {
-    /// The inner corners in the board's frame (m), row by row as OpenCV orders them, `z = 0`.
-    pub fn object_points(&self) -> Vector<Point3f> {
-        let mut v = Vector::with_capacity((self.cols * self.rows) as usize);
-        for r in 0..self.rows {
-            for c in 0..self.cols {
-                v.push(Point3f::new(
-                    (c as f64 * self.square_m) as f32,
-                    (r as f64 * self.square_m) as f32,
-                    0.0,
-                ));
-            }
-        }
-        v
-    }
-}
+/// Fewest board points of a view in the calibration (marker boards may be partly hidden).
+pub const MIN_POINTS_PER_VIEW: usize = 6;
 
 /// How the calibration runs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -121,7 +66,7 @@ pub struct ViewReport {
 /// The result of [`calibrate_images`].
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct IntrinsicCalibration {
-    pub pattern: BoardPattern,
+    pub pattern: BoardSpec,
     pub options: CalibrationOptions,
     /// `(width, height)` of every image (px).
     pub image_size: (i32, i32),
@@ -176,9 +121,13 @@ impl IntrinsicCalibration {
         save_opencv_with(path, &calib, |fs| {
             fs.write_f64("avg_reprojection_error", self.rms_px)?;
             fs.write_i32("nframes", self.used() as i32)?;
-            fs.write_i32("board_width", self.pattern.cols)?;
-            fs.write_i32("board_height", self.pattern.rows)?;
-            fs.write_f64("square_size", self.pattern.square_m)?;
+            fs.write_str("board", &self.pattern.to_string())?;
+            if let BoardSpec::Chessboard { cols, rows, square_m } = self.pattern {
+                // The keys OpenCV's calibration sample writes.
+                fs.write_i32("board_width", cols)?;
+                fs.write_i32("board_height", rows)?;
+                fs.write_f64("square_size", square_m)?;
+            }
             fs.write_mat("per_view_reprojection_errors", &Mat::from_slice(&per_view)?.try_clone()?)?;
             fs.write_mat("std_deviations_intrinsics", &Mat::from_slice(&self.std_intrinsics)?.try_clone()?)?;
             Ok(())
@@ -212,18 +161,6 @@ pub fn images_in(dir: &Path) -> Result<Vec<PathBuf>, VisionError> {
         )));
     }
     Ok(files)
-}
-
-/// The corners found in one image (sub-pixel), or why not.
-fn find_corners(gray: &Mat, pattern: &BoardPattern) -> Result<Option<Vector<Point2f>>, VisionError> {
-    let mut corners = Vector::<Point2f>::new();
-    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;
-    if !calib3d::find_chessboard_corners(gray, Size::new(pattern.cols, pattern.rows), &mut corners, flags)? {
-        return Ok(None);
-    }
-    let criteria = TermCriteria::new(core::TermCriteria_COUNT + core::TermCriteria_EPS, 30, 1e-4)?;
-    imgproc::corner_sub_pix(gray, &mut corners, Size::new(11, 11), Size::new(-1, -1), criteria)?;
-    Ok(Some(corners))
 }
 
 /// What one `calibrateCameraExtended` run gives.
@@ -286,13 +223,17 @@ fn solve(
 /// the outliers), each named.
 pub fn calibrate_images(
     images: &[PathBuf],
-    pattern: &BoardPattern,
+    pattern: &BoardSpec,
     opts: &CalibrationOptions,
     mut progress: impl FnMut(usize),
 ) -> Result<IntrinsicCalibration, VisionError> {
     let mut size: Option<(Size, &Path)> = None;
     let mut views: Vec<ViewReport> = Vec::with_capacity(images.len());
-    let mut found: Vec<(usize, Vector<Point2f>)> = Vec::new();
+    let mut found: Vec<(usize, BoardView)> = Vec::new();
+    let detector = match pattern {
+        BoardSpec::Chessboard { .. } => BoardDetector::new(*pattern)?.with_subpix_half_window(11),
+        _ => BoardDetector::new(*pattern)?,
+    };
     for (i, path) in images.iter().enumerate() {
         let gray = imgcodecs::imread(path, imgcodecs::IMREAD_GRAYSCALE)?;
         if gray.empty() {
@@ -314,11 +255,19 @@ pub fn calibrate_images(
             }
             Some(_) => {}
         }
-        let corners = find_corners(&gray, pattern)?;
-        let refused =
-            corners.is_none().then(|| format!("no {}×{} chessboard found", pattern.cols, pattern.rows));
-        if let Some(c) = corners {
-            found.push((i, c));
+        let (refused, view) = match detector.detect(&gray)? {
+            None => (Some(format!("no {} found", pattern.describe())), None),
+            Some(v) if v.object.len() < MIN_POINTS_PER_VIEW => (
+                Some(format!(
+                    "only {} points of the board found, fewer than {MIN_POINTS_PER_VIEW}",
+                    v.object.len()
+                )),
+                None,
+            ),
+            Some(v) => (None, Some(v)),
+        };
+        if let Some(v) = view {
+            found.push((i, v));
         }
         views.push(ViewReport {
             image: path.clone(),
@@ -346,13 +295,12 @@ pub fn calibrate_images(
     if found.len() < opts.min_views {
         return Err(too_few(found.len(), "show the board", &views));
     }
-    let object_one = pattern.object_points();
-    let run = |set: &[&(usize, Vector<Point2f>)]| -> Result<Solve, VisionError> {
-        let object: Vector<Vector<Point3f>> = set.iter().map(|_| object_one.clone()).collect();
-        let image: Vector<Vector<Point2f>> = set.iter().map(|(_, c)| c.clone()).collect();
+    let run = |set: &[&(usize, BoardView)]| -> Result<Solve, VisionError> {
+        let object: Vector<Vector<Point3f>> = set.iter().map(|(_, v)| v.object_f32()).collect();
+        let image: Vector<Vector<Point2f>> = set.iter().map(|(_, v)| v.image_f32()).collect();
         solve(&object, &image, size, opts)
     };
-    let all: Vec<&(usize, Vector<Point2f>)> = found.iter().collect();
+    let all: Vec<&(usize, BoardView)> = found.iter().collect();
     let first = run(&all)?;
     let mut sorted = first.per_view.clone();
     sorted.sort_by(f64::total_cmp);
@@ -368,7 +316,7 @@ pub fn calibrate_images(
             ));
         }
     }
-    let kept: Vec<&(usize, Vector<Point2f>)> =
+    let kept: Vec<&(usize, BoardView)> =
         all.iter().copied().filter(|(i, _)| views[*i].refused.is_none()).collect();
     if kept.len() < opts.min_views {
         return Err(too_few(kept.len(), "left after the outliers", &views));
@@ -396,23 +344,4 @@ pub fn calibrate_images(
         std_intrinsics: fit.std,
         views,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::BoardPattern;
-
-    #[test]
-    fn pattern_specs_parse_or_are_named() {
-        let p: BoardPattern = "chessboard:9x6:0.025".parse().unwrap();
-        assert_eq!((p.cols, p.rows, p.square_m), (9, 6, 0.025));
-        assert_eq!(p.object_points().len(), 54);
-        let err = |s: &str| s.parse::<BoardPattern>().unwrap_err().to_string();
-        assert!(err("chessboard:9-6:0.025").contains("COLSxROWS"));
-        assert!(err("chessboard:1x6:0.025").contains("at least 2"));
-        assert!(err("chessboard:9x6:-1").contains("SQUARE_M"));
-        assert!(err("chessboard:9x6:abc").contains("SQUARE_M"));
-        assert!(err("charuco:5x7:0.04:0.03:DICT_4X4_50").contains("aruco"));
-        assert!(err("circles:4x11:0.02").contains("unknown pattern"));
-    }
 }

@@ -8,6 +8,10 @@
 //!   OpenCV's `VideoCapture`, and the [`render::SyntheticCamera`]).
 //! * [`calibration`]: intrinsics, distortion and camera-to-robot extrinsics from OpenCV YAML/XML
 //!   calibration files and ROS `camera_info` YAML.
+//! * [`board`]: printed boards (chessboard, ChArUco, ArUco grid): specs, detection, the
+//!   [`board::BoardEstimator`] pose stage with covariance, and a synthetic board camera.
+//! * [`hand_eye`]: hand-eye calibration (eye-in-hand, eye-to-hand) from flange and board poses,
+//!   with per-pair residuals and a bootstrap covariance (`vision hand-eye`).
 //! * [`intrinsics`]: intrinsic calibration from chessboard images (`vision calibrate`), with a
 //!   report of every view refused and why.
 //! * [`camera`]: pinhole intrinsics + distortion, and the [`camera::Undistorter`] that computes
@@ -26,6 +30,7 @@
 pub mod analysis;
 pub mod bench;
 pub mod bias;
+pub mod board;
 pub mod calibration;
 pub mod camera;
 pub mod config;
@@ -33,6 +38,7 @@ pub mod covariance;
 pub mod detector;
 pub mod estimator;
 pub mod geometry;
+pub mod hand_eye;
 pub mod intrinsics;
 pub mod keypoints;
 pub mod model;

@@ -5,7 +5,8 @@
 //! vision analyze [--out results/vision-analysis] [--frames 50] [--positions 10] [--offset-mm X,Y,Z] [--offset-deg R,P,Y]
 //! vision bench [--frames 300] [--out results/bench/vision.json]
 //! vision fit-bias --pairs pairs.csv --out bias.toml
-//! vision calibrate --images DIR|FILE… --pattern chessboard:9x6:0.025 --out camera.yaml [--fix-aspect-ratio]
+//! vision hand-eye --pairs pairs.json --setup eye-in-hand|eye-to-hand [--method park] [--bootstrap 200] --out FILE.yaml
+//! vision calibrate --images DIR|FILE… --pattern chessboard:9x6:0.025|charuco:…|aruco-grid:… --out camera.yaml [--fix-aspect-ratio]
 //! ```
 
 use std::path::PathBuf;
@@ -70,8 +71,10 @@ enum Cmd {
         /// Folders of images (.jpg, .jpeg, .png, .bmp, .tif, .tiff) of the board, or image files.
         #[arg(long, value_name = "DIR|FILE", num_args = 1.., required = true)]
         images: Vec<PathBuf>,
-        /// The board: `chessboard:COLSxROWS:SQUARE_M`, inner corners as OpenCV counts them and the
-        /// square's side in metres (OpenCV's sample board: chessboard:9x6:0.025).
+        /// The board: `chessboard:COLSxROWS:SQUARE_M` (inner corners as OpenCV counts them, the
+        /// square's side in metres; OpenCV's sample board: chessboard:9x6:0.025),
+        /// `charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT` (squares; e.g. DICT_5X5_100) or
+        /// `aruco-grid:COLSxROWS:MARKER_M:SEPARATION_M:DICT[:FIRST_ID]` (markers).
         #[arg(long)]
         pattern: String,
         /// The OpenCV calibration file to write (.yaml, .yml or .xml).
@@ -89,6 +92,30 @@ enum Cmd {
         /// `camera_name` in the files.
         #[arg(long)]
         camera_name: Option<String>,
+    },
+    /// Hand-eye calibration from robot flange poses and board poses (`kgrl_vision::hand_eye`):
+    /// writes `robot_T_camera` (eye-to-hand; a camera's `extrinsics = "FILE"`) or
+    /// `flange_T_camera` (eye-in-hand) as an OpenCV file, and `<stem>.report.json` (per-pair
+    /// residuals, bootstrap covariance).
+    HandEye {
+        /// JSON: {"pairs": [{"flange": {"position": [x,y,z], "orientation": [x,y,z,w]}, "board": {…}}, …]},
+        /// flange = base_T_flange (m), board = camera_T_board (m).
+        #[arg(long, value_name = "FILE")]
+        pairs: PathBuf,
+        /// eye-in-hand (camera on the flange) or eye-to-hand (camera fixed, board on the flange).
+        #[arg(long)]
+        setup: String,
+        /// OpenCV's method: tsai, park, horaud, andreff or daniilidis.
+        #[arg(long, default_value = "park")]
+        method: String,
+        /// Bootstrap resamplings for the covariance (0: none).
+        #[arg(long, default_value_t = 200)]
+        bootstrap: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The OpenCV file to write (.yaml, .yml or .xml).
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
     },
     /// Fits a Kabsch–Umeyama correction (scale 1) on `est_x,est_y,est_z,true_x,true_y,true_z` rows (m).
     FitBias {
@@ -140,8 +167,57 @@ fn main() -> anyhow::Result<()> {
             };
             calibrate(images, pattern, out, &opts, camera_name.as_deref())
         }
+        Some(Cmd::HandEye { pairs, setup, method, bootstrap, seed, out }) => {
+            hand_eye(pairs, setup, method, *bootstrap, *seed, out)
+        }
         None => serve(&cli, prefix_given),
     }
+}
+
+fn hand_eye(
+    pairs: &std::path::Path,
+    setup: &str,
+    method: &str,
+    bootstrap: usize,
+    seed: u64,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    use kgrl_vision::hand_eye::{calibrate_hand_eye, HandEyePairs, HandEyeSetup};
+    let setup: HandEyeSetup = setup.parse()?;
+    let method = method.parse()?;
+    let pairs = HandEyePairs::load(pairs)?;
+    let calib = calibrate_hand_eye(&pairs, setup, method, bootstrap, seed)?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    calib.save(out)?;
+    let stem = out.file_stem().and_then(|s| s.to_str()).unwrap_or("hand_eye");
+    let report = out.with_file_name(format!("{stem}.report.json"));
+    std::fs::write(&report, serde_json::to_string_pretty(&calib)? + "\n")
+        .with_context(|| format!("writing {}", report.display()))?;
+    let c = &calib.covariance;
+    let sd = |i: usize| c[i * 6 + i].max(0.0).sqrt();
+    let worst = |v: &[f64]| v.iter().copied().fold(0.0f64, f64::max);
+    println!(
+        "{} pairs ({:?}, {:?}): position {:?} m, orientation (x y z w) {:?}; residuals at most {:.3} mm and {:.3}°; \
+         bootstrap σ ({} samples) {:.3} {:.3} {:.3} mm, {:.3} {:.3} {:.3}°",
+        pairs.pairs.len(),
+        calib.setup,
+        calib.method,
+        calib.transform.position,
+        calib.transform.orientation,
+        worst(&calib.residual_mm),
+        worst(&calib.residual_deg),
+        calib.bootstrap_samples,
+        sd(0) * 1e3,
+        sd(1) * 1e3,
+        sd(2) * 1e3,
+        sd(3).to_degrees(),
+        sd(4).to_degrees(),
+        sd(5).to_degrees()
+    );
+    println!("wrote {} and {}", out.display(), report.display());
+    Ok(())
 }
 
 fn calibrate(
@@ -151,8 +227,9 @@ fn calibrate(
     opts: &kgrl_vision::intrinsics::CalibrationOptions,
     camera_name: Option<&str>,
 ) -> anyhow::Result<()> {
-    use kgrl_vision::intrinsics::{calibrate_images, images_in, BoardPattern};
-    let pattern: BoardPattern = pattern.parse()?;
+    use kgrl_vision::board::BoardSpec;
+    use kgrl_vision::intrinsics::{calibrate_images, images_in};
+    let pattern: BoardSpec = pattern.parse().map_err(|e| anyhow::anyhow!("--pattern: {e}"))?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }

@@ -28,6 +28,7 @@ use zenoh::query::Query;
 use zenoh::Wait;
 
 use crate::bias::BiasCorrection;
+use crate::board::BoardEstimator;
 use crate::config::{CameraConfig, CameraSource, CovarianceMode, ObjectConfig, VisionConfig};
 use crate::covariance::EstimateWindow;
 use crate::estimator::QuadFeatureEstimator;
@@ -78,11 +79,17 @@ pub fn build_pipeline(
     robot_from_camera: nalgebra::Isometry3<f64>,
     object: &ObjectConfig,
 ) -> Result<PosePipeline, VisionError> {
-    let mut pipeline = match &object.keypoints {
-        Some(k) => {
+    let mut pipeline = match (&object.keypoints, &object.board) {
+        (Some(k), _) => {
             PosePipeline::new(camera, alpha, OnnxKeypointEstimator::new(k.clone())?, robot_from_camera)?
         }
-        None => {
+        (None, Some(b)) => PosePipeline::new(
+            camera,
+            alpha,
+            BoardEstimator::new(*b, object.board_estimator.clone())?,
+            robot_from_camera,
+        )?,
+        (None, None) => {
             let model = TargetModel::builtin(&object.model)?;
             let features = model.features.ok_or_else(|| {
                 VisionError::Invalid(format!(

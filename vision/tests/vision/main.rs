@@ -5,8 +5,10 @@
 mod common;
 
 mod analysis_study;
+mod board_targets;
 mod calibration_files;
 mod frame_sources;
+mod hand_eye;
 mod keypoints_onnx;
 mod onnx_smoke;
 mod opencv_smoke;

@@ -100,6 +100,17 @@ fn bad_vision_configs_are_refused_with_the_problem() {
     };
     let e = load(&synthetic("postion"));
     assert!(e.contains("postion"), "{e}");
+    // Printed boards: a spec that does not parse, two pose stages, a board on the synthetic camera.
+    let e = load(&cam("", "[[camera.object]]\nid = \"board\"\nboard = \"chessboard:9x6\"\n"));
+    assert!(e.contains("board `chessboard:9x6`: wrong number of fields"), "{e}");
+    let both = "[[camera.object]]\nid = \"board\"\nboard = \"chessboard:9x6:0.025\"\nkeypoints = { model = \"k.onnx\", output = \"heatmaps\", model_points = [[0.0, 0.0, 0.0]] }\n";
+    let e = load(&cam("", both));
+    assert!(e.contains("two pose stages"), "{e}");
+    let on_synthetic = "[[camera]]\nid = \"cam0\"\ncalibration = \"c.yaml\"\nsource = { kind = \"synthetic\", model = \"pi_board\", position = [0.5, 0.1, 0.0] }\n[[camera.object]]\nid = \"board\"\nboard = \"chessboard:9x6:0.025\"\n";
+    let e = load(on_synthetic);
+    assert!(e.contains("renders a model, not a printed board"), "{e}");
+    let e = load(&cam("", "[[camera.object]]\nid = \"board\"\nboard = \"chessboard:9x6:0.025\"\nboard_estimator = { min_pionts = 4 }\n"));
+    assert!(e.contains("min_pionts"), "{e}");
     let two = format!("{}{}", cam("", obj), cam("", obj));
     assert!(load(&two).contains("appears twice"));
     // A calibration without extrinsics is refused when the camera is opened.

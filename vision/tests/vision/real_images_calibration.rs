@@ -6,8 +6,9 @@
 
 use std::path::PathBuf;
 
+use kgrl_vision::board::BoardSpec;
 use kgrl_vision::calibration::load_calibration;
-use kgrl_vision::intrinsics::{calibrate_images, images_in, BoardPattern, CalibrationOptions};
+use kgrl_vision::intrinsics::{calibrate_images, images_in, CalibrationOptions};
 use nalgebra::{Rotation3, Vector3};
 use opencv::core::{FileStorage, FileStorage_READ};
 use opencv::prelude::*;
@@ -56,7 +57,7 @@ fn opencv_extrinsics() -> Vec<[f64; 6]> {
 fn opencvs_sample_views_calibrate_to_opencvs_own_result() {
     let reference = load_calibration(&samples().join("left_intrinsics.yml")).expect("OpenCV's file loads");
     let r = reference.camera;
-    let pattern: BoardPattern = "chessboard:9x6:0.025".parse().unwrap();
+    let pattern: BoardSpec = "chessboard:9x6:0.025".parse().unwrap();
     // OpenCV's sample settings: fx = fy, every view kept.
     let opts = CalibrationOptions { fix_aspect_ratio: true, outlier_factor: 10.0, ..Default::default() };
     let c = calibrate_images(&left_images(), &pattern, &opts, |_| {}).unwrap();
@@ -103,7 +104,7 @@ fn opencvs_sample_views_calibrate_to_opencvs_own_result() {
 #[test]
 fn by_default_the_sample_sets_outlier_view_is_refused_by_name_and_the_rest_agree() {
     let reference = load_calibration(&samples().join("left_intrinsics.yml")).unwrap().camera;
-    let pattern: BoardPattern = "chessboard:9x6:0.025".parse().unwrap();
+    let pattern: BoardSpec = "chessboard:9x6:0.025".parse().unwrap();
     let c = calibrate_images(&left_images(), &pattern, &CalibrationOptions::default(), |_| {}).unwrap();
     // left02.jpg's corners reproject at 1.18 px in OpenCV's own run, six times the others'.
     let refused: Vec<_> = c.views.iter().filter(|v| v.refused.is_some()).collect();
@@ -143,11 +144,11 @@ fn by_default_the_sample_sets_outlier_view_is_refused_by_name_and_the_rest_agree
 
 #[test]
 fn bad_calibration_inputs_are_named() {
-    let pattern: BoardPattern = "chessboard:9x6:0.025".parse().unwrap();
+    let pattern: BoardSpec = "chessboard:9x6:0.025".parse().unwrap();
     let empty = tempfile::tempdir().unwrap();
     assert!(images_in(empty.path()).unwrap_err().to_string().contains("no image files"));
     // A board of the wrong size is found in none of the views: too few, each refusal named.
-    let wrong: BoardPattern = "chessboard:7x5:0.025".parse().unwrap();
+    let wrong: BoardSpec = "chessboard:7x5:0.025".parse().unwrap();
     let images = left_images();
     let err = calibrate_images(&images[..6], &wrong, &CalibrationOptions::default(), |_| {})
         .unwrap_err()
@@ -202,8 +203,9 @@ fn the_cli_writes_the_calibration_the_ros_file_and_the_report() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("cams/left.report.json")).unwrap()).unwrap();
     assert_eq!(report["views"].as_array().map(Vec::len), Some(13));
-    assert_eq!(report["pattern"]["cols"], 9);
+    assert_eq!(report["pattern"], "chessboard:9x6:0.025");
     let bad = run("chessboard:9x6");
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--pattern `chessboard:9x6`"));
+    assert!(String::from_utf8_lossy(&bad.stderr)
+        .contains("--pattern: board `chessboard:9x6`: wrong number of fields"));
 }
