@@ -568,7 +568,12 @@ fn study(
     if agent.adapter.is_external() {
         anyhow::bail!(
             "--adapter {}: `kgrl run` trains simulated agents (sim2d, insertion); a robot's agent runs on its host (`robot-agent run --adapter external…`, beside its controller, e.g. `sim-arm run`)",
-            if agent.adapter == Adapter::External { "external" } else { "external-insertion" }
+            match agent.adapter {
+                Adapter::External => "external",
+                Adapter::Ros2 => "ros2",
+                Adapter::Ros2Insertion => "ros2-insertion",
+                _ => "external-insertion",
+            }
         );
     }
     if agent.adapter == Adapter::Insertion {

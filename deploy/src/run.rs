@@ -651,7 +651,7 @@ pub fn run_training(
         let exe = bins.viz.as_ref().context(
             "a Rerun recording needs the `viz` binary next to `kgrl` (cargo build --release --workspace --bins)",
         )?;
-        let insertion = matches!(spec.agent.adapter, Adapter::Insertion | Adapter::ExternalInsertion);
+        let insertion = spec.agent.adapter.is_insertion();
         let mut args = vec![
             "--save".to_string(),
             out.join("recording.rrd").display().to_string(),

@@ -70,7 +70,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     // controller in its own process runs in real time, so the loop keeps the agent's rate
     // (`InsertionParams::agent_hz`, the thesis's 20 Hz) unless `--rate-hz` says otherwise.
     let default_rate = match args.adapter {
-        Adapter::ExternalInsertion => Some(sim_params.agent_hz),
+        Adapter::ExternalInsertion | Adapter::Ros2Insertion => Some(sim_params.agent_hz),
         _ => InsertionScenario::DEFAULT_RATE_HZ,
     };
     // `--time-scale`: a controller whose clock runs k× the wall's gets k× the wall rate, so the
@@ -79,7 +79,7 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
     let cfg = crate::run_path::loop_config(args, rate)?;
     let limits = args.policy_limits.limits()?;
     let mut scenario = InsertionScenario::default();
-    if args.adapter == Adapter::ExternalInsertion {
+    if args.adapter.is_external_insertion() {
         scenario.truth = args.port_pose.as_deref().map(isometry).unwrap_or_else(panda_target);
         // The thesis's Σ̃_g is given in the world (its large variance along the world x, R1's
         // offsets): in the target frame it follows the port's rotation. (For `panda_target` the
@@ -176,11 +176,15 @@ pub fn run(args: &crate::RunArgs) -> anyhow::Result<()> {
         primitive: (primitive, summary),
         loop_cfg: (cfg, limits),
     };
-    if args.adapter == Adapter::ExternalInsertion {
+    if args.adapter.is_external_insertion() {
         let mut ext = arm_config(&args.robot_id, args.time_scale);
         ext.staleness = crate::run_path::seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
         ext.reset_timeout = crate::run_path::seconds(args.reset_timeout_s, "--reset-timeout-s")?;
-        let robot = ExternalRobot::connect(&link.session, &link.keys, ext)?;
+        let robot = if args.adapter == Adapter::Ros2Insertion {
+            ExternalRobot::connect_ros2(&link.session, &args.ros2.link(&args.agent_id), ext)?
+        } else {
+            ExternalRobot::connect(&link.session, &link.keys, ext)?
+        };
         tracing::info!(
             "insertion over the external controller `{}` (6-D, F/T, its clock at {}× the wall's): {rules_log}, port at {:?}",
             args.robot_id,

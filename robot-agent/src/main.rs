@@ -140,6 +140,10 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         Adapter::Sim2d => "sim2d".to_string(),
         Adapter::External => format!("external:{}", args.robot_id),
         Adapter::ExternalInsertion => format!("external-insertion:{}", args.robot_id),
+        Adapter::Ros2 | Adapter::Ros2Insertion => anyhow::bail!(
+            "record --adapter ros2 / ros2-insertion is not built yet: record over `external` or `external-insertion` \
+             (a controller publishing RobotStateReports), or move the robot through ROS 2 and run `robot-agent run --adapter ros2`"
+        ),
         Adapter::Insertion => anyhow::bail!(
             "record --adapter insertion: the in-process insertion simulator has no demonstrator; record on an arm \
              (`--adapter external-insertion` beside `sim-arm run`) or generate them (`robot-agent-tools insertion demos`)"
@@ -298,7 +302,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
                         std::thread::sleep(d);
                     }
                 }
-                Adapter::Insertion => unreachable!("refused above"),
+                Adapter::Insertion | Adapter::Ros2 | Adapter::Ros2Insertion => unreachable!("refused above"),
                 Adapter::External | Adapter::ExternalInsertion => {
                     if let Ok((t, pose, wrench)) = reports.recv_timeout(Duration::from_millis(20)) {
                         raw.push(t, &pose, wrench);
@@ -501,8 +505,10 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => {
             args.check()?;
             match args.adapter {
-                Adapter::Insertion | Adapter::ExternalInsertion => insertion_run::run(&args)?,
-                Adapter::Sim2d | Adapter::External => sim2d_run::run(*args)?,
+                Adapter::Insertion | Adapter::ExternalInsertion | Adapter::Ros2Insertion => {
+                    insertion_run::run(&args)?
+                }
+                Adapter::Sim2d | Adapter::External | Adapter::Ros2 => sim2d_run::run(*args)?,
             }
         }
         Command::PointMass(a) => point_mass(*a)?,

@@ -243,8 +243,8 @@ impl RunSettings {
             return bad(format!("--zeta-max / --policy-hidden / --max-version-jump: {e}"));
         }
         if let Some(p) = &self.port_pose {
-            if self.adapter != Adapter::ExternalInsertion {
-                return bad("--port-pose is for --adapter external-insertion (the in-process simulator has its own port)".into());
+            if !self.adapter.is_external_insertion() {
+                return bad("--port-pose is for --adapter external-insertion or ros2-insertion (the in-process simulator has its own port)".into());
             }
             if !(p.len() == 6 && p.iter().all(|v| v.is_finite())) {
                 return bad(format!("--port-pose must be 6 finite numbers x,y,z,a_z,a_y,a_x, got {p:?}"));
@@ -253,8 +253,29 @@ impl RunSettings {
         if !(self.time_scale.is_finite() && self.time_scale > 0.0 && self.time_scale <= 100.0) {
             return bad(format!("--time-scale must be a number in (0, 100], got {}", self.time_scale));
         }
-        if self.time_scale != 1.0 && self.adapter != Adapter::ExternalInsertion {
+        if self.time_scale != 1.0 && !self.adapter.is_external_insertion() {
             return bad("--time-scale is for --adapter external-insertion (a controller whose clock runs faster than the wall's)".into());
+        }
+        if self.adapter.is_ros2() {
+            let link = self.ros2.link(&self.agent_id);
+            for topic in [&link.pose_topic, &link.wrench_topic, &link.target_topic] {
+                if let Err(e) = link.resolve(topic) {
+                    return bad(e.to_string());
+                }
+            }
+            if let Err(e) = kgrl_ros2::rmw_zenoh::check_name("namespace", &link.namespace) {
+                return bad(format!("--ros2-namespace: {e}"));
+            }
+            if let Err(e) = kgrl_ros2::rmw_zenoh::check_node_name(&link.node_name) {
+                return bad(format!("--ros2-node-name: {e}"));
+            }
+            for (flag, frame) in
+                [("--ros2-base-frame", &link.base_frame), ("--ros2-tool-frame", &link.tool_frame)]
+            {
+                if frame.is_empty() || frame.contains('\0') {
+                    return bad(format!("{flag} must be a frame name, got {frame:?}"));
+                }
+            }
         }
         if self.adapter.is_insertion() {
             let mut params = crate::insertion::setup::InsertionPrimitiveParams::default();
@@ -295,17 +316,33 @@ pub enum Adapter {
     /// collision reflexes the episodes' collisions. The port is `--port-pose` (default:
     /// `sim-arm`'s).
     ExternalInsertion,
+    /// `external` over a ROS 2 robot's topics through rmw_zenoh (`--ros2-*`): the tool's
+    /// `PoseStamped` in, `PoseStamped` targets out; the 2-D scene in the base's xy-plane.
+    Ros2,
+    /// `external-insertion` over a ROS 2 robot's topics (pose, `WrenchStamped` and target).
+    Ros2Insertion,
 }
 
 impl Adapter {
     /// The insertion task runs over this adapter (its primitive, rules and estimates apply).
     pub fn is_insertion(self) -> bool {
-        matches!(self, Self::Insertion | Self::ExternalInsertion)
+        matches!(self, Self::Insertion | Self::ExternalInsertion | Self::Ros2Insertion)
     }
 
     /// A controller in its own process (`--robot-id`, `--state-timeout-ms`, `--reset-timeout-s`).
     pub fn is_external(self) -> bool {
-        matches!(self, Self::External | Self::ExternalInsertion)
+        matches!(self, Self::External | Self::ExternalInsertion | Self::Ros2 | Self::Ros2Insertion)
+    }
+
+    /// The insertion over a 6-D controller in its own process (`external-insertion`,
+    /// `ros2-insertion`).
+    pub fn is_external_insertion(self) -> bool {
+        matches!(self, Self::ExternalInsertion | Self::Ros2Insertion)
+    }
+
+    /// Over ROS 2 topics (`--ros2-*`).
+    pub fn is_ros2(self) -> bool {
+        matches!(self, Self::Ros2 | Self::Ros2Insertion)
     }
 }
 
@@ -429,6 +466,9 @@ pub struct RunSettings {
     #[command(flatten)]
     #[serde(flatten)]
     pub policy_limits: PolicyLimitSettings,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub ros2: Ros2Settings,
     /// Run the control loop at this fixed rate (Hz, deadline misses counted) instead of as fast
     /// as possible (`external` default: 100 Hz).
     #[arg(long)]
@@ -469,6 +509,77 @@ pub struct RunSettings {
     #[command(flatten)]
     #[serde(flatten)]
     pub net: kgrl_session::ConnectArgs,
+}
+
+/// Where a ROS 2 robot's topics are (`--adapter ros2 | ros2-insertion`; see
+/// `kgrl_robot_agent::external::ros2`).
+#[derive(clap::Args, Debug, Clone, serde::Serialize)]
+pub struct Ros2Settings {
+    /// `ros2`: the ROS domain id (`ROS_DOMAIN_ID`).
+    #[arg(long, default_value_t = 0)]
+    pub ros2_domain_id: u32,
+    /// `ros2`: the namespace that relative topic names resolve in (`/panda`).
+    #[arg(long, default_value = "/")]
+    pub ros2_namespace: String,
+    /// `ros2`: this agent's node name in the ROS graph (default: `kgrl_agent_<agent id>`).
+    #[arg(long)]
+    pub ros2_node_name: Option<String>,
+    /// `ros2`: the tool's measured pose (`geometry_msgs/PoseStamped` in `--ros2-base-frame`).
+    #[arg(long, default_value = "current_pose")]
+    pub ros2_pose_topic: String,
+    /// `ros2-insertion`: the tool's measured wrench (`geometry_msgs/WrenchStamped` in
+    /// `--ros2-tool-frame`).
+    #[arg(long, default_value = "ft_sensor_wrench")]
+    pub ros2_wrench_topic: String,
+    /// `ros2`: the controller's target (`geometry_msgs/PoseStamped`; `cartesian_controllers`'
+    /// name).
+    #[arg(long, default_value = "target_frame")]
+    pub ros2_target_topic: String,
+    /// `ros2`: the robot's base frame: the poses' `frame_id`, both ways.
+    #[arg(long, default_value = "base_link")]
+    pub ros2_base_frame: String,
+    /// `ros2-insertion`: the tool frame (of the measured pose) the wrench must be in.
+    #[arg(long, default_value = "tool0")]
+    pub ros2_tool_frame: String,
+    /// `ros2`: reliability of the target publisher and the subscriptions: reliable or
+    /// best-effort.
+    #[arg(long, default_value = "reliable")]
+    pub ros2_reliability: Ros2Reliability,
+    /// `ros2`: keep-last depth of the target publisher and the subscriptions.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
+    pub ros2_depth: u32,
+}
+
+/// ROS 2 QoS reliability.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ros2Reliability {
+    Reliable,
+    BestEffort,
+}
+
+impl Ros2Settings {
+    /// The link these settings give the agent `agent_id`.
+    pub fn link(&self, agent_id: &str) -> crate::external::Ros2Link {
+        let mut link = crate::external::Ros2Link::new(
+            self.ros2_node_name
+                .clone()
+                .unwrap_or_else(|| format!("kgrl_agent_{}", kgrl_ros2::rmw_zenoh::ros_token(agent_id))),
+        );
+        link.domain_id = self.ros2_domain_id;
+        link.namespace = self.ros2_namespace.clone();
+        link.pose_topic = self.ros2_pose_topic.clone();
+        link.wrench_topic = self.ros2_wrench_topic.clone();
+        link.target_topic = self.ros2_target_topic.clone();
+        link.base_frame = self.ros2_base_frame.clone();
+        link.tool_frame = self.ros2_tool_frame.clone();
+        link.qos = kgrl_ros2::rmw_zenoh::PublisherQos {
+            reliable: self.ros2_reliability == Ros2Reliability::Reliable,
+            transient_local: false,
+            depth: self.ros2_depth,
+        };
+        link
+    }
 }
 
 /// The agent's own bounds on its policy, whatever a weights message says.

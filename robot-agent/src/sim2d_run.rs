@@ -1,4 +1,4 @@
-//! `robot-agent run --adapter sim2d | external`: the thesis's 2-D scene, simulated in this
+//! `robot-agent run --adapter sim2d | external | ros2`: the thesis's 2-D scene, simulated in this
 //! process or judged on the poses of a robot controller in its own process (the `external`
 //! adapter), through the one run path ([`crate::run_path`]).
 
@@ -22,8 +22,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let keys = args.net.key_space()?;
     let rate_hz = match (args.rate_hz, args.adapter) {
         (Some(hz), _) => Some(hz),
-        (None, Adapter::External) => Some(100.0),
-        (None, Adapter::Sim2d | Adapter::Insertion | Adapter::ExternalInsertion) => {
+        (None, Adapter::External | Adapter::Ros2) => Some(100.0),
+        (None, Adapter::Sim2d | Adapter::Insertion | Adapter::ExternalInsertion | Adapter::Ros2Insertion) => {
             Sim2dScenario::DEFAULT_RATE_HZ
         }
     };
@@ -76,16 +76,22 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             let link = Linked { session, keys, times, estimates };
             launch(&args, link, task, (primitive, summary), (cfg, limits), config)
         }
-        Adapter::External => {
+        Adapter::External | Adapter::Ros2 => {
             let mut ext = ExternalConfig::new(args.robot_id.clone(), 2);
             ext.staleness = seconds(args.state_timeout_ms * 1e-3, "--state-timeout-ms")?;
             ext.reset_timeout = seconds(args.reset_timeout_s, "--reset-timeout-s")?;
-            let robot = ExternalRobot::connect(&session, &keys, ext)?;
+            let robot = if args.adapter == Adapter::Ros2 {
+                ExternalRobot::connect_ros2(&session, &args.ros2.link(&args.agent_id), ext)?
+            } else {
+                ExternalRobot::connect(&session, &keys, ext)?
+            };
             let task = Sim2dSceneTask::new(robot, geometry, rules, args.seed).map_err(anyhow::Error::msg)?;
             let config = |c: &ControlLoop<_>| Some(run_config(c, &facts));
             let link = Linked { session, keys, times, estimates };
             launch(&args, link, task, (primitive, summary), (cfg, limits), config)
         }
-        Adapter::Insertion | Adapter::ExternalInsertion => unreachable!("handled by insertion_run::run"),
+        Adapter::Insertion | Adapter::ExternalInsertion | Adapter::Ros2Insertion => {
+            unreachable!("handled by insertion_run::run")
+        }
     }
 }

@@ -1,4 +1,4 @@
-//! The two ROS 2 messages the bridge publishes, in the CDR encoding ROS 2 puts on the wire
+//! The ROS 2 messages the bridge and the `ros2` robot adapter exchange, in the CDR encoding ROS 2 puts on the wire
 //! (OMG CDR, little endian, plain — not XCDR2 — with the 4-byte encapsulation header
 //! `00 01 00 00`; what `rosidl_typesupport_fastrtps` and rmw_zenoh produce).
 //!
@@ -84,6 +84,15 @@ pub struct PoseWithCovarianceStamped {
     pub header: RosHeader,
     pub pose: RosPose,
     pub covariance: [f64; 36],
+}
+
+/// `geometry_msgs/msg/WrenchStamped`: force (N) and torque (N·m), each `[x, y, z]`, in
+/// `header.frame_id`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WrenchStamped {
+    pub header: RosHeader,
+    pub force: [f64; 3],
+    pub torque: [f64; 3],
 }
 
 /// Appends CDR primitives to a buffer, aligning each to its size.
@@ -286,6 +295,32 @@ impl PoseWithCovarianceStamped {
     }
 }
 
+impl WrenchStamped {
+    /// The CDR bytes, encapsulation header included. Fails on non-finite numbers or a NUL in
+    /// `frame_id`.
+    pub fn to_cdr(&self) -> Result<Vec<u8>, CdrError> {
+        check(&self.header, self.force.iter().chain(&self.torque), "wrench")?;
+        let mut w = CdrWriter::new();
+        w.header(&self.header);
+        for v in self.force.iter().chain(&self.torque) {
+            w.f64(*v);
+        }
+        Ok(w.buf)
+    }
+
+    /// Decodes a `WrenchStamped` (any ROS 2 publisher's).
+    pub fn from_cdr(bytes: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(bytes)?;
+        let header = r.header()?;
+        let mut v = [0.0; 6];
+        for x in v.iter_mut() {
+            *x = r.f64()?;
+        }
+        r.finish()?;
+        Ok(Self { header, force: [v[0], v[1], v[2]], torque: [v[3], v[4], v[5]] })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -328,6 +363,35 @@ mod tests {
         00000000000000000000000000000000000000007b14ae47e17a843f0000000000000000000000000000000000000000\
         000000000000000000000000000000000000000000000000000000007b14ae47e17aa43f000000000000000000000000\
         0000000000000000000000000000000000000000000000000000000000000000000000000ad7a3703d0ab73f";
+
+    //   V = T['geometry_msgs/msg/Vector3']
+    //   h = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](
+    //           sec=1765636800, nanosec=123456789), frame_id='tool0')
+    //   ts.serialize_cdr(T['geometry_msgs/msg/WrenchStamped'](header=h, wrench=T['geometry_msgs/msg/Wrench'](
+    //       force=V(x=1.5, y=-2.0, z=10.25), torque=V(x=0.125, y=-0.5, z=0.0))),
+    //       'geometry_msgs/msg/WrenchStamped').hex()
+    const WRENCH_STAMPED_HEX: &str =
+        "00010000c07a3d6915cd5b0706000000746f6f6c3000000000000000000000000000f83f\
+        00000000000000c00000000000802440000000000000c03f000000000000e0bf0000000000000000";
+
+    #[test]
+    fn wrench_stamped_matches_the_reference_bytes_and_decodes_back() {
+        let msg = WrenchStamped {
+            header: RosHeader {
+                stamp: Time::from_unix_ns(1_765_636_800_123_456_789).unwrap(),
+                frame_id: "tool0".into(),
+            },
+            force: [1.5, -2.0, 10.25],
+            torque: [0.125, -0.5, 0.0],
+        };
+        let bytes = msg.to_cdr().unwrap();
+        assert_eq!(bytes, unhex(WRENCH_STAMPED_HEX));
+        assert_eq!(WrenchStamped::from_cdr(&bytes).unwrap(), msg);
+        let mut bad = msg.clone();
+        bad.torque[2] = f64::INFINITY;
+        assert!(bad.to_cdr().unwrap_err().to_string().contains("wrench"));
+        assert!(WrenchStamped::from_cdr(&bytes[..bytes.len() - 3]).is_err());
+    }
 
     fn covariance() -> [f64; 36] {
         let mut c = [0.0; 36];

@@ -46,6 +46,13 @@ pub const POSE_WITH_COVARIANCE_STAMPED: RosType = RosType {
     hash: "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e",
 };
 
+/// `geometry_msgs/msg/WrenchStamped` (Jazzy).
+pub const WRENCH_STAMPED: RosType = RosType {
+    ros_name: "geometry_msgs/msg/WrenchStamped",
+    dds_name: "geometry_msgs::msg::dds_::WrenchStamped_",
+    hash: "RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77",
+};
+
 /// Length of [`attachment`]'s output.
 pub const ATTACHMENT_LEN: usize = 33;
 
@@ -183,9 +190,32 @@ impl NodeIdentity {
     /// The liveliness token of publisher `entity_id` (unique within the session, not the node
     /// id) of `topic` with type `ty`.
     pub fn publisher_token(&self, entity_id: u32, topic: &str, ty: &RosType, qos: &PublisherQos) -> String {
+        self.entity_token(entity_id, "MP", topic, ty, qos)
+    }
+
+    /// The liveliness token of subscription `entity_id` (entity kind `MS`), as
+    /// [`NodeIdentity::publisher_token`] (a subscription's QoS string has the same fields).
+    pub fn subscription_token(
+        &self,
+        entity_id: u32,
+        topic: &str,
+        ty: &RosType,
+        qos: &PublisherQos,
+    ) -> String {
+        self.entity_token(entity_id, "MS", topic, ty, qos)
+    }
+
+    fn entity_token(
+        &self,
+        entity_id: u32,
+        kind: &str,
+        topic: &str,
+        ty: &RosType,
+        qos: &PublisherQos,
+    ) -> String {
         format!(
             "{}/{}/{}/{}/{}",
-            self.prefix(entity_id, "MP"),
+            self.prefix(entity_id, kind),
             mangle(topic),
             mangle(ty.dds_name),
             mangle(ty.hash),
@@ -270,6 +300,14 @@ mod tests {
             "@ros2_lv/0/1f2e3d4c5b6a79880123456789abcdef/0/3/MP/%/%kgrl/kgrl_bridge/%kgrl%vision%cam0%rj45%pose/\
              geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/\
              RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e/::,10:,:,:,,"
+        );
+        // A subscription's token differs only in its entity kind.
+        let sub = n.subscription_token(4, "/target_frame", &WRENCH_STAMPED, &PublisherQos::default());
+        assert_eq!(
+            sub,
+            "@ros2_lv/0/1f2e3d4c5b6a79880123456789abcdef/0/4/MS/%/%kgrl/kgrl_bridge/%target_frame/\
+             geometry_msgs::msg::dds_::WrenchStamped_/\
+             RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77/::,10:,:,:,,"
         );
         // rmw_zenoh's parser: 13 `/`-separated parts for a publisher, none empty.
         let parts: Vec<&str> = token.split('/').collect();

@@ -112,7 +112,7 @@ pub struct ExternalCounters {
     pub targets_sent: AtomicU64,
 }
 
-struct Shared {
+pub(super) struct Shared {
     epoch: Instant,
     state: LatestSlot<STATE_WORDS>,
     /// Serialises the subscriber's writes.
@@ -124,13 +124,36 @@ struct Shared {
     counters: ExternalCounters,
 }
 
+impl Shared {
+    pub(super) fn new() -> Self {
+        Self {
+            epoch: Instant::now(),
+            state: LatestSlot::default(),
+            state_writer: Mutex::new(()),
+            fault_text: Mutex::new(None),
+            target: LatestSlot::default(),
+            stop: AtomicBool::new(false),
+            counters: ExternalCounters::default(),
+        }
+    }
+
+    /// Counts a report the adapter could not use.
+    pub(super) fn reject(&self) {
+        self.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// Where the adapter's targets go: one newest target, encoded and sent by the publisher thread.
+pub(super) type TargetSink = Box<dyn FnMut(&TargetPose) -> Result<(), String> + Send>;
+
 /// The `external` hardware adapter (see the module docs).
 pub struct ExternalRobot {
     cfg: ExternalConfig,
     shared: Arc<Shared>,
     publisher: Option<JoinHandle<()>>,
     publisher_thread: std::thread::Thread,
-    _subscriber: zenoh::pubsub::Subscriber<()>,
+    /// The state subscribers and, over ROS 2, the liveliness tokens: held for the adapter's life.
+    _network: Vec<Box<dyn std::any::Any + Send>>,
     target_words: [u64; TARGET_WORDS],
     /// The controller's reflex count this agent has ended an episode on (or found when it first
     /// saw the controller); `None` before the first report.
@@ -159,15 +182,7 @@ impl ExternalRobot {
                 cfg.output_dim
             )));
         }
-        let shared = Arc::new(Shared {
-            epoch: Instant::now(),
-            state: LatestSlot::default(),
-            state_writer: Mutex::new(()),
-            fault_text: Mutex::new(None),
-            target: LatestSlot::default(),
-            stop: AtomicBool::new(false),
-            counters: ExternalCounters::default(),
-        });
+        let shared = Arc::new(Shared::new());
         let (sh, robot, dims, wrench) = (shared.clone(), cfg.robot_id.clone(), cfg.output_dim, cfg.wrench);
         let subscriber = session
             .declare_subscriber(keys.robot_state(&cfg.robot_id)?)
@@ -177,7 +192,7 @@ impl ExternalRobot {
                 }
                 Ok(_) => {}
                 Err(e) => {
-                    sh.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
+                    sh.reject();
                     tracing::warn!("rejected robot state report: {e}");
                 }
             })
@@ -187,17 +202,35 @@ impl ExternalRobot {
             .declare_publisher(keys.robot_target(&cfg.robot_id)?)
             .wait()
             .map_err(zenoh_error("declaring the target publisher"))?;
+        let robot = cfg.robot_id.clone();
+        let sink: TargetSink = Box::new(move |target: &TargetPose| {
+            let bytes =
+                encode(&Envelope::new(Header::new(&robot, target.seq), Body::TargetPose(target.clone())))
+                    .map_err(|e| format!("target pose refused: {e}"))?;
+            publisher.put(bytes).wait().map_err(|e| format!("target pose not sent: {e}"))
+        });
+        Self::start(cfg, shared, vec![Box::new(subscriber)], sink)
+    }
+
+    /// Starts the publisher thread over `sink`; `network` (subscribers feeding `shared`, tokens)
+    /// lives as long as the adapter.
+    pub(super) fn start(
+        cfg: ExternalConfig,
+        shared: Arc<Shared>,
+        network: Vec<Box<dyn std::any::Any + Send>>,
+        sink: TargetSink,
+    ) -> Result<Self, NetError> {
         let (sh, robot, dims) = (shared.clone(), cfg.robot_id.clone(), cfg.output_dim);
         let handle = std::thread::Builder::new()
             .name("robot-target".into())
-            .spawn(move || publish_targets(&sh, &robot, dims, publisher))?;
+            .spawn(move || publish_targets(&sh, &robot, dims, sink))?;
         let publisher_thread = handle.thread().clone();
         Ok(Self {
             cfg,
             shared,
             publisher: Some(handle),
             publisher_thread,
-            _subscriber: subscriber,
+            _network: network,
             target_words: [0; TARGET_WORDS],
             reflexes_seen: None,
             clock_checked: false,
@@ -311,7 +344,7 @@ impl ExternalRobot {
     }
 }
 
-fn store_report(shared: &Shared, robot: &str, dims: usize, wrench: bool, r: RobotStateReport) {
+pub(super) fn store_report(shared: &Shared, robot: &str, dims: usize, wrench: bool, r: RobotStateReport) {
     if wrench && r.wrench.is_none() {
         shared.counters.rejected_reports.fetch_add(1, Ordering::Relaxed);
         tracing::warn!(
@@ -353,7 +386,7 @@ fn store_report(shared: &Shared, robot: &str, dims: usize, wrench: bool, r: Robo
     shared.counters.reports.fetch_add(1, Ordering::Relaxed);
 }
 
-fn publish_targets(shared: &Shared, robot: &str, dims: usize, publisher: zenoh::pubsub::Publisher<'static>) {
+fn publish_targets(shared: &Shared, robot: &str, dims: usize, mut sink: TargetSink) {
     let mut sent = 0u64;
     while !shared.stop.load(Ordering::Relaxed) {
         let (w, writes) = shared.target.read();
@@ -365,14 +398,11 @@ fn publish_targets(shared: &Shared, robot: &str, dims: usize, publisher: zenoh::
                 pose: (0..dims).map(|i| f64::from_bits(w[i])).collect(),
                 reflexes_seen: w[REFLEXES_SEEN],
             };
-            match encode(&Envelope::new(Header::new(robot, writes), Body::TargetPose(target))) {
-                Ok(bytes) => match publisher.put(bytes).wait() {
-                    Ok(()) => {
-                        shared.counters.targets_sent.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(e) => tracing::warn!("target pose not sent: {e}"),
-                },
-                Err(e) => tracing::warn!("target pose refused: {e}"),
+            match sink(&target) {
+                Ok(()) => {
+                    shared.counters.targets_sent.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(e) => tracing::warn!("{e}"),
             }
             continue;
         }

@@ -25,6 +25,10 @@
 //! force-torque sensor: the 6-D insertion task runs over it exactly as over the simulator in
 //! this process.
 //!
+//! [`ros2`] is the same adapter over a ROS 2 robot's topics through rmw_zenoh
+//! (`--adapter ros2 | ros2-insertion`): `PoseStamped`/`WrenchStamped` in, `PoseStamped` out, with
+//! the same staleness and fault semantics.
+//!
 //! [`controller`] is the reference controller (`robot-agent point-mass`): a point mass under an
 //! impedance law at 1 kHz. `sim-arm` (crate `kgrl-sim-arm`) is a Franka Emika Panda in MuJoCo
 //! under a Cartesian impedance controller in joint torques, with a flange force-torque sensor
@@ -32,8 +36,10 @@
 
 pub mod adapter;
 pub mod controller;
+pub mod ros2;
 pub mod slot;
 
 pub use adapter::{ExternalConfig, ExternalRobot, CLOCK_CHECK_WINDOW, CLOCK_TOLERANCE};
 pub use controller::{run_point_mass, PointMass, PointMassConfig, TargetInbox};
+pub use ros2::Ros2Link;
 pub use slot::LatestSlot;

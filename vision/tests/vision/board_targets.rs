@@ -273,7 +273,7 @@ fn a_partly_hidden_charuco_board_still_gives_a_pose_and_a_chessboard_does_not() 
             }
             Err(e) => {
                 assert!(!expect, "{spec}: {e}");
-                assert!(e.to_string().contains("not found"), "{e}");
+                assert!(e.to_string().contains("no 9×6 chessboard found"), "{e}");
             }
         }
     }
