@@ -661,6 +661,10 @@ pub fn run_training(
         if spec.controller.is_some() {
             args.push("--arm-view".into());
         }
+        if spec.vision_config.is_some() {
+            // The vision host's camera images (its cameras' `image_every`) get their own view.
+            args.push("--camera-view".into());
+        }
         let (p, ep) = spawn_listener("viz", exe, args, &spec.prefix, &[], out)?;
         viz = Some(p);
         extra_connect.push(ep);

@@ -25,6 +25,7 @@
 //! | `<prefix>/robot/<robot>/target` | [`crate::TargetPose`] | agent (`external` adapter) |
 //! | `<prefix>/robot/<robot>/model` | [`crate::RobotModel`] (queryable) | robot controller (`sim-arm`) |
 //! | `<prefix>/robot/<robot>/links` | [`crate::RobotLinkPoses`] | robot controller (`sim-arm`) |
+//! | `<prefix>/vision/<camera>/image` | [`crate::CameraImage`] | vision host (every `image_every`-th frame) |
 
 use thiserror::Error;
 
@@ -149,6 +150,11 @@ impl KeySpace {
         check_id(camera)?;
         check_id(object)?;
         Ok(format!("{}/vision/{camera}/status/{object}", self.prefix))
+    }
+    /// `<prefix>/vision/<camera>/image`: [`crate::CameraImage`]s for viewers.
+    pub fn vision_image(&self, camera: &str) -> Result<String, KeyError> {
+        check_id(camera)?;
+        Ok(format!("{}/vision/{camera}/image", self.prefix))
     }
     pub fn vision_estimate(&self, camera: &str, object: &str) -> Result<String, KeyError> {
         check_id(camera)?;

@@ -73,4 +73,7 @@ pub use wire::{
 /// Version 10: [`RobotModel`] (the queryable `<prefix>/robot/<id>/model`) and [`RobotLinkPoses`]
 /// (`<prefix>/robot/<id>/links`): a controller's links, their shapes and their poses, for viewers;
 /// [`AgentStatus::corrected_actions`]: the policy outputs the agent had to clamp.
-pub const PROTOCOL_VERSION: u16 = 10;
+///
+/// Version 11: [`CameraImage`] (`<prefix>/vision/<camera>/image`): what a camera saw, its
+/// detections and poses, for viewers.
+pub const PROTOCOL_VERSION: u16 = 11;

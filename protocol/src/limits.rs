@@ -16,6 +16,7 @@
 //! | `PrimitiveSummary` | 64 MiB | demonstrations, reference and per-step projectors |
 //! | `RobotModel` | 64 MiB | link meshes (the Panda with its gripper, the plug and the port: 6.0 MiB encoded) |
 //! | `RobotLinkPoses` | 64 KiB | a pose per link |
+//! | `CameraImage` | 16 MiB | a grey image of at most [`MAX_IMAGE_SIDE`]² pixels (a downscaled 640×480 frame is 77 KiB) |
 //!
 //! | dimension | limit |
 //! |---|---|
@@ -27,6 +28,7 @@
 //! | an id (agent, camera, object, sender) | [`MAX_ID_BYTES`] bytes |
 //! | a fault or reason string | [`MAX_TEXT_BYTES`] bytes |
 //! | links of a robot model (and link poses) | [`MAX_ROBOT_LINKS`] |
+//! | a camera image's width and height; its objects; an object's image points | [`MAX_IMAGE_SIDE`]; [`MAX_IMAGE_DETECTIONS`]; [`MAX_IMAGE_POINTS`] |
 
 /// Largest observation dimension of a transition or an actor.
 pub const MAX_OBS_DIM: usize = 1024;
@@ -48,6 +50,13 @@ pub const MAX_TEXT_BYTES: usize = 4096;
 /// Most links of a [`crate::RobotModel`] (the Panda with its gripper and the plug has 24 bodies).
 pub const MAX_ROBOT_LINKS: usize = 512;
 
+/// Widest and tallest [`crate::CameraImage`] (px).
+pub const MAX_IMAGE_SIDE: usize = 4096;
+/// Most objects in one [`crate::CameraImage`].
+pub const MAX_IMAGE_DETECTIONS: usize = 64;
+/// Most image points of one object in a [`crate::CameraImage`].
+pub const MAX_IMAGE_POINTS: usize = 4096;
+
 const KIB: usize = 1024;
 const MIB: usize = 1024 * KIB;
 
@@ -55,7 +64,7 @@ const MIB: usize = 1024 * KIB;
 pub fn max_message_bytes(kind: &str) -> usize {
     match kind {
         "Command" | "TransitionAck" | "TrainingProgress" | "EstimateRequest" | "TargetPose" => 4 * KIB,
-        "TransitionBatch" => 16 * MIB,
+        "TransitionBatch" | "CameraImage" => 16 * MIB,
         "PolicyWeights" | "PrimitiveSummary" | "RobotModel" => 64 * MIB,
         _ => 64 * KIB,
     }

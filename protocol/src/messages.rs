@@ -67,13 +67,14 @@ pub enum Body {
     AgentRunConfig(AgentRunConfig),
     RobotModel(RobotModel),
     RobotLinkPoses(RobotLinkPoses),
+    CameraImage(CameraImage),
 }
 
 impl Body {
     /// Every kind's name ([`Body::kind`]) in the order of the enum's variants: the variant index
     /// postcard writes on the wire, so that [`crate::decode_body`] can tell a message's kind
     /// before it decodes the body.
-    pub const KINDS: [&'static str; 18] = [
+    pub const KINDS: [&'static str; 19] = [
         "TransitionBatch",
         "TransitionAck",
         "TrainingProgress",
@@ -92,6 +93,7 @@ impl Body {
         "AgentRunConfig",
         "RobotModel",
         "RobotLinkPoses",
+        "CameraImage",
     ];
 
     /// The message's type name, e.g. for logs and MCAP schema names.
@@ -115,6 +117,7 @@ impl Body {
             Body::AgentRunConfig(_) => "AgentRunConfig",
             Body::RobotModel(_) => "RobotModel",
             Body::RobotLinkPoses(_) => "RobotLinkPoses",
+            Body::CameraImage(_) => "CameraImage",
         }
     }
 }
@@ -383,6 +386,44 @@ pub struct NamedTensor {
 
 /// Serde for [`NamedTensor::data`]: a byte string of little-endian f32s where the format is
 /// binary, a sequence of numbers where it is human-readable.
+/// A `Vec<u8>` as one byte string (a length prefix, then the bytes), decoded by one copy instead
+/// of byte by byte.
+mod byte_data {
+    use serde::de::{self, Deserializer, Visitor};
+    use serde::{Deserialize, Serializer};
+    use std::fmt;
+
+    pub fn serialize<S: Serializer>(data: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(data)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        if d.is_human_readable() {
+            Vec::<u8>::deserialize(d)
+        } else {
+            d.deserialize_bytes(Bytes)
+        }
+    }
+
+    struct Bytes;
+
+    impl<'de> Visitor<'de> for Bytes {
+        type Value = Vec<u8>;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("a byte string")
+        }
+
+        fn visit_bytes<E: de::Error>(self, bytes: &[u8]) -> Result<Vec<u8>, E> {
+            Ok(bytes.to_vec())
+        }
+
+        fn visit_byte_buf<E: de::Error>(self, bytes: Vec<u8>) -> Result<Vec<u8>, E> {
+            Ok(bytes)
+        }
+    }
+}
+
 mod f32_data {
     use serde::de::{self, Deserializer, Visitor};
     use serde::{Deserialize, Serialize, Serializer};
@@ -886,6 +927,45 @@ pub struct RobotLinkPoses {
     /// `world_T_link` of every link of the model, in its order: `[x y z qx qy qz qw]` (m, unit
     /// quaternion), the world being the robot's base frame.
     pub poses: Vec<[f64; 7]>,
+}
+
+/// What the vision host saw in one frame, for viewers, on `<prefix>/vision/<camera>/image` every
+/// `image_every`-th frame: the undistorted grey frame (downscaled by `scale`), the camera matrix
+/// of that image and where the camera is, and per object its measured image points and its pose
+/// with covariance in the camera frame. A viewer lines the image up with its 3-D scene through
+/// `k` and `robot_T_camera`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraImage {
+    pub camera_id: String,
+    /// Capture time of the frame, ns since the UNIX epoch.
+    pub stamp_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    /// 8-bit grey pixels, row by row (`width × height` bytes).
+    #[serde(with = "byte_data")]
+    pub mono8: Vec<u8>,
+    /// The image's size over the undistorted frame's (0 < scale ≤ 1).
+    pub scale: f64,
+    /// Camera matrix of this (downscaled, undistorted) image, row-major 3×3, px.
+    pub k: [f64; 9],
+    /// The frame the poses below are related to by `robot_T_camera` (`frame_id` of the camera's
+    /// poses, e.g. `robot_base`).
+    pub frame_id: String,
+    /// `frame_id`'s transform of the camera: `[x y z qx qy qz qw]` (m, unit quaternion).
+    pub robot_t_camera: [f64; 7],
+    pub detections: Vec<ImageDetection>,
+}
+
+/// One object in a [`CameraImage`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageDetection {
+    pub object_id: String,
+    /// Measured image points in the [`CameraImage`]'s pixels.
+    pub points: Vec<[f32; 2]>,
+    /// `camera_T_object`: `[x y z qx qy qz qw]` (m, unit quaternion).
+    pub camera_t_object: [f64; 7],
+    /// 6×6 row-major covariance of that pose, camera frame, ROS order.
+    pub covariance: Vec<f64>,
 }
 
 // ------------------------------------------------------------------------------------------------

@@ -5,7 +5,8 @@ use thiserror::Error;
 
 use crate::limits::{
     MAX_ACT_DIM, MAX_BATCH_TRANSITIONS, MAX_COVARIANCE_DIM, MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH,
-    MAX_ID_BYTES, MAX_OBS_DIM, MAX_ROBOT_LINKS, MAX_TEXT_BYTES,
+    MAX_ID_BYTES, MAX_IMAGE_DETECTIONS, MAX_IMAGE_POINTS, MAX_IMAGE_SIDE, MAX_OBS_DIM, MAX_ROBOT_LINKS,
+    MAX_TEXT_BYTES,
 };
 use crate::messages::*;
 
@@ -703,6 +704,52 @@ impl Validate for RobotLinkPoses {
     }
 }
 
+impl Validate for CameraImage {
+    fn validate(&self) -> Result<(), ValidationError> {
+        non_empty_id("camera_image.camera_id", &self.camera_id)?;
+        if self.frame_id.is_empty() {
+            return Err(ValidationError::Empty { field: "camera_image.frame_id".into() });
+        }
+        text("camera_image.frame_id", &self.frame_id)?;
+        at_most("camera_image.width", self.width as usize, MAX_IMAGE_SIDE)?;
+        at_most("camera_image.height", self.height as usize, MAX_IMAGE_SIDE)?;
+        let pixels = self.width as usize * self.height as usize;
+        if self.mono8.len() != pixels {
+            return Err(ValidationError::Invalid {
+                field: "camera_image.mono8".into(),
+                problem: format!("{} bytes for a {}×{} image", self.mono8.len(), self.width, self.height),
+            });
+        }
+        finite64("camera_image.scale", &[self.scale])?;
+        if !(self.scale > 0.0 && self.scale <= 1.0) {
+            return Err(ValidationError::Invalid {
+                field: "camera_image.scale".into(),
+                problem: format!("{} is not in (0, 1]", self.scale),
+            });
+        }
+        finite64("camera_image.k", &self.k)?;
+        if !(self.k[0] > 0.0 && self.k[4] > 0.0 && self.k[8] == 1.0) {
+            return Err(ValidationError::Invalid {
+                field: "camera_image.k".into(),
+                problem: "not a camera matrix (fx, fy > 0, last entry 1)".into(),
+            });
+        }
+        pose7("camera_image.robot_t_camera", &self.robot_t_camera)?;
+        at_most("camera_image.detections", self.detections.len(), MAX_IMAGE_DETECTIONS)?;
+        for (i, d) in self.detections.iter().enumerate() {
+            let field = format!("camera_image.detections[{i}]");
+            non_empty_id(&format!("{field}.object_id"), &d.object_id)?;
+            at_most(&format!("{field}.points"), d.points.len(), MAX_IMAGE_POINTS)?;
+            for p in &d.points {
+                finite32(&format!("{field}.points"), p)?;
+            }
+            pose7(&format!("{field}.camera_t_object"), &d.camera_t_object)?;
+            check_covariance(&format!("{field}.covariance"), &d.covariance, 6)?;
+        }
+        Ok(())
+    }
+}
+
 impl Validate for AgentRunConfig {
     fn validate(&self) -> Result<(), ValidationError> {
         non_empty_id("agent_run_config.agent_id", &self.agent_id)?;
@@ -776,6 +823,7 @@ impl Validate for Body {
             Body::AgentRunConfig(m) => m.validate(),
             Body::RobotModel(m) => m.validate(),
             Body::RobotLinkPoses(m) => m.validate(),
+            Body::CameraImage(m) => m.validate(),
         }
     }
 }

@@ -263,6 +263,37 @@ fn pose7() -> impl Strategy<Value = [f64; 7]> {
     (vec(-2f64..2.0, 3), unit_quaternion()).prop_map(|(p, q)| [p[0], p[1], p[2], q[0], q[1], q[2], q[3]])
 }
 
+fn camera_image() -> impl Strategy<Value = CameraImage> {
+    (
+        id(),
+        1u32..40,
+        1u32..30,
+        1e-3f64..=1.0,
+        pose7(),
+        vec((id(), vec((0f32..100.0, 0f32..100.0), 0..20), pose7(), covariance6()), 0..3),
+    )
+        .prop_map(|(camera_id, width, height, scale, robot_t_camera, dets)| CameraImage {
+            camera_id,
+            stamp_ns: 1,
+            width,
+            height,
+            mono8: (0..width * height).map(|i| (i % 251) as u8).collect(),
+            scale,
+            k: [300.0, 0.0, 20.0, 0.0, 300.0, 15.0, 0.0, 0.0, 1.0],
+            frame_id: "robot_base".into(),
+            robot_t_camera,
+            detections: dets
+                .into_iter()
+                .map(|(object_id, pts, camera_t_object, covariance)| ImageDetection {
+                    object_id,
+                    points: pts.into_iter().map(|(u, v)| [u, v]).collect(),
+                    camera_t_object,
+                    covariance,
+                })
+                .collect(),
+        })
+}
+
 fn visual_shape() -> impl Strategy<Value = VisualShape> {
     prop_oneof![
         vec(1e-4f64..1.0, 3).prop_map(|h| VisualShape::Box { half_extents: [h[0], h[1], h[2]] }),
@@ -462,6 +493,7 @@ fn body() -> impl Strategy<Value = Body> {
         agent_run_config().prop_map(Body::AgentRunConfig),
         robot_model().prop_map(Body::RobotModel),
         robot_link_poses().prop_map(Body::RobotLinkPoses),
+        camera_image().prop_map(Body::CameraImage),
     ]
 }
 
@@ -916,6 +948,43 @@ fn bad_robot_models_and_link_poses_are_rejected() {
     late.poses.pop();
     late.controller_time_s = f64::INFINITY;
     assert!(decode_bad(Body::RobotLinkPoses(late)).to_string().contains("controller_time_s"));
+}
+
+#[test]
+fn bad_camera_images_are_rejected_by_name() {
+    let good = CameraImage {
+        camera_id: "cam0".into(),
+        stamp_ns: 1,
+        width: 4,
+        height: 3,
+        mono8: vec![7; 12],
+        scale: 0.5,
+        k: [300.0, 0.0, 2.0, 0.0, 300.0, 1.5, 0.0, 0.0, 1.0],
+        frame_id: "robot_base".into(),
+        robot_t_camera: [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        detections: vec![ImageDetection {
+            object_id: "board".into(),
+            points: vec![[1.0, 1.0]],
+            camera_t_object: [0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0],
+            covariance: (0..36).map(|i| if i % 7 == 0 { 1e-6 } else { 0.0 }).collect(),
+        }],
+    };
+    let bytes = encode(&envelope(Body::CameraImage(good.clone()))).unwrap();
+    assert_eq!(decode(&bytes).unwrap().body, Body::CameraImage(good.clone()));
+    let bad = |f: &dyn Fn(&mut CameraImage)| {
+        let mut m = good.clone();
+        f(&mut m);
+        decode_bad(Body::CameraImage(m)).to_string()
+    };
+    assert!(bad(&|m| m.mono8.pop().map(|_| ()).unwrap()).contains("11 bytes for a 4×3 image"));
+    assert!(bad(&|m| m.width = 5000).contains("camera_image.width"));
+    assert!(bad(&|m| m.scale = 2.0).contains("camera_image.scale"));
+    assert!(bad(&|m| m.k[0] = f64::NAN).contains("camera_image.k"));
+    assert!(bad(&|m| m.k[8] = 0.0).contains("not a camera matrix"));
+    assert!(bad(&|m| m.robot_t_camera[6] = 3.0).contains("robot_t_camera"));
+    assert!(bad(&|m| m.detections[0].points[0][0] = f32::INFINITY).contains("detections[0].points"));
+    assert!(bad(&|m| m.detections[0].covariance[0] = -1.0).contains("detections[0].covariance"));
+    assert!(bad(&|m| m.frame_id.clear()).contains("camera_image.frame_id"));
 }
 
 fn tensor(name: &str, shape: &[u32], data: Vec<f32>) -> NamedTensor {

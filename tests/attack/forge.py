@@ -23,7 +23,7 @@ import zlib
 
 import zenoh
 
-PROTOCOL_VERSION = 10
+PROTOCOL_VERSION = 11
 # Body's variants, in the order of the enum (postcard writes the index).
 BODY = {"TransitionAck": 1, "TrainingProgress": 2, "PolicyWeights": 4, "Command": 8}
 

@@ -8,6 +8,7 @@ As a ROS 2 node with a Cartesian impedance controller would, it
   * publishes the tool's pose, geometry_msgs/msg/PoseStamped in `base_link`, on
     `<ns>/current_pose` at --rate-hz (a point mass under an impedance law, K = 400 1/s²,
     critically damped, following the newest target; the orientation takes the target's at once);
+  * with --camera-info, publishes sensor_msgs/msg/CameraInfo on `<ns>/camera/camera_info`;
   * with --wrench, publishes geometry_msgs/msg/WrenchStamped in `tool0` on `<ns>/ft_sensor_wrench`
     (the spring force of the impedance law);
   * subscribes geometry_msgs/msg/PoseStamped on `<ns>/target_frame`;
@@ -36,6 +37,20 @@ TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
 POSE = "geometry_msgs/msg/PoseStamped"
 WRENCH = "geometry_msgs/msg/WrenchStamped"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+
+
+def camera_info(stamp_ns: int):
+    # OpenCV's sample calibration of its left*.jpg views (left_intrinsics.yml), rounded.
+    import numpy as np
+    return T[CAMERA_INFO](
+        header=header(stamp_ns, "cam0_optical"), height=480, width=640, distortion_model="plumb_bob",
+        d=np.array([-0.2866, 0.0847, 0.0013, -0.0003, 0.0]),
+        k=np.array([535.92, 0.0, 342.28, 0.0, 535.92, 235.57, 0.0, 0.0, 1.0]),
+        r=np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
+        p=np.array([535.92, 0.0, 342.28, 0.0, 0.0, 535.92, 235.57, 0.0, 0.0, 0.0, 1.0, 0.0]),
+        binning_x=0, binning_y=0,
+        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
 
 
 def dds_name(ros_name: str) -> str:
@@ -82,6 +97,8 @@ def main() -> int:
     a.add_argument("--start", default="0.0,0.0,0.3", help="initial tool position x,y,z (m)")
     a.add_argument("--wrench", action="store_true")
     a.add_argument("--junk", action="store_true")
+    a.add_argument("--camera-info", action="store_true",
+                   help="also publish sensor_msgs/msg/CameraInfo on <ns>/camera/camera_info at 10 Hz")
     a.add_argument("--stop-file", required=True)
     a.add_argument("--seconds", type=float, default=600.0)
     a.add_argument("--report", required=True)
@@ -110,6 +127,9 @@ def main() -> int:
     tokens.append(session.liveliness().declare_token(entity(3, "MS", target_topic, POSE)))
     if args.wrench:
         tokens.append(session.liveliness().declare_token(entity(2, "MP", wrench_topic, WRENCH)))
+    info_topic = f"{ns}/camera/camera_info"
+    if args.camera_info:
+        tokens.append(session.liveliness().declare_token(entity(4, "MP", info_topic, CAMERA_INFO)))
 
     lock = threading.Lock()
     report = {
@@ -167,6 +187,8 @@ def main() -> int:
     sub = session.declare_subscriber(data_key(args.domain, target_topic, POSE), on_target)
     pub_pose = session.declare_publisher(data_key(args.domain, pose_topic, POSE))
     pub_wrench = session.declare_publisher(data_key(args.domain, wrench_topic, WRENCH)) if args.wrench else None
+    pub_info = session.declare_publisher(data_key(args.domain, info_topic, CAMERA_INFO)) if args.camera_info else None
+    next_info = time.time()
     gid_pose, gid_wrench = os.urandom(16), os.urandom(16)
 
     k, d = 400.0, 40.0
@@ -195,6 +217,9 @@ def main() -> int:
                                                                torque=V(x=0.0, y=0.0, z=0.0)))
             pub_wrench.put(bytes(TS.serialize_cdr(w, WRENCH)), attachment=attachment(seq, now, gid_wrench))
         report["poses_published"] += 1
+        if pub_info is not None and time.time() >= next_info:
+            next_info += 0.1
+            pub_info.put(bytes(TS.serialize_cdr(camera_info(now), CAMERA_INFO)), attachment=attachment(seq, now, gid_pose))
         if args.junk and time.time() >= next_junk:
             next_junk += 0.05
             junk_seq += 1

@@ -338,3 +338,57 @@ fn the_insertion_runs_over_ros2_with_a_wrench() {
         w.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - w.iter().cloned().fold(f64::INFINITY, f64::min);
     assert!(spread > 1e-4, "the targets' orientation never changed (w spread {spread})");
 }
+
+/// `vision ros2-camera-info`: a camera's calibration read from the node's
+/// `sensor_msgs/msg/CameraInfo` (rosbags' CDR) becomes a calibration file the vision host loads;
+/// a topic nobody publishes is named after the timeout.
+#[test]
+fn a_camera_info_from_ros2_becomes_the_vision_hosts_calibration() {
+    let port = kgrl_session::free_loopback_port().unwrap();
+    let router_ep = format!("tcp/127.0.0.1:{port}");
+    let mut config = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"router\"".to_string()),
+        ("listen/endpoints", format!("[\"{router_ep}\"]")),
+        ("scouting/multicast/enabled", "false".into()),
+    ] {
+        config.insert_json5(k, &v).unwrap();
+    }
+    let _router = zenoh::open(config).wait().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let root = kgrl_tests::repo_root();
+    let (stop_file, report_file) = (dir.path().join("stop"), dir.path().join("report.json"));
+    let node = Proc(
+        Command::new(root.join(".venv/bin/python"))
+            .arg(root.join("tests/ros2/fake_robot.py"))
+            .args(["--connect", &router_ep, "--camera-info", "--stop-file"])
+            .arg(&stop_file)
+            .arg("--report")
+            .arg(&report_file)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let out = dir.path().join("cam0.yaml");
+    let run = |topic: &str, timeout: &str| {
+        Command::new(bin("vision"))
+            .args(["--connect", &router_ep, "--mode", "client"])
+            .args(["ros2-camera-info", "--topic", topic, "--timeout-s", timeout, "--out"])
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let ok = run("/camera/camera_info", "30");
+    let stdout = String::from_utf8_lossy(&ok.stdout);
+    assert!(ok.status.success(), "{stdout}{}", String::from_utf8_lossy(&ok.stderr));
+    let calib = kgrl_vision::calibration::load_calibration(&out).expect("the vision host reads it");
+    let c = &calib.camera;
+    assert_eq!((c.fx, c.fy, c.cx, c.cy, c.size), (535.92, 535.92, 342.28, 235.57, (640, 480)));
+    assert_eq!(c.distortion, vec![-0.2866, 0.0847, 0.0013, -0.0003, 0.0]);
+    let missing = run("/nobody/camera_info", "1");
+    assert!(!missing.status.success());
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert!(err.contains("no sensor_msgs/msg/CameraInfo on /nobody/camera_info"), "{err}");
+    stop(node, &stop_file, &report_file);
+}

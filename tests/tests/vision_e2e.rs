@@ -2,6 +2,9 @@
 //! (ground truth known) and a camera whose frames are bad, a test session subscribing and
 //! querying, and a `robot-agent run --target-object board` consuming the published estimates.
 //!
+//! Also: a printed board served from OpenCV's real sample images, with the camera's images to a
+//! real `viz` recording.
+//!
 //! Checked: per-frame poses within 1 mm of the truth with PSD covariances elongated along the
 //! viewing ray and fresh stamps; the "estimate now with N frames" query answers the mean and
 //! `numpy.cov` of N new frames; a bad request and a camera that never sees the object give named
@@ -290,6 +293,7 @@ id = "left"
 calibration = "{}"
 extrinsics = "robot_T_camera.yaml"
 rate_hz = 20.0
+image_every = 3
 source = {{ kind = "images", path = "frames", looping = true }}
 [[camera.object]]
 id = "board"
@@ -325,6 +329,29 @@ board_estimator = {{ subpix_half_window_px = 11 }}
     let mut cfg = kgrl_session::ConnectArgs::connecting(&ep);
     cfg.prefix = "vr".into();
     let session = cfg.open_blocking().unwrap();
+    // viz records what it hears (the camera's images among it) from the vision host.
+    let rrd = dir.path().join("camera.rrd");
+    let mut viz = Proc(
+        Command::new(bin("viz"))
+            .arg("--save")
+            .arg(&rrd)
+            .args(["--camera-view", "--connect", &ep, "--prefix", "vr"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let images = Arc::new(Mutex::new(Vec::<kgrl_protocol::CameraImage>::new()));
+    let im = images.clone();
+    let _images = session
+        .declare_subscriber("vr/vision/left/image")
+        .callback(move |s| {
+            if let Ok(Envelope { body: Body::CameraImage(x), .. }) = decode(&s.payload().to_bytes()) {
+                im.lock().unwrap().push(x);
+            }
+        })
+        .wait()
+        .unwrap();
     let poses = Arc::new(Mutex::new(Vec::<PoseWithCovariance>::new()));
     let p = poses.clone();
     let _sub = session
@@ -370,4 +397,36 @@ board_estimator = {{ subpix_half_window_px = 11 }}
         seen.insert(view);
     }
     assert_eq!(seen.len(), views.len(), "every view served: {seen:?}");
+
+    // Every third frame to viewers: the undistorted image at half size, the camera matrix scaled
+    // with it, the board's 54 corners inside the image, its pose and covariance.
+    wait_until("camera images", Duration::from_secs(30), || images.lock().unwrap().len() >= 4);
+    let imgs = images.lock().unwrap().clone();
+    let img = &imgs[0];
+    assert_eq!((img.width, img.height, img.scale), (320, 240, 0.5));
+    assert_eq!(img.mono8.len(), 320 * 240);
+    assert!(img.mono8.iter().any(|&v| v > 200) && img.mono8.iter().any(|&v| v < 50), "an image, not a blank");
+    assert_eq!(img.frame_id, "robot_base");
+    let with_board: Vec<_> = imgs.iter().filter(|i| !i.detections.is_empty()).collect();
+    assert!(!with_board.is_empty());
+    let d = &with_board[0].detections[0];
+    assert_eq!((d.object_id.as_str(), d.points.len()), ("board", 54));
+    assert!(d.points.iter().all(|p| (0.0..320.0).contains(&p[0]) && (0.0..240.0).contains(&p[1])));
+    assert!(d.camera_t_object[2] > 0.1, "the board in front of the camera: {:?}", d.camera_t_object);
+    // The viewer's recording holds the camera: image, pinhole, corners, projected axes, pose.
+    std::thread::sleep(Duration::from_millis(500));
+    viz.terminate();
+    let status = viz.wait_exit(Duration::from_secs(20));
+    assert!(status.success(), "viz exited with {status}");
+    let rows = kgrl_tests::rrd_rows_per_entity(&kgrl_tests::rrd_print(&rrd));
+    for e in [
+        "/camera/left",
+        "/camera/left/image",
+        "/camera/left/image/points/board",
+        "/camera/left/image/axes/board",
+        "/camera/left/objects/board",
+        "/camera/left/covariance/board",
+    ] {
+        assert!(rows.get(e).copied().unwrap_or(0) > 0, "{e} missing from the recording: {rows:?}");
+    }
 }

@@ -10,6 +10,8 @@
 //! calibration = "cam0.yaml"       # OpenCV YAML/XML or ROS camera_info (relative to this file)
 //! extrinsics = "cam0_robot.yaml"  # robot_T_camera; or inside the calibration file
 //! rate_hz = 30.0                  # pacing of file and synthetic sources
+//! image_every = 10                # every 10th frame to viewers as a CameraImage (0: none)
+//! image_scale = 0.5               # …downscaled by half
 //! source = { kind = "v4l2", device = 0, width = 1280, height = 720 }
 //!
 //! [[camera.object]]
@@ -144,6 +146,13 @@ pub struct CameraConfig {
     /// Frames per second for file and synthetic sources (live cameras run at their own rate).
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
+    /// Publish every N-th frame as a `CameraImage` for viewers on `<prefix>/vision/<id>/image`
+    /// (0: none).
+    #[serde(default)]
+    pub image_every: u32,
+    /// Those images' size over the undistorted frame's, in (0, 1].
+    #[serde(default = "default_image_scale")]
+    pub image_scale: f64,
     pub source: CameraSource,
     #[serde(rename = "object", default)]
     pub objects: Vec<ObjectConfig>,
@@ -213,6 +222,9 @@ fn default_frame() -> String {
 }
 fn default_rate() -> f64 {
     30.0
+}
+fn default_image_scale() -> f64 {
+    0.5
 }
 fn default_model() -> String {
     "pi_board".into()
@@ -298,6 +310,12 @@ impl VisionConfig {
                 return Err(E::Invalid {
                     at: at(),
                     problem: format!("alpha must be in [0, 1], got {}", c.alpha),
+                });
+            }
+            if !(c.image_scale > 0.0 && c.image_scale <= 1.0) {
+                return Err(E::Invalid {
+                    at: at(),
+                    problem: format!("image_scale must be in (0, 1], got {}", c.image_scale),
                 });
             }
             if c.objects.is_empty() {

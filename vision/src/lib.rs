@@ -24,6 +24,8 @@
 //! * [`bias`]: Kabsch–Umeyama bias correction.
 //! * [`pnp`]: pose from 2-D/3-D correspondences with OpenCV (SQPnP or EPnP, then
 //!   `solvePnPRefineLM`; never the broken DLS/UPnP solvers).
+//! * [`ros2`]: a camera's calibration from a ROS 2 `CameraInfo` topic over rmw_zenoh.
+//! * [`viewer`]: what a camera saw (the image, detections, poses) as `CameraImage`s for `viz`.
 //! * [`onnx`]: ONNX models through ONNX Runtime (`ort`, `load-dynamic`: the library is found via
 //!   `ORT_DYLIB_PATH`, which `scripts/env.sh` sets to the venv's PyPI `onnxruntime`).
 
@@ -46,8 +48,10 @@ pub mod onnx;
 pub mod pipeline;
 pub mod pnp;
 pub mod render;
+pub mod ros2;
 pub mod service;
 pub mod source;
+pub mod viewer;
 pub mod yolo;
 
 /// Errors of the vision pipeline.

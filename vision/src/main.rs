@@ -5,6 +5,7 @@
 //! vision analyze [--out results/vision-analysis] [--frames 50] [--positions 10] [--offset-mm X,Y,Z] [--offset-deg R,P,Y]
 //! vision bench [--frames 300] [--out results/bench/vision.json]
 //! vision fit-bias --pairs pairs.csv --out bias.toml
+//! vision [connection flags] ros2-camera-info --topic /camera/camera_info --out cam0.yaml [--domain-id 0]
 //! vision hand-eye --pairs pairs.json --setup eye-in-hand|eye-to-hand [--method park] [--bootstrap 200] --out FILE.yaml
 //! vision calibrate --images DIR|FILE… --pattern chessboard:9x6:0.025|charuco:…|aruco-grid:… --out camera.yaml [--fix-aspect-ratio]
 //! ```
@@ -117,6 +118,24 @@ enum Cmd {
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
     },
+    /// Reads one `sensor_msgs/msg/CameraInfo` from a ROS 2 topic over rmw_zenoh (the connection
+    /// flags, given before the subcommand, reach the ROS side's router, e.g.
+    /// `vision --mode client --connect tcp/ros-host:7447 ros2-camera-info …`) and
+    /// writes it as an OpenCV calibration file a camera's `calibration = "FILE"` reads.
+    Ros2CameraInfo {
+        /// The fully qualified topic (`/camera/camera_info`).
+        #[arg(long)]
+        topic: String,
+        /// ROS domain id (`ROS_DOMAIN_ID`).
+        #[arg(long, default_value_t = 0)]
+        domain_id: u32,
+        /// Longest wait for a message, seconds.
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
+        /// The calibration file to write (.yaml, .yml or .xml).
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+    },
     /// Fits a Kabsch–Umeyama correction (scale 1) on `est_x,est_y,est_z,true_x,true_y,true_z` rows (m).
     FitBias {
         #[arg(long)]
@@ -166,6 +185,32 @@ fn main() -> anyhow::Result<()> {
                 fix_aspect_ratio: *fix_aspect_ratio,
             };
             calibrate(images, pattern, out, &opts, camera_name.as_deref())
+        }
+        Some(Cmd::Ros2CameraInfo { topic, domain_id, timeout_s, out }) => {
+            let timeout = std::time::Duration::try_from_secs_f64(*timeout_s).map_err(|_| {
+                anyhow::anyhow!("--timeout-s must be a non-negative number of seconds, got {timeout_s}")
+            })?;
+            let session = cli.net.open_blocking()?;
+            let info = kgrl_vision::ros2::fetch_camera_info(&session, *domain_id, topic, timeout)?;
+            let calib = kgrl_vision::ros2::calibration_from_camera_info(&info)?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            }
+            kgrl_vision::calibration::save_opencv(out, &calib)?;
+            let c = &calib.camera;
+            println!(
+                "{topic}: {}×{} px, fx {} fy {} cx {} cy {} px, {} {:?}; wrote {}",
+                c.size.0,
+                c.size.1,
+                c.fx,
+                c.fy,
+                c.cx,
+                c.cy,
+                info.distortion_model,
+                c.distortion,
+                out.display()
+            );
+            Ok(())
         }
         Some(Cmd::HandEye { pairs, setup, method, bootstrap, seed, out }) => {
             hand_eye(pairs, setup, method, *bootstrap, *seed, out)

@@ -353,6 +353,9 @@ pub fn run_service(
             tracing::info!(camera = %cam.id, object = %o.id, key = %estimate_key, "serving estimates");
         }
         let period = Duration::from_secs_f64(1.0 / cam.rate_hz);
+        let (image_every, image_scale, frame_id) =
+            (cam.image_every as u64, cam.image_scale, cam.frame_id.clone());
+        let image_key = keys.vision_image(&cam.id).map_err(|e| VisionError::Invalid(e.to_string()))?;
         let camera_id = cam.id.clone();
         let session = session.clone();
         let stop = stop.clone();
@@ -361,6 +364,7 @@ pub fn run_service(
                 .name(format!("camera-{camera_id}"))
                 .spawn(move || -> Result<(), VisionError> {
                     let mut next = Instant::now();
+                    let mut frames = 0u64;
                     while !stop.load(Ordering::Relaxed) {
                         if paced {
                             let now = Instant::now();
@@ -373,10 +377,38 @@ pub fn run_service(
                             tracing::info!(camera = %camera_id, "end of stream");
                             break;
                         };
+                        let to_viewers = image_every > 0 && frames.is_multiple_of(image_every);
+                        frames += 1;
+                        let mut seen = Vec::new();
                         for o in &mut objects {
                             let t0 = Instant::now();
                             let result = o.pipeline.process(&frame.image);
+                            if let (true, Ok(est)) = (to_viewers, &result) {
+                                seen.push((o.id.clone(), est.camera.clone()));
+                            }
                             o.handle(&session, &camera_id, &frame, result, t0.elapsed());
+                        }
+                        if let (true, Some(o)) = (to_viewers, objects.first()) {
+                            let p = &o.pipeline;
+                            match crate::viewer::camera_image(
+                                &camera_id,
+                                frame.stamp_ns,
+                                p.undistorted(),
+                                p.new_camera_matrix(),
+                                image_scale,
+                                &frame_id,
+                                p.robot_from_camera(),
+                                &seen,
+                            ) {
+                                Ok(img) => {
+                                    if let Some(bytes) = envelope_bytes(&camera_id, frames, Body::CameraImage(img)) {
+                                        if let Err(e) = session.put(&image_key, bytes).wait() {
+                                            tracing::warn!(error = %e, "publishing a camera image failed");
+                                        }
+                                    }
+                                }
+                                Err(e) => tracing::warn!(camera = %camera_id, error = %e, "no camera image for viewers"),
+                            }
                         }
                     }
                     Ok(())

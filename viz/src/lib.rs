@@ -7,6 +7,7 @@
 //! subscribes to one key prefix over Zenoh and logs everything.
 
 pub mod arm;
+pub mod camera;
 pub mod ellipsoid;
 pub mod scene;
 pub mod sink;

@@ -54,6 +54,11 @@ struct Cli {
     /// layout (they are logged either way).
     #[arg(long)]
     arm_view: bool,
+    /// Give the vision host's cameras (`camera/…`: each image in its frustum, its detections)
+    /// their own 3-D view in the layout (they are logged either way, when the vision host sends
+    /// images: its cameras' `image_every`).
+    #[arg(long)]
+    camera_view: bool,
     /// Stop after this many seconds (otherwise at SIGINT / SIGTERM).
     #[arg(long)]
     exit_after_s: Option<f64>,
@@ -94,7 +99,8 @@ fn main() -> anyhow::Result<()> {
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
     let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
-    let (rec, mut server) = open("kgrl", &out, Some(blueprint(insertion.is_some(), cli.arm_view)))?;
+    let (rec, mut server) =
+        open("kgrl", &out, Some(blueprint(insertion.is_some(), cli.arm_view, cli.camera_view)))?;
     if let Some(p) = &cli.save {
         tracing::info!("recording to {}; open it with `rerun {}`", p.display(), p.display());
     }

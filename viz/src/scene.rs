@@ -23,6 +23,7 @@
 //! | `learner/{updates_per_s,critic_loss,actor_loss,ent_coef,buffer_fill,policy_version}` | `Scalars` on `wall_time` | `LearnerMetrics` |
 //! | `status/<id>/{loop_rate_hz,deadline_misses,weight_version,learner_link,corrected_actions}` | `Scalars` on `wall_time` | `AgentStatus` |
 //! | `arm/<robot>/…` | a robot controller's links, tool and wrench: [`crate::arm`] | `RobotModel`, `RobotLinkPoses`, `RobotStateReport` |
+//! | `camera/<camera>/…` | a camera's image, pinhole, detections: [`crate::camera`] | `CameraImage` |
 
 use std::collections::{BTreeMap, VecDeque};
 
@@ -292,6 +293,8 @@ pub struct SceneLogger {
     port_origin: Option<[f64; 3]>,
     /// The robot controllers' links (`arm/…`).
     pub arms: ArmView,
+    /// The vision host's cameras (`camera/…`).
+    pub cameras: crate::camera::CameraView,
     pub logged: Logged,
 }
 
@@ -310,6 +313,7 @@ impl SceneLogger {
             insertion: None,
             port_origin: None,
             arms: ArmView::default(),
+            cameras: crate::camera::CameraView::default(),
             logged: Logged::default(),
         }
     }
@@ -445,6 +449,9 @@ impl SceneLogger {
             Body::RobotStateReport(s) => Some(self.arms.on_state(&self.rec, s, now)),
             _ => None,
         };
+        if let Body::CameraImage(m) = body {
+            return self.cameras.on_image(&self.rec, m);
+        }
         match arm {
             Some(Err(crate::arm::ArmViewError::Rerun(e))) => return Err(e),
             Some(Err(e)) => {
@@ -768,10 +775,15 @@ impl SceneLogger {
 /// pocket, not the demonstrations' centimetres.
 ///
 /// With `arm`, the column starts with a third 3-D view, `/arm`: the robot controllers' links in
-/// the robot's base frame ([`crate::arm`]).
-pub fn blueprint(insertion: bool, arm: bool) -> rerun::blueprint::Blueprint {
+/// the robot's base frame ([`crate::arm`]). With `camera`, above all a 3-D view `/camera`: each
+/// camera's image in its frustum, placed by `robot_T_camera`, its detections' axes and
+/// covariances ([`crate::camera`]).
+pub fn blueprint(insertion: bool, arm: bool, camera: bool) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TimeSeriesView, Vertical};
     let mut views: Vec<rerun::blueprint::ContainerLike> = Vec::new();
+    if camera {
+        views.push(Spatial3DView::new("cameras").with_origin("/camera").into());
+    }
     if arm {
         views.push(Spatial3DView::new("arm").with_origin("/arm").into());
     }

@@ -38,6 +38,8 @@ pub enum CdrError {
     NotFinite { field: &'static str },
     #[error("frame_id contains a NUL byte")]
     NulInString,
+    #[error("{field}: a sequence of {len} elements, more than the {max} accepted")]
+    TooLong { field: &'static str, len: usize, max: usize },
 }
 
 /// `builtin_interfaces/msg/Time`: seconds and nanoseconds since the UNIX epoch.
@@ -145,6 +147,10 @@ impl CdrWriter {
             self.f64(*v);
         }
     }
+
+    fn bool(&mut self, v: bool) {
+        self.buf.push(v as u8);
+    }
 }
 
 /// Reads CDR primitives back (the inverse of [`CdrWriter`]), for tests and tools.
@@ -226,6 +232,30 @@ impl<'a> CdrReader<'a> {
             0 => Ok(()),
             trailing => Err(CdrError::Trailing { trailing }),
         }
+    }
+
+    /// Like [`CdrReader::finish`], but a message that ends off a 4-byte boundary may carry up
+    /// to 3 zero bytes of padding (some serialisers pad the whole message).
+    fn finish_padded(self) -> Result<(), CdrError> {
+        let rest = &self.bytes[self.at..];
+        if rest.len() < 4 && rest.iter().all(|b| *b == 0) {
+            Ok(())
+        } else {
+            Err(CdrError::Trailing { trailing: rest.len() })
+        }
+    }
+
+    fn bool(&mut self) -> Result<bool, CdrError> {
+        Ok(self.take(1)?[0] != 0)
+    }
+
+    /// A `sequence<float64>` of at most `max` elements.
+    fn f64_seq(&mut self, field: &'static str, max: usize) -> Result<Vec<f64>, CdrError> {
+        let len = self.u32()? as usize;
+        if len > max {
+            return Err(CdrError::TooLong { field, len, max });
+        }
+        (0..len).map(|_| self.f64()).collect()
     }
 }
 
@@ -321,6 +351,87 @@ impl WrenchStamped {
     }
 }
 
+/// `sensor_msgs/msg/CameraInfo`: the calibration a ROS 2 camera driver publishes beside its
+/// images. `k` (3×3), `r` (3×3) and `p` (3×4) are row-major; `d` holds the coefficients of
+/// `distortion_model` (`plumb_bob`: k1 k2 p1 p2 k3; `rational_polynomial`: 8).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraInfo {
+    pub header: RosHeader,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+    pub binning_x: u32,
+    pub binning_y: u32,
+    /// `x_offset, y_offset, height, width`.
+    pub roi: [u32; 4],
+    pub do_rectify: bool,
+}
+
+/// Most distortion coefficients a `CameraInfo` may carry (OpenCV's largest model has 14).
+pub const MAX_DISTORTION_COEFFICIENTS: usize = 64;
+
+impl CameraInfo {
+    /// The CDR bytes, encapsulation header included. Fails on non-finite numbers or a NUL in a
+    /// string.
+    pub fn to_cdr(&self) -> Result<Vec<u8>, CdrError> {
+        check(&self.header, self.d.iter().chain(&self.k).chain(&self.r).chain(&self.p), "camera_info")?;
+        if self.distortion_model.contains('\0') {
+            return Err(CdrError::NulInString);
+        }
+        let mut w = CdrWriter::new();
+        w.header(&self.header);
+        w.u32(self.height);
+        w.u32(self.width);
+        w.string(&self.distortion_model);
+        w.u32(self.d.len() as u32);
+        for v in self.d.iter().chain(&self.k).chain(&self.r).chain(&self.p) {
+            w.f64(*v);
+        }
+        w.u32(self.binning_x);
+        w.u32(self.binning_y);
+        for v in self.roi {
+            w.u32(v);
+        }
+        w.bool(self.do_rectify);
+        Ok(w.buf)
+    }
+
+    /// Decodes a `CameraInfo` (any ROS 2 publisher's).
+    pub fn from_cdr(bytes: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(bytes)?;
+        let header = r.header()?;
+        let (height, width) = (r.u32()?, r.u32()?);
+        let distortion_model = r.string()?;
+        let d = r.f64_seq("d", MAX_DISTORTION_COEFFICIENTS)?;
+        let mut arrays = [0.0; 30];
+        for v in arrays.iter_mut() {
+            *v = r.f64()?;
+        }
+        let (binning_x, binning_y) = (r.u32()?, r.u32()?);
+        let roi = [r.u32()?, r.u32()?, r.u32()?, r.u32()?];
+        let do_rectify = r.bool()?;
+        r.finish_padded()?;
+        Ok(Self {
+            header,
+            height,
+            width,
+            distortion_model,
+            d,
+            k: arrays[..9].try_into().expect("9"),
+            r: arrays[9..18].try_into().expect("9"),
+            p: arrays[18..].try_into().expect("12"),
+            binning_x,
+            binning_y,
+            roi,
+            do_rectify,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -391,6 +502,58 @@ mod tests {
         bad.torque[2] = f64::INFINITY;
         assert!(bad.to_cdr().unwrap_err().to_string().contains("wrench"));
         assert!(WrenchStamped::from_cdr(&bytes[..bytes.len() - 3]).is_err());
+    }
+
+    //   h = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=7, nanosec=8),
+    //                                 frame_id='cam0_optical')
+    //   m = T['sensor_msgs/msg/CameraInfo'](header=h, height=480, width=640, distortion_model='plumb_bob',
+    //       d=numpy.array([-0.28, 0.07, 0.001, -0.0005, 0.0]),
+    //       k=numpy.array([535.9, 0, 342.3, 0, 535.9, 235.6, 0, 0, 1.0]), r=numpy.eye(3).ravel(),
+    //       p=numpy.array([535.9, 0, 342.3, 0, 0, 535.9, 235.6, 0, 0, 0, 1.0, 0]), binning_x=0, binning_y=0,
+    //       roi=T['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    //   ts.serialize_cdr(m, 'sensor_msgs/msg/CameraInfo').hex()
+    const CAMERA_INFO_HEX: &str = "0001000007000000080000000d00000063616d305f6f70746963616c00000000e0010000800200000a000000\
+        706c756d625f626f6200000005000000ec51b81e85ebd1bfec51b81e85ebb13ffca9f1d24d62503ffca9f1d24d6240bf0000000000000000\
+        3333333333bf80400000000000000000cdcccccccc64754000000000000000003333333333bf80403333333333736d400000000000000000\
+        0000000000000000000000000000f03f000000000000f03f00000000000000000000000000000000000000000000000000000000\
+        0000f03f000000000000000000000000000000000000000000000000000000000000f03f3333333333bf80400000000000000000cdcc\
+        cccccc647540000000000000000000000000000000003333333333bf80403333333333736d400000000000000000000000000000000000\
+        00000000000000000000000000f03f000000000000000000000000000000000000000000000000000000000000000000";
+
+    #[test]
+    fn camera_info_matches_the_reference_bytes_and_decodes_back() {
+        let msg = CameraInfo {
+            header: RosHeader { stamp: Time { sec: 7, nanosec: 8 }, frame_id: "cam0_optical".into() },
+            height: 480,
+            width: 640,
+            distortion_model: "plumb_bob".into(),
+            d: vec![-0.28, 0.07, 0.001, -0.0005, 0.0],
+            k: [535.9, 0.0, 342.3, 0.0, 535.9, 235.6, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [535.9, 0.0, 342.3, 0.0, 0.0, 535.9, 235.6, 0.0, 0.0, 0.0, 1.0, 0.0],
+            binning_x: 0,
+            binning_y: 0,
+            roi: [0; 4],
+            do_rectify: false,
+        };
+        let bytes = msg.to_cdr().unwrap();
+        assert_eq!(bytes, unhex(CAMERA_INFO_HEX));
+        assert_eq!(CameraInfo::from_cdr(&bytes).unwrap(), msg);
+        // Padding to a 4-byte boundary is accepted, anything else after the end is not.
+        let mut padded = bytes.clone();
+        padded.extend([0, 0, 0]);
+        assert_eq!(CameraInfo::from_cdr(&padded).unwrap(), msg);
+        padded.push(0);
+        assert!(CameraInfo::from_cdr(&padded).is_err());
+        // A distortion sequence claiming a huge length is refused before anything is read.
+        let mut long = bytes.clone();
+        let at = 4 + 4 + 4 + 4 + 13 + 3 + 4 + 4 + 4 + 10 + 2; // through the model string's padding
+        long[at..at + 4].copy_from_slice(&1_000_000u32.to_le_bytes());
+        assert!(
+            matches!(CameraInfo::from_cdr(&long), Err(CdrError::TooLong { field: "d", .. })),
+            "{:?}",
+            CameraInfo::from_cdr(&long)
+        );
     }
 
     fn covariance() -> [f64; 36] {

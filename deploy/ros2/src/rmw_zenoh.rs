@@ -53,6 +53,13 @@ pub const WRENCH_STAMPED: RosType = RosType {
     hash: "RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77",
 };
 
+/// `sensor_msgs/msg/CameraInfo` (Jazzy).
+pub const CAMERA_INFO: RosType = RosType {
+    ros_name: "sensor_msgs/msg/CameraInfo",
+    dds_name: "sensor_msgs::msg::dds_::CameraInfo_",
+    hash: "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275",
+};
+
 /// Length of [`attachment`]'s output.
 pub const ATTACHMENT_LEN: usize = 33;
 

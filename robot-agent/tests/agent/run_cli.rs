@@ -46,7 +46,9 @@ fn bad_point_mass_flags_are_named() {
 fn example_keys(text: &str) -> Vec<(String, String)> {
     text.lines()
         .filter_map(|l| l.trim_start_matches("# ").split_once(" = "))
-        .filter(|(k, _)| !k.is_empty() && k.chars().all(|c| c.is_ascii_lowercase() || c == '_'))
+        .filter(|(k, _)| {
+            !k.is_empty() && k.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_')
+        })
         .map(|(k, v)| (k.to_string(), v.split("   #").next().unwrap().trim().to_string()))
         .collect()
 }
