@@ -25,7 +25,23 @@ use kgrl_protocol::{decode, encode, Body, CommandKind, CommandTarget, Envelope, 
 use kgrl_tests::{bin, wait_until, Proc};
 use zenoh::Wait;
 
-fn fake_robot(router: &str, dir: &Path, name: &str, junk: bool) -> (Proc, PathBuf, PathBuf) {
+/// A Zenoh router on loopback, standing in for `rmw_zenohd`, and its endpoint.
+fn ros_router() -> (zenoh::Session, String) {
+    let endpoint = format!("tcp/127.0.0.1:{}", kgrl_session::free_loopback_port().unwrap());
+    let mut config = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"router\"".to_string()),
+        ("listen/endpoints", format!("[\"{endpoint}\"]")),
+        ("scouting/multicast/enabled", "false".into()),
+    ] {
+        config.insert_json5(k, &v).unwrap();
+    }
+    (zenoh::open(config).wait().unwrap(), endpoint)
+}
+
+/// Starts `tests/ros2/fake_robot.py` (with `extra` flags: `--junk`, `--wrench`, `--camera-info`)
+/// behind `router`; returns it with its stop file and report path.
+fn fake_robot(router: &str, dir: &Path, name: &str, extra: &[&str]) -> (Proc, PathBuf, PathBuf) {
     let root = kgrl_tests::repo_root();
     let (stop, report) = (dir.join(format!("{name}.stop")), dir.join(format!("{name}.json")));
     let mut cmd = Command::new(root.join(".venv/bin/python"));
@@ -34,12 +50,12 @@ fn fake_robot(router: &str, dir: &Path, name: &str, junk: bool) -> (Proc, PathBu
         .arg(&stop)
         .arg("--report")
         .arg(&report)
+        .args(extra)
         .stdout(Stdio::null())
         .stderr(Stdio::inherit());
-    if junk {
-        cmd.arg("--junk");
-    }
-    let p = Proc(cmd.spawn().expect("running tests/ros2/fake_robot.py with the venv's python (scripts/setup.sh installs rosbags and eclipse-zenoh)"));
+    let p = Proc(cmd.spawn().expect(
+        "running tests/ros2/fake_robot.py with the venv's python (scripts/setup.sh installs rosbags and eclipse-zenoh)",
+    ));
     (p, stop, report)
 }
 
@@ -67,17 +83,7 @@ struct Seen {
 
 #[test]
 fn the_agent_trains_over_ros2_topics_of_a_node_it_did_not_write() {
-    let port = || kgrl_session::free_loopback_port().unwrap();
-    let router_ep = format!("tcp/127.0.0.1:{}", port());
-    let mut config = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", "\"router\"".to_string()),
-        ("listen/endpoints", format!("[\"{router_ep}\"]")),
-        ("scouting/multicast/enabled", "false".into()),
-    ] {
-        config.insert_json5(k, &v).unwrap();
-    }
-    let router = zenoh::open(config).wait().unwrap();
+    let (router, router_ep) = ros_router();
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("agent.log");
     let mut agent = Proc(
@@ -92,7 +98,7 @@ fn the_agent_trains_over_ros2_topics_of_a_node_it_did_not_write() {
             .spawn()
             .unwrap(),
     );
-    let (node, node_stop, node_report) = fake_robot(&router_ep, dir.path(), "robot", true);
+    let (node, node_stop, node_report) = fake_robot(&router_ep, dir.path(), "robot", &["--junk"]);
 
     let keys = kgrl_protocol::KeySpace::new("r2").unwrap();
     let seen = Arc::new(Mutex::new(Seen { min_lag: f64::INFINITY, ..Seen::default() }));
@@ -233,7 +239,7 @@ fn the_agent_trains_over_ros2_topics_of_a_node_it_did_not_write() {
     assert!(agent.0.try_wait().unwrap().is_none(), "a faulted agent waits for the operator");
 
     // A new node and the operator's Start: the agent resets the robot and finishes.
-    let (node, node_stop, node_report) = fake_robot(&router_ep, dir.path(), "robot2", false);
+    let (node, node_stop, node_report) = fake_robot(&router_ep, dir.path(), "robot2", &[]);
     let start = Envelope::new(
         Header::new("operator", 1),
         Body::Command(kgrl_protocol::Command {
@@ -265,32 +271,9 @@ fn the_agent_trains_over_ros2_topics_of_a_node_it_did_not_write() {
 /// on the node's poses and wrenches; every 6-D target survives rosbags' round trip byte for byte.
 #[test]
 fn the_insertion_runs_over_ros2_with_a_wrench() {
-    let port = kgrl_session::free_loopback_port().unwrap();
-    let router_ep = format!("tcp/127.0.0.1:{port}");
-    let mut config = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", "\"router\"".to_string()),
-        ("listen/endpoints", format!("[\"{router_ep}\"]")),
-        ("scouting/multicast/enabled", "false".into()),
-    ] {
-        config.insert_json5(k, &v).unwrap();
-    }
-    let _router = zenoh::open(config).wait().unwrap();
+    let (_router, router_ep) = ros_router();
     let dir = tempfile::tempdir().unwrap();
-    let root = kgrl_tests::repo_root();
-    let (stop_file, report_file) = (dir.path().join("stop"), dir.path().join("report.json"));
-    let node = Proc(
-        Command::new(root.join(".venv/bin/python"))
-            .arg(root.join("tests/ros2/fake_robot.py"))
-            .args(["--connect", &router_ep, "--wrench", "--stop-file"])
-            .arg(&stop_file)
-            .arg("--report")
-            .arg(&report_file)
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap(),
-    );
+    let (node, stop_file, report_file) = fake_robot(&router_ep, dir.path(), "robot", &["--wrench"]);
     let log = dir.path().join("agent.log");
     let mut agent = Proc(
         Command::new(bin("robot-agent"))
@@ -344,32 +327,9 @@ fn the_insertion_runs_over_ros2_with_a_wrench() {
 /// a topic nobody publishes is named after the timeout.
 #[test]
 fn a_camera_info_from_ros2_becomes_the_vision_hosts_calibration() {
-    let port = kgrl_session::free_loopback_port().unwrap();
-    let router_ep = format!("tcp/127.0.0.1:{port}");
-    let mut config = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", "\"router\"".to_string()),
-        ("listen/endpoints", format!("[\"{router_ep}\"]")),
-        ("scouting/multicast/enabled", "false".into()),
-    ] {
-        config.insert_json5(k, &v).unwrap();
-    }
-    let _router = zenoh::open(config).wait().unwrap();
+    let (_router, router_ep) = ros_router();
     let dir = tempfile::tempdir().unwrap();
-    let root = kgrl_tests::repo_root();
-    let (stop_file, report_file) = (dir.path().join("stop"), dir.path().join("report.json"));
-    let node = Proc(
-        Command::new(root.join(".venv/bin/python"))
-            .arg(root.join("tests/ros2/fake_robot.py"))
-            .args(["--connect", &router_ep, "--camera-info", "--stop-file"])
-            .arg(&stop_file)
-            .arg("--report")
-            .arg(&report_file)
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap(),
-    );
+    let (node, stop_file, report_file) = fake_robot(&router_ep, dir.path(), "robot", &["--camera-info"]);
     let out = dir.path().join("cam0.yaml");
     let run = |topic: &str, timeout: &str| {
         Command::new(bin("vision"))

@@ -15,6 +15,21 @@ pub fn root() -> PathBuf {
         .to_path_buf()
 }
 
+/// OpenCV's sample images (`left01.jpg` … of Debian's `opencv-doc`, which `scripts/setup.sh`
+/// installs; `KGRL_OPENCV_SAMPLES` from `scripts/env.sh` points at them).
+pub fn opencv_samples() -> PathBuf {
+    let dir = PathBuf::from(
+        std::env::var_os("KGRL_OPENCV_SAMPLES")
+            .unwrap_or_else(|| "/usr/share/doc/opencv-doc/examples/data".into()),
+    );
+    assert!(
+        dir.join("left01.jpg").is_file(),
+        "{}: no left01.jpg (scripts/setup.sh installs opencv-doc)",
+        dir.display()
+    );
+    dir
+}
+
 /// Writes the test ONNX models (`scripts/make_onnx_models.py`) into a fresh temporary folder.
 pub fn models() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();

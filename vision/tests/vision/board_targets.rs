@@ -2,8 +2,6 @@
 //! against OpenCV's own per-view poses, and on the synthetic board camera against the truth, with
 //! the estimated covariance's 1σ/2σ coverage; and ChArUco calibration from synthetic views.
 
-use std::path::PathBuf;
-
 use kgrl_vision::board::{render_board_view, BoardDetector, BoardEstimator, BoardEstimatorParams, BoardSpec};
 use kgrl_vision::calibration::load_calibration;
 use kgrl_vision::camera::Undistorter;
@@ -16,18 +14,7 @@ use opencv::imgcodecs;
 use opencv::prelude::*;
 use rand::{Rng, SeedableRng};
 
-fn samples() -> PathBuf {
-    let dir = PathBuf::from(
-        std::env::var_os("KGRL_OPENCV_SAMPLES")
-            .unwrap_or_else(|| "/usr/share/doc/opencv-doc/examples/data".into()),
-    );
-    assert!(
-        dir.join("left01.jpg").is_file(),
-        "{}: no left01.jpg (scripts/setup.sh installs opencv-doc)",
-        dir.display()
-    );
-    dir
-}
+use crate::common::opencv_samples as samples;
 
 /// The 6-D error of `est` against `truth` in the ROS convention of the estimate's covariance:
 /// `[δt; δθ]` with `δt = t̂ − t` (m) and `R̂ = Exp(δθ) R` (rad, camera axes).

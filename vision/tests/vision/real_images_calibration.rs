@@ -13,18 +13,7 @@ use nalgebra::{Rotation3, Vector3};
 use opencv::core::{FileStorage, FileStorage_READ};
 use opencv::prelude::*;
 
-fn samples() -> PathBuf {
-    let dir = PathBuf::from(
-        std::env::var_os("KGRL_OPENCV_SAMPLES")
-            .unwrap_or_else(|| "/usr/share/doc/opencv-doc/examples/data".into()),
-    );
-    assert!(
-        dir.join("left01.jpg").is_file(),
-        "{}: no left01.jpg (scripts/setup.sh installs opencv-doc)",
-        dir.display()
-    );
-    dir
-}
+use crate::common::opencv_samples as samples;
 
 fn left_images() -> Vec<PathBuf> {
     let dir = samples();
