@@ -3,8 +3,8 @@
 //!
 //! | entity | archetype | from `CameraImage` |
 //! |---|---|---|
-//! | `camera/<camera>` | `Transform3D` (`robot_T_camera`), `Pinhole` (its `k` and size; OpenCV's optical frame, x right, y down, z forward) | per message |
-//! | `camera/<camera>/image` | `Image` (8-bit grey, undistorted, downscaled as the vision host's `image_scale` says) | per message |
+//! | `camera/<camera>` | `Transform3D` (`robot_T_camera`; OpenCV's optical frame, x right, y down, z forward) | per message |
+//! | `camera/<camera>/image` | `Pinhole` (its `k` and size) and `Image` (8-bit grey, undistorted, downscaled as the vision host's `image_scale` says) | per message |
 //! | `camera/<camera>/image/points/<object>` | `Points2D`: the measured image points (corners) | per detection |
 //! | `camera/<camera>/image/axes/<object>` | `LineStrips2D`: the object's x, y, z axes (red, green, blue) projected through `k` | per detection |
 //! | `camera/<camera>/objects/<object>` | `Transform3D` (`camera_T_object`), `TransformAxes3D`, and an `Ellipsoids3D` of its position's 2σ covariance | per detection |
@@ -66,8 +66,10 @@ impl CameraView {
             [k[2] as f32, k[5] as f32, k[8] as f32],
         ]);
         rec.log(base.as_str(), &transform(&m.robot_t_camera))?;
+        // The pinhole on the image entity: what is under it is 2-D (image pixels); the objects'
+        // frames and covariances stay 3-D beside it, in the camera frame.
         rec.log(
-            base.as_str(),
+            format!("{base}/image"),
             &rerun::Pinhole::new(projection)
                 .with_resolution([m.width as f32, m.height as f32])
                 .with_camera_xyz(rerun::components::ViewCoordinates::RDF)

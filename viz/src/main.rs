@@ -99,8 +99,11 @@ fn main() -> anyhow::Result<()> {
     let exit_after =
         cli.exit_after_s.map(Duration::try_from_secs_f64).transpose().context("--exit-after-s")?;
     let out = Output { live, save: cli.save.clone(), rerun_exe: cli.rerun.clone() };
-    let (rec, mut server) =
-        open("kgrl", &out, Some(blueprint(insertion.is_some(), cli.arm_view, cli.camera_view)))?;
+    let (rec, mut server) = open(
+        "kgrl",
+        &out,
+        Some(blueprint(insertion.is_some(), cli.arm_view, cli.camera_view.then_some(&[][..]))),
+    )?;
     if let Some(p) = &cli.save {
         tracing::info!("recording to {}; open it with `rerun {}`", p.display(), p.display());
     }
@@ -152,6 +155,7 @@ fn main() -> anyhow::Result<()> {
     let started = Instant::now();
     let mut asked: std::collections::BTreeSet<String> = Default::default();
     let mut asked_robots: std::collections::BTreeSet<String> = Default::default();
+    let mut cameras: Vec<String> = Vec::new();
     let mut bad = 0u64;
     while !stop.load(Ordering::Relaxed) && exit_after.is_none_or(|d| started.elapsed() < d) {
         let Ok(bytes) = rx.recv_timeout(Duration::from_millis(100)) else { continue };
@@ -188,6 +192,19 @@ fn main() -> anyhow::Result<()> {
                 query_model(keys.robot_model(r)?);
             }
         }
+        // … and a camera it has not seen gets its own image view in the layout.
+        if let Body::CameraImage(m) = &body {
+            if cli.camera_view && !cameras.contains(&m.camera_id) {
+                cameras.push(m.camera_id.clone());
+                let activation =
+                    rerun::blueprint::BlueprintActivation { make_active: true, make_default: true };
+                if let Err(e) = blueprint(insertion.is_some(), cli.arm_view, Some(&cameras))
+                    .send(logger.recording(), activation)
+                {
+                    tracing::warn!("sending the layout with camera `{}` failed: {e}", m.camera_id);
+                }
+            }
+        }
         if let Err(e) = logger.on_message(&body) {
             tracing::warn!("logging a {} failed: {e:#}", body.kind());
         }
@@ -207,9 +224,9 @@ fn main() -> anyhow::Result<()> {
             Err(_) => bad += 1,
         }
     }
-    let (l, a) = (logger.logged.clone(), logger.arms.logged.clone());
+    let (l, a, c) = (logger.logged.clone(), logger.arms.logged.clone(), logger.cameras.logged.clone());
     tracing::info!(
-        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s), {} robot model(s), {} link pose(s), {} tool pose(s); refused {bad} message(s)",
+        "logged {} primitive(s), {} episode(s), {} state(s), {} status(es), {} learner metric(s), {} estimate(s), {} robot model(s), {} link pose(s), {} tool pose(s), {} camera image(s) with {} detection(s); refused {bad} message(s)",
         l.primitives,
         l.episodes,
         l.states,
@@ -218,7 +235,9 @@ fn main() -> anyhow::Result<()> {
         l.estimates,
         a.models,
         a.link_poses,
-        a.tool_poses
+        a.tool_poses,
+        c.images,
+        c.detections
     );
     logger.recording().flush_blocking().context("flushing the recording")?;
     drop(logger);

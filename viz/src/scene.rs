@@ -775,14 +775,22 @@ impl SceneLogger {
 /// pocket, not the demonstrations' centimetres.
 ///
 /// With `arm`, the column starts with a third 3-D view, `/arm`: the robot controllers' links in
-/// the robot's base frame ([`crate::arm`]). With `camera`, above all a 3-D view `/camera`: each
+/// the robot's base frame ([`crate::arm`]). With `cameras`, above all a 3-D view `/camera` (each
 /// camera's image in its frustum, placed by `robot_T_camera`, its detections' axes and
-/// covariances ([`crate::camera`]).
-pub fn blueprint(insertion: bool, arm: bool, camera: bool) -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{Blueprint, Horizontal, Spatial3DView, TimeSeriesView, Vertical};
+/// covariances, [`crate::camera`]) beside a 2-D view of each camera named (its image with the
+/// points and projected axes); `viz` sends the layout again when it hears a new camera.
+pub fn blueprint(insertion: bool, arm: bool, cameras: Option<&[String]>) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Spatial3DView, TimeSeriesView, Vertical};
     let mut views: Vec<rerun::blueprint::ContainerLike> = Vec::new();
-    if camera {
-        views.push(Spatial3DView::new("cameras").with_origin("/camera").into());
+    if let Some(ids) = cameras {
+        let mut row: Vec<rerun::blueprint::ContainerLike> =
+            vec![Spatial3DView::new("cameras").with_origin("/camera").into()];
+        for id in ids {
+            row.push(
+                Spatial2DView::new(format!("camera {id}")).with_origin(format!("/camera/{id}/image")).into(),
+            );
+        }
+        views.push(Horizontal::new(row).into());
     }
     if arm {
         views.push(Spatial3DView::new("arm").with_origin("/arm").into());
