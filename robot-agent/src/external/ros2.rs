@@ -26,7 +26,8 @@
 //! angles of the tool in the base, as everywhere in the agent).
 //!
 //! **What ROS does not give** is derived: the velocity from the poses' own stamps (over at
-//! least 10 ms), the controller's clock from the first stamp. ROS has no standard fault or
+//! least 10 ms; from their arrival times where a publisher leaves the stamps zero), the
+//! controller's clock from the first stamp. ROS has no standard fault or
 //! collision-reflex topic: a robot that stops publishing is a stale state, which ends the
 //! episode and stops the commands exactly as with the `external` adapter.
 
@@ -117,6 +118,15 @@ struct Held {
 
 fn stamp_s(t: &Time) -> f64 {
     t.sec as f64 + t.nanosec as f64 * 1e-9
+}
+
+/// The time a pose was measured (s): its header stamp, or, where the publisher leaves the stamps
+/// zero (some drivers do), when it arrived (`arrival_s`, on the adapter's own clock).
+fn measured_at(stamp: &Time, arrival_s: f64) -> f64 {
+    match stamp_s(stamp) {
+        0.0 => arrival_s,
+        t => t,
+    }
 }
 
 /// A ROS pose as the agent's pose (`dims` 2, 3 or 6), or why it cannot be used.
@@ -258,7 +268,7 @@ impl ExternalRobot {
                 .map_err(zenoh_error("subscribing the ROS 2 wrench topic"))?;
             network.push(Box::new(sub));
         }
-        let (sh, tr, hd) = (shared.clone(), track.clone(), held.clone());
+        let (sh, tr, hd, epoch) = (shared.clone(), track.clone(), held.clone(), std::time::Instant::now());
         let (robot, dims, needs_wrench, base) =
             (cfg.robot_id.clone(), cfg.output_dim, cfg.wrench, link.base_frame.clone());
         let sub = session
@@ -286,7 +296,7 @@ impl ExternalRobot {
                         *h = Some(Held { z: iso.translation.z, orientation: iso.rotation });
                     }
                 }
-                let t = stamp_s(&msg.header.stamp);
+                let t = measured_at(&msg.header.stamp, epoch.elapsed().as_secs_f64());
                 let report = {
                     let mut tr = tr.lock().unwrap_or_else(|p| p.into_inner());
                     let t0 = *tr.first_stamp.get_or_insert(t);
@@ -407,6 +417,12 @@ mod tests {
         assert!(e.contains("non-finite"), "{e}");
         let e = agent_pose(&msg("base_link", [0.0; 3], [0.0, 0.0, 0.0, 2.0]), "base_link", 6).unwrap_err();
         assert!(e.contains("not a unit quaternion"), "{e}");
+    }
+
+    #[test]
+    fn a_zero_stamp_falls_back_to_the_arrival_time() {
+        assert_eq!(measured_at(&Time { sec: 5, nanosec: 500_000_000 }, 9.0), 5.5);
+        assert_eq!(measured_at(&Time { sec: 0, nanosec: 0 }, 9.0), 9.0);
     }
 
     #[test]
