@@ -89,7 +89,8 @@ pub struct LinkConfig {
     /// [`crate::target::TargetEstimates::rejected`]), added to `AgentStatus::rejected_messages`.
     pub also_rejected: Option<Arc<AtomicU64>>,
     /// A `TrainingProgress` announcing a policy version further than this past the version in
-    /// use is refused (see [`crate::policy::PolicyLimits::max_version_jump`]).
+    /// use is refused: the control loop's [`crate::policy::PolicyLimits::max_version_jump`],
+    /// taken from the same `PolicyLimits` (`robot-agent run` builds both from one).
     pub max_version_jump: u64,
 }
 

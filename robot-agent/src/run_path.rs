@@ -85,8 +85,10 @@ pub(crate) fn launch<T: kgrl_robot_agent::task::Task>(
     let steps = std::sync::Arc::new(crossbeam_queue::ArrayQueue::new(4096));
     let mailbox = WeightMailbox::default();
     let mut control = ControlLoop::new(task, primitive, cfg, steps.clone(), mailbox.clone());
+    // One set of bounds: the link refuses progress announcements past the same version jump the
+    // control loop refuses weights past.
+    let mut link_cfg = link_config(args, &keys, times.status_every, summary, &limits);
     control.set_policy_limits(limits);
-    let mut link_cfg = link_config(args, &keys, times.status_every, summary);
     link_cfg.also_rejected = estimates.as_ref().map(kgrl_robot_agent::target::TargetEstimates::rejected);
     link_cfg.run_config = run_config(&control);
     let link = AgentLink::spawn(session, link_cfg, steps, mailbox.clone(), control.counters.clone())?;
@@ -145,12 +147,14 @@ pub(crate) fn loop_config(
 }
 
 /// The network link's configuration from the flags, serving `summary` (no run configuration:
-/// the caller adds the one re-simulation needs where it has one).
+/// the caller adds the one re-simulation needs where it has one); its version-jump bound is the
+/// control loop's `limits`.
 pub(crate) fn link_config(
     args: &RunArgs,
     keys: &kgrl_protocol::KeySpace,
     status_every: std::time::Duration,
     summary: kgrl_protocol::PrimitiveSummary,
+    limits: &kgrl_robot_agent::policy::PolicyLimits,
 ) -> kgrl_robot_agent::link::LinkConfig {
     kgrl_robot_agent::link::LinkConfig {
         agent_id: args.agent_id.clone(),
@@ -166,7 +170,7 @@ pub(crate) fn link_config(
         start_running: !args.wait_for_start,
         run_config: None,
         also_rejected: None,
-        max_version_jump: args.policy_limits.max_version_jump,
+        max_version_jump: limits.max_version_jump,
     }
 }
 
