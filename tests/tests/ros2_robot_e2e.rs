@@ -1,7 +1,8 @@
-//! `robot-agent run --adapter ros2` against a ROS 2 robot nobody here wrote: a fake ROS 2 node in
-//! Python (`tests/ros2/fake_robot.py`: the `rosbags` package's CDR and type hashes, the
-//! `eclipse-zenoh` package's transport, rmw_zenoh's keys, attachments and liveliness tokens)
-//! around a point mass under an impedance law, a Zenoh peer as rmw_zenoh's nodes are, and the
+//! `robot-agent run --adapter ros2` against a fake ROS 2 robot that shares no code with the agent:
+//! a Python node (`tests/ros2/fake_robot.py`) whose messages and type hashes are the `rosbags`
+//! package's and whose transport is the `eclipse-zenoh` package's (implementations nobody here
+//! wrote), with rmw_zenoh's keys, attachments and liveliness tokens written in it from rmw_zenoh's
+//! format, around a point mass under an impedance law, a Zenoh peer as rmw_zenoh's nodes are, and the
 //! agent as a client of a Zenoh router on loopback standing in for `rmw_zenohd`. A training run
 //! goes through ROS 2 messages end to end.
 //!
