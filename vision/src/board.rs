@@ -313,11 +313,6 @@ pub struct BoardDetector {
     subpix_half_window: Option<i32>,
 }
 
-// SAFETY: the OpenCV objects held (boards, dictionaries) are owned by this detector alone and
-// used from one thread at a time (`&mut self` or `&self` without interior mutation); OpenCV's
-// aruco functions only read them.
-unsafe impl Send for BoardDetector {}
-
 impl BoardDetector {
     pub fn new(spec: BoardSpec) -> Result<Self, VisionError> {
         let finder = match spec {
