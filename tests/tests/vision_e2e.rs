@@ -413,8 +413,8 @@ board_estimator = {{ subpix_half_window_px = 11 }}
     assert_eq!((d.object_id.as_str(), d.points.len()), ("board", 54));
     assert!(d.points.iter().all(|p| (0.0..320.0).contains(&p[0]) && (0.0..240.0).contains(&p[1])));
     assert!(d.camera_t_object[2] > 0.1, "the board in front of the camera: {:?}", d.camera_t_object);
-    // The viewer's recording holds the camera: image, pinhole, corners, projected axes, pose.
-    std::thread::sleep(Duration::from_millis(500));
+    // The viewer's recording holds the camera: image, pinhole, corners, projected axes, pose
+    // (viz takes in what still arrives while it stops).
     viz.terminate();
     let status = viz.wait_exit(Duration::from_secs(20));
     assert!(status.success(), "viz exited with {status}");

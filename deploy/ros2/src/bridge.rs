@@ -173,14 +173,7 @@ impl RosNode {
     /// Declares the node on `session` (the ROS side).
     pub async fn declare(session: Session, options: BridgeOptions) -> Result<Self, BridgeError> {
         options.check()?;
-        let identity = NodeIdentity {
-            domain_id: options.domain_id,
-            zid: session.zid().to_string(),
-            node_id: 0,
-            namespace: options.namespace.clone(),
-            name: options.node_name.clone(),
-            enclave: "/".into(),
-        };
+        let identity = NodeIdentity::new(&session, options.domain_id, &options.namespace, &options.node_name);
         let token = identity.node_token();
         let node_token = session
             .liveliness()

@@ -177,6 +177,19 @@ pub struct NodeIdentity {
 }
 
 impl NodeIdentity {
+    /// The one node (`node_id` 0, no SROS 2 enclave) that `session` declares in ROS domain
+    /// `domain_id` as `<namespace>/<name>`.
+    pub fn new(session: &zenoh::Session, domain_id: u32, namespace: &str, name: &str) -> Self {
+        Self {
+            domain_id,
+            zid: session.zid().to_string(),
+            node_id: 0,
+            namespace: namespace.to_string(),
+            name: name.to_string(),
+            enclave: "/".into(),
+        }
+    }
+
     fn prefix(&self, entity_id: u32, kind: &str) -> String {
         format!(
             "@ros2_lv/{}/{}/{}/{entity_id}/{kind}/{}/{}/{}",

@@ -195,14 +195,7 @@ impl ExternalRobot {
             link.resolve(&link.wrench_topic)?,
             link.resolve(&link.target_topic)?,
         );
-        let identity = NodeIdentity {
-            domain_id: link.domain_id,
-            zid: session.zid().to_string(),
-            node_id: 0,
-            namespace: link.namespace.clone(),
-            name: link.node_name.clone(),
-            enclave: "/".into(),
-        };
+        let identity = NodeIdentity::new(session, link.domain_id, &link.namespace, &link.node_name);
         let mut network: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
         let token = |key: String| -> Result<Box<dyn std::any::Any + Send>, NetError> {
             let t = session
